@@ -1,0 +1,41 @@
+#!/usr/bin/env bash
+# Create or refresh the repo's .venv (python3.11) and install tva_ros into it, editable.
+# Idempotent: reinstalls only when requirements.txt, setup.py or setup.cfg changed since the
+# last successful install (sha256 stamp in .venv/.tva-env-stamp). Run it or source it.
+# TVA_ENV_FRESH=1 rebuilds the venv from scratch.
+
+_tva_env() (
+    set -euo pipefail
+    root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+    venv="$root/.venv"
+    stamp="$venv/.tva-env-stamp"
+    want="$(cd "$root" && cat requirements.txt setup.py setup.cfg | sha256sum | cut -d' ' -f1)"
+    mkdir -p "$venv"
+    exec 9>"$venv/.tva-env-lock"
+    flock 9  # serialise concurrent env.sh runs (e.g. tests and demo started together)
+    if [[ "${TVA_ENV_FRESH:-0}" != 1 && -f "$stamp" && "$(cat "$stamp")" == "$want" ]] \
+        && "$venv/bin/python" -c '' 2>/dev/null; then
+        return 0
+    fi
+    echo "env.sh: installing into $venv (quiet; errors are shown)" >&2
+    rm -f "$stamp"
+    if [[ "${TVA_ENV_FRESH:-0}" == 1 ]] || ! "$venv/bin/python" -c '' 2>/dev/null; then
+        python3.11 -m venv --clear "$venv"
+        exec 9>"$venv/.tva-env-lock"  # --clear removed the lock file; keep holding a lock
+        flock 9
+    fi
+    pip=("$venv/bin/python" -m pip install -q --disable-pip-version-check --progress-bar off)
+    # Drop pip's per-package notes about configured local index paths that do not exist.
+    noise='^WARNING: Location .* is ignored: it is neither a file nor a directory\.$'
+    "${pip[@]}" -r "$root/requirements.txt" 2> >(grep -Ev "$noise" >&2)
+    "${pip[@]}" -e "$root" 2> >(grep -Ev "$noise" >&2)
+    echo "$want" >"$stamp"
+)
+
+if [[ "${BASH_SOURCE[0]}" == "$0" ]]; then
+    _tva_env
+else
+    _tva_env || return
+    TVA_VENV="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)/.venv"
+    export TVA_VENV
+fi

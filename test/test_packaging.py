@@ -1,0 +1,129 @@
+"""Packaging checks: colcon build, a plain (non-editable) pip install, package.xml metadata."""
+from __future__ import annotations
+
+import ast
+import importlib.util
+import os
+import shutil
+import subprocess
+import sys
+import xml.etree.ElementTree as ET
+from pathlib import Path
+
+import pytest
+
+PACKAGE = 'tva_ros'
+EXECUTABLES = ('tva', 'source', 'solver', 'monitor')
+# Not needed to build or install the package (and possibly large).
+SKIP_TOP = {'.git', '.venv', '.ci', 'bags', 'test', 'scripts', 'build', 'install', 'log', 'out'}
+SKIP_ANY = shutil.ignore_patterns('__pycache__', '*.pyc', '*.egg-info', '.pytest_cache')
+
+
+def copy_source(repo: Path, dest: Path) -> Path:
+    """Copy what a clone of ``repo`` would hold (tracked or not ignored) into ``dest``."""
+    try:
+        listed = subprocess.run(
+            ['git', 'ls-files', '-z', '--cached', '--others', '--exclude-standard'],
+            cwd=repo, check=True, capture_output=True).stdout.decode().split('\0')
+    except (OSError, subprocess.CalledProcessError):
+        listed = None
+    if listed is None:  # not a git checkout: copy the tree minus build products
+        dest.mkdir(parents=True)
+        for item in repo.iterdir():
+            if item.name not in SKIP_TOP:
+                copy = shutil.copytree if item.is_dir() else shutil.copy2
+                copy(item, dest / item.name, **({'ignore': SKIP_ANY} if item.is_dir() else {}))
+        return dest
+    for rel in filter(None, listed):
+        src = repo / rel
+        if Path(rel).parts[0] in SKIP_TOP or not src.is_file() or '__pycache__' in rel:
+            continue
+        (dest / rel).parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy2(src, dest / rel)
+    return dest
+
+
+def run(cmd: list[str], cwd: Path, env: dict[str, str] | None = None) -> None:
+    """Run ``cmd``; on failure show its output."""
+    proc = subprocess.run(cmd, cwd=cwd, env=env, capture_output=True, text=True, timeout=120,
+                          stdin=subprocess.DEVNULL)
+    assert proc.returncode == 0, f'{cmd} failed:\n{proc.stdout}\n{proc.stderr}'
+
+
+def test_colcon_build_installs_executables_and_index(repo_root: Path, tmp_path: Path) -> None:
+    ws = tmp_path / 'ws'
+    copy_source(repo_root, ws / 'src' / PACKAGE)
+    colcon = Path(sys.executable).parent / 'colcon'
+    assert colcon.exists(), f'colcon not found beside {sys.executable}'
+    env = {**os.environ, 'COLCON_HOME': str(tmp_path / 'colcon_home'),
+           'COLCON_LOG_PATH': str(ws / 'log')}
+    env.pop('AMENT_PREFIX_PATH', None)
+    env.pop('COLCON_PREFIX_PATH', None)
+    run([str(colcon), 'build', '--base-paths', 'src', '--build-base', 'build',
+         '--install-base', 'install', '--event-handlers', 'console_direct-'], ws, env)
+    prefix = ws / 'install' / PACKAGE
+    for exe in EXECUTABLES:
+        path = prefix / 'lib' / PACKAGE / exe
+        assert path.is_file() and os.access(path, os.X_OK), f'missing executable {path}'
+    assert (prefix / 'share' / PACKAGE / 'package.xml').is_file()
+    assert (prefix / 'share' / 'ament_index' / 'resource_index' / 'packages' / PACKAGE).is_file()
+    if (repo_root / 'launch' / 'tva.launch.py').exists():
+        assert (prefix / 'share' / PACKAGE / 'launch' / 'tva.launch.py').is_file()
+
+
+def can_build_wheel_offline() -> bool:
+    """Whether this environment's setuptools can build a wheel (needs `wheel` below 70.1)."""
+    return any(importlib.util.find_spec(m) is not None
+               for m in ('wheel', 'setuptools.command.bdist_wheel'))
+
+
+def test_pip_install_ships_package_data(repo_root: Path, tmp_path: Path) -> None:
+    src = copy_source(repo_root, tmp_path / 'src')
+    target = tmp_path / 'target'
+    cmd = [sys.executable, '-m', 'pip', 'install', '-q', '--no-deps',
+           '--disable-pip-version-check', '--target', str(target), str(src)]
+    if can_build_wheel_offline():
+        cmd[4:4] = ['--no-build-isolation', '--no-index']
+    run(cmd, tmp_path)
+    data = target / PACKAGE / 'data' / 'mendes2008'
+    csvs = sorted(p.name for p in data.glob('*.csv'))
+    assert {'pressure_2200rpm_digitised.csv', 'peak_pressure_vs_speed_digitised.csv'} <= set(
+        csvs), csvs
+    readme = (data / 'README.md').read_text(encoding='utf-8')
+    for credit in ('Mendes', '10.1243/14644193JMBD126', 'openTorsion', 'MIT License',
+                   'Sampo Laine', 'keep this attribution'):
+        assert credit in readme, f'attribution lost: {credit!r}'
+
+
+def setup_kwargs(setup_py: Path) -> dict[str, object]:
+    """Literal keyword arguments of the ``setup()`` call in setup.py (without running it)."""
+    tree = ast.parse(setup_py.read_text(encoding='utf-8'))
+    consts = {t.id: n.value.value for n in tree.body if isinstance(n, ast.Assign)
+              and isinstance(n.value, ast.Constant) for t in n.targets if isinstance(t, ast.Name)}
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Call) and getattr(node.func, 'id', None) == 'setup':
+            out: dict[str, object] = {}
+            for kw in node.keywords:
+                if isinstance(kw.value, ast.Constant):
+                    out[str(kw.arg)] = kw.value.value
+                elif isinstance(kw.value, ast.Name) and kw.value.id in consts:
+                    out[str(kw.arg)] = consts[kw.value.id]
+            return out
+    raise AssertionError('no setup() call in setup.py')
+
+
+def test_package_xml_matches_setup_py(repo_root: Path) -> None:
+    root = ET.parse(repo_root / 'package.xml').getroot()
+    assert root.tag == 'package' and root.get('format') == '3'
+    assert root.findtext('name') == PACKAGE
+    assert root.findtext('export/build_type') == 'ament_python'
+    kwargs = setup_kwargs(repo_root / 'setup.py')
+    assert kwargs.get('name') == PACKAGE
+    assert root.findtext('version') == kwargs.get('version'), 'package.xml vs setup.py version'
+
+
+def test_launch_file_compiles(repo_root: Path) -> None:
+    path = repo_root / 'launch' / 'tva.launch.py'
+    if not path.exists():
+        pytest.skip('no launch file')
+    compile(path.read_text(encoding='utf-8'), str(path), 'exec')

@@ -1,0 +1,188 @@
+"""One engine cycle (or a speed sweep) from pressure to checked loads: the core pipeline.
+
+config -> model -> excitation -> response -> loads -> limits. ``Solver`` builds what does not
+change between cycles once; ``Solver.solve`` takes one cycle or many speeds in one batch.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from . import loads
+from .config import EngineConfig, RubberElement
+from .excitation import MIN_SAMPLES, ORDERS, Kinematics, cylinder_torque, harmonics, station_excitation
+from .limits import Check
+from .model import CriticalSpeed, Mode, TorsionalModel
+from .pressure import PressureModel
+from .response import solve_orders, synthesise
+
+MAX_PRESSURE_BAR = 400.0          # above any diesel peak: a reading beyond is a sensor fault
+
+
+class InputError(ValueError):
+    """A pressure trace or speed that cannot be solved; the message names the problem."""
+
+
+@dataclass(frozen=True)
+class SectionLoad:
+    phasors_Nm: NDArray        # (S, 24) complex
+    mean_Nm: NDArray           # (S,)
+    peak_Nm: NDArray           # (S,) max |T| over the cycle, mean included
+
+    @property
+    def order_amplitude_Nm(self) -> NDArray:
+        return np.abs(self.phasors_Nm)
+
+    @property
+    def vibratory_peak_Nm(self) -> NDArray:
+        """Max |T - mean| over the cycle."""
+        return np.abs(synthesise(self.phasors_Nm)).max(axis=-1)
+
+
+@dataclass(frozen=True)
+class Results:
+    """Everything computed for S cycles (S speeds); SI units, angles in rad."""
+    config: EngineConfig
+    speed_rpm: NDArray                       # (S,)
+    theta: NDArray                           # (S, 24, n_stations) complex rad
+    cylinder_mean_Nm: NDArray                # (S, n_cyl)
+    sections: dict[str, SectionLoad]
+    damper_power_W: dict[str, NDArray]
+    permissible_power_W: dict[str, NDArray]
+    shear_stress_Pa: dict[str, NDArray]
+    deformation_pct: dict[str, NDArray]
+    checks: list[Check] = field(default_factory=list)
+
+    orders = ORDERS
+
+    @property
+    def amplitude_deg(self) -> NDArray:
+        """Order amplitudes, zero-to-peak (S, 24, n_stations)."""
+        return np.degrees(np.abs(self.theta))
+
+    @property
+    def phase_deg(self) -> NDArray:
+        """theta_j(phi) = sum A cos(k phi + phase): phase of each order (S, 24, n_stations)."""
+        return np.degrees(np.angle(self.theta))
+
+    @property
+    def overall_deg(self) -> NDArray:
+        """Synthesised maximum angle over the cycle at each station (S, n_stations)."""
+        return np.degrees(np.abs(synthesise(np.swapaxes(self.theta, -1, -2))).max(axis=-1))
+
+    @property
+    def station_names(self) -> tuple[str, ...]:
+        return self.config.station_names
+
+    def check(self, name: str) -> Check:
+        for c in self.checks:
+            if c.name == name:
+                return c
+        raise KeyError(name)
+
+
+class Solver:
+    """Precomputed model of one configuration; solves cycles and sweeps."""
+
+    def __init__(self, config: EngineConfig):
+        self.config = config
+        self.model = TorsionalModel(config)
+        self.kinematics = Kinematics(config.engine)
+        self.modes: list[Mode] = self.model.modes()
+        self.critical_speeds: list[CriticalSpeed] = self.model.critical_speeds(ORDERS, self.modes)
+        self._measurement = config.index(config.measurement_station)
+
+    # ---------------------------------------------------------------- input checks
+    def validate(self, speed_rpm: NDArray, pressure_bar: NDArray) -> None:
+        n_cyl = self.config.engine.cylinders
+        if speed_rpm.ndim != 1 or pressure_bar.ndim != 3 or pressure_bar.shape[0] != speed_rpm.shape[0]:
+            raise InputError(f'pressure must be (cylinders, samples) per speed; got {pressure_bar.shape[1:]} '
+                             f'for {speed_rpm.shape[0]} speed(s)')
+        if not np.all(np.isfinite(speed_rpm)):
+            raise InputError('speed is not finite (NaN or inf)')
+        if np.any(speed_rpm <= 0):
+            raise InputError(f'speed must be positive, got {speed_rpm.min():g} r/min')
+        if pressure_bar.shape[1] != n_cyl:
+            raise InputError(f'pressure has {pressure_bar.shape[1]} cylinder rows, the engine has {n_cyl}')
+        if pressure_bar.shape[2] < MIN_SAMPLES:
+            raise InputError(f'pressure has {pressure_bar.shape[2]} samples per cycle, at least '
+                             f'{MIN_SAMPLES} are needed for order {ORDERS[-1]:g}')
+        if not np.all(np.isfinite(pressure_bar)):
+            bad = np.argwhere(~np.isfinite(pressure_bar))[0]
+            raise InputError(f'pressure is not finite (NaN or inf) at cylinder {bad[1] + 1}, sample {bad[2]}')
+        lo, hi = pressure_bar.min(), pressure_bar.max()
+        if lo < 0:
+            raise InputError(f'pressure is absolute (bar) and must not be negative, got {lo:g} bar')
+        if hi > MAX_PRESSURE_BAR:
+            raise InputError(f'pressure {hi:g} bar exceeds the plausible maximum of {MAX_PRESSURE_BAR:g} bar')
+
+    # ---------------------------------------------------------------- solve
+    def solve(self, speed_rpm: ArrayLike, pressure_bar: ArrayLike) -> Results:
+        """Solve cycles: speed (S,) or scalar, pressure (S, n_cyl, N) or (n_cyl, N), bar abs."""
+        speed = np.atleast_1d(np.asarray(speed_rpm, dtype=float))
+        p = np.asarray(pressure_bar, dtype=float)
+        if p.ndim == 2:
+            p = np.broadcast_to(p, (speed.shape[0],) + p.shape)
+        self.validate(speed, p)
+        omega = speed * (2 * math.pi / 60.0)
+        torque = cylinder_torque(self.kinematics, p, omega)
+        mean, harm = harmonics(torque)                           # (S, n_cyl), (S, n_cyl, 24)
+        exc = station_excitation(harm, self.config.engine, self.model.cylinder_station,
+                                 self.model.n_stations)
+        theta = solve_orders(self.model, omega, exc)
+        return self._loads(speed, omega, theta, mean)
+
+    def sweep(self, speeds_rpm: ArrayLike, pressure: PressureModel, load: float = 1.0,
+              n_samples: int = 720) -> Results:
+        """All speeds in one batch, the same pressure model on every cylinder."""
+        speeds = np.asarray(speeds_rpm, dtype=float)
+        trace = pressure.traces_bar(speeds, load, n_samples)     # (S, N)
+        p = np.broadcast_to(trace[:, None, :], (speeds.size, self.config.engine.cylinders, n_samples))
+        return self.solve(speeds, p)
+
+    # ---------------------------------------------------------------- loads and limits
+    def _loads(self, speed: NDArray, omega: NDArray, theta: NDArray, cyl_mean: NDArray) -> Results:
+        cfg = self.config
+        station_mean = loads.mean_station_torque(cfg, cyl_mean)
+        sections = {}
+        for name, sec in cfg.sections.items():
+            ph, mean = loads.section_torque(cfg, sec, theta, station_mean)
+            sections[name] = SectionLoad(ph, mean, loads.peak_torque(ph, mean))
+        power, perm, shear, deform = {}, {}, {}, {}
+        for elem in cfg.dampers:
+            power[elem.name] = loads.damper_power(cfg, elem, theta, omega)
+            perm[elem.name] = loads.permissible_power(elem, speed)
+            if isinstance(elem, RubberElement):
+                shear[elem.name] = loads.rubber_shear_stress(cfg, elem, theta)
+                d = loads.rubber_deformation_pct(elem, shear[elem.name])
+                if d is not None:
+                    deform[elem.name] = d
+        res = Results(cfg, speed, theta, cyl_mean, sections, power, perm, shear, deform)
+        res.checks.extend(self._checks(res))
+        return res
+
+    def _checks(self, r: Results) -> list[Check]:
+        lim = self.config.limits
+        ones = np.ones_like(r.speed_rpm)
+        out = [
+            Check('front_end_torque', 'Nm', r.sections['front_end'].peak_Nm,
+                  lim.front_end_torque_Nm.warn * ones, lim.front_end_torque_Nm.error * ones),
+            Check('rear_end_torque', 'Nm', r.sections['rear_end'].peak_Nm,
+                  lim.rear_end_torque_Nm.warn * ones, lim.rear_end_torque_Nm.error * ones),
+            Check(f'order_amplitude[{self.config.measurement_station}]', 'deg',
+                  np.degrees(np.abs(r.theta[:, :, self._measurement])).max(axis=-1),
+                  lim.order_amplitude_deg.warn * ones, lim.order_amplitude_deg.error * ones),
+        ]
+        for name, p in r.damper_power_W.items():
+            perm = r.permissible_power_W[name]
+            out.append(Check(f'damper_power[{name}]', 'W', p, lim.damper_power_warn_fraction * perm, perm))
+        for name, tau in r.shear_stress_Pa.items():
+            band = lim.rubber_shear_stress_MPa
+            out.append(Check(f'rubber_shear_stress[{name}]', 'MPa', tau / 1e6, band.warn * ones, band.error * ones))
+        for name, eps in r.deformation_pct.items():
+            band = lim.rubber_deformation_pct
+            out.append(Check(f'rubber_deformation[{name}]', '%', eps, band.warn * ones, band.error * ones))
+        return out

@@ -1,0 +1,107 @@
+"""Loads from the station amplitudes: section torques, damper power, rubber stress.
+
+All functions take amplitude arrays with any leading axes (speeds) and the order axis
+second to last: theta (..., 24, n_stations) complex rad.
+"""
+from __future__ import annotations
+
+import math
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from .config import EngineConfig, RubberElement, Section, Shaft, ViscousElement
+from .excitation import ORDERS
+from .model import viscous_film_properties
+from .response import synthesise
+
+
+def section_stiffness(config: EngineConfig, section: Section) -> float:
+    for c in config.connections:
+        if isinstance(c, Shaft) and {c.front, c.rear} == {section.front, section.rear}:
+            return c.stiffness_Nm_per_rad
+    raise KeyError(section.name)
+
+
+def stations_ahead(config: EngineConfig, section: Section) -> list[int]:
+    """Indices of the stations on the front side of a section (the tree cut at the section)."""
+    adjacency: dict[str, set[str]] = {n: set() for n in config.station_names}
+    for c in config.connections:
+        if {c.front, c.rear} != {section.front, section.rear}:
+            adjacency[c.front].add(c.rear)
+            adjacency[c.rear].add(c.front)
+    seen, todo = {section.front}, [section.front]
+    while todo:
+        for nxt in adjacency[todo.pop()] - seen:
+            seen.add(nxt)
+            todo.append(nxt)
+    return [config.index(n) for n in seen]
+
+
+def mean_station_torque(config: EngineConfig, cylinder_mean_Nm: NDArray) -> NDArray:
+    """Constant torque applied at each station (..., n_stations): cylinders minus gear train."""
+    t = np.zeros(cylinder_mean_Nm.shape[:-1] + (len(config.stations),))
+    for j, s in enumerate(config.stations):
+        if s.cylinder is not None:
+            t[..., j] = cylinder_mean_Nm[..., s.cylinder - 1]
+    if config.gear_train_station is not None:
+        t[..., config.index(config.gear_train_station)] -= config.engine.gear_train_torque_Nm
+    return t
+
+
+def section_torque(config: EngineConfig, section: Section, theta: NDArray,
+                   station_mean_Nm: NDArray) -> tuple[NDArray, NDArray]:
+    """Torque transmitted from the front to the rear side of a section.
+
+    Returns (phasors (..., 24), mean (...)): T(phi) = mean + sum Re(T_n e^{i k phi}),
+    T_n = k (theta_front - theta_rear). Positive is torque driven rearwards (to the flywheel).
+    """
+    k = section_stiffness(config, section)
+    a, b = config.index(section.front), config.index(section.rear)
+    phasors = k * (theta[..., a] - theta[..., b])
+    mean = station_mean_Nm[..., stations_ahead(config, section)].sum(axis=-1)
+    return phasors, mean
+
+
+def peak_torque(phasors: NDArray, mean: ArrayLike) -> NDArray:
+    """Largest |T(phi)| over the cycle, mean plus synthesised orders."""
+    return np.abs(synthesise(phasors) + np.asarray(mean)[..., None]).max(axis=-1)
+
+
+def relative_angle(config: EngineConfig, elem: RubberElement | ViscousElement, theta: NDArray) -> NDArray:
+    """theta_ring - theta_hub per order (..., 24)."""
+    return theta[..., config.index(elem.rear)] - theta[..., config.index(elem.front)]
+
+
+def damper_power(config: EngineConfig, elem: RubberElement | ViscousElement, theta: NDArray,
+                 omega_rad_s: ArrayLike) -> NDArray:
+    """Power dissipated in a damper element, cycle mean summed over orders (W)."""
+    w = np.asarray(omega_rad_s, dtype=float)[..., None] * ORDERS
+    rel2 = np.abs(relative_angle(config, elem, theta)) ** 2
+    if isinstance(elem, ViscousElement):
+        _, c = viscous_film_properties(elem, w / (2 * math.pi))
+        return (0.5 * c * w ** 2 * rel2).sum(axis=-1)
+    return (0.5 * elem.loss_factor * elem.stiffness_Nm_per_rad * w * rel2).sum(axis=-1)
+
+
+def permissible_power(elem: RubberElement | ViscousElement, speed_rpm: ArrayLike) -> NDArray:
+    """Permissible dissipated power (W): Iwamoto for viscous, the configured value for rubber."""
+    n = np.asarray(speed_rpm, dtype=float)
+    if isinstance(elem, ViscousElement):
+        return (elem.cooling_factor * 105.0 * elem.size_factor * elem.reference_area_m2 ** 1.3
+                * (2 * math.pi * n / 60.0) ** 0.8
+                * (elem.surface_temperature_C - elem.ambient_temperature_C))
+    return np.full_like(n, elem.permissible_power_W)
+
+
+def rubber_shear_stress(config: EngineConfig, elem: RubberElement, theta: NDArray) -> NDArray:
+    """Synthesised maximum shear stress of a rubber ring over the cycle (Pa)."""
+    rel = np.abs(synthesise(relative_angle(config, elem, theta))).max(axis=-1)
+    return rel * elem.stiffness_Nm_per_rad / elem.shear_section_modulus_m3
+
+
+def rubber_deformation_pct(elem: RubberElement, shear_stress_Pa: NDArray) -> NDArray | None:
+    """Shear deformation (%): tau W / k x R / e x 100; None without the ring's geometry."""
+    if elem.outer_radius_m is None or elem.thickness_m is None:
+        return None
+    return (shear_stress_Pa * elem.shear_section_modulus_m3 / elem.stiffness_Nm_per_rad
+            * elem.outer_radius_m / elem.thickness_m * 100.0)

@@ -1,0 +1,129 @@
+"""Record topics of a running node into a bag (rclpy side of ``tva_ros.bag``).
+
+Subscriptions are raw (``raw=True``): the serialized CDR bytes go to the bag
+unchanged, stamped with the node clock (sim time during replay).  Write
+failures never escape a callback; they are kept in ``error``/``write_errors``
+so the owning node can report them in its diagnostics.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+from rclpy.node import Node
+from rclpy.qos import (
+    DurabilityPolicy,
+    HistoryPolicy,
+    QoSProfile,
+    ReliabilityPolicy,
+    qos_profile_sensor_data,
+)
+
+from tva_ros.bag import QOS_KINDS, BagWriter
+
+__all__ = ['TopicRecorder', 'subscription_qos', 'msgtype_name']
+
+
+def subscription_qos(kind: str) -> QoSProfile:
+    """QoS a recorder subscribes with, matching a publisher of QoS ``kind``."""
+    if kind == 'sensor':
+        return qos_profile_sensor_data
+    if kind == 'reliable':
+        return QoSProfile(
+            history=HistoryPolicy.KEEP_LAST, depth=10,
+            reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE,
+        )
+    if kind == 'latched':
+        return QoSProfile(
+            history=HistoryPolicy.KEEP_LAST, depth=1,
+            reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL,
+        )
+    raise ValueError(f'unknown QoS kind {kind!r}: expected one of {sorted(QOS_KINDS)}')
+
+
+def msgtype_name(msg_class: type) -> str:
+    """'std_msgs/msg/Float64' for rclpy's ``std_msgs.msg.Float64``."""
+    pkg, kind = msg_class.__module__.split('.')[:2]
+    return f'{pkg}/{kind}/{msg_class.__name__}'
+
+
+class TopicRecorder:
+    """Subscribe raw to ``topics`` ({topic: (msg_class, qos_kind)}) and write them to a bag.
+
+    ``split_opts`` go to BagWriter (``max_bag_size_bytes``, ``max_bag_duration_s``).
+    If the bag cannot be created, subscriptions still run and every message counts
+    as a write error.
+    """
+
+    def __init__(
+        self,
+        node: Node,
+        out_dir: Path | str,
+        topics: Mapping[str, tuple[type, str]],
+        **split_opts: Any,
+    ) -> None:
+        self.node = node
+        self.out_dir = Path(out_dir)
+        self.message_counts: dict[str, int] = dict.fromkeys(topics, 0)
+        self.write_errors = 0
+        self.error: str | None = None
+        self._lock = threading.Lock()
+        self._closed = False
+        self.writer: BagWriter | None = None
+        try:
+            self.writer = BagWriter(self.out_dir, **split_opts)
+            for topic, (msg_class, kind) in topics.items():
+                self.writer.add_topic(topic, msgtype_name(msg_class), kind)
+        except Exception as exc:  # noqa: BLE001 - reported, not raised
+            self._fail(f'cannot create bag {self.out_dir}: {exc}')
+        self._subscriptions = [
+            node.create_subscription(
+                msg_class, topic, self._callback(topic), subscription_qos(kind), raw=True,
+            )
+            for topic, (msg_class, kind) in topics.items()
+        ]
+
+    def _fail(self, message: str) -> None:
+        self.error = message
+        self.node.get_logger().error(message, throttle_duration_sec=5.0)
+
+    def _callback(self, topic: str):  # noqa: ANN202 - rclpy callback
+        def on_message(rawdata: bytes) -> None:
+            stamp = self.node.get_clock().now().nanoseconds
+            with self._lock:
+                if self._closed:
+                    return
+                if self.writer is None:
+                    self.write_errors += 1
+                    return
+                try:
+                    self.writer.write(topic, stamp, rawdata)
+                except Exception as exc:  # noqa: BLE001 - disk full etc.: keep the node alive
+                    self.write_errors += 1
+                    self._fail(f'bag write to {self.out_dir} failed on {topic}: {exc}')
+                else:
+                    self.message_counts[topic] += 1
+        return on_message
+
+    @property
+    def paths(self) -> list[Path]:
+        """Bag files written so far."""
+        return list(self.writer.paths) if self.writer else []
+
+    def close(self) -> None:
+        """Stop recording, destroy the subscriptions and finish the bag (idempotent)."""
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+            for sub in self._subscriptions:
+                self.node.destroy_subscription(sub)
+            self._subscriptions = []
+            if self.writer is not None:
+                try:
+                    self.writer.close()
+                except Exception as exc:  # noqa: BLE001
+                    self._fail(f'closing bag {self.out_dir} failed: {exc}')
