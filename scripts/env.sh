@@ -11,8 +11,8 @@ _tva_env() (
     stamp="$venv/.tva-env-stamp"
     want="$(cd "$root" && cat requirements.txt setup.py setup.cfg | sha256sum | cut -d' ' -f1)"
     mkdir -p "$venv"
-    exec 9>"$venv/.tva-env-lock"
-    flock 9  # serialise concurrent env.sh runs (e.g. tests and demo started together)
+    exec 9<"$venv"
+    flock 9  # lock the directory itself: serialise concurrent runs (tests + demo together)
     if [[ "${TVA_ENV_FRESH:-0}" != 1 && -f "$stamp" && "$(cat "$stamp")" == "$want" ]] \
         && "$venv/bin/python" -c '' 2>/dev/null; then
         return 0
@@ -20,14 +20,13 @@ _tva_env() (
     echo "env.sh: installing into $venv (quiet; errors are shown)" >&2
     rm -f "$stamp"
     if [[ "${TVA_ENV_FRESH:-0}" == 1 ]] || ! "$venv/bin/python" -c '' 2>/dev/null; then
-        python3.11 -m venv --clear "$venv"
-        exec 9>"$venv/.tva-env-lock"  # --clear removed the lock file; keep holding a lock
-        flock 9
+        python3.11 -m venv --clear "$venv"  # empties the directory but keeps it (and the lock)
     fi
     pip=("$venv/bin/python" -m pip install -q --disable-pip-version-check --progress-bar off)
     # Drop pip's per-package notes about configured local index paths that do not exist.
     noise='^WARNING: Location .* is ignored: it is neither a file nor a directory\.$'
-    "${pip[@]}" -r "$root/requirements.txt" 2> >(grep -Ev "$noise" >&2)
+    # --no-compile: byte-compiling all of scipy/matplotlib costs ~30 s; imports compile lazily.
+    "${pip[@]}" --no-compile -r "$root/requirements.txt" 2> >(grep -Ev "$noise" >&2)
     "${pip[@]}" -e "$root" 2> >(grep -Ev "$noise" >&2)
     echo "$want" >"$stamp"
 )

@@ -317,6 +317,60 @@ def test_truncated_mcap_stream_read_and_recover(tmp_path: Path) -> None:
         assert not open_bag(recovered).truncated
 
 
+KILLED_RECORDER = """
+import os, sys
+import numpy as np
+from rclpy.serialization import serialize_message
+from std_msgs.msg import Float64MultiArray
+from tva_ros.bag import BagWriter
+
+bag = BagWriter(sys.argv[1], max_bag_size_bytes=1_500_000)
+bag.add_topic('/tva/x', 'std_msgs/msg/Float64MultiArray', 'sensor')
+rng = np.random.default_rng(0)
+for i in range(60):
+    msg = Float64MultiArray()
+    msg.data = np.concatenate([[float(i)], rng.normal(size=6 * 1440 - 1)])
+    bag.write('/tva/x', 1_700_000_000_000_000_000 + i, serialize_message(msg))
+print(len(bag.paths), flush=True)
+os._exit(0)  # like kill -9: no close, unflushed buffers lost
+"""
+
+
+def test_killed_recorder_split_bag(tmp_path: Path) -> None:
+    import subprocess
+
+    out = tmp_path / 'k'
+    env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[1]))
+    proc = subprocess.run([sys.executable, '-c', KILLED_RECORDER, str(out)],
+                          capture_output=True, text=True, env=env, timeout=120, check=True)
+    n_files = int(proc.stdout.split()[-1])
+    assert n_files >= 2  # 60 x 69 kB random data, split at 1.5 MB
+    listed = yaml.safe_load((out / 'metadata.yaml').read_text())
+    assert f'k_{n_files - 1}.mcap' not in listed['rosbag2_bagfile_information']['relative_file_paths']
+    with pytest.warns(UserWarning, match='truncated MCAP'):
+        reader = open_bag(out)
+    with reader:
+        assert reader.truncated
+        xs = [reader.deserialize(raw, t).data[0] for _, _, t, raw in reader.messages()]
+    assert xs == list(range(len(xs))) and 30 < len(xs) < 60
+    with AnyReader([recover_bag(out)]) as ar:
+        assert sum(1 for _ in ar.messages()) == len(xs)
+
+
+def test_truncated_file_with_stale_metadata(tmp_path: Path) -> None:
+    out = tmp_path / 'm'
+    with BagWriter(out) as bag:
+        bag.add_topic('/tva/x', ARRAY, 'sensor')
+        for i in range(40):
+            bag.write('/tva/x', T0 + i, array_msg(i, n=6 * 1440))
+    data = bag.paths[0].read_bytes()
+    bag.paths[0].write_bytes(data[: len(data) * 2 // 3])
+    with pytest.warns(UserWarning, match='truncated MCAP'):
+        reader = open_bag(out)
+    assert reader.truncated and 0 < reader.message_counts['/tva/x'] < 40
+    reader.close()
+
+
 # ---------------------------------------------------------------- (f) rclpy recorder
 
 

@@ -69,6 +69,21 @@ class Results:
         return np.degrees(np.angle(self.theta))
 
     @property
+    def elastic_theta(self) -> NDArray:
+        """Amplitudes relative to the rigid-body motion (the inertia-weighted mean angle).
+
+        The order-amplitude limit concerns the shaft's vibration, not the cyclic speed
+        irregularity of the whole shaft line that dominates low orders at low speed.
+        """
+        inertia = self.config_inertia
+        rigid = (self.theta * inertia).sum(axis=-1, keepdims=True) / inertia.sum()
+        return self.theta - rigid
+
+    @property
+    def config_inertia(self) -> NDArray:
+        return np.array([s.inertia_kgm2 for s in self.config.stations])
+
+    @property
     def overall_deg(self) -> NDArray:
         """Synthesised maximum angle over the cycle at each station (S, n_stations)."""
         return np.degrees(np.abs(synthesise(np.swapaxes(self.theta, -1, -2))).max(axis=-1))
@@ -173,7 +188,7 @@ class Solver:
             Check('rear_end_torque', 'Nm', r.sections['rear_end'].peak_Nm,
                   lim.rear_end_torque_Nm.warn * ones, lim.rear_end_torque_Nm.error * ones),
             Check(f'order_amplitude[{self.config.measurement_station}]', 'deg',
-                  np.degrees(np.abs(r.theta[:, :, self._measurement])).max(axis=-1),
+                  np.degrees(np.abs(r.elastic_theta[:, :, self._measurement])).max(axis=-1),
                   lim.order_amplitude_deg.warn * ones, lim.order_amplitude_deg.error * ones),
         ]
         for name, p in r.damper_power_W.items():
@@ -186,3 +201,21 @@ class Solver:
             band = lim.rubber_deformation_pct
             out.append(Check(f'rubber_deformation[{name}]', '%', eps, band.warn * ones, band.error * ones))
         return out
+
+
+def concat_results(parts: list[Results]) -> Results:
+    """Join the results of several batches of one configuration along the speed axis."""
+    first = parts[0]
+    cat = np.concatenate
+
+    def join(attr: str) -> dict:
+        return {k: cat([getattr(p, attr)[k] for p in parts]) for k in getattr(first, attr)}
+    sections = {k: SectionLoad(cat([p.sections[k].phasors_Nm for p in parts]),
+                               cat([p.sections[k].mean_Nm for p in parts]),
+                               cat([p.sections[k].peak_Nm for p in parts])) for k in first.sections}
+    checks = [Check(c.name, c.unit, cat([p.checks[i].value for p in parts]),
+                    cat([p.checks[i].warn for p in parts]), cat([p.checks[i].error for p in parts]))
+              for i, c in enumerate(first.checks)]
+    return Results(first.config, cat([p.speed_rpm for p in parts]), cat([p.theta for p in parts]),
+                   cat([p.cylinder_mean_Nm for p in parts]), sections, join('damper_power_W'),
+                   join('permissible_power_W'), join('shear_stress_Pa'), join('deformation_pct'), checks)

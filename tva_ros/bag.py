@@ -407,9 +407,15 @@ def _stream_mcap(path: Path) -> Iterator[tuple[str, Any]]:
                     yield 'message', rec
 
 
+class _NoRecords(BagError):
+    """An MCAP file cut off before its first complete channel (e.g. the split open at a kill)."""
+
+
 def _check_mcap_magic(path: Path) -> None:
     with path.open('rb') as bio:
         magic = bio.read(8)
+    if len(magic) < 8 and b'\x89MCAP0\r\n'.startswith(magic):
+        raise _NoRecords(f'{path}: truncated MCAP, {len(magic)} bytes, no complete record')
     if magic != b'\x89MCAP0\r\n':
         raise BagError(f'{path}: not an MCAP file (bad magic {magic!r})')
 
@@ -506,10 +512,10 @@ class BagReader:
     summary/index or the bag's metadata.yaml was missing (a recording cut short).
     """
 
-    def __init__(self, path: Path, parts: list[_Part]) -> None:
+    def __init__(self, path: Path, parts: list[_Part], *, truncated: bool = False) -> None:
         self.path = path
         self._parts = parts
-        self.truncated = any(isinstance(p, _StreamPart) for p in parts)
+        self.truncated = truncated or any(isinstance(p, _StreamPart) for p in parts)
         self.topics: dict[str, str] = {}
         self.message_counts: dict[str, int] = {}
         self.typestore = get_typestore(Stores.ROS2_JAZZY)
@@ -609,7 +615,7 @@ def _open_part(path: Path) -> _Part:
             _check_mcap_magic(path)
             part = _StreamPart(path)
             if not part.channels:
-                raise BagError(
+                raise _NoRecords(
                     f'{path}: truncated or corrupt MCAP with no complete channel records '
                     f'({type(exc).__name__}: {exc})'
                 ) from exc
@@ -629,7 +635,8 @@ def open_bag(path: Path | str) -> BagReader:
         files = sorted(path.glob('*.mcap'), key=_split_index) or sorted(
             path.glob('*.db3'), key=_split_index
         )
-        if (path / 'metadata.yaml').exists():
+        listed = _listed_files(path)
+        if listed is not None and {f.name for f in files} <= listed:
             try:
                 return BagReader(path, [_RosbagsPart(path)])
             except Exception as exc:
@@ -640,11 +647,36 @@ def open_bag(path: Path | str) -> BagReader:
                     ) from exc
         elif not files:
             raise BagError(f'{path}: not a bag (no metadata.yaml, .mcap or .db3 file)')
-        # No (usable) metadata.yaml: read the storage files one by one, streaming damaged MCAPs.
-        return BagReader(path, [_open_part(f) for f in files])
+        # metadata.yaml missing, unusable or not listing every file (recorder killed while a
+        # split was open): read the storage files one by one, streaming damaged MCAPs.
+        parts: list[_Part] = []
+        skipped = False
+        for file in files:
+            try:
+                parts.append(_open_part(file))
+            except _NoRecords as exc:
+                if len(files) == 1:
+                    raise
+                warnings.warn(f'{file}: {_STREAM_WARNING}: skipped, nothing complete ({exc})', stacklevel=2)
+                skipped = True
+        if not parts:
+            raise BagError(f'{path}: no readable bag file in {[f.name for f in files]}')
+        return BagReader(path, parts, truncated=skipped)
     if path.suffix not in ('.mcap', '.db3'):
         raise BagError(f'{path}: unknown bag format {path.suffix!r} (expected a directory, .mcap or .db3)')
     return BagReader(path, [_open_part(path)])
+
+
+def _listed_files(bag_dir: Path) -> set[str] | None:
+    """Names in metadata.yaml's relative_file_paths, or None if there is no readable list."""
+    meta = bag_dir / 'metadata.yaml'
+    if not meta.exists():
+        return None
+    try:
+        info = YAML(typ='safe').load(meta.read_text())['rosbag2_bagfile_information']
+        return {Path(p).name for p in info['relative_file_paths']}
+    except Exception:  # noqa: BLE001 - rosbags reports the details when it opens the dir
+        return set()
 
 
 def _split_index(path: Path) -> tuple[int, str]:
@@ -670,10 +702,18 @@ def recover_bag(path: Path | str, out_dir: Path | str | None = None) -> Path:
         raise BagError(f'{path}: no .mcap file to recover')
     if out_dir is None:
         out_dir = path.with_name(f'{path.stem}_recovered')
+    usable = []
+    for file in files:
+        try:
+            _check_mcap_magic(file)
+            usable.append(file)
+        except _NoRecords:
+            if len(files) == 1:
+                raise
+            # the split that was open at the crash, nothing flushed yet
     out_dir = Path(out_dir)
     with BagWriter(out_dir) as writer:
-        for file in files:
-            _check_mcap_magic(file)
+        for file in usable:
             channels: dict[int, str] = {}
             schemas: dict[int, Any] = {}
             for kind, rec in _stream_mcap(file):

@@ -1,0 +1,140 @@
+"""Conversions between core results and common_interfaces messages (the ROS edge).
+
+A labelled ``Float64MultiArray`` names its axis and entries in the dimension label,
+``"<axis>:<name0>,<name1>,..."``, so dashboards and bag readers need no side channel.
+"""
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+from numpy.typing import NDArray
+from std_msgs.msg import Float64MultiArray, MultiArrayDimension
+
+from .analysis import InputError, Results, Solver
+from .model import roman
+
+PRESSURE_DIMS = ('cylinder', 'crank_angle')
+
+
+def labelled_array(axes: Sequence[tuple[str, Sequence[str] | int]], data: NDArray) -> Float64MultiArray:
+    """Row-major Float64MultiArray; each axis is (label, entry names) or (label, size)."""
+    msg = Float64MultiArray()
+    data = np.ascontiguousarray(data, dtype=np.float64)
+    sizes = [len(a[1]) if not isinstance(a[1], int) else a[1] for a in axes]
+    if list(data.shape) != sizes:
+        raise ValueError(f'data shape {data.shape} does not match axes {sizes}')
+    stride = int(np.prod(sizes)) if sizes else 0
+    for (label, names), size in zip(axes, sizes):
+        text = label if isinstance(names, int) else f'{label}:{",".join(names)}'
+        msg.layout.dim.append(MultiArrayDimension(label=text, size=size, stride=stride))
+        stride //= max(size, 1)
+    msg.data = data.ravel()
+    return msg
+
+
+def axis_names(dim: MultiArrayDimension) -> tuple[str, list[str]]:
+    """('station', ['ring1', ...]) from a labelled dimension."""
+    label, _, names = dim.label.partition(':')
+    return label, names.split(',') if names else []
+
+
+def pressure_message(pressure_bar: NDArray) -> Float64MultiArray:
+    """The /engine/cylinder_pressure message for (n_cyl, N) absolute pressures (bar)."""
+    n_cyl, n = pressure_bar.shape
+    return labelled_array([(PRESSURE_DIMS[0], n_cyl), (PRESSURE_DIMS[1], n)], pressure_bar)
+
+
+def decode_pressure(msg: Float64MultiArray, n_cylinders: int) -> NDArray:
+    """(n_cyl, N) array from a pressure message, with a clear error for every malformed layout."""
+    dims = msg.layout.dim
+    if len(dims) != 2:
+        raise InputError(f'pressure layout has {len(dims)} dimension(s), expected 2 (cylinder, crank_angle)')
+    labels = tuple(d.label.partition(':')[0] for d in dims)
+    if labels != PRESSURE_DIMS:
+        raise InputError(f'pressure layout labels are {labels}, expected {PRESSURE_DIMS}')
+    rows, cols = dims[0].size, dims[1].size
+    if rows != n_cylinders:
+        raise InputError(f'pressure has {rows} cylinder rows, the engine has {n_cylinders}')
+    data = np.asarray(msg.data, dtype=np.float64)
+    offset = msg.layout.data_offset
+    if data.size - offset != rows * cols:
+        raise InputError(f'pressure data has {data.size - offset} values, layout says {rows} x {cols} = {rows * cols}')
+    return data[offset:].reshape(rows, cols)
+
+
+def order_names() -> list[str]:
+    from .excitation import ORDERS
+    return [f'{k:g}' for k in ORDERS]
+
+
+class ResultMessages:
+    """Builds the solver's per-cycle messages for one configuration (labels computed once)."""
+
+    def __init__(self, solver: Solver):
+        cfg = solver.config
+        self.solver = solver
+        self.orders = order_names()
+        self.stations = list(cfg.station_names)
+        self.sections = ['front_end', 'rear_end']
+        self.elements = [d.name for d in cfg.dampers]
+
+    def amplitude(self, r: Results) -> Float64MultiArray:
+        return labelled_array([('order', self.orders), ('station', self.stations)], r.amplitude_deg[0])
+
+    def phase(self, r: Results) -> Float64MultiArray:
+        return labelled_array([('order', self.orders), ('station', self.stations)], r.phase_deg[0])
+
+    def overall(self, r: Results) -> Float64MultiArray:
+        return labelled_array([('station', self.stations)], r.overall_deg[0])
+
+    def section_torque(self, r: Results) -> Float64MultiArray:
+        data = np.array([[r.sections[s].peak_Nm[0], r.sections[s].mean_Nm[0], r.sections[s].vibratory_peak_Nm[0]]
+                         for s in self.sections])
+        return labelled_array([('section', self.sections), ('quantity', ['peak', 'mean', 'vibratory_peak'])], data)
+
+    def damper(self, r: Results) -> Float64MultiArray:
+        rows = [[r.damper_power_W[e][0], r.permissible_power_W[e][0],
+                 r.shear_stress_Pa[e][0] / 1e6 if e in r.shear_stress_Pa else np.nan,
+                 r.deformation_pct[e][0] if e in r.deformation_pct else np.nan] for e in self.elements]
+        data = np.array(rows).reshape(len(self.elements), 4)
+        return labelled_array([('element', self.elements),
+                               ('quantity', ['power_W', 'permissible_W', 'shear_stress_MPa', 'deformation_pct'])], data)
+
+    def checks(self, r: Results) -> Float64MultiArray:
+        names = [c.name for c in r.checks]
+        data = np.array([[c.value[0], c.warn[0], c.error[0]] for c in r.checks])
+        return labelled_array([('check', names), ('quantity', ['value', 'warn', 'error'])], data)
+
+    def modes(self) -> Float64MultiArray:
+        modes = self.solver.modes
+        return labelled_array([('mode', [roman(m.number) for m in modes])],
+                              np.array([m.frequency_hz for m in modes]))
+
+    def critical_speeds(self) -> Float64MultiArray:
+        crit = self.solver.critical_speeds
+        data = np.array([[c.order, c.mode, c.speed_rpm, c.frequency_hz] for c in crit]).reshape(len(crit), 4)
+        return labelled_array([('resonance', [c.label for c in crit]),
+                               ('quantity', ['order', 'mode', 'speed_rpm', 'frequency_hz'])], data)
+
+    def summary_values(self, r: Results, solve_time_ms: float) -> dict[str, float]:
+        meas = self.solver.config.index(self.solver.config.measurement_station)
+        amp = r.amplitude_deg[0, :, meas]
+        k = int(np.argmax(amp))
+        return {
+            'speed_rpm': float(r.speed_rpm[0]),
+            'front_end_torque_Nm': float(r.sections['front_end'].peak_Nm[0]),
+            'rear_end_torque_Nm': float(r.sections['rear_end'].peak_Nm[0]),
+            'damper_power_W': float(sum(p[0] for p in r.damper_power_W.values())),
+            'pulley_max_order': float(r.orders[k]),
+            'pulley_max_amplitude_deg': float(amp[k]),
+            'solve_time_ms': float(solve_time_ms),
+        }
+
+
+def decode_labelled(msg: Float64MultiArray) -> tuple[list[tuple[str, list[str]]], NDArray]:
+    """Inverse of ``labelled_array``: the axes and the data as an n-d array."""
+    axes = [axis_names(d) for d in msg.layout.dim]
+    shape = [d.size for d in msg.layout.dim]
+    data = np.asarray(msg.data, dtype=np.float64)[msg.layout.data_offset:]
+    return axes, data.reshape(shape)

@@ -1,0 +1,283 @@
+"""tva_monitor: limit checks with debounce and hysteresis, predictive alarm, diagnostics, recording.
+
+Inputs: the solver's ``/tva/checks`` (value, warn, error of every check, per cycle) and the
+engine inputs (speed, pressure) for the prediction. Outputs: ``/diagnostics`` (one status per
+check, about 1 Hz and at once on a level change) and the latched ``/tva/alarm``. With
+``record_dir`` set it owns a recorder that writes every tva topic, raw, to a rosbag2 MCAP bag.
+"""
+from __future__ import annotations
+
+import math
+import time
+from collections import deque
+from pathlib import Path
+
+import numpy as np
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+from rclpy.node import Node
+from std_msgs.msg import Float64, Float64MultiArray
+
+from .. import topics as T
+from ..alarms import LimitState, SpeedRange, approach_warning, predict_barred_ranges
+from ..analysis import InputError, Solver
+from ..config import ConfigError, load_config
+from ..limits import Level
+from ..messages import decode_labelled, decode_pressure
+from ._run import run_node
+
+DIAG_LEVEL = {Level.OK: DiagnosticStatus.OK, Level.WARN: DiagnosticStatus.WARN, Level.ERROR: DiagnosticStatus.ERROR}
+HARDWARE_ID = 'tva_ros'
+
+
+def _float_param(lo: float, hi: float, text: str, read_only: bool = False) -> ParameterDescriptor:
+    return ParameterDescriptor(description=text, read_only=read_only,
+                               floating_point_range=[FloatingPointRange(from_value=lo, to_value=hi)])
+
+
+def _kv(**values) -> list[KeyValue]:
+    return [KeyValue(key=k, value=v if isinstance(v, str) else f'{v:.6g}') for k, v in values.items()]
+
+
+class MonitorNode(Node):
+    def __init__(self, **kwargs):
+        super().__init__('tva_monitor', **kwargs)
+        P = self.declare_parameter
+        P('config', 'rubber', ParameterDescriptor(
+            description='engine configuration (as the solver): variant name or YAML path', read_only=True))
+        P('debounce_cycles', 3, ParameterDescriptor(
+            description='consecutive cycles beyond a threshold before the level changes',
+            integer_range=[IntegerRange(from_value=1, to_value=100, step=1)]))
+        P('hysteresis', 0.05, _float_param(0.0, 0.5, 'a level falls only below its threshold x (1 - hysteresis)'))
+        P('stale_timeout_s', 2.0, _float_param(0.1, 60.0, 'no results for this long: checks STALE'))
+        P('diagnostics_period_s', 1.0, _float_param(0.1, 10.0, 'period of /diagnostics', read_only=True))
+        P('prediction_period_s', 1.0, _float_param(0.1, 60.0, 'period of the barred-range prediction', read_only=True))
+        P('prediction_step_rpm', 10.0, _float_param(1.0, 100.0, 'speed step of the predictive sweep'))
+        P('lookahead_s', 15.0, _float_param(0.0, 600.0, 'warn this long (engine time) before entering a barred range'))
+        P('approach_margin_rpm', 100.0, _float_param(0.0, 1000.0, 'warn at least this close to a barred range'))
+        P('record_dir', '', ParameterDescriptor(description='record all tva topics into this new bag directory '
+                                                            '("" = no recording)', read_only=True))
+        P('record_max_size_mb', 0.0, _float_param(0.0, 1e6, 'split the bag at this size (0 = never)', read_only=True))
+        P('record_max_duration_s', 0.0, _float_param(0.0, 1e7, 'split the bag after this long (0 = never)',
+                                                     read_only=True))
+        try:
+            self.config = load_config(self.get_parameter('config').value)
+        except ConfigError as exc:
+            raise SystemExit(f'tva_monitor: {exc}') from None
+        self.solver = Solver(self.config)
+        e = self.config.engine
+        self.speeds = np.arange(e.speed_min_rpm, e.speed_max_rpm + 1e-9, self.get_parameter('prediction_step_rpm').value)
+
+        self.states: dict[str, LimitState] = {}
+        self.latest: dict[str, tuple[float, float, float, str]] = {}   # name -> value, warn, error, unit
+        self.units = {}
+        self.last_result_time: float | None = None
+        self.results_received = 0
+        self.gaps: int = 0
+        self.speed_rpm = math.nan
+        self.speed_history: deque[tuple[float, float]] = deque(maxlen=200)   # (engine time s, r/min)
+        self._pressure_msg: Float64MultiArray | None = None
+        self.barred: list[SpeedRange] = []
+        self.approach: SpeedRange | None = None
+        self.prediction_error = ''
+        self._published_alarm: tuple | None = None
+        self._levels_published: dict[str, int] = {}
+
+        self.pub_diag = self.create_publisher(DiagnosticArray, T.DIAGNOSTICS.name, T.qos_profile('reliable'))
+        self.pub_alarm = self.create_publisher(DiagnosticStatus, T.ALARM.name, T.qos_profile(T.ALARM.qos))
+        self.create_subscription(Float64MultiArray, T.CHECKS.name, self._on_checks, T.qos_profile(T.CHECKS.qos))
+        self.create_subscription(Float64, T.SPEED.name, self._on_speed, T.qos_profile(T.SPEED.qos))
+        self.create_subscription(Float64MultiArray, T.PRESSURE.name, self._on_pressure, T.qos_profile(T.PRESSURE.qos))
+        self.create_timer(self.get_parameter('diagnostics_period_s').value, self.publish_diagnostics)
+        self.create_timer(self.get_parameter('prediction_period_s').value, self.predict)
+
+        self.recorder = None
+        record_dir = self.get_parameter('record_dir').value
+        if record_dir:
+            self._start_recorder(Path(record_dir))
+        self.publish_alarm(force=True)
+
+    # ---------------------------------------------------------------- recording
+    def _start_recorder(self, out: Path) -> None:
+        from ..recording import TopicRecorder
+        if out.exists():
+            raise SystemExit(f'tva_monitor: record_dir {out} exists already: give a new directory')
+        if not out.parent.is_dir():
+            raise SystemExit(f'tva_monitor: record_dir {out}: parent directory does not exist')
+        size_mb = self.get_parameter('record_max_size_mb').value
+        duration = self.get_parameter('record_max_duration_s').value
+        topics = {t.name: (T.message_class(t.type), t.qos) for t in T.ALL}
+        self.recorder = TopicRecorder(self, out, topics,
+                                      max_bag_size_bytes=int(size_mb * 1e6) if size_mb > 0 else None,
+                                      max_bag_duration_s=duration if duration > 0 else None)
+        self.get_logger().info(f'recording {len(topics)} topics to {out}')
+
+    def close(self) -> None:
+        """Close the recording (called on shutdown): index, summary and metadata.yaml written."""
+        if self.recorder is not None:
+            self.recorder.close()
+            counts = self.recorder.message_counts
+            self.get_logger().info(f'recording closed: {sum(counts.values())} messages in '
+                                   f'{", ".join(str(p) for p in self.recorder.paths)}')
+
+    # ---------------------------------------------------------------- inputs
+    def _engine_time(self) -> float:
+        return self.get_clock().now().nanoseconds * 1e-9
+
+    def _on_speed(self, msg: Float64) -> None:
+        if math.isfinite(msg.data) and msg.data > 0:
+            self.speed_rpm = msg.data
+            self.speed_history.append((self._engine_time(), msg.data))
+
+    def _on_pressure(self, msg: Float64MultiArray) -> None:
+        self._pressure_msg = msg            # decoded only when the prediction runs
+
+    def _on_checks(self, msg: Float64MultiArray) -> None:
+        now = time.monotonic()
+        if self.last_result_time is not None and now - self.last_result_time > self.get_parameter('stale_timeout_s').value:
+            self.gaps += 1
+            self.get_logger().warning(f'solver results resumed after {now - self.last_result_time:.1f} s')
+        self.last_result_time = now
+        self.results_received += 1
+        try:
+            axes, data = decode_labelled(msg)
+            names = axes[0][1]
+            if data.shape != (len(names), 3):
+                raise ValueError(f'checks array shape {data.shape} does not match {len(names)} names x 3')
+        except ValueError as exc:
+            self.get_logger().warning(f'malformed /tva/checks: {exc}', throttle_duration_sec=2.0)
+            return
+        debounce = self.get_parameter('debounce_cycles').value
+        hyst = self.get_parameter('hysteresis').value
+        changed = False
+        for name, (value, warn, error) in zip(names, data):
+            state = self.states.setdefault(name, LimitState())
+            state.debounce, state.hysteresis = debounce, hyst
+            before = state.level
+            state.update(float(value), float(warn), float(error))
+            self.latest[name] = (float(value), float(warn), float(error))
+            changed |= state.level != before
+        if changed:
+            self.publish_diagnostics()
+        self.publish_alarm()
+
+    # ---------------------------------------------------------------- prediction
+    def speed_rate(self) -> float:
+        """Speed change rate (r/min per engine second) over the last ~2 s of speed messages."""
+        if len(self.speed_history) < 3:
+            return 0.0
+        t, n = np.array(self.speed_history).T
+        recent = t >= t[-1] - 2.0
+        if recent.sum() < 3 or np.ptp(t[recent]) <= 0:
+            return 0.0
+        return float(np.polyfit(t[recent], n[recent], 1)[0])
+
+    def predict(self) -> None:
+        msg = self._pressure_msg
+        if msg is None:
+            return
+        try:
+            pressure = decode_pressure(msg, self.config.engine.cylinders)
+            self.solver.validate(np.array([1.0]), pressure[None])
+            self.barred = predict_barred_ranges(self.solver, pressure, self.speeds)
+            self.prediction_error = ''
+        except InputError as exc:
+            self.prediction_error = str(exc)
+            return
+        self.approach = None
+        if math.isfinite(self.speed_rpm):
+            self.approach = approach_warning(self.barred, self.speed_rpm, self.speed_rate(),
+                                             self.get_parameter('lookahead_s').value,
+                                             self.get_parameter('approach_margin_rpm').value)
+        self.publish_alarm()
+
+    # ---------------------------------------------------------------- outputs
+    def stale(self) -> bool:
+        return (self.last_result_time is None
+                or time.monotonic() - self.last_result_time > self.get_parameter('stale_timeout_s').value)
+
+    def alarm_state(self) -> tuple[int, str, str]:
+        """(level, subject, message) of the alarm: the worst check, or the approach warning.
+
+        Level 3 is STALE. The subject (check name or barred range) identifies the alarm: the
+        latched topic is republished only when level, subject or the barred ranges change.
+        """
+        if self.stale():
+            return 3, 'stale', ('no results from tva_solver' if self.last_result_time is None else
+                                f'no results from tva_solver for {time.monotonic() - self.last_result_time:.1f} s')
+        worst = max(self.states, key=lambda n: (self.states[n].level, self.latest[n][0] / self.latest[n][2]),
+                    default=None)
+        level = self.states[worst].level if worst else Level.OK
+        if level == Level.ERROR:
+            v, _, e = self.latest[worst]
+            return int(level), worst, f'overload: {worst} {v:.4g} above limit {e:.4g} at {self.speed_rpm:.0f} r/min'
+        if self.approach is not None:
+            return int(Level.WARN), f'approach {self.approach.low_rpm:.0f}', \
+                f'approaching barred speed range {self.approach.describe()}'
+        if level == Level.WARN:
+            v, w, _ = self.latest[worst]
+            return int(level), worst, f'{worst} {v:.4g} above warning level {w:.4g} at {self.speed_rpm:.0f} r/min'
+        return int(Level.OK), '', 'all checks within limits'
+
+    def publish_alarm(self, force: bool = False) -> None:
+        level, subject, message = self.alarm_state()
+        key = (level, subject, tuple((r.low_rpm, r.high_rpm) for r in self.barred))
+        if not force and key == self._published_alarm:
+            return
+        self._published_alarm = key
+        status = DiagnosticStatus(name='tva_monitor: alarm', hardware_id=HARDWARE_ID, message=message)
+        status.level = DiagnosticStatus.STALE if level == 3 else DIAG_LEVEL[Level(level)]
+        status.values = _kv(speed_rpm=self.speed_rpm, speed_rate_rpm_per_s=self.speed_rate(),
+                            barred_ranges=str(len(self.barred)))
+        status.values += [KeyValue(key=f'barred_range[{i}]', value=r.describe()) for i, r in enumerate(self.barred)]
+        self.pub_alarm.publish(status)
+        if level in (1, 2):
+            self.get_logger().warning(f'ALARM {Level(level).name}: {message}')
+
+    def publish_diagnostics(self) -> None:
+        stale = self.stale()
+        arr = DiagnosticArray()
+        arr.header.stamp = self.get_clock().now().to_msg()
+        for name, state in sorted(self.states.items()):
+            value, warn, error = self.latest[name]
+            st = DiagnosticStatus(name=f'tva_monitor: {name}', hardware_id=HARDWARE_ID)
+            if stale:
+                st.level, st.message = DiagnosticStatus.STALE, 'no current results'
+            else:
+                st.level = DIAG_LEVEL[state.level]
+                st.message = f'{value:.4g} ({100 * value / error:.0f} % of limit {error:.4g})'
+            st.values = _kv(value=value, warn=warn, error=error, margin=1 - value / error, speed_rpm=self.speed_rpm)
+            arr.status.append(st)
+        inputs = DiagnosticStatus(name='tva_monitor: inputs', hardware_id=HARDWARE_ID)
+        inputs.level = DiagnosticStatus.STALE if stale else DiagnosticStatus.OK
+        inputs.message = self.alarm_state()[2] if stale else 'receiving solver results'
+        inputs.values = _kv(results_received=str(self.results_received), gaps=str(self.gaps))
+        arr.status.append(inputs)
+        pred = DiagnosticStatus(name='tva_monitor: prediction', hardware_id=HARDWARE_ID)
+        if self.prediction_error:
+            pred.level, pred.message = DiagnosticStatus.WARN, f'prediction failed: {self.prediction_error}'
+        elif self.approach is not None:
+            pred.level, pred.message = DiagnosticStatus.WARN, f'approaching {self.approach.describe()}'
+        else:
+            pred.level = DiagnosticStatus.OK
+            pred.message = f'{len(self.barred)} barred speed range(s)' if self._pressure_msg else 'waiting for pressure'
+        pred.values = [KeyValue(key=f'barred_range[{i}]', value=r.describe()) for i, r in enumerate(self.barred)]
+        arr.status.append(pred)
+        if self.recorder is not None:
+            rec = DiagnosticStatus(name='tva_monitor: recorder', hardware_id=HARDWARE_ID)
+            if self.recorder.error:
+                rec.level, rec.message = DiagnosticStatus.ERROR, f'recording failed: {self.recorder.error}'
+            else:
+                rec.level, rec.message = DiagnosticStatus.OK, 'recording'
+            rec.values = _kv(messages=str(sum(self.recorder.message_counts.values())),
+                             write_errors=str(self.recorder.write_errors))
+            arr.status.append(rec)
+        self.pub_diag.publish(arr)
+
+
+def main(args: list[str] | None = None) -> int:
+    return run_node(MonitorNode, args)
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())

@@ -1,0 +1,92 @@
+"""The topic contract of tva_ros: names, message types and QoS kinds in one place.
+
+The README's topic table is written from this module; nodes, recorder, replay and tests import
+it so that a name is spelt once. QoS kinds: ``sensor`` (best effort, volatile, keep last 5, as
+rclpy's qos_profile_sensor_data), ``reliable`` (reliable, volatile, keep last 10) and
+``latched`` (reliable, transient local, keep last 1: late subscribers get the last message).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class Topic:
+    name: str
+    type: str          # 'pkg/msg/Type'
+    qos: str           # 'sensor' | 'reliable' | 'latched'
+    units: str
+    layout: str
+
+
+# inputs (indicating system and dyno controller, or the source node)
+PRESSURE = Topic('/engine/cylinder_pressure', 'std_msgs/msg/Float64MultiArray', 'sensor', 'bar (absolute)',
+                 'dim[0] "cylinder" (cylinders, in cylinder-number order) x dim[1] "crank_angle" '
+                 '(N samples at 720 m / N deg, m = 0..N-1, 0 = that cylinder\'s firing TDC); one message per cycle')
+SPEED = Topic('/engine/speed', 'std_msgs/msg/Float64', 'sensor', 'r/min', 'mean crankshaft speed')
+CLOCK = Topic('/clock', 'rosgraph_msgs/msg/Clock', 'sensor', 's', 'simulated time (source faster than real time, replay)')
+
+# solver outputs, one set per cycle
+AMPLITUDE = Topic('/tva/order_amplitude', 'std_msgs/msg/Float64MultiArray', 'reliable', 'deg (zero-to-peak)',
+                  'dim[0] "order:0.5,1,...,12" (24) x dim[1] "station:<names front to rear>"')
+PHASE = Topic('/tva/order_phase', 'std_msgs/msg/Float64MultiArray', 'reliable', 'deg',
+              'as /tva/order_amplitude; theta_j(phi) = sum A cos(k phi + phase), phi crank angle of cylinder 1 TDC = 0')
+OVERALL = Topic('/tva/overall_amplitude', 'std_msgs/msg/Float64MultiArray', 'reliable', 'deg',
+                'dim[0] "station:<names>": synthesised maximum angle over the cycle')
+SECTION_TORQUE = Topic('/tva/section_torque', 'std_msgs/msg/Float64MultiArray', 'reliable', 'Nm',
+                       'dim[0] "section:front_end,rear_end" x dim[1] "quantity:peak,mean,vibratory_peak"')
+DAMPER = Topic('/tva/damper', 'std_msgs/msg/Float64MultiArray', 'reliable', 'W, W, MPa, %',
+               'dim[0] "element:<names>" x dim[1] "quantity:power_W,permissible_W,shear_stress_MPa,'
+               'deformation_pct" (NaN where not applicable); empty without a damper')
+CHECKS = Topic('/tva/checks', 'std_msgs/msg/Float64MultiArray', 'reliable', 'unit of each check',
+               'dim[0] "check:<names>" x dim[1] "quantity:value,warn,error"')
+SUMMARY = Topic('/tva/summary', 'sensor_msgs/msg/JointState', 'reliable', 'see names',
+                'header.stamp = cycle time; name[i] / position[i]: speed_rpm, front_end_torque_Nm, '
+                'rear_end_torque_Nm, damper_power_W, pulley_max_order, pulley_max_amplitude_deg, solve_time_ms')
+MODES = Topic('/tva/natural_frequencies', 'std_msgs/msg/Float64MultiArray', 'latched', 'Hz',
+              'dim[0] "mode:0,I,II,...": undamped natural frequencies (mode 0 rigid body); resent on change')
+CRITICAL = Topic('/tva/critical_speeds', 'std_msgs/msg/Float64MultiArray', 'latched', '-, -, r/min, Hz',
+                 'dim[0] "resonance:<k/mode,...>" x dim[1] "quantity:order,mode,speed_rpm,frequency_hz"; resent on change')
+SCALAR_SPEED = Topic('/tva/speed_rpm', 'std_msgs/msg/Float64', 'reliable', 'r/min', 'speed of the solved cycle')
+SCALAR_FRONT = Topic('/tva/front_end_torque_Nm', 'std_msgs/msg/Float64', 'reliable', 'Nm',
+                     'synthesised max |torque| of the front-end section')
+SCALAR_REAR = Topic('/tva/rear_end_torque_Nm', 'std_msgs/msg/Float64', 'reliable', 'Nm',
+                    'synthesised max |torque| of the rear-end section')
+SCALAR_DAMPER = Topic('/tva/damper_power_W', 'std_msgs/msg/Float64', 'reliable', 'W',
+                      'total power dissipated in the damper (0 without a damper)')
+SCALAR_PULLEY = Topic('/tva/pulley_amplitude_deg', 'std_msgs/msg/Float64', 'reliable', 'deg',
+                      'largest order amplitude at the measurement station (pulley)')
+
+# monitor outputs
+DIAGNOSTICS = Topic('/diagnostics', 'diagnostic_msgs/msg/DiagnosticArray', 'reliable', '-',
+                    'one status per check, "tva_monitor: <check>", values as KeyValue strings; about 1 Hz and on change')
+ALARM = Topic('/tva/alarm', 'diagnostic_msgs/msg/DiagnosticStatus', 'latched', '-',
+              'current alarm level and message; values: barred speed ranges predicted at the current load')
+
+INPUTS = (PRESSURE, SPEED)
+SOLVER_OUTPUTS = (AMPLITUDE, PHASE, OVERALL, SECTION_TORQUE, DAMPER, CHECKS, SUMMARY, MODES, CRITICAL,
+                  SCALAR_SPEED, SCALAR_FRONT, SCALAR_REAR, SCALAR_DAMPER, SCALAR_PULLEY)
+MONITOR_OUTPUTS = (DIAGNOSTICS, ALARM)
+ALL = INPUTS + SOLVER_OUTPUTS + MONITOR_OUTPUTS
+
+
+def qos_profile(kind: str):
+    """The rclpy QoSProfile of a QoS kind (imports rclpy lazily: the core stays ROS-free)."""
+    from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy,
+                           qos_profile_sensor_data)
+    if kind == 'sensor':
+        return qos_profile_sensor_data
+    if kind == 'reliable':
+        return QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE,
+                          durability=DurabilityPolicy.VOLATILE, history=HistoryPolicy.KEEP_LAST)
+    if kind == 'latched':
+        return QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                          durability=DurabilityPolicy.TRANSIENT_LOCAL, history=HistoryPolicy.KEEP_LAST)
+    raise ValueError(f'unknown QoS kind {kind!r}')
+
+
+def message_class(type_name: str):
+    """The rclpy message class for 'pkg/msg/Type'."""
+    import importlib
+    pkg, _, name = type_name.split('/')
+    return getattr(importlib.import_module(f'{pkg}.msg'), name)
