@@ -12,7 +12,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from . import loads
-from .config import EngineConfig, RubberElement
+from .config import EngineConfig
 from .excitation import MIN_SAMPLES, ORDERS, Kinematics, cylinder_torque, harmonics, station_excitation
 from .limits import Check
 from .model import CriticalSpeed, Mode, TorsionalModel
@@ -54,6 +54,7 @@ class Results:
     permissible_power_W: dict[str, NDArray]
     shear_stress_Pa: dict[str, NDArray]
     deformation_pct: dict[str, NDArray]
+    overall_deg: NDArray                     # (S, n_stations) synthesised max angle over the cycle
     checks: list[Check] = field(default_factory=list)
 
     orders = ORDERS
@@ -84,11 +85,6 @@ class Results:
         return np.array([s.inertia_kgm2 for s in self.config.stations])
 
     @property
-    def overall_deg(self) -> NDArray:
-        """Synthesised maximum angle over the cycle at each station (S, n_stations)."""
-        return np.degrees(np.abs(synthesise(np.swapaxes(self.theta, -1, -2))).max(axis=-1))
-
-    @property
     def station_names(self) -> tuple[str, ...]:
         return self.config.station_names
 
@@ -109,6 +105,9 @@ class Solver:
         self.modes: list[Mode] = self.model.modes()
         self.critical_speeds: list[CriticalSpeed] = self.model.critical_speeds(ORDERS, self.modes)
         self._measurement = config.index(config.measurement_station)
+        self._sections = [(name, loads.section_stiffness(config, sec), config.index(sec.front),
+                           config.index(sec.rear), loads.stations_ahead(config, sec))
+                          for name, sec in config.sections.items()]
 
     # ---------------------------------------------------------------- input checks
     def validate(self, speed_rpm: NDArray, pressure_bar: NDArray) -> None:
@@ -162,20 +161,28 @@ class Solver:
     def _loads(self, speed: NDArray, omega: NDArray, theta: NDArray, cyl_mean: NDArray) -> Results:
         cfg = self.config
         station_mean = loads.mean_station_torque(cfg, cyl_mean)
-        sections = {}
-        for name, sec in cfg.sections.items():
-            ph, mean = loads.section_torque(cfg, sec, theta, station_mean)
-            sections[name] = SectionLoad(ph, mean, loads.peak_torque(ph, mean))
+        # every synthesised quantity in one matrix product: sections, rubber rings, stations
+        sec_ph = np.stack([k * (theta[..., a] - theta[..., b]) for _, k, a, b, _ in self._sections], axis=1)
+        sec_mean = np.stack([station_mean[:, ahead].sum(axis=-1) for *_, ahead in self._sections], axis=1)
+        rubber_rel = [loads.relative_angle(cfg, e, theta) for e in cfg.rubber_elements]
+        rows = [sec_ph] + ([np.stack(rubber_rel, axis=1)] if rubber_rel else []) + [np.swapaxes(theta, -1, -2)]
+        history = synthesise(np.concatenate(rows, axis=1))              # (S, rows, N_SYNTHESIS)
+        n_sec, n_rub = len(self._sections), len(rubber_rel)
+        sec_peak = np.abs(history[:, :n_sec] + sec_mean[..., None]).max(axis=-1)
+        peaks = np.abs(history[:, n_sec:]).max(axis=-1)
+        overall = np.degrees(peaks[:, n_rub:])
+        sections = {name: SectionLoad(sec_ph[:, i], sec_mean[:, i], sec_peak[:, i])
+                    for i, (name, *_) in enumerate(self._sections)}
         power, perm, shear, deform = {}, {}, {}, {}
         for elem in cfg.dampers:
             power[elem.name] = loads.damper_power(cfg, elem, theta, omega)
             perm[elem.name] = loads.permissible_power(elem, speed)
-            if isinstance(elem, RubberElement):
-                shear[elem.name] = loads.rubber_shear_stress(cfg, elem, theta)
-                d = loads.rubber_deformation_pct(elem, shear[elem.name])
-                if d is not None:
-                    deform[elem.name] = d
-        res = Results(cfg, speed, theta, cyl_mean, sections, power, perm, shear, deform)
+        for i, elem in enumerate(cfg.rubber_elements):
+            shear[elem.name] = loads.rubber_shear_stress(elem, peaks[:, i])
+            d = loads.rubber_deformation_pct(elem, shear[elem.name])
+            if d is not None:
+                deform[elem.name] = d
+        res = Results(cfg, speed, theta, cyl_mean, sections, power, perm, shear, deform, overall)
         res.checks.extend(self._checks(res))
         return res
 
@@ -218,4 +225,5 @@ def concat_results(parts: list[Results]) -> Results:
               for i, c in enumerate(first.checks)]
     return Results(first.config, cat([p.speed_rpm for p in parts]), cat([p.theta for p in parts]),
                    cat([p.cylinder_mean_Nm for p in parts]), sections, join('damper_power_W'),
-                   join('permissible_power_W'), join('shear_stress_Pa'), join('deformation_pct'), checks)
+                   join('permissible_power_W'), join('shear_stress_Pa'), join('deformation_pct'),
+                   cat([p.overall_deg for p in parts]), checks)

@@ -101,6 +101,89 @@ def _sweep_with_progress(solver, speeds, pressure, load, n_samples):
     return concat_results(parts)
 
 
+# --------------------------------------------------------------------------- live
+
+def _record_dir(arg: str | None, default_root: Path | None) -> Path | None:
+    if arg:
+        out = Path(arg)
+    elif default_root is not None:
+        out = default_root / time.strftime('tva_%Y%m%d_%H%M%S')
+    else:
+        return None
+    if out.exists():
+        raise SystemExit(f'tva: recording directory {out} exists already: give a new one')
+    out.parent.mkdir(parents=True, exist_ok=True)
+    return out.resolve()
+
+
+def _params_file(arg: str | None, default: str) -> Path:
+    from .live import shipped_params
+    path = Path(arg) if arg else shipped_params(default)
+    if not path.is_file():
+        raise SystemExit(f'tva: parameter file {path} not found')
+    import yaml
+    try:
+        data = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as exc:
+        raise SystemExit(f'tva: parameter file {path} is not valid YAML: {exc}') from None
+    if not isinstance(data, dict) or not all(isinstance(v, dict) and 'ros__parameters' in v for v in data.values()):
+        raise SystemExit(f'tva: parameter file {path}: expected "<node name or /**>: ros__parameters: ..." entries')
+    return path.resolve()
+
+
+def _report_recording(record: Path | None) -> None:
+    if record is None:
+        return
+    from .bag import BagError, open_bag
+    try:
+        with open_bag(record) as bag:
+            counts = bag.message_counts
+        print(f'recording: {record} ({sum(counts.values())} messages on {len(counts)} topics)')
+    except BagError as exc:
+        print(f'recording: {record} could not be read back: {exc}', file=sys.stderr)
+
+
+def cmd_launch(args: argparse.Namespace) -> int:
+    from .live import node_specs, run_live
+    params = _params_file(args.params, 'tva_params.yaml')
+    record = _record_dir(args.record, None)
+    specs = node_specs(params, record)
+    print(f'tva launch: source, solver and monitor with {params}' + (f', recording to {record}' if record else '')
+          + ' (Ctrl-C stops)')
+    code, _, sup = run_live(specs, show_line=args.live, node_output=sys.stdout,
+                            on_exit='restart' if args.restart else 'shutdown')
+    for event in sup.events:
+        print(f'node {event.name} exited with code {event.returncode} ({event.action})')
+    _report_recording(record)
+    return code
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    from .live import node_specs, run_live
+    params = _params_file(args.params, 'demo_params.yaml')
+    record = _record_dir(args.record, Path(args.out))
+    specs = node_specs(params, record)
+    log_path = (record.parent if record else Path(args.out)) / 'demo_nodes.log'
+    print(f'tva demo: run-up of the rubber-damper engine through its critical speeds ({params.name})')
+    print(f'node output in {log_path}; recording to {record}\n')
+    with open(log_path, 'w') as node_log:
+        code, log, sup = run_live(specs, show_line=True, node_output=node_log)
+    print(f'\n{log.cycles} cycles solved, {log.engine_s:.1f} s of engine time')
+    warn, error = log.first(1), log.first(2)
+    for name, ev in (('first warning', warn), ('first overload error', error)):
+        if ev is None:
+            print(f'{name}: none')
+        else:
+            print(f'{name}: t={ev.engine_s:.1f} s at {ev.speed_rpm:.0f} r/min: {ev.message}')
+    for k, (v, n) in sorted(log.maxima.items()):
+        print(f'max {k:28s} {v:10.4g} at {n:.0f} r/min')
+    for event in sup.events:
+        if event.returncode != 0:
+            print(f'node {event.name} exited with code {event.returncode}: see {log_path}')
+    _report_recording(record)
+    return code
+
+
 # --------------------------------------------------------------------------- parser
 
 def build_parser() -> argparse.ArgumentParser:
@@ -123,6 +206,19 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument('--samples', type=int, default=720, help='pressure samples per cycle')
     s.add_argument('--no-plots', action='store_true')
     s.set_defaults(func=cmd_sweep)
+
+    la = sub.add_parser('launch', help='start source, solver and monitor as separate processes')
+    la.add_argument('--params', help='ROS parameter file (default: the shipped tva_params.yaml)')
+    la.add_argument('--record', help='record all tva topics to this new bag directory')
+    la.add_argument('--live', action='store_true', help='print a live status line')
+    la.add_argument('--restart', action='store_true', help='restart a node that exits (default: shut all down)')
+    la.set_defaults(func=cmd_launch)
+
+    d = sub.add_parser('demo', help='the live demo: accelerated run-up with alarms, recorded to MCAP')
+    d.add_argument('--params', help='ROS parameter file (default: the shipped demo_params.yaml)')
+    d.add_argument('--out', default='out', help='directory for the recording and the node log')
+    d.add_argument('--record', help='recording directory (default: OUT/tva_<date>_<time>)')
+    d.set_defaults(func=cmd_demo)
     return p
 
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 import importlib.resources
 import math
 from dataclasses import dataclass, field, replace
+from functools import cached_property
 from pathlib import Path
 from typing import Any
 
@@ -160,12 +161,16 @@ class EngineConfig:
     limits: Limits
     variant: str = field(default='custom')
 
-    @property
+    @cached_property
     def station_names(self) -> tuple[str, ...]:
         return tuple(s.name for s in self.stations)
 
+    @cached_property
+    def _station_index(self) -> dict[str, int]:
+        return {n: i for i, n in enumerate(self.station_names)}
+
     def index(self, station: str) -> int:
-        return self.station_names.index(station)
+        return self._station_index[station]
 
     @property
     def rubber_elements(self) -> tuple[RubberElement, ...]:

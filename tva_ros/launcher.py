@@ -164,8 +164,11 @@ class Supervisor:
                 child.start()
                 continue
             self.events.append(ExitEvent(name, status, 'shutdown'))
-            LOG.error('node %s exited unexpectedly with code %d: shutting down the others',
-                      name, status)
+            if status == 0:
+                LOG.info('node %s finished (exit code 0): shutting down the others', name)
+            else:
+                LOG.error('node %s exited unexpectedly with code %d: shutting down the others',
+                          name, status)
             self.returncode = status
             self.stop()
             return False

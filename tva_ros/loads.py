@@ -12,7 +12,6 @@ from numpy.typing import ArrayLike, NDArray
 from .config import EngineConfig, RubberElement, Section, Shaft, ViscousElement
 from .excitation import ORDERS
 from .model import viscous_film_properties
-from .response import synthesise
 
 
 def section_stiffness(config: EngineConfig, section: Section) -> float:
@@ -48,25 +47,6 @@ def mean_station_torque(config: EngineConfig, cylinder_mean_Nm: NDArray) -> NDAr
     return t
 
 
-def section_torque(config: EngineConfig, section: Section, theta: NDArray,
-                   station_mean_Nm: NDArray) -> tuple[NDArray, NDArray]:
-    """Torque transmitted from the front to the rear side of a section.
-
-    Returns (phasors (..., 24), mean (...)): T(phi) = mean + sum Re(T_n e^{i k phi}),
-    T_n = k (theta_front - theta_rear). Positive is torque driven rearwards (to the flywheel).
-    """
-    k = section_stiffness(config, section)
-    a, b = config.index(section.front), config.index(section.rear)
-    phasors = k * (theta[..., a] - theta[..., b])
-    mean = station_mean_Nm[..., stations_ahead(config, section)].sum(axis=-1)
-    return phasors, mean
-
-
-def peak_torque(phasors: NDArray, mean: ArrayLike) -> NDArray:
-    """Largest |T(phi)| over the cycle, mean plus synthesised orders."""
-    return np.abs(synthesise(phasors) + np.asarray(mean)[..., None]).max(axis=-1)
-
-
 def relative_angle(config: EngineConfig, elem: RubberElement | ViscousElement, theta: NDArray) -> NDArray:
     """theta_ring - theta_hub per order (..., 24)."""
     return theta[..., config.index(elem.rear)] - theta[..., config.index(elem.front)]
@@ -93,10 +73,9 @@ def permissible_power(elem: RubberElement | ViscousElement, speed_rpm: ArrayLike
     return np.full_like(n, elem.permissible_power_W)
 
 
-def rubber_shear_stress(config: EngineConfig, elem: RubberElement, theta: NDArray) -> NDArray:
-    """Synthesised maximum shear stress of a rubber ring over the cycle (Pa)."""
-    rel = np.abs(synthesise(relative_angle(config, elem, theta))).max(axis=-1)
-    return rel * elem.stiffness_Nm_per_rad / elem.shear_section_modulus_m3
+def rubber_shear_stress(elem: RubberElement, relative_peak_rad: NDArray) -> NDArray:
+    """Shear stress of a rubber ring (Pa) from the synthesised max relative angle over the cycle."""
+    return relative_peak_rad * elem.stiffness_Nm_per_rad / elem.shear_section_modulus_m3
 
 
 def rubber_deformation_pct(elem: RubberElement, shear_stress_Pa: NDArray) -> NDArray | None:

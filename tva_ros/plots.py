@@ -181,7 +181,7 @@ def plot_order_amplitudes(results: 'Results', station: str | int,
         ax.axhline(value, color=col, ls='--', lw=1.4, label=f'{txt} {value:g} deg')
     if band:
         ymax = max(ymax, max(band))
-    ax.set_ylim(0, 1.12 * ymax)
+    ax.set_ylim(0, (1.25 if critical_speeds is not None else 1.1) * ymax)
 
     if critical_speeds is not None:
         lo, hi = float(np.min(speed)), float(np.max(speed))

@@ -22,7 +22,9 @@ def solve_orders(model: TorsionalModel, omega_rad_s: ArrayLike, excitation: NDAr
     return np.linalg.solve(z, excitation[..., None])[..., 0]
 
 
-_SYNTH = np.exp(1j * np.outer(ORDERS, np.linspace(0.0, 4.0 * np.pi, N_SYNTHESIS, endpoint=False)))
+_PHI = np.linspace(0.0, 4.0 * np.pi, N_SYNTHESIS, endpoint=False)
+# Re(X e^{i k phi}) = Re X cos(k phi) - Im X sin(k phi): one real matrix product
+_SYNTH_REAL = np.concatenate([np.cos(np.outer(ORDERS, _PHI)), -np.sin(np.outer(ORDERS, _PHI))])
 
 
 def synthesise(phasors: NDArray) -> NDArray:
@@ -30,8 +32,9 @@ def synthesise(phasors: NDArray) -> NDArray:
 
     ``phasors`` has the order axis last.
     """
-    return (phasors @ _SYNTH).real
+    stacked = np.concatenate([phasors.real, phasors.imag], axis=-1)
+    return stacked @ _SYNTH_REAL
 
 
 def synthesis_angles_deg() -> NDArray:
-    return np.linspace(0.0, 720.0, N_SYNTHESIS, endpoint=False)
+    return np.degrees(_PHI)

@@ -1,0 +1,1 @@
+../tva_ros/data/config/demo_params.yaml
