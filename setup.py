@@ -29,6 +29,7 @@ setup(
             'source = tva_ros.nodes.source:main',
             'solver = tva_ros.nodes.solver:main',
             'monitor = tva_ros.nodes.monitor:main',
+            'recorder = tva_ros.nodes.recorder:main',
         ],
     },
 )

@@ -107,12 +107,17 @@ def integrate(inertia, k, c, phasors, omegas, cycle_s, t_min_s):
     return coef[3::2] - 1j * coef[4::2]
 
 
-def slowest_decay_rate(inertia, k, c) -> float:
+def settling_time(inertia, k, c, rigid_efolds: float = 12.0) -> float:
+    """Time for the transient from rest to decay: the elastic modes to e^-12 of their start and
+    the rigid-body velocity mode to e^-rigid_efolds (what is left of it is a slow drift that the
+    quadratic polynomial of the fit absorbs)."""
     n = len(inertia)
     minv = 1.0 / inertia
     a = np.block([[np.zeros((n, n)), np.eye(n)], [-minv[:, None] * k, -minv[:, None] * c]])
-    rates = -np.linalg.eigvals(a).real
-    return float(np.min(rates[rates > 1e-6]))
+    rates = np.sort(-np.linalg.eigvals(a).real)
+    rates = rates[rates > 1e-6]                                  # drop the rigid-body position
+    assert rates[0] > 0
+    return max(rigid_efolds / rates[0], 12.0 / rates[1])
 
 
 def excitation(data: dict, cfg, model: TorsionalModel, speed_rpm: float):
@@ -146,9 +151,8 @@ def test_all_orders_no_hysteresis_matches_time_domain(variant, speed_rpm):
     omega, phasors = excitation(data, cfg, model, speed_rpm)
     theta = solve_orders(model, omega, phasors)                 # (24, n)
 
-    rate = slowest_decay_rate(inertia, k, c)
-    t_min = 14.0 / rate                                           # transient below e^-14
-    assert t_min < 1.0, t_min
+    t_min = settling_time(inertia, k, c)
+    assert t_min < 1.5, t_min
     td = integrate(inertia, k, c, phasors, ORDERS * omega, 4 * math.pi / omega, t_min)
     for station in ('pulley', 'flywheel'):
         j = names.index(station)
@@ -177,9 +181,8 @@ def test_single_orders_equivalent_viscous_matches_time_domain(variant, speed_rpm
         n_i = int(np.argmin(np.abs(ORDERS - order)))
         big_omega = order * omega
         c_eq = c + kd / big_omega                                 # hysteretic -> viscous at Omega_n
-        rate = slowest_decay_rate(inertia, k, c_eq)
-        t_min = 12.0 / rate
-        assert t_min < 3.0, t_min
+        t_min = settling_time(inertia, k, c_eq, rigid_efolds=5.0)
+        assert t_min < 1.5, t_min
         td = integrate(inertia, k, c_eq, phasors[n_i:n_i + 1], np.array([big_omega]),
                        4 * math.pi / omega, t_min)[0]
         for station in ('pulley', 'flywheel'):

@@ -25,6 +25,7 @@ from std_msgs.msg import Float64, Float64MultiArray  # noqa: E402
 from tva_ros import topics  # noqa: E402
 from tva_ros.config import load_config  # noqa: E402
 from tva_ros.pressure import SyntheticPressure  # noqa: E402
+from tva_ros.schedule import CycleClock, Ramp, Schedule  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 START_TIMEOUT_S = 20.0
@@ -68,7 +69,7 @@ class Source:
 class Listener:
     """Subscribes to speed, pressure and clock with the topic contract's QoS; records arrival times."""
 
-    def __init__(self, context):
+    def __init__(self, context, which: tuple[str, ...] = ('pressure', 'speed', 'clock')):
         self.node = Node('tva_source_test_listener', context=context)
         self.executor = SingleThreadedExecutor(context=context)
         self.executor.add_node(self.node)
@@ -76,29 +77,37 @@ class Listener:
         self.speed: list[tuple[float, float]] = []
         self.clock: list[tuple[float, float]] = []
         q = topics.qos_profile
-        self.node.create_subscription(Float64MultiArray, topics.PRESSURE.name,
-                                      lambda m: self.pressure.append((time.monotonic(), m)), q(topics.PRESSURE.qos))
-        self.node.create_subscription(Float64, topics.SPEED.name,
-                                      lambda m: self.speed.append((time.monotonic(), m.data)), q(topics.SPEED.qos))
-        self.node.create_subscription(
-            Clock, topics.CLOCK.name,
-            lambda m: self.clock.append((time.monotonic(), m.clock.sec + 1e-9 * m.clock.nanosec)),
-            q(topics.CLOCK.qos))
+        if 'pressure' in which:
+            self.node.create_subscription(Float64MultiArray, topics.PRESSURE.name,
+                                          lambda m: self.pressure.append((time.monotonic(), m)),
+                                          q(topics.PRESSURE.qos))
+        if 'speed' in which:
+            self.node.create_subscription(Float64, topics.SPEED.name,
+                                          lambda m: self.speed.append((time.monotonic(), m.data)),
+                                          q(topics.SPEED.qos))
+        if 'clock' in which:
+            self.node.create_subscription(
+                Clock, topics.CLOCK.name,
+                lambda m: self.clock.append((time.monotonic(), m.clock.sec + 1e-9 * m.clock.nanosec)),
+                q(topics.CLOCK.qos))
 
     def spin_for(self, seconds: float) -> None:
         end = time.monotonic() + seconds
         while time.monotonic() < end:
             self.executor.spin_once(timeout_sec=0.01)
 
+    def received(self) -> int:
+        return len(self.pressure) + len(self.speed) + len(self.clock)
+
     def wait_first(self, source: Source, timeout: float = START_TIMEOUT_S) -> None:
         end = time.monotonic() + timeout
-        while not self.pressure and time.monotonic() < end:
+        while not self.received() and time.monotonic() < end:
             if source.proc.poll() is not None:
                 break
             self.executor.spin_once(timeout_sec=0.05)
-        if not self.pressure:
+        if not self.received():
             source.stop()
-            raise AssertionError(f'no pressure message within {timeout} s:\n{source.output}')
+            raise AssertionError(f'no message within {timeout} s:\n{source.output}')
 
     def clear(self) -> None:
         self.pressure.clear()
@@ -177,8 +186,13 @@ def test_time_scale_publishes_clock(listener):
     assert arrival_rate(listener.pressure) == pytest.approx(150.0, rel=0.10)
 
 
-def test_keeps_up_at_20x_max_speed(listener):
-    """2550 r/min x 20 = 425 cycles/s (pressure 6 x 720) without falling behind."""
+def test_keeps_up_at_20x_max_speed(rclpy_context):
+    """2550 r/min x 20 = 425 cycles/s (6 x 720 pressure, speed, clock) without falling behind.
+
+    The listener takes /clock only: a Python executor in this process cannot take all three
+    topics at 425/s (best effort: it would drop), which says nothing about the source.
+    """
+    listener = Listener(rclpy_context, which=('clock',))
     src = Source('profile:=steady', 'speed_rpm:=2550.0', 'time_scale:=20.0')
     try:
         listener.wait_first(src)
@@ -187,19 +201,23 @@ def test_keeps_up_at_20x_max_speed(listener):
         listener.spin_for(2.0)
     finally:
         rc = src.stop()
+        listener.close()
     assert rc == 0, src.output
-    rate = arrival_rate(listener.clock)
+    clock = listener.clock
+    rate = arrival_rate(clock)
     assert rate == pytest.approx(425.0, rel=0.10), f'clock rate {rate:.1f}/s'
-    engine_rate = (listener.clock[-1][1] - listener.clock[0][1]) / (listener.clock[-1][0] - listener.clock[0][0])
+    engine_rate = (clock[-1][1] - clock[0][1]) / (clock[-1][0] - clock[0][0])
     assert engine_rate == pytest.approx(20.0, rel=0.10)
-    # best effort: the receiving side may drop a few under load, but nearly all arrive
-    assert len(listener.pressure) >= 0.8 * 425 * 2.0
     assert 'overruns 0)' in src.output, src.output        # never re-anchored: it kept up
+    sent = float(src.output.rsplit('cycles in', 1)[1].split('(')[1].split('/s')[0])
+    assert sent == pytest.approx(425.0, rel=0.05), src.output
 
 
 def test_ramp_speeds_and_stop_at_end(listener):
-    src = Source('profile:=ramp', 'ramp_from_rpm:=1000.0', 'ramp_to_rpm:=1200.0',
-                 'ramp_rate_rpm_per_s:=100.0', 'time_scale:=4.0', 'stop_at_end:=true')
+    # wait_for_subscribers: the profile starts once this listener is matched, so all cycles arrive
+    src = Source('profile:=ramp', 'ramp_from_rpm:=1000.0', 'ramp_to_rpm:=1300.0',
+                 'ramp_rate_rpm_per_s:=100.0', 'time_scale:=2.0', 'stop_at_end:=true',
+                 'wait_for_subscribers:=1')
     try:
         t0 = time.monotonic()
         while src.proc.poll() is None and time.monotonic() - t0 < 30.0:
@@ -210,13 +228,15 @@ def test_ramp_speeds_and_stop_at_end(listener):
     assert rc == 0, src.output
     assert 'profile ended' in src.output
     speeds = [v for _, v in listener.speed]
-    assert len(speeds) > 20
-    assert all(b > a for a, b in zip(speeds, speeds[1:]))
-    assert 1000.0 <= speeds[0] < 1010.0 and 1190.0 < speeds[-1] <= 1200.0
+    expected = [c.speed_rpm for c in CycleClock(Schedule([Ramp(1000.0, 1300.0, 100.0)]))]
+    assert len(expected) == 29                                     # 3 s at 1000 .. 1300 r/min
+    assert speeds == pytest.approx(expected, rel=1e-12)            # every cycle, in order
+    assert f'published {len(expected)} cycles' in src.output
+    assert len(listener.pressure) == len(expected)
 
 
 def test_schedule_file_shipped(listener):
-    src = Source('profile:=schedule', 'schedule_file:=schedule_runup.yaml', 'time_scale:=20.0')
+    src = Source('profile:=schedule', 'schedule_file:=schedule_runup.yaml')
     try:
         listener.wait_first(src)
         listener.spin_for(1.0)
@@ -241,3 +261,26 @@ def test_invalid_parameter_exits_nonzero(param, words):
     assert proc.returncode != 0
     out = proc.stdout + proc.stderr
     assert 'ERROR' in out and all(w in out for w in words), out
+
+
+def test_runtime_parameters_in_process(rclpy_context):
+    """Mutable parameters are validated and applied; read-only ones are refused."""
+    from rclpy.parameter import Parameter
+
+    from tva_ros.nodes.source import SourceNode
+
+    node = SourceNode(context=rclpy_context)
+    try:
+        ok = node.set_parameters([Parameter('speed_rpm', value=2000.0)])[0]
+        assert ok.successful, ok.reason
+        assert node.cycle_clock.next_cycle().speed_rpm == 2000.0
+        bad = node.set_parameters([Parameter('speed_rpm', value=3000.0)])[0]
+        assert not bad.successful and 'outside the engine speed range' in bad.reason
+        ro = node.set_parameters([Parameter('samples_per_cycle', value=1440)])[0]
+        assert not ro.successful and 'read-only' in ro.reason
+        assert node.set_parameters([Parameter('misfire_cylinder', value=2)])[0].successful
+        out = node.pressure.cycle(2000.0, 1.0)
+        assert out[1].max() < 0.8 * out[0].max()                    # cylinder 2 misfires
+        assert not node.set_parameters([Parameter('misfire_cylinder', value=9)])[0].successful
+    finally:
+        node.destroy_node()

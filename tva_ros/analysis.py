@@ -88,6 +88,18 @@ class Results:
     def station_names(self) -> tuple[str, ...]:
         return self.config.station_names
 
+    def cycle(self, i: int) -> 'Results':
+        """The results of cycle (speed) i alone, as S = 1 views."""
+        sl = slice(i, i + 1)
+        return Results(self.config, self.speed_rpm[sl], self.theta[sl], self.cylinder_mean_Nm[sl],
+                       {k: SectionLoad(v.phasors_Nm[sl], v.mean_Nm[sl], v.peak_Nm[sl]) for k, v in self.sections.items()},
+                       {k: v[sl] for k, v in self.damper_power_W.items()},
+                       {k: v[sl] for k, v in self.permissible_power_W.items()},
+                       {k: v[sl] for k, v in self.shear_stress_Pa.items()},
+                       {k: v[sl] for k, v in self.deformation_pct.items()},
+                       self.overall_deg[sl],
+                       [Check(c.name, c.unit, c.value[sl], c.warn[sl], c.error[sl]) for c in self.checks])
+
     def check(self, name: str) -> Check:
         for c in self.checks:
             if c.name == name:

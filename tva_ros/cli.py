@@ -184,6 +184,53 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return code
 
 
+# --------------------------------------------------------------------------- bags
+
+def cmd_replay(args: argparse.Namespace) -> int:
+    from .bag import BagError
+    from .replay import parse_remaps, replay
+    try:
+        remap = parse_remaps(args.remap)
+        counts = replay(Path(args.bag), rate=args.rate, start_s=args.start, loop=args.loop, remap=remap,
+                        topics=args.topics, clock=not args.no_clock)
+    except (BagError, ValueError) as exc:
+        print(f'tva replay: {exc}', file=sys.stderr)
+        return 2
+    print(f'published {sum(counts.values())} messages on {len(counts)} topics', file=sys.stderr)
+    return 0
+
+
+def cmd_analyze(args: argparse.Namespace) -> int:
+    from .bag import BagError
+    from .offline import run_analyze, summary_text
+    from .replay import parse_remaps
+    cfg = load_config(args.config)
+    try:
+        remap = parse_remaps(args.remap)
+        a = run_analyze(Path(args.bag), Path(args.out), cfg, remap, plots=not args.no_plots,
+                        results_bag=not args.no_bag)
+    except (BagError, ValueError) as exc:
+        print(f'tva analyze: {exc}', file=sys.stderr)
+        return 2
+    print(summary_text(a, Path(args.bag)))
+    print(f'\nwrote {args.out}/: summary.txt, cycles.csv, amplitudes.csv'
+          + ('' if args.no_bag else ', results_bag/') + ('' if args.no_plots else ' and plots'))
+    return 0
+
+
+def cmd_recover(args: argparse.Namespace) -> int:
+    from .bag import BagError, open_bag, recover_bag
+    try:
+        out = recover_bag(Path(args.bag), Path(args.out) if args.out else None)
+        with open_bag(out) as bag:
+            n = sum(bag.message_counts.values())
+    except BagError as exc:
+        print(f'tva recover: {exc}', file=sys.stderr)
+        return 2
+    print(f'recovered {n} messages into {out}')
+    return 0
+
+
 # --------------------------------------------------------------------------- parser
 
 def build_parser() -> argparse.ArgumentParser:
@@ -219,6 +266,31 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument('--out', default='out', help='directory for the recording and the node log')
     d.add_argument('--record', help='recording directory (default: OUT/tva_<date>_<time>)')
     d.set_defaults(func=cmd_demo)
+
+    r = sub.add_parser('replay', help='play a recorded bag into the live graph (with /clock)')
+    r.add_argument('bag', help='bag directory, or a single .mcap / .db3 file')
+    r.add_argument('--rate', type=_positive, default=1.0, help='playback rate (2 = twice as fast)')
+    r.add_argument('--start', type=float, default=0.0, help='skip the first S seconds')
+    r.add_argument('--loop', action='store_true')
+    r.add_argument('--remap', action='append', default=[], metavar='OLD:=NEW')
+    r.add_argument('--topics', nargs='+', help='only these topics (e.g. the inputs, to feed a live solver)')
+    r.add_argument('--no-clock', action='store_true', help='do not publish /clock')
+    r.set_defaults(func=cmd_replay)
+
+    a = sub.add_parser('analyze', help='recompute a recorded run offline: results bag, tables, plots, summary')
+    a.add_argument('bag', help='bag directory, or a single .mcap / .db3 file')
+    a.add_argument('--out', required=True, help='output directory')
+    a.add_argument('--config', default='rubber', help='configuration to compute with (another damper variant)')
+    a.add_argument('--remap', action='append', default=[], metavar='OLD:=NEW',
+                   help='topic names in the bag that differ from /engine/speed, /engine/cylinder_pressure')
+    a.add_argument('--no-plots', action='store_true')
+    a.add_argument('--no-bag', action='store_true', help='do not write the results bag')
+    a.set_defaults(func=cmd_analyze)
+
+    rc = sub.add_parser('recover', help='rebuild index, summary and metadata.yaml of a bag cut short')
+    rc.add_argument('bag')
+    rc.add_argument('--out', help='output bag directory (default: <bag>_recovered)')
+    rc.set_defaults(func=cmd_recover)
     return p
 
 

@@ -16,7 +16,7 @@ from pathlib import Path
 
 from .launcher import NodeSpec, Supervisor
 
-NODES = ('source', 'solver', 'monitor')
+NODES = ('solver', 'monitor', 'source')          # the source last: the others are up when data flows
 LEVEL_NAMES = {0: 'OK', 1: 'WARN', 2: 'ERROR', 3: 'STALE'}
 
 
@@ -27,13 +27,19 @@ def shipped_params(name: str) -> Path:
 
 def node_specs(params_file: Path, record_dir: Path | None = None,
                overrides: dict[str, list[str]] | None = None) -> list[NodeSpec]:
-    """argv of each node: ``python -m tva_ros.nodes.<node> --ros-args --params-file FILE [-p ...]``."""
+    """argv of each node: ``python -m tva_ros.nodes.<node> --ros-args --params-file FILE [-p ...]``.
+
+    With ``record_dir`` the recorder node is started first, so that it sees everything.
+    """
     specs = []
-    for node in NODES:
+    nodes = (('recorder',) if record_dir is not None else ()) + NODES
+    for node in nodes:
         argv = [sys.executable, '-m', f'tva_ros.nodes.{node}', '--ros-args', '--params-file', str(params_file)]
         extra = list((overrides or {}).get(node, []))
-        if node == 'monitor' and record_dir is not None:
+        if node == 'recorder':
             extra.append(f'record_dir:={record_dir}')
+        if node == 'source':      # hold the profile until solver, monitor (and recorder) listen
+            extra.insert(0, f'wait_for_subscribers:={2 + (record_dir is not None)}')
         for p in extra:
             argv += ['-p', p]
         specs.append(NodeSpec(node, argv))

@@ -132,6 +132,29 @@ class ResultMessages:
         }
 
 
+def cycle_messages(m: ResultMessages, r: Results, solve_ms: float, stamp) -> list[tuple[str, object]]:
+    """Every per-cycle solver output as (topic name, message), in publishing order.
+
+    ``stamp`` (builtin_interfaces/Time) goes into the summary header. Shared by the solver node
+    and ``tva analyze``, so that live and offline results are the same messages.
+    """
+    from sensor_msgs.msg import JointState
+    from std_msgs.msg import Float64
+
+    from . import topics as T
+    values = m.summary_values(r, solve_ms)
+    summary = JointState(name=list(values), position=list(values.values()))
+    summary.header.stamp = stamp
+    out = [(T.AMPLITUDE.name, m.amplitude(r)), (T.PHASE.name, m.phase(r)), (T.OVERALL.name, m.overall(r)),
+           (T.SECTION_TORQUE.name, m.section_torque(r)), (T.DAMPER.name, m.damper(r)),
+           (T.CHECKS.name, m.checks(r)), (T.SUMMARY.name, summary)]
+    for topic, key in ((T.SCALAR_SPEED, 'speed_rpm'), (T.SCALAR_FRONT, 'front_end_torque_Nm'),
+                       (T.SCALAR_REAR, 'rear_end_torque_Nm'), (T.SCALAR_DAMPER, 'damper_power_W'),
+                       (T.SCALAR_PULLEY, 'pulley_max_amplitude_deg')):
+        out.append((topic.name, Float64(data=values[key])))
+    return out
+
+
 def decode_labelled(msg: Float64MultiArray) -> tuple[list[tuple[str, list[str]]], NDArray]:
     """Inverse of ``labelled_array``: the axes and the data as an n-d array."""
     axes = [axis_names(d) for d in msg.layout.dim]

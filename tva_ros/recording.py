@@ -13,6 +13,7 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.node import Node
 from rclpy.qos import (
     DurabilityPolicy,
@@ -27,13 +28,19 @@ from tva_ros.bag import QOS_KINDS, BagWriter
 __all__ = ['TopicRecorder', 'subscription_qos', 'msgtype_name']
 
 
-def subscription_qos(kind: str) -> QoSProfile:
+RECORDER_DEPTH = 1000    # deep reader queues: a busy moment of the owner must not drop messages
+
+
+def subscription_qos(kind: str, depth: int = RECORDER_DEPTH) -> QoSProfile:
     """QoS a recorder subscribes with, matching a publisher of QoS ``kind``."""
     if kind == 'sensor':
-        return qos_profile_sensor_data
+        return QoSProfile(
+            history=HistoryPolicy.KEEP_LAST, depth=depth,
+            reliability=ReliabilityPolicy.BEST_EFFORT, durability=DurabilityPolicy.VOLATILE,
+        )
     if kind == 'reliable':
         return QoSProfile(
-            history=HistoryPolicy.KEEP_LAST, depth=10,
+            history=HistoryPolicy.KEEP_LAST, depth=depth,
             reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE,
         )
     if kind == 'latched':
@@ -79,9 +86,13 @@ class TopicRecorder:
                 self.writer.add_topic(topic, msgtype_name(msg_class), kind)
         except Exception as exc:  # noqa: BLE001 - reported, not raised
             self._fail(f'cannot create bag {self.out_dir}: {exc}')
+        # own callback group: with a multi-threaded executor the owner's slow callbacks
+        # (the monitor's prediction) do not hold up recording
+        self.callback_group = MutuallyExclusiveCallbackGroup()
         self._subscriptions = [
             node.create_subscription(
                 msg_class, topic, self._callback(topic), subscription_qos(kind), raw=True,
+                callback_group=self.callback_group,
             )
             for topic, (msg_class, kind) in topics.items()
         ]

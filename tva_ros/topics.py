@@ -70,14 +70,20 @@ MONITOR_OUTPUTS = (DIAGNOSTICS, ALARM)
 ALL = INPUTS + SOLVER_OUTPUTS + MONITOR_OUTPUTS
 
 
-def qos_profile(kind: str):
-    """The rclpy QoSProfile of a QoS kind (imports rclpy lazily: the core stays ROS-free)."""
+def qos_profile(kind: str, depth: int | None = None):
+    """The rclpy QoSProfile of a QoS kind (imports rclpy lazily: the core stays ROS-free).
+
+    ``depth`` overrides the history depth (deep reader queues for subscribers that must not drop).
+    """
     from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy,
                            qos_profile_sensor_data)
     if kind == 'sensor':
-        return qos_profile_sensor_data
+        if depth is None:
+            return qos_profile_sensor_data
+        return QoSProfile(depth=depth, reliability=ReliabilityPolicy.BEST_EFFORT,
+                          durability=DurabilityPolicy.VOLATILE, history=HistoryPolicy.KEEP_LAST)
     if kind == 'reliable':
-        return QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE,
+        return QoSProfile(depth=depth or 10, reliability=ReliabilityPolicy.RELIABLE,
                           durability=DurabilityPolicy.VOLATILE, history=HistoryPolicy.KEEP_LAST)
     if kind == 'latched':
         return QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,

@@ -1,26 +1,45 @@
-"""Common entry point of the tva nodes: init, spin, clean shutdown on Ctrl-C and SIGTERM."""
+"""Common entry point of the tva nodes: init, spin, clean shutdown on Ctrl-C and SIGTERM.
+
+The signals are handled here, not by rclpy, so that a node can finish its work before the
+context goes down (the recorder drains its queues and closes the bag: nothing recorded is lost).
+"""
 from __future__ import annotations
 
 import signal
 import sys
+import threading
 
 import rclpy
-from rclpy.executors import ExternalShutdownException
+from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor, SingleThreadedExecutor
+from rclpy.signals import SignalHandlerOptions
 
 
-def run_node(node_class, args: list[str] | None = None) -> int:
-    """Run one node until Ctrl-C / SIGTERM; a SystemExit from its constructor is a clear error."""
-    rclpy.init(args=sys.argv if args is None else args)
-    signal.signal(signal.SIGTERM, lambda *_: rclpy.try_shutdown())
+def run_node(node_class, args: list[str] | None = None, threads: int = 1) -> int:
+    """Run one node until Ctrl-C / SIGTERM; a SystemExit from its constructor is a clear error.
+
+    ``threads`` > 1 spins a multi-threaded executor, so that callback groups run concurrently.
+    Before shutting down, ``node.drain(executor)`` runs if the node has it, then ``node.close()``.
+    """
+    rclpy.init(args=sys.argv if args is None else args, signal_handler_options=SignalHandlerOptions.NO)
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
     node = None
     try:
         node = node_class()
-        rclpy.spin(node)
+        executor = MultiThreadedExecutor(num_threads=threads) if threads > 1 else SingleThreadedExecutor()
+        executor.add_node(node)
+        while not stop.is_set() and rclpy.ok() and not getattr(node, 'finished', threading.Event()).is_set():
+            executor.spin_once(timeout_sec=0.1)
+        drain = getattr(node, 'drain', None)
+        if drain is not None:
+            drain(executor)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except SystemExit as exc:
-        print(exc, file=sys.stderr)
-        return 2
+        if exc.code not in (None, 0):
+            print(exc, file=sys.stderr)
+            return 2
     finally:
         if node is not None:
             close = getattr(node, 'close', None)

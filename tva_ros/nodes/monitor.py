@@ -1,20 +1,21 @@
-"""tva_monitor: limit checks with debounce and hysteresis, predictive alarm, diagnostics, recording.
+"""tva_monitor: limit checks with debounce and hysteresis, predictive alarm, diagnostics.
 
 Inputs: the solver's ``/tva/checks`` (value, warn, error of every check, per cycle) and the
 engine inputs (speed, pressure) for the prediction. Outputs: ``/diagnostics`` (one status per
-check, about 1 Hz and at once on a level change) and the latched ``/tva/alarm``. With
-``record_dir`` set it owns a recorder that writes every tva topic, raw, to a rosbag2 MCAP bag.
+check, about 1 Hz and at once on a level change) and the latched ``/tva/alarm``. Recording is
+the job of the recorder node (``tva_ros.nodes.recorder``), a process of its own.
 """
 from __future__ import annotations
 
 import math
+import threading
 import time
 from collections import deque
-from pathlib import Path
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.node import Node
 from std_msgs.msg import Float64, Float64MultiArray
 
@@ -22,21 +23,15 @@ from .. import topics as T
 from ..alarms import LimitState, SpeedRange, approach_warning, predict_barred_ranges
 from ..analysis import InputError, Solver
 from ..config import ConfigError, load_config
+from ..diagnostics import DIAG_LEVEL, HARDWARE_ID, check_status
+from ..diagnostics import key_values as _kv
 from ..limits import Level
 from ..messages import decode_labelled, decode_pressure
 from ._run import run_node
 
-DIAG_LEVEL = {Level.OK: DiagnosticStatus.OK, Level.WARN: DiagnosticStatus.WARN, Level.ERROR: DiagnosticStatus.ERROR}
-HARDWARE_ID = 'tva_ros'
-
-
 def _float_param(lo: float, hi: float, text: str, read_only: bool = False) -> ParameterDescriptor:
     return ParameterDescriptor(description=text, read_only=read_only,
                                floating_point_range=[FloatingPointRange(from_value=lo, to_value=hi)])
-
-
-def _kv(**values) -> list[KeyValue]:
-    return [KeyValue(key=k, value=v if isinstance(v, str) else f'{v:.6g}') for k, v in values.items()]
 
 
 class MonitorNode(Node):
@@ -55,11 +50,6 @@ class MonitorNode(Node):
         P('prediction_step_rpm', 10.0, _float_param(1.0, 100.0, 'speed step of the predictive sweep'))
         P('lookahead_s', 15.0, _float_param(0.0, 600.0, 'warn this long (engine time) before entering a barred range'))
         P('approach_margin_rpm', 100.0, _float_param(0.0, 1000.0, 'warn at least this close to a barred range'))
-        P('record_dir', '', ParameterDescriptor(description='record all tva topics into this new bag directory '
-                                                            '("" = no recording)', read_only=True))
-        P('record_max_size_mb', 0.0, _float_param(0.0, 1e6, 'split the bag at this size (0 = never)', read_only=True))
-        P('record_max_duration_s', 0.0, _float_param(0.0, 1e7, 'split the bag after this long (0 = never)',
-                                                     read_only=True))
         try:
             self.config = load_config(self.get_parameter('config').value)
         except ConfigError as exc:
@@ -85,40 +75,15 @@ class MonitorNode(Node):
 
         self.pub_diag = self.create_publisher(DiagnosticArray, T.DIAGNOSTICS.name, T.qos_profile('reliable'))
         self.pub_alarm = self.create_publisher(DiagnosticStatus, T.ALARM.name, T.qos_profile(T.ALARM.qos))
-        self.create_subscription(Float64MultiArray, T.CHECKS.name, self._on_checks, T.qos_profile(T.CHECKS.qos))
+        self.create_subscription(Float64MultiArray, T.CHECKS.name, self._on_checks, T.qos_profile(T.CHECKS.qos, depth=200))
         self.create_subscription(Float64, T.SPEED.name, self._on_speed, T.qos_profile(T.SPEED.qos))
         self.create_subscription(Float64MultiArray, T.PRESSURE.name, self._on_pressure, T.qos_profile(T.PRESSURE.qos))
         self.create_timer(self.get_parameter('diagnostics_period_s').value, self.publish_diagnostics)
-        self.create_timer(self.get_parameter('prediction_period_s').value, self.predict)
-
-        self.recorder = None
-        record_dir = self.get_parameter('record_dir').value
-        if record_dir:
-            self._start_recorder(Path(record_dir))
+        # the prediction (a sweep, ~0.1 s) runs in its own group: checks and /clock go on meanwhile
+        self._lock = threading.RLock()
+        self.create_timer(self.get_parameter('prediction_period_s').value, self.predict,
+                          callback_group=MutuallyExclusiveCallbackGroup())
         self.publish_alarm(force=True)
-
-    # ---------------------------------------------------------------- recording
-    def _start_recorder(self, out: Path) -> None:
-        from ..recording import TopicRecorder
-        if out.exists():
-            raise SystemExit(f'tva_monitor: record_dir {out} exists already: give a new directory')
-        if not out.parent.is_dir():
-            raise SystemExit(f'tva_monitor: record_dir {out}: parent directory does not exist')
-        size_mb = self.get_parameter('record_max_size_mb').value
-        duration = self.get_parameter('record_max_duration_s').value
-        topics = {t.name: (T.message_class(t.type), t.qos) for t in T.ALL}
-        self.recorder = TopicRecorder(self, out, topics,
-                                      max_bag_size_bytes=int(size_mb * 1e6) if size_mb > 0 else None,
-                                      max_bag_duration_s=duration if duration > 0 else None)
-        self.get_logger().info(f'recording {len(topics)} topics to {out}')
-
-    def close(self) -> None:
-        """Close the recording (called on shutdown): index, summary and metadata.yaml written."""
-        if self.recorder is not None:
-            self.recorder.close()
-            counts = self.recorder.message_counts
-            self.get_logger().info(f'recording closed: {sum(counts.values())} messages in '
-                                   f'{", ".join(str(p) for p in self.recorder.paths)}')
 
     # ---------------------------------------------------------------- inputs
     def _engine_time(self) -> float:
@@ -133,6 +98,10 @@ class MonitorNode(Node):
         self._pressure_msg = msg            # decoded only when the prediction runs
 
     def _on_checks(self, msg: Float64MultiArray) -> None:
+        with self._lock:
+            self._update_checks(msg)
+
+    def _update_checks(self, msg: Float64MultiArray) -> None:
         now = time.monotonic()
         if self.last_result_time is not None and now - self.last_result_time > self.get_parameter('stale_timeout_s').value:
             self.gaps += 1
@@ -158,7 +127,7 @@ class MonitorNode(Node):
             self.latest[name] = (float(value), float(warn), float(error))
             changed |= state.level != before
         if changed:
-            self.publish_diagnostics()
+            self._publish_diagnostics()
         self.publish_alarm()
 
     # ---------------------------------------------------------------- prediction
@@ -179,17 +148,18 @@ class MonitorNode(Node):
         try:
             pressure = decode_pressure(msg, self.config.engine.cylinders)
             self.solver.validate(np.array([1.0]), pressure[None])
-            self.barred = predict_barred_ranges(self.solver, pressure, self.speeds)
-            self.prediction_error = ''
+            barred = predict_barred_ranges(self.solver, pressure, self.speeds)
         except InputError as exc:
             self.prediction_error = str(exc)
             return
-        self.approach = None
-        if math.isfinite(self.speed_rpm):
-            self.approach = approach_warning(self.barred, self.speed_rpm, self.speed_rate(),
-                                             self.get_parameter('lookahead_s').value,
-                                             self.get_parameter('approach_margin_rpm').value)
-        self.publish_alarm()
+        with self._lock:
+            self.barred, self.prediction_error = barred, ''
+            self.approach = None
+            if math.isfinite(self.speed_rpm):
+                self.approach = approach_warning(self.barred, self.speed_rpm, self.speed_rate(),
+                                                 self.get_parameter('lookahead_s').value,
+                                                 self.get_parameter('approach_margin_rpm').value)
+            self.publish_alarm()
 
     # ---------------------------------------------------------------- outputs
     def stale(self) -> bool:
@@ -235,19 +205,16 @@ class MonitorNode(Node):
             self.get_logger().warning(f'ALARM {Level(level).name}: {message}')
 
     def publish_diagnostics(self) -> None:
+        with self._lock:
+            self._publish_diagnostics()
+
+    def _publish_diagnostics(self) -> None:
         stale = self.stale()
         arr = DiagnosticArray()
         arr.header.stamp = self.get_clock().now().to_msg()
         for name, state in sorted(self.states.items()):
             value, warn, error = self.latest[name]
-            st = DiagnosticStatus(name=f'tva_monitor: {name}', hardware_id=HARDWARE_ID)
-            if stale:
-                st.level, st.message = DiagnosticStatus.STALE, 'no current results'
-            else:
-                st.level = DIAG_LEVEL[state.level]
-                st.message = f'{value:.4g} ({100 * value / error:.0f} % of limit {error:.4g})'
-            st.values = _kv(value=value, warn=warn, error=error, margin=1 - value / error, speed_rpm=self.speed_rpm)
-            arr.status.append(st)
+            arr.status.append(check_status(name, None if stale else state.level, value, warn, error, self.speed_rpm))
         inputs = DiagnosticStatus(name='tva_monitor: inputs', hardware_id=HARDWARE_ID)
         inputs.level = DiagnosticStatus.STALE if stale else DiagnosticStatus.OK
         inputs.message = self.alarm_state()[2] if stale else 'receiving solver results'
@@ -263,20 +230,11 @@ class MonitorNode(Node):
             pred.message = f'{len(self.barred)} barred speed range(s)' if self._pressure_msg else 'waiting for pressure'
         pred.values = [KeyValue(key=f'barred_range[{i}]', value=r.describe()) for i, r in enumerate(self.barred)]
         arr.status.append(pred)
-        if self.recorder is not None:
-            rec = DiagnosticStatus(name='tva_monitor: recorder', hardware_id=HARDWARE_ID)
-            if self.recorder.error:
-                rec.level, rec.message = DiagnosticStatus.ERROR, f'recording failed: {self.recorder.error}'
-            else:
-                rec.level, rec.message = DiagnosticStatus.OK, 'recording'
-            rec.values = _kv(messages=str(sum(self.recorder.message_counts.values())),
-                             write_errors=str(self.recorder.write_errors))
-            arr.status.append(rec)
         self.pub_diag.publish(arr)
 
 
 def main(args: list[str] | None = None) -> int:
-    return run_node(MonitorNode, args)
+    return run_node(MonitorNode, args, threads=2)
 
 
 if __name__ == '__main__':

@@ -8,19 +8,21 @@ from __future__ import annotations
 
 import math
 import time
-from collections import Counter
+from collections import Counter, deque
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor, SetParametersResult
 from rclpy.node import Node
-from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64, Float64MultiArray
 
 from .. import topics as T
 from ..analysis import InputError, Solver
 from ..config import ConfigError, load_config
-from ..messages import ResultMessages, decode_pressure
+from ..messages import ResultMessages, cycle_messages, decode_pressure
 from ._run import run_node
+
+QUEUE_DEPTH = 100          # reader queue of the inputs (cycles)
+SPEED_HISTORY = 200        # speeds kept for pairing
 
 
 class SolverNode(Node):
@@ -55,18 +57,17 @@ class SolverNode(Node):
         self.processed = 0
         self.rejected: Counter[str] = Counter()
         self.last_rejection = ''
-        self._speed: tuple[float, float] | None = None      # (r/min, monotonic receive time)
+        # (source timestamp ns, r/min): a pressure is paired with the last speed published before
+        # it, by the publisher's timestamps, so a backlog in the reader queues cannot mis-pair them
+        self._speeds: deque[tuple[int, float]] = deque(maxlen=SPEED_HISTORY)
 
-        pub = lambda t, cls: self.create_publisher(cls, t.name, T.qos_profile(t.qos))  # noqa: E731
-        self.pub = {t.name: pub(t, Float64MultiArray) for t in
-                    (T.AMPLITUDE, T.PHASE, T.OVERALL, T.SECTION_TORQUE, T.DAMPER, T.CHECKS, T.MODES, T.CRITICAL)}
-        self.pub.update({t.name: pub(t, Float64) for t in
-                         (T.SCALAR_SPEED, T.SCALAR_FRONT, T.SCALAR_REAR, T.SCALAR_DAMPER, T.SCALAR_PULLEY)})
-        self.pub_summary = pub(T.SUMMARY, JointState)
+        self.publishers_by_topic = {t.name: self.create_publisher(T.message_class(t.type), t.name, T.qos_profile(t.qos))
+                                    for t in T.SOLVER_OUTPUTS}
         self.pub_diag = self.create_publisher(DiagnosticArray, T.DIAGNOSTICS.name, T.qos_profile('reliable'))
-        self.create_subscription(Float64, T.SPEED.name, self._on_speed, T.qos_profile(T.SPEED.qos))
+        # deep reader queues: a busy moment (2 cores shared with the rest) is caught up, not dropped
+        self.create_subscription(Float64, T.SPEED.name, self._on_speed, T.qos_profile(T.SPEED.qos, depth=QUEUE_DEPTH))
         self.create_subscription(Float64MultiArray, T.PRESSURE.name, self._on_pressure,
-                                 T.qos_profile(T.PRESSURE.qos))
+                                 T.qos_profile(T.PRESSURE.qos, depth=QUEUE_DEPTH))
         self.create_timer(1.0, self._publish_diagnostics)
         self._publish_modes()
         self.get_logger().info(f'solving {self.base_config.source} ({len(self.base_config.stations)} stations)')
@@ -103,8 +104,8 @@ class SolverNode(Node):
         return ''
 
     def _publish_modes(self) -> None:
-        self.pub[T.MODES.name].publish(self.messages.modes())
-        self.pub[T.CRITICAL.name].publish(self.messages.critical_speeds())
+        self.publishers_by_topic[T.MODES.name].publish(self.messages.modes())
+        self.publishers_by_topic[T.CRITICAL.name].publish(self.messages.critical_speeds())
 
     # ---------------------------------------------------------------- inputs
     def _reject(self, reason: str, detail: str) -> None:
@@ -112,21 +113,29 @@ class SolverNode(Node):
         self.last_rejection = detail
         self.get_logger().warning(f'rejected cycle: {detail}', throttle_duration_sec=2.0)
 
-    def _on_speed(self, msg: Float64) -> None:
+    def _on_speed(self, msg: Float64, info: dict) -> None:
         n = msg.data
         if not math.isfinite(n) or n <= 0 or n > self._max_speed:
             self._reject('speed', f'speed {n!r} r/min outside 0 .. {self._max_speed:.0f}')
-            self._speed = None
+            self._speeds.clear()
             return
-        self._speed = (n, time.monotonic())
+        self._speeds.append((info['source_timestamp'], n))
 
-    def _on_pressure(self, msg: Float64MultiArray) -> None:
-        if self._speed is None:
-            self._reject('no_speed', 'pressure arrived without a valid speed')
-            return
-        speed, t_speed = self._speed
-        if time.monotonic() - t_speed > self.get_parameter('speed_timeout_s').value:
-            self._reject('stale_speed', f'last speed is older than {self.get_parameter("speed_timeout_s").value} s')
+    def paired_speed(self, stamp_ns: int) -> float | None:
+        """The last speed published at or before ``stamp_ns`` and not older than the timeout."""
+        timeout_ns = self.get_parameter('speed_timeout_s').value * 1e9
+        for t, n in reversed(self._speeds):
+            if t <= stamp_ns:
+                if stamp_ns - t > timeout_ns:
+                    self._reject('stale_speed', f'last speed is older than {timeout_ns * 1e-9:g} s')
+                    return None
+                return n
+        self._reject('no_speed', 'pressure arrived without a valid speed published before it')
+        return None
+
+    def _on_pressure(self, msg: Float64MultiArray, info: dict) -> None:
+        speed = self.paired_speed(info['source_timestamp'])
+        if speed is None:
             return
         t0 = time.perf_counter()
         try:
@@ -140,23 +149,8 @@ class SolverNode(Node):
 
     # ---------------------------------------------------------------- outputs
     def publish_results(self, r, solve_ms: float) -> None:
-        m = self.messages
-        self.pub[T.AMPLITUDE.name].publish(m.amplitude(r))
-        self.pub[T.PHASE.name].publish(m.phase(r))
-        self.pub[T.OVERALL.name].publish(m.overall(r))
-        self.pub[T.SECTION_TORQUE.name].publish(m.section_torque(r))
-        self.pub[T.DAMPER.name].publish(m.damper(r))
-        self.pub[T.CHECKS.name].publish(m.checks(r))
-        values = m.summary_values(r, solve_ms)
-        summary = JointState()
-        summary.header.stamp = self.get_clock().now().to_msg()
-        summary.name = list(values)
-        summary.position = list(values.values())
-        self.pub_summary.publish(summary)
-        for topic, key in ((T.SCALAR_SPEED, 'speed_rpm'), (T.SCALAR_FRONT, 'front_end_torque_Nm'),
-                           (T.SCALAR_REAR, 'rear_end_torque_Nm'), (T.SCALAR_DAMPER, 'damper_power_W'),
-                           (T.SCALAR_PULLEY, 'pulley_max_amplitude_deg')):
-            self.pub[topic.name].publish(Float64(data=values[key]))
+        for topic, msg in cycle_messages(self.messages, r, solve_ms, self.get_clock().now().to_msg()):
+            self.publishers_by_topic[topic].publish(msg)
 
     def _publish_diagnostics(self) -> None:
         status = DiagnosticStatus(name='tva_solver: input', hardware_id='tva_ros')

@@ -15,6 +15,9 @@ drift; the next cycle's pressures are computed before waiting. If the node falls
     python -m tva_ros.nodes.source --ros-args -p profile:=ramp -p ramp_from_rpm:=1000.0 \
         -p ramp_to_rpm:=2550.0 -p ramp_rate_rpm_per_s:=50.0 -p time_scale:=10.0
 
+``wait_for_subscribers`` (N > 0) holds engine time at 0 until N subscribers are matched on the
+pressure topic, so that a recorder or a test sees the profile from its first cycle.
+
 Exit codes: 0 after Ctrl-C / SIGTERM or at the end of the profile with ``stop_at_end``;
 2 for an invalid parameter, configuration or schedule (the error is logged).
 """
@@ -25,7 +28,6 @@ import signal
 import sys
 import threading
 import time
-from dataclasses import replace
 from typing import Any
 
 import rclpy
@@ -95,6 +97,8 @@ PARAMETERS: dict[str, tuple[Any, str, dict, bool | None]] = {
                          _int(0, 16), False),
     'misfire_probability': (1.0, 'probability of a misfire per cycle (1 = always)', _float(0.0, 1.0), False),
     'seed': (0, 'random seed of the perturbations (-1 = from OS entropy)', _int(-1, 2**31 - 1), True),
+    'wait_for_subscribers': (0, 'hold engine time at 0 until this many subscribers on the pressure topic',
+                             _int(0, 100), True),
     'loop': (False, 'repeat the profile when it ends', {}, True),
     'stop_at_end': (False, 'exit (code 0) when the profile ends; otherwise hold the final point', {}, True),
 }
@@ -288,6 +292,13 @@ class SourceNode(Node):
         speed_msg = Float64()
         clock_msg = Clock()
         ts = self.time_scale
+        wanted = self.params['wait_for_subscribers']
+        if wanted:
+            log.info(f'waiting for {wanted} subscriber(s) on {topics.PRESSURE.name}')
+            while self.pub_pressure.get_subscription_count() < wanted:
+                if self._stop.wait(0.02) or not self.context.ok():
+                    return
+            log.info('subscriber(s) matched: starting the profile')
         eng0 = self.cycle_clock.t
         wall0 = start = time.monotonic()
         status_wall = wall0 + STATUS_PERIOD_S

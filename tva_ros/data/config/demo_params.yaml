@@ -21,3 +21,6 @@ tva_monitor:
   ros__parameters:
     use_sim_time: true
     lookahead_s: 15.0
+tva_recorder:
+  ros__parameters:
+    use_sim_time: true

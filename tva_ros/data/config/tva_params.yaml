@@ -21,3 +21,6 @@ tva_monitor:
     debounce_cycles: 3
     hysteresis: 0.05
     lookahead_s: 15.0
+tva_recorder:
+  ros__parameters:
+    use_sim_time: false

@@ -1,0 +1,405 @@
+"""The Foxglove bridge (tva_ros.dashboard) over real DDS and a real WebSocket, and the layout file.
+
+A publisher node in this process (own rclpy Context) publishes on the tva topics; the bridge
+runs in a thread; a minimal stdlib WebSocket client (foxglove.sdk.v1 = foxglove.websocket.v1 ops) checks
+the advertised channels and that a subscribed message's payload is the published CDR.
+"""
+from __future__ import annotations
+
+import base64
+import json
+import os
+import random
+import re
+import signal
+import socket
+import struct
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+os.environ.setdefault('ROS_DOMAIN_ID', str(random.SystemRandom().randint(1, 100)))
+
+rclpy = pytest.importorskip('rclpy')
+pytest.importorskip('foxglove')
+
+from rclpy.node import Node  # noqa: E402
+from rclpy.serialization import deserialize_message  # noqa: E402
+from diagnostic_msgs.msg import DiagnosticStatus  # noqa: E402
+from std_msgs.msg import Float64, Float64MultiArray  # noqa: E402
+
+from tva_ros import dashboard, topics  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[1]
+TIMEOUT_S = 20.0
+SEPARATOR = '=' * 80
+# foxglove-sdk 0.30 accepts only foxglove.sdk.v1[.1] (same ops and binary frames as the older
+# foxglove.websocket.v1, which it answers with 400): offer them all, like the Foxglove app.
+PROTOCOLS = ('foxglove.sdk.v1', 'foxglove.websocket.v1')
+
+
+# -- a minimal RFC 6455 client (text/binary frames, client masking, ping/pong) ---------------------
+
+class WsClient:
+    def __init__(self, host: str, port: int, protocol: str = ', '.join(PROTOCOLS), timeout: float = 10.0):
+        self.sock = socket.create_connection((host, port), timeout=timeout)
+        key = base64.b64encode(os.urandom(16)).decode()
+        self.sock.sendall((f'GET / HTTP/1.1\r\nHost: {host}:{port}\r\nUpgrade: websocket\r\n'
+                           f'Connection: Upgrade\r\nSec-WebSocket-Key: {key}\r\n'
+                           f'Sec-WebSocket-Version: 13\r\nSec-WebSocket-Protocol: {protocol}\r\n\r\n').encode())
+        head = b''
+        while b'\r\n\r\n' not in head:
+            chunk = self.sock.recv(4096)
+            if not chunk:
+                raise ConnectionError('closed during handshake')
+            head += chunk
+        head, self._buf = head.split(b'\r\n\r\n', 1)
+        lines = head.decode().split('\r\n')
+        assert ' 101 ' in lines[0], lines[0]
+        headers = {k.strip().lower(): v.strip() for k, v in (ln.split(':', 1) for ln in lines[1:])}
+        self.protocol = headers.get('sec-websocket-protocol')
+
+    def _read(self, n: int) -> bytes:
+        while len(self._buf) < n:
+            chunk = self.sock.recv(65536)
+            if not chunk:
+                raise ConnectionError('connection closed')
+            self._buf += chunk
+        out, self._buf = self._buf[:n], self._buf[n:]
+        return out
+
+    def send(self, payload: bytes | str, opcode: int | None = None) -> None:
+        if isinstance(payload, str):
+            payload, opcode = payload.encode(), opcode or 0x1
+        opcode = opcode or 0x2
+        n = len(payload)
+        head = bytes([0x80 | opcode])
+        if n < 126:
+            head += bytes([0x80 | n])
+        elif n < 1 << 16:
+            head += bytes([0x80 | 126]) + struct.pack('!H', n)
+        else:
+            head += bytes([0x80 | 127]) + struct.pack('!Q', n)
+        mask = os.urandom(4)
+        self.sock.sendall(head + mask + bytes(b ^ mask[i % 4] for i, b in enumerate(payload)))
+
+    def recv(self) -> str | bytes:
+        """The next text (str) or binary (bytes) message; answers pings."""
+        parts, first_op = [], None
+        while True:
+            b0, b1 = self._read(2)
+            op, n = b0 & 0x0F, b1 & 0x7F
+            if n == 126:
+                n = struct.unpack('!H', self._read(2))[0]
+            elif n == 127:
+                n = struct.unpack('!Q', self._read(8))[0]
+            mask = self._read(4) if b1 & 0x80 else None
+            data = self._read(n)
+            if mask:
+                data = bytes(b ^ mask[i % 4] for i, b in enumerate(data))
+            if op == 0x9:
+                self.send(data, 0xA)
+                continue
+            if op == 0xA:
+                continue
+            if op == 0x8:
+                raise ConnectionError('server closed the connection')
+            if op != 0x0:
+                first_op = op
+            parts.append(data)
+            if b0 & 0x80:
+                data = b''.join(parts)
+                return data.decode() if first_op == 0x1 else data
+
+    def recv_until(self, predicate, timeout: float = TIMEOUT_S):
+        """Messages until predicate(msg) is true; returns that message (JSON decoded if text)."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            self.sock.settimeout(max(0.05, deadline - time.monotonic()))
+            try:
+                msg = self.recv()
+            except socket.timeout:
+                break
+            msg = json.loads(msg) if isinstance(msg, str) else msg
+            if predicate(msg):
+                return msg
+        raise TimeoutError('expected message not received')
+
+    def close(self) -> None:
+        try:
+            self.send(struct.pack('!H', 1000), 0x8)
+        except OSError:
+            pass
+        self.sock.close()
+
+
+def message_data(frame: bytes) -> tuple[int, int, bytes]:
+    """(subscription id, log time ns, payload) of a foxglove.websocket.v1 MessageData frame."""
+    assert frame[0] == 0x01, f'opcode {frame[0]}'
+    sub_id, log_time = struct.unpack_from('<IQ', frame, 1)
+    return sub_id, log_time, frame[13:]
+
+
+# -- fixtures ----------------------------------------------------------------------------------------
+
+@pytest.fixture(scope='module')
+def bridge():
+    ready, stop, holder = threading.Event(), threading.Event(), {}
+
+    def on_ready(b):
+        holder['bridge'] = b
+        ready.set()
+
+    # default host: the bridge must bind to localhost only
+    thread = threading.Thread(target=dashboard.run_bridge, kwargs=dict(port=0, stop_event=stop, on_ready=on_ready),
+                              daemon=True)
+    thread.start()
+    deadline = time.monotonic() + TIMEOUT_S
+    while not ready.wait(0.05):
+        assert thread.is_alive(), 'run_bridge failed (see the thread exception above)'
+        assert time.monotonic() < deadline, 'bridge did not start'
+    yield holder['bridge']
+    stop.set()
+    thread.join(TIMEOUT_S)
+    assert not thread.is_alive(), 'bridge did not stop'
+
+
+@pytest.fixture(scope='module')
+def publisher(rclpy_context):
+    node = Node('test_dashboard_pub', context=rclpy_context)
+    pubs = {t.name: node.create_publisher(topics.message_class(t.type), t.name, topics.qos_profile(t.qos))
+            for t in (topics.SCALAR_SPEED, topics.AMPLITUDE, topics.ALARM)}
+    yield node, pubs  # publishing needs no spinning
+    node.destroy_node()
+
+
+def wait_matched(bridge, pub, timeout: float = TIMEOUT_S) -> None:
+    deadline = time.monotonic() + timeout
+    while pub.get_subscription_count() < 1:
+        assert time.monotonic() < deadline, f'bridge never subscribed to {pub.topic_name}'
+        time.sleep(0.05)
+
+
+def advertised(client: WsClient) -> dict[str, dict]:
+    channels: dict[str, dict] = {}
+    want = {t.name for t in topics.ALL}
+
+    def collect(msg):
+        if isinstance(msg, dict) and msg.get('op') == 'advertise':
+            channels.update({c['topic']: c for c in msg['channels']})
+        return want <= set(channels)
+    client.recv_until(collect)
+    return channels
+
+
+# -- tests -------------------------------------------------------------------------------------------
+
+def test_defaults_bind_localhost():
+    import inspect
+    assert inspect.signature(dashboard.run_bridge).parameters['host'].default == '127.0.0.1'
+    args = dashboard.build_parser().parse_args([])
+    assert (args.host, args.port) == ('127.0.0.1', 8765)
+    assert dashboard.build_parser().parse_args(['--host', '0.0.0.0', '--port', '9000']).port == 9000
+
+
+def listening_addresses(port: int) -> set[str]:
+    """Local addresses of LISTEN sockets on ``port`` from /proc/net/tcp{,6} (Linux)."""
+    out = set()
+    for name in ('tcp', 'tcp6'):
+        path = Path('/proc/net') / name
+        if not path.exists():
+            continue
+        for line in path.read_text().splitlines()[1:]:
+            local, state = line.split()[1], line.split()[3]
+            addr, p = local.split(':')
+            if int(p, 16) == port and state == '0A':
+                out.add(addr)
+    return out
+
+
+def test_bridge_listens_on_localhost_only(bridge):
+    assert bridge.host == '127.0.0.1' and bridge.port > 0
+    addrs = listening_addresses(bridge.port)
+    if not Path('/proc/net/tcp').exists():
+        pytest.skip('no /proc/net/tcp to inspect')
+    assert addrs == {'0100007F'}, addrs  # 127.0.0.1 little-endian hex, and nothing else
+
+
+def test_advertise_and_relay(bridge, publisher):
+    node, pubs = publisher
+    client = WsClient('127.0.0.1', bridge.port)
+    try:
+        assert client.protocol in PROTOCOLS + ('foxglove.sdk.v1.1',)
+        channels = advertised(client)
+        for t in topics.ALL:
+            c = channels[t.name]
+            assert c['encoding'] == 'cdr' and c['schemaEncoding'] == 'ros2msg', c
+            assert c['schemaName'] == t.type
+        speed = channels[topics.SCALAR_SPEED.name]
+        assert speed['schema'].strip() == 'float64 data'
+        amp_schema = channels[topics.AMPLITUDE.name]['schema']
+        assert amp_schema.startswith('std_msgs/MultiArrayLayout layout\nfloat64[] data\n')
+        assert f'{SEPARATOR}\nMSG: std_msgs/MultiArrayDimension\n' in amp_schema
+        assert 'MSG: diagnostic_msgs/KeyValue' in channels[topics.DIAGNOSTICS.name]['schema']
+
+        client.send(json.dumps({'op': 'subscribe', 'subscriptions': [
+            {'id': 1, 'channelId': speed['id']},
+            {'id': 2, 'channelId': channels[topics.AMPLITUDE.name]['id']}]}))
+        wait_matched(bridge, pubs[topics.SCALAR_SPEED.name])
+        wait_matched(bridge, pubs[topics.AMPLITUDE.name])
+        time.sleep(0.3)  # the subscribe op is processed asynchronously by the server
+
+        got: dict[int, list] = {1: [], 2: []}
+        latencies = []
+        values = [1200.0 + 10 * i for i in range(5)]
+        for v in values:
+            amp = Float64MultiArray(data=[v / 1000.0 * k for k in range(24 * 11)])
+            t_pub = time.monotonic()
+            pubs[topics.SCALAR_SPEED.name].publish(Float64(data=v))
+            pubs[topics.AMPLITUDE.name].publish(amp)
+
+            def frame_for_speed(msg):
+                if isinstance(msg, bytes):
+                    sub_id, log_time, payload = message_data(msg)
+                    got[sub_id].append((log_time, payload))
+                    return sub_id == 1
+                return False
+            client.recv_until(frame_for_speed)
+            latencies.append(time.monotonic() - t_pub)
+
+        def collect(msg):
+            if isinstance(msg, bytes):
+                sub_id, log_time, payload = message_data(msg)
+                got[sub_id].append((log_time, payload))
+            return len(got[2]) >= len(values)
+        if len(got[2]) < len(values):  # the array frames may trail the last speed frame
+            client.recv_until(collect, timeout=5.0)
+        speeds = [deserialize_message(p, Float64).data for _, p in got[1]]
+        assert speeds == values
+        amps = [deserialize_message(p, Float64MultiArray) for _, p in got[2]]
+        assert len(amps) == len(values)
+        assert list(amps[-1].data)[:3] == pytest.approx([0.0, values[-1] / 1000.0, 2 * values[-1] / 1000.0])
+        # log time = receive time on the node clock (system time), close to now
+        log_time = got[1][-1][0]
+        assert abs(log_time / 1e9 - time.time()) < 10.0
+        assert bridge.received[topics.SCALAR_SPEED.name] >= len(values)
+        median = sorted(latencies)[len(latencies) // 2]
+        print(f'relay latency publish -> WebSocket frame: median {median * 1e3:.1f} ms, '
+              f'max {max(latencies) * 1e3:.1f} ms')
+    finally:
+        client.close()
+
+
+def test_latched_topic_resent_to_late_subscriber(bridge, publisher):
+    node, pubs = publisher
+    pub = pubs[topics.ALARM.name]
+    wait_matched(bridge, pub)
+    pub.publish(DiagnosticStatus(level=DiagnosticStatus.WARN, name='tva_monitor: alarm', message='approaching'))
+    deadline = time.monotonic() + TIMEOUT_S
+    while bridge.received[topics.ALARM.name] < 1:
+        assert time.monotonic() < deadline, 'bridge did not receive the alarm'
+        time.sleep(0.02)
+    client = WsClient('127.0.0.1', bridge.port)  # connects after the message was relayed
+    try:
+        channels = advertised(client)
+        client.send(json.dumps({'op': 'subscribe', 'subscriptions': [
+            {'id': 7, 'channelId': channels[topics.ALARM.name]['id']}]}))
+        frame = client.recv_until(lambda m: isinstance(m, bytes) and message_data(m)[0] == 7, timeout=5.0)
+        status = deserialize_message(message_data(frame)[2], DiagnosticStatus)
+        assert status.level == DiagnosticStatus.WARN and status.message == 'approaching'
+    finally:
+        client.close()
+
+
+@pytest.mark.parametrize('sig', [signal.SIGINT, signal.SIGTERM], ids=['SIGINT', 'SIGTERM'])
+def test_main_process_clean_shutdown(sig):
+    path = [str(REPO)] + ([os.environ['PYTHONPATH']] if os.environ.get('PYTHONPATH') else [])
+    env = dict(os.environ, PYTHONUNBUFFERED='1', PYTHONPATH=os.pathsep.join(path))
+    proc = subprocess.Popen([sys.executable, '-m', 'tva_ros.dashboard', '--port', '0'], env=env,
+                            stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        lines = []
+        deadline = time.monotonic() + TIMEOUT_S
+        port = None
+        while port is None and time.monotonic() < deadline and proc.poll() is None:
+            line = proc.stdout.readline()
+            lines.append(line)
+            m = re.search(r'server on ws://127\.0\.0\.1:(\d+)', line)
+            port = int(m.group(1)) if m else None
+        assert port, ''.join(lines)
+        client = WsClient('127.0.0.1', port)
+        assert client.recv_until(lambda m: isinstance(m, dict) and m.get('op') == 'serverInfo')['name'] == \
+            dashboard.NODE_NAME
+        proc.send_signal(sig)
+        out, _ = proc.communicate(timeout=TIMEOUT_S)
+        client.close()
+        assert proc.returncode == 0, ''.join(lines) + out
+        assert 'stopped; relayed' in out, out
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+
+
+def test_port_in_use_is_a_clear_error(capsys):
+    with socket.socket() as s:
+        s.bind(('127.0.0.1', 0))
+        s.listen()
+        assert dashboard.main(['--port', str(s.getsockname()[1])]) == 2
+    assert 'Address already in use' in capsys.readouterr().err
+
+
+def test_unknown_topic_rejected():
+    with pytest.raises(ValueError, match='unknown topic'):
+        dashboard.resolve_topics(['/no/such'])
+    assert dashboard.resolve_topics(None) == topics.ALL
+    assert dashboard.resolve_topics(['/tva/speed_rpm']) == (topics.SCALAR_SPEED,)
+
+
+# -- the layout file ---------------------------------------------------------------------------------
+
+def layout_panels(node) -> list[str]:
+    if isinstance(node, str):
+        return [node]
+    return layout_panels(node['first']) + layout_panels(node['second'])
+
+
+def referenced_paths(obj) -> list[str]:
+    """Every string in the layout config that looks like a message path ('/topic...')."""
+    if isinstance(obj, dict):
+        return [p for v in obj.values() for p in referenced_paths(v)]
+    if isinstance(obj, list):
+        return [p for v in obj for p in referenced_paths(v)]
+    if isinstance(obj, str) and obj.startswith('/'):
+        return [obj]
+    return []
+
+
+def test_layout_file():
+    path = dashboard.layout_path()
+    assert path.is_file()
+    assert (REPO / 'config' / 'foxglove_layout.json').resolve() == path.resolve()
+    layout = json.loads(path.read_text())
+    assert set(layout) >= {'configById', 'layout', 'globalVariables', 'userNodes', 'playbackConfig'}
+    panels = layout_panels(layout['layout'])
+    assert sorted(panels) == sorted(layout['configById']), 'every panel in the tree has a config and vice versa'
+    kinds = {p.split('!')[0] for p in panels}
+    assert kinds >= {'Plot', 'DiagnosticSummary', 'RawMessages', 'Indicator', 'StateTransitions'}
+    known = {t.name for t in topics.ALL}
+    script_outputs = {m.group(1) for n in layout['userNodes'].values()
+                      for m in [re.search(r'output\s*=\s*"([^"]+)"', n['sourceCode'])] if m}
+    paths = referenced_paths(layout['configById'])
+    assert paths
+    for p in paths:
+        topic = re.match(r'(/[A-Za-z0-9_/]+?)(?=\.|\{|\[|$)', p).group(1)
+        assert topic in known or topic in script_outputs, f'{p}: topic {topic} not in tva_ros.topics.ALL'
+    # the pulley order spectrum: /tva/order_amplitude.data[k*11+2] for orders 3, 4.5, 6, 7.5, 9 (rubber config)
+    from tva_ros.excitation import ORDERS
+    amp = [s for c in layout['configById'].values() for s in c.get('paths', [])
+           if s.get('value', '').startswith('/tva/order_amplitude.data[')]
+    idx = {int(re.search(r'\[(\d+)\]', s['value']).group(1)) for s in amp}
+    assert idx == {list(ORDERS).index(k) * 11 + 2 for k in (3, 4.5, 6, 7.5, 9)}

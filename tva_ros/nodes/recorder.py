@@ -1,0 +1,100 @@
+"""tva_recorder: record the tva topics, raw CDR as received, to a rosbag2 MCAP bag.
+
+A process of its own (started by ``tva launch --record DIR``), so that recording never waits
+for the solver or the monitor. Stamps follow the node clock (sim time during replay). On Ctrl-C
+or SIGTERM it drains what DDS still holds, then closes the bag (index, summary, metadata.yaml).
+It reports its state on /diagnostics as "tva_recorder: bag": ERROR when writing fails (full
+disk, unwritable path) while the rest of the graph goes on.
+"""
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor
+from rclpy.node import Node
+
+from .. import topics as T
+from ..diagnostics import HARDWARE_ID, key_values
+from ..recording import TopicRecorder
+from ._run import run_node
+
+DRAIN_QUIET_S = 0.3          # drain until no message arrived for this long ...
+DRAIN_MAX_S = 5.0            # ... but no longer than this
+
+
+def check_record_dir(text: str) -> Path:
+    """The bag directory from a parameter: new, absolute or relative, with an existing parent."""
+    if not text:
+        raise SystemExit('tva_recorder: parameter record_dir is empty: give a new directory for the bag')
+    if '\x00' in text:
+        raise SystemExit('tva_recorder: parameter record_dir contains a NUL character')
+    out = Path(text).expanduser()
+    if out.exists():
+        raise SystemExit(f'tva_recorder: record_dir {out} exists already: give a new directory')
+    if not out.parent.is_dir():
+        raise SystemExit(f'tva_recorder: record_dir {out}: parent directory {out.parent} does not exist')
+    return out
+
+
+class RecorderNode(Node):
+    def __init__(self, **kwargs):
+        super().__init__('tva_recorder', **kwargs)
+        self.declare_parameter('record_dir', '', ParameterDescriptor(
+            description='new bag directory to record into', read_only=True))
+        self.declare_parameter('max_size_mb', 0.0, ParameterDescriptor(
+            description='split the bag at this size (0 = never)', read_only=True,
+            floating_point_range=[FloatingPointRange(from_value=0.0, to_value=1e6)]))
+        self.declare_parameter('max_duration_s', 0.0, ParameterDescriptor(
+            description='split the bag after this long (0 = never)', read_only=True,
+            floating_point_range=[FloatingPointRange(from_value=0.0, to_value=1e7)]))
+        out = check_record_dir(self.get_parameter('record_dir').value)
+        size_mb = self.get_parameter('max_size_mb').value
+        duration = self.get_parameter('max_duration_s').value
+        topics = {t.name: (T.message_class(t.type), t.qos) for t in T.ALL}
+        self.recorder = TopicRecorder(self, out, topics,
+                                      max_bag_size_bytes=int(size_mb * 1e6) if size_mb > 0 else None,
+                                      max_bag_duration_s=duration if duration > 0 else None)
+        self.pub_diag = self.create_publisher(DiagnosticArray, T.DIAGNOSTICS.name, T.qos_profile('reliable'))
+        self.create_timer(1.0, self.publish_diagnostics)
+        self.get_logger().info(f'recording {len(topics)} topics to {out}')
+
+    def publish_diagnostics(self) -> None:
+        rec = self.recorder
+        st = DiagnosticStatus(name='tva_recorder: bag', hardware_id=HARDWARE_ID)
+        if rec.error:
+            st.level, st.message = DiagnosticStatus.ERROR, f'recording failed: {rec.error}'
+        else:
+            st.level, st.message = DiagnosticStatus.OK, f'recording to {rec.out_dir}'
+        st.values = key_values(messages=str(sum(rec.message_counts.values())), write_errors=str(rec.write_errors),
+                               files=str(len(rec.paths)))
+        arr = DiagnosticArray(status=[st])
+        arr.header.stamp = self.get_clock().now().to_msg()
+        self.pub_diag.publish(arr)
+
+    def drain(self, executor) -> None:
+        """Take what the reader queues still hold (the graph is stopping at the same time)."""
+        deadline = time.monotonic() + DRAIN_MAX_S
+        last_total, quiet_since = -1, time.monotonic()
+        while time.monotonic() < deadline:
+            executor.spin_once(timeout_sec=0.05)
+            total = sum(self.recorder.message_counts.values())
+            if total != last_total:
+                last_total, quiet_since = total, time.monotonic()
+            elif time.monotonic() - quiet_since > DRAIN_QUIET_S:
+                break
+
+    def close(self) -> None:
+        self.recorder.close()
+        counts = self.recorder.message_counts
+        self.get_logger().info(f'bag closed: {sum(counts.values())} messages in '
+                               f'{", ".join(str(p) for p in self.recorder.paths)}')
+
+
+def main(args: list[str] | None = None) -> int:
+    return run_node(RecorderNode, args)
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())
