@@ -6,8 +6,10 @@ contract from a probe node in its own rclpy Context, bounds every wait with a ti
 the processes in a ``finally`` (SIGINT, then SIGKILL after a timeout). conftest.py gives the
 session its own ROS_DOMAIN_ID on localhost; children inherit os.environ.
 
-Solver and monitor are started first and the source only once both answer (their latched
-topics arrived at the probe), so that the first cycles are not lost while processes import.
+Solver, monitor (and recorder) are started first and the source only once solver and monitor answer
+(their latched topics arrived at the probe), so that the first cycles are not lost while processes
+import; the source also holds its profile until its pressure subscribers match (node_specs passes
+wait_for_subscribers).
 """
 from __future__ import annotations
 
@@ -338,18 +340,18 @@ def test_rubber_runup_predictive_warning_then_overload(tmp_path, probe, graph):
     probe.on_message[T.SUMMARY.name] = lambda t, m: engine_s.append(m.header.stamp.sec + m.header.stamp.nanosec * 1e-9)
     probe.listen(T.SPEED)
     probe.listen(T.SUMMARY)
-    t_source = [0.0]
     probe.on_message[T.ALARM.name] = lambda t, m: events.append(
-        (t - t_source[0], engine_s[-1] if engine_s else math.nan, speed[-1] if speed else math.nan,
+        (t, engine_s[-1] if engine_s else math.nan, speed[-1] if speed else math.nan,
          level_of(m), m.message, kv(m)))
     probe.listen(T.ALARM)
-    t_source[0] = start_staged(graph, probe, specs)
+    t_source = start_staged(graph, probe, specs)
 
     def overload():
         return next((e for e in events if e[3] == DiagnosticStatus.ERROR and e[4].startswith('overload')), None)
     graph.wait(overload, 40.0, 'an ERROR overload alarm')
     graph.wait(lambda: speed and speed[-1] >= 2150.0, 20.0, 'the ramp to pass 2150 r/min')
 
+    events = [(e[0] - t_source,) + e[1:] for e in list(events)]   # wall time since the source started
     print('\nalarms during the 1800 -> 2200 r/min run-up (40 r/min/s, x4, load %g):' % RAMP_LOAD)
     for wall, eng, n, level, message, _ in events:
         print(f'  wall {wall:6.2f} s  engine {eng:6.2f} s  {n:7.1f} r/min  {level_name(level):5s}  {message}')
@@ -364,7 +366,7 @@ def test_rubber_runup_predictive_warning_then_overload(tmp_path, probe, graph):
     assert 1800.0 < low < high, (low, high)
     assert first[2] < low, f'approach warning at {first[2]:.0f} r/min, not before the range {low:g}-{high:g}'
     assert float(first[5]['speed_rpm']) < low
-    err = overload()
+    err = next(e for e in events if e[3] == DiagnosticStatus.ERROR and e[4].startswith('overload'))
     assert err[0] > first[0], 'the overload error came before the approach warning'
     assert low - 20.0 <= err[2] <= 2150.0, f'overload at {err[2]:.0f} r/min (barred range {low:g}-{high:g})'
     assert 1950.0 <= err[2] <= 2150.0

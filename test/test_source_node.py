@@ -166,7 +166,8 @@ def test_steady_layout_values_and_rate(listener):
     assert data[:, 0].max() > 100.0        # near firing TDC: combustion pressure, bar abs
 
 
-def test_time_scale_publishes_clock(listener):
+def test_time_scale_publishes_clock(rclpy_context):
+    listener = Listener(rclpy_context, which=('pressure', 'clock'))
     src = Source('profile:=steady', 'speed_rpm:=1800.0', 'time_scale:=10.0')
     try:
         listener.wait_first(src)
@@ -174,6 +175,7 @@ def test_time_scale_publishes_clock(listener):
         listener.spin_for(2.0)
     finally:
         rc = src.stop(signal.SIGTERM)
+        listener.close()
     assert rc == 0, src.output
     clock = listener.clock
     assert len(clock) > 100
@@ -183,7 +185,9 @@ def test_time_scale_publishes_clock(listener):
     assert all(b[1] > a[1] for a, b in zip(clock, clock[1:]))      # engine time advances
     steps = np.diff([c[1] for c in clock])
     assert np.median(steps) == pytest.approx(120.0 / 1800.0, rel=1e-6)   # one cycle per tick
-    assert arrival_rate(listener.pressure) == pytest.approx(150.0, rel=0.10)
+    assert arrival_rate(clock) == pytest.approx(150.0, rel=0.10)         # 10 x 15 cycles/s
+    assert len(listener.pressure) >= 0.8 * 150.0 * 2.0                     # best effort: nearly all
+    assert ', overruns 0)' in src.output, src.output
 
 
 def test_keeps_up_at_20x_max_speed(rclpy_context):

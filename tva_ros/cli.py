@@ -291,10 +291,18 @@ def build_parser() -> argparse.ArgumentParser:
     rc.add_argument('bag')
     rc.add_argument('--out', help='output bag directory (default: <bag>_recovered)')
     rc.set_defaults(func=cmd_recover)
+
+    db = sub.add_parser('dashboard', add_help=False,
+                        help='Foxglove WebSocket server relaying the tva topics (no ROS install needed)')
+    db.set_defaults(func=None)
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if argv[:1] == ['dashboard']:               # its own parser: tva dashboard [--host H] [--port P]
+        from .dashboard import main as dashboard_main
+        return dashboard_main(argv[1:])
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)

@@ -80,3 +80,45 @@ def station_excitation(cyl_harmonics: NDArray, engine: Engine,
     firing = tuple((q, angles[q]) for q in cyls)
     p = _phase_matrix(firing, n_stations, tuple(cylinder_station[q] for q in cyls))
     return np.einsum('...qn,nqj->...nj', cyl_harmonics, p)
+
+
+class ExcitationOperator:
+    """Pressure traces to station torque phasors in one matrix product (the per-cycle hot path).
+
+    The same quantity as ``cylinder_torque`` -> ``harmonics`` -> ``station_excitation``, with the
+    DFT of the lever arm folded into one (N, 1 + 2 x 24) real matrix per grid size N, and the
+    oscillating-inertia harmonics (which depend only on speed) precomputed.
+    """
+
+    def __init__(self, engine: Engine, cylinder_station: dict[int, int], n_stations: int):
+        self.engine = engine
+        self.kinematics = Kinematics(engine)
+        self.n_stations = n_stations
+        cyls = range(1, engine.cylinders + 1)
+        self.stations = np.array([cylinder_station[q] for q in cyls])
+        angles = engine.firing_angles_rad
+        self.phase = np.exp(-1j * np.outer([angles[q] for q in cyls], ORDERS))       # (n_cyl, 24)
+        self._cache: dict[int, tuple[NDArray, NDArray, NDArray]] = {}
+
+    def _operators(self, n: int) -> tuple[NDArray, NDArray, NDArray]:
+        if n not in self._cache:
+            lever, inertia_shape = self.kinematics.factors(n)
+            alpha = 4.0 * np.pi * np.arange(n) / n
+            dft = np.concatenate([np.ones((n, 1)) / n,
+                                  np.cos(np.outer(alpha, ORDERS)) * (2.0 / n),
+                                  -np.sin(np.outer(alpha, ORDERS)) * (2.0 / n)], axis=1)   # (n, 49)
+            e = self.engine
+            gas = (BAR * e.piston_area_m2) * lever[:, None] * dft                 # per bar absolute
+            offset = -e.crankcase_pressure_bar * gas.sum(axis=0)                 # gauge pressure
+            inertia = inertia_shape @ dft                                        # per (rad/s)^2
+            self._cache[n] = (gas, offset, inertia)
+        return self._cache[n]
+
+    def __call__(self, pressure_bar: NDArray, omega_rad_s: NDArray) -> tuple[NDArray, NDArray]:
+        """(mean torque (S, n_cyl), station phasors (S, 24, n_stations)) for pressure (S, n_cyl, N)."""
+        gas, offset, inertia = self._operators(pressure_bar.shape[-1])
+        coef = pressure_bar @ gas + offset + (omega_rad_s ** 2)[:, None, None] * inertia   # (S, n_cyl, 49)
+        harm = (coef[..., 1:N_ORDERS + 1] + 1j * coef[..., N_ORDERS + 1:]) * self.phase
+        exc = np.zeros((pressure_bar.shape[0], N_ORDERS, self.n_stations), dtype=complex)
+        exc[:, :, self.stations] = np.swapaxes(harm, 1, 2)
+        return coef[..., 0], exc

@@ -88,7 +88,7 @@ class SolverNode(Node):
                     return SetParametersResult(successful=False, reason=problem)
                 self._build(p.value)
                 self._publish_modes()
-                self.get_logger().info(f'film temperature {value} C: natural frequencies updated')
+                self.get_logger().info(f'film temperature {p.value} C: natural frequencies updated')
         return SetParametersResult(successful=True)
 
     def _film_problem(self, value) -> str:
