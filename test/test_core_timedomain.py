@@ -2,7 +2,7 @@
 
 The station torques are rebuilt here from the crank-throw torque of one cylinder (own DFT and
 own firing phases from the YAML), the equations M th'' + C th' + K th = T(t) are integrated with
-scipy's solve_ivp from rest until the transient has decayed, and the order amplitudes of the last
+scipy's solve_ivp (LSODA) from rest until the transient has decayed, and the order amplitudes of the last
 whole cycles are extracted by a least-squares harmonic fit (equivalent to an FFT over whole
 cycles, plus a slowly varying polynomial that absorbs any residual rigid-body drift).
 
@@ -95,8 +95,10 @@ def integrate(inertia, k, c, phasors, omegas, cycle_s, t_min_s):
     n_cyc = int(math.ceil(t_min_s / cycle_s)) + WINDOW_CYCLES
     t_eval = cycle_s * (n_cyc - WINDOW_CYCLES) + np.arange(WINDOW_CYCLES * POINTS_PER_CYCLE) * (
         cycle_s / POINTS_PER_CYCLE)
-    sol = solve_ivp(rhs, (0.0, n_cyc * cycle_s), np.zeros(2 * n), method='DOP853',
-                    rtol=1e-8, atol=1e-13, t_eval=t_eval)
+    # LSODA switches to its stiff (BDF) branch with the exact, constant Jacobian: the
+    # gear-train / pulley modes (~3 kHz) would otherwise limit an explicit step size
+    sol = solve_ivp(rhs, (0.0, n_cyc * cycle_s), np.zeros(2 * n), method='LSODA',
+                    rtol=1e-8, atol=1e-13, t_eval=t_eval, jac=lambda t, x: a)
     assert sol.success, sol.message
     tt = (t_eval - t_eval[0]) / cycle_s
     cols = [np.ones_like(tt), tt, tt ** 2]

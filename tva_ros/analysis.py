@@ -13,11 +13,11 @@ from numpy.typing import ArrayLike, NDArray
 
 from . import loads
 from .config import EngineConfig
-from .excitation import MIN_SAMPLES, ORDERS, Kinematics, cylinder_torque, harmonics, station_excitation
+from .excitation import MIN_SAMPLES, ORDERS, ExcitationOperator, Kinematics
 from .limits import Check
 from .model import CriticalSpeed, Mode, TorsionalModel
 from .pressure import PressureModel
-from .response import solve_orders, synthesise
+from .response import ModalSolver, peak_abs, solve_orders, synthesise
 
 MAX_PRESSURE_BAR = 400.0          # above any diesel peak: a reading beyond is a sensor fault
 
@@ -108,18 +108,42 @@ class Results:
 
 
 class Solver:
-    """Precomputed model of one configuration; solves cycles and sweeps."""
+    """Precomputed model of one configuration; solves cycles and sweeps.
+
+    What does not change between cycles is built once: the excitation operator, the
+    diagonalised state-space form (``ModalSolver``; the viscous damper, whose coefficients
+    depend on frequency, is solved directly per order), and one matrix that turns the station
+    amplitudes into every derived quantity (section torques, damper relative angles, the
+    elastic angle at the measurement station).
+    """
 
     def __init__(self, config: EngineConfig):
         self.config = config
         self.model = TorsionalModel(config)
         self.kinematics = Kinematics(config.engine)
+        self.excitation = ExcitationOperator(config.engine, self.model.cylinder_station, self.model.n_stations)
+        self.modal = None if self.model.viscous else ModalSolver(self.model)
         self.modes: list[Mode] = self.model.modes()
         self.critical_speeds: list[CriticalSpeed] = self.model.critical_speeds(ORDERS, self.modes)
         self._measurement = config.index(config.measurement_station)
         self._sections = [(name, loads.section_stiffness(config, sec), config.index(sec.front),
                            config.index(sec.rear), loads.stations_ahead(config, sec))
                           for name, sec in config.sections.items()]
+        self._dampers = list(config.dampers)
+        self._rubber = list(config.rubber_elements)
+        n = self.model.n_stations
+        rows = []
+        for _, k, a, b, _ in self._sections:                       # transmitted torque phasors
+            rows.append(k * (np.eye(n)[a] - np.eye(n)[b]))
+        for e in self._dampers:                                    # theta_ring - theta_hub
+            rows.append(np.eye(n)[config.index(e.rear)] - np.eye(n)[config.index(e.front)])
+        inertia = self.model.inertia
+        rows.append(np.eye(n)[self._measurement] - inertia / inertia.sum())   # elastic angle
+        self._derive = np.array(rows).T                            # theta @ derive -> (.., 24, rows)
+        self._mean_ahead = np.zeros((n, len(self._sections)))      # station mean torque -> section mean
+        for i, (*_, ahead) in enumerate(self._sections):
+            self._mean_ahead[ahead, i] = 1.0
+        self._rubber_rows = [len(self._sections) + self._dampers.index(e) for e in self._rubber]
 
     # ---------------------------------------------------------------- input checks
     def validate(self, speed_rpm: NDArray, pressure_bar: NDArray) -> None:
@@ -127,19 +151,22 @@ class Solver:
         if speed_rpm.ndim != 1 or pressure_bar.ndim != 3 or pressure_bar.shape[0] != speed_rpm.shape[0]:
             raise InputError(f'pressure must be (cylinders, samples) per speed; got {pressure_bar.shape[1:]} '
                              f'for {speed_rpm.shape[0]} speed(s)')
-        if not np.all(np.isfinite(speed_rpm)):
+        if speed_rpm.size == 0:
+            raise InputError('no speed given (empty batch)')
+        lo_n, hi_n = speed_rpm.min(), speed_rpm.max()
+        if not (np.isfinite(lo_n) and np.isfinite(hi_n)):
             raise InputError('speed is not finite (NaN or inf)')
-        if np.any(speed_rpm <= 0):
-            raise InputError(f'speed must be positive, got {speed_rpm.min():g} r/min')
+        if lo_n <= 0:
+            raise InputError(f'speed must be positive, got {lo_n:g} r/min')
         if pressure_bar.shape[1] != n_cyl:
             raise InputError(f'pressure has {pressure_bar.shape[1]} cylinder rows, the engine has {n_cyl}')
         if pressure_bar.shape[2] < MIN_SAMPLES:
             raise InputError(f'pressure has {pressure_bar.shape[2]} samples per cycle, at least '
                              f'{MIN_SAMPLES} are needed for order {ORDERS[-1]:g}')
-        if not np.all(np.isfinite(pressure_bar)):
+        lo, hi = pressure_bar.min(), pressure_bar.max()      # NaN propagates into min and max
+        if not (np.isfinite(lo) and np.isfinite(hi)):
             bad = np.argwhere(~np.isfinite(pressure_bar))[0]
             raise InputError(f'pressure is not finite (NaN or inf) at cylinder {bad[1] + 1}, sample {bad[2]}')
-        lo, hi = pressure_bar.min(), pressure_bar.max()
         if lo < 0:
             raise InputError(f'pressure is absolute (bar) and must not be negative, got {lo:g} bar')
         if hi > MAX_PRESSURE_BAR:
@@ -151,14 +178,14 @@ class Solver:
         speed = np.atleast_1d(np.asarray(speed_rpm, dtype=float))
         p = np.asarray(pressure_bar, dtype=float)
         if p.ndim == 2:
-            p = np.broadcast_to(p, (speed.shape[0],) + p.shape)
+            p = p[None] if speed.shape[0] == 1 else np.broadcast_to(p, (speed.shape[0],) + p.shape)
         self.validate(speed, p)
         omega = speed * (2 * math.pi / 60.0)
-        torque = cylinder_torque(self.kinematics, p, omega)
-        mean, harm = harmonics(torque)                           # (S, n_cyl), (S, n_cyl, 24)
-        exc = station_excitation(harm, self.config.engine, self.model.cylinder_station,
-                                 self.model.n_stations)
-        theta = solve_orders(self.model, omega, exc)
+        mean, exc = self.excitation(p, omega)                    # (S, n_cyl), (S, 24, n_st)
+        if self.modal is not None:
+            theta = self.modal.solve(omega, exc)
+        else:
+            theta = solve_orders(self.model, omega, exc)
         return self._loads(speed, omega, theta, mean)
 
     def sweep(self, speeds_rpm: ArrayLike, pressure: PressureModel, load: float = 1.0,
@@ -172,33 +199,34 @@ class Solver:
     # ---------------------------------------------------------------- loads and limits
     def _loads(self, speed: NDArray, omega: NDArray, theta: NDArray, cyl_mean: NDArray) -> Results:
         cfg = self.config
-        station_mean = loads.mean_station_torque(cfg, cyl_mean)
-        # every synthesised quantity in one matrix product: sections, rubber rings, stations
-        sec_ph = np.stack([k * (theta[..., a] - theta[..., b]) for _, k, a, b, _ in self._sections], axis=1)
-        sec_mean = np.stack([station_mean[:, ahead].sum(axis=-1) for *_, ahead in self._sections], axis=1)
-        rubber_rel = [loads.relative_angle(cfg, e, theta) for e in cfg.rubber_elements]
-        rows = [sec_ph] + ([np.stack(rubber_rel, axis=1)] if rubber_rel else []) + [np.swapaxes(theta, -1, -2)]
-        history = synthesise(np.concatenate(rows, axis=1))              # (S, rows, N_SYNTHESIS)
-        n_sec, n_rub = len(self._sections), len(rubber_rel)
-        sec_peak = np.abs(history[:, :n_sec] + sec_mean[..., None]).max(axis=-1)
-        peaks = np.abs(history[:, n_sec:]).max(axis=-1)
-        overall = np.degrees(peaks[:, n_rub:])
-        sections = {name: SectionLoad(sec_ph[:, i], sec_mean[:, i], sec_peak[:, i])
+        n_sec, n_damp = len(self._sections), len(self._dampers)
+        derived = theta @ self._derive                             # (S, 24, rows)
+        sec_mean = loads.mean_station_torque(cfg, cyl_mean) @ self._mean_ahead      # (S, n_sec)
+        # synthesised over the cycle in one product: sections, rubber rings, all stations
+        synth_rows = np.concatenate([derived[..., :n_sec], derived[..., self._rubber_rows], theta], axis=-1)
+        history = synthesise(np.swapaxes(synth_rows, -1, -2))      # (S, rows, N_SYNTHESIS)
+        history[:, :n_sec] += sec_mean[..., None]
+        peaks = peak_abs(history)
+        n_rub = len(self._rubber)
+        sections = {name: SectionLoad(derived[..., i], sec_mean[:, i], peaks[:, i])
                     for i, (name, *_) in enumerate(self._sections)}
         power, perm, shear, deform = {}, {}, {}, {}
-        for elem in cfg.dampers:
-            power[elem.name] = loads.damper_power(cfg, elem, theta, omega)
+        for i, elem in enumerate(self._dampers):
+            rel = derived[..., n_sec + i]
+            power[elem.name] = loads.damper_power_from_relative(elem, rel, omega)
             perm[elem.name] = loads.permissible_power(elem, speed)
-        for i, elem in enumerate(cfg.rubber_elements):
-            shear[elem.name] = loads.rubber_shear_stress(elem, peaks[:, i])
+        for i, elem in enumerate(self._rubber):
+            shear[elem.name] = loads.rubber_shear_stress(elem, peaks[:, n_sec + i])
             d = loads.rubber_deformation_pct(elem, shear[elem.name])
             if d is not None:
                 deform[elem.name] = d
+        overall = np.degrees(peaks[:, n_sec + n_rub:])
+        elastic_meas = np.degrees(np.abs(derived[..., n_sec + n_damp])).max(axis=-1)
         res = Results(cfg, speed, theta, cyl_mean, sections, power, perm, shear, deform, overall)
-        res.checks.extend(self._checks(res))
+        res.checks.extend(self._checks(res, elastic_meas))
         return res
 
-    def _checks(self, r: Results) -> list[Check]:
+    def _checks(self, r: Results, elastic_meas_deg: NDArray) -> list[Check]:
         lim = self.config.limits
         ones = np.ones_like(r.speed_rpm)
         out = [
@@ -206,8 +234,7 @@ class Solver:
                   lim.front_end_torque_Nm.warn * ones, lim.front_end_torque_Nm.error * ones),
             Check('rear_end_torque', 'Nm', r.sections['rear_end'].peak_Nm,
                   lim.rear_end_torque_Nm.warn * ones, lim.rear_end_torque_Nm.error * ones),
-            Check(f'order_amplitude[{self.config.measurement_station}]', 'deg',
-                  np.degrees(np.abs(r.elastic_theta[:, :, self._measurement])).max(axis=-1),
+            Check(f'order_amplitude[{self.config.measurement_station}]', 'deg', elastic_meas_deg,
                   lim.order_amplitude_deg.warn * ones, lim.order_amplitude_deg.error * ones),
         ]
         for name, p in r.damper_power_W.items():

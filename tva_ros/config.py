@@ -216,6 +216,8 @@ def load_config(path_or_variant: str | Path) -> EngineConfig:
         raise ConfigError(f'{path}: file not found') from None
     except OSError as exc:
         raise ConfigError(f'{path}: cannot read: {exc.strerror}') from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f'{path}: not a UTF-8 text file, so not YAML: {exc.reason} at byte {exc.start}') from None
     try:
         data = yaml.safe_load(text)
     except yaml.YAMLError as exc:

@@ -83,11 +83,12 @@ def station_excitation(cyl_harmonics: NDArray, engine: Engine,
 
 
 class ExcitationOperator:
-    """Pressure traces to station torque phasors in one matrix product (the per-cycle hot path).
+    """Pressure traces to station torque phasors: the per-cycle hot path of the same quantity as
+    ``cylinder_torque`` -> ``harmonics`` -> ``station_excitation`` (tested equal).
 
-    The same quantity as ``cylinder_torque`` -> ``harmonics`` -> ``station_excitation``, with the
-    DFT of the lever arm folded into one (N, 1 + 2 x 24) real matrix per grid size N, and the
-    oscillating-inertia harmonics (which depend only on speed) precomputed.
+    The gas torque is one product with the lever arm and one real FFT; the harmonics of the
+    oscillating-inertia torque depend only on speed (omega^2 times a fixed shape) and are
+    computed once per grid size.
     """
 
     def __init__(self, engine: Engine, cylinder_station: dict[int, int], n_stations: int):
@@ -98,27 +99,23 @@ class ExcitationOperator:
         self.stations = np.array([cylinder_station[q] for q in cyls])
         angles = engine.firing_angles_rad
         self.phase = np.exp(-1j * np.outer([angles[q] for q in cyls], ORDERS))       # (n_cyl, 24)
-        self._cache: dict[int, tuple[NDArray, NDArray, NDArray]] = {}
+        self._cache: dict[int, tuple[NDArray, float, complex]] = {}
 
-    def _operators(self, n: int) -> tuple[NDArray, NDArray, NDArray]:
+    def _operators(self, n: int) -> tuple[NDArray, float, NDArray]:
         if n not in self._cache:
             lever, inertia_shape = self.kinematics.factors(n)
-            alpha = 4.0 * np.pi * np.arange(n) / n
-            dft = np.concatenate([np.ones((n, 1)) / n,
-                                  np.cos(np.outer(alpha, ORDERS)) * (2.0 / n),
-                                  -np.sin(np.outer(alpha, ORDERS)) * (2.0 / n)], axis=1)   # (n, 49)
             e = self.engine
-            gas = (BAR * e.piston_area_m2) * lever[:, None] * dft                 # per bar absolute
-            offset = -e.crankcase_pressure_bar * gas.sum(axis=0)                 # gauge pressure
-            inertia = inertia_shape @ dft                                        # per (rad/s)^2
-            self._cache[n] = (gas, offset, inertia)
+            gas_lever = (BAR * e.piston_area_m2) * lever                      # Nm per bar
+            mean_i, harm_i = harmonics(inertia_shape)                         # per (rad/s)^2
+            self._cache[n] = (gas_lever, float(mean_i), harm_i)
         return self._cache[n]
 
     def __call__(self, pressure_bar: NDArray, omega_rad_s: NDArray) -> tuple[NDArray, NDArray]:
         """(mean torque (S, n_cyl), station phasors (S, 24, n_stations)) for pressure (S, n_cyl, N)."""
-        gas, offset, inertia = self._operators(pressure_bar.shape[-1])
-        coef = pressure_bar @ gas + offset + (omega_rad_s ** 2)[:, None, None] * inertia   # (S, n_cyl, 49)
-        harm = (coef[..., 1:N_ORDERS + 1] + 1j * coef[..., N_ORDERS + 1:]) * self.phase
+        gas_lever, mean_i, harm_i = self._operators(pressure_bar.shape[-1])
+        w2 = (omega_rad_s ** 2)[:, None]
+        mean_g, harm_g = harmonics((pressure_bar - self.engine.crankcase_pressure_bar) * gas_lever)
+        harm = (harm_g + w2[..., None] * harm_i) * self.phase                  # (S, n_cyl, 24)
         exc = np.zeros((pressure_bar.shape[0], N_ORDERS, self.n_stations), dtype=complex)
         exc[:, :, self.stations] = np.swapaxes(harm, 1, 2)
-        return coef[..., 0], exc
+        return mean_g + w2 * mean_i, exc

@@ -55,8 +55,14 @@ def relative_angle(config: EngineConfig, elem: RubberElement | ViscousElement, t
 def damper_power(config: EngineConfig, elem: RubberElement | ViscousElement, theta: NDArray,
                  omega_rad_s: ArrayLike) -> NDArray:
     """Power dissipated in a damper element, cycle mean summed over orders (W)."""
+    return damper_power_from_relative(elem, relative_angle(config, elem, theta), omega_rad_s)
+
+
+def damper_power_from_relative(elem: RubberElement | ViscousElement, relative: NDArray,
+                               omega_rad_s: ArrayLike) -> NDArray:
+    """Damper power (W) from the relative angle phasors (..., 24) of ring and hub."""
     w = np.asarray(omega_rad_s, dtype=float)[..., None] * ORDERS
-    rel2 = np.abs(relative_angle(config, elem, theta)) ** 2
+    rel2 = relative.real ** 2 + relative.imag ** 2
     if isinstance(elem, ViscousElement):
         _, c = viscous_film_properties(elem, w / (2 * math.pi))
         return (0.5 * c * w ** 2 * rel2).sum(axis=-1)

@@ -23,6 +23,7 @@ Exit codes: 0 after Ctrl-C / SIGTERM or at the end of the profile with ``stop_at
 """
 from __future__ import annotations
 
+import array
 import math
 import signal
 import sys
@@ -40,7 +41,8 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.signals import SignalHandlerOptions
 from rosgraph_msgs.msg import Clock
-from std_msgs.msg import Float64
+import numpy as np
+from std_msgs.msg import Float64, Float64MultiArray
 
 from .. import topics
 from ..config import ConfigError, load_config
@@ -260,6 +262,21 @@ class SourceNode(Node):
         if self._thread is not None:
             self._thread.join(timeout=5.0)
 
+    def _pressure_msg(self, data: np.ndarray) -> Float64MultiArray:
+        """``messages.pressure_message`` layout; the data copied in as an array.array (a memcpy:
+        assigning the numpy array converts element by element, about 1 ms for 6 x 720)."""
+        if self._layout is None or self._layout_shape != data.shape:
+            self._layout = pressure_message(data).layout
+            self._layout_shape = data.shape
+        msg = Float64MultiArray(layout=self._layout)
+        values = array.array('d')
+        values.frombytes(np.ascontiguousarray(data, dtype=np.float64).tobytes())
+        msg.data = values
+        return msg
+
+    _layout = None
+    _layout_shape: tuple = ()
+
     def _next_cycle(self):
         with self._lock:
             try:
@@ -311,7 +328,7 @@ class SourceNode(Node):
                 break
             with self._lock:
                 data = self.pressure.cycle(cycle.speed_rpm, cycle.load)
-            msg = pressure_message(data)
+            msg = self._pressure_msg(data)
             t_end = cycle.t_end_s
             deadline = wall0 + (t_end - eng0) / ts
             delay = deadline - time.monotonic()
