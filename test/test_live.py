@@ -333,46 +333,59 @@ def test_rubber_runup_predictive_warning_then_overload(tmp_path, probe, graph):
                                           ramp_rate_rpm_per_s=40.0, time_scale=4.0, load=RAMP_LOAD),
                           tva_solver={'use_sim_time': True}, tva_monitor={'use_sim_time': True})
     specs = node_specs(params)
-    speed: list[float] = []
-    engine_s: list[float] = []
-    events: list[tuple[float, float, float, bytes, str, dict]] = []  # wall, engine s, speed, level, message, values
+    speed: list[float] = []                  # /engine/speed as received (best effort, may start late)
+    solved: list[tuple[float, float]] = []   # (engine s stamp, speed_rpm) of each /tva/summary
+    # (wall s, engine s, engine speed, speed of the last solved cycle, level, message, values)
+    events: list[tuple[float, float, float, float, bytes, str, dict]] = []
     probe.on_message[T.SPEED.name] = lambda t, m: speed.append(m.data)
-    probe.on_message[T.SUMMARY.name] = lambda t, m: engine_s.append(m.header.stamp.sec + m.header.stamp.nanosec * 1e-9)
+    probe.on_message[T.SUMMARY.name] = lambda t, m: solved.append(
+        (m.header.stamp.sec + m.header.stamp.nanosec * 1e-9, dict(zip(m.name, m.position))['speed_rpm']))
     probe.listen(T.SPEED)
     probe.listen(T.SUMMARY)
-    probe.on_message[T.ALARM.name] = lambda t, m: events.append(
-        (t, engine_s[-1] if engine_s else math.nan, speed[-1] if speed else math.nan,
-         level_of(m), m.message, kv(m)))
+
+    def on_alarm(t, m):
+        eng, n_solved = solved[-1] if solved else (math.nan, math.nan)
+        events.append((t, eng, speed[-1] if speed else math.nan, n_solved, level_of(m), m.message, kv(m)))
+    probe.on_message[T.ALARM.name] = on_alarm
     probe.listen(T.ALARM)
     t_source = start_staged(graph, probe, specs)
 
     def overload():
-        return next((e for e in events if e[3] == DiagnosticStatus.ERROR and e[4].startswith('overload')), None)
+        return next((e for e in events if e[4] == DiagnosticStatus.ERROR and e[5].startswith('overload')), None)
     graph.wait(overload, 40.0, 'an ERROR overload alarm')
-    graph.wait(lambda: speed and speed[-1] >= 2150.0, 20.0, 'the ramp to pass 2150 r/min')
+    graph.wait(lambda: solved and solved[-1][1] >= 2150.0, 20.0, 'the ramp to pass 2150 r/min')
 
     events = [(e[0] - t_source,) + e[1:] for e in list(events)]   # wall time since the source started
     print('\nalarms during the 1800 -> 2200 r/min run-up (40 r/min/s, x4, load %g):' % RAMP_LOAD)
-    for wall, eng, n, level, message, _ in events:
-        print(f'  wall {wall:6.2f} s  engine {eng:6.2f} s  {n:7.1f} r/min  {level_name(level):5s}  {message}')
+    print('  wall s  engine s  engine r/min  solved r/min  level  message')
+    for wall, eng, n, n_solved, level, message, _ in events:
+        print(f'  {wall:6.2f}  {eng:8.2f}  {n:12.1f}  {n_solved:12.1f}  {level_name(level):5s}  {message}')
 
-    approach = [e for e in events if e[3] == DiagnosticStatus.WARN
-                and e[4].startswith('approaching barred speed range')]
+    def engine_speed(e) -> float:
+        """The engine speed when the alarm arrived: the most advanced of what the probe and the monitor saw."""
+        return float(np.nanmax([e[2], e[3], float(e[6].get('speed_rpm', 'nan'))]))
+
+    approach = [e for e in events if e[4] == DiagnosticStatus.WARN
+                and e[5].startswith('approaching barred speed range')]
     assert approach, 'no approach warning'
     first = approach[0]
-    m = re.match(r'approaching barred speed range (\d+)-(\d+) r/min', first[4])
-    assert m, first[4]
+    m = re.match(r'approaching barred speed range (\d+)-(\d+) r/min', first[5])
+    assert m, first[5]
     low, high = float(m.group(1)), float(m.group(2))
     assert 1800.0 < low < high, (low, high)
-    assert first[2] < low, f'approach warning at {first[2]:.0f} r/min, not before the range {low:g}-{high:g}'
-    assert float(first[5]['speed_rpm']) < low
-    err = next(e for e in events if e[3] == DiagnosticStatus.ERROR and e[4].startswith('overload'))
+    n_warn = engine_speed(first)
+    assert n_warn < low, f'approach warning at {n_warn:.0f} r/min, not before the range {low:g}-{high:g}'
+    err = next(e for e in events if e[4] == DiagnosticStatus.ERROR and e[5].startswith('overload'))
+    n_err = engine_speed(err)
     assert err[0] > first[0], 'the overload error came before the approach warning'
-    assert low - 20.0 <= err[2] <= 2150.0, f'overload at {err[2]:.0f} r/min (barred range {low:g}-{high:g})'
-    assert 1950.0 <= err[2] <= 2150.0
-    print(f'first approach warning at {first[2]:.0f} r/min (wall {first[0]:.2f} s) for {low:g}-{high:g} r/min, '
-          f'{low - first[2]:.0f} r/min / {(low - first[2]) / 40.0:.1f} engine s ahead; '
-          f'first overload error at {err[2]:.0f} r/min (wall {err[0]:.2f} s): {err[4]}')
+    # the error is raised on the first cycles beyond the limit (near the lower end of the range);
+    # on 2 busy cores it has been seen to arrive up to ~150 r/min (0.9 s wall at x4) later
+    assert low - 20.0 <= n_err <= high + 80.0, f'overload at {n_err:.0f} r/min (barred range {low:g}-{high:g})'
+    n_msg = float(re.search(r'at (\d+) r/min$', err[5]).group(1))
+    assert low - 20.0 <= n_msg <= high + 80.0
+    print(f'first approach warning at {n_warn:.0f} r/min (wall {first[0]:.2f} s) for {low:g}-{high:g} r/min, '
+          f'{low - n_warn:.0f} r/min / {(low - n_warn) / 40.0:.1f} engine s ahead; '
+          f'first overload error at {n_err:.0f} r/min (wall {err[0]:.2f} s): {err[5]}')
 
 
 # ----------------------------------------------------------------------------- 3. no damper at 6/I

@@ -26,7 +26,7 @@ def shipped_params(name: str) -> Path:
 
 
 def node_specs(params_file: Path, record_dir: Path | None = None,
-               overrides: dict[str, list[str]] | None = None) -> list[NodeSpec]:
+               overrides: dict[str, list[str]] | None = None, observer: bool = True) -> list[NodeSpec]:
     """argv of each node: ``python -m tva_ros.nodes.<node> --ros-args --params-file FILE [-p ...]``.
 
     With ``record_dir`` the recorder node is started first, so that it sees everything.
@@ -38,8 +38,8 @@ def node_specs(params_file: Path, record_dir: Path | None = None,
         extra = list((overrides or {}).get(node, []))
         if node == 'recorder':
             extra.append(f'record_dir:={record_dir}')
-        if node == 'source':      # hold the profile until solver, monitor (and recorder) listen
-            extra.insert(0, f'wait_for_subscribers:={2 + (record_dir is not None)}')
+        if node == 'source':      # hold the profile until solver, monitor, observer (and recorder) listen
+            extra.insert(0, f'wait_for_subscribers:={2 + observer + (record_dir is not None)}')
         for p in extra:
             argv += ['-p', p]
         specs.append(NodeSpec(node, argv))
@@ -96,6 +96,9 @@ class Observer:
         self.node.create_subscription(Float64MultiArray, T.AMPLITUDE.name, self._on_amplitude,
                                       T.qos_profile(T.AMPLITUDE.qos))
         self.node.create_subscription(DiagnosticStatus, T.ALARM.name, self._on_alarm, T.qos_profile(T.ALARM.qos))
+        # counted by the source's wait_for_subscribers, so the run starts once the observer listens
+        self.node.create_subscription(Float64MultiArray, T.PRESSURE.name, lambda _raw: None,
+                                      T.qos_profile(T.PRESSURE.qos), raw=True)
         self.executor = SingleThreadedExecutor(context=self.context)
         self.executor.add_node(self.node)
         self.thread = threading.Thread(target=self._spin, daemon=True)

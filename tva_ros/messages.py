@@ -5,6 +5,7 @@ A labelled ``Float64MultiArray`` names its axis and entries in the dimension lab
 """
 from __future__ import annotations
 
+import array
 from collections.abc import Sequence
 
 import numpy as np
@@ -29,7 +30,9 @@ def labelled_array(axes: Sequence[tuple[str, Sequence[str] | int]], data: NDArra
         text = label if isinstance(names, int) else f'{label}:{",".join(names)}'
         msg.layout.dim.append(MultiArrayDimension(label=text, size=size, stride=stride))
         stride //= max(size, 1)
-    msg.data = data.ravel()
+    # array.array is a memcpy into the message; assigning the numpy array converts element by
+    # element (about 1 ms for a 6 x 720 pressure message)
+    msg.data = array.array('d', data.tobytes())
     return msg
 
 
@@ -161,3 +164,32 @@ def decode_labelled(msg: Float64MultiArray) -> tuple[list[tuple[str, list[str]]]
     shape = [d.size for d in msg.layout.dim]
     data = np.asarray(msg.data, dtype=np.float64)[msg.layout.data_offset:]
     return axes, data.reshape(shape)
+
+
+_ROSBAGS_STORE = None
+
+
+def cdr_bytes(msg) -> bytes:
+    """Serialized CDR of an rclpy message, as a recorder would receive it from DDS.
+
+    ``rclpy.serialization.serialize_message`` appends 8 bytes of alignment padding to messages
+    that end in an empty float64 sequence (sensor_msgs/JointState with no velocity or effort);
+    the strict rosbags reader rejects those bytes. Such messages are serialized with the rosbags
+    serializer instead (same CDR, exact length); everything else keeps rclpy's bytes.
+    """
+    from rclpy.serialization import serialize_message
+    if type(msg).__name__ != 'JointState':
+        return bytes(serialize_message(msg))
+    global _ROSBAGS_STORE
+    if _ROSBAGS_STORE is None:
+        from rosbags.typesys import Stores, get_typestore
+        _ROSBAGS_STORE = get_typestore(Stores.ROS2_JAZZY)
+    store = _ROSBAGS_STORE
+    Time = store.types['builtin_interfaces/msg/Time']
+    Header = store.types['std_msgs/msg/Header']
+    JointState = store.types['sensor_msgs/msg/JointState']
+    obj = JointState(header=Header(stamp=Time(sec=msg.header.stamp.sec, nanosec=msg.header.stamp.nanosec),
+                                   frame_id=msg.header.frame_id),
+                     name=list(msg.name), position=np.asarray(msg.position, dtype=np.float64),
+                     velocity=np.asarray(msg.velocity, dtype=np.float64), effort=np.asarray(msg.effort, dtype=np.float64))
+    return bytes(store.serialize_cdr(obj, 'sensor_msgs/msg/JointState'))

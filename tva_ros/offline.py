@@ -46,13 +46,16 @@ class CycleInputs:
 
 def read_cycles(bag: BagReader, n_cylinders: int, remap: dict[str, str] | None = None,
                 speed_timeout_s: float = 1.0, keep_raw: bool = True) -> CycleInputs:
-    """Pair every pressure message with the last valid speed (the live solver's rule)."""
+    """Pair every pressure message with the last valid speed before it in the bag.
+
+    The live solver's rule: the speed published just before the pressure (the recorder takes
+    speed before pressure, so in a bag the pair keeps that order), not older than the timeout.
+    """
     out = CycleInputs()
     wanted = {T.PRESSURE.name: T.PRESSURE.type, T.SPEED.name: T.SPEED.type}
-    stream = bag.messages(list(wanted), remap, types=wanted)
     speed: tuple[float, int] | None = None
     try:
-        for topic, t_ns, msgtype, raw in stream:
+        for topic, t_ns, msgtype, raw in bag.messages(list(wanted), remap, types=wanted):
             if keep_raw:
                 out.raw.append((topic, t_ns, raw))
             msg = bag.deserialize(raw, msgtype)
@@ -171,10 +174,9 @@ def write_results_bag(a: Analysis, out_dir: Path) -> Path:
     """A bag with the inputs as recorded and the solver outputs and diagnostics recomputed."""
     from builtin_interfaces.msg import Time
     from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
-    from rclpy.serialization import serialize_message
 
     from .diagnostics import HARDWARE_ID, check_status
-    from .messages import ResultMessages, cycle_messages
+    from .messages import ResultMessages, cdr_bytes, cycle_messages
     path = out_dir / 'results_bag'
     if (path / 'metadata.yaml').exists():          # a previous analysis: replace it
         import shutil
@@ -186,8 +188,8 @@ def write_results_bag(a: Analysis, out_dir: Path) -> Path:
             w.add_topic(t.name, t.type, t.qos)
         for topic, t_ns, raw in a.inputs.raw:
             w.write(topic, t_ns, raw)
-        w.write(T.MODES.name, t0_ns, bytes(serialize_message(msgs.modes())))
-        w.write(T.CRITICAL.name, t0_ns, bytes(serialize_message(msgs.critical_speeds())))
+        w.write(T.MODES.name, t0_ns, cdr_bytes((msgs.modes())))
+        w.write(T.CRITICAL.name, t0_ns, cdr_bytes((msgs.critical_speeds())))
         stamps = np.asarray(a.inputs.time_ns)
         kept_ns = (a.time_s * 1e9).astype(np.int64) + (stamps[0] if len(stamps) else 0)
         next_diag = -math.inf
@@ -196,7 +198,7 @@ def write_results_bag(a: Analysis, out_dir: Path) -> Path:
             r = a.results.cycle(i)
             stamp = Time(sec=int(t_ns // 1_000_000_000), nanosec=int(t_ns % 1_000_000_000))
             for topic, msg in cycle_messages(msgs, r, 0.0, stamp):
-                w.write(topic, int(t_ns), bytes(serialize_message(msg)))
+                w.write(topic, int(t_ns), cdr_bytes((msg)))
             levels = a.levels[:, i]
             if t_ns >= next_diag or (i and np.any(levels != a.levels[:, i - 1])):
                 arr = DiagnosticArray()
@@ -204,7 +206,7 @@ def write_results_bag(a: Analysis, out_dir: Path) -> Path:
                 arr.status = [check_status(c.name, Level(int(lv)), float(c.value[0]), float(c.warn[0]),
                                            float(c.error[0]), float(r.speed_rpm[0]))
                               for c, lv in zip(r.checks, levels)]
-                w.write(T.DIAGNOSTICS.name, int(t_ns), bytes(serialize_message(arr)))
+                w.write(T.DIAGNOSTICS.name, int(t_ns), cdr_bytes((arr)))
                 next_diag = t_ns + 1_000_000_000
             worst = int(levels.max())
             if worst != last_alarm:
@@ -213,7 +215,7 @@ def write_results_bag(a: Analysis, out_dir: Path) -> Path:
                                       level=bytes([worst]),
                                       message=f'{Level(worst).name}: {", ".join(names)}' if names
                                       else 'all checks within limits')
-                w.write(T.ALARM.name, int(t_ns), bytes(serialize_message(st)))
+                w.write(T.ALARM.name, int(t_ns), cdr_bytes((st)))
                 last_alarm = worst
     return path
 

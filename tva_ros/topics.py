@@ -63,7 +63,7 @@ DIAGNOSTICS = Topic('/diagnostics', 'diagnostic_msgs/msg/DiagnosticArray', 'reli
 ALARM = Topic('/tva/alarm', 'diagnostic_msgs/msg/DiagnosticStatus', 'latched', '-',
               'current alarm level and message; values: barred speed ranges predicted at the current load')
 
-INPUTS = (PRESSURE, SPEED)
+INPUTS = (SPEED, PRESSURE)      # speed first: a recorder subscribes (and takes) in this order
 SOLVER_OUTPUTS = (AMPLITUDE, PHASE, OVERALL, SECTION_TORQUE, DAMPER, CHECKS, SUMMARY, MODES, CRITICAL,
                   SCALAR_SPEED, SCALAR_FRONT, SCALAR_REAR, SCALAR_DAMPER, SCALAR_PULLEY)
 MONITOR_OUTPUTS = (DIAGNOSTICS, ALARM)

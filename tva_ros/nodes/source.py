@@ -23,7 +23,6 @@ Exit codes: 0 after Ctrl-C / SIGTERM or at the end of the profile with ``stop_at
 """
 from __future__ import annotations
 
-import array
 import math
 import signal
 import sys
@@ -262,21 +261,6 @@ class SourceNode(Node):
         if self._thread is not None:
             self._thread.join(timeout=5.0)
 
-    def _pressure_msg(self, data: np.ndarray) -> Float64MultiArray:
-        """``messages.pressure_message`` layout; the data copied in as an array.array (a memcpy:
-        assigning the numpy array converts element by element, about 1 ms for 6 x 720)."""
-        if self._layout is None or self._layout_shape != data.shape:
-            self._layout = pressure_message(data).layout
-            self._layout_shape = data.shape
-        msg = Float64MultiArray(layout=self._layout)
-        values = array.array('d')
-        values.frombytes(np.ascontiguousarray(data, dtype=np.float64).tobytes())
-        msg.data = values
-        return msg
-
-    _layout = None
-    _layout_shape: tuple = ()
-
     def _next_cycle(self):
         with self._lock:
             try:
@@ -328,7 +312,7 @@ class SourceNode(Node):
                 break
             with self._lock:
                 data = self.pressure.cycle(cycle.speed_rpm, cycle.load)
-            msg = self._pressure_msg(data)
+            msg = pressure_message(data)
             t_end = cycle.t_end_s
             deadline = wall0 + (t_end - eng0) / ts
             delay = deadline - time.monotonic()

@@ -1,0 +1,1 @@
+../tva_ros/data/config/sample_params.yaml
