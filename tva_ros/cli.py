@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import sys
 import time
@@ -82,7 +81,8 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     if not args.no_plots:
         from .plots import plot_sweep_set
         pngs = plot_sweep_set(results, solver, out)
-    print(f'{cfg.engine.name}: {cfg.variant} damper variant, {args.pressure} pressure, load {args.load:g}')
+    variant = {'none': 'no damper', 'viscous': 'viscous damper', 'rubber': 'rubber damper'}.get(cfg.variant, cfg.source)
+    print(f'{cfg.engine.name}: {variant}, {args.pressure} pressure, load {args.load:g}')
     print(f'{len(speeds)} speeds {speeds[0]:.0f} .. {speeds[-1]:.0f} r/min solved in {solve_s * 1e3:.0f} ms\n')
     print(sweep_summary(results, solver))
     print(f'\nwrote {out}/amplitudes.csv, loads.csv, modes.csv' + (f' and {len(pngs)} plots' if pngs else ''))
@@ -231,6 +231,12 @@ def cmd_recover(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_topics(_args: argparse.Namespace) -> int:
+    from .topics import markdown_table
+    print(markdown_table())
+    return 0
+
+
 # --------------------------------------------------------------------------- parser
 
 def build_parser() -> argparse.ArgumentParser:
@@ -291,6 +297,9 @@ def build_parser() -> argparse.ArgumentParser:
     rc.add_argument('bag')
     rc.add_argument('--out', help='output bag directory (default: <bag>_recovered)')
     rc.set_defaults(func=cmd_recover)
+
+    tp = sub.add_parser('topics', help='the topic contract as a Markdown table')
+    tp.set_defaults(func=cmd_topics)
 
     db = sub.add_parser('dashboard', add_help=False,
                         help='Foxglove WebSocket server relaying the tva topics (no ROS install needed)')

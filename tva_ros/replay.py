@@ -98,7 +98,7 @@ def replay(bag_path: Path, *, rate: float = 1.0, start_s: float = 0.0, loop: boo
                 new = remap.get(old, old)
                 kind = CONTRACT[new].qos if new in CONTRACT else 'reliable'
                 pubs[new] = node.create_publisher(T.message_class(bag.topics[old]), new, T.qos_profile(kind))
-            clock_pub = node.create_publisher(Clock, T.CLOCK.name, T.qos_profile('reliable')) if clock else None
+            clock_pub = node.create_publisher(Clock, T.CLOCK.name, T.qos_profile(T.CLOCK.qos)) if clock else None
             if not quiet:
                 print(f'replaying {bag_path} ({sum(bag.message_counts.get(t, 0) for t in selected)} messages on '
                       f'{len(selected)} topics) at rate {rate:g}' + (' (space: pause, q: quit)' if sys.stdin.isatty() else ''),

@@ -96,3 +96,19 @@ def message_class(type_name: str):
     import importlib
     pkg, _, name = type_name.split('/')
     return getattr(importlib.import_module(f'{pkg}.msg'), name)
+
+
+QOS_TEXT = {'sensor': 'sensor data (best effort, volatile, depth 5)',
+            'reliable': 'reliable, volatile, depth 10',
+            'latched': 'reliable, transient local, depth 1'}
+
+
+def markdown_table() -> str:
+    """The README's topic table, written from this module (``tva topics``)."""
+    groups = (('input', INPUTS + (CLOCK,)), ('solver', SOLVER_OUTPUTS), ('monitor', MONITOR_OUTPUTS))
+    lines = ['| topic | type | from | units | layout | QoS |', '|---|---|---|---|---|---|']
+    for who, group in groups:
+        for t in group:
+            layout = t.layout.replace('|', '/')
+            lines.append(f'| `{t.name}` | `{t.type}` | {who} | {t.units} | {layout} | {QOS_TEXT[t.qos]} |')
+    return '\n'.join(lines)

@@ -47,7 +47,7 @@ class MonitorNode(Node):
         P('stale_timeout_s', 2.0, _float_param(0.1, 60.0, 'no results for this long: checks STALE'))
         P('diagnostics_period_s', 1.0, _float_param(0.1, 10.0, 'period of /diagnostics', read_only=True))
         P('prediction_period_s', 1.0, _float_param(0.1, 60.0, 'period of the barred-range prediction', read_only=True))
-        P('prediction_step_rpm', 10.0, _float_param(1.0, 100.0, 'speed step of the predictive sweep'))
+        P('prediction_step_rpm', 10.0, _float_param(1.0, 100.0, 'speed step of the predictive sweep', read_only=True))
         P('lookahead_s', 15.0, _float_param(0.0, 600.0, 'warn this long (engine time) before entering a barred range'))
         P('approach_margin_rpm', 100.0, _float_param(0.0, 1000.0, 'warn at least this close to a barred range'))
         try:
