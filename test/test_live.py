@@ -8,8 +8,8 @@ session its own ROS_DOMAIN_ID on localhost; children inherit os.environ.
 
 Solver, monitor (and recorder) are started first and the source only once solver and monitor answer
 (their latched topics arrived at the probe), so that the first cycles are not lost while processes
-import; the source also holds its profile until its pressure subscribers match (node_specs passes
-wait_for_subscribers).
+import; the source also holds its profile until its pressure subscribers (solver, monitor, recorder
+and the probe as the observer) match: node_specs passes wait_for_subscribers.
 """
 from __future__ import annotations
 
@@ -109,8 +109,9 @@ class Probe:
         except Exception:               # context shut down while spinning
             pass
 
-    def listen(self, topic: T.Topic, node: Node | None = None, key: str | None = None) -> list[tuple[float, Any]]:
-        """Subscribe to ``topic`` with its contract QoS; the list its messages are appended to."""
+    def listen(self, topic: T.Topic, node: Node | None = None, key: str | None = None,
+               raw: bool = False) -> list[tuple[float, Any]]:
+        """Subscribe to ``topic`` with its contract QoS; the list its messages (or CDR bytes) go to."""
         key = key or topic.name
         store = self.received[key]
         hook = self.on_message
@@ -120,7 +121,8 @@ class Probe:
             _store.append((t, msg))
             if _key in hook:
                 hook[_key](t, msg)
-        (node or self.node).create_subscription(T.message_class(topic.type), topic.name, cb, T.qos_profile(topic.qos))
+        (node or self.node).create_subscription(T.message_class(topic.type), topic.name, cb,
+                                                T.qos_profile(topic.qos), raw=raw)
         return store
 
     def late_node(self, name: str) -> Node:
@@ -191,7 +193,11 @@ def by_name(specs: list[NodeSpec], *names: str) -> list[NodeSpec]:
 
 def start_staged(graph: Graph, probe: Probe, specs: list[NodeSpec]) -> float:
     """Every node but the source first (solver, monitor, recorder); the source once solver and monitor
-    answer (and it waits for its pressure subscribers itself). The monotonic time the source started."""
+    answer. The probe subscribes to the pressure (raw: cheap) as the observer node_specs counts in the
+    source's ``wait_for_subscribers``: the source holds engine time at 0 until the probe matched it too,
+    so that the probe sees the run from its first cycle. The monotonic time the source started."""
+    if T.PRESSURE.name not in probe.received:
+        probe.listen(T.PRESSURE, raw=True)
     modes = probe.listen(T.MODES, key='__ready_modes')
     alarms = probe.listen(T.ALARM, key='__ready_alarm')
     graph.start([s for s in specs if s.name != 'source'])

@@ -31,15 +31,11 @@ class SectionLoad:
     phasors_Nm: NDArray        # (S, 24) complex
     mean_Nm: NDArray           # (S,)
     peak_Nm: NDArray           # (S,) max |T| over the cycle, mean included
+    vibratory_peak_Nm: NDArray  # (S,) max |T - mean| over the cycle
 
     @property
     def order_amplitude_Nm(self) -> NDArray:
         return np.abs(self.phasors_Nm)
-
-    @property
-    def vibratory_peak_Nm(self) -> NDArray:
-        """Max |T - mean| over the cycle."""
-        return np.abs(synthesise(self.phasors_Nm)).max(axis=-1)
 
 
 @dataclass(frozen=True)
@@ -92,7 +88,8 @@ class Results:
         """The results of cycle (speed) i alone, as S = 1 views."""
         sl = slice(i, i + 1)
         return Results(self.config, self.speed_rpm[sl], self.theta[sl], self.cylinder_mean_Nm[sl],
-                       {k: SectionLoad(v.phasors_Nm[sl], v.mean_Nm[sl], v.peak_Nm[sl]) for k, v in self.sections.items()},
+                       {k: SectionLoad(v.phasors_Nm[sl], v.mean_Nm[sl], v.peak_Nm[sl], v.vibratory_peak_Nm[sl])
+                        for k, v in self.sections.items()},
                        {k: v[sl] for k, v in self.damper_power_W.items()},
                        {k: v[sl] for k, v in self.permissible_power_W.items()},
                        {k: v[sl] for k, v in self.shear_stress_Pa.items()},
@@ -205,10 +202,11 @@ class Solver:
         # synthesised over the cycle in one product: sections, rubber rings, all stations
         synth_rows = np.concatenate([derived[..., :n_sec], derived[..., self._rubber_rows], theta], axis=-1)
         history = synthesise(np.swapaxes(synth_rows, -1, -2))      # (S, rows, N_SYNTHESIS)
+        vibratory = peak_abs(history[:, :n_sec])
         history[:, :n_sec] += sec_mean[..., None]
         peaks = peak_abs(history)
         n_rub = len(self._rubber)
-        sections = {name: SectionLoad(derived[..., i], sec_mean[:, i], peaks[:, i])
+        sections = {name: SectionLoad(derived[..., i], sec_mean[:, i], peaks[:, i], vibratory[:, i])
                     for i, (name, *_) in enumerate(self._sections)}
         power, perm, shear, deform = {}, {}, {}, {}
         for i, elem in enumerate(self._dampers):
@@ -258,7 +256,8 @@ def concat_results(parts: list[Results]) -> Results:
         return {k: cat([getattr(p, attr)[k] for p in parts]) for k in getattr(first, attr)}
     sections = {k: SectionLoad(cat([p.sections[k].phasors_Nm for p in parts]),
                                cat([p.sections[k].mean_Nm for p in parts]),
-                               cat([p.sections[k].peak_Nm for p in parts])) for k in first.sections}
+                               cat([p.sections[k].peak_Nm for p in parts]),
+                               cat([p.sections[k].vibratory_peak_Nm for p in parts])) for k in first.sections}
     checks = [Check(c.name, c.unit, cat([p.checks[i].value for p in parts]),
                     cat([p.checks[i].warn for p in parts]), cat([p.checks[i].error for p in parts]))
               for i, c in enumerate(first.checks)]

@@ -10,7 +10,7 @@ from collections.abc import Sequence
 
 import numpy as np
 from numpy.typing import NDArray
-from std_msgs.msg import Float64MultiArray, MultiArrayDimension
+from std_msgs.msg import Float64MultiArray, MultiArrayDimension, MultiArrayLayout
 
 from .analysis import InputError, Results, Solver
 from .model import roman
@@ -18,22 +18,33 @@ from .model import roman
 PRESSURE_DIMS = ('cylinder', 'crank_angle')
 
 
-def labelled_array(axes: Sequence[tuple[str, Sequence[str] | int]], data: NDArray) -> Float64MultiArray:
-    """Row-major Float64MultiArray; each axis is (label, entry names) or (label, size)."""
-    msg = Float64MultiArray()
-    data = np.ascontiguousarray(data, dtype=np.float64)
+def labelled_layout(axes: Sequence[tuple[str, Sequence[str] | int]]) -> MultiArrayLayout:
+    """Row-major layout; each axis is (label, entry names) or (label, size)."""
+    layout = MultiArrayLayout()
     sizes = [len(a[1]) if not isinstance(a[1], int) else a[1] for a in axes]
-    if list(data.shape) != sizes:
-        raise ValueError(f'data shape {data.shape} does not match axes {sizes}')
     stride = int(np.prod(sizes)) if sizes else 0
     for (label, names), size in zip(axes, sizes):
         text = label if isinstance(names, int) else f'{label}:{",".join(names)}'
-        msg.layout.dim.append(MultiArrayDimension(label=text, size=size, stride=stride))
+        layout.dim.append(MultiArrayDimension(label=text, size=size, stride=stride))
         stride //= max(size, 1)
+    return layout
+
+
+def filled(layout: MultiArrayLayout, data: NDArray) -> Float64MultiArray:
+    """A Float64MultiArray of ``layout`` holding ``data`` (its shape must match the layout)."""
+    shape = tuple(d.size for d in layout.dim)
+    if data.shape != shape:
+        raise ValueError(f'data shape {data.shape} does not match the layout {shape}')
+    msg = Float64MultiArray(layout=layout)
     # array.array is a memcpy into the message; assigning the numpy array converts element by
     # element (about 1 ms for a 6 x 720 pressure message)
-    msg.data = array.array('d', data.tobytes())
+    msg.data = array.array('d', np.ascontiguousarray(data, dtype=np.float64).tobytes())
     return msg
+
+
+def labelled_array(axes: Sequence[tuple[str, Sequence[str] | int]], data: NDArray) -> Float64MultiArray:
+    """Row-major Float64MultiArray; each axis is (label, entry names) or (label, size)."""
+    return filled(labelled_layout(axes), np.asarray(data, dtype=np.float64))
 
 
 def axis_names(dim: MultiArrayDimension) -> tuple[str, list[str]]:
@@ -72,7 +83,7 @@ def order_names() -> list[str]:
 
 
 class ResultMessages:
-    """Builds the solver's per-cycle messages for one configuration (labels computed once)."""
+    """Builds the solver's per-cycle messages for one configuration (layouts built once)."""
 
     def __init__(self, solver: Solver):
         cfg = solver.config
@@ -81,33 +92,40 @@ class ResultMessages:
         self.stations = list(cfg.station_names)
         self.sections = ['front_end', 'rear_end']
         self.elements = [d.name for d in cfg.dampers]
+        self.check_names: list[str] | None = None
+        grid = [('order', self.orders), ('station', self.stations)]
+        self._grid = labelled_layout(grid)
+        self._stations = labelled_layout([('station', self.stations)])
+        self._sections = labelled_layout([('section', self.sections), ('quantity', ['peak', 'mean', 'vibratory_peak'])])
+        self._damper = labelled_layout([('element', self.elements),
+                                        ('quantity', ['power_W', 'permissible_W', 'shear_stress_MPa', 'deformation_pct'])])
+        self._checks: MultiArrayLayout | None = None
 
     def amplitude(self, r: Results) -> Float64MultiArray:
-        return labelled_array([('order', self.orders), ('station', self.stations)], r.amplitude_deg[0])
+        return filled(self._grid, r.amplitude_deg[0])
 
     def phase(self, r: Results) -> Float64MultiArray:
-        return labelled_array([('order', self.orders), ('station', self.stations)], r.phase_deg[0])
+        return filled(self._grid, r.phase_deg[0])
 
     def overall(self, r: Results) -> Float64MultiArray:
-        return labelled_array([('station', self.stations)], r.overall_deg[0])
+        return filled(self._stations, r.overall_deg[0])
 
     def section_torque(self, r: Results) -> Float64MultiArray:
         data = np.array([[r.sections[s].peak_Nm[0], r.sections[s].mean_Nm[0], r.sections[s].vibratory_peak_Nm[0]]
                          for s in self.sections])
-        return labelled_array([('section', self.sections), ('quantity', ['peak', 'mean', 'vibratory_peak'])], data)
+        return filled(self._sections, data)
 
     def damper(self, r: Results) -> Float64MultiArray:
         rows = [[r.damper_power_W[e][0], r.permissible_power_W[e][0],
                  r.shear_stress_Pa[e][0] / 1e6 if e in r.shear_stress_Pa else np.nan,
                  r.deformation_pct[e][0] if e in r.deformation_pct else np.nan] for e in self.elements]
-        data = np.array(rows).reshape(len(self.elements), 4)
-        return labelled_array([('element', self.elements),
-                               ('quantity', ['power_W', 'permissible_W', 'shear_stress_MPa', 'deformation_pct'])], data)
+        return filled(self._damper, np.array(rows).reshape(len(self.elements), 4))
 
     def checks(self, r: Results) -> Float64MultiArray:
-        names = [c.name for c in r.checks]
-        data = np.array([[c.value[0], c.warn[0], c.error[0]] for c in r.checks])
-        return labelled_array([('check', names), ('quantity', ['value', 'warn', 'error'])], data)
+        if self._checks is None:
+            names = [c.name for c in r.checks]
+            self._checks = labelled_layout([('check', names), ('quantity', ['value', 'warn', 'error'])])
+        return filled(self._checks, np.array([[c.value[0], c.warn[0], c.error[0]] for c in r.checks]))
 
     def modes(self) -> Float64MultiArray:
         modes = self.solver.modes
@@ -167,6 +185,7 @@ def decode_labelled(msg: Float64MultiArray) -> tuple[list[tuple[str, list[str]]]
 
 
 _ROSBAGS_STORE = None
+_ARRAY_PREFIX: dict[tuple, bytes] = {}
 
 
 def cdr_bytes(msg) -> bytes:
@@ -178,7 +197,20 @@ def cdr_bytes(msg) -> bytes:
     serializer instead (same CDR, exact length); everything else keeps rclpy's bytes.
     """
     from rclpy.serialization import serialize_message
-    if type(msg).__name__ != 'JointState':
+    kind = type(msg).__name__
+    if kind == 'Float64MultiArray':
+        # the bytes before the data depend only on the layout and the length: cached
+        dims = msg.layout.dim
+        key = (tuple((d.label, d.size, d.stride) for d in dims), msg.layout.data_offset, len(msg.data))
+        prefix = _ARRAY_PREFIX.get(key)
+        if prefix is None:
+            raw = bytes(serialize_message(msg))
+            prefix = raw[:len(raw) - 8 * len(msg.data)]
+            if len(_ARRAY_PREFIX) < 256:
+                _ARRAY_PREFIX[key] = prefix
+            return raw
+        return prefix + msg.data.tobytes()
+    if kind != 'JointState':
         return bytes(serialize_message(msg))
     global _ROSBAGS_STORE
     if _ROSBAGS_STORE is None:

@@ -1,0 +1,308 @@
+"""``tva replay`` over real DDS (Fast DDS, the session's own ROS_DOMAIN_ID from conftest.py).
+
+* the inputs of bags/sample_runup replayed at rate 4 into a live solver process started with
+  use_sim_time: its outputs equal the ones recorded live in the bag ('live == replay'), and
+  /clock carries the bag time;
+* replay() publishes every message of the selected topics, --start skips, --rate scales the
+  wall duration; bad arguments give clear errors (exit code 2).
+
+Every wait is bounded; the solver process is stopped in a ``finally`` (SIGINT, then SIGKILL).
+"""
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections import defaultdict
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+import pytest
+
+rclpy = pytest.importorskip('rclpy')
+
+from rclpy.context import Context  # noqa: E402
+from rclpy.executors import SingleThreadedExecutor  # noqa: E402
+from rclpy.node import Node  # noqa: E402
+from rclpy.qos import QoSProfile, ReliabilityPolicy  # noqa: E402
+
+from tva_ros import cli  # noqa: E402
+from tva_ros.analysis import Solver  # noqa: E402
+from tva_ros.config import load_config  # noqa: E402
+from tva_ros.messages import decode_pressure  # noqa: E402
+from tva_ros import topics as T  # noqa: E402
+from tva_ros.bag import open_bag  # noqa: E402
+from tva_ros.replay import replay  # noqa: E402
+
+START_TIMEOUT_S = 30.0
+STOP_TIMEOUT_S = 10.0
+RTOL = 1e-9
+SAMPLE_CYCLES = 229
+#: /tva/section_torque column of the vibratory peak: the working tree changed it from the plain
+#: sample maximum to the parabola-refined one (tva_ros/analysis.py, uncommitted) after
+#: bags/sample_runup was recorded; the two differ by up to 0.4 %. Compared with the recording to
+#: 0.5 %, and to 1e-9 with Solver.solve of the recorded inputs.
+VIBRATORY = 2
+VIBRATORY_STALE_RTOL = 5e-3
+INPUTS = [T.SPEED.name, T.PRESSURE.name]
+
+
+@pytest.fixture(scope='module')
+def sample_bag() -> Path:
+    return Path(__file__).resolve().parents[1] / 'bags' / 'sample_runup'
+
+
+@pytest.fixture(scope='module')
+def recorded(sample_bag):
+    """The live recording: per topic the list of (timestamp ns, rosbags message)."""
+    out = {}
+    with open_bag(sample_bag) as bag:
+        for topic in (T.AMPLITUDE.name, T.SECTION_TORQUE.name, T.SUMMARY.name, T.SPEED.name):
+            out[topic] = [(t, bag.deserialize(raw, mt)) for _, t, mt, raw in bag.messages([topic])]
+        speeds = [bag.deserialize(raw, mt).data for _, _, mt, raw in bag.messages([T.SPEED.name])]
+        pressures = [decode_pressure(bag.deserialize(raw, mt), 6) for _, _, mt, raw in bag.messages([T.PRESSURE.name])]
+        out['counts'] = dict(bag.message_counts)
+        out['times'] = {t: [ts for _, ts, _, _ in bag.messages([t])] for t in bag.topics}
+    # the recorded inputs solved by the current code (the recorder pairs speed and pressure in order)
+    r = Solver(load_config('rubber')).solve(np.array(speeds), np.stack(pressures))
+    out['vibratory'] = {float(n): np.array([r.sections['front_end'].vibratory_peak_Nm[i],
+                                            r.sections['rear_end'].vibratory_peak_Nm[i]])
+                        for i, n in enumerate(r.speed_rpm)}
+    return out
+
+
+class Probe:
+    """A test node in its own Context, spun in a thread; (monotonic time, msg) per topic."""
+
+    def __init__(self, name: str = 'tva_replay_probe'):
+        self.context = Context()
+        rclpy.init(args=[], context=self.context)
+        self.node = Node(name, context=self.context)
+        self.executor = SingleThreadedExecutor(context=self.context)
+        self.executor.add_node(self.node)
+        self.received: dict[str, list[tuple[float, Any]]] = defaultdict(list)
+        self._thread = threading.Thread(target=self._spin, daemon=True)
+        self._thread.start()
+
+    def _spin(self) -> None:
+        try:
+            while self.context.ok():
+                self.executor.spin_once(timeout_sec=0.05)
+        except Exception:            # context shut down while spinning
+            pass
+
+    def listen(self, topic: T.Topic, depth: int | None = None, qos=None) -> list[tuple[float, Any]]:
+        store = self.received[topic.name]
+        profile = qos or T.qos_profile(topic.qos, depth=depth if topic.qos != 'latched' else None)
+        self.node.create_subscription(T.message_class(topic.type), topic.name,
+                                      lambda msg, s=store: s.append((time.monotonic(), msg)), profile)
+        return store
+
+    def close(self) -> None:
+        rclpy.try_shutdown(context=self.context)
+        self._thread.join(timeout=5.0)
+
+
+def wait_for(cond: Callable[[], Any], timeout: float, what: str, proc: subprocess.Popen | None = None) -> Any:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        value = cond()
+        if value:
+            return value
+        if proc is not None and proc.poll() is not None:
+            raise AssertionError(f'solver exited with code {proc.returncode}:\n{proc.stdout.read()}')
+        time.sleep(0.02)
+    raise AssertionError(f'timed out after {timeout:.0f} s waiting for {what}')
+
+
+@pytest.fixture
+def probe():
+    p = Probe()
+    try:
+        yield p
+    finally:
+        p.close()
+
+
+@pytest.fixture
+def solver_proc(tmp_path):
+    """The live solver as a child process (inherits the session's ROS_DOMAIN_ID), sim time."""
+    log = open(tmp_path / 'solver.log', 'w+')
+    proc = subprocess.Popen([sys.executable, '-m', 'tva_ros.nodes.solver', '--ros-args',
+                             '-p', 'config:=rubber', '-p', 'use_sim_time:=true'],
+                            env=dict(os.environ), stdin=subprocess.DEVNULL, stdout=log,
+                            stderr=subprocess.STDOUT, text=True)
+    proc.log = log
+    try:
+        yield proc
+    finally:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGINT)
+            try:
+                proc.wait(STOP_TIMEOUT_S)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait(5.0)
+        log.close()
+
+
+def solver_output(proc) -> str:
+    proc.log.flush()
+    proc.log.seek(0)
+    return proc.log.read()[-3000:]
+
+
+def array_of(msg) -> np.ndarray:
+    return np.asarray(msg.data, dtype=float)[msg.layout.data_offset:].reshape([d.size for d in msg.layout.dim])
+
+
+def rel_close(actual, expected, what: str, rtol: float = RTOL) -> None:
+    actual, expected = np.asarray(actual, dtype=float), np.asarray(expected, dtype=float)
+    assert actual.shape == expected.shape, f'{what}: shape {actual.shape} != {expected.shape}'
+    scale = float(np.max(np.abs(expected))) if expected.size else 0.0
+    np.testing.assert_allclose(actual, expected, rtol=rtol, atol=1e-12 * scale, err_msg=what)
+
+
+def stamp_ns(t) -> int:
+    return t.sec * 1_000_000_000 + t.nanosec
+
+
+# ------------------------------------------------------------------ a. live == replay
+
+def test_live_equals_replay(sample_bag, recorded, probe, solver_proc):
+    modes = probe.listen(T.MODES)
+    amps = probe.listen(T.AMPLITUDE, depth=1000)
+    sections = probe.listen(T.SECTION_TORQUE, depth=1000)
+    summaries = probe.listen(T.SUMMARY, depth=1000)
+    clock = probe.listen(T.CLOCK, qos=QoSProfile(depth=1000, reliability=ReliabilityPolicy.RELIABLE))
+    wait_for(lambda: modes, START_TIMEOUT_S, 'the solver (/tva/natural_frequencies)', solver_proc)
+    time.sleep(0.3)                                   # the other endpoints of the solver match too
+
+    t0 = time.monotonic()
+    counts = replay(sample_bag, rate=4.0, topics=INPUTS, quiet=True)
+    wall = time.monotonic() - t0
+    assert counts == {t: SAMPLE_CYCLES for t in INPUTS}
+    # the last cycles are still being solved: wait until the outputs stop coming
+    last = -1
+    while len(summaries) != last:
+        last = len(summaries)
+        time.sleep(0.5)
+    assert solver_proc.poll() is None, solver_output(solver_proc)
+
+    # ---- the results: matched by the summary's speed (unique in a run-up)
+    live = {}
+    for (_, s), (_, a), (_, sec) in zip(recorded[T.SUMMARY.name], recorded[T.AMPLITUDE.name],
+                                        recorded[T.SECTION_TORQUE.name]):
+        live[float(s.position[0])] = (s, a, sec)
+    n = len(summaries)
+    assert len(amps) == len(sections) == n, (len(amps), len(sections), n)    # reliable: in step
+    matched = 0
+    stamp_err = []
+    for i, ((_, s), (_, a), (_, sec)) in enumerate(zip(summaries, amps, sections)):
+        speed = float(s.position[0])
+        assert speed in live, f'replayed cycle {i}: speed {speed!r} r/min not in the live recording'
+        ls, la, lsec = live[speed]
+        assert list(s.name) == list(ls.name)
+        rel_close(list(s.position[:-1]), list(ls.position[:-1]), f'summary at {speed:.1f} r/min')   # not solve time
+        assert [d.label for d in a.layout.dim] == [d.label for d in la.layout.dim]
+        rel_close(array_of(a), array_of(la), f'order amplitude at {speed:.1f} r/min')
+        assert [d.label for d in sec.layout.dim][1] == 'quantity:peak,mean,vibratory_peak'
+        rel_close(array_of(sec)[:, :VIBRATORY], array_of(lsec)[:, :VIBRATORY], f'section torque at {speed:.1f} r/min')
+        rel_close(array_of(sec)[:, VIBRATORY], array_of(lsec)[:, VIBRATORY],
+                  f'vibratory peak vs recording at {speed:.1f} r/min', rtol=VIBRATORY_STALE_RTOL)
+        rel_close(array_of(sec)[:, VIBRATORY], recorded['vibratory'][speed],
+                  f'vibratory peak vs Solver.solve at {speed:.1f} r/min')
+        stamp_err.append((stamp_ns(s.header.stamp) - stamp_ns(ls.header.stamp)) * 1e-9)
+        matched += 1
+    speeds = [float(s.position[0]) for _, s in summaries]
+    assert speeds == sorted(speeds), 'cycles out of order'
+    stamp_err = np.abs(stamp_err)
+    print(f'\n[live == replay] {matched} of {SAMPLE_CYCLES} replayed cycles matched the live recording '
+          f'(rate 4: {wall:.1f} s wall for {recorded["times"][T.SPEED.name][-1] * 1e-9:.1f} s of bag); '
+          f'summary stamps (sim time) vs live: median {np.median(stamp_err) * 1e3:.1f} ms, max {stamp_err.max() * 1e3:.1f} ms')
+    assert matched >= SAMPLE_CYCLES - 3, f'only {matched} of {SAMPLE_CYCLES} cycles came back'
+    # the solver ran on the bag's time: each summary stamped within about a cycle of the live one
+    assert np.median(stamp_err) < 0.05 and np.mean(stamp_err < 0.25) > 0.95, stamp_err
+
+    # ---- /clock: the bag time, advancing at 4 x wall time
+    assert len(clock) >= SAMPLE_CYCLES * 2 - 5
+    ck = np.array([stamp_ns(m.clock) for _, m in clock]) * 1e-9
+    wall_ck = np.array([t for t, _ in clock])
+    bag_t = np.array(recorded['times'][T.SPEED.name]) * 1e-9
+    assert np.all(np.diff(ck) >= 0), 'clock went backwards'
+    assert abs(ck[0] - bag_t[0]) < 1e-6 and abs(ck[-1] - bag_t[-1]) < 1e-6, (ck[0], ck[-1], bag_t[0], bag_t[-1])
+    assert set(np.round(ck * 1e9).astype(np.int64)) == set(recorded['times'][T.SPEED.name])
+    speedup = (ck[-1] - ck[0]) / (wall_ck[-1] - wall_ck[0])
+    print(f'[clock] {len(clock)} /clock messages, {ck[0]:.3f} .. {ck[-1]:.3f} s bag time, '
+          f'{speedup:.2f} x wall time')
+    assert 3.2 < speedup < 4.4, speedup
+
+
+# --------------------------------------------------------- b. counts, --start, --rate, errors
+
+def test_replay_publishes_every_message(sample_bag, recorded, probe):
+    summaries = probe.listen(T.SUMMARY, depth=1000)
+    alarm = probe.listen(T.ALARM)
+    time.sleep(0.2)
+    counts = replay(sample_bag, rate=8.0, quiet=True)
+    expected = {t: n for t, n in recorded['counts'].items() if t != T.CLOCK.name}
+    assert counts == expected
+    assert sum(counts.values()) == 3304
+    wait_for(lambda: len(summaries) >= SAMPLE_CYCLES, 10.0, 'every /tva/summary at the probe')
+    assert len(summaries) == SAMPLE_CYCLES
+    got = [float(s.position[0]) for _, s in summaries]
+    assert got == [float(s.position[0]) for _, s in recorded[T.SUMMARY.name]]
+    assert alarm, 'latched /tva/alarm not received'
+
+
+def test_replay_start_skips(sample_bag, recorded):
+    times = recorded['times'][T.SPEED.name]
+    start = 10.0
+    counts = replay(sample_bag, rate=20.0, start_s=start, topics=[T.SPEED.name], quiet=True, clock=False)
+    expected = sum(1 for t in times if t >= times[0] + int(start * 1e9))
+    assert 0 < expected < SAMPLE_CYCLES
+    assert counts == {T.SPEED.name: expected}
+
+
+def test_replay_rate_changes_wall_duration(sample_bag, recorded, probe):
+    times = np.array(recorded['times'][T.SPEED.name]) * 1e-9
+    start = 12.0
+    span = times[-1] - times[times >= times[0] + start][0]          # bag seconds replayed
+    speeds = probe.listen(T.SPEED, depth=500)
+    durations = {}
+    for rate in (1.0, 4.0):
+        speeds.clear()
+        t0 = time.monotonic()
+        counts = replay(sample_bag, rate=rate, start_s=start, topics=[T.SPEED.name], quiet=True)
+        durations[rate] = time.monotonic() - t0
+        assert counts[T.SPEED.name] > 10
+        # best effort, in-process: the probe nearly always gets them all; measure the spread
+        assert len(speeds) >= counts[T.SPEED.name] - 2
+        received = speeds[-1][0] - speeds[0][0]
+        print(f'\n[rate {rate:g}] {span:.2f} s of bag: replay() took {durations[rate]:.2f} s, '
+              f'messages spread over {received:.2f} s (expected {span / rate:.2f} s)')
+        assert abs(received - span / rate) < 0.15 + 0.05 * span / rate, (rate, received, span / rate)
+    assert durations[1.0] - durations[4.0] == pytest.approx(span * 0.75, abs=0.5)
+
+
+def test_replay_errors(tmp_path, sample_bag, capsys):
+    assert cli.main(['replay', str(sample_bag), '--remap', '/engine/speed=/x']) == 2
+    err = capsys.readouterr().err
+    assert err.startswith('tva replay: ') and "'/engine/speed=/x'" in err and '/old/topic:=/new/topic' in err, err
+    assert cli.main(['replay', str(sample_bag), '--remap', 'engine/speed:=/x']) == 2
+    assert '/old/topic:=/new/topic' in capsys.readouterr().err
+    missing = tmp_path / 'no_such_bag'
+    assert cli.main(['replay', str(missing)]) == 2
+    err = capsys.readouterr().err
+    assert 'no_such_bag' in err and 'no such bag' in err, err
+    assert cli.main(['replay', str(sample_bag), '--topics', '/not/a/topic']) == 2
+    err = capsys.readouterr().err
+    assert '/not/a/topic' in err and 'topics present' in err, err
+    with pytest.raises(SystemExit) as exc:              # argparse: a rate must be positive
+        cli.main(['replay', str(sample_bag), '--rate', '0'])
+    assert exc.value.code == 2
+    assert 'must be a positive number' in capsys.readouterr().err
