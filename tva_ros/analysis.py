@@ -17,7 +17,7 @@ from .excitation import MIN_SAMPLES, ORDERS, ExcitationOperator, Kinematics
 from .limits import Check
 from .model import CriticalSpeed, Mode, TorsionalModel
 from .pressure import PressureModel
-from .response import ModalSolver, peak_abs, solve_orders, synthesise
+from .response import ModalSolver, extremes, solve_orders, synthesise
 
 MAX_PRESSURE_BAR = 400.0          # above any diesel peak: a reading beyond is a sensor fault
 
@@ -201,10 +201,10 @@ class Solver:
         sec_mean = loads.mean_station_torque(cfg, cyl_mean) @ self._mean_ahead      # (S, n_sec)
         # synthesised over the cycle in one product: sections, rubber rings, all stations
         synth_rows = np.concatenate([derived[..., :n_sec], derived[..., self._rubber_rows], theta], axis=-1)
-        history = synthesise(np.swapaxes(synth_rows, -1, -2))      # (S, rows, N_SYNTHESIS)
-        vibratory = peak_abs(history[:, :n_sec])
-        history[:, :n_sec] += sec_mean[..., None]
-        peaks = peak_abs(history)
+        hi, lo = extremes(synthesise(np.swapaxes(synth_rows, -1, -2)))   # over the cycle, per row
+        peaks = np.maximum(hi, lo)
+        vibratory = peaks[:, :n_sec].copy()
+        peaks[:, :n_sec] = np.maximum(hi[:, :n_sec] + sec_mean, lo[:, :n_sec] - sec_mean)
         n_rub = len(self._rubber)
         sections = {name: SectionLoad(derived[..., i], sec_mean[:, i], peaks[:, i], vibratory[:, i])
                     for i, (name, *_) in enumerate(self._sections)}

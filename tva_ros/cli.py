@@ -298,6 +298,8 @@ def build_parser() -> argparse.ArgumentParser:
     rc.add_argument('--out', help='output bag directory (default: <bag>_recovered)')
     rc.set_defaults(func=cmd_recover)
 
+    sub.add_parser('bench', add_help=False, help='benchmark: core solve, sweeps, analyze, live latency, openTorsion')
+
     tp = sub.add_parser('topics', help='the topic contract as a Markdown table')
     tp.set_defaults(func=cmd_topics)
 
@@ -312,6 +314,9 @@ def main(argv: list[str] | None = None) -> int:
     if argv[:1] == ['dashboard']:               # its own parser: tva dashboard [--host H] [--port P]
         from .dashboard import main as dashboard_main
         return dashboard_main(argv[1:])
+    if argv[:1] == ['bench']:                   # its own parser: tva bench [--quick] [--skip ...]
+        from .benchmark import main as bench_main
+        return bench_main(argv[1:])
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)

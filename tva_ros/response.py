@@ -12,7 +12,7 @@ from numpy.typing import ArrayLike, NDArray
 from .excitation import ORDERS
 from .model import TorsionalModel
 
-N_SYNTHESIS = 360     # points over the 720 deg cycle; with parabolic refinement peaks are within 0.03 %
+N_SYNTHESIS = 360     # points over the 720 deg cycle; with parabolic refinement peaks are within 0.1 %
 
 
 def solve_orders(model: TorsionalModel, omega_rad_s: ArrayLike, excitation: NDArray) -> NDArray:
@@ -71,14 +71,21 @@ def synthesise(phasors: NDArray) -> NDArray:
     return stacked @ _SYNTH_REAL
 
 
-def peak_abs(history: NDArray) -> NDArray:
-    """max |y| over the periodic last axis, refined by a parabola through the extreme samples.
+def peak_abs(history: NDArray, offset: NDArray | float = 0.0) -> NDArray:
+    """max |y + offset| over the periodic last axis, refined by a parabola through the extremes.
 
-    With 360 points (15 per period of order 12) the refined maximum is within 0.03 % of a
-    dense evaluation; the plain sample maximum can be 0.4 % low.
+    With 360 points (15 per period of order 12) the refined maximum is within 0.1 % of a
+    dense evaluation (0.07 % seen on the paper's engine); the plain sample maximum can be 0.4 % low. ``offset`` is a constant per
+    row (the mean torque of a section): max |y + c| = max(max y + c, max(-y) - c).
     """
+    hi, lo = extremes(history)
+    return np.maximum(hi + offset, lo - offset)
+
+
+def extremes(history: NDArray) -> tuple[NDArray, NDArray]:
+    """Refined (max y, max -y) over the last axis, in one pass for all rows."""
     both = _refined_max(np.stack([history, -history]))
-    return np.maximum(both[0], both[1])
+    return both[0], both[1]
 
 
 def _refined_max(y: NDArray) -> NDArray:
