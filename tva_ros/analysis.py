@@ -129,18 +129,32 @@ class Solver:
         self._dampers = list(config.dampers)
         self._rubber = list(config.rubber_elements)
         n = self.model.n_stations
+        eye = np.eye(n)
         rows = []
         for _, k, a, b, _ in self._sections:                       # transmitted torque phasors
-            rows.append(k * (np.eye(n)[a] - np.eye(n)[b]))
+            rows.append(k * (eye[a] - eye[b]))
         for e in self._dampers:                                    # theta_ring - theta_hub
-            rows.append(np.eye(n)[config.index(e.rear)] - np.eye(n)[config.index(e.front)])
+            rows.append(eye[config.index(e.rear)] - eye[config.index(e.front)])
         inertia = self.model.inertia
-        rows.append(np.eye(n)[self._measurement] - inertia / inertia.sum())   # elastic angle
+        rows.append(eye[self._measurement] - inertia / inertia.sum())   # elastic angle
         self._derive = np.array(rows).T                            # theta @ derive -> (.., 24, rows)
-        self._mean_ahead = np.zeros((n, len(self._sections)))      # station mean torque -> section mean
+        n_sec = len(self._sections)
+        # mean torque of each section: cylinders ahead of it, less the gear train if ahead
+        self._cyl_to_section = np.zeros((config.engine.cylinders, n_sec))
+        self._section_const = np.zeros(n_sec)
         for i, (*_, ahead) in enumerate(self._sections):
-            self._mean_ahead[ahead, i] = 1.0
-        self._rubber_rows = [len(self._sections) + self._dampers.index(e) for e in self._rubber]
+            for q, j in self.model.cylinder_station.items():
+                self._cyl_to_section[q - 1, i] = float(j in ahead)
+            if config.gear_train_station is not None and config.index(config.gear_train_station) in ahead:
+                self._section_const[i] = -config.engine.gear_train_torque_Nm
+        self._damper_cols = n_sec + np.arange(len(self._dampers))
+        self._rubber_cols = np.array([n_sec + self._dampers.index(e) for e in self._rubber], dtype=int)
+        self._rubber_idx = np.array([self._dampers.index(e) for e in self._rubber], dtype=int)
+        self._rubber_power = np.array([0.5 * e.loss_factor * e.stiffness_Nm_per_rad for e in self._rubber])
+        self._rubber_stress = np.array([e.stiffness_Nm_per_rad / e.shear_section_modulus_m3 for e in self._rubber])
+        self._synth_cols = np.concatenate([np.arange(n_sec), self._rubber_cols]).astype(int)
+        self._crank_stations = self.excitation.stations
+        self._const_cache: dict[tuple[float, int], NDArray] = {}
 
     # ---------------------------------------------------------------- input checks
     def validate(self, speed_rpm: NDArray, pressure_bar: NDArray) -> None:
@@ -150,8 +164,8 @@ class Solver:
                              f'for {speed_rpm.shape[0]} speed(s)')
         if speed_rpm.size == 0:
             raise InputError('no speed given (empty batch)')
-        lo_n, hi_n = speed_rpm.min(), speed_rpm.max()
-        if not (np.isfinite(lo_n) and np.isfinite(hi_n)):
+        lo_n, hi_n = (float(speed_rpm[0]),) * 2 if speed_rpm.size == 1 else (speed_rpm.min(), speed_rpm.max())
+        if not (math.isfinite(lo_n) and math.isfinite(hi_n)):
             raise InputError('speed is not finite (NaN or inf)')
         if lo_n <= 0:
             raise InputError(f'speed must be positive, got {lo_n:g} r/min')
@@ -160,8 +174,8 @@ class Solver:
         if pressure_bar.shape[2] < MIN_SAMPLES:
             raise InputError(f'pressure has {pressure_bar.shape[2]} samples per cycle, at least '
                              f'{MIN_SAMPLES} are needed for order {ORDERS[-1]:g}')
-        lo, hi = pressure_bar.min(), pressure_bar.max()      # NaN propagates into min and max
-        if not (np.isfinite(lo) and np.isfinite(hi)):
+        lo, hi = float(pressure_bar.min()), float(pressure_bar.max())   # NaN propagates into both
+        if not (math.isfinite(lo) and math.isfinite(hi)):
             bad = np.argwhere(~np.isfinite(pressure_bar))[0]
             raise InputError(f'pressure is not finite (NaN or inf) at cylinder {bad[1] + 1}, sample {bad[2]}')
         if lo < 0:
@@ -178,10 +192,11 @@ class Solver:
             p = p[None] if speed.shape[0] == 1 else np.broadcast_to(p, (speed.shape[0],) + p.shape)
         self.validate(speed, p)
         omega = speed * (2 * math.pi / 60.0)
-        mean, exc = self.excitation(p, omega)                    # (S, n_cyl), (S, 24, n_st)
         if self.modal is not None:
-            theta = self.modal.solve(omega, exc)
+            mean, harm = self.excitation.orders(p, omega)        # (S, n_cyl), (S, n_cyl, 24)
+            theta = self.modal.solve_at(omega, np.swapaxes(harm, 1, 2), self._crank_stations)
         else:
+            mean, exc = self.excitation(p, omega)                # (S, n_cyl), (S, 24, n_st)
             theta = solve_orders(self.model, omega, exc)
         return self._loads(speed, omega, theta, mean)
 
@@ -196,54 +211,72 @@ class Solver:
     # ---------------------------------------------------------------- loads and limits
     def _loads(self, speed: NDArray, omega: NDArray, theta: NDArray, cyl_mean: NDArray) -> Results:
         cfg = self.config
-        n_sec, n_damp = len(self._sections), len(self._dampers)
+        n_sec = len(self._sections)
         derived = theta @ self._derive                             # (S, 24, rows)
-        sec_mean = loads.mean_station_torque(cfg, cyl_mean) @ self._mean_ahead      # (S, n_sec)
+        sec_mean = cyl_mean @ self._cyl_to_section + self._section_const        # (S, n_sec)
         # synthesised over the cycle in one product: sections, rubber rings, all stations
-        synth_rows = np.concatenate([derived[..., :n_sec], derived[..., self._rubber_rows], theta], axis=-1)
-        hi, lo = extremes(synthesise(np.swapaxes(synth_rows, -1, -2)))   # over the cycle, per row
+        synth_rows = np.concatenate([derived[..., self._synth_cols], theta], axis=-1)
+        hi, lo = extremes(synthesise(np.swapaxes(synth_rows, -1, -2)))
         peaks = np.maximum(hi, lo)
-        vibratory = peaks[:, :n_sec].copy()
-        peaks[:, :n_sec] = np.maximum(hi[:, :n_sec] + sec_mean, lo[:, :n_sec] - sec_mean)
-        n_rub = len(self._rubber)
-        sections = {name: SectionLoad(derived[..., i], sec_mean[:, i], peaks[:, i], vibratory[:, i])
+        vibratory = peaks[:, :n_sec]
+        sec_peak = np.maximum(hi[:, :n_sec] + sec_mean, lo[:, :n_sec] - sec_mean)
+        sections = {name: SectionLoad(derived[..., i], sec_mean[:, i], sec_peak[:, i], vibratory[:, i])
                     for i, (name, *_) in enumerate(self._sections)}
         power, perm, shear, deform = {}, {}, {}, {}
-        for i, elem in enumerate(self._dampers):
-            rel = derived[..., n_sec + i]
-            power[elem.name] = loads.damper_power_from_relative(elem, rel, omega)
-            perm[elem.name] = loads.permissible_power(elem, speed)
-        for i, elem in enumerate(self._rubber):
-            shear[elem.name] = loads.rubber_shear_stress(elem, peaks[:, n_sec + i])
-            d = loads.rubber_deformation_pct(elem, shear[elem.name])
-            if d is not None:
-                deform[elem.name] = d
-        overall = np.degrees(peaks[:, n_sec + n_rub:])
-        elastic_meas = np.degrees(np.abs(derived[..., n_sec + n_damp])).max(axis=-1)
+        if self._dampers:
+            rel = derived[..., self._damper_cols]                  # (S, 24, n_damp)
+            rel2 = rel.real ** 2 + rel.imag ** 2
+            w = omega[:, None] * ORDERS                            # (S, 24)
+            p_rub = (rel2[..., self._rubber_idx] * w[..., None]).sum(axis=1) * self._rubber_power
+            stress = peaks[:, n_sec:n_sec + len(self._rubber)] * self._rubber_stress
+            for i, elem in enumerate(self._rubber):
+                power[elem.name] = p_rub[:, i]
+                perm[elem.name] = np.full_like(speed, elem.permissible_power_W)
+                shear[elem.name] = stress[:, i]
+                d = loads.rubber_deformation_pct(elem, stress[:, i])
+                if d is not None:
+                    deform[elem.name] = d
+            for i, elem in enumerate(self._dampers):
+                if elem.name not in power:                         # viscous film
+                    power[elem.name] = loads.damper_power_from_relative(elem, rel[..., i], omega)
+                    perm[elem.name] = loads.permissible_power(elem, speed)
+        overall = np.degrees(peaks[:, n_sec + len(self._rubber):])
+        elastic = derived[..., -1]
+        elastic_meas = np.degrees(np.sqrt((elastic.real ** 2 + elastic.imag ** 2).max(axis=-1)))
         res = Results(cfg, speed, theta, cyl_mean, sections, power, perm, shear, deform, overall)
         res.checks.extend(self._checks(res, elastic_meas))
         return res
 
     def _checks(self, r: Results, elastic_meas_deg: NDArray) -> list[Check]:
         lim = self.config.limits
-        ones = np.ones_like(r.speed_rpm)
+        size = r.speed_rpm.shape[0]
+
+        def const(v: float) -> NDArray:
+            """A constant limit over the speeds; shared read-only arrays (a cycle builds many)."""
+            arr = self._const_cache.get((v, size))
+            if arr is None:
+                arr = np.full(size, v)
+                arr.flags.writeable = False
+                if len(self._const_cache) < 64:
+                    self._const_cache[(v, size)] = arr
+            return arr
         out = [
             Check('front_end_torque', 'Nm', r.sections['front_end'].peak_Nm,
-                  lim.front_end_torque_Nm.warn * ones, lim.front_end_torque_Nm.error * ones),
+                  const(lim.front_end_torque_Nm.warn), const(lim.front_end_torque_Nm.error)),
             Check('rear_end_torque', 'Nm', r.sections['rear_end'].peak_Nm,
-                  lim.rear_end_torque_Nm.warn * ones, lim.rear_end_torque_Nm.error * ones),
+                  const(lim.rear_end_torque_Nm.warn), const(lim.rear_end_torque_Nm.error)),
             Check(f'order_amplitude[{self.config.measurement_station}]', 'deg', elastic_meas_deg,
-                  lim.order_amplitude_deg.warn * ones, lim.order_amplitude_deg.error * ones),
+                  const(lim.order_amplitude_deg.warn), const(lim.order_amplitude_deg.error)),
         ]
         for name, p in r.damper_power_W.items():
             perm = r.permissible_power_W[name]
             out.append(Check(f'damper_power[{name}]', 'W', p, lim.damper_power_warn_fraction * perm, perm))
         for name, tau in r.shear_stress_Pa.items():
             band = lim.rubber_shear_stress_MPa
-            out.append(Check(f'rubber_shear_stress[{name}]', 'MPa', tau / 1e6, band.warn * ones, band.error * ones))
+            out.append(Check(f'rubber_shear_stress[{name}]', 'MPa', tau / 1e6, const(band.warn), const(band.error)))
         for name, eps in r.deformation_pct.items():
             band = lim.rubber_deformation_pct
-            out.append(Check(f'rubber_deformation[{name}]', '%', eps, band.warn * ones, band.error * ones))
+            out.append(Check(f'rubber_deformation[{name}]', '%', eps, const(band.warn), const(band.error)))
         return out
 
 

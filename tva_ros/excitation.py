@@ -99,23 +99,34 @@ class ExcitationOperator:
         self.stations = np.array([cylinder_station[q] for q in cyls])
         angles = engine.firing_angles_rad
         self.phase = np.exp(-1j * np.outer([angles[q] for q in cyls], ORDERS))       # (n_cyl, 24)
-        self._cache: dict[int, tuple[NDArray, float, complex]] = {}
+        self._cache: dict[int, tuple] = {}
 
-    def _operators(self, n: int) -> tuple[NDArray, float, NDArray]:
+    def _operators(self, n: int) -> tuple[NDArray, NDArray, NDArray, NDArray, NDArray]:
+        """Per grid size: gas lever (Nm/bar), FFT scale x firing phase, and the constant parts."""
         if n not in self._cache:
             lever, inertia_shape = self.kinematics.factors(n)
             e = self.engine
             gas_lever = (BAR * e.piston_area_m2) * lever                      # Nm per bar
+            scale = (2.0 / n) * self.phase                                    # rfft bins -> phased orders
+            mean_c, harm_c = harmonics(-e.crankcase_pressure_bar * gas_lever)  # gauge pressure offset
             mean_i, harm_i = harmonics(inertia_shape)                         # per (rad/s)^2
-            self._cache[n] = (gas_lever, float(mean_i), harm_i)
+            self._cache[n] = (gas_lever, scale, np.array([mean_c, mean_i]),
+                              harm_c * self.phase, harm_i * self.phase)
         return self._cache[n]
+
+    def orders(self, pressure_bar: NDArray, omega_rad_s: NDArray) -> tuple[NDArray, NDArray]:
+        """(mean torque (S, n_cyl), phased crank-throw harmonics (S, n_cyl, 24))."""
+        n = pressure_bar.shape[-1]
+        gas_lever, scale, means, harm_c, harm_i = self._operators(n)
+        w2 = (omega_rad_s ** 2)[:, None]
+        spec = np.fft.rfft(pressure_bar * gas_lever, axis=-1)
+        harm = spec[..., 1:N_ORDERS + 1] * scale + (harm_c + w2[..., None] * harm_i)
+        mean = spec[..., 0].real / n + (means[0] + w2 * means[1])
+        return mean, harm
 
     def __call__(self, pressure_bar: NDArray, omega_rad_s: NDArray) -> tuple[NDArray, NDArray]:
         """(mean torque (S, n_cyl), station phasors (S, 24, n_stations)) for pressure (S, n_cyl, N)."""
-        gas_lever, mean_i, harm_i = self._operators(pressure_bar.shape[-1])
-        w2 = (omega_rad_s ** 2)[:, None]
-        mean_g, harm_g = harmonics((pressure_bar - self.engine.crankcase_pressure_bar) * gas_lever)
-        harm = (harm_g + w2[..., None] * harm_i) * self.phase                  # (S, n_cyl, 24)
+        mean, harm = self.orders(pressure_bar, omega_rad_s)
         exc = np.zeros((pressure_bar.shape[0], N_ORDERS, self.n_stations), dtype=complex)
         exc[:, :, self.stations] = np.swapaxes(harm, 1, 2)
-        return mean_g + w2 * mean_i, exc
+        return mean, exc

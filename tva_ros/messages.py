@@ -166,13 +166,16 @@ def cycle_messages(m: ResultMessages, r: Results, solve_ms: float, stamp) -> lis
     values = m.summary_values(r, solve_ms)
     summary = JointState(name=list(values), position=list(values.values()))
     summary.header.stamp = stamp
-    out = [(T.AMPLITUDE.name, m.amplitude(r)), (T.PHASE.name, m.phase(r)), (T.OVERALL.name, m.overall(r)),
+    # the solved speed first (the monitor pairs the checks with it), the summary last: once it
+    # arrives, the whole cycle has been published
+    out = [(T.SCALAR_SPEED.name, Float64(data=values['speed_rpm'])),
+           (T.AMPLITUDE.name, m.amplitude(r)), (T.PHASE.name, m.phase(r)), (T.OVERALL.name, m.overall(r)),
            (T.SECTION_TORQUE.name, m.section_torque(r)), (T.DAMPER.name, m.damper(r)),
-           (T.CHECKS.name, m.checks(r)), (T.SUMMARY.name, summary)]
-    for topic, key in ((T.SCALAR_SPEED, 'speed_rpm'), (T.SCALAR_FRONT, 'front_end_torque_Nm'),
-                       (T.SCALAR_REAR, 'rear_end_torque_Nm'), (T.SCALAR_DAMPER, 'damper_power_W'),
-                       (T.SCALAR_PULLEY, 'pulley_max_amplitude_deg')):
+           (T.CHECKS.name, m.checks(r))]
+    for topic, key in ((T.SCALAR_FRONT, 'front_end_torque_Nm'), (T.SCALAR_REAR, 'rear_end_torque_Nm'),
+                       (T.SCALAR_DAMPER, 'damper_power_W'), (T.SCALAR_PULLEY, 'pulley_max_amplitude_deg')):
         out.append((topic.name, Float64(data=values[key])))
+    out.append((T.SUMMARY.name, summary))
     return out
 
 

@@ -103,7 +103,7 @@ def replay(bag_path: Path, *, rate: float = 1.0, start_s: float = 0.0, loop: boo
                 print(f'replaying {bag_path} ({sum(bag.message_counts.get(t, 0) for t in selected)} messages on '
                       f'{len(selected)} topics) at rate {rate:g}' + (' (space: pause, q: quit)' if sys.stdin.isatty() else ''),
                       file=sys.stderr)
-            time.sleep(0.5)                      # discovery: let subscribers match
+            _wait_for_subscribers(node, list(pubs.values()) + ([clock_pub] if clock_pub else []), stop)
             with keyboard(pause, stop):
                 while not stop.is_set():
                     _play_once(bag, selected, remap, pubs, clock_pub, rate, start_s, pause, stop, counts)
@@ -113,6 +113,30 @@ def replay(bag_path: Path, *, rate: float = 1.0, start_s: float = 0.0, loop: boo
         node.destroy_node()
         rclpy.try_shutdown(context=context)
     return counts
+
+
+DISCOVERY_SETTLE_S = 0.5    # after the publishers matched: the subscribers match them in turn
+DISCOVERY_TIMEOUT_S = 3.0   # at most: then play whether or not every topic has a subscriber
+
+
+def _wait_for_subscribers(node, pubs, stop: threading.Event) -> bool:
+    """Wait until every publisher has matched its subscribers (at most DISCOVERY_TIMEOUT_S), then
+    DISCOVERY_SETTLE_S more.
+
+    Best-effort topics (the inputs) lose what is published before a subscriber matched, and
+    under load discovering another process takes more than a second: a fixed 0.5 s pause lost
+    the start of a run. A writer counts a reader as matched before that reader has matched the
+    writer, hence the settling time. Returns False on timeout (a topic nobody subscribes to).
+    """
+    t_end = time.monotonic() + DISCOVERY_TIMEOUT_S
+    while not stop.is_set():
+        if all(0 < p.get_subscription_count() >= node.count_subscribers(p.topic_name) for p in pubs):
+            stop.wait(DISCOVERY_SETTLE_S)    # each matched, and no subscriber seen in the graph left out
+            return True
+        if time.monotonic() >= t_end:
+            return False
+        stop.wait(0.05)
+    return False
 
 
 def _select_topics(bag: BagReader, topics: list[str] | None, remap: dict[str, str]) -> list[str]:

@@ -49,12 +49,26 @@ class ModalSolver:
         self.eigenvalues = lam
         self.P = (v_inv[:, n:] * m_inv[None, :]).T          # (n, 2n): T @ P -> modal loads
         self.Q = v[:n, :].T                                  # (2n, n): modal -> theta
+        self._rows: dict[tuple, NDArray] = {}
 
     def solve(self, omega_rad_s: ArrayLike, excitation: NDArray) -> NDArray:
         """Same result as ``solve_orders`` for (..., 24, n) excitation."""
+        return self._modal(omega_rad_s, excitation @ self.P)
+
+    def solve_at(self, omega_rad_s: ArrayLike, loads: NDArray, stations: NDArray) -> NDArray:
+        """As ``solve`` for torques (..., 24, k) applied only at ``stations`` (the crank throws)."""
+        key = tuple(stations)
+        rows = self._rows.get(key)
+        if rows is None:
+            rows = self._rows[key] = np.ascontiguousarray(self.P[stations])
+        return self._modal(omega_rad_s, loads @ rows)
+
+    def _modal(self, omega_rad_s: ArrayLike, modal_loads: NDArray) -> NDArray:
         omega = np.asarray(omega_rad_s, dtype=float)
-        denom = 1j * (omega[..., None] * ORDERS)[..., None] - self.eigenvalues     # (..., 24, 2n)
-        return ((excitation @ self.P) / denom) @ self.Q
+        denom = (1j * omega)[..., None, None] * self._orders_col - self.eigenvalues   # (..., 24, 2n)
+        return (modal_loads / denom) @ self.Q
+
+    _orders_col = ORDERS[:, None]
 
 
 _PHI = np.linspace(0.0, 4.0 * np.pi, N_SYNTHESIS, endpoint=False)
@@ -62,13 +76,17 @@ _PHI = np.linspace(0.0, 4.0 * np.pi, N_SYNTHESIS, endpoint=False)
 _SYNTH_REAL = np.concatenate([np.cos(np.outer(ORDERS, _PHI)), -np.sin(np.outer(ORDERS, _PHI))])
 
 
+_SYNTH_REAL32 = _SYNTH_REAL.astype(np.float32)
+
+
 def synthesise(phasors: NDArray) -> NDArray:
     """Time history over one cycle of sum_n Re(X_n e^{i k_n phi}): (..., 24) -> (..., N_SYNTHESIS).
 
-    ``phasors`` has the order axis last.
+    ``phasors`` has the order axis last. Single precision (relative error ~1e-7, far below
+    the 0.1 % of the peak sampling), which halves the cost of the largest product per cycle.
     """
-    stacked = np.concatenate([phasors.real, phasors.imag], axis=-1)
-    return stacked @ _SYNTH_REAL
+    stacked = np.concatenate([phasors.real, phasors.imag], axis=-1).astype(np.float32)
+    return stacked @ _SYNTH_REAL32
 
 
 def peak_abs(history: NDArray, offset: NDArray | float = 0.0) -> NDArray:
@@ -83,21 +101,23 @@ def peak_abs(history: NDArray, offset: NDArray | float = 0.0) -> NDArray:
 
 
 def extremes(history: NDArray) -> tuple[NDArray, NDArray]:
-    """Refined (max y, max -y) over the last axis, in one pass for all rows."""
-    both = _refined_max(np.stack([history, -history]))
-    return both[0], both[1]
+    """Refined (max y, max -y) over the periodic last axis, for all rows at once."""
+    n = history.shape[-1]
+    flat = history.reshape(-1)
+    base = np.arange(0, flat.size, n)
+    return (_refined(flat, base, history.argmax(axis=-1).reshape(-1), n, 1.0).reshape(history.shape[:-1]),
+            _refined(flat, base, history.argmin(axis=-1).reshape(-1), n, -1.0).reshape(history.shape[:-1]))
 
 
-def _refined_max(y: NDArray) -> NDArray:
-    flat = y.reshape(-1, y.shape[-1])
-    n = flat.shape[1]
-    rows = np.arange(flat.shape[0])
-    i = flat.argmax(axis=1)
-    y0, ym, yp = flat[rows, i], flat[rows, i - 1], flat[rows, (i + 1) % n]   # i - 1 = -1 wraps
+def _refined(flat: NDArray, base: NDArray, i: NDArray, n: int, sign: float) -> NDArray:
+    """Parabola through the extreme sample and its periodic neighbours: the vertex value."""
+    y0 = sign * flat[base + i]
+    ym = sign * flat[base + (i - 1) % n]
+    yp = sign * flat[base + (i + 1) % n]
     curv = ym - 2.0 * y0 + yp
-    with np.errstate(divide='ignore', invalid='ignore'):
-        shift = np.where(curv < 0, 0.5 * (ym - yp) / curv, 0.0)
-    return (y0 - 0.25 * (ym - yp) * shift).reshape(y.shape[:-1])
+    slope = ym - yp
+    shift = np.divide(0.5 * slope, curv, out=np.zeros_like(curv), where=curv < 0)   # vertex offset
+    return (y0 - 0.25 * slope * shift).astype(np.float64)
 
 
 def synthesis_angles_deg() -> NDArray:

@@ -64,7 +64,8 @@ class MonitorNode(Node):
         self.last_result_time: float | None = None
         self.results_received = 0
         self.gaps: int = 0
-        self.speed_rpm = math.nan
+        self.speed_rpm = math.nan                   # latest engine speed (prediction, approach)
+        self.solved_speed_rpm = math.nan            # speed of the cycle the latest checks belong to
         self.speed_history: deque[tuple[float, float]] = deque(maxlen=200)   # (engine time s, r/min)
         self._pressure_msg: Float64MultiArray | None = None
         self.barred: list[SpeedRange] = []
@@ -75,6 +76,9 @@ class MonitorNode(Node):
 
         self.pub_diag = self.create_publisher(DiagnosticArray, T.DIAGNOSTICS.name, T.qos_profile('reliable'))
         self.pub_alarm = self.create_publisher(DiagnosticStatus, T.ALARM.name, T.qos_profile(T.ALARM.qos))
+        # the solved cycle's speed comes just before its checks (subscribed first: taken first)
+        self.create_subscription(Float64, T.SCALAR_SPEED.name, self._on_solved_speed,
+                                 T.qos_profile(T.SCALAR_SPEED.qos, depth=200))
         self.create_subscription(Float64MultiArray, T.CHECKS.name, self._on_checks, T.qos_profile(T.CHECKS.qos, depth=200))
         self.create_subscription(Float64, T.SPEED.name, self._on_speed, T.qos_profile(T.SPEED.qos))
         self.create_subscription(Float64MultiArray, T.PRESSURE.name, self._on_pressure, T.qos_profile(T.PRESSURE.qos))
@@ -93,6 +97,9 @@ class MonitorNode(Node):
         if math.isfinite(msg.data) and msg.data > 0:
             self.speed_rpm = msg.data
             self.speed_history.append((self._engine_time(), msg.data))
+
+    def _on_solved_speed(self, msg: Float64) -> None:
+        self.solved_speed_rpm = msg.data
 
     def _on_pressure(self, msg: Float64MultiArray) -> None:
         self._pressure_msg = msg            # decoded only when the prediction runs
@@ -180,13 +187,13 @@ class MonitorNode(Node):
         level = self.states[worst].level if worst else Level.OK
         if level == Level.ERROR:
             v, _, e = self.latest[worst]
-            return int(level), worst, f'overload: {worst} {v:.4g} above limit {e:.4g} at {self.speed_rpm:.0f} r/min'
+            return int(level), worst, f'overload: {worst} {v:.4g} above limit {e:.4g} at {self.solved_speed_rpm:.0f} r/min'
         if self.approach is not None:
             return int(Level.WARN), f'approach {self.approach.low_rpm:.0f}', \
                 f'approaching barred speed range {self.approach.describe()}'
         if level == Level.WARN:
             v, w, _ = self.latest[worst]
-            return int(level), worst, f'{worst} {v:.4g} above warning level {w:.4g} at {self.speed_rpm:.0f} r/min'
+            return int(level), worst, f'{worst} {v:.4g} above warning level {w:.4g} at {self.solved_speed_rpm:.0f} r/min'
         return int(Level.OK), '', 'all checks within limits'
 
     def publish_alarm(self, force: bool = False) -> None:
@@ -214,7 +221,8 @@ class MonitorNode(Node):
         arr.header.stamp = self.get_clock().now().to_msg()
         for name, state in sorted(self.states.items()):
             value, warn, error = self.latest[name]
-            arr.status.append(check_status(name, None if stale else state.level, value, warn, error, self.speed_rpm))
+            arr.status.append(check_status(name, None if stale else state.level, value, warn, error,
+                                           self.solved_speed_rpm))
         inputs = DiagnosticStatus(name='tva_monitor: inputs', hardware_id=HARDWARE_ID)
         inputs.level = DiagnosticStatus.STALE if stale else DiagnosticStatus.OK
         inputs.message = self.alarm_state()[2] if stale else 'receiving solver results'
