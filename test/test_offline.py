@@ -88,15 +88,15 @@ def summary_values(msg) -> dict[str, float]:
 
 #: /tva/section_torque column of the vibratory peak (max |T - mean| over the cycle). The working
 #: tree changed it from the plain sample maximum to the parabola-refined one (tva_ros/analysis.py,
-#: uncommitted) after bags/sample_runup was recorded: the two differ by up to 0.4 % (response.peak_abs).
+#: uncommitted) after bags/sample_runup was recorded: the two differ by up to about 0.5 % (measured 0.51 %).
 VIBRATORY = 2
-VIBRATORY_STALE_RTOL = 5e-3
+VIBRATORY_STALE_RTOL = 1e-2
 
 
 def assert_same_outputs(result_bag: Path, recorded_bag: Path, config: str = 'rubber') -> int:
     """Amplitudes, section torques and summaries of two bags: same count, labels, values (1e-9 rel).
 
-    The vibratory-peak column of the section torques is compared with the recording to 0.5 %
+    The vibratory-peak column of the section torques is compared with the recording to 1 %
     only (see VIBRATORY), and to 1e-9 with Solver.solve of the recorded inputs (current code).
     """
     n = None
@@ -129,16 +129,19 @@ def assert_same_outputs(result_bag: Path, recorded_bag: Path, config: str = 'rub
 
 
 def bag_inputs(bag_path: Path, n_cyl: int = 6) -> tuple[list[int], np.ndarray, list[np.ndarray]]:
-    """(pressure timestamps, paired speeds, pressures) of a well-formed bag: one speed before each pressure."""
-    speeds = read_topic(bag_path, SPEED)
-    pressures = read_topic(bag_path, PRESSURE)
-    paired, j, last = [], 0, None
-    for t, _ in pressures:
-        while j < len(speeds) and speeds[j][0] <= t:
-            last = speeds[j][1].data
-            j += 1
-        paired.append(last)
-    return [t for t, _ in pressures], np.array(paired, dtype=float), [decode_pressure(m, n_cyl) for _, m in pressures]
+    """(pressure timestamps, paired speeds, pressures) of a well-formed bag, in bag order: each
+    pressure with the speed just before it (the sample bag has two cycles with one timestamp)."""
+    stamps, speeds, pressures, last = [], [], [], None
+    with open_bag(bag_path) as bag:
+        for topic, t, mt, raw in bag.messages([SPEED, PRESSURE]):
+            msg = bag.deserialize(raw, mt)
+            if topic == SPEED:
+                last = msg.data
+            else:
+                stamps.append(t)
+                speeds.append(last)
+                pressures.append(decode_pressure(msg, n_cyl))
+    return stamps, np.array(speeds, dtype=float), pressures
 
 
 # ---------------------------------------------------------------------- foreign bags (rosbags)

@@ -43,10 +43,10 @@ RTOL = 1e-9
 SAMPLE_CYCLES = 229
 #: /tva/section_torque column of the vibratory peak: the working tree changed it from the plain
 #: sample maximum to the parabola-refined one (tva_ros/analysis.py, uncommitted) after
-#: bags/sample_runup was recorded; the two differ by up to 0.4 %. Compared with the recording to
-#: 0.5 %, and to 1e-9 with Solver.solve of the recorded inputs.
+#: bags/sample_runup was recorded; the two differ by up to about 0.5 %. Compared with the recording to
+#: 1 %, and to 1e-9 with Solver.solve of the recorded inputs.
 VIBRATORY = 2
-VIBRATORY_STALE_RTOL = 5e-3
+VIBRATORY_STALE_RTOL = 1e-2
 INPUTS = [T.SPEED.name, T.PRESSURE.name]
 
 
@@ -94,11 +94,12 @@ class Probe:
         except Exception:            # context shut down while spinning
             pass
 
-    def listen(self, topic: T.Topic, depth: int | None = None, qos=None) -> list[tuple[float, Any]]:
+    def listen(self, topic: T.Topic, depth: int | None = None, raw: bool = False) -> list[tuple[float, Any]]:
+        """Subscribe with the topic's contract QoS (deeper queue if given); the list it fills."""
         store = self.received[topic.name]
-        profile = qos or T.qos_profile(topic.qos, depth=depth if topic.qos != 'latched' else None)
+        profile = T.qos_profile(topic.qos, depth=depth if topic.qos != 'latched' else None)
         self.node.create_subscription(T.message_class(topic.type), topic.name,
-                                      lambda msg, s=store: s.append((time.monotonic(), msg)), profile)
+                                      lambda msg, s=store: s.append((time.monotonic(), msg)), profile, raw=raw)
         return store
 
     def close(self) -> None:
@@ -149,6 +150,22 @@ def solver_proc(tmp_path):
         log.close()
 
 
+@pytest.fixture
+def discovery(monkeypatch):
+    """Records how long each replay() waited for its subscribers to match (and whether they did)."""
+    import tva_ros.replay as replay_module
+    waits: list[tuple[bool, float]] = []
+    original = replay_module._wait_for_subscribers
+
+    def wrapped(*args, **kwargs):
+        t0 = time.monotonic()
+        ok = original(*args, **kwargs)
+        waits.append((ok, time.monotonic() - t0))
+        return ok
+    monkeypatch.setattr(replay_module, '_wait_for_subscribers', wrapped)
+    return waits
+
+
 def solver_output(proc) -> str:
     proc.log.flush()
     proc.log.seek(0)
@@ -172,7 +189,7 @@ def stamp_ns(t) -> int:
 
 # ------------------------------------------------------------------ a. live == replay
 
-def test_live_equals_replay(sample_bag, recorded, probe, solver_proc):
+def test_live_equals_replay(sample_bag, recorded, probe, solver_proc, discovery):
     modes = probe.listen(T.MODES)
     amps = probe.listen(T.AMPLITUDE, depth=1000)
     sections = probe.listen(T.SECTION_TORQUE, depth=1000)
@@ -222,7 +239,8 @@ def test_live_equals_replay(sample_bag, recorded, probe, solver_proc):
     stamp_err = np.abs(stamp_err)
     print(f'\n[live == replay] {matched} of {SAMPLE_CYCLES} replayed cycles matched the live recording '
           f'(rate 4: {wall:.1f} s wall for {recorded["times"][T.SPEED.name][-1] * 1e-9:.1f} s of bag); '
-          f'summary stamps (sim time) vs live: median {np.median(stamp_err) * 1e3:.1f} ms, max {stamp_err.max() * 1e3:.1f} ms')
+          f'summary stamps (sim time) vs live: median {np.median(stamp_err) * 1e3:.1f} ms, max {stamp_err.max() * 1e3:.1f} ms; '
+          f'discovery wait {discovery[0][1]:.2f} s (all matched: {discovery[0][0]})')
     assert matched >= SAMPLE_CYCLES - 3, f'only {matched} of {SAMPLE_CYCLES} cycles came back'
     # the solver ran on the bag's time: each summary stamped within about a cycle of the live one
     assert np.median(stamp_err) < 0.05 and np.mean(stamp_err < 0.25) > 0.95, stamp_err
@@ -245,24 +263,51 @@ def test_live_equals_replay(sample_bag, recorded, probe, solver_proc):
 
 # --------------------------------------------------------- b. counts, --start, --rate, errors
 
-def test_replay_publishes_every_message(sample_bag, recorded, probe):
-    summaries = probe.listen(T.SUMMARY, depth=1000)
-    alarm = probe.listen(T.ALARM)
+def test_replay_publishes_every_message(sample_bag, recorded, probe, discovery):
+    bag_types = {}
+    with open_bag(sample_bag) as bag:
+        bag_types = dict(bag.topics)
+    stores = {t: probe.listen(T.Topic(t, mt, replay_module_contract_qos(t), '', ''), depth=1000, raw=True)
+              for t, mt in bag_types.items()}
+    clock = probe.listen(T.CLOCK, depth=1000, raw=True)
     time.sleep(0.2)
     counts = replay(sample_bag, rate=8.0, quiet=True)
     expected = {t: n for t, n in recorded['counts'].items() if t != T.CLOCK.name}
     assert counts == expected
     assert sum(counts.values()) == 3304
-    wait_for(lambda: len(summaries) >= SAMPLE_CYCLES, 10.0, 'every /tva/summary at the probe')
-    assert len(summaries) == SAMPLE_CYCLES
-    got = [float(s.position[0]) for _, s in summaries]
-    assert got == [float(s.position[0]) for _, s in recorded[T.SUMMARY.name]]
-    assert alarm, 'latched /tva/alarm not received'
+    # reliable keep-last-10 topics: every message arrives; latched ones are keep last 1 (a newer
+    # alarm may replace one not yet delivered): at least the last; best effort: counted only
+    reliable = [t for t in expected if replay_module_contract_qos(t) == 'reliable']
+    latched = [t for t in expected if replay_module_contract_qos(t) == 'latched']
+    try:
+        wait_for(lambda: all(len(stores[t]) >= expected[t] for t in reliable), 10.0, 'the reliable topics at the probe')
+    except AssertionError as exc:
+        raise AssertionError(f'{exc}: {[(t, len(stores[t]), expected[t]) for t in reliable if len(stores[t]) < expected[t]]}') from None
+    time.sleep(0.3)
+    received = {t: len(v) for t, v in stores.items()}
+    print(f'\n[counts] replay() published {sum(counts.values())} messages on {len(counts)} topics, '
+          f'{len(clock)} /clock; the probe received {sum(received.values())} '
+          f'(best effort and latched: {", ".join(f"{t} {received[t]}/{expected[t]}" for t in expected if t not in reliable)}); '
+          f'discovery wait {discovery[0][1]:.2f} s')
+    for t in reliable:                  # reliable (and latched) topics: every message arrives
+        assert received[t] == expected[t], (t, received[t], expected[t])
+    # the raw CDR goes out as recorded: the summaries come back byte for byte, the last alarm too
+    with open_bag(sample_bag) as bag:
+        recorded_raw = {t: [bytes(raw) for _, _, _, raw in bag.messages([t])] for t in [T.SUMMARY.name] + latched}
+    assert [bytes(m) for _, m in stores[T.SUMMARY.name]] == recorded_raw[T.SUMMARY.name]
+    for t in latched:
+        assert stores[t] and bytes(stores[t][-1][1]) == recorded_raw[t][-1], t
 
 
-def test_replay_start_skips(sample_bag, recorded):
+def replay_module_contract_qos(topic: str) -> str:
+    from tva_ros.replay import CONTRACT
+    return CONTRACT[topic].qos if topic in CONTRACT else 'reliable'
+
+
+def test_replay_start_skips(sample_bag, recorded, probe):
     times = recorded['times'][T.SPEED.name]
     start = 10.0
+    probe.listen(T.SPEED)
     counts = replay(sample_bag, rate=20.0, start_s=start, topics=[T.SPEED.name], quiet=True, clock=False)
     expected = sum(1 for t in times if t >= times[0] + int(start * 1e9))
     assert 0 < expected < SAMPLE_CYCLES

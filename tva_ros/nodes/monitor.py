@@ -15,7 +15,6 @@ from collections import deque
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
-from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.node import Node
 from std_msgs.msg import Float64, Float64MultiArray
 
@@ -83,10 +82,11 @@ class MonitorNode(Node):
         self.create_subscription(Float64, T.SPEED.name, self._on_speed, T.qos_profile(T.SPEED.qos))
         self.create_subscription(Float64MultiArray, T.PRESSURE.name, self._on_pressure, T.qos_profile(T.PRESSURE.qos))
         self.create_timer(self.get_parameter('diagnostics_period_s').value, self.publish_diagnostics)
-        # the prediction (a sweep, ~0.1 s) runs in its own group: checks and /clock go on meanwhile
+        # the prediction (a sweep of ~0.1 s) runs in a worker thread, started by the timer when
+        # the previous one is done: checks, diagnostics and /clock are handled meanwhile
         self._lock = threading.RLock()
-        self.create_timer(self.get_parameter('prediction_period_s').value, self.predict,
-                          callback_group=MutuallyExclusiveCallbackGroup())
+        self._predicting = threading.Event()
+        self.create_timer(self.get_parameter('prediction_period_s').value, self._start_prediction)
         self.publish_alarm(force=True)
 
     # ---------------------------------------------------------------- inputs
@@ -148,7 +148,23 @@ class MonitorNode(Node):
             return 0.0
         return float(np.polyfit(t[recent], n[recent], 1)[0])
 
+    def _start_prediction(self) -> None:
+        if self._pressure_msg is None or self._predicting.is_set():
+            return
+        self._predicting.set()
+        threading.Thread(target=self._predict_worker, name='tva_prediction', daemon=True).start()
+
+    def _predict_worker(self) -> None:
+        try:
+            self.predict()
+        except Exception as exc:          # never let the worker die silently
+            self.prediction_error = f'{type(exc).__name__}: {exc}'
+            self.get_logger().error(f'prediction failed: {self.prediction_error}')
+        finally:
+            self._predicting.clear()
+
     def predict(self) -> None:
+        """Barred speed ranges at the current pressure, and the approach warning."""
         msg = self._pressure_msg
         if msg is None:
             return
@@ -242,7 +258,7 @@ class MonitorNode(Node):
 
 
 def main(args: list[str] | None = None) -> int:
-    return run_node(MonitorNode, args, threads=2)
+    return run_node(MonitorNode, args)
 
 
 if __name__ == '__main__':
