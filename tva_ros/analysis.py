@@ -17,7 +17,7 @@ from .excitation import MIN_SAMPLES, ORDERS, ExcitationOperator, Kinematics
 from .limits import Check
 from .model import CriticalSpeed, Mode, TorsionalModel
 from .pressure import PressureModel
-from .response import ModalSolver, extremes, solve_orders, synthesise
+from .response import ModalSolver, ViscousSolver, extremes, solve_orders, synthesise
 
 MAX_PRESSURE_BAR = 400.0          # above any diesel peak: a reading beyond is a sensor fault
 
@@ -108,8 +108,9 @@ class Solver:
     """Precomputed model of one configuration; solves cycles and sweeps.
 
     What does not change between cycles is built once: the excitation operator, the
-    diagonalised state-space form (``ModalSolver``; the viscous damper, whose coefficients
-    depend on frequency, is solved directly per order), and one matrix that turns the station
+    diagonalised state-space form (``ModalSolver``; with a viscous damper, whose coefficients
+    depend on frequency, ``ViscousSolver`` adds an exact rank-one correction per order), and
+    one matrix that turns the station
     amplitudes into every derived quantity (section torques, damper relative angles, the
     elastic angle at the measurement station).
     """
@@ -119,7 +120,12 @@ class Solver:
         self.model = TorsionalModel(config)
         self.kinematics = Kinematics(config.engine)
         self.excitation = ExcitationOperator(config.engine, self.model.cylinder_station, self.model.n_stations)
-        self.modal = None if self.model.viscous else ModalSolver(self.model)
+        if not self.model.viscous:
+            self.modal = ModalSolver(self.model)
+        elif len(self.model.viscous) == 1:
+            self.modal = ViscousSolver(self.model)
+        else:                                   # several viscous films: direct solve per order
+            self.modal = None
         self.modes: list[Mode] = self.model.modes()
         self.critical_speeds: list[CriticalSpeed] = self.model.critical_speeds(ORDERS, self.modes)
         self._measurement = config.index(config.measurement_station)
@@ -157,8 +163,13 @@ class Solver:
         self._const_cache: dict[tuple[float, int], NDArray] = {}
 
     # ---------------------------------------------------------------- input checks
-    def validate(self, speed_rpm: NDArray, pressure_bar: NDArray) -> None:
-        n_cyl = self.config.engine.cylinders
+    def validate(self, speed_rpm: NDArray, pressure_bar: NDArray, rows: int | None = None) -> None:
+        """InputError unless speeds (S,) and pressures (S, rows, N) can be solved.
+
+        ``rows`` is the number of pressure rows expected (the cylinders; 1 for a sweep's trace
+        shared by every cylinder).
+        """
+        n_cyl = self.config.engine.cylinders if rows is None else rows
         if speed_rpm.ndim != 1 or pressure_bar.ndim != 3 or pressure_bar.shape[0] != speed_rpm.shape[0]:
             raise InputError(f'pressure must be (cylinders, samples) per speed; got {pressure_bar.shape[1:]} '
                              f'for {speed_rpm.shape[0]} speed(s)')
@@ -191,6 +202,10 @@ class Solver:
         if p.ndim == 2:
             p = p[None] if speed.shape[0] == 1 else np.broadcast_to(p, (speed.shape[0],) + p.shape)
         self.validate(speed, p)
+        return self._solve(speed, p)
+
+    def _solve(self, speed: NDArray, p: NDArray) -> Results:
+        """Validated speeds (S,) and pressures (S, n_cyl or 1, N)."""
         omega = speed * (2 * math.pi / 60.0)
         if self.modal is not None:
             mean, harm = self.excitation.orders(p, omega)        # (S, n_cyl), (S, n_cyl, 24)
@@ -198,15 +213,16 @@ class Solver:
         else:
             mean, exc = self.excitation(p, omega)                # (S, n_cyl), (S, 24, n_st)
             theta = solve_orders(self.model, omega, exc)
+        mean = np.broadcast_to(mean, (speed.shape[0], self.config.engine.cylinders))
         return self._loads(speed, omega, theta, mean)
 
     def sweep(self, speeds_rpm: ArrayLike, pressure: PressureModel, load: float = 1.0,
               n_samples: int = 720) -> Results:
         """All speeds in one batch, the same pressure model on every cylinder."""
-        speeds = np.asarray(speeds_rpm, dtype=float)
-        trace = pressure.traces_bar(speeds, load, n_samples)     # (S, N)
-        p = np.broadcast_to(trace[:, None, :], (speeds.size, self.config.engine.cylinders, n_samples))
-        return self.solve(speeds, p)
+        speeds = np.atleast_1d(np.asarray(speeds_rpm, dtype=float))
+        trace = pressure.traces_bar(speeds, load, n_samples)[:, None, :]     # (S, 1, N)
+        self.validate(speeds, trace, rows=1)
+        return self._solve(speeds, trace)          # one FFT per speed, phased per cylinder
 
     # ---------------------------------------------------------------- loads and limits
     def _loads(self, speed: NDArray, omega: NDArray, theta: NDArray, cyl_mean: NDArray) -> Results:

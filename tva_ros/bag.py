@@ -9,12 +9,23 @@ Reading accepts a bag directory or a lone ``.mcap`` / ``.db3`` file.  An MCAP
 file cut short (recorder killed: no summary, no index, no metadata.yaml) is
 streamed record by record instead, and ``BagReader.truncated`` is set;
 ``recover_bag`` rewrites such a file into a complete bag.
+
+Crash safety: ``BagWriter`` closes the pending MCAP chunk (rosbags keeps it in memory
+until it reaches 1 MiB) once its oldest record is ``flush_period_s`` old (wall time,
+default 0.5 s), on the next ``write`` or on ``flush_due()`` (called by the recorder's
+timer when nothing arrives), and flushes the file object to the OS.  No fsync: the
+data survives kill -9 of the process, not a power cut.  A write that fails (full disk,
+I/O error) puts the writer in a failed state: the file is closed as it is (complete
+chunks stay readable), every later ``write`` raises BagError, and ``close`` still
+writes metadata.yaml for the splits that were complete.
 """
 
 from __future__ import annotations
 
 import io
+import time
 import warnings
+from contextlib import suppress
 from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -46,6 +57,7 @@ __all__ = [
     'BagError',
     'BagReader',
     'BagWriter',
+    'FLUSH_PERIOD_S',
     'QOS_KINDS',
     'open_bag',
     'qos_profiles',
@@ -72,6 +84,9 @@ QOS_KINDS: dict[str, Qos] = {
     # Latched alarms/config: late subscribers get the last message.
     'latched': _qos(QosReliability.RELIABLE, QosDurability.TRANSIENT_LOCAL, 1),
 }
+
+#: Default longest time (wall seconds) a written message stays in memory before it is on disk.
+FLUSH_PERIOD_S = 0.5
 
 _STREAM_WARNING = 'truncated MCAP: read by streaming the complete records only'
 
@@ -142,6 +157,29 @@ class _Split:
     start_ns: int | None = None
     end_ns: int = 0
     approx_bytes: int = 0
+    topic_counts: dict[str, int] = field(default_factory=dict)
+
+
+def _chunk_api(storage: Any) -> bool:
+    """True if rosbags' MCAP storage has the internals ``BagWriter.flush`` relies on.
+
+    rosbags (0.9 - 0.11, ``rosbag2/storage_mcap.py``) ``McapWriter`` keeps the chunk being
+    filled in ``storage.chunk`` (``PendingChunk``: ``bio`` a BytesIO of records, ``msgs``
+    the message index per channel, ``message_start_time`` / ``message_end_time``), writes
+    it with ``storage.close_chunk()`` (compress, Chunk + MessageIndex records, ChunkIndex
+    kept for the summary; it does this itself above 1 MiB) to ``storage.bio``, the open
+    file (a buffered writer).  There is no public flush; if any of this changes, BagWriter
+    falls back to closing the split file (public API only) every flush period.
+    """
+    chunk = getattr(storage, 'chunk', None)
+    return (
+        callable(getattr(storage, 'close_chunk', None))
+        and callable(getattr(getattr(storage, 'bio', None), 'flush', None))
+        and isinstance(getattr(chunk, 'bio', None), io.BytesIO)
+        and isinstance(getattr(chunk, 'msgs', None), Mapping)
+        and hasattr(chunk, 'message_start_time')
+        and hasattr(chunk, 'message_end_time')
+    )
 
 
 class BagWriter:
@@ -152,6 +190,12 @@ class BagWriter:
     ``out_dir`` as ``<name>_<i>.mcap`` (rosbag2's split naming) while open, and one
     ``metadata.yaml`` listing every file (``relative_file_paths`` and ``files``)
     is rewritten after each split closes.
+
+    ``flush_period_s`` (wall seconds, None or 0 = only when rosbags' 1 MiB chunk is full)
+    bounds how long a record stays in memory: see ``flush`` / ``flush_due``.
+    ``flush_mode`` is 'chunk' (close the pending chunk through rosbags' McapWriter) or,
+    if rosbags' internals are not the expected ones, 'split' (close the file and start
+    the next split every flush period).  ``failed`` holds the reason once a write failed.
     """
 
     def __init__(
@@ -160,6 +204,7 @@ class BagWriter:
         *,
         max_bag_size_bytes: int | None = None,
         max_bag_duration_s: float | None = None,
+        flush_period_s: float | None = FLUSH_PERIOD_S,
     ) -> None:
         self.out_dir = Path(out_dir)
         if self.out_dir.exists() and (not self.out_dir.is_dir() or any(self.out_dir.iterdir())):
@@ -168,6 +213,12 @@ class BagWriter:
             raise BagError(f'{self.out_dir}: max_bag_size_bytes must be > 0')
         if max_bag_duration_s is not None and max_bag_duration_s <= 0:
             raise BagError(f'{self.out_dir}: max_bag_duration_s must be > 0')
+        if flush_period_s is not None and not flush_period_s >= 0:
+            raise BagError(f'{self.out_dir}: flush_period_s must be >= 0 (0 or None: no timed flush)')
+        self.flush_period_s = flush_period_s or None
+        self.flush_mode = 'chunk'
+        self.failed: str | None = None
+        self._pending_since: float | None = None   # monotonic time of the oldest unflushed record
         self.max_bag_size_bytes = max_bag_size_bytes
         self.max_duration_ns = (
             None if max_bag_duration_s is None else int(max_bag_duration_s * 1e9)
@@ -221,8 +272,12 @@ class BagWriter:
         )
         self._topics[topic] = info
         self.message_counts[topic] = 0
+        if self.failed:
+            return
         assert self._split is not None
         self._connect(self._split, info)
+        if self._pending_since is None:  # the channel record waits in the pending chunk too
+            self._pending_since = time.monotonic()
 
     def write(self, topic: str, timestamp_ns: int, rawdata: bytes | memoryview) -> None:
         """Write one message's serialized CDR bytes as received, stamped ``timestamp_ns``."""
@@ -231,26 +286,96 @@ class BagWriter:
             raise BagError(
                 f'{self.out_dir}: topic {topic} was not added (added: {sorted(self._topics)})'
             )
+        self._check_failed()
         split = self._split
         assert split is not None
-        if split.count and self._split_due(split, timestamp_ns):
-            self._close_split()
-            split = self._split = self._open_split()
-        split.writer.write(split.connections[topic], timestamp_ns, rawdata)
+        try:
+            if split.count and self._split_due(split, timestamp_ns):
+                self._close_split()
+                split = self._split = self._open_split()
+            split.writer.write(split.connections[topic], timestamp_ns, rawdata)
+        except Exception as exc:
+            raise self._fail('write', exc) from exc
         split.count += 1
+        split.topic_counts[topic] = split.topic_counts.get(topic, 0) + 1
         split.approx_bytes += len(rawdata) + 31  # MCAP message record overhead
         split.start_ns = timestamp_ns if split.start_ns is None else min(split.start_ns, timestamp_ns)
         split.end_ns = max(split.end_ns, timestamp_ns)
         self.message_counts[topic] += 1
+        now = time.monotonic()
+        if self._pending_since is None:
+            self._pending_since = now
+        if self.flush_mode == 'chunk' and not split.writer.storage.chunk.bio.tell():
+            # rosbags closed the full (1 MiB) chunk itself: hand it to the OS now
+            try:
+                self._flush_file(split)
+            except Exception as exc:
+                raise self._fail('flush', exc) from exc
+            self._pending_since = None
+        elif self.flush_period_s is not None and now - self._pending_since >= self.flush_period_s:
+            self.flush()
+
+    def flush(self) -> bool:
+        """Write what is pending to the file and flush it to the OS (no fsync).
+
+        Closes rosbags' pending MCAP chunk early (smaller chunk, same format), so a kill -9
+        right after loses nothing written so far.  Returns False if nothing was pending.
+        Raises BagError if the write fails (the writer is then failed).
+        """
+        self._check_open()
+        self._check_failed()
+        split = self._split
+        if split is None or self._pending_since is None:
+            return False
+        try:
+            if self.flush_mode == 'chunk':
+                storage = split.writer.storage
+                chunk = storage.chunk
+                if chunk.bio.tell():
+                    if not chunk.msgs:  # only schema/channel records: no time range
+                        chunk.message_start_time = chunk.message_end_time = 0
+                    storage.close_chunk()
+                self._flush_file(split)
+            elif split.count:
+                self._close_split()
+                self._split = self._open_split()
+        except Exception as exc:
+            raise self._fail('flush', exc) from exc
+        self._pending_since = None
+        return True
+
+    def flush_due(self) -> bool:
+        """``flush()`` if the oldest pending record is ``flush_period_s`` old; call it periodically."""
+        if (
+            self._closed or self.failed or self._pending_since is None
+            or self.flush_period_s is None
+            or time.monotonic() - self._pending_since < self.flush_period_s
+        ):
+            return False
+        return self.flush()
 
     def close(self) -> None:
         """Finish the current file (summary, index) and metadata.yaml; safe to call twice."""
         if self._closed:
             return
         self._closed = True
-        if self._split is not None:
-            self._close_split()
-            self._split = None
+        split, self._split = self._split, None
+        if self.failed:
+            # the file is closed already (as it was at the failure); list the complete splits
+            if split is not None:
+                split.writer.metapath.unlink(missing_ok=True)
+            try:
+                self._write_metadata()
+            except OSError as exc:
+                raise BagError(f'{self.out_dir}: cannot write metadata.yaml: {exc}') from exc
+        elif split is not None:
+            self._split = split
+            try:
+                self._close_split()
+            except Exception as exc:
+                raise BagError(f'{self.out_dir}: closing the bag failed: {exc}') from exc
+            finally:
+                self._split = None
 
     def __enter__(self) -> BagWriter:
         return self
@@ -267,6 +392,34 @@ class BagWriter:
     def _check_open(self) -> None:
         if self._closed:
             raise BagError(f'{self.out_dir}: bag writer is closed')
+
+    def _check_failed(self) -> None:
+        if self.failed:
+            raise BagError(f'{self.out_dir}: not writing, the bag failed earlier: {self.failed}')
+
+    @staticmethod
+    def _flush_file(split: _Split) -> None:
+        split.writer.storage.bio.flush()
+
+    def _fail(self, what: str, exc: Exception) -> BagError:
+        """Enter the failed state after a write error; return the BagError to raise.
+
+        The open file is closed without summary (complete chunks stay readable by
+        ``open_bag``/``recover_bag``); its messages are left out of metadata.yaml.
+        """
+        self.failed = f'{what} failed: {type(exc).__name__}: {exc}'
+        split = self._split
+        if split is not None:
+            storage = split.writer.storage
+            split.writer.storage = None  # rosbags must not write a summary into it later
+            if storage is not None:
+                with suppress(Exception):
+                    storage.bio.close()
+            for topic, n in split.topic_counts.items():
+                self.message_counts[topic] -= n
+            split.topic_counts.clear()
+        self._pending_since = None
+        return BagError(f'{self.out_dir}: {self.failed}')
 
     def _split_due(self, split: _Split, timestamp_ns: int) -> bool:
         if self.max_duration_ns is not None and split.start_ns is not None:
@@ -298,6 +451,13 @@ class BagWriter:
         writer.storage.path = target
         staging.rmdir()
         writer.metapath = self.out_dir / f'.{stem}.metadata.yaml'  # per-file scratch copy
+        if self.flush_mode == 'chunk' and not _chunk_api(writer.storage):
+            self.flush_mode = 'split'
+            warnings.warn(
+                f'{self.out_dir}: rosbags {type(writer.storage).__name__} has no usable pending '
+                'chunk: bounding the loss on a crash by closing a split file every '
+                f'flush period ({self.flush_period_s} s) instead', stacklevel=3,
+            )
         split = _Split(writer, target)
         self.paths.append(target)
         for info in self._topics.values():
@@ -325,6 +485,7 @@ class BagWriter:
                 'duration': {'nanoseconds': split.end_ns - start if split.count else 0},
                 'message_count': split.count,
             })
+            split.topic_counts.clear()  # counted in self._files now
             if split.count:
                 self._start_ns = start if self._start_ns is None else min(self._start_ns, start)
                 self._end_ns = max(self._end_ns, split.end_ns)
@@ -712,7 +873,7 @@ def recover_bag(path: Path | str, out_dir: Path | str | None = None) -> Path:
                 raise
             # the split that was open at the crash, nothing flushed yet
     out_dir = Path(out_dir)
-    with BagWriter(out_dir) as writer:
+    with BagWriter(out_dir, flush_period_s=None) as writer:
         for file in usable:
             channels: dict[int, str] = {}
             schemas: dict[int, Any] = {}

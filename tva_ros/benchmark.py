@@ -62,13 +62,12 @@ def bench_core(repeat: int = 7) -> list[Row]:
                             'pressure trace in; orders, stations, loads, checks out'))
     speeds = np.linspace(1000.0, NOMINAL_RPM, 300)
     solvers = {v: Solver(load_config(v)) for v in VARIANTS}
-    traces = {v: np.broadcast_to(SyntheticPressure(s.config.engine).traces_bar(speeds)[:, None, :],
-                                 (300, s.config.engine.cylinders, 720)) for v, s in solvers.items()}
+    models = {v: SyntheticPressure(s.config.engine) for v, s in solvers.items()}
     total = np.zeros(repeat)
     for v, s in solvers.items():
-        t = np.array(_timeit(lambda: s.solve(speeds, traces[v]), repeat, 3))
+        t = np.array(_timeit(lambda: s.sweep(speeds, models[v]), repeat, 3))
         total += t
-        rows.append(Row(f'300-speed sweep, {v}', list(t * 1e3), 'ms', 'pressure given, all outputs'))
+        rows.append(Row(f'300-speed sweep, {v}', list(t * 1e3), 'ms', 'synthetic pressure model included, all outputs'))
     rows.append(Row('300-speed sweep, all three variants', list(total * 1e3), 'ms'))
     return rows
 

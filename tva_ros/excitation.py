@@ -115,7 +115,11 @@ class ExcitationOperator:
         return self._cache[n]
 
     def orders(self, pressure_bar: NDArray, omega_rad_s: NDArray) -> tuple[NDArray, NDArray]:
-        """(mean torque (S, n_cyl), phased crank-throw harmonics (S, n_cyl, 24))."""
+        """(mean torque (S, n_cyl), phased crank-throw harmonics (S, n_cyl, 24)).
+
+        A pressure with one row (S, 1, N) is the same trace on every cylinder: its harmonics
+        are computed once and phased per cylinder (the mean then has one column).
+        """
         n = pressure_bar.shape[-1]
         gas_lever, scale, means, harm_c, harm_i = self._operators(n)
         w2 = (omega_rad_s ** 2)[:, None]
@@ -129,4 +133,4 @@ class ExcitationOperator:
         mean, harm = self.orders(pressure_bar, omega_rad_s)
         exc = np.zeros((pressure_bar.shape[0], N_ORDERS, self.n_stations), dtype=complex)
         exc[:, :, self.stations] = np.swapaxes(harm, 1, 2)
-        return mean, exc
+        return np.broadcast_to(mean, (pressure_bar.shape[0], len(self.stations))), exc

@@ -155,9 +155,47 @@ def status_line(log: RunLog) -> str:
             f'{log.alarm_message[:90]}')
 
 
+def describe_exit(code: int) -> str:
+    """'exit code 3', or for a death by signal 'killed by SIGKILL (exit code 137)'."""
+    import signal
+    if code > 128:
+        try:
+            return f'killed by {signal.Signals(code - 128).name} (exit code {code})'
+        except ValueError:
+            pass
+    return f'exit code {code}'
+
+
+def event_text(sup: Supervisor, index: int) -> str:
+    """One line for ``sup.events[index]``: which node, how it ended, what the supervisor did."""
+    event = sup.events[index]
+    how = 'finished' if event.returncode == 0 else 'exited unexpectedly'
+    if event.action == 'restart':
+        n = sum(1 for e in sup.events[:index + 1] if e.name == event.name and e.action == 'restart')
+        what = f'restarting it (restart {n} of {sup.max_restarts})'
+    else:
+        what = 'shutting down the other nodes'
+        if sup.on_exit == 'restart':
+            what = f'no restarts left ({sup.max_restarts} used): ' + what
+    return f'[launch] node {event.name} {how} ({describe_exit(event.returncode)}): {what}'
+
+
+def stop_text(sup: Supervisor) -> str:
+    """How every node ended: '[launch] stopped: solver exit code 0, ...'."""
+    codes = []
+    for child in sup._children:
+        rc = None if child.proc is None else child.proc.returncode
+        codes.append(f'{child.spec.name} ' + ('not stopped' if rc is None else describe_exit(128 - rc if rc < 0 else rc)))
+    return '[launch] stopped: ' + ', '.join(codes)
+
+
 def run_live(specs: list[NodeSpec], *, show_line: bool, node_output, duration_s: float | None = None,
-             on_exit: str = 'shutdown') -> tuple[int, RunLog, Supervisor]:
-    """Start the nodes and the observer, print the live line until a node ends, Ctrl-C or duration."""
+             on_exit: str = 'shutdown', report=print) -> tuple[int, RunLog, Supervisor]:
+    """Start the nodes and the observer, print the live line until a node ends, Ctrl-C or duration.
+
+    Every exit of a node (and what the supervisor did: restart or shut the rest down) is reported
+    at once through ``report`` (print by default; None: silent), and at the end how each node ended.
+    """
     import signal
     log = RunLog()
     sup = Supervisor(specs, output=node_output, on_exit=on_exit)
@@ -170,9 +208,20 @@ def run_live(specs: list[NodeSpec], *, show_line: bool, node_output, duration_s:
     last_print = 0.0
     printed_alarms = 0
     last_kind = None
+    reported = 0
+
+    def report_events() -> None:
+        nonlocal reported
+        if report is None:
+            return
+        for i in range(reported, len(sup.events)):
+            report(('\r\033[K' if tty and show_line else '') + event_text(sup, i))
+        reported = len(sup.events)
+        sys.stdout.flush()
     try:
         sup.start()
         while not stop and sup.poll():
+            report_events()
             time.sleep(0.1)
             now = time.monotonic()
             if duration_s is not None and now - t0 > duration_s:
@@ -192,7 +241,10 @@ def run_live(specs: list[NodeSpec], *, show_line: bool, node_output, duration_s:
             elif now - last_print >= 1.0:
                 print(status_line(log), flush=True)
                 last_print = now
+        report_events()
         code = sup.stop(stop[0] if stop else signal.SIGINT)
+        if report is not None:
+            report(('\r\033[K' if tty and show_line else '') + stop_text(sup))
     finally:
         if tty and show_line:
             print()

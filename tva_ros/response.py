@@ -10,7 +10,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from .excitation import ORDERS
-from .model import TorsionalModel
+from .model import TorsionalModel, viscous_film_properties
 
 N_SYNTHESIS = 360     # points over the 720 deg cycle; with parabolic refinement peaks are within 0.1 %
 
@@ -35,15 +35,19 @@ class ModalSolver:
     two small matrix products per batch instead of one LU per order and speed.
     """
 
-    def __init__(self, model: TorsionalModel):
-        if model.viscous:
+    def __init__(self, model: TorsionalModel, k_extra: NDArray | None = None, c_extra: NDArray | None = None):
+        """``k_extra``, ``c_extra``: constant stiffness and damping added to the model's (the
+        viscous solver's reference film)."""
+        if model.viscous and k_extra is None:
             raise ValueError('ModalSolver needs frequency-independent coefficients (no viscous damper)')
         n = model.n_stations
         m_inv = 1.0 / model.inertia
+        k_h = model.K_h if k_extra is None else model.K_h + k_extra
+        c = model.C_abs if c_extra is None else model.C_abs + c_extra
         a = np.zeros((2 * n, 2 * n), dtype=complex)
         a[:n, n:] = np.eye(n)
-        a[n:, :n] = -m_inv[:, None] * model.K_h
-        a[n:, n:] = -m_inv[:, None] * model.C_abs
+        a[n:, :n] = -m_inv[:, None] * k_h
+        a[n:, n:] = -m_inv[:, None] * c
         lam, v = np.linalg.eig(a)
         v_inv = np.linalg.inv(v)
         self.eigenvalues = lam
@@ -57,18 +61,72 @@ class ModalSolver:
 
     def solve_at(self, omega_rad_s: ArrayLike, loads: NDArray, stations: NDArray) -> NDArray:
         """As ``solve`` for torques (..., 24, k) applied only at ``stations`` (the crank throws)."""
+        return self._modal(omega_rad_s, self.loads_at(loads, stations))
+
+    def _modal(self, omega_rad_s: ArrayLike, modal_loads: NDArray) -> NDArray:
+        return (modal_loads / self.denominators(omega_rad_s)) @ self.Q
+
+    def denominators(self, omega_rad_s: ArrayLike) -> NDArray:
+        """i Omega_n - lambda_r for every order and mode: (..., 24, 2n)."""
+        omega = np.asarray(omega_rad_s, dtype=float)
+        return (1j * omega)[..., None, None] * self._orders_col - self.eigenvalues
+
+    def loads_at(self, loads: NDArray, stations: NDArray) -> NDArray:
+        """Modal loads of torques (..., 24, k) applied at ``stations``."""
         key = tuple(stations)
         rows = self._rows.get(key)
         if rows is None:
             rows = self._rows[key] = np.ascontiguousarray(self.P[stations])
-        return self._modal(omega_rad_s, loads @ rows)
-
-    def _modal(self, omega_rad_s: ArrayLike, modal_loads: NDArray) -> NDArray:
-        omega = np.asarray(omega_rad_s, dtype=float)
-        denom = (1j * omega)[..., None, None] * self._orders_col - self.eigenvalues   # (..., 24, 2n)
-        return (modal_loads / denom) @ self.Q
+        return loads @ rows
 
     _orders_col = ORDERS[:, None]
+
+
+class ViscousSolver:
+    """One viscous damper: a constant modal part plus an exact rank-one correction per order.
+
+    The silicone film is a spring-damper s(Omega) = k(f) + i Omega c(f) between hub and ring,
+    u = e_ring - e_hub. Split s = s0 + ds with s0 the film at a reference frequency (constant,
+    so Z0 = Z(s0) is diagonalised once, as for the other dampers); then Sherman-Morrison gives
+    Z^-1 T = x - w ds (u.x) / (1 + ds (u.w)) with x = Z0^-1 T and w = Z0^-1 u. Same result as
+    the direct solve per order (tested), at the cost of the modal one.
+    """
+
+    REFERENCE_HZ = 100.0
+
+    def __init__(self, model: TorsionalModel):
+        if len(model.viscous) != 1:
+            raise ValueError('ViscousSolver handles exactly one viscous element')
+        self.model = model
+        self.elem, hub, ring = model.viscous[0]
+        n = model.n_stations
+        self.u = np.zeros(n)
+        self.u[ring], self.u[hub] = 1.0, -1.0
+        k0, c0 = viscous_film_properties(self.elem, self.REFERENCE_HZ)
+        uu = np.outer(self.u, self.u)
+        self.k0, self.c0 = float(k0), float(c0)
+        self.base = ModalSolver(model, k_extra=uu * self.k0, c_extra=uu * self.c0)
+        self.ring, self.hub = ring, hub
+        self._u_modal = self.u @ self.base.P                                    # (2n,)
+
+    def _solve_modal(self, omega: NDArray, modal_loads: NDArray) -> NDArray:
+        base = self.base
+        denom = base.denominators(omega)                                        # (..., 24, 2n)
+        x = (modal_loads / denom) @ base.Q                                      # Z0^-1 T
+        w = (self._u_modal / denom) @ base.Q                                    # Z0^-1 u
+        w_ord = omega[..., None] * ORDERS                                       # (..., 24)
+        k, c = viscous_film_properties(self.elem, w_ord / (2.0 * np.pi))
+        ds = (k - self.k0) + 1j * w_ord * (c - self.c0)
+        ux = x[..., self.ring] - x[..., self.hub]
+        uw = w[..., self.ring] - w[..., self.hub]
+        return x - w * (ds * ux / (1.0 + ds * uw))[..., None]
+
+    def solve(self, omega_rad_s: ArrayLike, excitation: NDArray) -> NDArray:
+        """Same result as ``solve_orders`` for (..., 24, n) excitation."""
+        return self._solve_modal(np.asarray(omega_rad_s, dtype=float), excitation @ self.base.P)
+
+    def solve_at(self, omega_rad_s: ArrayLike, loads: NDArray, stations: NDArray) -> NDArray:
+        return self._solve_modal(np.asarray(omega_rad_s, dtype=float), self.base.loads_at(loads, stations))
 
 
 _PHI = np.linspace(0.0, 4.0 * np.pi, N_SYNTHESIS, endpoint=False)

@@ -4,6 +4,16 @@ Inputs: the solver's ``/tva/checks`` (value, warn, error of every check, per cyc
 engine inputs (speed, pressure) for the prediction. Outputs: ``/diagnostics`` (one status per
 check, about 1 Hz and at once on a level change) and the latched ``/tva/alarm``. Recording is
 the job of the recorder node (``tva_ros.nodes.recorder``), a process of its own.
+
+Faults: the staleness of the solver results is judged on the monotonic wall clock, by a
+watchdog timer on the steady clock (it runs on when ``/clock`` stops with ``use_sim_time``):
+``tva_monitor: inputs``, every check and ``/tva/alarm`` go STALE at most ``WATCHDOG_PERIOD_S``
+after ``stale_timeout_s`` without ``/tva/checks``, and leave STALE with the first result that
+returns ('solver results resumed after X s', counted in ``gaps``). A solver that is restarted
+(a new ``/tva/checks`` publisher in the graph, e.g. after a crash) is counted in
+``solver_restarts`` and named in ``tva_monitor: inputs``; a dead publisher (kill -9) stays in
+the DDS graph until its lease expires (about 20 s with Fast DDS), so a restart is recognised
+by the new publisher's endpoint GID, not by the publisher count.
 """
 from __future__ import annotations
 
@@ -15,6 +25,7 @@ from collections import deque
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from std_msgs.msg import Float64, Float64MultiArray
 
@@ -27,6 +38,9 @@ from ..diagnostics import key_values as _kv
 from ..limits import Level
 from ..messages import decode_labelled, decode_pressure
 from ._run import run_node
+
+WATCHDOG_PERIOD_S = 0.1      # wall seconds between staleness checks (STALE at most this late)
+GRAPH_PERIOD_S = 0.5         # wall seconds between looks at the /tva/checks publishers
 
 def _float_param(lo: float, hi: float, text: str, read_only: bool = False) -> ParameterDescriptor:
     return ParameterDescriptor(description=text, read_only=read_only,
@@ -63,6 +77,11 @@ class MonitorNode(Node):
         self.last_result_time: float | None = None
         self.results_received = 0
         self.gaps: int = 0
+        self.last_gap_s = 0.0
+        self.solver_restarts = 0
+        self._solver_gids: set[bytes] = set()      # /tva/checks publishers seen (endpoint GIDs)
+        self._solver_publishers = 0                 # /tva/checks publishers in the graph now
+        self._stale_published: bool | None = None   # the staleness last published
         self.speed_rpm = math.nan                   # latest engine speed (prediction, approach)
         self.solved_speed_rpm = math.nan            # speed of the cycle the latest checks belong to
         self.speed_history: deque[tuple[float, float]] = deque(maxlen=200)   # (engine time s, r/min)
@@ -82,6 +101,12 @@ class MonitorNode(Node):
         self.create_subscription(Float64, T.SPEED.name, self._on_speed, T.qos_profile(T.SPEED.qos))
         self.create_subscription(Float64MultiArray, T.PRESSURE.name, self._on_pressure, T.qos_profile(T.PRESSURE.qos))
         self.create_timer(self.get_parameter('diagnostics_period_s').value, self.publish_diagnostics)
+        # wall-clock (steady) timers: with use_sim_time a ROS-time timer stops when /clock stops,
+        # which is exactly when the inputs go STALE; the watchdog then also keeps /diagnostics going
+        self._steady = Clock(clock_type=ClockType.STEADY_TIME)
+        self._last_diag_wall = time.monotonic()
+        self.create_timer(WATCHDOG_PERIOD_S, self._watchdog, clock=self._steady)
+        self.create_timer(GRAPH_PERIOD_S, self._watch_solver, clock=self._steady)
         # the prediction (a sweep of ~0.1 s) runs in a worker thread, started by the timer when
         # the previous one is done: checks, diagnostics and /clock are handled meanwhile
         self._lock = threading.RLock()
@@ -110,9 +135,11 @@ class MonitorNode(Node):
 
     def _update_checks(self, msg: Float64MultiArray) -> None:
         now = time.monotonic()
-        if self.last_result_time is not None and now - self.last_result_time > self.get_parameter('stale_timeout_s').value:
+        resumed = self.stale()
+        if self.last_result_time is not None and resumed:
             self.gaps += 1
-            self.get_logger().warning(f'solver results resumed after {now - self.last_result_time:.1f} s')
+            self.last_gap_s = now - self.last_result_time
+            self.get_logger().warning(f'solver results resumed after {self.last_gap_s:.1f} s (gap {self.gaps})')
         self.last_result_time = now
         self.results_received += 1
         try:
@@ -133,9 +160,50 @@ class MonitorNode(Node):
             state.update(float(value), float(warn), float(error))
             self.latest[name] = (float(value), float(warn), float(error))
             changed |= state.level != before
-        if changed:
+        if changed or resumed:
             self._publish_diagnostics()
         self.publish_alarm()
+
+    # ---------------------------------------------------------------- faults
+    def _watchdog(self) -> None:
+        """STALE as soon as stale_timeout_s has passed without results (not at the next 1 s tick)."""
+        with self._lock:
+            stale = self.stale()
+            if stale == self._stale_published:
+                # the ROS-time timer stands still while /clock does (use_sim_time): publish anyway
+                if time.monotonic() - self._last_diag_wall > 1.5 * self.get_parameter('diagnostics_period_s').value:
+                    self._publish_diagnostics()
+                return
+            if stale and self.last_result_time is not None:
+                self.get_logger().warning(
+                    f'no results from tva_solver for {time.monotonic() - self.last_result_time:.1f} s: STALE')
+            self._publish_diagnostics()
+            self.publish_alarm()
+
+    def _watch_solver(self) -> None:
+        """Count solver restarts: a /tva/checks publisher appears after another one was seen."""
+        try:
+            infos = self.get_publishers_info_by_topic(T.CHECKS.name)
+        except Exception as exc:          # the graph cannot be read while shutting down
+            self.get_logger().debug(f'graph query failed: {exc}')
+            return
+        gids = {bytes(i.endpoint_gid) for i in infos}
+        with self._lock:
+            new = gids - self._solver_gids
+            if new and self._solver_gids:
+                self.solver_restarts += len(new)
+                self.get_logger().warning(f'{self._restart_text()}: carrying on with the new solver')
+            self._solver_gids |= new
+            if self._solver_publishers and not gids:
+                self.get_logger().warning('tva_solver is gone (no /tva/checks publisher)')
+            changed = len(gids) != self._solver_publishers or new
+            self._solver_publishers = len(gids)
+            if changed and self._solver_gids:
+                self._publish_diagnostics()
+
+    def _restart_text(self) -> str:
+        n = self.solver_restarts
+        return f"tva_solver restarted ({n} restart{'s' if n != 1 else ''})"
 
     # ---------------------------------------------------------------- prediction
     def speed_rate(self) -> float:
@@ -241,9 +309,18 @@ class MonitorNode(Node):
                                            self.solved_speed_rpm))
         inputs = DiagnosticStatus(name='tva_monitor: inputs', hardware_id=HARDWARE_ID)
         inputs.level = DiagnosticStatus.STALE if stale else DiagnosticStatus.OK
-        inputs.message = self.alarm_state()[2] if stale else 'receiving solver results'
-        inputs.values = _kv(results_received=str(self.results_received), gaps=str(self.gaps))
+        message = self.alarm_state()[2] if stale else 'receiving solver results'
+        if stale and self._solver_gids and not self._solver_publishers:
+            message += ' (tva_solver is not running)'
+        if self.solver_restarts:
+            message += f'; {self._restart_text()}'
+        inputs.message = message
+        inputs.values = _kv(results_received=str(self.results_received), gaps=str(self.gaps),
+                            last_gap_s=self.last_gap_s, solver_restarts=str(self.solver_restarts),
+                            solver_publishers=str(self._solver_publishers))
         arr.status.append(inputs)
+        self._stale_published = stale
+        self._last_diag_wall = time.monotonic()
         pred = DiagnosticStatus(name='tva_monitor: prediction', hardware_id=HARDWARE_ID)
         if self.prediction_error:
             pred.level, pred.message = DiagnosticStatus.WARN, f'prediction failed: {self.prediction_error}'
