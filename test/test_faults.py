@@ -36,6 +36,7 @@ from rclpy.node import Node  # noqa: E402
 from tva_ros import topics as T  # noqa: E402
 from tva_ros.launcher import ExitEvent, NodeSpec, Supervisor  # noqa: E402
 from tva_ros.live import node_specs  # noqa: E402
+from tva_ros.nodes.monitor import GRAPH_PERIOD_S  # noqa: E402
 
 START_TIMEOUT_S = 30.0
 STALE_TIMEOUT_S = 2.0            # the monitor's default stale_timeout_s
@@ -293,16 +294,22 @@ def test_solver_kill9_restarted_monitor_carries_on(tmp_path, probe, nodes):
     last_old = [t for t, _ in probe.msgs(T.SUMMARY.name) if t < t_kill + 0.1][-1]
     t_first, _ = nodes.wait(lambda: next(iter(probe.msgs(T.SUMMARY.name, t_kill + 0.2)), None), START_TIMEOUT_S,
                             'results from the restarted solver')
-    t_said, st = nodes.wait(
+    # the new solver's publisher may be seen before the monitor went STALE: the restart is said then
+    t_said, said = nodes.wait(
+        lambda: probe.first_status('tva_monitor: inputs', lambda s: 'tva_solver restarted (1 restart)' in s.message,
+                                   t_kill), 10.0, "'tva_solver restarted (1 restart)'")
+    # and once results are back, with inputs OK
+    t_ok, st = nodes.wait(
         lambda: probe.first_status('tva_monitor: inputs',
-                                   lambda s: 'tva_solver restarted (1 restart)' in s.message and level_of(s) == OK,
-                                   t_kill), 10.0, "'tva_solver restarted (1 restart)' with inputs OK")
+                                   lambda s: 'tva_solver restarted (1 restart)' in s.message and level_of(s) == OK
+                                   and int(kv(s)['results_received']) > received_before, t_first - 0.1),
+        10.0, "'tva_solver restarted (1 restart)' with inputs OK and results counting again")
     values = kv(st)
     outage = t_first - last_old
     print(f'\nsolver kill -9: supervisor restarted it {t_restarted - t_kill:.2f} s after the kill; '
           f'results resumed {t_first - t_kill:.2f} s after the kill (outage {outage:.2f} s between the last '
-          f'and the first result); the monitor said {st.message!r} {t_said - t_kill:.2f} s after the kill; '
-          f'values {values}')
+          f'and the first result); the monitor said {said.message!r} ({level_of(said)!r}) {t_said - t_kill:.2f} s '
+          f'after the kill, inputs OK again {t_ok - t_kill:.2f} s after it: {st.message!r}, values {values}')
     assert values['solver_restarts'] == '1'
     assert int(values['results_received']) > received_before
     assert values['gaps'] == '1'                       # the outage was longer than stale_timeout_s
@@ -369,6 +376,10 @@ def test_tva_launch_restart_prints_events(tmp_path):
         raise AssertionError(f'timed out waiting for {what}:\n' + '\n'.join(lines[-40:]))
     try:
         wait(lambda: any('subscriber(s) matched' in l for l in lines), START_TIMEOUT_S, 'the source to start')
+        # the monitor has had results (rubber at 1800 r/min, full load: the ring 1 power overload) and has
+        # seen this solver: a restart is a new /tva/checks publisher after one was seen
+        wait(lambda: any(l.startswith('[monitor]') and 'ALARM' in l for l in lines), 20.0, "the monitor's alarm")
+        time.sleep(GRAPH_PERIOD_S + 0.2)
         solver = [p for p, cmd in _children_of(proc.pid).items() if 'tva_ros.nodes.solver' in cmd]
         assert len(solver) == 1, _children_of(proc.pid)
         os.kill(solver[0], signal.SIGKILL)
@@ -386,7 +397,7 @@ def test_tva_launch_restart_prints_events(tmp_path):
     event = next(l for l in lines if l.startswith('[launch] node solver'))
     stopped = next((l for l in lines if l.startswith('[launch] stopped:')), '')
     print(f'\n{event}\n{stopped}\nexit code {proc.returncode}')
-    assert event == ('[launch] node solver exited unexpectedly (killed by SIGKILL (exit code 137)): '
+    assert event == ('[launch] node solver exited unexpectedly: killed by SIGKILL (exit code 137); '
                      'restarting it (restart 1 of 3)'), event
     assert stopped == ('[launch] stopped: solver exit code 0, monitor exit code 0, source exit code 0'), text[-3000:]
     assert proc.returncode == 0, text[-3000:]

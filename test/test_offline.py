@@ -303,13 +303,14 @@ def test_live_equals_analyze(sample_analysis, sample_bag):
     n = assert_same_outputs(result_bag, sample_bag)
     assert n == SAMPLE_CYCLES
     # analyze stamps each cycle with its pressure message's bag time; the live solver with its
-    # (sim) clock when it solved, which is that time or within about one cycle of it
+    # (sim) clock when it solved: that time, or later by its processing delay, which at 4x real
+    # time (the sample's time_scale) is up to a few cycles of engine time
     stamps, _, _ = bag_inputs(sample_bag)
     for i, ((t, g), (_, w)) in enumerate(zip(read_topic(result_bag, SUMMARY), read_topic(sample_bag, SUMMARY))):
         gs = g.header.stamp.sec * 10**9 + g.header.stamp.nanosec
         ws = w.header.stamp.sec * 10**9 + w.header.stamp.nanosec
         assert gs == t == stamps[i]
-        assert abs(gs - ws) < 150_000_000, f'cycle {i}: stamp {gs} vs live {ws}'
+        assert abs(gs - ws) < 500_000_000, f'cycle {i}: stamp {gs} vs live {ws}'
     # the inputs are copied as they were recorded
     for topic in (SPEED, PRESSURE):
         assert [t for t, _ in read_topic(result_bag, topic)] == [t for t, _ in read_topic(sample_bag, topic)]

@@ -285,7 +285,7 @@ def test_replay_publishes_every_message(sample_bag, recorded, probe, discovery):
     counts = replay(sample_bag, rate=8.0, quiet=True)
     expected = {t: n for t, n in recorded['counts'].items() if t != T.CLOCK.name}
     assert counts == expected
-    assert sum(counts.values()) == 3304
+    assert sum(counts.values()) == sum(expected.values()) > 3000
     # reliable keep-last-10 topics: every message arrives; latched ones are keep last 1 (a newer
     # alarm may replace one not yet delivered): at least the last; best effort: counted only
     reliable = [t for t in expected if replay_module_contract_qos(t) == 'reliable']

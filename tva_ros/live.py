@@ -177,7 +177,7 @@ def event_text(sup: Supervisor, index: int) -> str:
         what = 'shutting down the other nodes'
         if sup.on_exit == 'restart':
             what = f'no restarts left ({sup.max_restarts} used): ' + what
-    return f'[launch] node {event.name} {how} ({describe_exit(event.returncode)}): {what}'
+    return f'[launch] node {event.name} {how}: {describe_exit(event.returncode)}; {what}'
 
 
 def stop_text(sup: Supervisor) -> str:

@@ -4,6 +4,11 @@ Subscriptions are raw (``raw=True``): the serialized CDR bytes go to the bag
 unchanged, stamped with the node clock (sim time during replay).  Write
 failures never escape a callback; they are kept in ``error``/``write_errors``
 so the owning node can report them in its diagnostics.
+
+Crash safety: a wall-clock timer (steady time, not the node clock: it runs with sim time
+and while nothing arrives) calls ``BagWriter.flush_due`` every quarter ``flush_period_s``,
+so a message stays in memory at most about 1.25 x ``flush_period_s`` before it is in the
+file (in the OS page cache: it survives kill -9 of the recording process).
 """
 
 from __future__ import annotations
@@ -14,6 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
+from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from rclpy.qos import (
     DurabilityPolicy,
@@ -23,7 +29,7 @@ from rclpy.qos import (
     qos_profile_sensor_data,
 )
 
-from tva_ros.bag import QOS_KINDS, BagWriter
+from tva_ros.bag import FLUSH_PERIOD_S, QOS_KINDS, BagWriter
 
 __all__ = ['TopicRecorder', 'subscription_qos', 'msgtype_name']
 
@@ -60,9 +66,10 @@ def msgtype_name(msg_class: type) -> str:
 class TopicRecorder:
     """Subscribe raw to ``topics`` ({topic: (msg_class, qos_kind)}) and write them to a bag.
 
-    ``split_opts`` go to BagWriter (``max_bag_size_bytes``, ``max_bag_duration_s``).
-    If the bag cannot be created, subscriptions still run and every message counts
-    as a write error.
+    ``split_opts`` go to BagWriter (``max_bag_size_bytes``, ``max_bag_duration_s``);
+    ``flush_period_s`` (wall s, 0/None = off) bounds what a crash can lose, see the module doc.
+    If the bag cannot be created or a write fails (full disk), subscriptions still run
+    and every message counts as a write error; ``error`` holds the first reason.
     """
 
     def __init__(
@@ -70,6 +77,8 @@ class TopicRecorder:
         node: Node,
         out_dir: Path | str,
         topics: Mapping[str, tuple[type, str]],
+        *,
+        flush_period_s: float | None = FLUSH_PERIOD_S,
         **split_opts: Any,
     ) -> None:
         self.node = node
@@ -81,9 +90,10 @@ class TopicRecorder:
         self._closed = False
         self.writer: BagWriter | None = None
         try:
-            self.writer = BagWriter(self.out_dir, **split_opts)
+            self.writer = BagWriter(self.out_dir, flush_period_s=flush_period_s, **split_opts)
             for topic, (msg_class, kind) in topics.items():
                 self.writer.add_topic(topic, msgtype_name(msg_class), kind)
+            self.writer.flush()  # schemas and channels on disk: a bag killed now still opens
         except Exception as exc:  # noqa: BLE001 - reported, not raised
             self._fail(f'cannot create bag {self.out_dir}: {exc}')
         # own callback group: with a multi-threaded executor the owner's slow callbacks
@@ -96,10 +106,27 @@ class TopicRecorder:
             )
             for topic, (msg_class, kind) in topics.items()
         ]
+        self.flush_timer = None
+        if flush_period_s:
+            self.flush_timer = node.create_timer(
+                max(0.01, flush_period_s / 4), self.flush_due, callback_group=self.callback_group,
+                clock=Clock(clock_type=ClockType.STEADY_TIME),
+            )
 
     def _fail(self, message: str) -> None:
-        self.error = message
+        if self.error is None:
+            self.error = message
         self.node.get_logger().error(message, throttle_duration_sec=5.0)
+
+    def flush_due(self) -> None:
+        """Timer callback: close the pending chunk once it is flush_period_s old."""
+        with self._lock:
+            if self._closed or self.writer is None or self.writer.failed:
+                return
+            try:
+                self.writer.flush_due()
+            except Exception as exc:  # noqa: BLE001 - disk full etc.: keep the node alive
+                self._fail(f'bag flush to {self.out_dir} failed: {exc}')
 
     def _callback(self, topic: str):  # noqa: ANN202 - rclpy callback
         def on_message(rawdata: bytes) -> None:
@@ -133,6 +160,9 @@ class TopicRecorder:
             for sub in self._subscriptions:
                 self.node.destroy_subscription(sub)
             self._subscriptions = []
+            if self.flush_timer is not None:
+                self.node.destroy_timer(self.flush_timer)
+                self.flush_timer = None
             if self.writer is not None:
                 try:
                     self.writer.close()

@@ -4,7 +4,12 @@ A process of its own (started by ``tva launch --record DIR``), so that recording
 for the solver or the monitor. Stamps follow the node clock (sim time during replay). On Ctrl-C
 or SIGTERM it drains what DDS still holds, then closes the bag (index, summary, metadata.yaml).
 It reports its state on /diagnostics as "tva_recorder: bag": ERROR when writing fails (full
-disk, unwritable path) while the rest of the graph goes on.
+disk, unwritable path) while the rest of the graph goes on (the node stays up, its
+subscriptions count write errors); the status goes out at 1 Hz and at once when an error appears.
+
+Crash safety: the pending MCAP chunk is flushed to the file at least every ``flush_period_s``
+(wall seconds, default 0.5), also when nothing arrives, so after kill -9 at most about that much
+is lost; ``tva recover BAG`` (or ``open_bag``, which streams it) reads what was written.
 """
 from __future__ import annotations
 
@@ -13,9 +18,11 @@ from pathlib import Path
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor
+from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 
 from .. import topics as T
+from ..bag import FLUSH_PERIOD_S
 from ..diagnostics import HARDWARE_ID, key_values
 from ..recording import TopicRecorder
 from ._run import run_node
@@ -25,7 +32,11 @@ DRAIN_MAX_S = 5.0            # ... but no longer than this
 
 
 def check_record_dir(text: str) -> Path:
-    """The bag directory from a parameter: new, absolute or relative, with an existing parent."""
+    """The bag directory from a parameter: new, absolute or relative, with an existing parent.
+
+    A parent that exists but cannot hold the bag (a file, /proc, read-only) is not refused
+    here: the node starts, reports ERROR on /diagnostics and the graph goes on.
+    """
     if not text:
         raise SystemExit('tva_recorder: parameter record_dir is empty: give a new directory for the bag')
     if '\x00' in text:
@@ -33,9 +44,17 @@ def check_record_dir(text: str) -> Path:
     out = Path(text).expanduser()
     if out.exists():
         raise SystemExit(f'tva_recorder: record_dir {out} exists already: give a new directory')
-    if not out.parent.is_dir():
+    if not out.parent.is_dir() and not _exists_as_non_dir(out.parent):
         raise SystemExit(f'tva_recorder: record_dir {out}: parent directory {out.parent} does not exist')
     return out
+
+
+def _exists_as_non_dir(path: Path) -> bool:
+    """True if some ancestor of ``path`` exists and is not a directory (the path is unwritable)."""
+    for p in (path, *path.parents):
+        if p.exists():
+            return not p.is_dir()
+    return False
 
 
 class RecorderNode(Node):
@@ -49,26 +68,41 @@ class RecorderNode(Node):
         self.declare_parameter('max_duration_s', 0.0, ParameterDescriptor(
             description='split the bag after this long (0 = never)', read_only=True,
             floating_point_range=[FloatingPointRange(from_value=0.0, to_value=1e7)]))
+        self.declare_parameter('flush_period_s', FLUSH_PERIOD_S, ParameterDescriptor(
+            description='flush the bag to disk at least this often (wall s; bounds the loss on a crash; '
+                        '0 = only every 1 MiB)', read_only=True,
+            floating_point_range=[FloatingPointRange(from_value=0.0, to_value=3600.0)]))
         out = check_record_dir(self.get_parameter('record_dir').value)
         size_mb = self.get_parameter('max_size_mb').value
         duration = self.get_parameter('max_duration_s').value
+        flush_period = self.get_parameter('flush_period_s').value
         topics = {t.name: (T.message_class(t.type), t.qos) for t in T.ALL}
-        self.recorder = TopicRecorder(self, out, topics,
+        self.pub_diag = self.create_publisher(DiagnosticArray, T.DIAGNOSTICS.name, T.qos_profile('reliable'))
+        self.recorder = TopicRecorder(self, out, topics, flush_period_s=flush_period or None,
                                       max_bag_size_bytes=int(size_mb * 1e6) if size_mb > 0 else None,
                                       max_bag_duration_s=duration if duration > 0 else None)
-        self.pub_diag = self.create_publisher(DiagnosticArray, T.DIAGNOSTICS.name, T.qos_profile('reliable'))
+        self._reported_error: str | None = None
         self.create_timer(1.0, self.publish_diagnostics)
+        # an error is reported at once (wall clock: also with use_sim_time and no /clock)
+        self.create_timer(0.2, self._report_new_error, clock=Clock(clock_type=ClockType.STEADY_TIME))
         self.get_logger().info(f'recording {len(topics)} topics to {out}')
+
+    def _report_new_error(self) -> None:
+        if self.recorder.error != self._reported_error:
+            self.publish_diagnostics()
 
     def publish_diagnostics(self) -> None:
         rec = self.recorder
+        self._reported_error = rec.error
         st = DiagnosticStatus(name='tva_recorder: bag', hardware_id=HARDWARE_ID)
         if rec.error:
             st.level, st.message = DiagnosticStatus.ERROR, f'recording failed: {rec.error}'
         else:
             st.level, st.message = DiagnosticStatus.OK, f'recording to {rec.out_dir}'
+        writer = rec.writer
         st.values = key_values(messages=str(sum(rec.message_counts.values())), write_errors=str(rec.write_errors),
-                               files=str(len(rec.paths)))
+                               files=str(len(rec.paths)),
+                               flush_mode=writer.flush_mode if writer else 'none')
         arr = DiagnosticArray(status=[st])
         arr.header.stamp = self.get_clock().now().to_msg()
         self.pub_diag.publish(arr)

@@ -24,7 +24,7 @@ from ..config import ConfigError, load_config
 from ..messages import ResultMessages, cycle_messages, decode_pressure
 from ._run import run_node
 
-QUEUE_DEPTH = 100          # reader queue of the inputs (cycles)
+QUEUE_DEPTH = 500          # reader queue of the inputs (cycles): a burst of 200 cycles is caught up
 SPEED_HISTORY = 200        # speeds kept for pairing
 MAX_SPEED_STEP_RPM = 500.0  # largest credible change between two consecutive speed messages
 LOG_PERIOD_S = 2.0         # each rejection reason is logged at most this often (all are counted)
