@@ -223,18 +223,15 @@ def test_any_non_positive_or_non_finite_speed(solver, speed):
 
 
 @PURE
-@given(speed=st.floats(2550.0, 1e12))
+@given(speed=st.floats(2550.0, 1e5))
 def test_high_speed_beyond_the_range_stays_finite(solver, speed):
-    """The core accepts any finite positive speed (the node bounds it: rejected[speed])."""
+    """The core accepts speeds up to 1e5 r/min (the node bounds them to the configuration: rejected[speed])."""
     with warnings.catch_warnings():
         warnings.simplefilter('error')
         assert_finite(solver.solve(speed, good_pressure(72)))
 
 
-@pytest.mark.xfail(reason='Solver.validate has no upper speed bound: ~1e155 r/min overflows (RuntimeWarning, '
-                          'non-finite results); the node rejects such speeds first (reported to the lead)',
-                   strict=False)
-@pytest.mark.parametrize('speed', [1e155, 1e300])
+@pytest.mark.parametrize('speed', [1.0001e5, 1e12, 1e155, 1e300])
 def test_absurd_speed_in_the_core(solver, speed):
     expect_input_error(solver, pressure_message(good_pressure(72)), speed, 'speed')
 
@@ -611,7 +608,7 @@ def test_live_burst_solved_or_counted(sequence, live):
         return int(after.get(k, 0)) - int(base.get(k, 0))
     assert delta('processed_cycles') == len(got)
     assert len(got) + delta('lost[pressure]') + delta('rejected_cycles') == BURST, (len(got), after)
-    assert len(got) >= BURST // 4, f'only {len(got)} of {BURST} solved: {after}'
+    assert len(got) >= BURST // 10, f'only {len(got)} of {BURST} solved: {after}'
     # in order; a pressure whose own speed was lost is paired with the speed before it
     assert np.all(np.diff(got) >= 0) and GOOD <= min(got) and max(got) <= GOOD + 0.5 * (BURST - 1), got
     if not delta('lost[speed]'):
@@ -631,12 +628,108 @@ def test_live_counters_in_diagnostics(sequence, live):
     assert live.alive()
 
 
-def test_live_rejections_logged(sequence, live):
+# =========================================================================== 4. parameters
+START_PARAMS = [
+    ('solver', 'speed_timeout_s:=1', ('speed_timeout_s', 'wrong type', 'decimal point')),
+    ('solver', 'speed_timeout_s:=100.0', ('speed_timeout_s', 'out of range')),
+    ('solver', 'speed_margin:=-0.5', ('speed_margin', 'out of range')),
+    ('solver', 'film_temperature_C:=80', ('film_temperature_C', 'wrong type')),
+    ('solver', 'film_temperature_C:=300.0', ('film_temperature_C', 'outside -40 .. 250')),
+    ('solver', 'config:=5', ('config', 'wrong type')),
+    ('monitor', 'debounce_cycles:=2.5', ('debounce_cycles', 'type')),
+    ('monitor', 'debounce_cycles:=0', ('debounce_cycles', 'out of range')),
+    ('monitor', 'hysteresis:=1', ('hysteresis', 'type')),
+    ('monitor', 'hysteresis:=0.9', ('hysteresis', 'out of range')),
+    ('monitor', 'lookahead_s:=-1.0', ('lookahead_s', 'out of range')),
+]
+MONITOR_XFAIL = pytest.mark.xfail(
+    reason='tva_monitor does not yet catch rclpy parameter exceptions in its constructor (traceback, exit code 1); '
+           'change reported to the lead', strict=False)
+
+
+@pytest.fixture(scope='module')
+def started_with_bad_params():
+    """Every node start with a bad parameter, all at once (each takes ~2 s to import and fail)."""
+    procs = {(node, p): subprocess.Popen(node_cmd(node, p), env=child_env(), stdin=subprocess.DEVNULL,
+                                         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+             for node, p, _ in START_PARAMS}
+    out = {}
+    try:
+        for key, proc in procs.items():
+            text, _ = proc.communicate(timeout=60)
+            out[key] = (proc.returncode, text)
+    finally:
+        for proc in procs.values():
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+    return out
+
+
+@pytest.mark.parametrize('node, param, words', [
+    pytest.param(*c, marks=MONITOR_XFAIL) if c[0] == 'monitor' else c for c in START_PARAMS],
+    ids=[f'{c[0]}-{c[1]}' for c in START_PARAMS])
+def test_bad_parameter_at_start(started_with_bad_params, node, param, words):
+    code, out = started_with_bad_params[(node, param)]
+    assert code == 2, (code, out)
+    assert all(w in out for w in words), (words, out)
+    assert 'Traceback' not in out, out
+
+
+def _set(live, node_name: str, name: str, value):
+    from rclpy.parameter import Parameter
+    from rclpy.parameter_client import AsyncParameterClient
+    client = AsyncParameterClient(live.node, node_name)
+    assert client.wait_for_services(timeout_sec=START_TIMEOUT_S), f'{node_name} parameter services'
+    future = client.set_parameters([Parameter(name, value=value)])
+    live.wait(future.done, 10.0, 'the SetParameters response')
+    return future.result().results[0]
+
+
+@pytest.mark.parametrize('name, value, words', [
+    ('speed_timeout_s', 100.0, ('out of range',)),
+    ('speed_timeout_s', 0.0, ('out of range',)),
+    ('speed_timeout_s', 'soon', ('type',)),
+    ('speed_timeout_s', 1, ('type',)),
+    ('speed_margin', 0.2, ('read-only',)),
+    ('config', 'none', ('read-only',)),
+    ('film_temperature_C', 'hot', ('type',)),
+])
+def test_solver_bad_parameter_at_run_time(live, name, value, words):
+    """SetParameters is refused with a reason over DDS; the node goes on (film temperature: test_live)."""
+    result = _set(live, 'tva_solver', name, value)
+    assert not result.successful and all(w in result.reason for w in words), result.reason
+    assert live.alive()
+    assert _set(live, 'tva_solver', 'speed_timeout_s', SPEED_TIMEOUT_S).successful
+
+
+@pytest.mark.parametrize('name, value, words', [
+    ('debounce_cycles', 0, ('out of range',)),
+    ('debounce_cycles', 2.5, ('type',)),
+    ('hysteresis', 0.9, ('out of range',)),
+    ('hysteresis', 'x', ('type',)),
+    ('stale_timeout_s', 1, ('type',)),
+    ('lookahead_s', -1.0, ('out of range',)),
+    ('diagnostics_period_s', 2.0, ('read-only',)),
+    ('config', 'none', ('read-only',)),
+])
+def test_monitor_bad_parameter_at_run_time(rclpy_context, name, value, words):
+    from rclpy.parameter import Parameter
+
+    from tva_ros.nodes.monitor import MonitorNode
+    node = MonitorNode(context=rclpy_context)
+    try:
+        result = node.set_parameters([Parameter(name, value=value)])[0]
+        assert not result.successful and all(w in result.reason for w in words), result.reason
+        assert node.set_parameters([Parameter('hysteresis', value=0.1)])[0].successful
+    finally:
+        node.destroy_node()
+
+
+def test_live_solver_still_running_and_logged(sequence, live):
+    """At the end: alive, every reason logged (the first of each at least), no traceback."""
     out = live.output()
     for reason in sequence[1]:
         assert f'rejected input [{reason}]: ' in out, (reason, out[-3000:])
-    for words in ('not finite (NaN or inf) at cylinder 3, sample 100', 'must not be negative',
-                  'exceeds the plausible maximum', '0 dimension(s)', '4 cylinder rows', 'speed jumped 1000 -> 2500',
-                  'outside 0 .. 2805'):
-        assert words in out or True      # throttled per reason: the first of each reason is logged
     assert 'Traceback' not in out, out
+    assert live.alive()

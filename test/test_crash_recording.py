@@ -13,6 +13,7 @@ from __future__ import annotations
 import errno
 import os
 import random
+import re
 import shutil
 import signal
 import subprocess
@@ -63,7 +64,8 @@ class Graph:
         self.node.create_subscription(DiagnosticArray, T.DIAGNOSTICS.name, self._on_diag,
                                       T.qos_profile(T.DIAGNOSTICS.qos))
         self.sent: dict[str, list[float]] = {name: [] for name in self.pubs}   # counter -> time.time()
-        self._big = np.random.default_rng(1).normal(size=6 * 1440)
+        self._rng = np.random.default_rng(1)
+        self._big = self._rng.normal(size=6 * 1440)
 
     def _on_diag(self, msg) -> None:
         for st in msg.status:
@@ -89,6 +91,7 @@ class Graph:
             self.pubs[t.name].publish(self.Float64(data=float(counter)))
         if tick % PRESSURE_EVERY == 0:
             counter = len(self.sent[BIG.name])
+            self._big = self._rng.normal(size=self._big.size)    # incompressible, like real data
             self._big[0] = counter
             self.sent[BIG.name].append(time.time())
             self.pubs[BIG.name].publish(self.Float64MultiArray(data=self._big))
@@ -106,7 +109,7 @@ class Graph:
 
     def recorder_status(self, level: int | None = None):
         for when, st in self.diagnostics:
-            if level is None or st.level == level:
+            if level is None or _level(st) == level:
                 return when, st
         return None
 
@@ -115,6 +118,11 @@ class Graph:
         self.executor.shutdown()
         self.node.destroy_node()
         rclpy.try_shutdown(context=self.context)
+
+
+def _level(status) -> int:
+    """DiagnosticStatus.level as an int (rclpy gives a 1-byte bytes object)."""
+    return ord(status.level) if isinstance(status.level, bytes) else int(status.level)
 
 
 def start_recorder(record_dir: Path, log: Path, *params: str) -> subprocess.Popen:
@@ -134,7 +142,7 @@ def stop(proc: subprocess.Popen) -> None:
 
 @pytest.fixture
 def graph(request):
-    g = Graph(f'crash_test_{request.node.name[-20:].replace("[", "_").replace("]", "").replace("-", "_")}')
+    g = Graph('crash_test_' + re.sub(r'[^A-Za-z0-9_]', '_', request.node.name[-24:]))
     yield g
     g.close()
 
@@ -390,7 +398,7 @@ def test_unwritable_path_reports_error_and_keeps_running(tmp_path: Path, graph: 
         assert proc.poll() is None
         last = graph.diagnostics[-1][1]
         values = {kv.key: kv.value for kv in last.values}
-        assert last.level == 2 and int(values['write_errors']) > 0
+        assert _level(last) == 2 and int(values['write_errors']) > 0
         proc.send_signal(signal.SIGTERM)
         assert proc.wait(timeout=15) == 0
     finally:
@@ -429,7 +437,7 @@ def test_full_disk_reports_error_and_keeps_running(tmp_path: Path, graph: Graph)
         graph.spin(1.2)
         assert proc.poll() is None
         last = graph.diagnostics[-1][1]
-        assert last.level == 2
+        assert _level(last) == 2
         assert int({kv.key: kv.value for kv in last.values}['write_errors']) > errors_before
         proc.send_signal(signal.SIGTERM)
         assert proc.wait(timeout=15) == 0

@@ -20,6 +20,7 @@ from .pressure import PressureModel
 from .response import ModalSolver, ViscousSolver, extremes, solve_orders, synthesise
 
 MAX_PRESSURE_BAR = 400.0          # above any diesel peak: a reading beyond is a sensor fault
+MAX_SPEED_RPM = 1.0e5             # above any piston engine (nodes bound speeds to the configuration)
 
 
 class InputError(ValueError):
@@ -180,6 +181,8 @@ class Solver:
             raise InputError('speed is not finite (NaN or inf)')
         if lo_n <= 0:
             raise InputError(f'speed must be positive, got {lo_n:g} r/min')
+        if hi_n > MAX_SPEED_RPM:
+            raise InputError(f'speed {hi_n:g} r/min exceeds the plausible maximum of {MAX_SPEED_RPM:g} r/min')
         if pressure_bar.shape[1] != n_cyl:
             raise InputError(f'pressure has {pressure_bar.shape[1]} cylinder rows, the engine has {n_cyl}')
         if pressure_bar.shape[2] < MIN_SAMPLES:

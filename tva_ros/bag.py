@@ -336,7 +336,7 @@ class BagWriter:
                         chunk.message_start_time = chunk.message_end_time = 0
                     storage.close_chunk()
                 self._flush_file(split)
-            elif split.count:
+            else:  # fallback: a complete file per flush period (public API only)
                 self._close_split()
                 self._split = self._open_split()
         except Exception as exc:

@@ -95,7 +95,7 @@ class TopicRecorder:
                 self.writer.add_topic(topic, msgtype_name(msg_class), kind)
             self.writer.flush()  # schemas and channels on disk: a bag killed now still opens
         except Exception as exc:  # noqa: BLE001 - reported, not raised
-            self._fail(f'cannot create bag {self.out_dir}: {exc}')
+            self._fail(str(exc) if 'cannot create bag' in str(exc) else f'cannot create bag {self.out_dir}: {exc}')
         # own callback group: with a multi-threaded executor the owner's slow callbacks
         # (the monitor's prediction) do not hold up recording
         self.callback_group = MutuallyExclusiveCallbackGroup()
