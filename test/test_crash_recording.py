@@ -225,7 +225,7 @@ def test_kill_9_loses_at_most_one_second(tmp_path: Path, graph: Graph, trial: in
     with reader:
         assert reader.truncated
         assert any('truncated MCAP' in str(w.message) for w in caught)
-        losses, counts = {}, {}
+        losses = {}
         for name, sent in graph.sent.items():
             values = _values(reader, name)
             counters = [int(v) for _, v in values]
@@ -234,7 +234,7 @@ def test_kill_9_loses_at_most_one_second(tmp_path: Path, graph: Graph, trial: in
                 assert counters == list(range(len(counters)))
             assert counters, f'{name}: nothing recorded in {kill_after:.2f} s'
             losses[name] = killed_at - sent[counters[-1]]
-            counts[name] = len(counters)
+            assert reader.message_counts[name] == len(counters)
         counts = {name: reader.message_counts[name] for name in graph.sent}
         all_counts = dict(reader.message_counts)
 

@@ -10,13 +10,18 @@ source published (its own count, logged at exit) are compared with what the solv
 (results_received of 'tva_monitor: inputs') and the /tva/summary messages a test subscriber
 received: every difference is a drop, and must be 0 unless explained by a counted rejection.
 
-CI runs a short soak (``TVA_SOAK_ENGINE_S``, default 600 s of engine time at
-``TVA_SOAK_TIME_SCALE`` 30: 20 s wall); the full hour is ``bash scripts/soak.sh`` (3600 s of
-engine time at x40, about 90 s wall), which runs this file as a script and prints the figures.
+CI runs a short soak (``TVA_SOAK_ENGINE_S``, default 360 s of engine time at
+``TVA_SOAK_TIME_SCALE`` 10: 36 s wall, about 45 s in all); the full hour is
+``bash scripts/soak.sh`` (3600 s of engine time at x10, about 6 min wall), which runs this file
+as a script and prints the figures. Why x10: the solver needs about 2.8 ms of CPU per 720-sample
+cycle, so on 2 cores the graph takes about 300 cycles/s without loss; x10 is at most 212 cycles/s
+(2550 r/min), while at x20 (425 cycles/s at 2550 r/min) the solver falls behind and DDS loses
+best-effort input (counted in its ``lost[...]`` diagnostics, reported here as drops).
 """
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import random
 import re
@@ -88,6 +93,8 @@ class SoakResult:
     solver_processed: int = -1
     solver_rejected: int = -1
     rejected_by_reason: dict[str, int] = field(default_factory=dict)
+    lost: dict[str, int] = field(default_factory=dict)                 # DDS-reported losses at the solver
+    loss_times: list[tuple[float, int]] = field(default_factory=list)   # (wall s into the run, lost so far)
     monitor_received: int = -1
     summary_received: int = 0              # /tva/summary at the test subscriber
     gaps: int = -1
@@ -128,9 +135,12 @@ class SoakResult:
                  f'in {self.wall_s:.1f} s wall ({self.total_wall_s:.1f} s with start and stop), source overruns '
                  f'{self.overruns}',
                  f'cycles: published {self.published}, solver processed {self.solver_processed} + rejected '
-                 f'{self.solver_rejected} {self.rejected_by_reason or ""}, monitor received {self.monitor_received} '
+                 f'{self.solver_rejected} {self.rejected_by_reason or ""}, lost (DDS-reported) '
+                 f'{self.lost or 0}, monitor received {self.monitor_received} '
                  f'(gaps {self.gaps}), /tva/summary received {self.summary_received}',
-                 'drops: ' + ', '.join(f'{k} {v}' for k, v in self.drops().items()),
+                 'drops: ' + ', '.join(f'{k} {v}' for k, v in self.drops().items())
+                 + (' (losses at the solver, wall s into the run: lost so far: '
+                    + ', '.join(f'{t:.0f}: {n}' for t, n in self.loss_times[:12]) + ')' if self.loss_times else ''),
                  f'resident memory (MB; warm-up = first {WARMUP_FRACTION:.0%} of the run; limit {MAX_GROWTH_MB:g} MB):',
                  '  node        start   warm-up end   end     max    growth  (peak growth)']
         for name, f in self.rss_figures().items():
@@ -201,10 +211,15 @@ def run_soak(engine_s: float, time_scale: float, workdir: Path, record: bool = F
     latest: dict[str, dict[str, str]] = {}
     counts = {'summary': 0, 'modes': 0, 'alarm': 0}
 
+    t_run = math.inf
+
     def on_diag(arr) -> None:
         for st in arr.status:
             if st.name in ('tva_solver: input', 'tva_monitor: inputs'):
-                latest[st.name] = {v.key: v.value for v in st.values}
+                values = latest[st.name] = {v.key: v.value for v in st.values}
+                lost = sum(int(v) for k, v in values.items() if k.startswith('lost['))
+                if lost and (not res.loss_times or lost > res.loss_times[-1][1]):
+                    res.loss_times.append((time.monotonic() - t_run, lost))
 
     def count(key: str):
         def cb(_raw) -> None:
@@ -314,11 +329,13 @@ def run_soak(engine_s: float, time_scale: float, workdir: Path, record: bool = F
     res.solver_processed = int(solver['processed_cycles'])
     res.solver_rejected = int(solver['rejected_cycles'])
     res.rejected_by_reason = {k[9:-1]: int(v) for k, v in solver.items() if k.startswith('rejected[')}
+    res.lost = {k[5:-1]: int(v) for k, v in solver.items() if k.startswith('lost[')}
     res.monitor_received = int(monitor['results_received'])
     res.gaps = int(monitor['gaps'])
     res.summary_received = counts['summary']
     res.total_wall_s = time.monotonic() - t_begin
-    res.warnings = [l for l in text.splitlines() if '[WARN]' in l or '[ERROR]' in l]
+    # WARN / ERROR lines but the monitor's alarms (the run-up passes the barred ranges on purpose)
+    res.warnings = [l for l in text.splitlines() if ('[WARN]' in l or '[ERROR]' in l) and ': ALARM ' not in l]
     return res
 
 
@@ -326,8 +343,8 @@ def test_soak(tmp_path):
     """A short soak in CI: flat memory after the warm-up, every published cycle solved and monitored."""
     import pytest
     pytest.importorskip('rclpy')
-    engine_s = float(os.environ.get('TVA_SOAK_ENGINE_S', '600'))
-    time_scale = float(os.environ.get('TVA_SOAK_TIME_SCALE', '30'))
+    engine_s = float(os.environ.get('TVA_SOAK_ENGINE_S', '360'))
+    time_scale = float(os.environ.get('TVA_SOAK_TIME_SCALE', '10'))
     record = os.environ.get('TVA_SOAK_RECORD', '') not in ('', '0')
     res = run_soak(engine_s, time_scale, tmp_path, record=record)
     print('\n' + res.report())
@@ -338,7 +355,8 @@ def test_soak(tmp_path):
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
     ap.add_argument('--engine-s', type=float, default=3600.0, help='engine time to run (s)')
-    ap.add_argument('--time-scale', type=float, default=40.0, help='engine time / wall time')
+    ap.add_argument('--time-scale', type=float, default=10.0,
+                    help='engine time / wall time (x10: about 210 cycles/s at most, within what 2 cores solve)')
     ap.add_argument('--record', action='store_true', help='also run the recorder (a bag in a temporary directory)')
     args = ap.parse_args(argv)
     # as conftest.py: an own domain on localhost, so that nothing else on the machine joins in

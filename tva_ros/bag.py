@@ -297,22 +297,21 @@ class BagWriter:
         except Exception as exc:
             raise self._fail('write', exc) from exc
         split.count += 1
-        split.topic_counts[topic] = split.topic_counts.get(topic, 0) + 1
+        split.topic_counts[topic] += 1
         split.approx_bytes += len(rawdata) + 31  # MCAP message record overhead
         split.start_ns = timestamp_ns if split.start_ns is None else min(split.start_ns, timestamp_ns)
         split.end_ns = max(split.end_ns, timestamp_ns)
         self.message_counts[topic] += 1
-        now = time.monotonic()
         if self._pending_since is None:
-            self._pending_since = now
-        if self.flush_mode == 'chunk' and not split.writer.storage.chunk.bio.tell():
+            self._pending_since = time.monotonic()
+        if self.flush_mode == 'chunk' and not split.writer.storage.chunk.msgs:
             # rosbags closed the full (1 MiB) chunk itself: hand it to the OS now
             try:
                 self._flush_file(split)
             except Exception as exc:
                 raise self._fail('flush', exc) from exc
             self._pending_since = None
-        elif self.flush_period_s is not None and now - self._pending_since >= self.flush_period_s:
+        elif self.flush_period_s is not None and time.monotonic() - self._pending_since >= self.flush_period_s:
             self.flush()
 
     def flush(self) -> bool:
@@ -417,7 +416,7 @@ class BagWriter:
                     storage.bio.close()
             for topic, n in split.topic_counts.items():
                 self.message_counts[topic] -= n
-            split.topic_counts.clear()
+            split.topic_counts = dict.fromkeys(split.topic_counts, 0)
         self._pending_since = None
         return BagError(f'{self.out_dir}: {self.failed}')
 
@@ -466,6 +465,7 @@ class BagWriter:
 
     @staticmethod
     def _connect(split: _Split, info: _Topic) -> None:
+        split.topic_counts[info.name] = 0
         split.connections[info.name] = split.writer.add_connection(
             info.name, info.msgtype, msgdef=info.msgdef, rihs01=info.type_hash,
             offered_qos_profiles=info.qos,
@@ -485,7 +485,7 @@ class BagWriter:
                 'duration': {'nanoseconds': split.end_ns - start if split.count else 0},
                 'message_count': split.count,
             })
-            split.topic_counts.clear()  # counted in self._files now
+            split.topic_counts = dict.fromkeys(split.topic_counts, 0)  # counted in self._files now
             if split.count:
                 self._start_ns = start if self._start_ns is None else min(self._start_ns, start)
                 self._end_ns = max(self._end_ns, split.end_ns)

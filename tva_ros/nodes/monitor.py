@@ -27,6 +27,7 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
+from rclpy.serialization import deserialize_message
 from std_msgs.msg import Float64, Float64MultiArray
 
 from .. import topics as T
@@ -85,7 +86,7 @@ class MonitorNode(Node):
         self.speed_rpm = math.nan                   # latest engine speed (prediction, approach)
         self.solved_speed_rpm = math.nan            # speed of the cycle the latest checks belong to
         self.speed_history: deque[tuple[float, float]] = deque(maxlen=200)   # (engine time s, r/min)
-        self._pressure_msg: Float64MultiArray | None = None
+        self._pressure_msg: bytes | None = None     # the latest pressure, serialized (CDR)
         self.barred: list[SpeedRange] = []
         self.approach: SpeedRange | None = None
         self.prediction_error = ''
@@ -99,7 +100,10 @@ class MonitorNode(Node):
                                  T.qos_profile(T.SCALAR_SPEED.qos, depth=200))
         self.create_subscription(Float64MultiArray, T.CHECKS.name, self._on_checks, T.qos_profile(T.CHECKS.qos, depth=200))
         self.create_subscription(Float64, T.SPEED.name, self._on_speed, T.qos_profile(T.SPEED.qos))
-        self.create_subscription(Float64MultiArray, T.PRESSURE.name, self._on_pressure, T.qos_profile(T.PRESSURE.qos))
+        # raw: only the latest pressure is used, once per prediction; deserializing every cycle's
+        # (cylinders x N) array would cost more than everything else the monitor does
+        self.create_subscription(Float64MultiArray, T.PRESSURE.name, self._on_pressure, T.qos_profile(T.PRESSURE.qos),
+                                 raw=True)
         self.create_timer(self.get_parameter('diagnostics_period_s').value, self.publish_diagnostics)
         # wall-clock (steady) timers: with use_sim_time a ROS-time timer stops when /clock stops,
         # which is exactly when the inputs go STALE; the watchdog then also keeps /diagnostics going
@@ -126,8 +130,8 @@ class MonitorNode(Node):
     def _on_solved_speed(self, msg: Float64) -> None:
         self.solved_speed_rpm = msg.data
 
-    def _on_pressure(self, msg: Float64MultiArray) -> None:
-        self._pressure_msg = msg            # decoded only when the prediction runs
+    def _on_pressure(self, raw: bytes) -> None:
+        self._pressure_msg = raw            # deserialized and decoded only when the prediction runs
 
     def _on_checks(self, msg: Float64MultiArray) -> None:
         with self._lock:
@@ -233,11 +237,11 @@ class MonitorNode(Node):
 
     def predict(self) -> None:
         """Barred speed ranges at the current pressure, and the approach warning."""
-        msg = self._pressure_msg
-        if msg is None:
+        raw = self._pressure_msg
+        if raw is None:
             return
         try:
-            pressure = decode_pressure(msg, self.config.engine.cylinders)
+            pressure = decode_pressure(deserialize_message(raw, Float64MultiArray), self.config.engine.cylinders)
             self.solver.validate(np.array([1.0]), pressure[None])
             barred = predict_barred_ranges(self.solver, pressure, self.speeds)
         except InputError as exc:
