@@ -312,7 +312,10 @@ def test_solver_kill9_restarted_monitor_carries_on(tmp_path, probe, nodes):
           f'after the kill, inputs OK again {t_ok - t_kill:.2f} s after it: {st.message!r}, values {values}')
     assert values['solver_restarts'] == '1'
     assert int(values['results_received']) > received_before
-    assert values['gaps'] == '1'                       # the outage was longer than stale_timeout_s
+    # a gap (STALE, then 'results resumed') only if the outage outlasted stale_timeout_s: a restart
+    # with the files in the page cache can take less (1.3 s seen) than a cold one (2.5 ... 4 s)
+    assert values['gaps'] in ('0', '1'), values
+    assert values['gaps'] == '0' or float(values['last_gap_s']) > STALE_TIMEOUT_S, values
     assert outage < 20.0
     # it carries on: results keep coming, the monitor stays OK
     n = len(probe.msgs(T.SUMMARY.name))
