@@ -28,6 +28,11 @@ _tva_env() (
     # --no-compile: byte-compiling all of scipy/matplotlib costs ~30 s; imports compile lazily.
     "${pip[@]}" --no-compile -r "$root/requirements.txt" 2> >(grep -Ev "$noise" >&2)
     "${pip[@]}" -e "$root" 2> >(grep -Ev "$noise" >&2)
+    # setup.cfg puts the console scripts in lib/tva_ros (where ament/colcon and `ros2 run` want
+    # them); link them into the venv's bin so that .venv/bin/tva works as well
+    for script in "$venv"/lib/tva_ros/*; do
+        [[ -e "$script" ]] && ln -sf "../lib/tva_ros/$(basename "$script")" "$venv/bin/$(basename "$script")"
+    done
     echo "$want" >"$stamp"
 )
 

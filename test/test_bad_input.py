@@ -642,10 +642,6 @@ START_PARAMS = [
     ('monitor', 'hysteresis:=0.9', ('hysteresis', 'out of range')),
     ('monitor', 'lookahead_s:=-1.0', ('lookahead_s', 'out of range')),
 ]
-MONITOR_XFAIL = pytest.mark.xfail(
-    reason='tva_monitor does not yet catch rclpy parameter exceptions in its constructor (traceback, exit code 1); '
-           'change reported to the lead', strict=False)
-
 
 @pytest.fixture(scope='module')
 def started_with_bad_params():
@@ -666,9 +662,8 @@ def started_with_bad_params():
     return out
 
 
-@pytest.mark.parametrize('node, param, words', [
-    pytest.param(*c, marks=MONITOR_XFAIL) if c[0] == 'monitor' else c for c in START_PARAMS],
-    ids=[f'{c[0]}-{c[1]}' for c in START_PARAMS])
+@pytest.mark.parametrize('node, param, words', START_PARAMS,
+                         ids=[f'{c[0]}-{c[1]}' for c in START_PARAMS])
 def test_bad_parameter_at_start(started_with_bad_params, node, param, words):
     code, out = started_with_bad_params[(node, param)]
     assert code == 2, (code, out)

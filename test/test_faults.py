@@ -1,7 +1,7 @@
 """Faults with real node processes over real Fast DDS: the inputs stop, the solver dies.
 
 * the source stops: the monitor's 'tva_monitor: inputs', every check and /tva/alarm go STALE
-  at stale_timeout_s (2 s) after the last result, not up to a diagnostics period later; they
+  at stale_timeout_s (1.5 s) after the last result, not up to a diagnostics period later; they
   recover on their own when the source comes back ('results resumed', counted in gaps);
 * the solver's own 'tva_solver: input' goes STALE when no pressure arrived for 2 s (needs the
   solver change, see test_solver_reports_stale);
@@ -39,7 +39,7 @@ from tva_ros.live import node_specs  # noqa: E402
 from tva_ros.nodes.monitor import GRAPH_PERIOD_S  # noqa: E402
 
 START_TIMEOUT_S = 30.0
-STALE_TIMEOUT_S = 2.0            # the monitor's default stale_timeout_s
+STALE_TIMEOUT_S = 1.5            # the monitor's and the solver's default stale_timeout_s
 STALE_SLACK_S = 0.5              # watchdog period 0.1 s + DDS + a busy 2-core machine
 STALE = DiagnosticStatus.STALE
 OK = DiagnosticStatus.OK
@@ -249,8 +249,6 @@ def test_source_stop_goes_stale_and_recovers(tmp_path, probe, nodes):
     nodes.wait(lambda: 'solver results resumed after' in nodes.text(), 5.0, "'results resumed' in the monitor log")
 
 
-@pytest.mark.xfail(reason='needs the solver change: tva_solver: input STALE after 2 s without pressure '
-                          '(see the report); remove this marker once solver.py has it', strict=False)
 def test_solver_reports_stale(tmp_path, probe, nodes):
     """'tva_solver: input' STALE within 2 s (+ its diagnostics latency) after the last pressure."""
     specs = node_specs(write_params(tmp_path / 'params.yaml'))

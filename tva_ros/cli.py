@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -143,8 +144,15 @@ def _report_recording(record: Path | None) -> None:
         print(f'recording: {record} could not be read back: {exc}', file=sys.stderr)
 
 
+def _discovery(network: bool) -> None:
+    """DDS discovery on this machine only, unless asked (or set by the user beforehand)."""
+    if not network:
+        os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+
+
 def cmd_launch(args: argparse.Namespace) -> int:
     from .live import node_specs, run_live
+    _discovery(args.network)
     params = _params_file(args.params, 'tva_params.yaml')
     record = _record_dir(args.record, None)
     specs = node_specs(params, record)
@@ -160,6 +168,7 @@ def cmd_launch(args: argparse.Namespace) -> int:
 
 def cmd_demo(args: argparse.Namespace) -> int:
     from .live import node_specs, run_live
+    _discovery(False)
     params = _params_file(args.params, 'demo_params.yaml')
     record = _record_dir(args.record, Path(args.out))
     specs = node_specs(params, record)
@@ -265,6 +274,9 @@ def build_parser() -> argparse.ArgumentParser:
     la.add_argument('--record', help='record all tva topics to this new bag directory')
     la.add_argument('--live', action='store_true', help='print a live status line')
     la.add_argument('--restart', action='store_true', help='restart a node that exits (default: shut all down)')
+    la.add_argument('--network', action='store_true',
+                    help='DDS discovery beyond this machine (an indicating system on another host); '
+                         'default: ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST unless already set')
     la.set_defaults(func=cmd_launch)
 
     d = sub.add_parser('demo', help='the live demo: accelerated run-up with alarms, recorded to MCAP')

@@ -10,8 +10,24 @@ import sys
 import threading
 
 import rclpy
+from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException, ParameterException
 from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor, SingleThreadedExecutor
 from rclpy.signals import SignalHandlerOptions
+
+
+def declare_checked(node, name: str, default, descriptor):
+    """declare_parameter; a wrong type or value at start exits (code 2) with the parameter named."""
+    label = node.get_name()
+    try:
+        return node.declare_parameter(name, default, descriptor)
+    except InvalidParameterTypeException as exc:
+        kind = 'a float, written with a decimal point (e.g. 1.0)' if isinstance(default, float) \
+            else type(default).__name__
+        raise SystemExit(f'{label}: parameter {name}: wrong type ({exc}); expected {kind}') from None
+    except InvalidParameterValueException as exc:
+        raise SystemExit(f'{label}: parameter {name}: invalid value: {exc}') from None
+    except ParameterException as exc:
+        raise SystemExit(f'{label}: parameter {name}: {exc}') from None
 
 
 def run_node(node_class, args: list[str] | None = None, threads: int = 1) -> int:

@@ -38,7 +38,7 @@ from ..diagnostics import DIAG_LEVEL, HARDWARE_ID, check_status
 from ..diagnostics import key_values as _kv
 from ..limits import Level
 from ..messages import decode_labelled, decode_pressure
-from ._run import run_node
+from ._run import declare_checked, run_node
 
 WATCHDOG_PERIOD_S = 0.1      # wall seconds between staleness checks (STALE at most this late)
 GRAPH_PERIOD_S = 0.5         # wall seconds between looks at the /tva/checks publishers
@@ -51,14 +51,14 @@ def _float_param(lo: float, hi: float, text: str, read_only: bool = False) -> Pa
 class MonitorNode(Node):
     def __init__(self, **kwargs):
         super().__init__('tva_monitor', **kwargs)
-        P = self.declare_parameter
+        P = lambda name, default, descriptor: declare_checked(self, name, default, descriptor)  # noqa: E731
         P('config', 'rubber', ParameterDescriptor(
             description='engine configuration (as the solver): variant name or YAML path', read_only=True))
         P('debounce_cycles', 3, ParameterDescriptor(
             description='consecutive cycles beyond a threshold before the level changes',
             integer_range=[IntegerRange(from_value=1, to_value=100, step=1)]))
         P('hysteresis', 0.05, _float_param(0.0, 0.5, 'a level falls only below its threshold x (1 - hysteresis)'))
-        P('stale_timeout_s', 2.0, _float_param(0.1, 60.0, 'no results for this long: checks STALE'))
+        P('stale_timeout_s', 1.5, _float_param(0.1, 60.0, 'no results for this long: checks STALE'))
         P('diagnostics_period_s', 1.0, _float_param(0.1, 10.0, 'period of /diagnostics', read_only=True))
         P('prediction_period_s', 1.0, _float_param(0.1, 60.0, 'period of the barred-range prediction', read_only=True))
         P('prediction_step_rpm', 10.0, _float_param(1.0, 100.0, 'speed step of the predictive sweep', read_only=True))

@@ -14,7 +14,7 @@ import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor, SetParametersResult
 from rclpy.event_handler import SubscriptionEventCallbacks
-from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException, ParameterException
+from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from std_msgs.msg import Float64, Float64MultiArray
 
@@ -22,7 +22,7 @@ from .. import topics as T
 from ..analysis import InputError, Solver
 from ..config import ConfigError, load_config
 from ..messages import ResultMessages, cycle_messages, decode_pressure
-from ._run import run_node
+from ._run import declare_checked, run_node
 
 QUEUE_DEPTH = 500          # reader queue of the inputs (cycles): a burst of 200 cycles is caught up
 SPEED_HISTORY = 200        # speeds kept for pairing
@@ -43,6 +43,9 @@ class SolverNode(Node):
         P('speed_timeout_s', 1.0, ParameterDescriptor(
             description='a speed older than this is not used: the cycle is rejected',
             floating_point_range=[FloatingPointRange(from_value=0.01, to_value=60.0)]))
+        P('stale_timeout_s', 1.5, ParameterDescriptor(
+            description='no pressure for this long (wall time): input diagnostics STALE',
+            floating_point_range=[FloatingPointRange(from_value=0.1, to_value=60.0)]))
         P('speed_margin', 0.1, ParameterDescriptor(
             description='accepted speeds: 0 < n <= speed_max_rpm x (1 + margin) of the configuration',
             floating_point_range=[FloatingPointRange(from_value=0.0, to_value=1.0)], read_only=True))
@@ -83,22 +86,18 @@ class SolverNode(Node):
         self.create_subscription(Float64MultiArray, T.PRESSURE.name, self._on_pressure,
                                  T.qos_profile(T.PRESSURE.qos, depth=QUEUE_DEPTH),
                                  event_callbacks=self._lost_events('pressure'))
-        self.create_timer(1.0, self._publish_diagnostics)
+        # diagnostics on the wall clock (they must go on when /clock stops), and a watchdog that
+        # reports STALE as soon as the pressure stops
+        steady = Clock(clock_type=ClockType.STEADY_TIME)
+        self._last_pressure_wall: float | None = None
+        self._stale_reported: bool | None = None
+        self.create_timer(1.0, self._publish_diagnostics, clock=steady)
+        self.create_timer(0.1, self._watch_stale, clock=steady)
         self._publish_modes()
         self.get_logger().info(f'solving {self.base_config.source} ({len(self.base_config.stations)} stations)')
 
     def _declare(self, name: str, default, descriptor: ParameterDescriptor):
-        """declare_parameter, with a wrong type or range at start a clear exit (code 2) naming it."""
-        try:
-            return self.declare_parameter(name, default, descriptor)
-        except InvalidParameterTypeException as exc:
-            kind = 'a float, written with a decimal point (e.g. 1.0)' if isinstance(default, float) \
-                else type(default).__name__
-            raise SystemExit(f'tva_solver: parameter {name}: wrong type ({exc}); expected {kind}') from None
-        except InvalidParameterValueException as exc:
-            raise SystemExit(f'tva_solver: parameter {name}: invalid value: {exc}') from None
-        except ParameterException as exc:
-            raise SystemExit(f'tva_solver: parameter {name}: {exc}') from None
+        return declare_checked(self, name, default, descriptor)
 
     # ---------------------------------------------------------------- configuration
     def _build(self, film_temperature_C: float) -> None:
@@ -227,6 +226,10 @@ class SolverNode(Node):
         return None
 
     def _on_pressure(self, msg: Float64MultiArray, info: dict) -> None:
+        now = time.monotonic()
+        if self._last_pressure_wall is not None and self._stale_reported:
+            self.get_logger().info(f'pressure resumed after {now - self._last_pressure_wall:.1f} s')
+        self._last_pressure_wall = now
         try:
             self._handle_pressure(msg, info['source_timestamp'])
         except Exception as exc:                # noqa: BLE001 - the node must go on
@@ -265,10 +268,27 @@ class SolverNode(Node):
         for topic, msg in cycle_messages(self.messages, r, solve_ms, self.get_clock().now().to_msg()):
             self.publishers_by_topic[topic].publish(msg)
 
+    def stale(self) -> bool:
+        last = self._last_pressure_wall
+        return last is None or time.monotonic() - last > self.get_parameter('stale_timeout_s').value
+
+    def _watch_stale(self) -> None:
+        stale = self.stale()
+        if stale != self._stale_reported:
+            if stale and self._last_pressure_wall is not None:
+                self.get_logger().warning(f'no pressure for {time.monotonic() - self._last_pressure_wall:.1f} s')
+            self._publish_diagnostics()
+
     def _publish_diagnostics(self) -> None:
         status = DiagnosticStatus(name='tva_solver: input', hardware_id='tva_ros')
         total_rejected = sum(self.rejected.values())
-        if (total_rejected or self.lost) and self.last_rejection:
+        stale = self.stale()
+        self._stale_reported = stale
+        if stale:
+            status.level = DiagnosticStatus.STALE
+            status.message = ('waiting for pressure' if self._last_pressure_wall is None
+                              else f'no pressure for {time.monotonic() - self._last_pressure_wall:.1f} s')
+        elif (total_rejected or self.lost) and self.last_rejection:
             status.level, status.message = DiagnosticStatus.WARN, f'rejected input: {self.last_rejection}'
         else:
             status.level, status.message = DiagnosticStatus.OK, 'solving'
