@@ -17,7 +17,7 @@ from .excitation import MIN_SAMPLES, ORDERS, ExcitationOperator, Kinematics
 from .limits import Check
 from .model import CriticalSpeed, Mode, TorsionalModel
 from .pressure import PressureModel
-from .response import ModalSolver, ViscousSolver, extremes, solve_orders, synthesise
+from .response import ModalSolver, ViscousSolver, extremes, solve_orders
 
 MAX_PRESSURE_BAR = 400.0          # above any diesel peak: a reading beyond is a sensor fault
 MAX_SPEED_RPM = 1.0e5             # above any piston engine (nodes bound speeds to the configuration)
@@ -235,7 +235,7 @@ class Solver:
         sec_mean = cyl_mean @ self._cyl_to_section + self._section_const        # (S, n_sec)
         # synthesised over the cycle in one product: sections, rubber rings, all stations
         synth_rows = np.concatenate([derived[..., self._synth_cols], theta], axis=-1)
-        hi, lo = extremes(synthesise(np.swapaxes(synth_rows, -1, -2)))
+        hi, lo = extremes(np.swapaxes(synth_rows, -1, -2))
         peaks = np.maximum(hi, lo)
         vibratory = peaks[:, :n_sec]
         sec_peak = np.maximum(hi[:, :n_sec] + sec_mean, lo[:, :n_sec] - sec_mean)

@@ -132,26 +132,34 @@ class SyntheticPressure:
         x = r * (1 - np.cos(alpha_rad)) + l * (1 - np.sqrt(1 - (lam * np.sin(alpha_rad)) ** 2))
         return vc + e.piston_area_m2 * x
 
-    def _unit_curves(self, n_samples: int) -> tuple:
-        """Grid, volume, closed-part masks and the two basis curves (per unit p_ivc, per unit Q)."""
+    def _unit_curves(self, n_samples: int) -> tuple[NDArray, NDArray, float, float]:
+        """The cycle as p = p_int x shape_int + Q x shape_heat (affine in boost and heat), and the
+        IMEP of each shape (bar IMEP per Pa of boost, per J of heat). Cached per grid size."""
         if n_samples in self._cache:
             return self._cache[n_samples]
         c = self.cycle
         deg = crank_grid_deg(n_samples)
         a = np.where(deg >= 360.0, deg - 720.0, deg)          # -360 .. 360, 0 = firing TDC
-        # integrate on a fine grid from IVC to EVO, then sample onto the topic grid
+        # closed part: integrate on a fine grid from IVC to EVO, then sample onto the topic grid
         fine = np.linspace(c.ivc_deg, c.evo_deg, 4001)
         v = self._volume(np.radians(fine))
         xb = 1.0 - np.exp(-c.wiebe_a * np.clip((fine - c.soc_deg) / c.duration_deg, 0, None) ** (c.wiebe_m + 1))
         dq = np.gradient(xb, fine)                             # burnt fraction per deg, unit Q
         integrand = v ** (c.gamma - 1.0) * dq
         cum = np.concatenate([[0.0], np.cumsum(0.5 * (integrand[1:] + integrand[:-1]) * np.diff(fine))])
-        v_ivc = v[0]
-        motored = (v_ivc / v) ** c.gamma                       # per unit p_ivc
+        motored = (v[0] / v) ** c.gamma                        # per unit p_ivc
         fired = (c.gamma - 1.0) * cum / v ** c.gamma           # per joule of heat
         closed = (a >= c.ivc_deg) & (a <= c.evo_deg)
-        out = (deg, a, closed, np.interp(a, fine, motored), np.interp(a, fine, fired),
-               motored[-1], fired[-1], self._volume(np.radians(a)))
+        intake = (a < c.ivc_deg) & (a > -360.0 + 1e-9)            # after the exhaust TDC at -360
+        blow = ~closed & ~intake                               # EVO .. exhaust TDC (incl. a = -360)
+        decay = np.where(blow, np.exp(-((a - c.evo_deg) % 720.0) / c.blowdown_deg), 0.0)
+        # blow-down from p_evo to the back pressure r p_int, then the exhaust stroke at r p_int
+        shape_int = (np.where(closed, np.interp(a, fine, motored), 0.0) + intake
+                     + decay * motored[-1] + np.where(blow, (1.0 - decay) * c.back_pressure_ratio, 0.0))
+        shape_heat = np.where(closed, np.interp(a, fine, fired), 0.0) + decay * fired[-1]
+        imep_int = float(imep_bar(shape_int, self.engine))
+        imep_heat = float(imep_bar(shape_heat, self.engine))
+        out = (shape_int, shape_heat, imep_int, imep_heat)
         self._cache[n_samples] = out
         return out
 
@@ -176,34 +184,11 @@ class SyntheticPressure:
 
     def traces_bar(self, speed_rpm: ArrayLike, load: ArrayLike = 1.0, n_samples: int = 720) -> NDArray:
         speed, load = np.broadcast_arrays(np.asarray(speed_rpm, dtype=float), np.asarray(load, dtype=float))
-        c = self.cycle
-        deg, a, closed, mot, fir, mot_evo, fir_evo, vol = self._unit_curves(n_samples)
-        p_int = self.intake_pressure_bar(speed, load)[..., None] * BAR
-        p_exh = p_int * c.back_pressure_ratio
-        e = self.engine
-        # affine in Q: p = p_int mot + Q fir on the closed part; open part depends on p_evo
-        def cycle_pressure(q: NDArray) -> NDArray:
-            p_closed = p_int * mot + q * fir
-            p_evo = p_int * mot_evo + q * fir_evo
-            after = np.where(a > c.evo_deg, a - c.evo_deg, 0.0)
-            blow = p_exh + (p_evo - p_exh) * np.exp(-after / c.blowdown_deg)
-            exhaust = (a > c.evo_deg) | (a < -360.0 + 1e-9)
-            intake = (a < c.ivc_deg) & ~exhaust
-            return np.where(closed, p_closed, np.where(intake, p_int, blow))
-        # IMEP = (1/Vd) closed integral p dV over the cycle; linear in q
-        dv = np.gradient(vol, np.radians(a))                   # dV/dalpha on the periodic grid
-        dv = np.roll(dv, 0)
-        step = 4.0 * math.pi / n_samples
-        vd = e.piston_area_m2 * e.stroke_m
-        def imep(p: NDArray) -> NDArray:
-            return np.sum(p * dv, axis=-1) * step / vd
-        q0 = np.zeros(speed.shape + (1,))
-        q1 = np.ones(speed.shape + (1,))
-        i0, i1 = imep(cycle_pressure(q0)), imep(cycle_pressure(q1))
-        target = self.target_imep_bar(speed, load) * BAR
-        q = ((target - i0) / (i1 - i0))[..., None]
-        q = np.clip(q, 0.0, None)
-        return cycle_pressure(q) / BAR
+        shape_int, shape_heat, imep_int, imep_heat = self._unit_curves(n_samples)
+        p_int = self.intake_pressure_bar(speed, load) * BAR                    # Pa
+        # the heat that meets the target IMEP (IMEP is linear in boost and heat), never negative
+        heat = np.clip((self.target_imep_bar(speed, load) * BAR - p_int * imep_int) / imep_heat, 0.0, None)
+        return (p_int[..., None] * shape_int + heat[..., None] * shape_heat) / BAR
 
 
 def imep_bar(trace_bar: ArrayLike, engine: Engine) -> NDArray:

@@ -130,11 +130,21 @@ class ViscousSolver:
 
 
 _PHI = np.linspace(0.0, 4.0 * np.pi, N_SYNTHESIS, endpoint=False)
-# Re(X e^{i k phi}) = Re X cos(k phi) - Im X sin(k phi): one real matrix product
-_SYNTH_REAL = np.concatenate([np.cos(np.outer(ORDERS, _PHI)), -np.sin(np.outer(ORDERS, _PHI))])
+_STEP = 4.0 * np.pi / N_SYNTHESIS
 
 
-_SYNTH_REAL32 = _SYNTH_REAL.astype(np.float32)
+def _synthesis_matrix(phi: NDArray) -> NDArray:
+    """Re(X e^{i k phi}) = Re X cos(k phi) - Im X sin(k phi): one real matrix product."""
+    return np.concatenate([np.cos(np.outer(ORDERS, phi)), -np.sin(np.outer(ORDERS, phi))]).astype(np.float32)
+
+
+_SYNTH = _synthesis_matrix(_PHI)
+# one sample before the first and after the last: every interior sample has both neighbours
+_SYNTH_PADDED = _synthesis_matrix(np.concatenate([[-_STEP], _PHI, [4.0 * np.pi]]))
+
+
+def _stack(phasors: NDArray) -> NDArray:
+    return np.concatenate([phasors.real, phasors.imag], axis=-1).astype(np.float32)
 
 
 def synthesise(phasors: NDArray) -> NDArray:
@@ -143,39 +153,38 @@ def synthesise(phasors: NDArray) -> NDArray:
     ``phasors`` has the order axis last. Single precision (relative error ~1e-7, far below
     the 0.1 % of the peak sampling), which halves the cost of the largest product per cycle.
     """
-    stacked = np.concatenate([phasors.real, phasors.imag], axis=-1).astype(np.float32)
-    return stacked @ _SYNTH_REAL32
+    return _stack(phasors) @ _SYNTH
 
 
-def peak_abs(history: NDArray, offset: NDArray | float = 0.0) -> NDArray:
-    """max |y + offset| over the periodic last axis, refined by a parabola through the extremes.
+def peak_abs(phasors: NDArray, offset: NDArray | float = 0.0) -> NDArray:
+    """max |y(phi) + offset| over the cycle of the synthesis of ``phasors`` (..., 24).
 
-    With 360 points (15 per period of order 12) the refined maximum is within 0.1 % of a
-    dense evaluation (0.07 % seen on the paper's engine); the plain sample maximum can be 0.4 % low. ``offset`` is a constant per
-    row (the mean torque of a section): max |y + c| = max(max y + c, max(-y) - c).
+    The maximum of 360 samples (15 per period of order 12) is refined by a parabola through the
+    extreme sample and its neighbours: within 0.1 % of a dense evaluation (0.07 % seen on the
+    paper's engine), where the plain sample maximum can be 0.4 % low. ``offset`` is a constant
+    per row (the mean torque of a section): max |y + c| = max(max y + c, max(-y) - c).
     """
-    hi, lo = extremes(history)
+    hi, lo = extremes(phasors)
     return np.maximum(hi + offset, lo - offset)
 
 
-def extremes(history: NDArray) -> tuple[NDArray, NDArray]:
-    """Refined (max y, max -y) over the periodic last axis, for all rows at once."""
-    n = history.shape[-1]
-    flat = history.reshape(-1)
-    base = np.arange(0, flat.size, n)
-    return (_refined(flat, base, history.argmax(axis=-1).reshape(-1), n, 1.0).reshape(history.shape[:-1]),
-            _refined(flat, base, history.argmin(axis=-1).reshape(-1), n, -1.0).reshape(history.shape[:-1]))
-
-
-def _refined(flat: NDArray, base: NDArray, i: NDArray, n: int, sign: float) -> NDArray:
-    """Parabola through the extreme sample and its periodic neighbours: the vertex value."""
-    y0 = sign * flat[base + i]
-    ym = sign * flat[base + (i - 1) % n]
-    yp = sign * flat[base + (i + 1) % n]
+def extremes(phasors: NDArray) -> tuple[NDArray, NDArray]:
+    """Refined (max y, max -y) over the cycle of the synthesis of ``phasors`` (..., 24), all rows at once."""
+    padded = _stack(phasors) @ _SYNTH_PADDED                     # (..., N + 2)
+    rows = padded.shape[:-1]
+    flat = padded.reshape(-1)
+    width = N_SYNTHESIS + 2
+    inner = padded[..., 1:-1]
+    base = np.arange(0, flat.size, width)
+    centre = np.concatenate([base + 1 + inner.argmax(axis=-1).reshape(-1),
+                             base + 1 + inner.argmin(axis=-1).reshape(-1)])
+    sign = np.repeat(np.array([1.0, -1.0], dtype=np.float32), base.size)
+    y0, ym, yp = sign * flat[centre], sign * flat[centre - 1], sign * flat[centre + 1]
     curv = ym - 2.0 * y0 + yp
     slope = ym - yp
     shift = np.divide(0.5 * slope, curv, out=np.zeros_like(curv), where=curv < 0)   # vertex offset
-    return (y0 - 0.25 * slope * shift).astype(np.float64)
+    vertex = (y0 - 0.25 * slope * shift).astype(np.float64)
+    return vertex[:base.size].reshape(rows), vertex[base.size:].reshape(rows)
 
 
 def synthesis_angles_deg() -> NDArray:
