@@ -180,8 +180,8 @@ def bench_live(cycles_nominal: int = 120, factor: int = 10, repeat: int = 3) -> 
             time.sleep(0.05)
         msg = pressure_message(trace)
         # warm-up
-        for i in range(20):
-            pub_speed.publish(Float64(data=1000.0 + i))
+        for i in range(20):                  # near the measured speeds: no speed step to reject
+            pub_speed.publish(Float64(data=NOMINAL_RPM - 40.0 + i))
             pub_p.publish(msg)
             time.sleep(period)
         time.sleep(0.5)
