@@ -29,14 +29,14 @@ import pytest
 rclpy = pytest.importorskip('rclpy')
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus  # noqa: E402
-from rclpy.context import Context  # noqa: E402
-from rclpy.executors import SingleThreadedExecutor  # noqa: E402
-from rclpy.node import Node  # noqa: E402
 
 from tva_ros import topics as T  # noqa: E402
-from tva_ros.launcher import ExitEvent, NodeSpec, Supervisor  # noqa: E402
+from tva_ros.launcher import ExitEvent  # noqa: E402
 from tva_ros.live import node_specs  # noqa: E402
 from tva_ros.nodes.monitor import GRAPH_PERIOD_S  # noqa: E402
+
+from graph_support import NodeGraph, SpinningNode, by_name, kv, level_of  # noqa: E402
+from graph_support import write_params as params_file  # noqa: E402
 
 START_TIMEOUT_S = 30.0
 STALE_TIMEOUT_S = 1.5            # the monitor's and the solver's default stale_timeout_s
@@ -45,33 +45,17 @@ STALE = DiagnosticStatus.STALE
 OK = DiagnosticStatus.OK
 
 
-def level_of(status) -> bytes:
-    return status.level if isinstance(status.level, bytes) else bytes([status.level])
-
-
-def kv(status) -> dict[str, str]:
-    return {v.key: v.value for v in status.values}
-
-
 def write_params(path: Path, **source: Any) -> Path:
     src = dict(profile='steady', speed_rpm=1800.0, pressure_model='synthetic', load=1.0, time_scale=1.0)
     src.update(source)
-    lines = ['/**:', '  ros__parameters:', "    config: 'rubber'", 'tva_source:', '  ros__parameters:']
-    for k, v in src.items():
-        lines.append(f'    {k}: ' + (repr(v) if isinstance(v, float) else
-                                      ('true' if v is True else 'false' if v is False else
-                                       str(v) if isinstance(v, int) else f"'{v}'")))
-    path.write_text('\n'.join(lines) + '\n')
-    return path
+    return params_file(path, {'config': 'rubber'}, tva_source=src)
 
 
-class Probe:
+class Probe(SpinningNode):
     """Test node in its own Context: /diagnostics statuses by name, alarm, checks, summary, modes."""
 
     def __init__(self) -> None:
-        self.context = Context()
-        rclpy.init(args=[], context=self.context)
-        self.node = Node('tva_fault_probe', context=self.context)
+        super().__init__('tva_fault_probe')
         self.status: dict[str, list[tuple[float, Any]]] = defaultdict(list)
         self.topic: dict[str, list[tuple[float, Any]]] = defaultdict(list)
         self.lock = threading.Lock()
@@ -83,17 +67,6 @@ class Probe:
         # counted by the source's wait_for_subscribers (node_specs counts an observer)
         n.create_subscription(T.message_class(T.PRESSURE.type), T.PRESSURE.name, lambda _m: None,
                               T.qos_profile(T.PRESSURE.qos), raw=True)
-        self.executor = SingleThreadedExecutor(context=self.context)
-        self.executor.add_node(n)
-        self.thread = threading.Thread(target=self._spin, daemon=True)
-        self.thread.start()
-
-    def _spin(self) -> None:
-        try:
-            while self.context.ok():
-                self.executor.spin_once(timeout_sec=0.05)
-        except Exception:
-            pass
 
     def _store(self, name: str, msg: Any) -> None:
         with self.lock:
@@ -116,55 +89,6 @@ class Probe:
     def first_status(self, name: str, cond: Callable[[Any], bool], since: float = 0.0):
         return next(((t, s) for t, s in self.statuses(name, since) if cond(s)), None)
 
-    def close(self) -> None:
-        rclpy.try_shutdown(context=self.context)
-        self.thread.join(timeout=5.0)
-
-
-class Nodes:
-    """Supervisors of node processes, polled while waiting; output collected; stopped at the end."""
-
-    def __init__(self) -> None:
-        self.sups: list[Supervisor] = []
-        self.lines: list[str] = []
-        self._lock = threading.Lock()
-
-    def _out(self, name: str, line: str) -> None:
-        with self._lock:
-            self.lines.append(f'[{name}] {line}')
-
-    def start(self, specs: list[NodeSpec], **kw: Any) -> Supervisor:
-        sup = Supervisor(specs, output=self._out, stop_timeout=10.0, **kw)
-        self.sups.append(sup)
-        sup.start()
-        return sup
-
-    def output(self, last: int = 80) -> str:
-        with self._lock:
-            return '\n'.join(self.lines[-last:])
-
-    def text(self) -> str:
-        with self._lock:
-            return '\n'.join(self.lines)
-
-    def wait(self, cond: Callable[[], Any], timeout: float, what: str, poll: bool = True) -> Any:
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            if poll:
-                for sup in self.sups:
-                    sup.poll()
-            value = cond()
-            if value:
-                return value
-            time.sleep(0.01)
-        raise AssertionError(f'timed out after {timeout:.0f} s waiting for {what}\n--- node output ---\n'
-                             f'{self.output()}')
-
-    def stop(self) -> None:
-        for sup in reversed(self.sups):
-            sup.stop()
-
-
 @pytest.fixture
 def probe():
     p = Probe()
@@ -176,15 +100,11 @@ def probe():
 
 @pytest.fixture
 def nodes():
-    n = Nodes()
+    n = NodeGraph(poll_supervisors=True)
     try:
         yield n
     finally:
         n.stop()
-
-
-def by_name(specs: list[NodeSpec], *names: str) -> list[NodeSpec]:
-    return [s for s in specs if s.name in names]
 
 
 def inputs_level(probe: Probe, level: bytes, since: float = 0.0):

@@ -19,7 +19,6 @@ import re
 import signal
 import subprocess
 import sys
-import threading
 import time
 from collections import Counter, defaultdict
 from pathlib import Path
@@ -30,23 +29,21 @@ import pytest
 
 rclpy = pytest.importorskip('rclpy')
 
-from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus  # noqa: E402
-from rclpy.context import Context  # noqa: E402
-from rclpy.executors import SingleThreadedExecutor  # noqa: E402
+from diagnostic_msgs.msg import DiagnosticStatus  # noqa: E402
 from rclpy.node import Node  # noqa: E402
 from rclpy.parameter import Parameter  # noqa: E402
-from sensor_msgs.msg import JointState  # noqa: E402
-from std_msgs.msg import Float64, Float64MultiArray  # noqa: E402
 
 from tva_ros import topics as T  # noqa: E402
 from tva_ros.analysis import Solver  # noqa: E402
 from tva_ros.config import load_config  # noqa: E402
 from tva_ros.excitation import ORDERS  # noqa: E402
-from tva_ros.launcher import NodeSpec, Supervisor  # noqa: E402
+from tva_ros.launcher import NodeSpec  # noqa: E402
 from tva_ros.live import node_specs  # noqa: E402
 from tva_ros.messages import decode_labelled  # noqa: E402
 from tva_ros.model import roman  # noqa: E402
 from tva_ros.pressure import SyntheticPressure  # noqa: E402
+
+from graph_support import NodeGraph, SpinningNode, by_name, kv, level_of, write_params  # noqa: E402
 
 START_TIMEOUT_S = 30.0      # node processes import rclpy, numpy, scipy and build the model
 STOP_TIMEOUT_S = 10.0
@@ -55,59 +52,19 @@ RTOL = 1e-9
 
 # ----------------------------------------------------------------------------- helpers
 
-def _yaml_value(v: Any) -> str:
-    if isinstance(v, bool):
-        return 'true' if v else 'false'
-    if isinstance(v, float):
-        return repr(v)                        # always with a decimal point: ROS types floats strictly
-    if isinstance(v, int):
-        return str(v)
-    return f"'{v}'"
-
-
-def write_params(path: Path, common: dict[str, Any], **nodes: dict[str, Any]) -> Path:
-    """A ROS 2 parameter file: ``/**`` (common) and one section per node (tva_source, ...)."""
-    lines = ['/**:', '  ros__parameters:'] + [f'    {k}: {_yaml_value(v)}' for k, v in common.items()]
-    for node, params in nodes.items():
-        lines += [f'{node}:', '  ros__parameters:'] + [f'    {k}: {_yaml_value(v)}' for k, v in params.items()]
-    path.write_text('\n'.join(lines) + '\n')
-    return path
-
-
-def level_of(status: DiagnosticStatus) -> bytes:
-    return status.level if isinstance(status.level, bytes) else bytes([status.level])
-
-
 def level_name(level: bytes) -> str:
     return {DiagnosticStatus.OK: 'OK', DiagnosticStatus.WARN: 'WARN', DiagnosticStatus.ERROR: 'ERROR',
             DiagnosticStatus.STALE: 'STALE'}.get(level, repr(level))
 
 
-def kv(status: DiagnosticStatus) -> dict[str, str]:
-    return {v.key: v.value for v in status.values}
-
-
-class Probe:
+class Probe(SpinningNode):
     """A test node in its own Context, spun in a thread; records (monotonic time, msg) per topic."""
 
     def __init__(self, name: str = 'tva_live_probe'):
-        self.context = Context()
-        rclpy.init(args=[], context=self.context)
-        self.node = Node(name, context=self.context)
-        self.executor = SingleThreadedExecutor(context=self.context)
-        self.executor.add_node(self.node)
+        super().__init__(name)
         self.received: dict[str, list[tuple[float, Any]]] = defaultdict(list)
         self.on_message: dict[str, Callable[[float, Any], None]] = {}
         self._extra_nodes: list[Node] = []
-        self._thread = threading.Thread(target=self._spin, name='probe-spin', daemon=True)
-        self._thread.start()
-
-    def _spin(self) -> None:
-        try:
-            while self.context.ok():
-                self.executor.spin_once(timeout_sec=0.05)
-        except Exception:               # context shut down while spinning
-            pass
 
     def listen(self, topic: T.Topic, node: Node | None = None, key: str | None = None,
                raw: bool = False) -> list[tuple[float, Any]]:
@@ -132,66 +89,11 @@ class Probe:
         self.executor.add_node(node)
         return node
 
-    def close(self) -> None:
-        rclpy.try_shutdown(context=self.context)
-        self._thread.join(timeout=5.0)
 
 
-class Graph:
-    """Node processes under Supervisors; output of every node collected; always stopped by stop()."""
-
-    def __init__(self) -> None:
-        self.sups: list[Supervisor] = []
-        self.lines: list[str] = []
-        self._lock = threading.Lock()
-
-    def _out(self, name: str, line: str) -> None:
-        with self._lock:
-            self.lines.append(f'[{name}] {line}')
-
-    def start(self, specs: list[NodeSpec]) -> Supervisor:
-        sup = Supervisor(specs, output=self._out, stop_timeout=STOP_TIMEOUT_S)
-        self.sups.append(sup)
-        sup.start()
-        return sup
-
-    def output(self, last: int = 60) -> str:
-        with self._lock:
-            return '\n'.join(self.lines[-last:])
-
-    def check_running(self) -> None:
-        for sup in self.sups:
-            for child in sup._children:
-                code = None if child.proc is None else child.proc.poll()
-                if code is not None:
-                    raise AssertionError(f'node {child.spec.name} exited with code {code}:\n{self.output()}')
-
-    def wait(self, cond: Callable[[], Any], timeout: float, what: str) -> Any:
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            value = cond()
-            if value:
-                return value
-            self.check_running()
-            time.sleep(0.02)
-        raise AssertionError(f'timed out after {timeout:.0f} s waiting for {what}\n--- node output ---\n'
-                             f'{self.output()}')
-
-    def stop(self, sig: int = signal.SIGINT) -> list[int]:
-        codes = []
-        for sup in reversed(self.sups):            # source first: no inputs while the others stop
-            codes.append(sup.stop(sig))
-        return codes
-
-    def exit_codes(self) -> dict[str, int | None]:
-        return {c.spec.name: (None if c.proc is None else c.proc.returncode) for s in self.sups for c in s._children}
 
 
-def by_name(specs: list[NodeSpec], *names: str) -> list[NodeSpec]:
-    return [s for s in specs if s.name in names]
-
-
-def start_staged(graph: Graph, probe: Probe, specs: list[NodeSpec]) -> float:
+def start_staged(graph: NodeGraph, probe: Probe, specs: list[NodeSpec]) -> float:
     """Every node but the source first (solver, monitor, recorder); the source once solver and monitor
     answer. The probe subscribes to the pressure (raw: cheap) as the observer node_specs counts in the
     source's ``wait_for_subscribers``: the source holds engine time at 0 until the probe matched it too,
@@ -228,7 +130,7 @@ def probe():
 
 @pytest.fixture
 def graph():
-    g = Graph()
+    g = NodeGraph(stop_timeout_s=STOP_TIMEOUT_S)
     try:
         yield g
     finally:
@@ -518,7 +420,7 @@ def test_invalid_parameters_exit_nonzero():
     assert 'samples_per_cycle' in out['source']
 
 
-def _set_film(probe: Probe, graph: Graph, value: float):
+def _set_film(probe: Probe, graph: NodeGraph, value: float):
     from rclpy.parameter_client import AsyncParameterClient
     client = AsyncParameterClient(probe.node, 'tva_solver')
     assert client.wait_for_services(timeout_sec=START_TIMEOUT_S), 'tva_solver parameter services'

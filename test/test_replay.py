@@ -14,7 +14,6 @@ import os
 import signal
 import subprocess
 import sys
-import threading
 import time
 from collections import defaultdict
 from pathlib import Path
@@ -25,9 +24,6 @@ import pytest
 
 rclpy = pytest.importorskip('rclpy')
 
-from rclpy.context import Context  # noqa: E402
-from rclpy.executors import SingleThreadedExecutor  # noqa: E402
-from rclpy.node import Node  # noqa: E402
 
 from tva_ros import cli  # noqa: E402
 from tva_ros.analysis import Solver  # noqa: E402
@@ -36,6 +32,8 @@ from tva_ros.messages import decode_pressure  # noqa: E402
 from tva_ros import topics as T  # noqa: E402
 from tva_ros.bag import open_bag  # noqa: E402
 from tva_ros.replay import replay  # noqa: E402
+
+from graph_support import SpinningNode  # noqa: E402
 
 START_TIMEOUT_S = 30.0
 STOP_TIMEOUT_S = 10.0
@@ -74,25 +72,12 @@ def recorded(sample_bag):
     return out
 
 
-class Probe:
+class Probe(SpinningNode):
     """A test node in its own Context, spun in a thread; (monotonic time, msg) per topic."""
 
     def __init__(self, name: str = 'tva_replay_probe'):
-        self.context = Context()
-        rclpy.init(args=[], context=self.context)
-        self.node = Node(name, context=self.context)
-        self.executor = SingleThreadedExecutor(context=self.context)
-        self.executor.add_node(self.node)
+        super().__init__(name)
         self.received: dict[str, list[tuple[float, Any]]] = defaultdict(list)
-        self._thread = threading.Thread(target=self._spin, daemon=True)
-        self._thread.start()
-
-    def _spin(self) -> None:
-        try:
-            while self.context.ok():
-                self.executor.spin_once(timeout_sec=0.05)
-        except Exception:            # context shut down while spinning
-            pass
 
     def listen(self, topic: T.Topic, depth: int | None = None, raw: bool = False) -> list[tuple[float, Any]]:
         """Subscribe with the topic's contract QoS (deeper queue if given); the list it fills."""
@@ -101,10 +86,6 @@ class Probe:
         self.node.create_subscription(T.message_class(topic.type), topic.name,
                                       lambda msg, s=store: s.append((time.monotonic(), msg)), profile, raw=raw)
         return store
-
-    def close(self) -> None:
-        rclpy.try_shutdown(context=self.context)
-        self._thread.join(timeout=5.0)
 
 
 def wait_for(cond: Callable[[], Any], timeout: float, what: str, proc: subprocess.Popen | None = None) -> Any:

@@ -25,7 +25,6 @@ import math
 import os
 import random
 import re
-import signal
 import statistics
 import sys
 import tempfile
@@ -292,7 +291,7 @@ def run_soak(engine_s: float, time_scale: float, workdir: Path, record: bool = F
         deadline = t_run + engine_s / time_scale
         while time.monotonic() < deadline:
             for sup in sups:
-                assert sup.poll(), f'a node exited during the soak:\n' + '\n'.join(lines[-40:])
+                assert sup.poll(), 'a node exited during the soak:\n' + '\n'.join(lines[-40:])
             time.sleep(0.1)
         source_stopping.set()
         res.wall_s = time.monotonic() - t_run

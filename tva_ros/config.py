@@ -210,22 +210,26 @@ def load_config(path_or_variant: str | Path) -> EngineConfig:
         path = shipped_config_path(text_path)
     else:
         path = Path(text_path)
-    try:
-        text = path.read_text(encoding='utf-8')
-    except FileNotFoundError:
-        raise ConfigError(f'{path}: file not found') from None
-    except OSError as exc:
-        raise ConfigError(f'{path}: cannot read: {exc.strerror}') from None
-    except UnicodeDecodeError as exc:
-        raise ConfigError(f'{path}: not a UTF-8 text file, so not YAML: {exc.reason} at byte {exc.start}') from None
-    try:
-        data = yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        raise ConfigError(f'{path}: not valid YAML: {exc}') from None
-    cfg = parse_config(data, source=str(path))
+    cfg = parse_config(read_yaml(path, ConfigError), source=str(path))
     if text_path in VARIANTS:
         cfg = replace(cfg, variant=text_path)
     return cfg
+
+
+def read_yaml(path: Path, error: type[Exception]) -> Any:
+    """Safe-load a YAML file; ``error`` names the file and the problem (missing, unreadable, not YAML)."""
+    try:
+        text = path.read_text(encoding='utf-8')
+    except FileNotFoundError:
+        raise error(f'{path}: file not found') from None
+    except OSError as exc:
+        raise error(f'{path}: cannot read: {exc.strerror}') from None
+    except UnicodeDecodeError as exc:
+        raise error(f'{path}: not a UTF-8 text file, so not YAML: {exc.reason} at byte {exc.start}') from None
+    try:
+        return yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        raise error(f'{path}: not valid YAML: {exc}') from None
 
 
 class _Reader:

@@ -230,19 +230,9 @@ def parse_schedule(data: Any, source: str = '<schedule>') -> Schedule:
 
 def load_schedule(path: str | Path) -> Schedule:
     """Read and validate a schedule YAML file (``yaml.safe_load``)."""
-    import yaml
+    from .config import read_yaml
     path = Path(path)
-    try:
-        text = path.read_text(encoding='utf-8')
-    except FileNotFoundError:
-        raise ScheduleError(f'{path}: file not found') from None
-    except OSError as exc:
-        raise ScheduleError(f'{path}: cannot read: {exc.strerror}') from None
-    try:
-        data = yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        raise ScheduleError(f'{path}: not valid YAML: {exc}') from None
-    return parse_schedule(data, source=str(path))
+    return parse_schedule(read_yaml(path, ScheduleError), source=str(path))
 
 
 def resolve_schedule_path(name: str | Path) -> Path:

@@ -40,8 +40,7 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.signals import SignalHandlerOptions
 from rosgraph_msgs.msg import Clock
-import numpy as np
-from std_msgs.msg import Float64, Float64MultiArray
+from std_msgs.msg import Float64
 
 from .. import topics
 from ..config import ConfigError, load_config
