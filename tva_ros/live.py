@@ -18,6 +18,7 @@ from .launcher import NodeSpec, Supervisor
 
 NODES = ('solver', 'monitor', 'source')          # the source last: the others are up when data flows
 LEVEL_NAMES = {0: 'OK', 1: 'WARN', 2: 'ERROR', 3: 'STALE'}
+SIM_TIME_LIMIT_S = 1e8      # stamps below are sim (engine) time, above wall-clock epoch time
 
 
 def shipped_params(name: str) -> Path:
@@ -96,18 +97,25 @@ class Observer:
         self.node.create_subscription(Float64MultiArray, T.AMPLITUDE.name, self._on_amplitude,
                                       T.qos_profile(T.AMPLITUDE.qos))
         self.node.create_subscription(DiagnosticStatus, T.ALARM.name, self._on_alarm, T.qos_profile(T.ALARM.qos))
-        # counted by the source's wait_for_subscribers, so the run starts once the observer listens
-        self.node.create_subscription(Float64MultiArray, T.PRESSURE.name, lambda _raw: None,
-                                      T.qos_profile(T.PRESSURE.qos), raw=True)
+        # counted by the source's wait_for_subscribers: created once the observer has discovered
+        # the solver's and the monitor's publishers, so the run starts when it can see all of it
+        self._counted = False
+        self._pressure_args = (Float64MultiArray, T.PRESSURE.name, lambda _raw: None, T.qos_profile(T.PRESSURE.qos))
         self.executor = SingleThreadedExecutor(context=self.context)
         self.executor.add_node(self.node)
         self.thread = threading.Thread(target=self._spin, daemon=True)
         self.thread.start()
 
     def _spin(self) -> None:
+        from . import topics as T
         try:
             while self.context.ok():
                 self.executor.spin_once(timeout_sec=0.1)
+                if not self._counted and self.node.count_publishers(T.SUMMARY.name) \
+                        and self.node.count_publishers(T.ALARM.name):
+                    time.sleep(0.3)                    # let the matching finish on both sides
+                    self.node.create_subscription(*self._pressure_args, raw=True)
+                    self._counted = True
         except Exception:          # context shut down while spinning
             pass
 
@@ -116,7 +124,8 @@ class Observer:
         stamp = msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
         log = self.log
         if log.first_stamp is None:
-            log.first_stamp = stamp
+            # sim time is engine time from the start of the run; wall time counts from the first cycle
+            log.first_stamp = 0.0 if stamp < SIM_TIME_LIMIT_S else stamp
         log.engine_s = stamp - log.first_stamp
         log.cycles += 1
         log.latest = values
