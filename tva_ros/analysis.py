@@ -13,7 +13,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from . import loads
 from .config import EngineConfig
-from .excitation import MIN_SAMPLES, ORDERS, ExcitationOperator, Kinematics
+from .excitation import MIN_SAMPLES, ORDERS, ExcitationOperator
 from .limits import Check
 from .model import CriticalSpeed, Mode, TorsionalModel
 from .pressure import PressureModel
@@ -67,21 +67,6 @@ class Results:
         return np.degrees(np.angle(self.theta))
 
     @property
-    def elastic_theta(self) -> NDArray:
-        """Amplitudes relative to the rigid-body motion (the inertia-weighted mean angle).
-
-        The order-amplitude limit concerns the shaft's vibration, not the cyclic speed
-        irregularity of the whole shaft line that dominates low orders at low speed.
-        """
-        inertia = self.config_inertia
-        rigid = (self.theta * inertia).sum(axis=-1, keepdims=True) / inertia.sum()
-        return self.theta - rigid
-
-    @property
-    def config_inertia(self) -> NDArray:
-        return np.array([s.inertia_kgm2 for s in self.config.stations])
-
-    @property
     def station_names(self) -> tuple[str, ...]:
         return self.config.station_names
 
@@ -119,7 +104,6 @@ class Solver:
     def __init__(self, config: EngineConfig):
         self.config = config
         self.model = TorsionalModel(config)
-        self.kinematics = Kinematics(config.engine)
         self.excitation = ExcitationOperator(config.engine, self.model.cylinder_station, self.model.n_stations)
         if not self.model.viscous:
             self.modal = ModalSolver(self.model)

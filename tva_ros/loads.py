@@ -36,17 +36,6 @@ def stations_ahead(config: EngineConfig, section: Section) -> list[int]:
     return [config.index(n) for n in seen]
 
 
-def mean_station_torque(config: EngineConfig, cylinder_mean_Nm: NDArray) -> NDArray:
-    """Constant torque applied at each station (..., n_stations): cylinders minus gear train."""
-    t = np.zeros(cylinder_mean_Nm.shape[:-1] + (len(config.stations),))
-    for j, s in enumerate(config.stations):
-        if s.cylinder is not None:
-            t[..., j] = cylinder_mean_Nm[..., s.cylinder - 1]
-    if config.gear_train_station is not None:
-        t[..., config.index(config.gear_train_station)] -= config.engine.gear_train_torque_Nm
-    return t
-
-
 def relative_angle(config: EngineConfig, elem: RubberElement | ViscousElement, theta: NDArray) -> NDArray:
     """theta_ring - theta_hub per order (..., 24)."""
     return theta[..., config.index(elem.rear)] - theta[..., config.index(elem.front)]

@@ -156,20 +156,14 @@ def synthesise(phasors: NDArray) -> NDArray:
     return _stack(phasors) @ _SYNTH
 
 
-def peak_abs(phasors: NDArray, offset: NDArray | float = 0.0) -> NDArray:
-    """max |y(phi) + offset| over the cycle of the synthesis of ``phasors`` (..., 24).
+def extremes(phasors: NDArray) -> tuple[NDArray, NDArray]:
+    """Refined (max y, max -y) over the cycle of the synthesis of ``phasors`` (..., 24), all rows at once.
 
     The maximum of 360 samples (15 per period of order 12) is refined by a parabola through the
     extreme sample and its neighbours: within 0.1 % of a dense evaluation (0.07 % seen on the
-    paper's engine), where the plain sample maximum can be 0.4 % low. ``offset`` is a constant
-    per row (the mean torque of a section): max |y + c| = max(max y + c, max(-y) - c).
+    paper's engine), where the plain sample maximum can be 0.4 % low. With a constant offset c
+    per row (a section's mean torque): max |y + c| = max(max y + c, max(-y) - c).
     """
-    hi, lo = extremes(phasors)
-    return np.maximum(hi + offset, lo - offset)
-
-
-def extremes(phasors: NDArray) -> tuple[NDArray, NDArray]:
-    """Refined (max y, max -y) over the cycle of the synthesis of ``phasors`` (..., 24), all rows at once."""
     padded = _stack(phasors) @ _SYNTH_PADDED                     # (..., N + 2)
     rows = padded.shape[:-1]
     flat = padded.reshape(-1)
