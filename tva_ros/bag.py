@@ -811,7 +811,6 @@ def open_bag(path: Path | str) -> BagReader:
         # metadata.yaml missing, unusable or not listing every file (recorder killed while a
         # split was open): read the storage files one by one, streaming damaged MCAPs.
         parts: list[_Part] = []
-        skipped = False
         for file in files:
             try:
                 parts.append(_open_part(file))
@@ -819,10 +818,11 @@ def open_bag(path: Path | str) -> BagReader:
                 if len(files) == 1:
                     raise
                 warnings.warn(f'{file}: {_STREAM_WARNING}: skipped, nothing complete ({exc})', stacklevel=2)
-                skipped = True
         if not parts:
             raise BagError(f'{path}: no readable bag file in {[f.name for f in files]}')
-        return BagReader(path, parts, truncated=skipped)
+        # a bag directory whose metadata.yaml is missing or incomplete was cut short (for example
+        # killed between closing a split and writing the metadata), even if every file is whole
+        return BagReader(path, parts, truncated=True)
     if path.suffix not in ('.mcap', '.db3'):
         raise BagError(f'{path}: unknown bag format {path.suffix!r} (expected a directory, .mcap or .db3)')
     return BagReader(path, [_open_part(path)])
