@@ -314,6 +314,7 @@ def test_replay_rate_changes_wall_duration(sample_bag, recorded, probe, discover
     probe.listen(T.CLOCK)                    # a subscriber on every topic: replay starts at once
     durations = {}
     for rate in (1.0, 4.0):
+        time.sleep(0.5)                      # messages of the previous run still in flight arrive first
         speeds.clear()
         t0 = time.monotonic()
         counts = replay(sample_bag, rate=rate, start_s=start, topics=[T.SPEED.name], quiet=True)
