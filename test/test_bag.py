@@ -228,9 +228,15 @@ def test_error_corrupt_chunk(tmp_path: Path, where: str) -> None:
     write_sample(tmp_path / 'c', n=20)
     path = tmp_path / 'c' / 'c_0.mcap'
     data = bytearray(path.read_bytes())
-    # zstd: break the compressed chunk's frame; index: garble the message records' layout
-    off = data.index(b'\x28\xb5\x2f\xfd') if where == 'zstd' else 400
-    data[off:off + 64] = b'\xff' * 64
+    # zstd: break the compressed chunk's frame; index: garble the chunk's layout fields (its
+    # uncompressed size and CRC, just before the compression name). A fixed byte offset hit a
+    # different record from run to run (zstd output varies with the CDR padding bytes).
+    if where == 'zstd':
+        off = data.index(b'\x28\xb5\x2f\xfd')
+        data[off:off + 64] = b'\xff' * 64
+    else:
+        off = data.index(b'\x04\x00\x00\x00zstd') - 12
+        data[off:off + 12] = b'\xff' * 12
     path.write_bytes(bytes(data))
     with pytest.raises(BagError, match=r'c_0.mcap: corrupt bag data'):
         with open_bag(path) as r:
