@@ -86,18 +86,14 @@ def summary_values(msg) -> dict[str, float]:
     return {n: float(v) for n, v in zip(msg.name, msg.position) if n != 'solve_time_ms'}
 
 
-#: /tva/section_torque column of the vibratory peak (max |T - mean| over the cycle). The working
-#: tree changed it from the plain sample maximum to the parabola-refined one (tva_ros/analysis.py,
-#: uncommitted) after bags/sample_runup was recorded: the two differ by up to about 0.5 % (measured 0.51 %).
-VIBRATORY = 2
-VIBRATORY_STALE_RTOL = 1e-2
+VIBRATORY = 2       # /tva/section_torque column of the vibratory peak (max |T - mean| over the cycle)
 
 
 def assert_same_outputs(result_bag: Path, recorded_bag: Path, config: str = 'rubber') -> int:
     """Amplitudes, section torques and summaries of two bags: same count, labels, values (1e-9 rel).
 
-    The vibratory-peak column of the section torques is compared with the recording to 1 %
-    only (see VIBRATORY), and to 1e-9 with Solver.solve of the recorded inputs (current code).
+    The vibratory-peak column of the section torques is also compared with Solver.solve of the
+    recorded inputs.
     """
     n = None
     for topic in (AMPLITUDE, SECTION):
@@ -107,11 +103,7 @@ def assert_same_outputs(result_bag: Path, recorded_bag: Path, config: str = 'rub
             assert labels(g) == labels(w), f'{topic}[{i}] labels'
             if topic == SECTION:
                 assert labels(g)[1] == 'quantity:peak,mean,vibratory_peak'
-                rel_close(array_of(g)[:, :VIBRATORY], array_of(w)[:, :VIBRATORY], f'{topic}[{i}] peak, mean')
-                rel_close(array_of(g)[:, VIBRATORY], array_of(w)[:, VIBRATORY], f'{topic}[{i}] vibratory_peak',
-                          rtol=VIBRATORY_STALE_RTOL)
-            else:
-                rel_close(array_of(g), array_of(w), f'{topic}[{i}]')
+            rel_close(array_of(g), array_of(w), f'{topic}[{i}]')
         n = len(got)
     _, speeds, pressures = bag_inputs(recorded_bag)
     r = Solver(load_config(config)).solve(speeds[:n], np.stack(pressures[:n]))

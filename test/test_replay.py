@@ -39,12 +39,7 @@ START_TIMEOUT_S = 30.0
 STOP_TIMEOUT_S = 10.0
 RTOL = 1e-9
 SAMPLE_CYCLES = 229
-#: /tva/section_torque column of the vibratory peak: the working tree changed it from the plain
-#: sample maximum to the parabola-refined one (tva_ros/analysis.py, uncommitted) after
-#: bags/sample_runup was recorded; the two differ by up to about 0.5 %. Compared with the recording to
-#: 1 %, and to 1e-9 with Solver.solve of the recorded inputs.
-VIBRATORY = 2
-VIBRATORY_STALE_RTOL = 1e-2
+VIBRATORY = 2       # /tva/section_torque column of the vibratory peak (max |T - mean| over the cycle)
 INPUTS = [T.SPEED.name, T.PRESSURE.name]
 
 
@@ -217,9 +212,7 @@ def test_live_equals_replay(sample_bag, recorded, probe, solver_proc, discovery)
         assert [d.label for d in a.layout.dim] == [d.label for d in la.layout.dim]
         rel_close(array_of(a), array_of(la), f'order amplitude at {speed:.1f} r/min')
         assert [d.label for d in sec.layout.dim][1] == 'quantity:peak,mean,vibratory_peak'
-        rel_close(array_of(sec)[:, :VIBRATORY], array_of(lsec)[:, :VIBRATORY], f'section torque at {speed:.1f} r/min')
-        rel_close(array_of(sec)[:, VIBRATORY], array_of(lsec)[:, VIBRATORY],
-                  f'vibratory peak vs recording at {speed:.1f} r/min', rtol=VIBRATORY_STALE_RTOL)
+        rel_close(array_of(sec), array_of(lsec), f'section torque at {speed:.1f} r/min')
         rel_close(array_of(sec)[:, VIBRATORY], recorded['vibratory'][speed],
                   f'vibratory peak vs Solver.solve at {speed:.1f} r/min')
         stamp_err.append((stamp_ns(s.header.stamp) - stamp_ns(ls.header.stamp)) * 1e-9)

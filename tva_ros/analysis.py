@@ -117,19 +117,22 @@ class Solver:
         self._sections = [(name, loads.section_stiffness(config, sec), config.index(sec.front),
                            config.index(sec.rear), loads.stations_ahead(config, sec))
                           for name, sec in config.sections.items()]
-        self._dampers = list(config.dampers)
         self._rubber = list(config.rubber_elements)
+        self._films = list(config.viscous_elements)
         n = self.model.n_stations
         eye = np.eye(n)
-        rows = []
-        for _, k, a, b, _ in self._sections:                       # transmitted torque phasors
-            rows.append(k * (eye[a] - eye[b]))
-        for e in self._dampers:                                    # theta_ring - theta_hub
-            rows.append(eye[config.index(e.rear)] - eye[config.index(e.front)])
+        # One product theta @ derive gives every derived phasor; its columns, in this order:
+        # section torques, rubber relative angles, the stations themselves (all three
+        # synthesised over the cycle, so one slice), film relative angles, the elastic angle
+        cols = [k * (eye[a] - eye[b]) for _, k, a, b, _ in self._sections]
+        cols += [eye[config.index(e.rear)] - eye[config.index(e.front)] for e in self._rubber]
+        cols += list(eye)
+        cols += [eye[config.index(e.rear)] - eye[config.index(e.front)] for e in self._films]
         inertia = self.model.inertia
-        rows.append(eye[self._measurement] - inertia / inertia.sum())   # elastic angle
-        self._derive = np.array(rows).T                            # theta @ derive -> (.., 24, rows)
-        n_sec = len(self._sections)
+        cols.append(eye[self._measurement] - inertia / inertia.sum())
+        self._derive = np.array(cols).T                            # theta @ derive -> (.., 24, cols)
+        n_sec, n_rub = len(self._sections), len(self._rubber)
+        self._n_synth = n_sec + n_rub + n
         # mean torque of each section: cylinders ahead of it, less the gear train if ahead
         self._cyl_to_section = np.zeros((config.engine.cylinders, n_sec))
         self._section_const = np.zeros(n_sec)
@@ -138,12 +141,10 @@ class Solver:
                 self._cyl_to_section[q - 1, i] = float(j in ahead)
             if config.gear_train_station is not None and config.index(config.gear_train_station) in ahead:
                 self._section_const[i] = -config.engine.gear_train_torque_Nm
-        self._damper_cols = n_sec + np.arange(len(self._dampers))
-        self._rubber_cols = np.array([n_sec + self._dampers.index(e) for e in self._rubber], dtype=int)
-        self._rubber_idx = np.array([self._dampers.index(e) for e in self._rubber], dtype=int)
         self._rubber_power = np.array([0.5 * e.loss_factor * e.stiffness_Nm_per_rad for e in self._rubber])
         self._rubber_stress = np.array([e.stiffness_Nm_per_rad / e.shear_section_modulus_m3 for e in self._rubber])
-        self._synth_cols = np.concatenate([np.arange(n_sec), self._rubber_cols]).astype(int)
+        self._rubber_deform = [(i, loads.deformation_per_stress(e)) for i, e in enumerate(self._rubber)
+                               if loads.deformation_per_stress(e) is not None]
         self._crank_stations = self.excitation.stations
         self._const_cache: dict[tuple[float, int], NDArray] = {}
 
@@ -194,14 +195,20 @@ class Solver:
     def _solve(self, speed: NDArray, p: NDArray) -> Results:
         """Validated speeds (S,) and pressures (S, n_cyl or 1, N)."""
         omega = speed * (2 * math.pi / 60.0)
+        film = None
         if self.modal is not None:
             mean, harm = self.excitation.orders(p, omega)        # (S, n_cyl), (S, n_cyl, 24)
-            theta = self.modal.solve_at(omega, np.swapaxes(harm, 1, 2), self._crank_stations)
+            if isinstance(self.modal, ViscousSolver):
+                film = self.modal.film_at_orders(omega)          # shared with the damper power
+                theta = self.modal.solve_at(omega, np.swapaxes(harm, 1, 2), self._crank_stations, film)
+            else:
+                theta = self.modal.solve_at(omega, np.swapaxes(harm, 1, 2), self._crank_stations)
         else:
             mean, exc = self.excitation(p, omega)                # (S, n_cyl), (S, 24, n_st)
             theta = solve_orders(self.model, omega, exc)
-        mean = np.broadcast_to(mean, (speed.shape[0], self.config.engine.cylinders))
-        return self._loads(speed, omega, theta, mean)
+        if mean.shape[-1] != self.config.engine.cylinders:      # one trace for all cylinders
+            mean = np.broadcast_to(mean, (speed.shape[0], self.config.engine.cylinders))
+        return self._loads(speed, omega, theta, mean, film)
 
     def sweep(self, speeds_rpm: ArrayLike, pressure: PressureModel, load: float = 1.0,
               n_samples: int = 720) -> Results:
@@ -212,57 +219,57 @@ class Solver:
         return self._solve(speeds, trace)          # one FFT per speed, phased per cylinder
 
     # ---------------------------------------------------------------- loads and limits
-    def _loads(self, speed: NDArray, omega: NDArray, theta: NDArray, cyl_mean: NDArray) -> Results:
-        cfg = self.config
-        n_sec = len(self._sections)
-        derived = theta @ self._derive                             # (S, 24, rows)
+    def _loads(self, speed: NDArray, omega: NDArray, theta: NDArray, cyl_mean: NDArray,
+               film: tuple[NDArray, NDArray] | None = None) -> Results:
+        """Loads of S solved cycles; ``film``: (k, c) (S, 24) of a single viscous film, if known."""
+        n_sec, n_rub = len(self._sections), len(self._rubber)
+        derived = theta @ self._derive                             # (S, 24, cols)
         sec_mean = cyl_mean @ self._cyl_to_section + self._section_const        # (S, n_sec)
-        # synthesised over the cycle in one product: sections, rubber rings, all stations
-        synth_rows = np.concatenate([derived[..., self._synth_cols], theta], axis=-1)
-        hi, lo = extremes(np.swapaxes(synth_rows, -1, -2))
+        # sections, rubber rings and all stations synthesised over the cycle in one product
+        hi, lo = extremes(np.swapaxes(derived[..., :self._n_synth], -1, -2))
         peaks = np.maximum(hi, lo)
-        vibratory = peaks[:, :n_sec]
         sec_peak = np.maximum(hi[:, :n_sec] + sec_mean, lo[:, :n_sec] - sec_mean)
-        sections = {name: SectionLoad(derived[..., i], sec_mean[:, i], sec_peak[:, i], vibratory[:, i])
+        sections = {name: SectionLoad(derived[..., i], sec_mean[:, i], sec_peak[:, i], peaks[:, i])
                     for i, (name, *_) in enumerate(self._sections)}
         power, perm, shear, deform = {}, {}, {}, {}
-        if self._dampers:
-            rel = derived[..., self._damper_cols]                  # (S, 24, n_damp)
-            rel2 = rel.real ** 2 + rel.imag ** 2
-            w = omega[:, None] * ORDERS                            # (S, 24)
-            p_rub = (rel2[..., self._rubber_idx] * w[..., None]).sum(axis=1) * self._rubber_power
-            stress = peaks[:, n_sec:n_sec + len(self._rubber)] * self._rubber_stress
+        if self._rubber:
+            rel = derived[..., n_sec:n_sec + n_rub]                # (S, 24, n_rub)
+            # cycle-mean power 1/2 d k Omega_n |rel_n|^2, summed over the orders
+            p_rub = (ORDERS @ (rel.real ** 2 + rel.imag ** 2)) * (omega[:, None] * self._rubber_power)
+            stress = peaks[:, n_sec:n_sec + n_rub] * self._rubber_stress
             for i, elem in enumerate(self._rubber):
                 power[elem.name] = p_rub[:, i]
-                perm[elem.name] = np.full_like(speed, elem.permissible_power_W)
+                perm[elem.name] = self._const(elem.permissible_power_W, speed.shape[0])
                 shear[elem.name] = stress[:, i]
-                d = loads.rubber_deformation_pct(elem, stress[:, i])
-                if d is not None:
-                    deform[elem.name] = d
-            for i, elem in enumerate(self._dampers):
-                if elem.name not in power:                         # viscous film
-                    power[elem.name] = loads.damper_power_from_relative(elem, rel[..., i], omega)
-                    perm[elem.name] = loads.permissible_power(elem, speed)
-        overall = np.degrees(peaks[:, n_sec + len(self._rubber):])
-        elastic = derived[..., -1]
-        elastic_meas = np.degrees(np.sqrt((elastic.real ** 2 + elastic.imag ** 2).max(axis=-1)))
-        res = Results(cfg, speed, theta, cyl_mean, sections, power, perm, shear, deform, overall)
+            for i, factor in self._rubber_deform:
+                deform[self._rubber[i].name] = stress[:, i] * factor
+        for i, elem in enumerate(self._films):
+            rel = derived[..., self._n_synth + i]
+            damping = film[1] if film is not None else None
+            power[elem.name] = loads.damper_power_from_relative(elem, rel, omega, damping)
+            perm[elem.name] = loads.permissible_power(elem, speed)
+        overall = np.degrees(peaks[:, n_sec + n_rub:])
+        elastic_meas = np.degrees(np.abs(derived[..., -1]).max(axis=-1))
+        res = Results(self.config, speed, theta, cyl_mean, sections, power, perm, shear, deform, overall)
         res.checks.extend(self._checks(res, elastic_meas))
         return res
+
+    def _const(self, v: float, size: int) -> NDArray:
+        """A constant over the speeds; shared read-only arrays (a cycle builds many)."""
+        arr = self._const_cache.get((v, size))
+        if arr is None:
+            arr = np.full(size, v)
+            arr.flags.writeable = False
+            if len(self._const_cache) < 64:
+                self._const_cache[(v, size)] = arr
+        return arr
 
     def _checks(self, r: Results, elastic_meas_deg: NDArray) -> list[Check]:
         lim = self.config.limits
         size = r.speed_rpm.shape[0]
 
         def const(v: float) -> NDArray:
-            """A constant limit over the speeds; shared read-only arrays (a cycle builds many)."""
-            arr = self._const_cache.get((v, size))
-            if arr is None:
-                arr = np.full(size, v)
-                arr.flags.writeable = False
-                if len(self._const_cache) < 64:
-                    self._const_cache[(v, size)] = arr
-            return arr
+            return self._const(v, size)
         out = [
             Check('front_end_torque', 'Nm', r.sections['front_end'].peak_Nm,
                   const(lim.front_end_torque_Nm.warn), const(lim.front_end_torque_Nm.error)),

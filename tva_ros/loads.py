@@ -11,7 +11,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from .config import EngineConfig, RubberElement, Section, Shaft, ViscousElement
 from .excitation import ORDERS
-from .model import viscous_film_properties
+from .model import FilmLaw
 
 
 def section_stiffness(config: EngineConfig, section: Section) -> float:
@@ -48,12 +48,15 @@ def damper_power(config: EngineConfig, elem: RubberElement | ViscousElement, the
 
 
 def damper_power_from_relative(elem: RubberElement | ViscousElement, relative: NDArray,
-                               omega_rad_s: ArrayLike) -> NDArray:
-    """Damper power (W) from the relative angle phasors (..., 24) of ring and hub."""
+                               omega_rad_s: ArrayLike, damping_Nms_per_rad: NDArray | None = None) -> NDArray:
+    """Damper power (W) from the relative angle phasors (..., 24) of ring and hub.
+
+    ``damping_Nms_per_rad``: the film's c at the order frequencies (..., 24), if already known.
+    """
     w = np.asarray(omega_rad_s, dtype=float)[..., None] * ORDERS
     rel2 = relative.real ** 2 + relative.imag ** 2
     if isinstance(elem, ViscousElement):
-        _, c = viscous_film_properties(elem, w / (2 * math.pi))
+        c = FilmLaw.of(elem)(w / (2 * math.pi))[1] if damping_Nms_per_rad is None else damping_Nms_per_rad
         return (0.5 * c * w ** 2 * rel2).sum(axis=-1)
     return (0.5 * elem.loss_factor * elem.stiffness_Nm_per_rad * w * rel2).sum(axis=-1)
 
@@ -73,9 +76,14 @@ def rubber_shear_stress(elem: RubberElement, relative_peak_rad: NDArray) -> NDAr
     return relative_peak_rad * elem.stiffness_Nm_per_rad / elem.shear_section_modulus_m3
 
 
-def rubber_deformation_pct(elem: RubberElement, shear_stress_Pa: NDArray) -> NDArray | None:
-    """Shear deformation (%): tau W / k x R / e x 100; None without the ring's geometry."""
+def deformation_per_stress(elem: RubberElement) -> float | None:
+    """Shear deformation (%) per Pa of shear stress: W / k x R / e x 100; None without the geometry."""
     if elem.outer_radius_m is None or elem.thickness_m is None:
         return None
-    return (shear_stress_Pa * elem.shear_section_modulus_m3 / elem.stiffness_Nm_per_rad
-            * elem.outer_radius_m / elem.thickness_m * 100.0)
+    return elem.shear_section_modulus_m3 / elem.stiffness_Nm_per_rad * elem.outer_radius_m / elem.thickness_m * 100.0
+
+
+def rubber_deformation_pct(elem: RubberElement, shear_stress_Pa: NDArray) -> NDArray | None:
+    """Shear deformation (%): tau W / k x R / e x 100; None without the ring's geometry."""
+    factor = deformation_per_stress(elem)
+    return None if factor is None else shear_stress_Pa * factor

@@ -10,7 +10,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from .excitation import ORDERS
-from .model import TorsionalModel, viscous_film_properties
+from .model import FilmLaw, TorsionalModel
 
 N_SYNTHESIS = 360     # points over the 720 deg cycle; with parabolic refinement peaks are within 0.1 %
 
@@ -99,34 +99,46 @@ class ViscousSolver:
             raise ValueError('ViscousSolver handles exactly one viscous element')
         self.model = model
         self.elem, hub, ring = model.viscous[0]
+        self.law = FilmLaw.of(self.elem)
+        # k and c at the order frequencies k_n f1 (f1 = omega / 2 pi): fixed factors k_n^exp
+        self._k_orders = self.law.k1 * ORDERS ** self.law.k_exp
+        self._c_orders = self.law.c1 * ORDERS ** self.law.c_exp
         n = model.n_stations
         self.u = np.zeros(n)
         self.u[ring], self.u[hub] = 1.0, -1.0
-        k0, c0 = viscous_film_properties(self.elem, self.REFERENCE_HZ)
+        k0, c0 = self.law(self.REFERENCE_HZ)
         uu = np.outer(self.u, self.u)
         self.k0, self.c0 = float(k0), float(c0)
         self.base = ModalSolver(model, k_extra=uu * self.k0, c_extra=uu * self.c0)
         self.ring, self.hub = ring, hub
         self._u_modal = self.u @ self.base.P                                    # (2n,)
 
-    def _solve_modal(self, omega: NDArray, modal_loads: NDArray) -> NDArray:
+    def film_at_orders(self, omega_rad_s: NDArray) -> tuple[NDArray, NDArray]:
+        """Film stiffness and damping at every order's frequency for mean speeds omega (S,): (S, 24)."""
+        f1 = np.asarray(omega_rad_s, dtype=float)[:, None] * (1.0 / (2.0 * np.pi))
+        return self._k_orders * f1 ** self.law.k_exp, self._c_orders * f1 ** self.law.c_exp
+
+    def _solve_modal(self, omega: NDArray, modal_loads: NDArray,
+                     film: tuple[NDArray, NDArray] | None = None) -> NDArray:
         base = self.base
         denom = base.denominators(omega)                                        # (..., 24, 2n)
         x = (modal_loads / denom) @ base.Q                                      # Z0^-1 T
         w = (self._u_modal / denom) @ base.Q                                    # Z0^-1 u
-        w_ord = omega[..., None] * ORDERS                                       # (..., 24)
-        k, c = viscous_film_properties(self.elem, w_ord / (2.0 * np.pi))
-        ds = (k - self.k0) + 1j * w_ord * (c - self.c0)
+        k, c = self.film_at_orders(omega) if film is None else film
+        ds = (k - self.k0) + 1j * (omega[:, None] * ORDERS) * (c - self.c0)
         ux = x[..., self.ring] - x[..., self.hub]
         uw = w[..., self.ring] - w[..., self.hub]
         return x - w * (ds * ux / (1.0 + ds * uw))[..., None]
 
     def solve(self, omega_rad_s: ArrayLike, excitation: NDArray) -> NDArray:
-        """Same result as ``solve_orders`` for (..., 24, n) excitation."""
-        return self._solve_modal(np.asarray(omega_rad_s, dtype=float), excitation @ self.base.P)
+        """Same result as ``solve_orders`` for (S, 24, n) excitation."""
+        return self._solve_modal(np.atleast_1d(np.asarray(omega_rad_s, dtype=float)), excitation @ self.base.P)
 
-    def solve_at(self, omega_rad_s: ArrayLike, loads: NDArray, stations: NDArray) -> NDArray:
-        return self._solve_modal(np.asarray(omega_rad_s, dtype=float), self.base.loads_at(loads, stations))
+    def solve_at(self, omega_rad_s: ArrayLike, loads: NDArray, stations: NDArray,
+                 film: tuple[NDArray, NDArray] | None = None) -> NDArray:
+        """As ``solve`` for torques (S, 24, k) at ``stations``; ``film`` from ``film_at_orders``."""
+        return self._solve_modal(np.atleast_1d(np.asarray(omega_rad_s, dtype=float)),
+                                 self.base.loads_at(loads, stations), film)
 
 
 _PHI = np.linspace(0.0, 4.0 * np.pi, N_SYNTHESIS, endpoint=False)

@@ -7,11 +7,11 @@ rosbag2_bagfile_information:
   files:
   - duration:
       nanoseconds: 15509347626
-    message_count: 3300
+    message_count: 3298
     path: sample_runup_0.mcap
     starting_time:
       nanoseconds_since_epoch: 0
-  message_count: 3300
+  message_count: 3298
   relative_file_paths:
   - sample_runup_0.mcap
   ros_distro: jazzy
@@ -387,7 +387,7 @@ rosbag2_bagfile_information:
       type: std_msgs/msg/Float64
       type_description_hash: 
         RIHS01_705ba9c3d1a09df43737eb67095534de36fd426c0587779bda2bc51fe790182a
-  - message_count: 73
+  - message_count: 72
     topic_metadata:
       name: /diagnostics
       offered_qos_profiles:
@@ -410,7 +410,7 @@ rosbag2_bagfile_information:
       type: diagnostic_msgs/msg/DiagnosticArray
       type_description_hash: 
         RIHS01_5a8a36efb05fb25070fa0fb3810290c0e6cd4862b54a8fb975a1ee8dc55a333e
-  - message_count: 19
+  - message_count: 18
     topic_metadata:
       name: /tva/alarm
       offered_qos_profiles:
