@@ -233,12 +233,13 @@ def test_steady_1800_equals_offline_core(tmp_path, probe, graph):
 # ----------------------------------------------------------------------------- 2. predictive alarm
 
 RAMP_LOAD = 0.55    # at full load the engine at 1800 r/min is already inside the 1710-2550 barred range
+RAMP_TIME_SCALE = 2.0   # 80 r/min per wall second: a 1 s stall of a busy machine costs 80 r/min of lead
 
 
 def test_rubber_runup_predictive_warning_then_overload(tmp_path, probe, graph):
     params = write_params(tmp_path / 'params.yaml', {'config': 'rubber'},
                           tva_source=dict(STEADY_SOURCE, profile='ramp', ramp_from_rpm=1800.0, ramp_to_rpm=2200.0,
-                                          ramp_rate_rpm_per_s=40.0, time_scale=4.0, load=RAMP_LOAD),
+                                          ramp_rate_rpm_per_s=40.0, time_scale=RAMP_TIME_SCALE, load=RAMP_LOAD),
                           tva_solver={'use_sim_time': True}, tva_monitor={'use_sim_time': True})
     specs = node_specs(params)
     speed: list[float] = []                  # /engine/speed as received (best effort, may start late)
@@ -264,7 +265,7 @@ def test_rubber_runup_predictive_warning_then_overload(tmp_path, probe, graph):
     graph.wait(lambda: solved and solved[-1][1] >= 2150.0, 20.0, 'the ramp to pass 2150 r/min')
 
     events = [(e[0] - t_source,) + e[1:] for e in list(events)]   # wall time since the source started
-    print('\nalarms during the 1800 -> 2200 r/min run-up (40 r/min/s, x4, load %g):' % RAMP_LOAD)
+    print(f'\nalarms during the 1800 -> 2200 r/min run-up (40 r/min/s, x{RAMP_TIME_SCALE:g}, load {RAMP_LOAD:g}):')
     print('  wall s  engine s  engine r/min  solved r/min  level  message')
     for wall, eng, n, n_solved, level, message, _ in events:
         print(f'  {wall:6.2f}  {eng:8.2f}  {n:12.1f}  {n_solved:12.1f}  {level_name(level):5s}  {message}')
@@ -286,11 +287,12 @@ def test_rubber_runup_predictive_warning_then_overload(tmp_path, probe, graph):
     err = next(e for e in events if e[4] == DiagnosticStatus.ERROR and e[5].startswith('overload'))
     n_err = engine_speed(err)
     assert err[0] > first[0], 'the overload error came before the approach warning'
-    # the error is raised on the first cycles beyond the limit (near the lower end of the range);
-    # on 2 busy cores it has been seen to arrive up to ~150 r/min (0.9 s wall at x4) later
-    assert low - 20.0 <= n_err <= high + 80.0, f'overload at {n_err:.0f} r/min (barred range {low:g}-{high:g})'
+    # raised on the cycle that crossed the limit (the speed in its message): inside the range,
+    # within the predictor's resolution at its lower end
     n_msg = float(re.search(r'at (\d+) r/min$', err[5]).group(1))
-    assert low - 20.0 <= n_msg <= high + 80.0
+    assert low - 20.0 <= n_msg <= high, f'overload raised at {n_msg:.0f} r/min (barred range {low:g}-{high:g})'
+    # and it reached the probe soon after: the engine went on by at most ~2 s of wall time
+    assert n_err - n_msg <= 2.0 * 40.0 * RAMP_TIME_SCALE, f'overload raised at {n_msg:.0f}, received at {n_err:.0f} r/min'
     print(f'first approach warning at {n_warn:.0f} r/min (wall {first[0]:.2f} s) for {low:g}-{high:g} r/min, '
           f'{low - n_warn:.0f} r/min / {(low - n_warn) / 40.0:.1f} engine s ahead; '
           f'first overload error at {n_err:.0f} r/min (wall {err[0]:.2f} s): {err[5]}')

@@ -37,6 +37,7 @@ from graph_support import SpinningNode  # noqa: E402
 
 START_TIMEOUT_S = 30.0
 STOP_TIMEOUT_S = 10.0
+OUTPUT_QUIET_S = 3.0
 RTOL = 1e-9
 SAMPLE_CYCLES = 229
 VIBRATORY = 2       # /tva/section_torque column of the vibratory peak (max |T - mean| over the cycle)
@@ -68,18 +69,23 @@ def recorded(sample_bag):
 
 
 class Probe(SpinningNode):
-    """A test node in its own Context, spun in a thread; (monotonic time, msg) per topic."""
+    """A test node in its own Context, spun in a thread; (monotonic time, msg) per topic, and the
+    publisher's send time of each message (DDS source timestamp, s) in ``sent``."""
 
     def __init__(self, name: str = 'tva_replay_probe'):
         super().__init__(name)
         self.received: dict[str, list[tuple[float, Any]]] = defaultdict(list)
+        self.sent: dict[str, list[float]] = defaultdict(list)
 
     def listen(self, topic: T.Topic, depth: int | None = None, raw: bool = False) -> list[tuple[float, Any]]:
         """Subscribe with the topic's contract QoS (deeper queue if given); the list it fills."""
-        store = self.received[topic.name]
+        store, sent = self.received[topic.name], self.sent[topic.name]
         profile = T.qos_profile(topic.qos, depth=depth if topic.qos != 'latched' else None)
-        self.node.create_subscription(T.message_class(topic.type), topic.name,
-                                      lambda msg, s=store: s.append((time.monotonic(), msg)), profile, raw=raw)
+
+        def on_message(msg, info) -> None:
+            store.append((time.monotonic(), msg))
+            sent.append(info['source_timestamp'] * 1e-9)
+        self.node.create_subscription(T.message_class(topic.type), topic.name, on_message, profile, raw=raw)
         return store
 
 
@@ -162,6 +168,18 @@ def rel_close(actual, expected, what: str, rtol: float = RTOL) -> None:
     np.testing.assert_allclose(actual, expected, rtol=rtol, atol=1e-12 * scale, err_msg=what)
 
 
+def wait_quiet(received: list, expected: int, timeout_s: float = 60.0) -> None:
+    """Until ``expected`` messages arrived, or none arrived for OUTPUT_QUIET_S (or timeout_s)."""
+    deadline = time.monotonic() + timeout_s
+    last, t_last = len(received), time.monotonic()
+    while len(received) < expected and time.monotonic() < deadline:
+        time.sleep(0.05)
+        if len(received) != last:
+            last, t_last = len(received), time.monotonic()
+        elif time.monotonic() - t_last > OUTPUT_QUIET_S:
+            return
+
+
 def stamp_ns(t) -> int:
     return t.sec * 1_000_000_000 + t.nanosec
 
@@ -181,11 +199,9 @@ def test_live_equals_replay(sample_bag, recorded, probe, solver_proc, discovery)
     counts = replay(sample_bag, rate=4.0, topics=INPUTS, quiet=True)
     wall = time.monotonic() - t0
     assert counts == {t: SAMPLE_CYCLES for t in INPUTS}
-    # the last cycles are still being solved: wait until the outputs stop coming
-    last = -1
-    while len(summaries) != last:
-        last = len(summaries)
-        time.sleep(0.5)
+    # the last cycles may still be in the solver's queue: wait for all of them, or until nothing
+    # came for OUTPUT_QUIET_S (a busy 2-core machine can stall a process for a second)
+    wait_quiet(summaries, SAMPLE_CYCLES)
     assert solver_proc.poll() is None, solver_output(solver_proc)
 
     # ---- the results: matched by the summary's speed (unique in a run-up)
@@ -309,16 +325,21 @@ def test_replay_rate_changes_wall_duration(sample_bag, recorded, probe, discover
     for rate in (1.0, 4.0):
         time.sleep(0.5)                      # messages of the previous run still in flight arrive first
         speeds.clear()
+        sent = probe.sent[T.SPEED.name]
+        sent.clear()
         t0 = time.monotonic()
         counts = replay(sample_bag, rate=rate, start_s=start, topics=[T.SPEED.name], quiet=True)
         durations[rate] = time.monotonic() - t0
         assert counts[T.SPEED.name] > 10
-        # best effort, in-process: the probe nearly always gets them all; measure the spread
+        wait_quiet(speeds, counts[T.SPEED.name], timeout_s=5.0)
+        # best effort, in-process: the probe nearly always gets them all
         assert len(speeds) >= counts[T.SPEED.name] - 2
+        # the pacing, from the publisher's send times (arrival times add the transport's jitter)
+        published = max(sent) - min(sent)
         received = speeds[-1][0] - speeds[0][0]
         print(f'\n[rate {rate:g}] {span:.2f} s of bag: replay() took {durations[rate]:.2f} s, '
-              f'messages spread over {received:.2f} s (expected {span / rate:.2f} s)')
-        assert abs(received - span / rate) < 0.15 + 0.05 * span / rate, (rate, received, span / rate)
+              f'messages sent over {published:.3f} s, received over {received:.3f} s (expected {span / rate:.3f} s)')
+        assert abs(published - span / rate) < 0.05 + 0.02 * span / rate, (rate, published, span / rate)
     # the whole call: playback plus a fixed overhead (node, discovery wait, shutdown)
     waits = [w for _, w, _ in discovery]
     playback = {r: durations[r] - w for r, w in zip((1.0, 4.0), waits)}
