@@ -225,6 +225,46 @@ def bench_live(cycles_nominal: int = 120, factor: int = 10, repeat: int = 3) -> 
     return out
 
 
+def busy_processes(sample_s: float = 1.0, threshold_pct: float = 10.0) -> list[tuple[int, str, float]]:
+    """Other processes that used more than ``threshold_pct`` of one core over ``sample_s``.
+
+    A benchmark on 2 shared cores is only as good as the idle machine under it: a leftover node
+    graph or a test run beside it doubles the figures. (pid, command, % of one core), busiest first.
+    """
+    def sample() -> dict[int, float]:
+        out = {}
+        for d in Path('/proc').iterdir():
+            if d.name.isdigit() and int(d.name) != os.getpid():
+                try:
+                    out[int(d.name)] = _proc_cpu_s(int(d.name))
+                except (OSError, IndexError, ValueError):
+                    pass
+        return out
+    before = sample()
+    time.sleep(sample_s)
+    after = sample()
+    busy = []
+    for pid, cpu in after.items():
+        pct = 100.0 * (cpu - before.get(pid, cpu)) / sample_s
+        if pct > threshold_pct:
+            try:
+                cmd = Path(f'/proc/{pid}/cmdline').read_bytes().replace(b'\0', b' ').decode(errors='replace').strip()
+            except OSError:
+                cmd = '?'
+            busy.append((pid, cmd[:80], pct))
+    return sorted(busy, key=lambda b: -b[2])
+
+
+def print_machine_state(when: str) -> None:
+    """Load average and any other busy process, so that a figure taken on a busy machine shows it."""
+    busy = busy_processes()
+    load = ', '.join(f'{x:.2f}' for x in os.getloadavg())
+    print(f'machine {when}: load average {load}; '
+          + ('no other busy process' if not busy else
+             'WARNING, other busy processes (the figures are not those of an idle machine): '
+             + '; '.join(f'pid {pid} {pct:.0f} % {cmd}' for pid, cmd, pct in busy)))
+
+
 def print_table(rows: list[Row], title: str) -> None:
     cells = [(r.what,) + r.cells() for r in rows]
     widths = [max(len(c[i]) for c in cells + [('what', 'median', 'spread (min .. max)', 'note')]) for i in range(4)]
@@ -246,6 +286,7 @@ def main(argv: list[str] | None = None) -> int:
     repeat = 3 if args.quick else 7
     print(f'tva bench: {os.cpu_count()} cores, {platform.processor() or platform.machine()}, '
           f'Python {platform.python_version()}, numpy {np.__version__}')
+    print_machine_state('before')
     rows: list[Row] = []
     if 'core' not in args.skip:
         rows += bench_core(repeat)
@@ -255,6 +296,7 @@ def main(argv: list[str] | None = None) -> int:
         rows += bench_live(40 if args.quick else 120, 10, 2 if args.quick else 3)
     if 'opentorsion' not in args.skip:
         rows += bench_opentorsion(repeat)
+    print_machine_state('after')
     print_table(rows, 'results')
     return 0
 
