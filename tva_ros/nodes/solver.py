@@ -62,6 +62,7 @@ class SolverNode(Node):
             raise SystemExit(f'tva_solver: {problem}')
         self._build(film)
         self.add_on_set_parameters_callback(self._on_params)
+        self.add_post_set_parameters_callback(self._post_params)
 
         self.processed = 0
         self.rejected: Counter[str] = Counter()      # rejected input messages per reason
@@ -108,15 +109,21 @@ class SolverNode(Node):
         self.messages = ResultMessages(self.solver)
 
     def _on_params(self, params) -> SetParametersResult:
+        """Validate only: the batch may still be refused by another callback (rclpy's own)."""
         for p in params:
             if p.name == 'film_temperature_C':
                 problem = self._film_problem(p.value)
                 if problem:
                     return SetParametersResult(successful=False, reason=problem)
+        return SetParametersResult(successful=True)
+
+    def _post_params(self, params) -> None:
+        """Apply a batch once the whole of it was accepted."""
+        for p in params:
+            if p.name == 'film_temperature_C':
                 self._build(p.value)
                 self._publish_modes()
                 self.get_logger().info(f'film temperature {p.value} C: natural frequencies updated')
-        return SetParametersResult(successful=True)
 
     def _film_problem(self, value) -> str:
         """Why a film temperature cannot be used ('' if it can)."""
