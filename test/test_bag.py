@@ -166,6 +166,39 @@ def test_split_by_size(tmp_path: Path) -> None:
     assert values == list(range(100))
 
 
+@pytest.mark.parametrize('fsync', [True, False])
+def test_fsync_on_flush_and_close(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, fsync: bool) -> None:
+    """With fsync, every flush syncs the open split file, and each closed split syncs the file,
+    metadata.yaml and the directory (so the bag survives a power cut); without it, nothing syncs."""
+    import tva_ros.bag as bag_module
+    synced: list[str] = []
+    real_fsync = os.fsync
+
+    def recording_fsync(fd: int) -> None:
+        synced.append(os.readlink(f'/proc/self/fd/{fd}'))
+        real_fsync(fd)
+    monkeypatch.setattr(bag_module.os, 'fsync', recording_fsync)
+    out = tmp_path / 'f'
+    bag = BagWriter(out, flush_period_s=0.0, max_bag_size_bytes=30_000, fsync=fsync)
+    bag.add_topic('/tva/x', ARRAY, 'sensor')
+    bag.write('/tva/x', T0, array_msg(0, n=1000))
+    assert bag.flush()
+    first = str(bag.paths[0])
+    assert synced == ([first] if fsync else [])
+    for i in range(1, 8):                                  # ~8 kB each: splits at 30 kB
+        bag.write('/tva/x', T0 + i, array_msg(i, n=1000))
+    bag.close()
+    assert len(bag.paths) >= 2
+    if not fsync:
+        assert synced == []
+        return
+    meta_tmp = str(out / 'metadata.yaml.tmp')
+    closing = [x for split in bag.paths for x in (meta_tmp, str(split), str(out))]
+    assert synced == [first] + closing
+    with open_bag(out) as r:
+        assert sum(1 for _ in r.messages()) == 8
+
+
 def test_split_by_duration(tmp_path: Path) -> None:
     with BagWriter(tmp_path / 'd', max_bag_duration_s=1.0) as bag:
         bag.add_topic('/a', FLOAT)

@@ -13,8 +13,10 @@ streamed record by record instead, and ``BagReader.truncated`` is set;
 Crash safety: ``BagWriter`` closes the pending MCAP chunk (rosbags keeps it in memory
 until it reaches 1 MiB) once its oldest record is ``flush_period_s`` old (wall time,
 default 0.5 s), on the next ``write`` or on ``flush_due()`` (called by the recorder's
-timer when nothing arrives), and flushes the file object to the OS.  No fsync: the
-data survives kill -9 of the process, not a power cut.  A write that fails (full disk,
+timer when nothing arrives), and flushes the file object to the OS: the data survives
+kill -9 of the process.  With ``fsync=True`` (the recorder's default) every such flush also
+waits until the file is on the disk, and closing a split syncs the file, metadata.yaml and
+the directory: the data survives a power cut as well.  A write that fails (full disk,
 I/O error) puts the writer in a failed state: the file is closed as it is (complete
 chunks stay readable), every later ``write`` raises BagError, and ``close`` still
 writes metadata.yaml for the splits that were complete.
@@ -23,6 +25,7 @@ writes metadata.yaml for the splits that were complete.
 from __future__ import annotations
 
 import io
+import os
 import time
 import warnings
 from contextlib import suppress
@@ -126,6 +129,15 @@ def _dump_yaml(data: object) -> str:
     return stream.getvalue()
 
 
+def _fsync_path(path: Path) -> None:
+    """Wait until a file's (or a directory's entries') data is on the disk."""
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
 def _register_msgdef(store: Typestore, msgtype: str, msgdef: str, fmt: str = 'ros2msg') -> None:
     """Add the types of a bag's message definition to a typestore, if missing."""
     if msgtype in store.fielddefs or not msgdef or fmt != 'ros2msg':
@@ -195,7 +207,8 @@ class BagWriter:
     bounds how long a record stays in memory: see ``flush`` / ``flush_due``.
     ``flush_mode`` is 'chunk' (close the pending chunk through rosbags' McapWriter) or,
     if rosbags' internals are not the expected ones, 'split' (close the file and start
-    the next split every flush period).  ``failed`` holds the reason once a write failed.
+    the next split every flush period).  ``fsync``: each flush and close also waits until
+    the data is on the disk.  ``failed`` holds the reason once a write failed.
     """
 
     def __init__(
@@ -205,8 +218,10 @@ class BagWriter:
         max_bag_size_bytes: int | None = None,
         max_bag_duration_s: float | None = None,
         flush_period_s: float | None = FLUSH_PERIOD_S,
+        fsync: bool = False,
     ) -> None:
         self.out_dir = Path(out_dir)
+        self.fsync = fsync
         if self.out_dir.exists() and (not self.out_dir.is_dir() or any(self.out_dir.iterdir())):
             raise BagError(f'{self.out_dir}: exists already and is not an empty directory')
         if max_bag_size_bytes is not None and max_bag_size_bytes <= 0:
@@ -396,9 +411,11 @@ class BagWriter:
         if self.failed:
             raise BagError(f'{self.out_dir}: not writing, the bag failed earlier: {self.failed}')
 
-    @staticmethod
-    def _flush_file(split: _Split) -> None:
-        split.writer.storage.bio.flush()
+    def _flush_file(self, split: _Split) -> None:
+        bio = split.writer.storage.bio
+        bio.flush()
+        if self.fsync:
+            os.fsync(bio.fileno())
 
     def _fail(self, what: str, exc: Exception) -> BagError:
         """Enter the failed state after a write error; return the BagError to raise.
@@ -522,7 +539,13 @@ class BagWriter:
         meta = self.out_dir / 'metadata.yaml'
         tmp = meta.with_suffix('.yaml.tmp')
         tmp.write_text(_dump_yaml({'rosbag2_bagfile_information': info}), 'utf8')
+        if self.fsync:
+            _fsync_path(tmp)
         tmp.replace(meta)
+        if self.fsync:                          # the rename, and a split file closed just before
+            for f in self._files[-1:]:
+                _fsync_path(self.out_dir / f['path'])
+            _fsync_path(self.out_dir)
 
 
 # --------------------------------------------------------------------------- reading

@@ -60,7 +60,7 @@ def msgtype_name(msg_class: type) -> str:
 class TopicRecorder:
     """Subscribe raw to ``topics`` ({topic: (msg_class, qos_kind)}) and write them to a bag.
 
-    ``split_opts`` go to BagWriter (``max_bag_size_bytes``, ``max_bag_duration_s``);
+    ``split_opts`` go to BagWriter (``max_bag_size_bytes``, ``max_bag_duration_s``, ``fsync``);
     ``flush_period_s`` (wall s, 0/None = off) bounds what a crash can lose, see the module doc.
     If the bag cannot be created or a write fails (full disk), subscriptions still run
     and every message counts as a write error; ``error`` holds the first reason.

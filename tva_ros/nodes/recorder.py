@@ -8,8 +8,9 @@ disk, unwritable path) while the rest of the graph goes on (the node stays up, i
 subscriptions count write errors); the status goes out at 1 Hz and at once when an error appears.
 
 Crash safety: the pending MCAP chunk is flushed to the file at least every ``flush_period_s``
-(wall seconds, default 0.5), also when nothing arrives, so after kill -9 at most about that much
-is lost; ``tva recover BAG`` (or ``open_bag``, which streams it) reads what was written.
+(wall seconds, default 0.5), also when nothing arrives, and (``fsync``, default true) synced to
+the disk, so after kill -9 or a power cut at most about that much is lost; ``tva recover BAG``
+(or ``open_bag``, which streams it) reads what was written.
 """
 from __future__ import annotations
 
@@ -72,6 +73,9 @@ class RecorderNode(Node):
             description='flush the bag to disk at least this often (wall s; bounds the loss on a crash; '
                         '0 = only every 1 MiB)', read_only=True,
             floating_point_range=[FloatingPointRange(from_value=0.0, to_value=3600.0)]))
+        self.declare_parameter('fsync', True, ParameterDescriptor(
+            description='wait at every flush until the data is on the disk (survives a power cut)',
+            read_only=True))
         out = check_record_dir(self.get_parameter('record_dir').value)
         size_mb = self.get_parameter('max_size_mb').value
         duration = self.get_parameter('max_duration_s').value
@@ -79,6 +83,7 @@ class RecorderNode(Node):
         topics = {t.name: (T.message_class(t.type), t.qos) for t in T.ALL}
         self.pub_diag = self.create_publisher(DiagnosticArray, T.DIAGNOSTICS.name, T.qos_profile('reliable'))
         self.recorder = TopicRecorder(self, out, topics, flush_period_s=flush_period or None,
+                                      fsync=self.get_parameter('fsync').value,
                                       max_bag_size_bytes=int(size_mb * 1e6) if size_mb > 0 else None,
                                       max_bag_duration_s=duration if duration > 0 else None)
         self._reported_error: str | None = None
