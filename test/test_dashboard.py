@@ -397,9 +397,43 @@ def test_layout_file():
     for p in paths:
         topic = re.match(r'(/[A-Za-z0-9_/]+?)(?=\.|\{|\[|$)', p).group(1)
         assert topic in known or topic in script_outputs, f'{p}: topic {topic} not in tva_ros.topics.ALL'
-    # the pulley order spectrum: /tva/order_amplitude.data[k*11+2] for orders 3, 4.5, 6, 7.5, 9 (rubber config)
-    from tva_ros.excitation import ORDERS
-    amp = [s for c in layout['configById'].values() for s in c.get('paths', [])
-           if s.get('value', '').startswith('/tva/order_amplitude.data[')]
-    idx = {int(re.search(r'\[(\d+)\]', s['value']).group(1)) for s in amp}
-    assert idx == {list(ORDERS).index(k) * 11 + 2 for k in (3, 4.5, 6, 7.5, 9)}
+    # the shipped file is the layout of the rubber configuration, as `tva dashboard --layout-out` writes it
+    from tva_ros.config import load_config
+    assert layout == dashboard.foxglove_layout(load_config('rubber'))
+
+
+@pytest.mark.parametrize('variant', ['none', 'viscous', 'rubber'])
+def test_layout_for_each_configuration_plots_the_right_numbers(variant, tmp_path):
+    """The order plot's data[i] of a real /tva/order_amplitude message is the amplitude of that
+    order at the measurement station; the torque limits are the configuration's."""
+    import numpy as np
+
+    from builtin_interfaces.msg import Time
+    from tva_ros.analysis import Solver
+    from tva_ros.config import load_config
+    from tva_ros.messages import ResultMessages, cycle_messages
+    from tva_ros.pressure import SyntheticPressure
+    cfg = load_config(variant)
+    out = tmp_path / 'layout.json'
+    assert dashboard.main(['--layout-out', str(out), '--config', variant]) == 0
+    layout = json.loads(out.read_text())
+    solver = Solver(cfg)
+    r = solver.solve(2000.0, np.tile(SyntheticPressure(cfg.engine).traces_bar(2000.0), (cfg.engine.cylinders, 1)))
+    msgs = dict(cycle_messages(ResultMessages(solver), r, 0.0, Time()))
+    data = np.asarray(msgs[topics.AMPLITUDE.name].data)
+    station = cfg.index(cfg.measurement_station)
+    paths = layout['configById']['Plot!tvaorders']['paths']
+    assert len(paths) == len(dashboard.LAYOUT_ORDERS)
+    for path, order in zip(paths, dashboard.LAYOUT_ORDERS):
+        i = int(re.fullmatch(r'/tva/order_amplitude\.data\[(\d+)\]', path['value']).group(1))
+        k = list(r.orders).index(order)
+        assert data[i] == pytest.approx(r.amplitude_deg[0, k, station], rel=1e-12), (variant, order)
+        assert f'order {order:g} at {cfg.measurement_station}' in path['label']
+    script = next(iter(layout['userNodes'].values()))['sourceCode']
+    assert f'front_end_limit_Nm: {cfg.limits.front_end_torque_Nm.error:.1f}' in script
+    assert f'rear_end_limit_Nm: {cfg.limits.rear_end_torque_Nm.error:.1f}' in script
+
+
+def test_layout_for_a_broken_configuration_is_a_clear_error(tmp_path, capsys):
+    assert dashboard.main(['--layout-out', str(tmp_path / 'l.json'), '--config', str(tmp_path / 'missing.yaml')]) == 2
+    assert 'missing.yaml' in capsys.readouterr().err

@@ -13,7 +13,9 @@ Pass ``--host 0.0.0.0`` (or a specific interface address) only when a remote mac
 connect; the protocol has no authentication.
 
 In Foxglove: *Open connection* > *Foxglove WebSocket* > ``ws://127.0.0.1:8765``, then
-*Layouts* > *Import* ``tva_ros/data/config/foxglove_layout.json`` (see :func:`layout_path`).
+*Layouts* > *Import* ``tva_ros/data/config/foxglove_layout.json`` (see :func:`layout_path`; it is
+the layout of the rubber configuration: ``tva dashboard --layout-out FILE --config X`` writes the
+one of another configuration).
 """
 from __future__ import annotations
 
@@ -37,6 +39,58 @@ SCHEMA_ENCODING = 'ros2msg'
 def layout_path() -> Path:
     """The Foxglove layout shipped with the package (import it in Foxglove: Layouts > Import)."""
     return Path(str(importlib.resources.files('tva_ros') / 'data' / 'config' / 'foxglove_layout.json'))
+
+
+LAYOUT_ORDERS = (3.0, 4.5, 6.0, 7.5, 9.0)     # the order plot: the paper's resonating orders
+
+
+def foxglove_layout(config) -> dict:
+    """The shipped layout adapted to an engine configuration (``EngineConfig``).
+
+    What depends on the configuration: the order plot's indices into the flattened
+    /tva/order_amplitude array (row-major, order x station: ``order_index * n_stations +
+    station``, at the measurement station) and the torque limits drawn as reference lines.
+    """
+    import copy
+    import json
+    import re
+
+    from .excitation import ORDERS
+    layout = copy.deepcopy(json.loads(layout_path().read_text(encoding='utf-8')))
+    station = config.measurement_station
+    n_st, j = len(config.stations), config.index(station)
+    what = f'{station}, {Path(config.source).stem}'
+    orders = layout['configById']['Plot!tvaorders']
+    for path, k in zip(orders['paths'], LAYOUT_ORDERS):
+        path['value'] = f'/tva/order_amplitude.data[{list(ORDERS).index(k) * n_st + j}]'
+        path['label'] = f'order {k:g} at {station} [deg]'
+    orders['yAxisLabel'] = f'deg ({what})'
+    orders['foxglovePanelTitle'] = (f'{station.capitalize()} orders {LAYOUT_ORDERS[0]:g}-{LAYOUT_ORDERS[-1]:g} '
+                                    f'[deg] ({what}: data[order_index*{n_st}+{j}])')
+    front, rear = config.limits.front_end_torque_Nm.error, config.limits.rear_end_torque_Nm.error
+    torque = layout['configById']['Plot!tvatorque']
+    for path in torque['paths']:
+        if path['value'].endswith('front_end_limit_Nm'):
+            path['label'] = f'front end limit {front:g} Nm'
+        elif path['value'].endswith('rear_end_limit_Nm'):
+            path['label'] = f'rear end limit {rear:g} Nm'
+    torque['foxglovePanelTitle'] = f'Front / rear end torque [Nm], limits {front:g} / {rear:g} Nm'
+    for script in layout['userNodes'].values():
+        code = script['sourceCode']
+        code = re.sub(r'front_end_limit_Nm: [0-9.]+', f'front_end_limit_Nm: {front:.1f}', code)
+        code = re.sub(r'rear_end_limit_Nm: [0-9.]+', f'rear_end_limit_Nm: {rear:.1f}', code)
+        code = re.sub(r'// Torque limits of the tva configuration \(.*\):',
+                      f'// Torque limits of the tva configuration ({Path(config.source).name}):', code)
+        script['sourceCode'] = code
+    return layout
+
+
+def write_layout(config, out: Path) -> Path:
+    """``foxglove_layout(config)`` as a JSON file to import in Foxglove."""
+    import json
+    out = Path(out)
+    out.write_text(json.dumps(foxglove_layout(config), indent=2) + '\n', encoding='utf-8')
+    return out
 
 
 _TYPESTORE = None
@@ -245,11 +299,24 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f'address to bind (default {DEFAULT_HOST}, localhost only; '
                         '0.0.0.0 exposes the unauthenticated server on every interface)')
     p.add_argument('--port', type=int, default=DEFAULT_PORT, help=f'TCP port (default {DEFAULT_PORT}; 0 = any free)')
+    p.add_argument('--layout-out', metavar='FILE',
+                   help='write the Foxglove layout for --config to FILE and exit (no server)')
+    p.add_argument('--config', default='rubber',
+                   help='engine configuration of --layout-out: none, viscous, rubber or a YAML path (default rubber)')
     return p
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    if args.layout_out:
+        from .config import ConfigError, load_config
+        try:
+            out = write_layout(load_config(args.config), Path(args.layout_out))
+        except (ConfigError, OSError) as exc:
+            print(f'tva dashboard: {exc}', file=sys.stderr)
+            return 2
+        print(f'Foxglove layout for {args.config}: {out} (Foxglove: Layouts > Import)')
+        return 0
     stop = threading.Event()
     previous = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
