@@ -296,12 +296,12 @@ def parse_config(data: Any, source: str = '<config>') -> EngineConfig:
     if isinstance(cylinders, bool) or not isinstance(cylinders, int) or cylinders < 1:
         raise r.fail('engine.cylinders', f'expected a positive integer, got {cylinders!r}')
     firing = r.get(e, 'firing_order', 'engine')
-    if (not isinstance(firing, list) or sorted(firing) != list(range(1, cylinders + 1))
-            or any(isinstance(c, bool) for c in firing)):
+    if (not isinstance(firing, list) or any(isinstance(c, bool) or not isinstance(c, int) for c in firing)
+            or sorted(firing) != list(range(1, cylinders + 1))):
         raise r.fail('engine.firing_order',
                      f'must be a permutation of the cylinders 1..{cylinders}, got {firing!r}')
     strokes = r.get(e, 'strokes', 'engine')
-    if strokes not in (2, 4) or isinstance(strokes, bool):
+    if isinstance(strokes, bool) or not isinstance(strokes, int) or strokes not in (2, 4):
         raise r.fail('engine.strokes', f'expected 2 or 4, got {strokes!r}')
     if strokes != 4:
         raise r.fail('engine.strokes', 'only four-stroke engines (orders in steps of 0.5) are supported')
