@@ -186,6 +186,7 @@ def bench_live(cycles_nominal: int = 120, factor: int = 10, repeat: int = 3) -> 
             time.sleep(period)
         time.sleep(0.5)
         pid = sup.pids['solver']
+        peak_mb = {}
         for label, k, n in (('nominal', 1, cycles_nominal), (f'{factor}x nominal', factor, cycles_nominal * factor)):
             for rep in range(repeat):
                 sent: dict[float, float] = {}
@@ -207,7 +208,7 @@ def bench_live(cycles_nominal: int = 120, factor: int = 10, repeat: int = 3) -> 
                 dropped = len(sent) - len(lat)
                 rows.append((label, rep, np.percentile(lat, 50) if lat.size else math.nan,
                              np.percentile(lat, 99) if lat.size else math.nan, dropped, 100 * cpu / wall))
-        peak_mb = _proc_peak_rss_mb(pid)
+            peak_mb[label] = _proc_peak_rss_mb(pid)       # VmHWM: the peak since the start, so far
     finally:
         spinning.set()
         spinner.join(timeout=2)
@@ -221,7 +222,8 @@ def bench_live(cycles_nominal: int = 120, factor: int = 10, repeat: int = 3) -> 
         out.append(Row(f'live latency p99, {label}', [r[3] for r in rs], 'ms',
                        f'dropped cycles per run: {", ".join(str(r[4]) for r in rs)}'))
         out.append(Row(f'solver CPU share, {label}', [r[5] for r in rs], '% of one core'))
-    out.append(Row('solver peak resident memory (VmHWM)', [peak_mb], 'MB'))
+    for label, mb in peak_mb.items():
+        out.append(Row(f'solver peak resident memory (VmHWM), after the {label} runs', [mb], 'MB'))
     return out
 
 
