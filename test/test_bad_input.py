@@ -728,3 +728,32 @@ def test_live_solver_still_running_and_logged(sequence, live):
         assert f'rejected input [{reason}]: ' in out, (reason, out[-3000:])
     assert 'Traceback' not in out, out
     assert live.alive()
+
+
+def test_monitor_alarm_text_while_a_level_is_held(rclpy_context):
+    """The alarm names the value and the limit truthfully: above it, or back below it but held by
+    the hysteresis and debounce (with what it takes to fall), then the lower level."""
+    import numpy as np
+    from std_msgs.msg import Float64
+
+    from tva_ros.messages import labelled_array
+    from tva_ros.nodes.monitor import MonitorNode
+    node = MonitorNode(context=rclpy_context)
+    name = 'damper_power[ring1]'
+
+    def cycle(value: float) -> tuple[int, str]:
+        node._on_checks(labelled_array([('check', [name]), ('quantity', ['value', 'warn', 'error'])],
+                                       np.array([[value, 225.0, 250.0]])))
+        level, _, message = node.alarm_state()
+        return level, message
+    try:
+        node._on_solved_speed(Float64(data=2040.0))
+        texts = [cycle(v) for v in (260.0, 260.0, 260.0, 240.0, 236.0, 236.0, 236.0)]
+    finally:
+        node.destroy_node()
+    assert [lv for lv, _ in texts] == [0, 0, 2, 2, 2, 2, 1], texts
+    assert texts[2][1] == f'overload: {name} 260 above limit 250 at 2040 r/min'
+    assert texts[3][1] == (f'overload: {name} 240, back below limit 250: held until below 237.5 '
+                           f'for 3 cycles at 2040 r/min')
+    assert texts[5][1].startswith(f'overload: {name} 236, back below limit 250: held')
+    assert texts[6][1] == f'{name} 236 above warning level 225 at 2040 r/min'

@@ -273,16 +273,26 @@ class MonitorNode(Node):
         worst = max(self.states, key=lambda n: (self.states[n].level, self.latest[n][0] / self.latest[n][2]),
                     default=None)
         level = self.states[worst].level if worst else Level.OK
+        at = f'at {self.solved_speed_rpm:.0f} r/min'
         if level == Level.ERROR:
             v, _, e = self.latest[worst]
-            return int(level), worst, f'overload: {worst} {v:.4g} above limit {e:.4g} at {self.solved_speed_rpm:.0f} r/min'
+            return int(level), worst, f'overload: {worst} {self._beyond(worst, v, e, "limit")} {at}'
         if self.approach is not None:
             return int(Level.WARN), f'approach {self.approach.low_rpm:.0f}', \
                 f'approaching barred speed range {self.approach.describe()}'
         if level == Level.WARN:
             v, w, _ = self.latest[worst]
-            return int(level), worst, f'{worst} {v:.4g} above warning level {w:.4g} at {self.solved_speed_rpm:.0f} r/min'
+            return int(level), worst, f'{worst} {self._beyond(worst, v, w, "warning level")} {at}'
         return int(Level.OK), '', 'all checks within limits'
+
+    def _beyond(self, name: str, value: float, threshold: float, what: str) -> str:
+        """'<value> above <what> <threshold>', or, while the level is held on the way down
+        (hysteresis and debounce), what it takes to fall."""
+        if value >= threshold:
+            return f'{value:.4g} above {what} {threshold:.4g}'
+        st = self.states[name]
+        return (f'{value:.4g}, back below {what} {threshold:.4g}: held until below '
+                f'{threshold * (1.0 - st.hysteresis):.4g} for {st.debounce} cycles')
 
     def publish_alarm(self, force: bool = False) -> None:
         level, subject, message = self.alarm_state()
