@@ -13,7 +13,7 @@ from collections import Counter, deque
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import FloatingPointRange, ParameterDescriptor, SetParametersResult
-from rclpy.event_handler import SubscriptionEventCallbacks
+from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from std_msgs.msg import Float64, Float64MultiArray
@@ -78,7 +78,12 @@ class SolverNode(Node):
         self._newest = {'speed': -1, 'pressure': -1}   # newest source timestamp handled per input
         self._last_solved: tuple | None = None         # (speed stamp, layout, data) of the last solved cycle
 
-        self.publishers_by_topic = {t.name: self.create_publisher(T.message_class(t.type), t.name, T.qos_profile(t.qos))
+        # Without rclpy's default QoS-event handlers (two per publisher): the executor rebuilds
+        # its wait set over every handler at each wake-up, 0.3 of 1.6 ms of CPU per cycle at 10x
+        # nominal. An incompatible subscriber still gets the warning from its own side.
+        quiet = PublisherEventCallbacks(use_default_callbacks=False)
+        self.publishers_by_topic = {t.name: self.create_publisher(T.message_class(t.type), t.name, T.qos_profile(t.qos),
+                                                                  event_callbacks=quiet)
                                     for t in T.SOLVER_OUTPUTS}
         self.pub_diag = self.create_publisher(DiagnosticArray, T.DIAGNOSTICS.name, T.qos_profile('reliable'))
         # deep reader queues: a busy moment (2 cores shared with the rest) is caught up, not dropped
