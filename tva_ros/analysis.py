@@ -143,8 +143,8 @@ class Solver:
                 self._section_const[i] = -config.engine.gear_train_torque_Nm
         self._rubber_power = np.array([0.5 * e.loss_factor * e.stiffness_Nm_per_rad for e in self._rubber])
         self._rubber_stress = np.array([e.stiffness_Nm_per_rad / e.shear_section_modulus_m3 for e in self._rubber])
-        self._rubber_deform = [(i, loads.deformation_per_stress(e)) for i, e in enumerate(self._rubber)
-                               if loads.deformation_per_stress(e) is not None]
+        factors = [loads.deformation_per_stress(e) for e in self._rubber]     # None: no ring geometry
+        self._rubber_deform = [(i, f) for i, f in enumerate(factors) if f is not None]
         self._crank_stations = self.excitation.stations
         self._const_cache: dict[tuple[float, int], NDArray] = {}
 
