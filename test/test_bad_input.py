@@ -609,7 +609,7 @@ def test_live_burst_solved_or_counted(sequence, live):
     assert delta('processed_cycles') == len(got)
     assert len(got) + delta('lost[pressure]') + delta('rejected_cycles') == BURST, (len(got), after)
     # how many survive a back-to-back burst of best-effort 35 kB messages depends on how fast the
-    # solver takes them from the publisher's shared-memory segment: 15 to all 200 have been seen
+    # solver takes them from the publisher's shared-memory segment: 15 to 116 of 200 were seen
     # (the fewest on a fresh CI clone). What must hold is the accounting above; and some arrive.
     assert len(got) >= 1, f'none of {BURST} solved: {after}'
     # in order; a pressure whose own speed was lost is paired with the speed before it
