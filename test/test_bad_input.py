@@ -608,9 +608,9 @@ def test_live_burst_solved_or_counted(sequence, live):
         return int(after.get(k, 0)) - int(base.get(k, 0))
     assert delta('processed_cycles') == len(got)
     assert len(got) + delta('lost[pressure]') + delta('rejected_cycles') == BURST, (len(got), after)
-    # how many survive a back-to-back burst of best-effort 35 kB messages depends on how fast the
-    # solver takes them from the publisher's shared-memory segment: 15 to 116 of 200 were seen
-    # (the fewest on a fresh CI clone). What must hold is the accounting above; and some arrive.
+    # how many of a back-to-back burst of best-effort 35 kB messages survive the transport's
+    # buffers depends on how fast the solver process gets the CPU meanwhile: 15 to 116 of 200
+    # were seen (15 on a fresh CI clone). What must hold is the accounting above; and some arrive.
     assert len(got) >= 1, f'none of {BURST} solved: {after}'
     # in order; a pressure whose own speed was lost is paired with the speed before it
     assert np.all(np.diff(got) >= 0) and GOOD <= min(got) and max(got) <= GOOD + 0.5 * (BURST - 1), got
