@@ -760,3 +760,43 @@ def test_monitor_alarm_text_while_a_level_is_held(rclpy_context):
                            f'for 3 cycles at 2040 r/min')
     assert texts[5][1].startswith(f'overload: {name} 236, back below limit 250: held')
     assert texts[6][1] == f'{name} 236 above warning level 225 at 2040 r/min'
+
+
+@pytest.mark.parametrize('speed_source', ['engine_speed', 'solved_speed', 'none'])
+def test_monitor_approach_warning_without_engine_speed(rclpy_context, speed_source):
+    """/engine/speed is best effort and its endpoints can match seconds late: the approach warning
+    then runs on the solved cycles' speed (reliable). With no speed at all there is none."""
+    import numpy as np
+    from rclpy.serialization import serialize_message
+    from std_msgs.msg import Float64
+
+    from tva_ros.messages import labelled_array, pressure_message
+    from tva_ros.nodes.monitor import MonitorNode
+    from tva_ros.pressure import SyntheticPressure
+    node = MonitorNode(context=rclpy_context)
+    try:
+        engine = node.config.engine
+        trace = SyntheticPressure(engine).traces_bar(1850.0, 0.55)
+        node._on_pressure(serialize_message(pressure_message(np.tile(trace, (engine.cylinders, 1)))))
+        clock = iter(np.arange(0.0, 10.0, 120.0 / 1850.0))            # engine time of each cycle
+        node._engine_time = lambda: float(next(clock))
+        ok = labelled_array([('check', ['damper_power[ring1]']), ('quantity', ['value', 'warn', 'error'])],
+                            np.array([[100.0, 225.0, 250.0]]))
+        for i in range(30):                                            # 1800 -> 1850 r/min, ~27 r/min/s
+            n = 1800.0 + 50.0 * i / 29
+            node._on_checks(ok)
+            if speed_source == 'engine_speed':
+                node._on_speed(Float64(data=n))
+            elif speed_source == 'solved_speed':
+                node._on_solved_speed(Float64(data=n))
+        node.predict()
+        level, _, message = node.alarm_state()
+    finally:
+        node.destroy_node()
+    assert node.barred and node.barred[0].low_rpm > 1900.0, [r.describe() for r in node.barred]
+    if speed_source == 'none':
+        assert node.approach is None and message == 'all checks within limits', message
+    else:
+        assert level == 1 and message.startswith(
+            f'approaching barred speed range {node.barred[0].low_rpm:.0f}-'), message
+        assert node.speed_rate() == pytest.approx(50.0 / (29 * 120.0 / 1850.0), rel=1e-9)

@@ -276,7 +276,7 @@ def test_rubber_runup_predictive_warning_then_overload(tmp_path, probe, graph):
 
     approach = [e for e in events if e[4] == DiagnosticStatus.WARN
                 and e[5].startswith('approaching barred speed range')]
-    assert approach, 'no approach warning'
+    assert approach, f'no approach warning\n--- node output ---\n{graph.output()}'
     first = approach[0]
     m = re.match(r'approaching barred speed range (\d+)-(\d+) r/min', first[5])
     assert m, first[5]

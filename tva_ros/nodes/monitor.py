@@ -42,6 +42,8 @@ from ._run import declare_checked, run_node
 
 WATCHDOG_PERIOD_S = 0.1      # wall seconds between staleness checks (STALE at most this late)
 GRAPH_PERIOD_S = 0.5         # wall seconds between looks at the /tva/checks publishers
+SPEED_FRESH_S = 1.0          # /engine/speed older than this (wall s): use the solved cycles' speed
+
 
 def _float_param(lo: float, hi: float, text: str, read_only: bool = False) -> ParameterDescriptor:
     return ParameterDescriptor(description=text, read_only=read_only,
@@ -83,7 +85,8 @@ class MonitorNode(Node):
         self._solver_gids: set[bytes] = set()      # /tva/checks publishers seen (endpoint GIDs)
         self._solver_publishers = 0                 # /tva/checks publishers in the graph now
         self._stale_published: bool | None = None   # the staleness last published
-        self.speed_rpm = math.nan                   # latest engine speed (prediction, approach)
+        self.speed_rpm = math.nan                   # latest /engine/speed (prediction, approach)
+        self._speed_wall: float | None = None       # when it arrived (monotonic s)
         self.solved_speed_rpm = math.nan            # speed of the cycle the latest checks belong to
         self.speed_history: deque[tuple[float, float]] = deque(maxlen=200)   # (engine time s, r/min)
         self._pressure_msg: bytes | None = None     # the latest pressure, serialized (CDR)
@@ -125,10 +128,22 @@ class MonitorNode(Node):
     def _on_speed(self, msg: Float64) -> None:
         if math.isfinite(msg.data) and msg.data > 0:
             self.speed_rpm = msg.data
+            self._speed_wall = time.monotonic()
             self.speed_history.append((self._engine_time(), msg.data))
 
     def _on_solved_speed(self, msg: Float64) -> None:
         self.solved_speed_rpm = msg.data
+        # /engine/speed is best effort (and its endpoints may match seconds late): without it,
+        # the solved cycles' speed (reliable, one cycle behind) drives the approach warning
+        if not self._engine_speed_fresh() and math.isfinite(msg.data) and msg.data > 0:
+            self.speed_history.append((self._engine_time(), msg.data))
+
+    def _engine_speed_fresh(self) -> bool:
+        return self._speed_wall is not None and time.monotonic() - self._speed_wall < SPEED_FRESH_S
+
+    def current_speed_rpm(self) -> float:
+        """The engine speed now: /engine/speed if it is arriving, else the last solved cycle's."""
+        return self.speed_rpm if self._engine_speed_fresh() else self.solved_speed_rpm
 
     def _on_pressure(self, raw: bytes) -> None:
         self._pressure_msg = raw            # deserialized and decoded only when the prediction runs
@@ -250,8 +265,9 @@ class MonitorNode(Node):
         with self._lock:
             self.barred, self.prediction_error = barred, ''
             self.approach = None
-            if math.isfinite(self.speed_rpm):
-                self.approach = approach_warning(self.barred, self.speed_rpm, self.speed_rate(),
+            speed = self.current_speed_rpm()
+            if math.isfinite(speed):
+                self.approach = approach_warning(self.barred, speed, self.speed_rate(),
                                                  self.get_parameter('lookahead_s').value,
                                                  self.get_parameter('approach_margin_rpm').value)
             self.publish_alarm()
@@ -302,7 +318,7 @@ class MonitorNode(Node):
         self._published_alarm = key
         status = DiagnosticStatus(name='tva_monitor: alarm', hardware_id=HARDWARE_ID, message=message)
         status.level = DiagnosticStatus.STALE if level == 3 else DIAG_LEVEL[Level(level)]
-        status.values = _kv(speed_rpm=self.speed_rpm, speed_rate_rpm_per_s=self.speed_rate(),
+        status.values = _kv(speed_rpm=self.current_speed_rpm(), speed_rate_rpm_per_s=self.speed_rate(),
                             barred_ranges=str(len(self.barred)))
         status.values += [KeyValue(key=f'barred_range[{i}]', value=r.describe()) for i, r in enumerate(self.barred)]
         self.pub_alarm.publish(status)
