@@ -67,7 +67,9 @@ class Source:
 
 
 class Listener:
-    """Subscribes to speed, pressure and clock with the topic contract's QoS; records arrival times."""
+    """Subscribes to speed, pressure and clock with the topic contract's QoS; records, per message,
+    when the source sent it (DDS source timestamp, s): the source's pacing, without the jitter
+    of this process's executor (a busy moment here bunches arrivals, not sends)."""
 
     def __init__(self, context, which: tuple[str, ...] = ('pressure', 'speed', 'clock')):
         self.node = Node('tva_source_test_listener', context=context)
@@ -77,18 +79,21 @@ class Listener:
         self.speed: list[tuple[float, float]] = []
         self.clock: list[tuple[float, float]] = []
         q = topics.qos_profile
+
+        def sent(info) -> float:
+            return info['source_timestamp'] * 1e-9
         if 'pressure' in which:
             self.node.create_subscription(Float64MultiArray, topics.PRESSURE.name,
-                                          lambda m: self.pressure.append((time.monotonic(), m)),
+                                          lambda m, info: self.pressure.append((sent(info), m)),
                                           q(topics.PRESSURE.qos))
         if 'speed' in which:
             self.node.create_subscription(Float64, topics.SPEED.name,
-                                          lambda m: self.speed.append((time.monotonic(), m.data)),
+                                          lambda m, info: self.speed.append((sent(info), m.data)),
                                           q(topics.SPEED.qos))
         if 'clock' in which:
             self.node.create_subscription(
                 Clock, topics.CLOCK.name,
-                lambda m: self.clock.append((time.monotonic(), m.clock.sec + 1e-9 * m.clock.nanosec)),
+                lambda m, info: self.clock.append((sent(info), m.clock.sec + 1e-9 * m.clock.nanosec)),
                 q(topics.CLOCK.qos))
 
     def spin_for(self, seconds: float) -> None:
@@ -132,7 +137,8 @@ def listener(rclpy_context):
     lis.close()
 
 
-def arrival_rate(samples: list) -> float:
+def send_rate(samples: list) -> float:
+    """Messages per second, from the send times of the first and the last."""
     t = [s[0] for s in samples]
     return (len(t) - 1) / (t[-1] - t[0])
 
@@ -157,9 +163,9 @@ def test_steady_layout_values_and_rate(listener):
 
     msgs = listener.pressure
     assert len(msgs) >= 20, f'{len(msgs)} messages in 2 s'
-    rate = arrival_rate(msgs)
+    rate = send_rate(msgs)
     assert rate == pytest.approx(1800.0 / 120.0, rel=0.10), f'pressure rate {rate:.2f}/s'
-    assert arrival_rate(listener.speed) == pytest.approx(15.0, rel=0.10)
+    assert send_rate(listener.speed) == pytest.approx(15.0, rel=0.10)
     assert {v for _, v in listener.speed} == {1800.0}
 
     msg = msgs[-1][1]
@@ -191,7 +197,7 @@ def test_time_scale_publishes_clock(rclpy_context):
     assert all(b[1] > a[1] for a, b in zip(clock, clock[1:]))      # engine time advances
     steps = np.diff([c[1] for c in clock])
     assert np.median(steps) == pytest.approx(120.0 / 1800.0, rel=1e-6)   # one cycle per tick
-    assert arrival_rate(clock) == pytest.approx(150.0, rel=0.10)         # 10 x 15 cycles/s
+    assert send_rate(clock) == pytest.approx(150.0, rel=0.10)         # 10 x 15 cycles/s
     assert len(listener.pressure) >= 0.8 * 150.0 * 2.0                     # best effort: nearly all
 
 
@@ -213,7 +219,7 @@ def test_keeps_up_at_20x_max_speed(rclpy_context):
         listener.close()
     assert rc == 0, src.output
     clock = listener.clock
-    rate = arrival_rate(clock)
+    rate = send_rate(clock)
     assert rate == pytest.approx(425.0, rel=0.10), f'clock rate {rate:.1f}/s'
     engine_rate = (clock[-1][1] - clock[0][1]) / (clock[-1][0] - clock[0][0])
     assert engine_rate == pytest.approx(20.0, rel=0.10)
