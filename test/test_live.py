@@ -165,7 +165,10 @@ def test_steady_1800_equals_offline_core(tmp_path, probe, graph):
     time.sleep(3.0)
     window = summ[n0:]
     assert len(window) >= 10, f'only {len(window)} summaries in 3 s'
-    rate = (len(window) - 1) / (window[-1][0] - window[0][0])
+    # from the solver's stamps (its clock when it published): arrival times here add the jitter
+    # of this process's executor
+    stamps = [m.header.stamp.sec + 1e-9 * m.header.stamp.nanosec for _, m in window]
+    rate = (len(window) - 1) / (stamps[-1] - stamps[0])
     print(f'\n/tva/summary rate at 1800 r/min: {rate:.2f} /s ({len(window)} messages in '
           f'{time.monotonic() - t_start:.1f} s; expected 1800/120 = 15/s)')
     assert 13.5 <= rate <= 16.5, rate
