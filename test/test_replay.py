@@ -139,9 +139,9 @@ def discovery(monkeypatch):
     waits: list[tuple[bool, float, list]] = []
     original = replay_module._wait_for_subscribers
 
-    def wrapped(node, pubs, stop):
+    def wrapped(node, pubs, stop, *timeout):
         t0 = time.monotonic()
-        ok = original(node, pubs, stop)
+        ok = original(node, pubs, stop, *timeout)
         waits.append((ok, time.monotonic() - t0,
                       [(p.topic_name, p.get_subscription_count(), node.count_subscribers(p.topic_name)) for p in pubs]))
         if not ok:
@@ -196,8 +196,11 @@ def test_live_equals_replay(sample_bag, recorded, probe, solver_proc, discovery)
     time.sleep(0.3)                                   # the other endpoints of the solver match too
 
     t0 = time.monotonic()
-    counts = replay(sample_bag, rate=4.0, topics=INPUTS, quiet=True)
+    # the solver is there (its latched modes arrived): wait for the replay to match it, however
+    # long discovery takes on a busy machine (3 s, the default, was once not enough on a fresh clone)
+    counts = replay(sample_bag, rate=4.0, topics=INPUTS, quiet=True, wait_s=30.0)
     wall = time.monotonic() - t0
+    assert discovery[0][0], f'the replay did not match the solver in 30 s: {discovery[0][2]}'
     assert counts == {t: SAMPLE_CYCLES for t in INPUTS}
     # the last cycles may still be in the solver's queue: wait for all of them, or until nothing
     # came for OUTPUT_QUIET_S (a busy 2-core machine can stall a process for a second)
@@ -365,3 +368,16 @@ def test_replay_errors(tmp_path, sample_bag, capsys):
         cli.main(['replay', str(sample_bag), '--rate', '0'])
     assert exc.value.code == 2
     assert 'must be a positive number' in capsys.readouterr().err
+    assert cli.main(['replay', str(sample_bag), '--wait', '-1']) == 2
+    assert '--wait must be >= 0 s, got -1' in capsys.readouterr().err
+
+
+def test_replay_without_subscribers_says_so(sample_bag, capsys):
+    """Nobody subscribes to this remapped topic: after --wait the replay plays anyway and says why."""
+    t0 = time.monotonic()
+    counts = replay(sample_bag, rate=50.0, start_s=14.0, topics=[T.SPEED.name], clock=False,
+                    remap={T.SPEED.name: '/tva_test/nobody_listens'}, wait_s=0.5)
+    took = time.monotonic() - t0
+    assert counts and list(counts) == ['/tva_test/nobody_listens'] and counts['/tva_test/nobody_listens'] > 0
+    assert 'not every topic has a matched subscriber after 0.5 s: playing anyway' in capsys.readouterr().err
+    assert took < 5.0

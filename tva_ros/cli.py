@@ -201,7 +201,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
     try:
         remap = parse_remaps(args.remap)
         counts = replay(Path(args.bag), rate=args.rate, start_s=args.start, loop=args.loop, remap=remap,
-                        topics=args.topics, clock=not args.no_clock)
+                        topics=args.topics, clock=not args.no_clock, wait_s=args.wait)
     except (BagError, ValueError) as exc:
         print(f'tva replay: {exc}', file=sys.stderr)
         return 2
@@ -293,6 +293,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument('--remap', action='append', default=[], metavar='OLD:=NEW')
     r.add_argument('--topics', nargs='+', help='only these topics (e.g. the inputs, to feed a live solver)')
     r.add_argument('--no-clock', action='store_true', help='do not publish /clock')
+    r.add_argument('--wait', type=float, default=None, metavar='S',
+                   help='wait at most S seconds for the subscribers to match before playing (default 3; 0: at once)')
     r.set_defaults(func=cmd_replay)
 
     a = sub.add_parser('analyze', help='recompute a recorded run offline: results bag, tables, plots, summary')

@@ -76,13 +76,21 @@ def keyboard(pause: Pause, stop: threading.Event):
 
 def replay(bag_path: Path, *, rate: float = 1.0, start_s: float = 0.0, loop: bool = False,
            remap: dict[str, str] | None = None, topics: list[str] | None = None, clock: bool = True,
-           stop: threading.Event | None = None, quiet: bool = False) -> dict[str, int]:
-    """Publish the bag; returns the number of messages published per topic."""
+           stop: threading.Event | None = None, quiet: bool = False,
+           wait_s: float | None = None) -> dict[str, int]:
+    """Publish the bag; returns the number of messages published per topic.
+
+    ``wait_s``: wait at most this long for the subscribers to match before playing
+    (default DISCOVERY_TIMEOUT_S; 0 = start at once).
+    """
     import rclpy
     from rclpy.node import Node
     from rosgraph_msgs.msg import Clock
     if rate <= 0:
         raise ValueError(f'--rate must be positive, got {rate}')
+    wait_s = DISCOVERY_TIMEOUT_S if wait_s is None else wait_s
+    if not wait_s >= 0:
+        raise ValueError(f'--wait must be >= 0 s, got {wait_s}')
     stop = stop or threading.Event()
     remap = remap or {}
     pause = Pause()
@@ -103,7 +111,12 @@ def replay(bag_path: Path, *, rate: float = 1.0, start_s: float = 0.0, loop: boo
                 print(f'replaying {bag_path} ({sum(bag.message_counts.get(t, 0) for t in selected)} messages on '
                       f'{len(selected)} topics) at rate {rate:g}' + (' (space: pause, q: quit)' if sys.stdin.isatty() else ''),
                       file=sys.stderr)
-            _wait_for_subscribers(node, list(pubs.values()) + ([clock_pub] if clock_pub else []), stop)
+            if wait_s > 0:
+                matched = _wait_for_subscribers(node, list(pubs.values()) + ([clock_pub] if clock_pub else []),
+                                                stop, wait_s)
+                if not matched and not quiet:
+                    print(f'not every topic has a matched subscriber after {wait_s:g} s: playing anyway '
+                          '(best-effort messages before a subscriber matches are not received)', file=sys.stderr)
             with keyboard(pause, stop):
                 while not stop.is_set():
                     _play_once(bag, selected, remap, pubs, clock_pub, rate, start_s, pause, stop, counts)
@@ -116,11 +129,11 @@ def replay(bag_path: Path, *, rate: float = 1.0, start_s: float = 0.0, loop: boo
 
 
 DISCOVERY_SETTLE_S = 0.5    # after the publishers matched: the subscribers match them in turn
-DISCOVERY_TIMEOUT_S = 3.0   # at most: then play whether or not every topic has a subscriber
+DISCOVERY_TIMEOUT_S = 3.0   # default at most: then play whether or not every topic has a subscriber
 
 
-def _wait_for_subscribers(node, pubs, stop: threading.Event) -> bool:
-    """Wait until every publisher has matched its subscribers (at most DISCOVERY_TIMEOUT_S), then
+def _wait_for_subscribers(node, pubs, stop: threading.Event, timeout_s: float = DISCOVERY_TIMEOUT_S) -> bool:
+    """Wait until every publisher has matched its subscribers (at most ``timeout_s``), then
     DISCOVERY_SETTLE_S more.
 
     Best-effort topics (the inputs) lose what is published before a subscriber matched, and
@@ -128,7 +141,7 @@ def _wait_for_subscribers(node, pubs, stop: threading.Event) -> bool:
     the start of a run. A writer counts a reader as matched before that reader has matched the
     writer, hence the settling time. Returns False on timeout (a topic nobody subscribes to).
     """
-    t_end = time.monotonic() + DISCOVERY_TIMEOUT_S
+    t_end = time.monotonic() + timeout_s
     while not stop.is_set():
         if all(0 < p.get_subscription_count() >= node.count_subscribers(p.topic_name) for p in pubs):
             stop.wait(DISCOVERY_SETTLE_S)    # each matched, and no subscriber seen in the graph left out
