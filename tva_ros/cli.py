@@ -294,7 +294,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument('--topics', nargs='+', help='only these topics (e.g. the inputs, to feed a live solver)')
     r.add_argument('--no-clock', action='store_true', help='do not publish /clock')
     r.add_argument('--wait', type=float, default=None, metavar='S',
-                   help='wait at most S seconds for the subscribers to match before playing (default 3; 0: at once)')
+                   help='wait at most S seconds for the subscribers to match before playing (default 5; 0: at once)')
     r.set_defaults(func=cmd_replay)
 
     a = sub.add_parser('analyze', help='recompute a recorded run offline: results bag, tables, plots, summary')

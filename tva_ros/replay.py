@@ -129,7 +129,10 @@ def replay(bag_path: Path, *, rate: float = 1.0, start_s: float = 0.0, loop: boo
 
 
 DISCOVERY_SETTLE_S = 0.5    # after the publishers matched: the subscribers match them in turn
-DISCOVERY_TIMEOUT_S = 3.0   # default at most: then play whether or not every topic has a subscriber
+# Default at most, then play whether or not every topic has a subscriber. Fast DDS announces a
+# participant 5 times at startup, then every 3 s: when the first announcements are missed (a busy
+# machine), the next comes up to 3 s later, so the wait covers one periodic announcement.
+DISCOVERY_TIMEOUT_S = 5.0
 
 
 def _wait_for_subscribers(node, pubs, stop: threading.Event, timeout_s: float = DISCOVERY_TIMEOUT_S) -> bool:
