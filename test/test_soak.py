@@ -13,10 +13,11 @@ received: every difference is a drop, and must be 0 unless explained by a counte
 CI runs a short soak (``TVA_SOAK_ENGINE_S``, default 360 s of engine time at
 ``TVA_SOAK_TIME_SCALE`` 10: 36 s wall, about 45 s in all); the full hour is
 ``bash scripts/soak.sh`` (3600 s of engine time at x10, about 6 min wall), which runs this file
-as a script and prints the figures. Why x10: the solver needs about 2.8 ms of CPU per 720-sample
-cycle, so on 2 cores the graph takes about 300 cycles/s without loss; x10 is at most 212 cycles/s
-(2550 r/min), while at x20 (425 cycles/s at 2550 r/min) the solver falls behind and DDS loses
-best-effort input (counted in its ``lost[...]`` diagnostics, reported here as drops).
+as a script and prints the figures. Why x10: x10 is at most 212 cycles/s (2550 r/min), which the
+graph takes on 2 cores without loss (the hour of 2026-12-15: solver 21 %, monitor 22 %, source 7 %
+of one core at 148 cycles/s on average, 0 drops in 53 283 cycles), while at x20 (425 cycles/s at
+2550 r/min) the solver was seen to fall behind and DDS to lose best-effort input (counted in its
+``lost[...]`` diagnostics, reported here as drops).
 """
 from __future__ import annotations
 
