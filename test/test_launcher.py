@@ -116,3 +116,33 @@ def test_stubborn_child_is_killed_after_timeout() -> None:
         assert sup.stop(timeout=0.5) == 0
         assert time.monotonic() - t0 < 5
     assert not alive(sup.pids['stubborn'])
+
+
+def test_console_prints_alarm_changes_not_republications() -> None:
+    """The demo's run-up: the latched alarm was republished about once a second with new values;
+    the console prints each new level and subject once."""
+    from tva_ros.live import alarm_kind
+    published = [
+        (3, 'no results from tva_solver'),
+        (0, 'all checks within limits'),
+        (1, 'approaching barred speed range 1320-1400 r/min: damper_power[ring1] up to 328.5 W at 1360 r/min (limit 250 W)'),
+        (2, 'overload: damper_power[ring1] 268.6 above limit 250 at 1307 r/min'),
+        (2, 'overload: damper_power[ring1] 409.8 above limit 250 at 1374 r/min'),
+        (1, 'approaching barred speed range 1700-2550 r/min: damper_power[ring1] up to 1197 W at 2040 r/min (limit 250 W)'),
+        (1, 'approaching barred speed range 1700-2550 r/min: damper_power[ring1] up to 1201 W at 2040 r/min (limit 250 W)'),
+        (2, 'overload: damper_power[ring1] 255.1 above limit 250 at 1706 r/min'),
+        (2, 'overload: damper_power[ring1] 1093 above limit 250 at 2026 r/min'),
+        (2, 'overload: rubber_shear_stress[ring1] 0.52 above limit 0.5 at 2040 r/min'),
+        (2, 'overload: damper_power[ring1] 236.1, back below limit 250: held until below 237.5 for 3 cycles at 2501 r/min'),
+        (1, 'damper_power[ring1] 235 above warning level 225 at 2502 r/min'),
+        (1, 'damper_power[ring1] 215.7, back below warning level 225: held until below 213.8 for 3 cycles at 2526 r/min'),
+        (1, 'approaching barred speed range 1320-1400 r/min: damper_power[ring1] up to 328.5 W at 1360 r/min (limit 250 W)'),
+        (0, 'all checks within limits'),
+    ]
+    printed, last = [], None
+    for level, message in published:
+        kind = alarm_kind(level, message)
+        if kind != last:
+            printed.append(message)
+            last = kind
+    assert printed == [published[i][1] for i in (0, 1, 2, 3, 5, 7, 9, 10, 11, 13, 14)]

@@ -198,6 +198,23 @@ def stop_text(sup: Supervisor) -> str:
     return '[launch] stopped: ' + ', '.join(codes)
 
 
+def alarm_kind(level: int, message: str) -> tuple[int, str]:
+    """What an alarm is about, without its values: (level, subject).
+
+    The latched alarm is republished with new values as the engine moves (and whenever the
+    predicted barred ranges shift); the console prints a new kind only. The subject is the
+    barred range of an approach warning, the check of an overload or warning, else the text.
+    """
+    if message.startswith('approaching barred speed range'):
+        return level, message.split(':', 1)[0]
+    words = message.split()
+    if message.startswith('overload:') and len(words) > 1:
+        return level, ' '.join(words[:2])
+    if level in (1, 2) and words:
+        return level, words[0]
+    return level, message
+
+
 def run_live(specs: list[NodeSpec], *, show_line: bool, node_output, duration_s: float | None = None,
              on_exit: str = 'shutdown', report=print) -> tuple[int, RunLog, Supervisor]:
     """Start the nodes and the observer, print the live line until a node ends, Ctrl-C or duration.
@@ -238,7 +255,7 @@ def run_live(specs: list[NodeSpec], *, show_line: bool, node_output, duration_s:
             if not show_line:
                 continue
             for a in log.alarms[printed_alarms:]:
-                kind = (a.level, ' '.join(a.message.split()[:3]))
+                kind = alarm_kind(a.level, a.message)
                 if kind != last_kind:          # print changes, not every re-publication
                     prefix = '\r\033[K' if tty else ''
                     print(f'{prefix}ALARM {LEVEL_NAMES.get(a.level, "?")} at t={a.engine_s:.1f} s, '
