@@ -169,7 +169,7 @@ def test_split_by_size(tmp_path: Path) -> None:
 @pytest.mark.parametrize('fsync', [True, False])
 def test_fsync_on_flush_and_close(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, fsync: bool) -> None:
     """With fsync, every flush syncs the open split file, and each closed split syncs the file,
-    metadata.yaml and the directory (so the bag survives a power cut); without it, nothing syncs."""
+    then metadata.yaml and the directory (so the bag survives a power cut); without it, nothing."""
     import tva_ros.bag as bag_module
     synced: list[str] = []
     real_fsync = os.fsync
@@ -193,7 +193,7 @@ def test_fsync_on_flush_and_close(tmp_path: Path, monkeypatch: pytest.MonkeyPatc
         assert synced == []
         return
     meta_tmp = str(out / 'metadata.yaml.tmp')
-    closing = [x for split in bag.paths for x in (meta_tmp, str(split), str(out))]
+    closing = [x for split in bag.paths for x in (str(split), meta_tmp, str(out))]
     assert synced == [first] + closing
     with open_bag(out) as r:
         assert sum(1 for _ in r.messages()) == 8

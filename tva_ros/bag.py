@@ -493,6 +493,8 @@ class BagWriter:
         assert split is not None
         try:
             split.writer.close()
+            if self.fsync:                      # on the disk before the metadata lists it
+                _fsync_path(split.path)
         finally:
             split.writer.metapath.unlink(missing_ok=True)
             start = split.start_ns or 0
@@ -542,9 +544,7 @@ class BagWriter:
         if self.fsync:
             _fsync_path(tmp)
         tmp.replace(meta)
-        if self.fsync:                          # the rename, and a split file closed just before
-            for f in self._files[-1:]:
-                _fsync_path(self.out_dir / f['path'])
+        if self.fsync:                          # the rename
             _fsync_path(self.out_dir)
 
 

@@ -82,8 +82,3 @@ def deformation_per_stress(elem: RubberElement) -> float | None:
         return None
     return elem.shear_section_modulus_m3 / elem.stiffness_Nm_per_rad * elem.outer_radius_m / elem.thickness_m * 100.0
 
-
-def rubber_deformation_pct(elem: RubberElement, shear_stress_Pa: NDArray) -> NDArray | None:
-    """Shear deformation (%): tau W / k x R / e x 100; None without the ring's geometry."""
-    factor = deformation_per_stress(elem)
-    return None if factor is None else shear_stress_Pa * factor
