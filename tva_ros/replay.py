@@ -128,7 +128,6 @@ def replay(bag_path: Path, *, rate: float = 1.0, start_s: float = 0.0, loop: boo
     return counts
 
 
-DISCOVERY_SETTLE_S = 0.5    # after the publishers matched: the subscribers match them in turn
 # Default at most, then play whether or not every topic has a subscriber. Fast DDS announces a
 # participant 5 times at startup, then every 3 s: when the first announcements are missed (a busy
 # machine), the next comes up to 3 s later, so the wait covers one periodic announcement.
@@ -137,7 +136,7 @@ DISCOVERY_TIMEOUT_S = 5.0
 
 def _wait_for_subscribers(node, pubs, stop: threading.Event, timeout_s: float = DISCOVERY_TIMEOUT_S) -> bool:
     """Wait until every publisher has matched its subscribers (at most ``timeout_s``), then
-    DISCOVERY_SETTLE_S more.
+    topics.DISCOVERY_SETTLE_S more.
 
     Best-effort topics (the inputs) lose what is published before a subscriber matched, and
     under load discovering another process takes more than a second: a fixed 0.5 s pause lost
@@ -147,7 +146,7 @@ def _wait_for_subscribers(node, pubs, stop: threading.Event, timeout_s: float = 
     t_end = time.monotonic() + timeout_s
     while not stop.is_set():
         if all(0 < p.get_subscription_count() >= node.count_subscribers(p.topic_name) for p in pubs):
-            stop.wait(DISCOVERY_SETTLE_S)    # each matched, and no subscriber seen in the graph left out
+            stop.wait(T.DISCOVERY_SETTLE_S)    # each matched, and no subscriber seen in the graph left out
             return True
         if time.monotonic() >= t_end:
             return False

@@ -63,6 +63,11 @@ DIAGNOSTICS = Topic('/diagnostics', 'diagnostic_msgs/msg/DiagnosticArray', 'reli
 ALARM = Topic('/tva/alarm', 'diagnostic_msgs/msg/DiagnosticStatus', 'latched', '-',
               'current alarm level and message; values: barred speed ranges predicted at the current load')
 
+# A publisher counts a subscriber as matched before that subscriber has matched the publisher:
+# what is sent in between is lost on best-effort topics. Whoever waits for its subscribers
+# (the source's wait_for_subscribers, tva replay) waits this much longer before sending.
+DISCOVERY_SETTLE_S = 0.5
+
 INPUTS = (SPEED, PRESSURE)      # speed first: a recorder subscribes (and takes) in this order
 SOLVER_OUTPUTS = (AMPLITUDE, PHASE, OVERALL, SECTION_TORQUE, DAMPER, CHECKS, SUMMARY, MODES, CRITICAL,
                   SCALAR_SPEED, SCALAR_FRONT, SCALAR_REAR, SCALAR_DAMPER, SCALAR_PULLEY)

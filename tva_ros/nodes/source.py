@@ -16,7 +16,8 @@ drift; the next cycle's pressures are computed before waiting. If the node falls
         -p ramp_to_rpm:=2550.0 -p ramp_rate_rpm_per_s:=50.0 -p time_scale:=10.0
 
 ``wait_for_subscribers`` (N > 0) holds engine time at 0 until N subscribers are matched on the
-pressure topic, so that a recorder or a test sees the profile from its first cycle.
+pressure topic (and ``topics.DISCOVERY_SETTLE_S`` more, for them to match this side), so that a
+recorder or a test sees the profile from its first cycle.
 
 Exit codes: 0 after Ctrl-C / SIGTERM or at the end of the profile with ``stop_at_end``;
 2 for an invalid parameter, configuration or schedule (the error is logged).
@@ -298,6 +299,8 @@ class SourceNode(Node):
             while self.pub_pressure.get_subscription_count() < wanted:
                 if self._stop.wait(0.02) or not self.context.ok():
                     return
+            if self._stop.wait(topics.DISCOVERY_SETTLE_S):   # the subscribers match this side in turn
+                return
             log.info('subscriber(s) matched: starting the profile')
         eng0 = self.cycle_clock.t
         wall0 = start = time.monotonic()
