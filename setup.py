@@ -15,6 +15,9 @@ setup(
         ('share/' + PACKAGE, ['package.xml']),
         ('share/' + PACKAGE + '/config', glob('config/*')),
         ('share/' + PACKAGE + '/launch', glob('launch/*')),
+        # `ros2 run tva_ros <node>` executables: under lib/tva_ros (colcon's and ament's place), so a
+        # pip install puts no generic names (source, solver, ...) on the user's PATH
+        ('lib/' + PACKAGE, sorted(glob('executables/*'))),
     ],
     install_requires=['setuptools', 'numpy', 'scipy', 'PyYAML'],
     zip_safe=False,
@@ -25,11 +28,11 @@ setup(
     tests_require=['pytest'],
     entry_points={
         'console_scripts': [
-            'tva = tva_ros.cli:main',
-            'source = tva_ros.nodes.source:main',
-            'solver = tva_ros.nodes.solver:main',
-            'monitor = tva_ros.nodes.monitor:main',
-            'recorder = tva_ros.nodes.recorder:main',
+            'tva = tva_ros.apps.cli:main',
+            'tva-source = tva_ros.ros.nodes.source:main',
+            'tva-solver = tva_ros.ros.nodes.solver:main',
+            'tva-monitor = tva_ros.ros.nodes.monitor:main',
+            'tva-recorder = tva_ros.ros.nodes.recorder:main',
         ],
     },
 )

@@ -30,7 +30,8 @@ _tva_env() (
     "${pip[@]}" -e "$root" 2> >(grep -Ev "$noise" >&2)
     # setup.cfg puts the console scripts in lib/tva_ros (where ament/colcon and `ros2 run` want
     # them); link them into the venv's bin so that .venv/bin/tva works as well
-    for script in "$venv"/lib/tva_ros/*; do
+    rm -f "$venv"/bin/{source,solver,monitor,recorder}   # generic names of older installs
+    for script in "$venv"/lib/tva_ros/tva*; do   # tva and tva-<node>: no generic names on PATH
         [[ -e "$script" ]] && ln -sf "../lib/tva_ros/$(basename "$script")" "$venv/bin/$(basename "$script")"
     done
     echo "$want" >"$stamp"

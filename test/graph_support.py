@@ -17,7 +17,7 @@ from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 
-from tva_ros.launcher import NodeSpec, Supervisor
+from tva_ros.apps.launcher import NodeSpec, Supervisor
 
 
 class SpinningNode:

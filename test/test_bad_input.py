@@ -39,11 +39,11 @@ rclpy = pytest.importorskip('rclpy')
 
 from std_msgs.msg import Float64, Float64MultiArray, MultiArrayDimension  # noqa: E402
 
-from tva_ros import topics as T  # noqa: E402
-from tva_ros.analysis import MAX_PRESSURE_BAR, InputError, Solver  # noqa: E402
-from tva_ros.config import load_config  # noqa: E402
-from tva_ros.messages import decode_pressure, pressure_message  # noqa: E402
-from tva_ros.pressure import DigitisedPressure  # noqa: E402
+from tva_ros.ros import topics as T  # noqa: E402
+from tva_ros.core.pipeline import MAX_PRESSURE_BAR, InputError, Solver  # noqa: E402
+from tva_ros.core.config import load_config  # noqa: E402
+from tva_ros.ros.messages import decode_pressure, pressure_message  # noqa: E402
+from tva_ros.core.pressure import DigitisedPressure  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 N_CYL = 6
@@ -263,7 +263,7 @@ MS = 1_000_000          # ns
 
 @pytest.fixture()
 def node(rclpy_context):
-    from tva_ros.nodes.solver import SolverNode
+    from tva_ros.ros.nodes.solver import SolverNode
     n = SolverNode(context=rclpy_context)
     n.solved = []
     publish = n.publish_results
@@ -376,7 +376,7 @@ def child_env() -> dict[str, str]:
 
 
 def node_cmd(node: str, *params: str) -> list[str]:
-    argv = [sys.executable, '-m', f'tva_ros.nodes.{node}', '--ros-args']
+    argv = [sys.executable, '-m', f'tva_ros.ros.nodes.{node}', '--ros-args']
     for p in params:
         argv += ['-p', p]
     return argv
@@ -714,7 +714,7 @@ def test_solver_bad_parameter_at_run_time(live, name, value, words):
 def test_monitor_bad_parameter_at_run_time(rclpy_context, name, value, words):
     from rclpy.parameter import Parameter
 
-    from tva_ros.nodes.monitor import MonitorNode
+    from tva_ros.ros.nodes.monitor import MonitorNode
     node = MonitorNode(context=rclpy_context)
     try:
         result = node.set_parameters([Parameter(name, value=value)])[0]
@@ -739,8 +739,8 @@ def test_monitor_alarm_text_while_a_level_is_held(rclpy_context):
     import numpy as np
     from std_msgs.msg import Float64
 
-    from tva_ros.messages import labelled_array
-    from tva_ros.nodes.monitor import MonitorNode
+    from tva_ros.ros.messages import labelled_array
+    from tva_ros.ros.nodes.monitor import MonitorNode
     node = MonitorNode(context=rclpy_context)
     name = 'damper_power[ring1]'
 
@@ -770,9 +770,9 @@ def test_monitor_approach_warning_without_engine_speed(rclpy_context, speed_sour
     from rclpy.serialization import serialize_message
     from std_msgs.msg import Float64
 
-    from tva_ros.messages import labelled_array, pressure_message
-    from tva_ros.nodes.monitor import MonitorNode
-    from tva_ros.pressure import SyntheticPressure
+    from tva_ros.ros.messages import labelled_array, pressure_message
+    from tva_ros.ros.nodes.monitor import MonitorNode
+    from tva_ros.core.pressure import SyntheticPressure
     node = MonitorNode(context=rclpy_context)
     try:
         engine = node.config.engine

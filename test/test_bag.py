@@ -1,4 +1,4 @@
-"""Tests for tva_ros.bag (writing, splitting, reading, errors, recovery) and TopicRecorder."""
+"""Tests for tva_ros.bags (writing, splitting, reading, errors, recovery) and TopicRecorder."""
 
 from __future__ import annotations
 
@@ -25,7 +25,7 @@ from rosbags.rosbag2 import StoragePlugin, Writer  # noqa: E402
 from rosbags.typesys import Stores, get_typestore  # noqa: E402
 from std_msgs.msg import Float64, Float64MultiArray, String  # noqa: E402
 
-from tva_ros.bag import BagError, BagWriter, open_bag, qos_yaml, recover_bag  # noqa: E402
+from tva_ros.bags import BagError, BagWriter, open_bag, qos_yaml, recover_bag  # noqa: E402
 
 ARRAY = 'std_msgs/msg/Float64MultiArray'
 FLOAT = 'std_msgs/msg/Float64'
@@ -170,7 +170,7 @@ def test_split_by_size(tmp_path: Path) -> None:
 def test_fsync_on_flush_and_close(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, fsync: bool) -> None:
     """With fsync, every flush syncs the open split file, and each closed split syncs the file,
     then metadata.yaml and the directory (so the bag survives a power cut); without it, nothing."""
-    import tva_ros.bag as bag_module
+    import tva_ros.bags.writer as bag_module
     synced: list[str] = []
     real_fsync = os.fsync
 
@@ -361,7 +361,7 @@ import os, sys
 import numpy as np
 from rclpy.serialization import serialize_message
 from std_msgs.msg import Float64MultiArray
-from tva_ros.bag import BagWriter
+from tva_ros.bags import BagWriter
 
 bag = BagWriter(sys.argv[1], max_bag_size_bytes=1_500_000)
 bag.add_topic('/tva/x', 'std_msgs/msg/Float64MultiArray', 'sensor')
@@ -434,7 +434,7 @@ def test_topic_recorder_records_raw(tmp_path: Path, rclpy_context) -> None:
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.node import Node
 
-    from tva_ros.recording import TopicRecorder, subscription_qos
+    from tva_ros.ros.recording import TopicRecorder, subscription_qos
 
     pub_node = Node('bag_test_pub', context=rclpy_context)
     rec_node = Node('bag_test_rec', context=rclpy_context)
@@ -486,7 +486,7 @@ def test_topic_recorder_unwritable_path_does_not_raise(tmp_path: Path, rclpy_con
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.node import Node
 
-    from tva_ros.recording import TopicRecorder
+    from tva_ros.ros.recording import TopicRecorder
 
     blocker = tmp_path / 'file'
     blocker.write_text('not a directory')

@@ -7,12 +7,12 @@ import sys
 import numpy as np
 import pytest
 
-from tva_ros import bench_opentorsion as bo
-from tva_ros.analysis import Solver
-from tva_ros.config import load_config
-from tva_ros.excitation import ORDERS
-from tva_ros.model import TorsionalModel
-from tva_ros.response import solve_orders
+from tva_ros.bench import opentorsion as bo
+from tva_ros.core.pipeline import Solver
+from tva_ros.core.config import load_config
+from tva_ros.core.excitation import ORDERS
+from tva_ros.core.model import TorsionalModel
+from tva_ros.core.response import solve_orders
 
 
 @pytest.fixture(scope='module')
@@ -92,7 +92,7 @@ def test_pip_failure_is_a_clear_error(tmp_path, monkeypatch):
 
 def test_not_a_dependency_of_the_package():
     """Importing the module imports no openTorsion, and the install dir is not left on sys.path."""
-    code = ('import sys, tva_ros.bench_opentorsion as b; assert "opentorsion" not in sys.modules; '
+    code = ('import sys, tva_ros.bench.opentorsion as b; assert "opentorsion" not in sys.modules; '
             'd = str(b.default_cache_dir()); assert d not in sys.path')
     subprocess.run([sys.executable, '-c', code], check=True, timeout=60)
     assert str(bo.default_cache_dir()) not in sys.path

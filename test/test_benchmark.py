@@ -14,7 +14,7 @@ os.environ.setdefault('ROS_DOMAIN_ID', str(random.randint(1, 100)))  # conftest 
 if str(Path(__file__).resolve().parents[1]) not in sys.path:  # source checkout, not installed
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from tva_ros import benchmark  # noqa: E402
+from tva_ros.bench import benchmark  # noqa: E402
 
 
 def table_rows(text: str) -> dict[str, tuple[float, str]]:

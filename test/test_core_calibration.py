@@ -20,9 +20,9 @@ import pytest  # noqa: E402
 import scipy.linalg  # noqa: E402
 import yaml  # noqa: E402
 
-from tva_ros.analysis import Solver  # noqa: E402
-from tva_ros.config import load_config, shipped_config_path  # noqa: E402
-from tva_ros.pressure import DigitisedPressure, SyntheticPressure  # noqa: E402
+from tva_ros.core.pipeline import Solver  # noqa: E402
+from tva_ros.core.config import load_config, shipped_config_path  # noqa: E402
+from tva_ros.core.pressure import DigitisedPressure, SyntheticPressure  # noqa: E402
 
 MEASURED = {6.0: 1.17, 7.5: 0.17, 9.0: 0.08}
 ORD = list(np.arange(1, 25) / 2.0)

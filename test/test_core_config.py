@@ -1,4 +1,4 @@
-"""Configuration errors: each names the file, the key and the problem (tva_ros.config).
+"""Configuration errors: each names the file, the key and the problem (tva_ros.core.config).
 
 Broken configurations are written to tmp_path by loading a shipped YAML with yaml.safe_load,
 mutating the dict and dumping it again.
@@ -17,7 +17,7 @@ if str(Path(__file__).resolve().parents[1]) not in sys.path:  # source checkout,
 import pytest  # noqa: E402
 import yaml  # noqa: E402
 
-from tva_ros.config import ConfigError, load_config, shipped_config_path  # noqa: E402
+from tva_ros.core.config import ConfigError, load_config, shipped_config_path  # noqa: E402
 
 
 def raw(variant: str) -> dict:
@@ -223,7 +223,7 @@ def test_yaml_that_is_not_a_mapping(tmp_path, text, problem):
 
 def test_unknown_variant_name():
     with pytest.raises(ConfigError, match='unknown damper variant'):
-        from tva_ros.config import shipped_config_path as scp
+        from tva_ros.core.config import shipped_config_path as scp
         scp('hydraulic')
 
 

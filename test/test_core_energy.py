@@ -22,9 +22,9 @@ import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 import yaml  # noqa: E402
 
-from tva_ros.analysis import Solver  # noqa: E402
-from tva_ros.config import load_config, shipped_config_path  # noqa: E402
-from tva_ros.pressure import DigitisedPressure, SyntheticPressure  # noqa: E402
+from tva_ros.core.pipeline import Solver  # noqa: E402
+from tva_ros.core.config import load_config, shipped_config_path  # noqa: E402
+from tva_ros.core.pressure import DigitisedPressure, SyntheticPressure  # noqa: E402
 
 N = 720
 ORD = np.arange(1, 25) / 2.0

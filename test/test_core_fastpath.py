@@ -20,13 +20,13 @@ if str(Path(__file__).resolve().parents[1]) not in sys.path:  # source checkout,
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
-from tva_ros import loads  # noqa: E402
-from tva_ros.analysis import Solver  # noqa: E402
-from tva_ros.config import load_config  # noqa: E402
-from tva_ros.excitation import ORDERS, Kinematics, cylinder_torque, harmonics, station_excitation  # noqa: E402
-from tva_ros.model import FilmLaw, TorsionalModel, viscous_film_properties  # noqa: E402
-from tva_ros.pressure import SyntheticPressure  # noqa: E402
-from tva_ros.response import solve_orders  # noqa: E402
+from tva_ros.core import loads  # noqa: E402
+from tva_ros.core.pipeline import Solver  # noqa: E402
+from tva_ros.core.config import load_config  # noqa: E402
+from tva_ros.core.excitation import ORDERS, Kinematics, cylinder_torque, harmonics, station_excitation  # noqa: E402
+from tva_ros.core.model import FilmLaw, TorsionalModel, viscous_film_properties  # noqa: E402
+from tva_ros.core.pressure import SyntheticPressure  # noqa: E402
+from tva_ros.core.response import solve_orders  # noqa: E402
 
 SPEEDS = np.array([800.0, 1346.0, 1733.0, 2040.0, 2166.0, 2550.0])
 PHI = np.linspace(0.0, 4.0 * math.pi, 20000, endpoint=False)

@@ -10,9 +10,9 @@ if str(Path(__file__).resolve().parents[1]) not in sys.path:  # source checkout,
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
-from tva_ros.analysis import InputError, Solver  # noqa: E402
-from tva_ros.config import load_config  # noqa: E402
-from tva_ros.pressure import DigitisedPressure, SyntheticPressure  # noqa: E402
+from tva_ros.core.pipeline import InputError, Solver  # noqa: E402
+from tva_ros.core.config import load_config  # noqa: E402
+from tva_ros.core.pressure import DigitisedPressure, SyntheticPressure  # noqa: E402
 
 
 @pytest.fixture(scope='module')

@@ -18,9 +18,9 @@ import pytest
 import scipy.linalg
 import yaml
 
-from tva_ros.config import load_config, parse_config, shipped_config_path
-from tva_ros.excitation import ORDERS
-from tva_ros.model import TorsionalModel, viscous_film_properties
+from tva_ros.core.config import load_config, parse_config, shipped_config_path
+from tva_ros.core.excitation import ORDERS
+from tva_ros.core.model import TorsionalModel, viscous_film_properties
 
 KELVIN = 273.15
 

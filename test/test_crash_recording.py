@@ -1,6 +1,6 @@
 """Recording survives crashes; a full disk or an unwritable path is reported, not fatal.
 
-Real processes: the recorder node (``python -m tva_ros.nodes.recorder``) is a child process and
+Real processes: the recorder node (``python -m tva_ros.ros.nodes.recorder``) is a child process and
 this test process publishes known messages (increasing counters, known rates) from its own rclpy
 Context. The recorder is killed with SIGKILL at random moments; what it wrote must open
 (``open_bag``: streamed, ``truncated``), ``recover_bag`` must give a complete bag for rosbags,
@@ -26,8 +26,8 @@ import numpy as np
 import pytest
 import yaml
 
-from tva_ros import topics as T
-from tva_ros.bag import BagError, BagWriter, open_bag, recover_bag
+from tva_ros.ros import topics as T
+from tva_ros.bags import BagError, BagWriter, open_bag, recover_bag
 
 MAX_LOSS_S = 1.0
 TICK_S = 0.02                  # 50 Hz counters on the small topics
@@ -126,7 +126,7 @@ def _level(status) -> int:
 
 
 def start_recorder(record_dir: Path, log: Path, *params: str) -> subprocess.Popen:
-    argv = [sys.executable, '-m', 'tva_ros.nodes.recorder', '--ros-args', '-p', f'record_dir:={record_dir}']
+    argv = [sys.executable, '-m', 'tva_ros.ros.nodes.recorder', '--ros-args', '-p', f'record_dir:={record_dir}']
     for p in params:
         argv += ['-p', p]
     env = dict(os.environ, PYTHONPATH=os.pathsep.join(filter(None, [str(ROOT), os.environ.get('PYTHONPATH')])))
@@ -301,7 +301,7 @@ def _read_floats(bag: Path) -> list[float]:
 
 @pytest.mark.parametrize('mode', ['chunk', 'split'])
 def test_flush_puts_everything_on_disk(tmp_path: Path, monkeypatch, mode: str) -> None:
-    import tva_ros.bag as bagmod
+    import tva_ros.bags.writer as bagmod
     if mode == 'split':       # rosbags internals not as expected: fallback, public API only
         monkeypatch.setattr(bagmod, '_chunk_api', lambda storage: False)
         with pytest.warns(UserWarning, match='closing a split file'):

@@ -1,4 +1,4 @@
-"""The Foxglove bridge (tva_ros.dashboard) over real DDS and a real WebSocket, and the layout file.
+"""The Foxglove bridge (tva_ros.apps.dashboard) over real DDS and a real WebSocket, and the layout file.
 
 A publisher node in this process (own rclpy Context) publishes on the tva topics; the bridge
 runs in a thread; a minimal stdlib WebSocket client (foxglove.sdk.v1 = foxglove.websocket.v1 ops) checks
@@ -32,7 +32,9 @@ from rclpy.serialization import deserialize_message  # noqa: E402
 from diagnostic_msgs.msg import DiagnosticStatus  # noqa: E402
 from std_msgs.msg import Float64, Float64MultiArray  # noqa: E402
 
-from tva_ros import dashboard, topics  # noqa: E402
+from tva_ros.apps import dashboard  # noqa: E402
+
+from tva_ros.ros import topics  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 TIMEOUT_S = 20.0
@@ -319,7 +321,7 @@ def test_latched_topic_resent_to_late_subscriber(bridge, publisher):
 def test_main_process_clean_shutdown(sig):
     path = [str(REPO)] + ([os.environ['PYTHONPATH']] if os.environ.get('PYTHONPATH') else [])
     env = dict(os.environ, PYTHONUNBUFFERED='1', PYTHONPATH=os.pathsep.join(path))
-    proc = subprocess.Popen([sys.executable, '-m', 'tva_ros.dashboard', '--port', '0'], env=env,
+    proc = subprocess.Popen([sys.executable, '-m', 'tva_ros.apps.dashboard', '--port', '0'], env=env,
                             stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
         lines = []
@@ -396,9 +398,9 @@ def test_layout_file():
     assert paths
     for p in paths:
         topic = re.match(r'(/[A-Za-z0-9_/]+?)(?=\.|\{|\[|$)', p).group(1)
-        assert topic in known or topic in script_outputs, f'{p}: topic {topic} not in tva_ros.topics.ALL'
+        assert topic in known or topic in script_outputs, f'{p}: topic {topic} not in tva_ros.ros.topics.ALL'
     # the shipped file is the layout of the rubber configuration, as `tva dashboard --layout-out` writes it
-    from tva_ros.config import load_config
+    from tva_ros.core.config import load_config
     assert layout == dashboard.foxglove_layout(load_config('rubber'))
 
 
@@ -409,10 +411,10 @@ def test_layout_for_each_configuration_plots_the_right_numbers(variant, tmp_path
     import numpy as np
 
     from builtin_interfaces.msg import Time
-    from tva_ros.analysis import Solver
-    from tva_ros.config import load_config
-    from tva_ros.messages import ResultMessages, cycle_messages
-    from tva_ros.pressure import SyntheticPressure
+    from tva_ros.core.pipeline import Solver
+    from tva_ros.core.config import load_config
+    from tva_ros.ros.messages import ResultMessages, cycle_messages
+    from tva_ros.core.pressure import SyntheticPressure
     cfg = load_config(variant)
     out = tmp_path / 'layout.json'
     assert dashboard.main(['--layout-out', str(out), '--config', variant]) == 0

@@ -2,8 +2,8 @@
 import re
 from pathlib import Path
 
-from tva_ros import topics
-from tva_ros.nodes.source import PARAMETERS as SOURCE_PARAMETERS
+from tva_ros.ros import topics
+from tva_ros.ros.nodes.source import PARAMETERS as SOURCE_PARAMETERS
 
 ROOT = Path(__file__).resolve().parents[1]
 README = (ROOT / 'README.md').read_text()
@@ -27,7 +27,7 @@ def _declared(path: str) -> set[str]:
 def test_every_node_parameter_is_documented():
     names = set(SOURCE_PARAMETERS)
     for node in ('solver', 'monitor', 'recorder'):
-        found = _declared(f'tva_ros/nodes/{node}.py')
+        found = _declared(f'tva_ros/ros/nodes/{node}.py')
         assert found, node
         names |= found
     missing = sorted(n for n in names if f'`{n}`' not in README)

@@ -30,10 +30,10 @@ rclpy = pytest.importorskip('rclpy')
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus  # noqa: E402
 
-from tva_ros import topics as T  # noqa: E402
-from tva_ros.launcher import ExitEvent  # noqa: E402
-from tva_ros.live import node_specs  # noqa: E402
-from tva_ros.nodes.monitor import GRAPH_PERIOD_S  # noqa: E402
+from tva_ros.ros import topics as T  # noqa: E402
+from tva_ros.apps.launcher import ExitEvent  # noqa: E402
+from tva_ros.apps.live import node_specs  # noqa: E402
+from tva_ros.ros.nodes.monitor import GRAPH_PERIOD_S  # noqa: E402
 
 from graph_support import NodeGraph, SpinningNode, by_name, kv, level_of  # noqa: E402
 from graph_support import write_params as params_file  # noqa: E402
@@ -281,7 +281,7 @@ def _children_of(pid: int) -> dict[int, str]:
 def test_tva_launch_restart_prints_events(tmp_path):
     """`tva launch --restart`: kill -9 of the solver is printed with the action, then Ctrl-C: exit 0."""
     params = write_params(tmp_path / 'params.yaml')
-    proc = subprocess.Popen([sys.executable, '-m', 'tva_ros.cli', 'launch', '--params', str(params), '--restart'],
+    proc = subprocess.Popen([sys.executable, '-m', 'tva_ros.apps.cli', 'launch', '--params', str(params), '--restart'],
                             stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     lines: list[str] = []
     reader = threading.Thread(target=lambda: [lines.append(l.rstrip('\n')) for l in proc.stdout], daemon=True)
@@ -301,7 +301,7 @@ def test_tva_launch_restart_prints_events(tmp_path):
         # seen this solver: a restart is a new /tva/checks publisher after one was seen
         wait(lambda: any(l.startswith('[monitor]') and 'ALARM' in l for l in lines), 20.0, "the monitor's alarm")
         time.sleep(GRAPH_PERIOD_S + 0.2)
-        solver = [p for p, cmd in _children_of(proc.pid).items() if 'tva_ros.nodes.solver' in cmd]
+        solver = [p for p, cmd in _children_of(proc.pid).items() if 'tva_ros.ros.nodes.solver' in cmd]
         assert len(solver) == 1, _children_of(proc.pid)
         os.kill(solver[0], signal.SIGKILL)
         wait(lambda: any(l.startswith('[launch] node solver') for l in lines), 10.0, 'the exit event')

@@ -1,4 +1,4 @@
-"""Tests of the process supervisor (tva_ros.launcher) with tiny Python child scripts, no ROS."""
+"""Tests of the process supervisor (tva_ros.apps.launcher) with tiny Python child scripts, no ROS."""
 from __future__ import annotations
 
 import io
@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from tva_ros.launcher import NodeSpec, Supervisor, run_nodes
+from tva_ros.apps.launcher import NodeSpec, Supervisor, run_nodes
 
 # A node that says it is ready, then waits; on SIGINT/SIGTERM it says so and exits 0.
 WAITER = textwrap.dedent('''
@@ -46,7 +46,7 @@ def test_sigint_is_forwarded_to_all_children(tmp_path: Path) -> None:
     script = tmp_path / 'sup.py'
     script.write_text(textwrap.dedent(f'''
         import sys
-        from tva_ros.launcher import NodeSpec, run_nodes
+        from tva_ros.apps.launcher import NodeSpec, run_nodes
         waiter = {WAITER!r}
         specs = [NodeSpec(n, [sys.executable, '-c', waiter]) for n in ('a', 'b')]
         sys.exit(run_nodes(specs, stop_timeout=5))
@@ -75,7 +75,7 @@ def test_crash_is_reported_and_others_shut_down(caplog: pytest.LogCaptureFixture
     specs = [NodeSpec('steady', py(WAITER)),
              NodeSpec('crasher', py('import sys, time; time.sleep(0.5); '
                                     'print("boom", flush=True); sys.exit(3)'))]
-    with caplog.at_level(logging.INFO, logger='tva_ros.launcher'):
+    with caplog.at_level(logging.INFO, logger='tva_ros.apps.launcher'):
         code = run_nodes(specs, output=out, stop_timeout=5)
     assert code == 3
     assert 'node crasher exited unexpectedly with code 3' in caplog.text
@@ -121,7 +121,7 @@ def test_stubborn_child_is_killed_after_timeout() -> None:
 def test_console_prints_alarm_changes_not_republications() -> None:
     """The demo's run-up: the latched alarm was republished about once a second with new values;
     the console prints each new level and subject once."""
-    from tva_ros.live import alarm_kind
+    from tva_ros.apps.live import alarm_kind
     published = [
         (3, 'no results from tva_solver'),
         (0, 'all checks within limits'),

@@ -1,7 +1,7 @@
 """The three tva nodes as real processes over real DDS, observed from an rclpy node in this process.
 
-Every test starts node processes (``python -m tva_ros.nodes.<node> --ros-args --params-file F
--p ...``, under ``tva_ros.launcher.Supervisor``), subscribes to them with the QoS of the topic
+Every test starts node processes (``python -m tva_ros.ros.nodes.<node> --ros-args --params-file F
+-p ...``, under ``tva_ros.apps.launcher.Supervisor``), subscribes to them with the QoS of the topic
 contract from a probe node in its own rclpy Context, bounds every wait with a timeout and stops
 the processes in a ``finally`` (SIGINT, then SIGKILL after a timeout). conftest.py gives the
 session its own ROS_DOMAIN_ID on localhost; children inherit os.environ.
@@ -33,15 +33,15 @@ from diagnostic_msgs.msg import DiagnosticStatus  # noqa: E402
 from rclpy.node import Node  # noqa: E402
 from rclpy.parameter import Parameter  # noqa: E402
 
-from tva_ros import topics as T  # noqa: E402
-from tva_ros.analysis import Solver  # noqa: E402
-from tva_ros.config import load_config  # noqa: E402
-from tva_ros.excitation import ORDERS  # noqa: E402
-from tva_ros.launcher import NodeSpec  # noqa: E402
-from tva_ros.live import node_specs  # noqa: E402
-from tva_ros.messages import decode_labelled  # noqa: E402
-from tva_ros.model import roman  # noqa: E402
-from tva_ros.pressure import SyntheticPressure  # noqa: E402
+from tva_ros.ros import topics as T  # noqa: E402
+from tva_ros.core.pipeline import Solver  # noqa: E402
+from tva_ros.core.config import load_config  # noqa: E402
+from tva_ros.core.excitation import ORDERS  # noqa: E402
+from tva_ros.apps.launcher import NodeSpec  # noqa: E402
+from tva_ros.apps.live import node_specs  # noqa: E402
+from tva_ros.ros.messages import decode_labelled  # noqa: E402
+from tva_ros.core.model import roman  # noqa: E402
+from tva_ros.core.pressure import SyntheticPressure  # noqa: E402
 
 from graph_support import NodeGraph, SpinningNode, by_name, kv, level_of, write_params  # noqa: E402
 
@@ -393,7 +393,7 @@ def test_recording_to_bag(tmp_path, probe, graph):
 # ----------------------------------------------------------------------------- 5. parameters
 
 def _node_argv(node: str, *params: str) -> list[str]:
-    argv = [sys.executable, '-m', f'tva_ros.nodes.{node}', '--ros-args']
+    argv = [sys.executable, '-m', f'tva_ros.ros.nodes.{node}', '--ros-args']
     for p in params:
         argv += ['-p', p]
     return argv

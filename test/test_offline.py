@@ -1,4 +1,4 @@
-"""``tva analyze``: offline recomputation of a bag (no DDS), through ``tva_ros.cli.main``.
+"""``tva analyze``: offline recomputation of a bag (no DDS), through ``tva_ros.apps.cli.main``.
 
 * the sample run-up recorded live (bags/sample_runup): outputs exist, and the recomputed solver
   outputs in results_bag equal the ones the live solver published ('live == analyze');
@@ -24,13 +24,13 @@ import pytest
 from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.typesys import Stores, get_typestore
 
-from tva_ros import cli
-from tva_ros.analysis import Solver
-from tva_ros.bag import open_bag
-from tva_ros.config import load_config
-from tva_ros.messages import decode_pressure
-from tva_ros.offline import analyze
-from tva_ros.pressure import SyntheticPressure
+from tva_ros.apps import cli
+from tva_ros.core.pipeline import Solver
+from tva_ros.bags import open_bag
+from tva_ros.core.config import load_config
+from tva_ros.ros.messages import decode_pressure
+from tva_ros.apps.analyze import analyze
+from tva_ros.core.pressure import SyntheticPressure
 
 RTOL = 1e-9
 SPEED = '/engine/speed'
@@ -143,7 +143,7 @@ def ros_float64(x: float):
 
 
 def ros_pressure(p: np.ndarray, n_cyl_label: int | None = None):
-    """A Float64MultiArray like tva_ros.messages.pressure_message, as a rosbags object."""
+    """A Float64MultiArray like tva_ros.ros.messages.pressure_message, as a rosbags object."""
     dim = STORE.types['std_msgs/msg/MultiArrayDimension']
     layout = STORE.types['std_msgs/msg/MultiArrayLayout']
     rows, cols = p.shape

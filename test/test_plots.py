@@ -7,10 +7,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tva_ros import plots
-from tva_ros.analysis import Solver
-from tva_ros.config import load_config
-from tva_ros.pressure import DigitisedPressure
+from tva_ros.apps import plots
+from tva_ros.core.pipeline import Solver
+from tva_ros.core.config import load_config
+from tva_ros.core.pressure import DigitisedPressure
 
 PNG_SIGNATURE = b'\x89PNG\r\n\x1a\n'
 VARIANTS = ('none', 'rubber', 'viscous')

@@ -25,13 +25,13 @@ import pytest
 rclpy = pytest.importorskip('rclpy')
 
 
-from tva_ros import cli  # noqa: E402
-from tva_ros.analysis import Solver  # noqa: E402
-from tva_ros.config import load_config  # noqa: E402
-from tva_ros.messages import decode_pressure  # noqa: E402
-from tva_ros import topics as T  # noqa: E402
-from tva_ros.bag import open_bag  # noqa: E402
-from tva_ros.replay import replay  # noqa: E402
+from tva_ros.apps import cli  # noqa: E402
+from tva_ros.core.pipeline import Solver  # noqa: E402
+from tva_ros.core.config import load_config  # noqa: E402
+from tva_ros.ros.messages import decode_pressure  # noqa: E402
+from tva_ros.ros import topics as T  # noqa: E402
+from tva_ros.bags import open_bag  # noqa: E402
+from tva_ros.ros.replay import replay  # noqa: E402
 
 from graph_support import SpinningNode  # noqa: E402
 
@@ -114,7 +114,7 @@ def probe():
 def solver_proc(tmp_path):
     """The live solver as a child process (inherits the session's ROS_DOMAIN_ID), sim time."""
     log = open(tmp_path / 'solver.log', 'w+')
-    proc = subprocess.Popen([sys.executable, '-m', 'tva_ros.nodes.solver', '--ros-args',
+    proc = subprocess.Popen([sys.executable, '-m', 'tva_ros.ros.nodes.solver', '--ros-args',
                              '-p', 'config:=rubber', '-p', 'use_sim_time:=true'],
                             env=dict(os.environ), stdin=subprocess.DEVNULL, stdout=log,
                             stderr=subprocess.STDOUT, text=True)
@@ -135,7 +135,7 @@ def solver_proc(tmp_path):
 @pytest.fixture
 def discovery(monkeypatch):
     """Records how long each replay() waited for its subscribers to match (and whether they did)."""
-    import tva_ros.replay as replay_module
+    import tva_ros.ros.replay as replay_module
     waits: list[tuple[bool, float, list]] = []
     original = replay_module._wait_for_subscribers
 
@@ -304,7 +304,7 @@ def test_replay_publishes_every_message(sample_bag, recorded, probe, discovery):
 
 
 def replay_module_contract_qos(topic: str) -> str:
-    from tva_ros.replay import CONTRACT
+    from tva_ros.ros.replay import CONTRACT
     return CONTRACT[topic].qos if topic in CONTRACT else 'reliable'
 
 

@@ -1,4 +1,4 @@
-"""Schedules, the cycle clock and the pressure perturbations of tva_ros.schedule (no ROS)."""
+"""Schedules, the cycle clock and the pressure perturbations of tva_ros.sim.schedule (no ROS)."""
 from __future__ import annotations
 
 import math
@@ -7,9 +7,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tva_ros.config import load_config
-from tva_ros.pressure import DigitisedPressure, SyntheticPressure, crank_grid_deg, imep_bar
-from tva_ros.schedule import (CycleClock, CyclePressure, Perturbation, Ramp, Schedule, ScheduleError, Steady,
+from tva_ros.core.config import load_config
+from tva_ros.core.pressure import DigitisedPressure, SyntheticPressure, crank_grid_deg, imep_bar
+from tva_ros.sim.schedule import (CycleClock, CyclePressure, Perturbation, Ramp, Schedule, ScheduleError, Steady,
                               TraceCache, cycle_period_s, cycle_variation, cylinder_variation, load_schedule,
                               measurement_noise, misfire_mask, motored_traces_bar, parse_schedule,
                               resolve_schedule_path)

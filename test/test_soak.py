@@ -183,9 +183,9 @@ def run_soak(engine_s: float, time_scale: float, workdir: Path, record: bool = F
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.node import Node
 
-    from tva_ros import topics as T
-    from tva_ros.launcher import Supervisor
-    from tva_ros.live import node_specs
+    from tva_ros.ros import topics as T
+    from tva_ros.apps.launcher import Supervisor
+    from tva_ros.apps.live import node_specs
 
     res = SoakResult(engine_s, time_scale)
     t_begin = time.monotonic()

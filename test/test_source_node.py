@@ -22,10 +22,10 @@ from rclpy.node import Node  # noqa: E402
 from rosgraph_msgs.msg import Clock  # noqa: E402
 from std_msgs.msg import Float64, Float64MultiArray  # noqa: E402
 
-from tva_ros import topics  # noqa: E402
-from tva_ros.config import load_config  # noqa: E402
-from tva_ros.pressure import SyntheticPressure  # noqa: E402
-from tva_ros.schedule import CycleClock, Ramp, Schedule  # noqa: E402
+from tva_ros.ros import topics  # noqa: E402
+from tva_ros.core.config import load_config  # noqa: E402
+from tva_ros.core.pressure import SyntheticPressure  # noqa: E402
+from tva_ros.sim.schedule import CycleClock, Ramp, Schedule  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 START_TIMEOUT_S = 20.0
@@ -40,7 +40,7 @@ def child_env() -> dict[str, str]:
 
 
 def source_cmd(*params: str) -> list[str]:
-    argv = [sys.executable, '-m', 'tva_ros.nodes.source', '--ros-args']
+    argv = [sys.executable, '-m', 'tva_ros.ros.nodes.source', '--ros-args']
     for p in params:
         argv += ['-p', p]
     return argv
@@ -281,7 +281,7 @@ def test_runtime_parameters_in_process(rclpy_context):
     """Mutable parameters are validated and applied; read-only ones are refused."""
     from rclpy.parameter import Parameter
 
-    from tva_ros.nodes.source import SourceNode
+    from tva_ros.ros.nodes.source import SourceNode
 
     node = SourceNode(context=rclpy_context)
     try:

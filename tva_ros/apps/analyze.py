@@ -1,0 +1,291 @@
+"""``tva analyze``: recompute a recorded run from its pressure and speed, as fast as possible.
+
+No DDS in the loop: the bag is read with ``tva_ros.bags`` (rosbags), the cycles are solved in
+batches by the same core as the live solver, and the results are written as the same messages
+(``messages.cycle_messages``) into a results bag, with CSV tables, plots and a summary.
+"""
+from __future__ import annotations
+
+import csv
+import math
+import sys
+import time
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import NDArray
+
+from tva_ros.ros import topics as T
+from tva_ros.monitoring.alarms import LimitState
+from tva_ros.core.pipeline import InputError, Results, Solver, concat_results
+from tva_ros.bags import BagError, BagReader, BagWriter, open_bag
+from tva_ros.core.config import EngineConfig
+from tva_ros.core.limits import Level
+from tva_ros.ros.messages import decode_pressure
+
+BATCH = 256                      # cycles per batched solve
+
+
+@dataclass
+class CycleInputs:
+    """Pressure cycles of a bag paired with the latest speed before each."""
+    time_ns: list[int] = field(default_factory=list)
+    speed_rpm: list[float] = field(default_factory=list)
+    pressure_bar: list[NDArray] = field(default_factory=list)
+    raw: list[tuple[str, int, bytes]] = field(default_factory=list)   # input messages for the results bag
+    rejected: dict[str, int] = field(default_factory=dict)
+    problems: list[str] = field(default_factory=list)
+
+    def reject(self, reason: str, detail: str) -> None:
+        if reason not in self.rejected:
+            self.problems.append(detail)
+        self.rejected[reason] = self.rejected.get(reason, 0) + 1
+
+
+def read_cycles(bag: BagReader, n_cylinders: int, remap: dict[str, str] | None = None,
+                speed_timeout_s: float = 1.0, keep_raw: bool = True) -> CycleInputs:
+    """Pair every pressure message with the last valid speed before it in the bag.
+
+    The live solver's rule: the speed published just before the pressure (the recorder takes
+    speed before pressure, so in a bag the pair keeps that order), not older than the timeout.
+    """
+    out = CycleInputs()
+    wanted = {T.PRESSURE.name: T.PRESSURE.type, T.SPEED.name: T.SPEED.type}
+    speed: tuple[float, int] | None = None
+    try:
+        for topic, t_ns, msgtype, raw in bag.messages(list(wanted), remap, types=wanted):
+            if keep_raw:
+                out.raw.append((topic, t_ns, raw))
+            msg = bag.deserialize(raw, msgtype)
+            if topic == T.SPEED.name:
+                n = float(msg.data)
+                speed = (n, t_ns) if math.isfinite(n) and n > 0 else None
+                if speed is None:
+                    out.reject('speed', f'speed {n!r} r/min at t={t_ns * 1e-9:.3f} s is not a valid speed')
+                continue
+            if speed is None:
+                out.reject('no_speed', f'pressure at t={t_ns * 1e-9:.3f} s without a valid speed before it')
+                continue
+            if (t_ns - speed[1]) * 1e-9 > speed_timeout_s:
+                out.reject('stale_speed', f'pressure at t={t_ns * 1e-9:.3f} s: last speed older than {speed_timeout_s} s')
+                continue
+            try:
+                p = decode_pressure(msg, n_cylinders)
+            except InputError as exc:
+                out.reject('pressure', f'pressure at t={t_ns * 1e-9:.3f} s: {exc}')
+                continue
+            out.time_ns.append(t_ns)
+            out.speed_rpm.append(speed[0])
+            out.pressure_bar.append(p)
+    except BagError as exc:
+        out.problems.append(f'reading stopped early, analysing the part read so far: {exc}')
+    return out
+
+
+@dataclass
+class Analysis:
+    config: EngineConfig
+    solver: Solver
+    time_s: NDArray
+    results: Results
+    levels: NDArray             # (checks, cycles) debounced monitor levels
+    inputs: CycleInputs
+    elapsed_s: float
+
+    @property
+    def cycles_per_s(self) -> float:
+        return len(self.time_s) / self.elapsed_s if self.elapsed_s > 0 else math.inf
+
+
+def solve_cycles(solver: Solver, inputs: CycleInputs, progress: bool = False) -> tuple[Results, list[int]]:
+    """Batched solve of the paired cycles; cycles the core rejects are dropped and counted."""
+    speeds = np.asarray(inputs.speed_rpm)
+    order = range(0, len(speeds), BATCH)
+    if progress:
+        from tqdm import tqdm
+        order = tqdm(order, desc='analyze', unit='batch', total=math.ceil(len(speeds) / BATCH))
+    parts, kept = [], []
+    for start in order:
+        idx = list(range(start, min(start + BATCH, len(speeds))))
+        by_size: dict[int, list[int]] = {}
+        for i in idx:                         # a batch needs one grid size
+            by_size.setdefault(inputs.pressure_bar[i].shape[1], []).append(i)
+        for group in by_size.values():
+            try:
+                parts.append(solver.solve(speeds[group], np.stack([inputs.pressure_bar[i] for i in group])))
+                kept.extend(group)
+            except InputError:
+                for i in group:                   # find the bad cycle(s), keep the rest
+                    try:
+                        parts.append(solver.solve(speeds[i], inputs.pressure_bar[i]))
+                        kept.append(i)
+                    except InputError as exc:
+                        inputs.reject('pressure', f'cycle at t={inputs.time_ns[i] * 1e-9:.3f} s: {exc}')
+    if not parts:
+        raise BagError('no cycle could be analysed: ' + ('; '.join(inputs.problems) or 'no pressure messages'))
+    results = concat_results(parts)
+    order_kept = np.argsort(kept, kind='stable')
+    return _take(results, order_kept), [kept[i] for i in order_kept]
+
+
+def _take(r: Results, idx: NDArray) -> Results:
+    """Results reordered by cycle index (batches by grid size can interleave)."""
+    if np.array_equal(idx, np.arange(len(idx))):
+        return r
+    return concat_results([r.cycle(int(i)) for i in idx])
+
+
+def monitor_levels(results: Results, debounce: int = 3, hysteresis: float = 0.05) -> NDArray:
+    """The monitor's debounced levels of every check over the cycles (checks x cycles)."""
+    out = np.zeros((len(results.checks), len(results.speed_rpm)), dtype=int)
+    for ci, c in enumerate(results.checks):
+        state = LimitState(debounce, hysteresis)
+        for i in range(len(results.speed_rpm)):
+            out[ci, i] = state.update(c.value[i], c.warn[i], c.error[i])
+    return out
+
+
+def analyze(bag_path: Path, config: EngineConfig, remap: dict[str, str] | None = None,
+            progress: bool = False) -> Analysis:
+    """Read, pair and solve every cycle of a bag."""
+    t0 = time.perf_counter()
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter('always')
+        bag = open_bag(bag_path)
+    with bag:
+        inputs = read_cycles(bag, config.engine.cylinders, remap)
+        if bag.truncated:
+            inputs.problems.insert(0, f'{bag_path} is truncated (recording cut short): analysing what was recorded'
+                                   + (f' ({caught[0].message})' if caught else ''))
+    if not inputs.time_ns:
+        raise BagError(f'{bag_path}: no usable cycle: ' + ('; '.join(inputs.problems) or 'no pressure messages'))
+    solver = Solver(config)
+    results, kept = solve_cycles(solver, inputs, progress)
+    t_ns = np.asarray(inputs.time_ns)[kept]
+    levels = monitor_levels(results)
+    return Analysis(config, solver, (t_ns - t_ns[0]) * 1e-9, results, levels, inputs, time.perf_counter() - t0)
+
+
+# ------------------------------------------------------------------------- outputs
+
+def write_results_bag(a: Analysis, out_dir: Path) -> Path:
+    """A bag with the inputs as recorded and the solver outputs and diagnostics recomputed."""
+    from builtin_interfaces.msg import Time
+    from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+
+    from tva_ros.ros.diagnostics import HARDWARE_ID, check_status
+    from tva_ros.ros.messages import ResultMessages, cdr_bytes, cycle_messages
+    path = out_dir / 'results_bag'
+    if (path / 'metadata.yaml').exists():          # a previous analysis: replace it
+        import shutil
+        shutil.rmtree(path)
+    msgs = ResultMessages(a.solver)
+    t0_ns = a.inputs.time_ns[0] if a.inputs.time_ns else 0
+    with BagWriter(path) as w:
+        for t in T.INPUTS + T.SOLVER_OUTPUTS + (T.DIAGNOSTICS, T.ALARM):
+            w.add_topic(t.name, t.type, t.qos)
+        for topic, t_ns, raw in a.inputs.raw:
+            w.write(topic, t_ns, raw)
+        w.write(T.MODES.name, t0_ns, cdr_bytes((msgs.modes())))
+        w.write(T.CRITICAL.name, t0_ns, cdr_bytes((msgs.critical_speeds())))
+        stamps = np.asarray(a.inputs.time_ns)
+        kept_ns = (a.time_s * 1e9).astype(np.int64) + (stamps[0] if len(stamps) else 0)
+        next_diag = -math.inf
+        last_alarm = None
+        for i, t_ns in enumerate(kept_ns):
+            r = a.results.cycle(i)
+            stamp = Time(sec=int(t_ns // 1_000_000_000), nanosec=int(t_ns % 1_000_000_000))
+            for topic, msg in cycle_messages(msgs, r, 0.0, stamp):
+                w.write(topic, int(t_ns), cdr_bytes((msg)))
+            levels = a.levels[:, i]
+            if t_ns >= next_diag or (i and np.any(levels != a.levels[:, i - 1])):
+                arr = DiagnosticArray()
+                arr.header.stamp = stamp
+                arr.status = [check_status(c.name, Level(int(lv)), float(c.value[0]), float(c.warn[0]),
+                                           float(c.error[0]), float(r.speed_rpm[0]))
+                              for c, lv in zip(r.checks, levels)]
+                w.write(T.DIAGNOSTICS.name, int(t_ns), cdr_bytes((arr)))
+                next_diag = t_ns + 1_000_000_000
+            worst = int(levels.max())
+            if worst != last_alarm:
+                names = [c.name for c, lv in zip(r.checks, levels) if lv == worst and worst > 0]
+                st = DiagnosticStatus(name='tva_monitor: alarm', hardware_id=HARDWARE_ID,
+                                      level=bytes([worst]),
+                                      message=f'{Level(worst).name}: {", ".join(names)}' if names
+                                      else 'all checks within limits')
+                w.write(T.ALARM.name, int(t_ns), cdr_bytes((st)))
+                last_alarm = worst
+    return path
+
+
+def write_tables(a: Analysis, out_dir: Path) -> list[Path]:
+    r = a.results
+    meas = a.config.index(a.config.measurement_station)
+    amp = r.amplitude_deg[:, :, meas]
+    with open(out_dir / 'cycles.csv', 'w', newline='') as f:
+        w = csv.writer(f)
+        w.writerow(['time_s', 'speed_rpm'] + [c.name for c in r.checks] + [f'level[{c.name}]' for c in r.checks])
+        for i in range(len(a.time_s)):
+            w.writerow([f'{a.time_s[i]:.6f}', f'{r.speed_rpm[i]:.2f}'] + [f'{c.value[i]:.6g}' for c in r.checks]
+                       + [Level(int(lv)).name for lv in a.levels[:, i]])
+    with open(out_dir / 'amplitudes.csv', 'w', newline='') as f:
+        w = csv.writer(f)
+        w.writerow(['time_s', 'speed_rpm'] + [f'order_{k:g}_deg[{a.config.measurement_station}]' for k in r.orders])
+        for i in range(len(a.time_s)):
+            w.writerow([f'{a.time_s[i]:.6f}', f'{r.speed_rpm[i]:.2f}'] + [f'{v:.6g}' for v in amp[i]])
+    return [out_dir / 'cycles.csv', out_dir / 'amplitudes.csv']
+
+
+def write_plots(a: Analysis, out_dir: Path) -> list[Path]:
+    from tva_ros.apps import plots
+    by_speed = _take(a.results, np.argsort(a.results.speed_rpm, kind='stable'))
+    station = a.config.measurement_station
+    out = [plots.plot_order_amplitudes(by_speed, station, path=out_dir / 'order_amplitudes.png',
+                                       critical_speeds=a.solver.critical_speeds,
+                                       limit_deg=a.config.limits.order_amplitude_deg),
+           plots.plot_order_map(by_speed, station, out_dir / 'order_map.png', modes=a.solver.modes),
+           plots.plot_end_torques(by_speed, out_dir / 'end_torques.png')]
+    damper = plots.plot_damper(by_speed, out_dir / 'damper.png')
+    if damper is not None:
+        out.append(damper)
+    out.append(plots.plot_alarm_timeline(a.time_s, a.results.speed_rpm, a.levels, out_dir / 'alarm_timeline.png',
+                                         names=[c.name for c in a.results.checks]))
+    return out
+
+
+def summary_text(a: Analysis, bag_path: Path) -> str:
+    from tva_ros.apps.sweep import worst_loads
+    lines = [f'{bag_path}: {len(a.time_s)} cycles, {a.time_s[-1]:.1f} s, '
+             f'{a.results.speed_rpm.min():.0f} .. {a.results.speed_rpm.max():.0f} r/min',
+             f'configuration: {a.config.source} ({a.config.variant})',
+             f'analysed in {a.elapsed_s:.2f} s ({a.cycles_per_s:.0f} cycles/s)']
+    if a.inputs.rejected:
+        lines.append('rejected: ' + ', '.join(f'{k} {v}' for k, v in sorted(a.inputs.rejected.items())))
+    lines += [f'note: {p}' for p in a.inputs.problems]
+    lines.append('')
+    lines.append(f'{"load":34s} {"worst":>10s} {"unit":4s} {"at r/min":>8s} {"limit":>9s} {"used":>6s}  verdict')
+    for row in worst_loads(a.results):
+        verdict = 'FAIL' if row['level'] == 'ERROR' else 'pass'
+        lines.append(f'{row["name"]:34s} {row["value"]:10.4g} {row["unit"]:4s} {row["speed_rpm"]:8.0f} '
+                     f'{row["limit"]:9.4g} {100 * row["utilisation"]:5.0f}%  {verdict}')
+    first_error = np.flatnonzero(a.levels.max(axis=0) == int(Level.ERROR))
+    if first_error.size:
+        i = first_error[0]
+        lines.append(f'\nfirst ERROR (debounced) at t={a.time_s[i]:.1f} s, {a.results.speed_rpm[i]:.0f} r/min')
+    return '\n'.join(lines)
+
+
+def run_analyze(bag_path: Path, out_dir: Path, config: EngineConfig, remap: dict[str, str] | None = None,
+                plots: bool = True, results_bag: bool = True) -> Analysis:
+    """The whole ``tva analyze``: analysis, results bag, tables, plots, summary.txt."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    a = analyze(bag_path, config, remap, progress=sys.stderr.isatty())
+    if results_bag:
+        write_results_bag(a, out_dir)
+    write_tables(a, out_dir)
+    if plots:
+        write_plots(a, out_dir)
+    (out_dir / 'summary.txt').write_text(summary_text(a, bag_path) + '\n')
+    return a

@@ -1,0 +1,345 @@
+"""The ``tva`` command: offline analysis, the live launcher, replay, bag analysis and benchmarks."""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from tva_ros.core.config import ConfigError, load_config
+from tva_ros.core.excitation import ORDERS
+
+SWEEP_BATCH = 64          # speeds per batched solve (a progress-bar step)
+
+
+def _positive(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f'{text!r} is not a number') from None
+    if not np.isfinite(value) or value <= 0:
+        raise argparse.ArgumentTypeError(f'{text!r} must be a positive number')
+    return value
+
+
+# --------------------------------------------------------------------------- modes
+
+def cmd_modes(args: argparse.Namespace) -> int:
+    from tva_ros.core.pipeline import Solver
+    from tva_ros.core.model import roman
+    solver = Solver(load_config(args.config))
+    cfg = solver.config
+    if args.json:
+        print(json.dumps({
+            'config': cfg.source,
+            'natural_frequencies_hz': [m.frequency_hz for m in solver.modes],
+            'critical_speeds': [{'resonance': c.label, 'order': c.order, 'mode': c.mode,
+                                 'speed_rpm': round(c.speed_rpm, 1), 'frequency_hz': round(c.frequency_hz, 2)}
+                                for c in solver.critical_speeds],
+        }, indent=2))
+        return 0
+    print(f'{cfg.engine.name}\n{cfg.source}: {len(cfg.stations)} stations ({", ".join(cfg.station_names)})\n')
+    print('mode  frequency_hz')
+    for m in solver.modes:
+        print(f'{roman(m.number):>4}  {m.frequency_hz:12.1f}')
+    lo, hi = cfg.engine.speed_min_rpm, cfg.engine.speed_max_rpm
+    print(f'\ncritical speeds in {lo:.0f} .. {hi:.0f} r/min (order/mode):')
+    print('order  ' + '  '.join(f'{roman(m.number):>7}' for m in solver.modes[1:]))
+    table = {(c.order, c.mode): c.speed_rpm for c in solver.critical_speeds}
+    for k in ORDERS:
+        cells = [f'{table[(k, m.number)]:7.0f}' if (k, m.number) in table else '      -'
+                 for m in solver.modes[1:]]
+        if any(c.strip() != '-' for c in cells):
+            print(f'{k:5g}  ' + '  '.join(cells))
+    return 0
+
+
+# --------------------------------------------------------------------------- sweep
+
+def cmd_sweep(args: argparse.Namespace) -> int:
+    from tva_ros.core.pipeline import Solver
+    from tva_ros.core.pressure import make_pressure_model
+    from tva_ros.apps.sweep import write_sweep_tables, sweep_summary
+    cfg = load_config(args.config)
+    if args.rpm_max <= args.rpm_min:
+        raise SystemExit(f'tva sweep: --rpm-max ({args.rpm_max:g}) must exceed --rpm-min ({args.rpm_min:g})')
+    if args.load > 1.2:
+        raise SystemExit(f'tva sweep: --load {args.load:g} above 1.2 is not a plausible engine load')
+    speeds = np.arange(args.rpm_min, args.rpm_max + 0.5 * args.rpm_step, args.rpm_step)
+    solver = Solver(cfg)
+    pressure = make_pressure_model(args.pressure, cfg.engine)
+    t0 = time.perf_counter()
+    results = _sweep_with_progress(solver, speeds, pressure, args.load, args.samples)
+    solve_s = time.perf_counter() - t0
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    write_sweep_tables(results, solver, out)
+    pngs = []
+    if not args.no_plots:
+        from tva_ros.apps.plots import plot_sweep_set
+        pngs = plot_sweep_set(results, solver, out)
+    variant = {'none': 'no damper', 'viscous': 'viscous damper', 'rubber': 'rubber damper'}.get(cfg.variant, cfg.source)
+    print(f'{cfg.engine.name}: {variant}, {args.pressure} pressure, load {args.load:g}')
+    print(f'{len(speeds)} speeds {speeds[0]:.0f} .. {speeds[-1]:.0f} r/min solved in {solve_s * 1e3:.0f} ms\n')
+    print(sweep_summary(results, solver))
+    print(f'\nwrote {out}/amplitudes.csv, loads.csv, modes.csv' + (f' and {len(pngs)} plots' if pngs else ''))
+    return 0
+
+
+def _sweep_with_progress(solver, speeds, pressure, load, n_samples):
+    """Batched sweep; a progress bar when it takes more than a moment (large sweeps)."""
+    from tva_ros.core.pipeline import concat_results
+    batches = [speeds[i:i + SWEEP_BATCH] for i in range(0, len(speeds), SWEEP_BATCH)]
+    if len(batches) <= 4:
+        return solver.sweep(speeds, pressure, load, n_samples)
+    from tqdm import tqdm
+    parts = [solver.sweep(b, pressure, load, n_samples)
+             for b in tqdm(batches, desc='sweep', unit='batch', disable=not sys.stderr.isatty())]
+    return concat_results(parts)
+
+
+# --------------------------------------------------------------------------- live
+
+def _record_dir(arg: str | None, default_root: Path | None) -> Path | None:
+    if arg:
+        out = Path(arg)
+    elif default_root is not None:
+        out = default_root / time.strftime('tva_%Y%m%d_%H%M%S')
+    else:
+        return None
+    if out.exists():
+        raise SystemExit(f'tva: recording directory {out} exists already: give a new one')
+    out.parent.mkdir(parents=True, exist_ok=True)
+    return out.resolve()
+
+
+def _params_file(arg: str | None, default: str) -> Path:
+    from tva_ros.apps.live import shipped_params
+    path = Path(arg) if arg else shipped_params(default)
+    if not path.is_file():
+        raise SystemExit(f'tva: parameter file {path} not found')
+    import yaml
+    try:
+        data = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as exc:
+        raise SystemExit(f'tva: parameter file {path} is not valid YAML: {exc}') from None
+    if not isinstance(data, dict) or not all(isinstance(v, dict) and 'ros__parameters' in v for v in data.values()):
+        raise SystemExit(f'tva: parameter file {path}: expected "<node name or /**>: ros__parameters: ..." entries')
+    return path.resolve()
+
+
+def _report_recording(record: Path | None) -> None:
+    if record is None:
+        return
+    from tva_ros.bags import BagError, open_bag
+    try:
+        with open_bag(record) as bag:
+            counts = bag.message_counts
+        print(f'recording: {record} ({sum(counts.values())} messages on {len(counts)} topics)')
+    except BagError as exc:
+        print(f'recording: {record} could not be read back: {exc}', file=sys.stderr)
+
+
+def _discovery(network: bool) -> None:
+    """DDS discovery on this machine only, unless asked (or set by the user beforehand)."""
+    if not network:
+        os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+
+
+def cmd_launch(args: argparse.Namespace) -> int:
+    from tva_ros.apps.live import node_specs, run_live
+    _discovery(args.network)
+    params = _params_file(args.params, 'tva_params.yaml')
+    record = _record_dir(args.record, None)
+    specs = node_specs(params, record)
+    print(f'tva launch: source, solver and monitor with {params}' + (f', recording to {record}' if record else '')
+          + ' (Ctrl-C stops)')
+    code, _, sup = run_live(specs, show_line=args.live, node_output=sys.stdout,
+                            on_exit='restart' if args.restart else 'shutdown')
+    for event in sup.events:
+        print(f'node {event.name} exited with code {event.returncode} ({event.action})')
+    _report_recording(record)
+    return code
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    from tva_ros.apps.live import node_specs, run_live
+    _discovery(False)
+    params = _params_file(args.params, 'demo_params.yaml')
+    record = _record_dir(args.record, Path(args.out))
+    specs = node_specs(params, record)
+    log_path = (record.parent if record else Path(args.out)) / 'demo_nodes.log'
+    print(f'tva demo: run-up of the rubber-damper engine through its critical speeds ({params.name})')
+    print(f'node output in {log_path}; recording to {record}\n')
+    with open(log_path, 'w') as node_log:
+        code, log, sup = run_live(specs, show_line=True, node_output=node_log)
+    print(f'\n{log.cycles} cycles solved, {log.engine_s:.1f} s of engine time')
+    warn, error = log.first(1), log.first(2)
+    for name, ev in (('first warning', warn), ('first overload error', error)):
+        if ev is None:
+            print(f'{name}: none')
+        else:
+            print(f'{name}: t={ev.engine_s:.1f} s at {ev.speed_rpm:.0f} r/min: {ev.message}')
+    for k, (v, n) in sorted(log.maxima.items()):
+        print(f'max {k:28s} {v:10.4g} at {n:.0f} r/min')
+    for event in sup.events:
+        if event.returncode != 0:
+            print(f'node {event.name} exited with code {event.returncode}: see {log_path}')
+    _report_recording(record)
+    return code
+
+
+# --------------------------------------------------------------------------- bags
+
+def cmd_replay(args: argparse.Namespace) -> int:
+    from tva_ros.bags import BagError
+    from tva_ros.ros.replay import parse_remaps, replay
+    try:
+        remap = parse_remaps(args.remap)
+        counts = replay(Path(args.bag), rate=args.rate, start_s=args.start, loop=args.loop, remap=remap,
+                        topics=args.topics, clock=not args.no_clock, wait_s=args.wait)
+    except (BagError, ValueError) as exc:
+        print(f'tva replay: {exc}', file=sys.stderr)
+        return 2
+    print(f'published {sum(counts.values())} messages on {len(counts)} topics', file=sys.stderr)
+    return 0
+
+
+def cmd_analyze(args: argparse.Namespace) -> int:
+    from tva_ros.bags import BagError
+    from tva_ros.apps.analyze import run_analyze, summary_text
+    from tva_ros.ros.replay import parse_remaps
+    cfg = load_config(args.config)
+    try:
+        remap = parse_remaps(args.remap)
+        a = run_analyze(Path(args.bag), Path(args.out), cfg, remap, plots=not args.no_plots,
+                        results_bag=not args.no_bag)
+    except (BagError, ValueError) as exc:
+        print(f'tva analyze: {exc}', file=sys.stderr)
+        return 2
+    print(summary_text(a, Path(args.bag)))
+    print(f'\nwrote {args.out}/: summary.txt, cycles.csv, amplitudes.csv'
+          + ('' if args.no_bag else ', results_bag/') + ('' if args.no_plots else ' and plots'))
+    return 0
+
+
+def cmd_recover(args: argparse.Namespace) -> int:
+    from tva_ros.bags import BagError, open_bag, recover_bag
+    try:
+        out = recover_bag(Path(args.bag), Path(args.out) if args.out else None)
+        with open_bag(out) as bag:
+            n = sum(bag.message_counts.values())
+    except BagError as exc:
+        print(f'tva recover: {exc}', file=sys.stderr)
+        return 2
+    print(f'recovered {n} messages into {out}')
+    return 0
+
+
+def cmd_topics(_args: argparse.Namespace) -> int:
+    from tva_ros.ros.topics import markdown_table
+    print(markdown_table())
+    return 0
+
+
+# --------------------------------------------------------------------------- parser
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog='tva', description=__doc__)
+    sub = p.add_subparsers(dest='command', required=True)
+
+    m = sub.add_parser('modes', help='natural frequencies and critical speeds of a configuration')
+    m.add_argument('config', help="configuration YAML, or a shipped variant: none, viscous, rubber")
+    m.add_argument('--json', action='store_true', help='machine-readable output')
+    m.set_defaults(func=cmd_modes)
+
+    s = sub.add_parser('sweep', help='steady-state response over a speed range: CSV tables, plots, summary')
+    s.add_argument('config', help="configuration YAML, or a shipped variant: none, viscous, rubber")
+    s.add_argument('--out', required=True, help='output directory')
+    s.add_argument('--rpm-min', type=_positive, default=1000.0)
+    s.add_argument('--rpm-max', type=_positive, default=2550.0)
+    s.add_argument('--rpm-step', type=_positive, default=5.0)
+    s.add_argument('--pressure', choices=('digitised', 'synthetic'), default='digitised')
+    s.add_argument('--load', type=_positive, default=1.0, help='load factor (1 = full load)')
+    s.add_argument('--samples', type=int, default=720, help='pressure samples per cycle')
+    s.add_argument('--no-plots', action='store_true')
+    s.set_defaults(func=cmd_sweep)
+
+    la = sub.add_parser('launch', help='start source, solver and monitor as separate processes')
+    la.add_argument('--params', help='ROS parameter file (default: the shipped tva_params.yaml)')
+    la.add_argument('--record', help='record all tva topics to this new bag directory')
+    la.add_argument('--live', action='store_true', help='print a live status line')
+    la.add_argument('--restart', action='store_true', help='restart a node that exits (default: shut all down)')
+    la.add_argument('--network', action='store_true',
+                    help='DDS discovery beyond this machine (an indicating system on another host); '
+                         'default: ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST unless already set')
+    la.set_defaults(func=cmd_launch)
+
+    d = sub.add_parser('demo', help='the live demo: accelerated run-up with alarms, recorded to MCAP')
+    d.add_argument('--params', help='ROS parameter file (default: the shipped demo_params.yaml)')
+    d.add_argument('--out', default='out', help='directory for the recording and the node log')
+    d.add_argument('--record', help='recording directory (default: OUT/tva_<date>_<time>)')
+    d.set_defaults(func=cmd_demo)
+
+    r = sub.add_parser('replay', help='play a recorded bag into the live graph (with /clock)')
+    r.add_argument('bag', help='bag directory, or a single .mcap / .db3 file')
+    r.add_argument('--rate', type=_positive, default=1.0, help='playback rate (2 = twice as fast)')
+    r.add_argument('--start', type=float, default=0.0, help='skip the first S seconds')
+    r.add_argument('--loop', action='store_true')
+    r.add_argument('--remap', action='append', default=[], metavar='OLD:=NEW')
+    r.add_argument('--topics', nargs='+', help='only these topics (e.g. the inputs, to feed a live solver)')
+    r.add_argument('--no-clock', action='store_true', help='do not publish /clock')
+    r.add_argument('--wait', type=float, default=None, metavar='S',
+                   help='wait at most S seconds for the subscribers to match before playing (default 5; 0: at once)')
+    r.set_defaults(func=cmd_replay)
+
+    a = sub.add_parser('analyze', help='recompute a recorded run offline: results bag, tables, plots, summary')
+    a.add_argument('bag', help='bag directory, or a single .mcap / .db3 file')
+    a.add_argument('--out', required=True, help='output directory')
+    a.add_argument('--config', default='rubber', help='configuration to compute with (another damper variant)')
+    a.add_argument('--remap', action='append', default=[], metavar='OLD:=NEW',
+                   help='topic names in the bag that differ from /engine/speed, /engine/cylinder_pressure')
+    a.add_argument('--no-plots', action='store_true')
+    a.add_argument('--no-bag', action='store_true', help='do not write the results bag')
+    a.set_defaults(func=cmd_analyze)
+
+    rc = sub.add_parser('recover', help='rebuild index, summary and metadata.yaml of a bag cut short')
+    rc.add_argument('bag')
+    rc.add_argument('--out', help='output bag directory (default: <bag>_recovered)')
+    rc.set_defaults(func=cmd_recover)
+
+    sub.add_parser('bench', add_help=False, help='benchmark: core solve, sweeps, analyze, live latency, openTorsion')
+
+    tp = sub.add_parser('topics', help='the topic contract as a Markdown table')
+    tp.set_defaults(func=cmd_topics)
+
+    db = sub.add_parser('dashboard', add_help=False,
+                        help='Foxglove WebSocket server relaying the tva topics (no ROS install needed)')
+    db.set_defaults(func=None)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    if argv[:1] == ['dashboard']:               # its own parser: tva dashboard [--host H] [--port P]
+        from tva_ros.apps.dashboard import main as dashboard_main
+        return dashboard_main(argv[1:])
+    if argv[:1] == ['bench']:                   # its own parser: tva bench [--quick] [--skip ...]
+        from tva_ros.bench.benchmark import main as bench_main
+        return bench_main(argv[1:])
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except ConfigError as exc:
+        print(f'tva {args.command}: configuration error: {exc}', file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == '__main__':
+    sys.exit(main())

@@ -1,0 +1,73 @@
+"""Tables and the printed summary of a speed sweep (``tva sweep``) or a recorded run."""
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+import numpy as np
+
+from tva_ros.core.pipeline import Results, Solver
+from tva_ros.core.limits import Level
+from tva_ros.core.model import roman
+
+def load_rows(results: Results):
+    """(speed_rpm, name, value, unit, permissible) for every load, every speed."""
+    series = []
+    for check in results.checks:
+        series.append((check.name, check.value, check.unit, check.error))
+    overall = results.overall_deg
+    for j, station in enumerate(results.station_names):
+        series.append((f'overall_amplitude[{station}]', overall[:, j], 'deg', None))
+    for i, n in enumerate(results.speed_rpm):
+        for name, value, unit, perm in series:
+            yield (float(n), name, float(value[i]), unit, '' if perm is None else float(perm[i]))
+
+
+def write_sweep_tables(results: Results, solver: Solver, out: Path) -> None:
+    """amplitudes.csv, loads.csv and modes.csv (columns fixed by the CLI contract)."""
+    amp, phase = results.amplitude_deg, results.phase_deg
+    with open(out / 'amplitudes.csv', 'w', newline='') as f:
+        w = csv.writer(f)
+        w.writerow(['speed_rpm', 'order', 'station', 'amplitude_deg', 'phase_deg'])
+        for i, n in enumerate(results.speed_rpm):
+            for k, order in enumerate(results.orders):
+                for j, station in enumerate(results.station_names):
+                    w.writerow([f'{n:g}', f'{order:g}', station, f'{amp[i, k, j]:.6g}', f'{phase[i, k, j]:.2f}'])
+    with open(out / 'loads.csv', 'w', newline='') as f:
+        w = csv.writer(f)
+        w.writerow(['speed_rpm', 'name', 'value', 'unit', 'permissible'])
+        for n, name, value, unit, perm in load_rows(results):
+            w.writerow([f'{n:g}', name, f'{value:.6g}', unit, perm if perm == '' else f'{perm:.6g}'])
+    with open(out / 'modes.csv', 'w', newline='') as f:
+        w = csv.writer(f)
+        w.writerow(['mode', 'frequency_hz'])
+        for m in solver.modes:
+            w.writerow([roman(m.number), f'{m.frequency_hz:.3f}'])
+
+
+def worst_loads(results: Results) -> list[dict]:
+    """For each check: its worst utilisation over the sweep, value, speed, limit and verdict."""
+    rows = []
+    for c in results.checks:
+        i = int(np.argmax(c.utilisation))
+        rows.append({'name': c.name, 'value': float(c.value[i]), 'unit': c.unit,
+                     'speed_rpm': float(results.speed_rpm[i]), 'warn': float(c.warn[i]),
+                     'limit': float(c.error[i]), 'utilisation': float(c.utilisation[i]),
+                     'level': Level(int(c.level[i])).name})
+    return rows
+
+
+def sweep_summary(results: Results, solver: Solver) -> str:
+    """Printed summary: critical speeds in range, then the worst value of each load."""
+    lines = ['natural frequencies (Hz): ' + ', '.join(f'{roman(m.number)} {m.frequency_hz:.1f}'
+                                                   for m in solver.modes[1:6])]
+    major = [c for c in solver.critical_speeds if c.order in (3.0, 4.5, 6.0, 7.5, 9.0)]
+    lines.append('critical speeds, main orders (r/min): ' +
+                 ', '.join(f'{c.label} {c.speed_rpm:.0f}' for c in major))
+    lines.append('')
+    lines.append(f'{"load":34s} {"worst":>10s} {"unit":4s} {"at r/min":>8s} {"limit":>9s} {"used":>6s}  verdict')
+    for r in worst_loads(results):
+        verdict = {'OK': 'pass', 'WARN': 'pass (warn)', 'ERROR': 'FAIL'}[r['level']]
+        lines.append(f'{r["name"]:34s} {r["value"]:10.4g} {r["unit"]:4s} {r["speed_rpm"]:8.0f} '
+                     f'{r["limit"]:9.4g} {100 * r["utilisation"]:5.0f}%  {verdict}')
+    return '\n'.join(lines)

@@ -1,0 +1,20 @@
+"""Bag recording and reading for tva_ros, pure Python over ``rosbags`` (no rclpy).
+
+- ``writer``: ``BagWriter``, rosbag2-compatible MCAP bags of raw CDR messages, crash-safe;
+- ``reader``: ``open_bag`` / ``BagReader``, MCAP or sqlite3 bags, truncated MCAP streamed;
+- ``recover``: ``recover_bag``, a complete bag rebuilt from a file cut short;
+- ``common``: QoS kinds, ``BagError``, the typestore.
+"""
+from tva_ros.bags.common import (
+           FLUSH_PERIOD_S,
+           QOS_KINDS,
+           BagError,
+           qos_profiles,
+           qos_yaml,
+)
+from tva_ros.bags.reader import BagReader, open_bag
+from tva_ros.bags.recover import recover_bag
+from tva_ros.bags.writer import BagWriter
+
+__all__ = ['BagError', 'BagReader', 'BagWriter', 'FLUSH_PERIOD_S', 'QOS_KINDS', 'open_bag', 'qos_profiles',
+           'qos_yaml', 'recover_bag']

@@ -1,0 +1,338 @@
+"""Reading bags: MCAP or sqlite3, a directory or a lone file, truncated MCAP streamed (see tva_ros.bags)."""
+from __future__ import annotations
+
+import warnings
+from collections.abc import Iterable, Iterator, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from types import TracebackType
+from typing import Any
+
+from rosbags.rosbag2 import Reader
+from rosbags.typesys import Stores, get_typestore
+from ruamel.yaml import YAML
+
+from tva_ros.bags.common import _STREAM_WARNING, BagError, _register_msgdef
+
+
+# --------------------------------------------------------------------------- reading
+
+
+@dataclass
+class _StreamChannel:
+    topic: str
+    msgtype: str
+    msgdef: str
+    schema_encoding: str
+    metadata: dict[str, str]
+
+
+def _stream_mcap(path: Path) -> Iterator[tuple[str, Any]]:
+    """Yield ('schema'|'channel'|'message', record) for every complete record of an MCAP file.
+
+    Stops silently at the first incomplete or corrupt record (the file's cut-off point).
+    """
+    from mcap.records import Channel, Chunk, Message, Schema
+    from mcap.stream_reader import StreamReader, breakup_chunk
+
+    with path.open('rb') as bio:
+        records = StreamReader(bio, emit_chunks=True, record_size_limit=2**31).records
+        while True:
+            try:
+                record = next(records)
+                inner = [record]
+                if isinstance(record, Chunk):
+                    if record.compression == '' and len(record.data) != record.uncompressed_size:
+                        return
+                    inner = breakup_chunk(record)
+            except StopIteration:
+                return
+            except Exception:  # noqa: BLE001 - end of the usable data
+                return
+            for rec in inner:
+                if isinstance(rec, Schema):
+                    yield 'schema', rec
+                elif isinstance(rec, Channel):
+                    yield 'channel', rec
+                elif isinstance(rec, Message):
+                    yield 'message', rec
+
+
+class _NoRecords(BagError):
+    """An MCAP file cut off before its first complete channel (e.g. the split open at a kill)."""
+
+
+def _check_mcap_magic(path: Path) -> None:
+    with path.open('rb') as bio:
+        magic = bio.read(8)
+    if len(magic) < 8 and b'\x89MCAP0\r\n'.startswith(magic):
+        raise _NoRecords(f'{path}: truncated MCAP, {len(magic)} bytes, no complete record')
+    if magic != b'\x89MCAP0\r\n':
+        raise BagError(f'{path}: not an MCAP file (bad magic {magic!r})')
+
+
+class _StreamPart:
+    """One MCAP file read sequentially (no summary needed)."""
+
+    def __init__(self, path: Path) -> None:
+        _check_mcap_magic(path)
+        self.path = path
+        self.channels: dict[int, _StreamChannel] = {}
+        self.counts: dict[str, int] = {}
+        schemas: dict[int, Any] = {}
+        for kind, rec in _stream_mcap(path):
+            if kind == 'schema':
+                schemas[rec.id] = rec
+            elif kind == 'channel':
+                schema = schemas.get(rec.schema_id)
+                self.channels[rec.id] = _StreamChannel(
+                    rec.topic,
+                    schema.name if schema else '',
+                    schema.data.decode() if schema else '',
+                    schema.encoding if schema else '',
+                    dict(rec.metadata),
+                )
+                self.counts.setdefault(rec.topic, 0)
+            elif rec.channel_id in self.channels:
+                self.counts[self.channels[rec.channel_id].topic] += 1
+
+    def topics(self) -> dict[str, str]:
+        return {c.topic: c.msgtype for c in self.channels.values()}
+
+    def msgdefs(self) -> dict[str, str]:
+        return {c.msgtype: c.msgdef for c in self.channels.values() if c.schema_encoding == 'ros2msg'}
+
+    def messages(self, topics: set[str]) -> Iterator[tuple[str, int, str, bytes]]:
+        for kind, rec in _stream_mcap(self.path):
+            if kind == 'message' and (ch := self.channels.get(rec.channel_id)) and ch.topic in topics:
+                yield ch.topic, rec.log_time, ch.msgtype, bytes(rec.data)
+
+    def close(self) -> None:
+        pass
+
+
+class _RosbagsPart:
+    """A bag directory, .mcap or .db3 file read by rosbags (needs an intact file)."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self.reader = Reader(path)
+        self.reader.open()
+
+    def topics(self) -> dict[str, str]:
+        return {c.topic: c.msgtype for c in self.reader.connections}
+
+    def msgdefs(self) -> dict[str, str]:
+        return {c.msgtype: c.msgdef.data for c in self.reader.connections if c.msgdef.data}
+
+    @property
+    def counts(self) -> dict[str, int]:
+        counts: dict[str, int] = {}
+        for c in self.reader.connections:
+            counts[c.topic] = counts.get(c.topic, 0) + c.msgcount
+        return counts
+
+    def messages(self, topics: set[str]) -> Iterator[tuple[str, int, str, bytes]]:
+        conns = [c for c in self.reader.connections if c.topic in topics]
+        if not conns:
+            return
+        counts = dict.fromkeys((c.id for c in conns), 0)
+        for conn, timestamp, rawdata in self.reader.messages(conns):
+            counts[conn.id] += 1
+            yield conn.topic, timestamp, conn.msgtype, bytes(rawdata)
+        # rosbags MCAP chunks carry no CRC: a count mismatch is the sign of damage.
+        for conn in conns:
+            if counts[conn.id] != conn.msgcount:
+                raise BagError(
+                    f'{self.path}: corrupt bag data: {conn.topic} should have '
+                    f'{conn.msgcount} messages, {counts[conn.id]} could be read'
+                )
+
+    def close(self) -> None:
+        if self.reader.is_open:
+            self.reader.close()
+
+
+_Part = _RosbagsPart | _StreamPart
+
+
+class BagReader:
+    """Read messages (raw CDR) from a bag; see ``open_bag``.
+
+    ``truncated`` is True when at least one MCAP file had to be streamed because its
+    summary/index or the bag's metadata.yaml was missing (a recording cut short).
+    """
+
+    def __init__(self, path: Path, parts: list[_Part], *, truncated: bool = False) -> None:
+        self.path = path
+        self._parts = parts
+        self.truncated = truncated or any(isinstance(p, _StreamPart) for p in parts)
+        self.topics: dict[str, str] = {}
+        self.message_counts: dict[str, int] = {}
+        self.typestore = get_typestore(Stores.ROS2_JAZZY)
+        for part in parts:
+            for topic, msgtype in part.topics().items():
+                self.topics.setdefault(topic, msgtype)
+            for topic, n in part.counts.items():
+                self.message_counts[topic] = self.message_counts.get(topic, 0) + n
+            for msgtype, msgdef in part.msgdefs().items():
+                _register_msgdef(self.typestore, msgtype, msgdef)
+
+    def require(self, expected: Mapping[str, str | None] | Iterable[str]) -> None:
+        """Raise BagError unless every topic is present (with the given msgtype, if not None)."""
+        if not isinstance(expected, Mapping):
+            expected = dict.fromkeys(expected)
+        missing = [t for t in expected if t not in self.topics]
+        if missing:
+            raise BagError(
+                f'{self.path}: topic(s) {missing} not in bag; topics present: '
+                + (', '.join(f'{t} [{m}]' for t, m in sorted(self.topics.items())) or 'none')
+            )
+        for topic, msgtype in expected.items():
+            if msgtype is not None and self.topics[topic] != msgtype:
+                raise BagError(
+                    f'{self.path}: topic {topic} has type {self.topics[topic]}, expected {msgtype}'
+                )
+
+    def messages(
+        self,
+        topics: Iterable[str] | None = None,
+        remap: Mapping[str, str] | None = None,
+        *,
+        types: Mapping[str, str] | None = None,
+    ) -> Iterator[tuple[str, int, str, bytes]]:
+        """Iterate (topic_after_remap, timestamp_ns, msgtype, rawdata), split files in order.
+
+        ``topics`` are names in the bag (a remapped name is accepted too); ``types``
+        maps topics to required msgtypes.  Missing topics or wrong types raise
+        BagError before iteration starts.
+        """
+        remap = dict(remap or {})
+        inverse = {new: old for old, new in remap.items()}
+        if topics is None:
+            wanted = set(self.topics)
+        else:
+            wanted = {t if t in self.topics else inverse.get(t, t) for t in topics}
+        expected: dict[str, str | None] = dict.fromkeys(wanted)
+        for topic, msgtype in (types or {}).items():
+            expected[topic if topic in self.topics else inverse.get(topic, topic)] = msgtype
+        self.require(expected)
+        return self._iterate(wanted, remap)
+
+    def _iterate(self, wanted: set[str], remap: dict[str, str]) -> Iterator[tuple[str, int, str, bytes]]:
+        for part in self._parts:
+            try:
+                for topic, timestamp, msgtype, rawdata in part.messages(wanted):
+                    yield remap.get(topic, topic), timestamp, msgtype, rawdata
+            except BagError:
+                raise
+            except Exception as exc:
+                raise BagError(
+                    f'{part.path}: corrupt bag data while reading messages '
+                    f'({type(exc).__name__}: {exc})'
+                ) from exc
+
+    def deserialize(self, rawdata: bytes | memoryview, msgtype: str) -> Any:
+        """Decode CDR bytes into a rosbags message object (ROS 2 Jazzy typestore)."""
+        if msgtype not in self.typestore.fielddefs:
+            raise BagError(f'{self.path}: no definition for message type {msgtype!r}')
+        try:
+            return self.typestore.deserialize_cdr(rawdata, msgtype)
+        except Exception as exc:
+            raise BagError(f'{self.path}: cannot decode a {msgtype} message: {exc}') from exc
+
+    def close(self) -> None:
+        for part in self._parts:
+            part.close()
+
+    def __enter__(self) -> BagReader:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.close()
+
+
+def _open_part(path: Path) -> _Part:
+    """Open a bag dir or file with rosbags; stream a damaged .mcap; BagError otherwise."""
+    try:
+        return _RosbagsPart(path)
+    except Exception as exc:  # noqa: BLE001 - turned into a BagError or a streamed read
+        if path.suffix == '.mcap':
+            _check_mcap_magic(path)
+            part = _StreamPart(path)
+            if not part.channels:
+                raise _NoRecords(
+                    f'{path}: truncated or corrupt MCAP with no complete channel records '
+                    f'({type(exc).__name__}: {exc})'
+                ) from exc
+            warnings.warn(f'{path}: {_STREAM_WARNING} ({exc})', stacklevel=3)
+            return part
+        raise BagError(
+            f'{path}: cannot read bag, truncated or corrupt ({type(exc).__name__}: {exc})'
+        ) from exc
+
+
+def open_bag(path: Path | str) -> BagReader:
+    """Open a bag directory, or a single .mcap / .db3 file, for reading."""
+    path = Path(path)
+    if not path.exists():
+        raise BagError(f'{path}: no such bag file or directory')
+    if path.is_dir():
+        files = sorted(path.glob('*.mcap'), key=_split_index) or sorted(
+            path.glob('*.db3'), key=_split_index
+        )
+        listed = _listed_files(path)
+        if listed is not None and {f.name for f in files} <= listed:
+            try:
+                return BagReader(path, [_RosbagsPart(path)])
+            except Exception as exc:
+                if not any(f.suffix == '.mcap' for f in files):
+                    raise BagError(
+                        f'{path}: cannot read bag, truncated or corrupt '
+                        f'({type(exc).__name__}: {exc})'
+                    ) from exc
+        elif not files:
+            raise BagError(f'{path}: not a bag (no metadata.yaml, .mcap or .db3 file)')
+        # metadata.yaml missing, unusable or not listing every file (recorder killed while a
+        # split was open): read the storage files one by one, streaming damaged MCAPs.
+        parts: list[_Part] = []
+        for file in files:
+            try:
+                parts.append(_open_part(file))
+            except _NoRecords as exc:
+                if len(files) == 1:
+                    raise
+                warnings.warn(f'{file}: {_STREAM_WARNING}: skipped, nothing complete ({exc})', stacklevel=2)
+        if not parts:
+            raise BagError(f'{path}: no readable bag file in {[f.name for f in files]}')
+        # a bag directory whose metadata.yaml is missing or incomplete was cut short (for example
+        # killed between closing a split and writing the metadata), even if every file is whole
+        return BagReader(path, parts, truncated=True)
+    if path.suffix not in ('.mcap', '.db3'):
+        raise BagError(f'{path}: unknown bag format {path.suffix!r} (expected a directory, .mcap or .db3)')
+    return BagReader(path, [_open_part(path)])
+
+
+def _listed_files(bag_dir: Path) -> set[str] | None:
+    """Names in metadata.yaml's relative_file_paths, or None if there is no readable list."""
+    meta = bag_dir / 'metadata.yaml'
+    if not meta.exists():
+        return None
+    try:
+        info = YAML(typ='safe').load(meta.read_text())['rosbag2_bagfile_information']
+        return {Path(p).name for p in info['relative_file_paths']}
+    except Exception:  # noqa: BLE001 - rosbags reports the details when it opens the dir
+        return set()
+
+
+def _split_index(path: Path) -> tuple[int, str]:
+    """Sort ``name_10.mcap`` after ``name_9.mcap``."""
+    tail = path.stem.rsplit('_', 1)[-1]
+    return (int(tail) if tail.isdigit() else -1, path.name)
+
+

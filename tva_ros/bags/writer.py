@@ -1,0 +1,434 @@
+"""Writing rosbag2 MCAP bags (see tva_ros.bags)."""
+from __future__ import annotations
+
+import io
+import os
+import time
+import warnings
+from collections.abc import Iterable, Mapping
+from contextlib import suppress
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import TracebackType
+from typing import Any
+
+from rosbags.interfaces import Qos
+from rosbags.rosbag2 import (
+    CompressionFormat,
+    CompressionMode,
+    StoragePlugin,
+    Writer,
+    WriterError,
+)
+from rosbags.rosbag2.metadata import dump_qos_v9
+from rosbags.typesys import Stores, get_typestore
+
+from tva_ros.bags.common import (
+    FLUSH_PERIOD_S,
+    BagError,
+    _dump_yaml,
+    _fsync_path,
+    _register_msgdef,
+    qos_profiles,
+)
+
+# --------------------------------------------------------------------------- writing
+
+
+@dataclass
+class _Topic:
+    name: str
+    msgtype: str
+    qos: list[Qos]
+    msgdef: str
+    type_hash: str
+
+
+@dataclass
+class _Split:
+    writer: Writer
+    path: Path
+    connections: dict[str, Any] = field(default_factory=dict)
+    count: int = 0
+    start_ns: int | None = None
+    end_ns: int = 0
+    approx_bytes: int = 0
+    topic_counts: dict[str, int] = field(default_factory=dict)
+
+
+def _chunk_api(storage: Any) -> bool:
+    """True if rosbags' MCAP storage has the internals ``BagWriter.flush`` relies on.
+
+    rosbags (0.9 - 0.11, ``rosbag2/storage_mcap.py``) ``McapWriter`` keeps the chunk being
+    filled in ``storage.chunk`` (``PendingChunk``: ``bio`` a BytesIO of records, ``msgs``
+    the message index per channel, ``message_start_time`` / ``message_end_time``), writes
+    it with ``storage.close_chunk()`` (compress, Chunk + MessageIndex records, ChunkIndex
+    kept for the summary; it does this itself above 1 MiB) to ``storage.bio``, the open
+    file (a buffered writer).  There is no public flush; if any of this changes, BagWriter
+    falls back to closing the split file (public API only) every flush period.
+    """
+    chunk = getattr(storage, 'chunk', None)
+    return (
+        callable(getattr(storage, 'close_chunk', None))
+        and callable(getattr(getattr(storage, 'bio', None), 'flush', None))
+        and isinstance(getattr(chunk, 'bio', None), io.BytesIO)
+        and isinstance(getattr(chunk, 'msgs', None), Mapping)
+        and hasattr(chunk, 'message_start_time')
+        and hasattr(chunk, 'message_end_time')
+    )
+
+
+class BagWriter:
+    """Write a rosbag2 (Jazzy, MCAP, zstd) bag directory, split by size and/or duration.
+
+    ``rosbags.rosbag2.Writer`` writes one file per bag directory, named after the
+    directory; each split is written by its own Writer and its file is moved into
+    ``out_dir`` as ``<name>_<i>.mcap`` (rosbag2's split naming) while open, and one
+    ``metadata.yaml`` listing every file (``relative_file_paths`` and ``files``)
+    is rewritten after each split closes.
+
+    ``flush_period_s`` (wall seconds, None or 0 = only when rosbags' 1 MiB chunk is full)
+    bounds how long a record stays in memory: see ``flush`` / ``flush_due``.
+    ``flush_mode`` is 'chunk' (close the pending chunk through rosbags' McapWriter) or,
+    if rosbags' internals are not the expected ones, 'split' (close the file and start
+    the next split every flush period).  ``fsync``: each flush and close also waits until
+    the data is on the disk.  ``failed`` holds the reason once a write failed.
+    """
+
+    def __init__(
+        self,
+        out_dir: Path | str,
+        *,
+        max_bag_size_bytes: int | None = None,
+        max_bag_duration_s: float | None = None,
+        flush_period_s: float | None = FLUSH_PERIOD_S,
+        fsync: bool = False,
+    ) -> None:
+        self.out_dir = Path(out_dir)
+        self.fsync = fsync
+        if self.out_dir.exists() and (not self.out_dir.is_dir() or any(self.out_dir.iterdir())):
+            raise BagError(f'{self.out_dir}: exists already and is not an empty directory')
+        if max_bag_size_bytes is not None and max_bag_size_bytes <= 0:
+            raise BagError(f'{self.out_dir}: max_bag_size_bytes must be > 0')
+        if max_bag_duration_s is not None and max_bag_duration_s <= 0:
+            raise BagError(f'{self.out_dir}: max_bag_duration_s must be > 0')
+        if flush_period_s is not None and not flush_period_s >= 0:
+            raise BagError(f'{self.out_dir}: flush_period_s must be >= 0 (0 or None: no timed flush)')
+        self.flush_period_s = flush_period_s or None
+        self.flush_mode = 'chunk'
+        self.failed: str | None = None
+        self._pending_since: float | None = None   # monotonic time of the oldest unflushed record
+        self.max_bag_size_bytes = max_bag_size_bytes
+        self.max_duration_ns = (
+            None if max_bag_duration_s is None else int(max_bag_duration_s * 1e9)
+        )
+        self.message_counts: dict[str, int] = {}
+        self.paths: list[Path] = []
+        self._topics: dict[str, _Topic] = {}
+        self._files: list[dict[str, Any]] = []
+        self._start_ns: int | None = None
+        self._end_ns = 0
+        self._closed = False
+        self._typestore = get_typestore(Stores.ROS2_JAZZY)
+        try:
+            self.out_dir.mkdir(parents=True, exist_ok=True)
+            self._split: _Split | None = self._open_split()
+        except (OSError, WriterError) as exc:
+            raise BagError(f'{self.out_dir}: cannot create bag: {exc}') from exc
+
+    # -- public API
+    def add_topic(
+        self,
+        topic: str,
+        msgtype: str,
+        qos: str | Iterable[Qos] = 'reliable',
+        *,
+        msgdef: str | None = None,
+        type_hash: str | None = None,
+    ) -> None:
+        """Register a topic; ``qos`` is 'sensor'|'reliable'|'latched' or offered_qos_profiles YAML.
+
+        ``msgdef`` (ros2msg text) is only needed for types unknown to the Jazzy typestore.
+        """
+        self._check_open()
+        if topic in self._topics:
+            known = self._topics[topic].msgtype
+            if known != msgtype:
+                raise BagError(f'{self.out_dir}: topic {topic} already added as {known}, not {msgtype}')
+            return
+        if msgdef:
+            _register_msgdef(self._typestore, msgtype, msgdef)
+        if msgtype not in self._typestore.fielddefs:
+            raise BagError(
+                f'{self.out_dir}: unknown message type {msgtype!r} for {topic} '
+                "(expected 'pkg/msg/Type' known to ROS 2 Jazzy, or pass msgdef)"
+            )
+        if not msgdef:
+            msgdef = self._typestore.generate_msgdef(msgtype, ros_version=2)[0]
+        info = _Topic(
+            topic, msgtype, qos_profiles(qos), msgdef,
+            type_hash or self._typestore.hash_rihs01(msgtype),
+        )
+        self._topics[topic] = info
+        self.message_counts[topic] = 0
+        if self.failed:
+            return
+        assert self._split is not None
+        self._connect(self._split, info)
+        if self._pending_since is None:  # the channel record waits in the pending chunk too
+            self._pending_since = time.monotonic()
+
+    def write(self, topic: str, timestamp_ns: int, rawdata: bytes | memoryview) -> None:
+        """Write one message's serialized CDR bytes as received, stamped ``timestamp_ns``."""
+        self._check_open()
+        if topic not in self._topics:
+            raise BagError(
+                f'{self.out_dir}: topic {topic} was not added (added: {sorted(self._topics)})'
+            )
+        self._check_failed()
+        split = self._split
+        assert split is not None
+        try:
+            if split.count and self._split_due(split, timestamp_ns):
+                self._close_split()
+                split = self._split = self._open_split()
+            split.writer.write(split.connections[topic], timestamp_ns, rawdata)
+        except Exception as exc:
+            raise self._fail('write', exc) from exc
+        split.count += 1
+        split.topic_counts[topic] += 1
+        split.approx_bytes += len(rawdata) + 31  # MCAP message record overhead
+        split.start_ns = timestamp_ns if split.start_ns is None else min(split.start_ns, timestamp_ns)
+        split.end_ns = max(split.end_ns, timestamp_ns)
+        self.message_counts[topic] += 1
+        if self._pending_since is None:
+            self._pending_since = time.monotonic()
+        if self.flush_mode == 'chunk' and not split.writer.storage.chunk.msgs:
+            # rosbags closed the full (1 MiB) chunk itself: hand it to the OS now
+            try:
+                self._flush_file(split)
+            except Exception as exc:
+                raise self._fail('flush', exc) from exc
+            self._pending_since = None
+        elif self.flush_period_s is not None and time.monotonic() - self._pending_since >= self.flush_period_s:
+            self.flush()
+
+    def flush(self) -> bool:
+        """Write what is pending to the file and flush it to the OS (no fsync).
+
+        Closes rosbags' pending MCAP chunk early (smaller chunk, same format), so a kill -9
+        right after loses nothing written so far.  Returns False if nothing was pending.
+        Raises BagError if the write fails (the writer is then failed).
+        """
+        self._check_open()
+        self._check_failed()
+        split = self._split
+        if split is None or self._pending_since is None:
+            return False
+        try:
+            if self.flush_mode == 'chunk':
+                storage = split.writer.storage
+                chunk = storage.chunk
+                if chunk.bio.tell():
+                    if not chunk.msgs:  # only schema/channel records: no time range
+                        chunk.message_start_time = chunk.message_end_time = 0
+                    storage.close_chunk()
+                self._flush_file(split)
+            else:  # fallback: a complete file per flush period (public API only)
+                self._close_split()
+                self._split = self._open_split()
+        except Exception as exc:
+            raise self._fail('flush', exc) from exc
+        self._pending_since = None
+        return True
+
+    def flush_due(self) -> bool:
+        """``flush()`` if the oldest pending record is ``flush_period_s`` old; call it periodically."""
+        if (
+            self._closed or self.failed or self._pending_since is None
+            or self.flush_period_s is None
+            or time.monotonic() - self._pending_since < self.flush_period_s
+        ):
+            return False
+        return self.flush()
+
+    def close(self) -> None:
+        """Finish the current file (summary, index) and metadata.yaml; safe to call twice."""
+        if self._closed:
+            return
+        self._closed = True
+        split, self._split = self._split, None
+        if self.failed:
+            # the file is closed already (as it was at the failure); list the complete splits
+            if split is not None:
+                split.writer.metapath.unlink(missing_ok=True)
+            try:
+                self._write_metadata()
+            except OSError as exc:
+                raise BagError(f'{self.out_dir}: cannot write metadata.yaml: {exc}') from exc
+        elif split is not None:
+            self._split = split
+            try:
+                self._close_split()
+            except Exception as exc:
+                raise BagError(f'{self.out_dir}: closing the bag failed: {exc}') from exc
+            finally:
+                self._split = None
+
+    def __enter__(self) -> BagWriter:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.close()
+
+    # -- internals
+    def _check_open(self) -> None:
+        if self._closed:
+            raise BagError(f'{self.out_dir}: bag writer is closed')
+
+    def _check_failed(self) -> None:
+        if self.failed:
+            raise BagError(f'{self.out_dir}: not writing, the bag failed earlier: {self.failed}')
+
+    def _flush_file(self, split: _Split) -> None:
+        bio = split.writer.storage.bio
+        bio.flush()
+        if self.fsync:
+            os.fsync(bio.fileno())
+
+    def _fail(self, what: str, exc: Exception) -> BagError:
+        """Enter the failed state after a write error; return the BagError to raise.
+
+        The open file is closed without summary (complete chunks stay readable by
+        ``open_bag``/``recover_bag``); its messages are left out of metadata.yaml.
+        """
+        self.failed = f'{what} failed: {type(exc).__name__}: {exc}'
+        split = self._split
+        if split is not None:
+            storage = split.writer.storage
+            split.writer.storage = None  # rosbags must not write a summary into it later
+            if storage is not None:
+                with suppress(Exception):
+                    storage.bio.close()
+            for topic, n in split.topic_counts.items():
+                self.message_counts[topic] -= n
+            split.topic_counts = dict.fromkeys(split.topic_counts, 0)
+        self._pending_since = None
+        return BagError(f'{self.out_dir}: {self.failed}')
+
+    def _split_due(self, split: _Split, timestamp_ns: int) -> bool:
+        if self.max_duration_ns is not None and split.start_ns is not None:
+            if timestamp_ns - split.start_ns >= self.max_duration_ns:
+                return True
+        if self.max_bag_size_bytes is not None:
+            return self._split_size(split) >= self.max_bag_size_bytes
+        return False
+
+    @staticmethod
+    def _split_size(split: _Split) -> int:
+        """Bytes on disk plus the pending (not yet compressed) chunk."""
+        storage = split.writer.storage
+        try:
+            return int(storage.bio.tell() + storage.chunk.bio.tell())  # type: ignore[union-attr]
+        except AttributeError:  # rosbags internals changed: fall back to an estimate
+            return split.approx_bytes
+
+    def _open_split(self) -> _Split:
+        stem = f'{self.out_dir.name}_{len(self.paths)}'
+        staging = self.out_dir / stem
+        writer = Writer(staging, version=Writer.VERSION_LATEST, storage_plugin=StoragePlugin.MCAP)
+        writer.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)
+        writer.open()
+        assert writer.storage is not None
+        # rosbags names the file after its directory: move it (open) into the bag dir.
+        target = self.out_dir / f'{stem}.mcap'
+        writer.storage.path.rename(target)
+        writer.storage.path = target
+        staging.rmdir()
+        writer.metapath = self.out_dir / f'.{stem}.metadata.yaml'  # per-file scratch copy
+        if self.flush_mode == 'chunk' and not _chunk_api(writer.storage):
+            self.flush_mode = 'split'
+            warnings.warn(
+                f'{self.out_dir}: rosbags {type(writer.storage).__name__} has no usable pending '
+                'chunk: bounding the loss on a crash by closing a split file every '
+                f'flush period ({self.flush_period_s} s) instead', stacklevel=3,
+            )
+        split = _Split(writer, target)
+        self.paths.append(target)
+        for info in self._topics.values():
+            self._connect(split, info)
+        return split
+
+    @staticmethod
+    def _connect(split: _Split, info: _Topic) -> None:
+        split.topic_counts[info.name] = 0
+        split.connections[info.name] = split.writer.add_connection(
+            info.name, info.msgtype, msgdef=info.msgdef, rihs01=info.type_hash,
+            offered_qos_profiles=info.qos,
+        )
+
+    def _close_split(self) -> None:
+        split = self._split
+        assert split is not None
+        try:
+            split.writer.close()
+            if self.fsync:                      # on the disk before the metadata lists it
+                _fsync_path(split.path)
+        finally:
+            split.writer.metapath.unlink(missing_ok=True)
+            start = split.start_ns or 0
+            self._files.append({
+                'path': split.path.name,
+                'starting_time': {'nanoseconds_since_epoch': start},
+                'duration': {'nanoseconds': split.end_ns - start if split.count else 0},
+                'message_count': split.count,
+            })
+            split.topic_counts = dict.fromkeys(split.topic_counts, 0)  # counted in self._files now
+            if split.count:
+                self._start_ns = start if self._start_ns is None else min(self._start_ns, start)
+                self._end_ns = max(self._end_ns, split.end_ns)
+            self._write_metadata()
+
+    def _write_metadata(self) -> None:
+        start = self._start_ns or 0
+        info = {
+            'version': Writer.VERSION_LATEST,
+            'storage_identifier': 'mcap',
+            'relative_file_paths': [f['path'] for f in self._files],
+            'duration': {'nanoseconds': self._end_ns - start if self._start_ns is not None else 0},
+            'starting_time': {'nanoseconds_since_epoch': start},
+            'message_count': sum(self.message_counts.values()),
+            'topics_with_message_count': [
+                {
+                    'topic_metadata': {
+                        'name': t.name,
+                        'type': t.msgtype,
+                        'serialization_format': 'cdr',
+                        'offered_qos_profiles': dump_qos_v9(t.qos),
+                        'type_description_hash': t.type_hash,
+                    },
+                    'message_count': self.message_counts[t.name],
+                }
+                for t in self._topics.values()
+            ],
+            'compression_format': '',
+            'compression_mode': '',
+            'files': self._files,
+            'custom_data': None,
+            'ros_distro': 'jazzy',
+        }
+        meta = self.out_dir / 'metadata.yaml'
+        tmp = meta.with_suffix('.yaml.tmp')
+        tmp.write_text(_dump_yaml({'rosbag2_bagfile_information': info}), 'utf8')
+        if self.fsync:
+            _fsync_path(tmp)
+        tmp.replace(meta)
+        if self.fsync:                          # the rename
+            _fsync_path(self.out_dir)
+
+

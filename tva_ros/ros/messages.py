@@ -1,0 +1,230 @@
+"""Conversions between core results and common_interfaces messages (the ROS edge).
+
+A labelled ``Float64MultiArray`` names its axis and entries in the dimension label,
+``"<axis>:<name0>,<name1>,..."``, so dashboards and bag readers need no side channel.
+"""
+from __future__ import annotations
+
+import array
+from collections.abc import Sequence
+
+import numpy as np
+from numpy.typing import NDArray
+from std_msgs.msg import Float64MultiArray, MultiArrayDimension, MultiArrayLayout
+
+from tva_ros.core.pipeline import InputError, Results, Solver
+from tva_ros.core.model import roman
+
+PRESSURE_DIMS = ('cylinder', 'crank_angle')
+
+
+def labelled_layout(axes: Sequence[tuple[str, Sequence[str] | int]]) -> MultiArrayLayout:
+    """Row-major layout; each axis is (label, entry names) or (label, size)."""
+    layout = MultiArrayLayout()
+    sizes = [len(a[1]) if not isinstance(a[1], int) else a[1] for a in axes]
+    stride = int(np.prod(sizes)) if sizes else 0
+    for (label, names), size in zip(axes, sizes):
+        text = label if isinstance(names, int) else f'{label}:{",".join(names)}'
+        layout.dim.append(MultiArrayDimension(label=text, size=size, stride=stride))
+        stride //= max(size, 1)
+    return layout
+
+
+def filled(layout: MultiArrayLayout, data: NDArray) -> Float64MultiArray:
+    """A Float64MultiArray of ``layout`` holding ``data`` (its shape must match the layout)."""
+    shape = tuple(d.size for d in layout.dim)
+    if data.shape != shape:
+        raise ValueError(f'data shape {data.shape} does not match the layout {shape}')
+    msg = Float64MultiArray(layout=layout)
+    # array.array is a memcpy into the message; assigning the numpy array converts element by
+    # element (about 1 ms for a 6 x 720 pressure message)
+    msg.data = array.array('d', np.ascontiguousarray(data, dtype=np.float64).tobytes())
+    return msg
+
+
+def labelled_array(axes: Sequence[tuple[str, Sequence[str] | int]], data: NDArray) -> Float64MultiArray:
+    """Row-major Float64MultiArray; each axis is (label, entry names) or (label, size)."""
+    return filled(labelled_layout(axes), np.asarray(data, dtype=np.float64))
+
+
+def axis_names(dim: MultiArrayDimension) -> tuple[str, list[str]]:
+    """('station', ['ring1', ...]) from a labelled dimension."""
+    label, _, names = dim.label.partition(':')
+    return label, names.split(',') if names else []
+
+
+def pressure_message(pressure_bar: NDArray) -> Float64MultiArray:
+    """The /engine/cylinder_pressure message for (n_cyl, N) absolute pressures (bar)."""
+    n_cyl, n = pressure_bar.shape
+    return labelled_array([(PRESSURE_DIMS[0], n_cyl), (PRESSURE_DIMS[1], n)], pressure_bar)
+
+
+def decode_pressure(msg: Float64MultiArray, n_cylinders: int) -> NDArray:
+    """(n_cyl, N) array from a pressure message, with a clear error for every malformed layout."""
+    dims = msg.layout.dim
+    if len(dims) != 2:
+        raise InputError(f'pressure layout has {len(dims)} dimension(s), expected 2 (cylinder, crank_angle)')
+    labels = tuple(d.label.partition(':')[0] for d in dims)
+    if labels != PRESSURE_DIMS:
+        raise InputError(f'pressure layout labels are {labels}, expected {PRESSURE_DIMS}')
+    rows, cols = dims[0].size, dims[1].size
+    if rows != n_cylinders:
+        raise InputError(f'pressure has {rows} cylinder rows, the engine has {n_cylinders}')
+    data = np.asarray(msg.data, dtype=np.float64)
+    offset = msg.layout.data_offset
+    if data.size - offset != rows * cols:
+        raise InputError(f'pressure data has {data.size - offset} values, layout says {rows} x {cols} = {rows * cols}')
+    return data[offset:].reshape(rows, cols)
+
+
+def order_names() -> list[str]:
+    from tva_ros.core.excitation import ORDERS
+    return [f'{k:g}' for k in ORDERS]
+
+
+class ResultMessages:
+    """Builds the solver's per-cycle messages for one configuration (layouts built once)."""
+
+    def __init__(self, solver: Solver):
+        cfg = solver.config
+        self.solver = solver
+        self.orders = order_names()
+        self.stations = list(cfg.station_names)
+        self.sections = ['front_end', 'rear_end']
+        self.elements = [d.name for d in cfg.dampers]
+        self.check_names: list[str] | None = None
+        grid = [('order', self.orders), ('station', self.stations)]
+        self._grid = labelled_layout(grid)
+        self._stations = labelled_layout([('station', self.stations)])
+        self._sections = labelled_layout([('section', self.sections), ('quantity', ['peak', 'mean', 'vibratory_peak'])])
+        self._damper = labelled_layout([('element', self.elements),
+                                        ('quantity', ['power_W', 'permissible_W', 'shear_stress_MPa', 'deformation_pct'])])
+        self._checks: MultiArrayLayout | None = None
+
+    def amplitude(self, r: Results) -> Float64MultiArray:
+        return filled(self._grid, r.amplitude_deg[0])
+
+    def phase(self, r: Results) -> Float64MultiArray:
+        return filled(self._grid, r.phase_deg[0])
+
+    def overall(self, r: Results) -> Float64MultiArray:
+        return filled(self._stations, r.overall_deg[0])
+
+    def section_torque(self, r: Results) -> Float64MultiArray:
+        data = np.array([[r.sections[s].peak_Nm[0], r.sections[s].mean_Nm[0], r.sections[s].vibratory_peak_Nm[0]]
+                         for s in self.sections])
+        return filled(self._sections, data)
+
+    def damper(self, r: Results) -> Float64MultiArray:
+        rows = [[r.damper_power_W[e][0], r.permissible_power_W[e][0],
+                 r.shear_stress_Pa[e][0] / 1e6 if e in r.shear_stress_Pa else np.nan,
+                 r.deformation_pct[e][0] if e in r.deformation_pct else np.nan] for e in self.elements]
+        return filled(self._damper, np.array(rows).reshape(len(self.elements), 4))
+
+    def checks(self, r: Results) -> Float64MultiArray:
+        if self._checks is None:
+            names = [c.name for c in r.checks]
+            self._checks = labelled_layout([('check', names), ('quantity', ['value', 'warn', 'error'])])
+        return filled(self._checks, np.array([[c.value[0], c.warn[0], c.error[0]] for c in r.checks]))
+
+    def modes(self) -> Float64MultiArray:
+        modes = self.solver.modes
+        return labelled_array([('mode', [roman(m.number) for m in modes])],
+                              np.array([m.frequency_hz for m in modes]))
+
+    def critical_speeds(self) -> Float64MultiArray:
+        crit = self.solver.critical_speeds
+        data = np.array([[c.order, c.mode, c.speed_rpm, c.frequency_hz] for c in crit]).reshape(len(crit), 4)
+        return labelled_array([('resonance', [c.label for c in crit]),
+                               ('quantity', ['order', 'mode', 'speed_rpm', 'frequency_hz'])], data)
+
+    def summary_values(self, r: Results, solve_time_ms: float) -> dict[str, float]:
+        meas = self.solver.config.index(self.solver.config.measurement_station)
+        amp = r.amplitude_deg[0, :, meas]
+        k = int(np.argmax(amp))
+        return {
+            'speed_rpm': float(r.speed_rpm[0]),
+            'front_end_torque_Nm': float(r.sections['front_end'].peak_Nm[0]),
+            'rear_end_torque_Nm': float(r.sections['rear_end'].peak_Nm[0]),
+            'damper_power_W': float(sum(p[0] for p in r.damper_power_W.values())),
+            'pulley_max_order': float(r.orders[k]),
+            'pulley_max_amplitude_deg': float(amp[k]),
+            'solve_time_ms': float(solve_time_ms),
+        }
+
+
+def cycle_messages(m: ResultMessages, r: Results, solve_ms: float, stamp) -> list[tuple[str, object]]:
+    """Every per-cycle solver output as (topic name, message), in publishing order.
+
+    ``stamp`` (builtin_interfaces/Time) goes into the summary header. Shared by the solver node
+    and ``tva analyze``, so that live and offline results are the same messages.
+    """
+    from sensor_msgs.msg import JointState
+    from std_msgs.msg import Float64
+
+    from tva_ros.ros import topics as T
+    values = m.summary_values(r, solve_ms)
+    summary = JointState(name=list(values), position=list(values.values()))
+    summary.header.stamp = stamp
+    # the solved speed first (the monitor pairs the checks with it), the summary last: once it
+    # arrives, the whole cycle has been published
+    out = [(T.SCALAR_SPEED.name, Float64(data=values['speed_rpm'])),
+           (T.AMPLITUDE.name, m.amplitude(r)), (T.PHASE.name, m.phase(r)), (T.OVERALL.name, m.overall(r)),
+           (T.SECTION_TORQUE.name, m.section_torque(r)), (T.DAMPER.name, m.damper(r)),
+           (T.CHECKS.name, m.checks(r))]
+    for topic, key in ((T.SCALAR_FRONT, 'front_end_torque_Nm'), (T.SCALAR_REAR, 'rear_end_torque_Nm'),
+                       (T.SCALAR_DAMPER, 'damper_power_W'), (T.SCALAR_PULLEY, 'pulley_max_amplitude_deg')):
+        out.append((topic.name, Float64(data=values[key])))
+    out.append((T.SUMMARY.name, summary))
+    return out
+
+
+def decode_labelled(msg: Float64MultiArray) -> tuple[list[tuple[str, list[str]]], NDArray]:
+    """Inverse of ``labelled_array``: the axes and the data as an n-d array."""
+    axes = [axis_names(d) for d in msg.layout.dim]
+    shape = [d.size for d in msg.layout.dim]
+    data = np.asarray(msg.data, dtype=np.float64)[msg.layout.data_offset:]
+    return axes, data.reshape(shape)
+
+
+_ROSBAGS_STORE = None
+_ARRAY_PREFIX: dict[tuple, bytes] = {}
+
+
+def cdr_bytes(msg) -> bytes:
+    """Serialized CDR of an rclpy message, as a recorder would receive it from DDS.
+
+    ``rclpy.serialization.serialize_message`` appends 8 bytes of alignment padding to messages
+    that end in an empty float64 sequence (sensor_msgs/JointState with no velocity or effort);
+    the strict rosbags reader rejects those bytes. Such messages are serialized with the rosbags
+    serializer instead (same CDR, exact length); everything else keeps rclpy's bytes.
+    """
+    from rclpy.serialization import serialize_message
+    kind = type(msg).__name__
+    if kind == 'Float64MultiArray':
+        # the bytes before the data depend only on the layout and the length: cached
+        dims = msg.layout.dim
+        key = (tuple((d.label, d.size, d.stride) for d in dims), msg.layout.data_offset, len(msg.data))
+        prefix = _ARRAY_PREFIX.get(key)
+        if prefix is None:
+            raw = bytes(serialize_message(msg))
+            prefix = raw[:len(raw) - 8 * len(msg.data)]
+            if len(_ARRAY_PREFIX) < 256:
+                _ARRAY_PREFIX[key] = prefix
+            return raw
+        return prefix + msg.data.tobytes()
+    if kind != 'JointState':
+        return bytes(serialize_message(msg))
+    global _ROSBAGS_STORE
+    if _ROSBAGS_STORE is None:
+        from rosbags.typesys import Stores, get_typestore
+        _ROSBAGS_STORE = get_typestore(Stores.ROS2_JAZZY)
+    store = _ROSBAGS_STORE
+    Time = store.types['builtin_interfaces/msg/Time']
+    Header = store.types['std_msgs/msg/Header']
+    JointState = store.types['sensor_msgs/msg/JointState']
+    obj = JointState(header=Header(stamp=Time(sec=msg.header.stamp.sec, nanosec=msg.header.stamp.nanosec),
+                                   frame_id=msg.header.frame_id),
+                     name=list(msg.name), position=np.asarray(msg.position, dtype=np.float64),
+                     velocity=np.asarray(msg.velocity, dtype=np.float64), effort=np.asarray(msg.effort, dtype=np.float64))
+    return bytes(store.serialize_cdr(obj, 'sensor_msgs/msg/JointState'))
