@@ -353,7 +353,7 @@ def test_node_unexpected_exception_is_counted(node):
     bad.layout.dim.append(MultiArrayDimension(label='cylinder', size=N_CYL, stride=0))
     bad.layout.dim.append(MultiArrayDimension(label='crank_angle', size=360, stride=0))
     bad.data = good_pressure(360).ravel().tolist()
-    node.solver.solve = lambda *a: 1 / 0                # a bug in the core must not stop the node
+    node.solver.solve = lambda *a, **k: 1 / 0           # a bug in the core must not stop the node
     f = Feed(node)
     f.speed(0, 1500.0)
     f.pressure(1, bad)
@@ -747,8 +747,10 @@ def test_monitor_alarm_text_while_a_level_is_held(rclpy_context):
     def cycle(value: float) -> tuple[int, str]:
         node._on_checks(labelled_array([('check', [name]), ('quantity', ['value', 'warn', 'error'])],
                                        np.array([[value, 225.0, 250.0]])))
-        level, _, message = node.alarm_state()
-        return level, message
+        alarm = node.alarm()
+        assert alarm.kind == {0: 'ok', 1: 'warn', 2: 'overload'}[alarm.level]
+        assert alarm.subject == (name if alarm.level else '')
+        return int(alarm.level), alarm.message
     try:
         node._on_solved_speed(Float64(data=2040.0))
         texts = [cycle(v) for v in (260.0, 260.0, 260.0, 240.0, 236.0, 236.0, 236.0)]
@@ -790,13 +792,17 @@ def test_monitor_approach_warning_without_engine_speed(rclpy_context, speed_sour
             elif speed_source == 'solved_speed':
                 node._on_solved_speed(Float64(data=n))
         node.predict()
-        level, _, message = node.alarm_state()
+        alarm = node.alarm()
+        level, message = int(alarm.level), alarm.message
     finally:
         node.destroy_node()
     assert node.barred and node.barred[0].low_rpm > 1900.0, [r.describe() for r in node.barred]
     if speed_source == 'none':
-        assert node.approach is None and message == 'all checks within limits', message
+        assert node.alarms.approach is None and message == 'all checks within limits', message
+        assert alarm.kind == 'ok'
     else:
         assert level == 1 and message.startswith(
             f'approaching barred speed range {node.barred[0].low_rpm:.0f}-'), message
+        assert alarm.kind == 'approach' and alarm.subject == (
+            f'barred_range[{node.barred[0].low_rpm:.0f}-{node.barred[0].high_rpm:.0f}]')
         assert node.speed_rate() == pytest.approx(50.0 / (29 * 120.0 / 1850.0), rel=1e-9)

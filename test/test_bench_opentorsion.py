@@ -12,7 +12,7 @@ from tva_ros.core.pipeline import Solver
 from tva_ros.core.config import load_config
 from tva_ros.core.excitation import ORDERS
 from tva_ros.core.model import TorsionalModel
-from tva_ros.core.response import solve_orders
+from tva_ros.core.response import ModalSolver, solve_orders
 
 
 @pytest.fixture(scope='module')
@@ -38,8 +38,8 @@ def speeds(cfg):
 
 def test_same_amplitudes_as_opentorsion(ot, cfg, speeds):
     omega, exc = bo.bench_inputs(cfg, speeds)
-    theta_ot = bo.opentorsion_forced_response(cfg, speeds, exc, ot)
-    theta_tva = bo.tva_forced_response(cfg, speeds, exc)
+    theta_ot = bo._ot_solve(*bo.build_assembly(cfg, ot), omega, exc)
+    theta_tva = ModalSolver(TorsionalModel(cfg)).solve(omega, exc)       # what Solver uses
     theta_direct = solve_orders(TorsionalModel(cfg), omega, exc)
     assert theta_ot.shape == theta_tva.shape == (speeds.size, ORDERS.size, 9)
     dom = bo.dominant_orders(theta_ot)

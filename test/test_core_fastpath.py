@@ -23,10 +23,13 @@ import pytest  # noqa: E402
 from tva_ros.core import loads  # noqa: E402
 from tva_ros.core.pipeline import Solver  # noqa: E402
 from tva_ros.core.config import load_config  # noqa: E402
-from tva_ros.core.excitation import ORDERS, Kinematics, cylinder_torque, harmonics, station_excitation  # noqa: E402
-from tva_ros.core.model import FilmLaw, TorsionalModel, viscous_film_properties  # noqa: E402
+from tva_ros.core.excitation import ORDERS, Kinematics, harmonics  # noqa: E402
+from tva_ros.core.dampers import FilmLaw, viscous_film_properties  # noqa: E402
+from tva_ros.core.model import TorsionalModel  # noqa: E402
 from tva_ros.core.pressure import SyntheticPressure  # noqa: E402
 from tva_ros.core.response import solve_orders  # noqa: E402
+
+from excitation_reference import cylinder_torque, station_excitation  # noqa: E402
 
 SPEEDS = np.array([800.0, 1346.0, 1733.0, 2040.0, 2166.0, 2550.0])
 PHI = np.linspace(0.0, 4.0 * math.pi, 20000, endpoint=False)

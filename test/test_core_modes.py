@@ -20,7 +20,8 @@ import yaml
 
 from tva_ros.core.config import load_config, parse_config, shipped_config_path
 from tva_ros.core.excitation import ORDERS
-from tva_ros.core.model import TorsionalModel, viscous_film_properties
+from tva_ros.core.dampers import viscous_film_properties
+from tva_ros.core.model import TorsionalModel
 
 KELVIN = 273.15
 

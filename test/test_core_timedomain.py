@@ -28,10 +28,12 @@ import yaml  # noqa: E402
 from scipy.integrate import solve_ivp  # noqa: E402
 
 from tva_ros.core.config import parse_config, shipped_config_path  # noqa: E402
-from tva_ros.core.excitation import ORDERS, Kinematics, cylinder_torque, station_excitation  # noqa: E402
+from tva_ros.core.excitation import ORDERS, ExcitationOperator, Kinematics  # noqa: E402
 from tva_ros.core.model import TorsionalModel  # noqa: E402
 from tva_ros.core.pressure import DigitisedPressure  # noqa: E402
 from tva_ros.core.response import solve_orders  # noqa: E402
+
+from excitation_reference import cylinder_torque  # noqa: E402
 
 N_SAMPLES = 720
 WINDOW_CYCLES = 4
@@ -128,10 +130,9 @@ def excitation(data: dict, cfg, model: TorsionalModel, speed_rpm: float):
     p = np.broadcast_to(p, (data['engine']['cylinders'], N_SAMPLES))
     torque = cylinder_torque(Kinematics(cfg.engine), p, omega)
     mine = own_station_phasors(data, torque)
-    # the solver's own path (harmonics + station_excitation) must give the same station phasors
-    from tva_ros.core.excitation import harmonics
-    _, harm = harmonics(torque)
-    code = station_excitation(harm, cfg.engine, model.cylinder_station, model.n_stations)
+    # the solver's own excitation must give the same station phasors
+    _, code = ExcitationOperator(cfg.engine, model.cylinder_station, model.n_stations)(p[None], np.array([omega]))
+    code = code[0]
     np.testing.assert_allclose(code, mine, rtol=0, atol=1e-9 * np.abs(mine).max())
     return omega, mine
 

@@ -437,5 +437,8 @@ def test_layout_for_each_configuration_plots_the_right_numbers(variant, tmp_path
 
 
 def test_layout_for_a_broken_configuration_is_a_clear_error(tmp_path, capsys):
-    assert dashboard.main(['--layout-out', str(tmp_path / 'l.json'), '--config', str(tmp_path / 'missing.yaml')]) == 2
-    assert 'missing.yaml' in capsys.readouterr().err
+    from tva_ros.apps.cli import main as tva_main
+    argv = ['dashboard', '--layout-out', str(tmp_path / 'l.json'), '--config', str(tmp_path / 'missing.yaml')]
+    assert tva_main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.startswith('tva dashboard: ') and 'missing.yaml' in err and not (tmp_path / 'l.json').exists()

@@ -25,10 +25,13 @@ def _declared(path: str) -> set[str]:
 
 
 def test_every_node_parameter_is_documented():
-    names = set(SOURCE_PARAMETERS)
-    for node in ('solver', 'monitor', 'recorder'):
-        found = _declared(f'tva_ros/ros/nodes/{node}.py')
-        assert found, node
-        names |= found
+    from tva_ros.ros.nodes import monitor, solver
+    names = set()
+    for table in (SOURCE_PARAMETERS, solver.PARAMETERS, monitor.PARAMETERS):     # the declarative tables
+        assert table
+        names |= {p.name for p in table}
+    found = _declared('tva_ros/ros/nodes/recorder.py')
+    assert found, 'recorder'
+    names |= found
     missing = sorted(n for n in names if f'`{n}`' not in README)
     assert not missing, f'parameters missing from the README: {missing}'

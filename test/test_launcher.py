@@ -120,29 +120,35 @@ def test_stubborn_child_is_killed_after_timeout() -> None:
 
 def test_console_prints_alarm_changes_not_republications() -> None:
     """The demo's run-up: the latched alarm was republished about once a second with new values;
-    the console prints each new level and subject once."""
-    from tva_ros.apps.live import alarm_kind
+    the console prints each new level, kind and subject once. The alarms go through a real
+    /tva/alarm DiagnosticStatus (alarm_status -> alarm_of), as the console receives them."""
+    from tva_ros.apps.live import AlarmEvent, alarm_changes
+    from tva_ros.core.limits import Level
+    from tva_ros.monitoring.alarms import Alarm
+    from tva_ros.ros.diagnostics import alarm_of, alarm_status
+    S, O, W, E = Level.STALE, Level.OK, Level.WARN, Level.ERROR
+    ring, shear = 'damper_power[ring1]', 'rubber_shear_stress[ring1]'
+    low, high = 'barred_range[1320-1400]', 'barred_range[1700-2550]'
     published = [
-        (3, 'no results from tva_solver'),
-        (0, 'all checks within limits'),
-        (1, 'approaching barred speed range 1320-1400 r/min: damper_power[ring1] up to 328.5 W at 1360 r/min (limit 250 W)'),
-        (2, 'overload: damper_power[ring1] 268.6 above limit 250 at 1307 r/min'),
-        (2, 'overload: damper_power[ring1] 409.8 above limit 250 at 1374 r/min'),
-        (1, 'approaching barred speed range 1700-2550 r/min: damper_power[ring1] up to 1197 W at 2040 r/min (limit 250 W)'),
-        (1, 'approaching barred speed range 1700-2550 r/min: damper_power[ring1] up to 1201 W at 2040 r/min (limit 250 W)'),
-        (2, 'overload: damper_power[ring1] 255.1 above limit 250 at 1706 r/min'),
-        (2, 'overload: damper_power[ring1] 1093 above limit 250 at 2026 r/min'),
-        (2, 'overload: rubber_shear_stress[ring1] 0.52 above limit 0.5 at 2040 r/min'),
-        (2, 'overload: damper_power[ring1] 236.1, back below limit 250: held until below 237.5 for 3 cycles at 2501 r/min'),
-        (1, 'damper_power[ring1] 235 above warning level 225 at 2502 r/min'),
-        (1, 'damper_power[ring1] 215.7, back below warning level 225: held until below 213.8 for 3 cycles at 2526 r/min'),
-        (1, 'approaching barred speed range 1320-1400 r/min: damper_power[ring1] up to 328.5 W at 1360 r/min (limit 250 W)'),
-        (0, 'all checks within limits'),
+        Alarm(S, 'stale', 'solver', 'no results from tva_solver'),
+        Alarm(O, 'ok', '', 'all checks within limits'),
+        Alarm(W, 'approach', low, 'approaching barred speed range 1320-1400 r/min: damper_power[ring1] up to 328.5 W'),
+        Alarm(E, 'overload', ring, 'overload: damper_power[ring1] 268.6 above limit 250 at 1307 r/min'),
+        Alarm(E, 'overload', ring, 'overload: damper_power[ring1] 409.8 above limit 250 at 1374 r/min'),
+        Alarm(W, 'approach', high, 'approaching barred speed range 1700-2550 r/min: damper_power[ring1] up to 1197 W'),
+        Alarm(W, 'approach', high, 'approaching barred speed range 1700-2550 r/min: damper_power[ring1] up to 1201 W'),
+        Alarm(E, 'overload', ring, 'overload: damper_power[ring1] 255.1 above limit 250 at 1706 r/min'),
+        Alarm(E, 'overload', ring, 'overload: damper_power[ring1] 1093 above limit 250 at 2026 r/min'),
+        Alarm(E, 'overload', shear, 'overload: rubber_shear_stress[ring1] 0.52 above limit 0.5 at 2040 r/min'),
+        Alarm(E, 'overload', ring, 'overload: damper_power[ring1] 236.1, back below limit 250: held until below 237.5'),
+        Alarm(W, 'warn', ring, 'damper_power[ring1] 235 above warning level 225 at 2502 r/min'),
+        Alarm(W, 'warn', ring, 'damper_power[ring1] 215.7, back below warning level 225: held until below 213.8'),
+        Alarm(W, 'approach', low, 'approaching barred speed range 1320-1400 r/min: damper_power[ring1] up to 328.5 W'),
+        Alarm(O, 'ok', '', 'all checks within limits'),
     ]
-    printed, last = [], None
-    for level, message in published:
-        kind = alarm_kind(level, message)
-        if kind != last:
-            printed.append(message)
-            last = kind
-    assert printed == [published[i][1] for i in (0, 1, 2, 3, 5, 7, 9, 10, 11, 13, 14)]
+    received = [alarm_of(alarm_status(a, speed_rpm=1500.0)) for a in published]
+    assert received == published
+    events = [AlarmEvent(float(i), float(i), 1500.0, a) for i, a in enumerate(received)]
+    printed, last = alarm_changes(events[:6])
+    more, _ = alarm_changes(events[6:], last)
+    assert [e.message for e in printed + more] == [published[i].message for i in (0, 1, 2, 3, 5, 7, 9, 10, 11, 13, 14)]

@@ -40,7 +40,7 @@ from tva_ros.core.excitation import ORDERS  # noqa: E402
 from tva_ros.apps.launcher import NodeSpec  # noqa: E402
 from tva_ros.apps.live import node_specs  # noqa: E402
 from tva_ros.ros.messages import decode_labelled  # noqa: E402
-from tva_ros.core.model import roman  # noqa: E402
+from tva_ros.core.units import roman  # noqa: E402
 from tva_ros.core.pressure import SyntheticPressure  # noqa: E402
 
 from graph_support import NodeGraph, SpinningNode, by_name, kv, level_of, write_params  # noqa: E402

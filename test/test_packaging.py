@@ -93,6 +93,10 @@ def test_pip_install_ships_package_data(repo_root: Path, tmp_path: Path) -> None
     for credit in ('Mendes', '10.1243/14644193JMBD126', 'openTorsion', 'MIT License',
                    'Sampo Laine', 'keep this attribution'):
         assert credit in readme, f'attribution lost: {credit!r}'
+    # what the package looks up with tva_ros.core.shipped (no ament index after a pip install)
+    shipped = sorted(p.name for p in (target / PACKAGE / 'data' / 'config').iterdir())
+    assert {'engine_rubber.yaml', 'tva_params.yaml', 'schedule_runup.yaml', 'schedule_test.yaml',
+            'foxglove_layout.json'} <= set(shipped), shipped
 
 
 def setup_kwargs(setup_py: Path) -> dict[str, object]:

@@ -1,4 +1,4 @@
-"""Schedules, the cycle clock and the pressure perturbations of tva_ros.sim.schedule (no ROS)."""
+"""Schedules, the cycle clock, the pressure perturbations and the cycle pressures of tva_ros.sim (no ROS)."""
 from __future__ import annotations
 
 import math
@@ -9,10 +9,11 @@ import pytest
 
 from tva_ros.core.config import load_config
 from tva_ros.core.pressure import DigitisedPressure, SyntheticPressure, crank_grid_deg, imep_bar
-from tva_ros.sim.schedule import (CycleClock, CyclePressure, Perturbation, Ramp, Schedule, ScheduleError, Steady,
-                              TraceCache, cycle_period_s, cycle_variation, cylinder_variation, load_schedule,
-                              measurement_noise, misfire_mask, motored_traces_bar, parse_schedule,
-                              resolve_schedule_path)
+from tva_ros.sim.clock import CycleClock, cycle_period_s
+from tva_ros.sim.cycle_pressure import CyclePressure, TraceCache
+from tva_ros.sim.perturbations import (Perturbation, cycle_variation, cylinder_variation, measurement_noise,
+                                       misfire_mask, motored_model)
+from tva_ros.sim.schedule import Ramp, Schedule, ScheduleError, Steady, load_schedule, parse_schedule, resolve_schedule_path
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -208,7 +209,7 @@ def test_misfire_mask_probability():
 def test_motored_curve_has_no_combustion(engine):
     n = 720
     fired = SyntheticPressure(engine).traces_bar(1800.0, 1.0, n)
-    motored = motored_traces_bar(engine, 1800.0, 1.0, n)
+    motored = motored_model(engine).traces_bar(1800.0, 1.0, n)
     assert motored.max() < 0.75 * fired.max()
     assert int(np.argmax(motored)) == 0                           # peak at TDC, not after it
     # isentropic compression and expansion: symmetric about TDC inside the closed part
@@ -275,7 +276,7 @@ def test_cycle_pressure_perturbations(engine):
     resid = np.array([cp.cycle(1800.0, 1.0) - base for _ in range(50)])
     assert resid.std() == pytest.approx(0.2, rel=0.05)
 
-    motored = motored_traces_bar(engine, 1800.0, 1.0)
+    motored = motored_model(engine).traces_bar(1800.0, 1.0)
     cp = CyclePressure(engine, model, 720, Perturbation(misfire_cylinder=3), seed=7)
     cp.prepare(Schedule([Steady(1800.0, 1.0)]))
     out = cp.cycle(1800.0, 1.0)

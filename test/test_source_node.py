@@ -25,7 +25,8 @@ from std_msgs.msg import Float64, Float64MultiArray  # noqa: E402
 from tva_ros.ros import topics  # noqa: E402
 from tva_ros.core.config import load_config  # noqa: E402
 from tva_ros.core.pressure import SyntheticPressure  # noqa: E402
-from tva_ros.sim.schedule import CycleClock, Ramp, Schedule  # noqa: E402
+from tva_ros.sim.clock import CycleClock  # noqa: E402
+from tva_ros.sim.schedule import Ramp, Schedule  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 START_TIMEOUT_S = 20.0

@@ -18,67 +18,65 @@ import numpy as np
 from numpy.typing import NDArray
 
 from tva_ros.ros import topics as T
-from tva_ros.monitoring.alarms import LimitState
-from tva_ros.core.pipeline import InputError, Results, Solver, concat_results
+from tva_ros.monitoring.alarms import AlarmTimeline, MonitorSettings, replay_alarms
+from tva_ros.core.pipeline import Results, Solver, concat_results
 from tva_ros.bags import BagError, BagReader, BagWriter, open_bag
 from tva_ros.core.config import EngineConfig
 from tva_ros.core.limits import Level
-from tva_ros.ros.messages import decode_pressure
+from tva_ros.monitoring.pairing import (DEFAULT_SPEED_MARGIN, DEFAULT_SPEED_TIMEOUT_S, InputPairing, Rejection,
+                                        Rejections)
+from tva_ros.ros.messages import pressure_decoder
 
 BATCH = 256                      # cycles per batched solve
 
 
 @dataclass
 class CycleInputs:
-    """Pressure cycles of a bag paired with the latest speed before each."""
+    """Pressure cycles of a bag paired with their speeds by the live solver's rule."""
     time_ns: list[int] = field(default_factory=list)
     speed_rpm: list[float] = field(default_factory=list)
     pressure_bar: list[NDArray] = field(default_factory=list)
     raw: list[tuple[str, int, bytes]] = field(default_factory=list)   # input messages for the results bag
-    rejected: dict[str, int] = field(default_factory=dict)
-    problems: list[str] = field(default_factory=list)
+    rejections: Rejections = field(default_factory=Rejections)
+    problems: list[str] = field(default_factory=list)                 # notes on the bag as a whole
 
-    def reject(self, reason: str, detail: str) -> None:
-        if reason not in self.rejected:
-            self.problems.append(detail)
-        self.rejected[reason] = self.rejected.get(reason, 0) + 1
+    @property
+    def rejected(self) -> dict[str, int]:
+        return dict(self.rejections.counts)
+
+    def reject(self, rejection: Rejection, t_ns: int, what: str) -> None:
+        self.rejections.add(rejection, f'{what} at t={t_ns * 1e-9:.3f} s: {rejection.detail}')
 
 
-def read_cycles(bag: BagReader, n_cylinders: int, remap: dict[str, str] | None = None,
-                speed_timeout_s: float = 1.0, keep_raw: bool = True) -> CycleInputs:
-    """Pair every pressure message with the last valid speed before it in the bag.
+def read_cycles(bag: BagReader, solver: Solver, remap: dict[str, str] | None = None,
+                speed_timeout_s: float = DEFAULT_SPEED_TIMEOUT_S, speed_margin: float = DEFAULT_SPEED_MARGIN,
+                keep_raw: bool = True) -> CycleInputs:
+    """Pair every pressure message of a bag with its speed: ``InputPairing``, the live solver's rule.
 
-    The live solver's rule: the speed published just before the pressure (the recorder takes
-    speed before pressure, so in a bag the pair keeps that order), not older than the timeout.
+    The stamps are the bag's log times (the recorder takes speed before pressure, so in a bag the
+    pair keeps its order); the speed bound is the configuration's maximum x (1 + speed_margin).
     """
+    cfg = solver.config
     out = CycleInputs()
+    pairing = InputPairing(cfg.engine.speed_max_rpm * (1 + speed_margin), speed_timeout_s)
     wanted = {T.PRESSURE.name: T.PRESSURE.type, T.SPEED.name: T.SPEED.type}
-    speed: tuple[float, int] | None = None
     try:
         for topic, t_ns, msgtype, raw in bag.messages(list(wanted), remap, types=wanted):
             if keep_raw:
                 out.raw.append((topic, t_ns, raw))
             msg = bag.deserialize(raw, msgtype)
             if topic == T.SPEED.name:
-                n = float(msg.data)
-                speed = (n, t_ns) if math.isfinite(n) and n > 0 else None
-                if speed is None:
-                    out.reject('speed', f'speed {n!r} r/min at t={t_ns * 1e-9:.3f} s is not a valid speed')
+                rejection = pairing.speed(t_ns, msg.data)
+                if rejection is not None:
+                    out.reject(rejection, t_ns, 'speed')
                 continue
-            if speed is None:
-                out.reject('no_speed', f'pressure at t={t_ns * 1e-9:.3f} s without a valid speed before it')
-                continue
-            if (t_ns - speed[1]) * 1e-9 > speed_timeout_s:
-                out.reject('stale_speed', f'pressure at t={t_ns * 1e-9:.3f} s: last speed older than {speed_timeout_s} s')
-                continue
-            try:
-                p = decode_pressure(msg, n_cylinders)
-            except InputError as exc:
-                out.reject('pressure', f'pressure at t={t_ns * 1e-9:.3f} s: {exc}')
+            cycle = pairing.pressure(t_ns, pressure_decoder(msg, cfg.engine.cylinders), solver.validate_cycle)
+            if isinstance(cycle, Rejection):
+                out.reject(cycle, t_ns, 'pressure')
                 continue
             out.time_ns.append(t_ns)
-            out.speed_rpm.append(speed[0])
-            out.pressure_bar.append(p)
+            out.speed_rpm.append(cycle.speed_rpm)
+            out.pressure_bar.append(cycle.pressure_bar)
     except BagError as exc:
         out.problems.append(f'reading stopped early, analysing the part read so far: {exc}')
     return out
@@ -90,9 +88,14 @@ class Analysis:
     solver: Solver
     time_s: NDArray
     results: Results
-    levels: NDArray             # (checks, cycles) debounced monitor levels
+    timeline: AlarmTimeline     # the monitor's levels and alarms over the run (its own code)
     inputs: CycleInputs
     elapsed_s: float
+
+    @property
+    def levels(self) -> NDArray:
+        """(checks, cycles) debounced monitor levels."""
+        return self.timeline.levels
 
     @property
     def cycles_per_s(self) -> float:
@@ -100,7 +103,7 @@ class Analysis:
 
 
 def solve_cycles(solver: Solver, inputs: CycleInputs, progress: bool = False) -> tuple[Results, list[int]]:
-    """Batched solve of the paired cycles; cycles the core rejects are dropped and counted."""
+    """Batched solve of the paired (already validated) cycles, in cycle order."""
     speeds = np.asarray(inputs.speed_rpm)
     order = range(0, len(speeds), BATCH)
     if progress:
@@ -113,18 +116,8 @@ def solve_cycles(solver: Solver, inputs: CycleInputs, progress: bool = False) ->
         for i in idx:                         # a batch needs one grid size
             by_size.setdefault(inputs.pressure_bar[i].shape[1], []).append(i)
         for group in by_size.values():
-            try:
-                parts.append(solver.solve(speeds[group], np.stack([inputs.pressure_bar[i] for i in group])))
-                kept.extend(group)
-            except InputError:
-                for i in group:                   # find the bad cycle(s), keep the rest
-                    try:
-                        parts.append(solver.solve(speeds[i], inputs.pressure_bar[i]))
-                        kept.append(i)
-                    except InputError as exc:
-                        inputs.reject('pressure', f'cycle at t={inputs.time_ns[i] * 1e-9:.3f} s: {exc}')
-    if not parts:
-        raise BagError('no cycle could be analysed: ' + ('; '.join(inputs.problems) or 'no pressure messages'))
+            parts.append(solver.solve(speeds[group], np.stack([inputs.pressure_bar[i] for i in group]), validated=True))
+            kept.extend(group)
     results = concat_results(parts)
     order_kept = np.argsort(kept, kind='stable')
     return _take(results, order_kept), [kept[i] for i in order_kept]
@@ -137,35 +130,28 @@ def _take(r: Results, idx: NDArray) -> Results:
     return concat_results([r.cycle(int(i)) for i in idx])
 
 
-def monitor_levels(results: Results, debounce: int = 3, hysteresis: float = 0.05) -> NDArray:
-    """The monitor's debounced levels of every check over the cycles (checks x cycles)."""
-    out = np.zeros((len(results.checks), len(results.speed_rpm)), dtype=int)
-    for ci, c in enumerate(results.checks):
-        state = LimitState(debounce, hysteresis)
-        for i in range(len(results.speed_rpm)):
-            out[ci, i] = state.update(c.value[i], c.warn[i], c.error[i])
-    return out
-
-
 def analyze(bag_path: Path, config: EngineConfig, remap: dict[str, str] | None = None,
-            progress: bool = False) -> Analysis:
-    """Read, pair and solve every cycle of a bag."""
+            progress: bool = False, settings: MonitorSettings = MonitorSettings()) -> Analysis:
+    """Read, pair and solve every cycle of a bag, and run the monitor's alarm logic over it."""
     t0 = time.perf_counter()
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter('always')
         bag = open_bag(bag_path)
+    solver = Solver(config)
     with bag:
-        inputs = read_cycles(bag, config.engine.cylinders, remap)
+        inputs = read_cycles(bag, solver, remap)
         if bag.truncated:
             inputs.problems.insert(0, f'{bag_path} is truncated (recording cut short): analysing what was recorded'
                                    + (f' ({caught[0].message})' if caught else ''))
     if not inputs.time_ns:
-        raise BagError(f'{bag_path}: no usable cycle: ' + ('; '.join(inputs.problems) or 'no pressure messages'))
-    solver = Solver(config)
+        why = inputs.problems + list(inputs.rejections.first.values())
+        raise BagError(f'{bag_path}: no usable cycle: ' + ('; '.join(why) or 'no pressure messages'))
     results, kept = solve_cycles(solver, inputs, progress)
     t_ns = np.asarray(inputs.time_ns)[kept]
-    levels = monitor_levels(results)
-    return Analysis(config, solver, (t_ns - t_ns[0]) * 1e-9, results, levels, inputs, time.perf_counter() - t0)
+    time_s = (t_ns - t_ns[0]) * 1e-9
+    timeline = replay_alarms(solver, time_s, results.speed_rpm, results.checks,
+                             [inputs.pressure_bar[k] for k in kept], settings)
+    return Analysis(config, solver, time_s, results, timeline, inputs, time.perf_counter() - t0)
 
 
 # ------------------------------------------------------------------------- outputs
@@ -173,9 +159,9 @@ def analyze(bag_path: Path, config: EngineConfig, remap: dict[str, str] | None =
 def write_results_bag(a: Analysis, out_dir: Path) -> Path:
     """A bag with the inputs as recorded and the solver outputs and diagnostics recomputed."""
     from builtin_interfaces.msg import Time
-    from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+    from diagnostic_msgs.msg import DiagnosticArray
 
-    from tva_ros.ros.diagnostics import HARDWARE_ID, check_status
+    from tva_ros.ros.diagnostics import alarm_status, check_status
     from tva_ros.ros.messages import ResultMessages, cdr_bytes, cycle_messages
     path = out_dir / 'results_bag'
     if (path / 'metadata.yaml').exists():          # a previous analysis: replace it
@@ -193,7 +179,7 @@ def write_results_bag(a: Analysis, out_dir: Path) -> Path:
         stamps = np.asarray(a.inputs.time_ns)
         kept_ns = (a.time_s * 1e9).astype(np.int64) + (stamps[0] if len(stamps) else 0)
         next_diag = -math.inf
-        last_alarm = None
+        alarms = {i: (alarm, barred) for i, alarm, barred in a.timeline.changes}
         for i, t_ns in enumerate(kept_ns):
             r = a.results.cycle(i)
             stamp = Time(sec=int(t_ns // 1_000_000_000), nanosec=int(t_ns % 1_000_000_000))
@@ -208,15 +194,9 @@ def write_results_bag(a: Analysis, out_dir: Path) -> Path:
                               for c, lv in zip(r.checks, levels)]
                 w.write(T.DIAGNOSTICS.name, int(t_ns), cdr_bytes((arr)))
                 next_diag = t_ns + 1_000_000_000
-            worst = int(levels.max())
-            if worst != last_alarm:
-                names = [c.name for c, lv in zip(r.checks, levels) if lv == worst and worst > 0]
-                st = DiagnosticStatus(name='tva_monitor: alarm', hardware_id=HARDWARE_ID,
-                                      level=bytes([worst]),
-                                      message=f'{Level(worst).name}: {", ".join(names)}' if names
-                                      else 'all checks within limits')
-                w.write(T.ALARM.name, int(t_ns), cdr_bytes((st)))
-                last_alarm = worst
+            if i in alarms:
+                alarm, barred = alarms[i]
+                w.write(T.ALARM.name, int(t_ns), cdr_bytes(alarm_status(alarm, barred, speed_rpm=float(r.speed_rpm[0]))))
     return path
 
 
@@ -264,6 +244,7 @@ def summary_text(a: Analysis, bag_path: Path) -> str:
     if a.inputs.rejected:
         lines.append('rejected: ' + ', '.join(f'{k} {v}' for k, v in sorted(a.inputs.rejected.items())))
     lines += [f'note: {p}' for p in a.inputs.problems]
+    lines += [f'first rejected [{k}]: {v}' for k, v in sorted(a.inputs.rejections.first.items())]
     lines.append('')
     lines.append(f'{"load":34s} {"worst":>10s} {"unit":4s} {"at r/min":>8s} {"limit":>9s} {"used":>6s}  verdict')
     for row in worst_loads(a.results):

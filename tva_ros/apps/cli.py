@@ -1,4 +1,10 @@
-"""The ``tva`` command: offline analysis, the live launcher, replay, bag analysis and benchmarks."""
+"""The ``tva`` command: offline analysis, the live launcher, replay, bag analysis and benchmarks.
+
+Bad input (a ``TvaError``: broken configuration, missing bag, bad schedule, an option out of
+range) is printed once, here, as ``tva <verb>: <message>`` with exit code 2; any other
+exception is a bug and keeps its traceback. ``tva --debug <verb>`` shows the traceback of a
+``TvaError`` too.
+"""
 from __future__ import annotations
 
 import argparse
@@ -10,7 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
-from tva_ros.core.config import ConfigError, load_config
+from tva_ros.core.config import VARIANT_TEXT, load_config
+from tva_ros.core.errors import ParameterError, TvaError
 from tva_ros.core.excitation import ORDERS
 
 SWEEP_BATCH = 64          # speeds per batched solve (a progress-bar step)
@@ -30,7 +37,7 @@ def _positive(text: str) -> float:
 
 def cmd_modes(args: argparse.Namespace) -> int:
     from tva_ros.core.pipeline import Solver
-    from tva_ros.core.model import roman
+    from tva_ros.core.units import roman
     solver = Solver(load_config(args.config))
     cfg = solver.config
     if args.json:
@@ -66,9 +73,9 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     from tva_ros.apps.sweep import write_sweep_tables, sweep_summary
     cfg = load_config(args.config)
     if args.rpm_max <= args.rpm_min:
-        raise SystemExit(f'tva sweep: --rpm-max ({args.rpm_max:g}) must exceed --rpm-min ({args.rpm_min:g})')
+        raise ParameterError(f'--rpm-max ({args.rpm_max:g}) must exceed --rpm-min ({args.rpm_min:g})')
     if args.load > 1.2:
-        raise SystemExit(f'tva sweep: --load {args.load:g} above 1.2 is not a plausible engine load')
+        raise ParameterError(f'--load {args.load:g} above 1.2 is not a plausible engine load')
     speeds = np.arange(args.rpm_min, args.rpm_max + 0.5 * args.rpm_step, args.rpm_step)
     solver = Solver(cfg)
     pressure = make_pressure_model(args.pressure, cfg.engine)
@@ -82,7 +89,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     if not args.no_plots:
         from tva_ros.apps.plots import plot_sweep_set
         pngs = plot_sweep_set(results, solver, out)
-    variant = {'none': 'no damper', 'viscous': 'viscous damper', 'rubber': 'rubber damper'}.get(cfg.variant, cfg.source)
+    variant = VARIANT_TEXT.get(cfg.variant, cfg.source)
     print(f'{cfg.engine.name}: {variant}, {args.pressure} pressure, load {args.load:g}')
     print(f'{len(speeds)} speeds {speeds[0]:.0f} .. {speeds[-1]:.0f} r/min solved in {solve_s * 1e3:.0f} ms\n')
     print(sweep_summary(results, solver))
@@ -112,24 +119,39 @@ def _record_dir(arg: str | None, default_root: Path | None) -> Path | None:
     else:
         return None
     if out.exists():
-        raise SystemExit(f'tva: recording directory {out} exists already: give a new one')
+        raise ParameterError(f'recording directory {out} exists already: give a new one')
     out.parent.mkdir(parents=True, exist_ok=True)
     return out.resolve()
 
 
 def _params_file(arg: str | None, default: str) -> Path:
-    from tva_ros.apps.live import shipped_params
-    path = Path(arg) if arg else shipped_params(default)
+    from tva_ros.core.shipped import shipped_path
+    path = Path(arg) if arg else shipped_path('config', default)
     if not path.is_file():
-        raise SystemExit(f'tva: parameter file {path} not found')
+        raise ParameterError(f'parameter file {path} not found')
     import yaml
     try:
         data = yaml.safe_load(path.read_text())
     except yaml.YAMLError as exc:
-        raise SystemExit(f'tva: parameter file {path} is not valid YAML: {exc}') from None
+        raise ParameterError(f'parameter file {path} is not valid YAML: {exc}') from None
     if not isinstance(data, dict) or not all(isinstance(v, dict) and 'ros__parameters' in v for v in data.values()):
-        raise SystemExit(f'tva: parameter file {path}: expected "<node name or /**>: ros__parameters: ..." entries')
+        raise ParameterError(f'parameter file {path}: expected "<node name or /**>: ros__parameters: ..." entries')
+    _check_node_inputs(data, path)
     return path.resolve()
+
+
+def _check_node_inputs(data: dict, path: Path) -> None:
+    """Load the configuration and the source's schedule file that the nodes will read, so that a
+    broken one is reported here (ConfigError, ScheduleError) before any node is started."""
+    from tva_ros.sim.schedule import load_schedule, resolve_schedule_path
+    sections = {node.lstrip('/'): s['ros__parameters'] for node, s in data.items()
+                if isinstance(s['ros__parameters'], dict)}
+    common = sections.get('**', {})
+    for config in {str(p['config']) for p in sections.values() if 'config' in p}:
+        load_config(config)
+    source = {**common, **sections.get('tva_source', {})}
+    if source.get('profile') == 'schedule' and source.get('schedule_file'):
+        load_schedule(resolve_schedule_path(str(source['schedule_file'])))
 
 
 def _report_recording(record: Path | None) -> None:
@@ -196,31 +218,19 @@ def cmd_demo(args: argparse.Namespace) -> int:
 # --------------------------------------------------------------------------- bags
 
 def cmd_replay(args: argparse.Namespace) -> int:
-    from tva_ros.bags import BagError
     from tva_ros.ros.replay import parse_remaps, replay
-    try:
-        remap = parse_remaps(args.remap)
-        counts = replay(Path(args.bag), rate=args.rate, start_s=args.start, loop=args.loop, remap=remap,
-                        topics=args.topics, clock=not args.no_clock, wait_s=args.wait)
-    except (BagError, ValueError) as exc:
-        print(f'tva replay: {exc}', file=sys.stderr)
-        return 2
+    counts = replay(Path(args.bag), rate=args.rate, start_s=args.start, loop=args.loop,
+                    remap=parse_remaps(args.remap), topics=args.topics, clock=not args.no_clock, wait_s=args.wait)
     print(f'published {sum(counts.values())} messages on {len(counts)} topics', file=sys.stderr)
     return 0
 
 
 def cmd_analyze(args: argparse.Namespace) -> int:
-    from tva_ros.bags import BagError
     from tva_ros.apps.analyze import run_analyze, summary_text
     from tva_ros.ros.replay import parse_remaps
     cfg = load_config(args.config)
-    try:
-        remap = parse_remaps(args.remap)
-        a = run_analyze(Path(args.bag), Path(args.out), cfg, remap, plots=not args.no_plots,
-                        results_bag=not args.no_bag)
-    except (BagError, ValueError) as exc:
-        print(f'tva analyze: {exc}', file=sys.stderr)
-        return 2
+    a = run_analyze(Path(args.bag), Path(args.out), cfg, parse_remaps(args.remap), plots=not args.no_plots,
+                    results_bag=not args.no_bag)
     print(summary_text(a, Path(args.bag)))
     print(f'\nwrote {args.out}/: summary.txt, cycles.csv, amplitudes.csv'
           + ('' if args.no_bag else ', results_bag/') + ('' if args.no_plots else ' and plots'))
@@ -228,14 +238,10 @@ def cmd_analyze(args: argparse.Namespace) -> int:
 
 
 def cmd_recover(args: argparse.Namespace) -> int:
-    from tva_ros.bags import BagError, open_bag, recover_bag
-    try:
-        out = recover_bag(Path(args.bag), Path(args.out) if args.out else None)
-        with open_bag(out) as bag:
-            n = sum(bag.message_counts.values())
-    except BagError as exc:
-        print(f'tva recover: {exc}', file=sys.stderr)
-        return 2
+    from tva_ros.bags import open_bag, recover_bag
+    out = recover_bag(Path(args.bag), Path(args.out) if args.out else None)
+    with open_bag(out) as bag:
+        n = sum(bag.message_counts.values())
     print(f'recovered {n} messages into {out}')
     return 0
 
@@ -249,7 +255,10 @@ def cmd_topics(_args: argparse.Namespace) -> int:
 # --------------------------------------------------------------------------- parser
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog='tva', description=__doc__)
+    p = argparse.ArgumentParser(prog='tva', description=__doc__.split('\n\n')[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument('--debug', action='store_true',
+                   help='show the traceback of a bad-input error too (given before the verb)')
     sub = p.add_subparsers(dest='command', required=True)
 
     m = sub.add_parser('modes', help='natural frequencies and critical speeds of a configuration')
@@ -323,19 +332,35 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _own_parser(verb: str):
+    """The main() of a verb that parses its own arguments, or None."""
+    if verb == 'dashboard':                     # tva dashboard [--host H] [--port P] ...
+        from tva_ros.apps.dashboard import main
+        return main
+    if verb == 'bench':                         # tva bench [--quick] [--skip ...]
+        from tva_ros.bench.benchmark import main
+        return main
+    return None
+
+
 def main(argv: list[str] | None = None) -> int:
-    argv = sys.argv[1:] if argv is None else argv
-    if argv[:1] == ['dashboard']:               # its own parser: tva dashboard [--host H] [--port P]
-        from tva_ros.apps.dashboard import main as dashboard_main
-        return dashboard_main(argv[1:])
-    if argv[:1] == ['bench']:                   # its own parser: tva bench [--quick] [--skip ...]
-        from tva_ros.bench.benchmark import main as bench_main
-        return bench_main(argv[1:])
-    args = build_parser().parse_args(argv)
+    """Run one verb; a ``TvaError`` becomes ``tva <verb>: <message>`` on stderr and exit code 2."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    debug = argv[:1] == ['--debug']
+    if debug:
+        argv = argv[1:]
+    verb = argv[0] if argv else ''
+    own = _own_parser(verb)
     try:
+        if own is not None:
+            return own(argv[1:])
+        args = build_parser().parse_args(['--debug'] * debug + argv)
+        verb = args.command
         return args.func(args)
-    except ConfigError as exc:
-        print(f'tva {args.command}: configuration error: {exc}', file=sys.stderr)
+    except TvaError as exc:
+        if debug:
+            raise
+        print(f'tva {verb}: {exc}', file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         return 130

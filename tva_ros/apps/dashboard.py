@@ -20,13 +20,15 @@ one of another configuration).
 from __future__ import annotations
 
 import argparse
-import importlib.resources
 import signal
 import sys
 import threading
 from pathlib import Path
 from typing import Callable, Iterable, Sequence
 
+from tva_ros.core.errors import ParameterError
+from tva_ros.core.excitation import RESONANT_ORDERS
+from tva_ros.core.shipped import shipped_path
 from tva_ros.ros import topics as T
 
 NODE_NAME = 'tva_foxglove_bridge'
@@ -38,10 +40,10 @@ SCHEMA_ENCODING = 'ros2msg'
 
 def layout_path() -> Path:
     """The Foxglove layout shipped with the package (import it in Foxglove: Layouts > Import)."""
-    return Path(str(importlib.resources.files('tva_ros') / 'data' / 'config' / 'foxglove_layout.json'))
+    return shipped_path('config', 'foxglove_layout.json')
 
 
-LAYOUT_ORDERS = (3.0, 4.5, 6.0, 7.5, 9.0)     # the order plot: the paper's resonating orders
+LAYOUT_ORDERS = RESONANT_ORDERS     # the order plot: the paper's resonating orders
 
 
 def foxglove_layout(config) -> dict:
@@ -100,8 +102,8 @@ def ros2msg_schema(type_name: str) -> str:
     """The ``ros2msg`` schema text of 'pkg/msg/Type' as rosbag2 writes it (from the rosbags typestore)."""
     global _TYPESTORE
     if _TYPESTORE is None:
-        from rosbags.typesys import Stores, get_typestore
-        _TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
+        from tva_ros.bags.common import typestore
+        _TYPESTORE = typestore()
     return _TYPESTORE.generate_msgdef(type_name, ros_version=2)[0]
 
 
@@ -117,7 +119,7 @@ def resolve_topics(selection: Iterable[T.Topic | str] | None = None) -> tuple[T.
         elif item in by_name:
             chosen.append(by_name[item])
         else:
-            raise ValueError(f'unknown topic {item!r}; known: {", ".join(sorted(by_name))}')
+            raise ParameterError(f'unknown topic {item!r}; known: {", ".join(sorted(by_name))}')
     return tuple(chosen)
 
 
@@ -309,10 +311,11 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if args.layout_out:
-        from tva_ros.core.config import ConfigError, load_config
+        from tva_ros.core.config import load_config
+        config = load_config(args.config)        # a ConfigError: tva prints it (exit code 2)
         try:
-            out = write_layout(load_config(args.config), Path(args.layout_out))
-        except (ConfigError, OSError) as exc:
+            out = write_layout(config, Path(args.layout_out))
+        except OSError as exc:
             print(f'tva dashboard: {exc}', file=sys.stderr)
             return 2
         print(f'Foxglove layout for {args.config}: {out} (Foxglove: Layouts > Import)')
@@ -331,4 +334,5 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 if __name__ == '__main__':
-    sys.exit(main())
+    from tva_ros.apps.cli import main as tva_main
+    sys.exit(tva_main(['dashboard'] + sys.argv[1:]))

@@ -21,6 +21,8 @@ from dataclasses import dataclass, field
 from types import FrameType
 from typing import Callable, Deque, Literal, Mapping, Optional, Sequence, TextIO, Union
 
+from tva_ros.core.errors import ParameterError
+
 LOG = logging.getLogger('tva_ros.apps.launcher')
 
 OnExit = Literal['shutdown', 'restart']
@@ -104,10 +106,10 @@ class Supervisor:
                  stop_timeout: float = 10.0, restart_delay: float = 0.5,
                  tail_lines: int = 50) -> None:
         if on_exit not in ('shutdown', 'restart'):
-            raise ValueError(f'on_exit must be shutdown or restart, not {on_exit!r}')
+            raise ParameterError(f'on_exit must be shutdown or restart, not {on_exit!r}')
         names = [s.name for s in specs]
         if len(set(names)) != len(names):
-            raise ValueError(f'node names must be unique: {names}')
+            raise ParameterError(f'node names must be unique: {names}')
         self.on_exit = on_exit
         self.max_restarts = max_restarts
         self.stop_timeout = stop_timeout

@@ -6,24 +6,20 @@ the alarm history for the closing summary.
 """
 from __future__ import annotations
 
-import importlib.resources
 import math
 import sys
 import threading
 import time
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from tva_ros.apps.launcher import NodeSpec, Supervisor
+from tva_ros.core.limits import Level
+from tva_ros.monitoring.alarms import Alarm
 
 NODES = ('solver', 'monitor', 'source')          # the source last: the others are up when data flows
-LEVEL_NAMES = {0: 'OK', 1: 'WARN', 2: 'ERROR', 3: 'STALE'}
 SIM_TIME_LIMIT_S = 1e8      # stamps below are sim (engine) time, above wall-clock epoch time
-
-
-def shipped_params(name: str) -> Path:
-    """A parameter file shipped with the package (tva_params.yaml, demo_params.yaml)."""
-    return Path(str(importlib.resources.files('tva_ros') / 'data' / 'config' / name))
 
 
 def node_specs(params_file: Path, record_dir: Path | None = None,
@@ -52,8 +48,15 @@ class AlarmEvent:
     wall_s: float
     engine_s: float
     speed_rpm: float
-    level: int
-    message: str
+    alarm: Alarm
+
+    @property
+    def level(self) -> int:
+        return int(self.alarm.level)
+
+    @property
+    def message(self) -> str:
+        return self.alarm.message
 
 
 @dataclass
@@ -144,11 +147,12 @@ class Observer:
         self.log.top_orders = [(orders[i], float(amp[i])) for i in top]
 
     def _on_alarm(self, msg) -> None:
-        level = int.from_bytes(msg.level, 'little') if isinstance(msg.level, bytes) else int(msg.level)
+        from tva_ros.ros.diagnostics import alarm_of
+        alarm = alarm_of(msg)
         log = self.log
-        log.alarm_level, log.alarm_message = level, msg.message
+        log.alarm_level, log.alarm_message = int(alarm.level), alarm.message
         log.alarms.append(AlarmEvent(time.monotonic() - self.t0, log.engine_s,
-                                     log.latest.get('speed_rpm', math.nan), level, msg.message))
+                                     log.latest.get('speed_rpm', math.nan), alarm))
 
     def close(self) -> None:
         self._rclpy.try_shutdown(context=self.context)
@@ -160,7 +164,7 @@ def status_line(log: RunLog) -> str:
     orders = ' '.join(f'{k:g}:{a:.3f}' for k, a in log.top_orders) or '-'
     return (f't={log.engine_s:6.1f}s  n={v.get("speed_rpm", math.nan):6.0f} r/min  orders(deg) {orders:30s} '
             f'front={v.get("front_end_torque_Nm", math.nan):6.0f} Nm rear={v.get("rear_end_torque_Nm", math.nan):6.0f} Nm '
-            f'damper={v.get("damper_power_W", math.nan):6.0f} W  [{LEVEL_NAMES.get(log.alarm_level, "?")}] '
+            f'damper={v.get("damper_power_W", math.nan):6.0f} W  [{Level(log.alarm_level).name}] '
             f'{log.alarm_message[:90]}')
 
 
@@ -198,21 +202,20 @@ def stop_text(sup: Supervisor) -> str:
     return '[launch] stopped: ' + ', '.join(codes)
 
 
-def alarm_kind(level: int, message: str) -> tuple[int, str]:
-    """What an alarm is about, without its values: (level, subject).
+def alarm_changes(events: Iterable[AlarmEvent], last_key: tuple | None = None
+                  ) -> tuple[list[AlarmEvent], tuple | None]:
+    """The alarms that start something new, and the key of the last one.
 
     The latched alarm is republished with new values as the engine moves (and whenever the
-    predicted barred ranges shift); the console prints a new kind only. The subject is the
-    barred range of an approach warning, the check of an overload or warning, else the text.
+    predicted barred ranges shift); the console prints an alarm only when its level, kind or
+    subject (``Alarm.key``, carried as KeyValues: no text is parsed) changes.
     """
-    if message.startswith('approaching barred speed range'):
-        return level, message.split(':', 1)[0]
-    words = message.split()
-    if message.startswith('overload:') and len(words) > 1:
-        return level, ' '.join(words[:2])
-    if level in (1, 2) and words:
-        return level, words[0]
-    return level, message
+    out = []
+    for event in events:
+        if event.alarm.key != last_key:
+            out.append(event)
+            last_key = event.alarm.key
+    return out, last_key
 
 
 def run_live(specs: list[NodeSpec], *, show_line: bool, node_output, duration_s: float | None = None,
@@ -233,7 +236,7 @@ def run_live(specs: list[NodeSpec], *, show_line: bool, node_output, duration_s:
     t0 = time.monotonic()
     last_print = 0.0
     printed_alarms = 0
-    last_kind = None
+    last_key = None
     reported = 0
 
     def report_events() -> None:
@@ -254,14 +257,13 @@ def run_live(specs: list[NodeSpec], *, show_line: bool, node_output, duration_s:
                 break
             if not show_line:
                 continue
-            for a in log.alarms[printed_alarms:]:
-                kind = alarm_kind(a.level, a.message)
-                if kind != last_kind:          # print changes, not every re-publication
-                    prefix = '\r\033[K' if tty else ''
-                    print(f'{prefix}ALARM {LEVEL_NAMES.get(a.level, "?")} at t={a.engine_s:.1f} s, '
-                          f'{a.speed_rpm:.0f} r/min: {a.message}', flush=True)
-                    last_kind = kind
-            printed_alarms = len(log.alarms)
+            events = log.alarms[printed_alarms:]
+            printed_alarms += len(events)
+            changes, last_key = alarm_changes(events, last_key)      # changes, not every re-publication
+            for a in changes:
+                prefix = '\r\033[K' if tty else ''
+                print(f'{prefix}ALARM {a.alarm.level.name} at t={a.engine_s:.1f} s, '
+                      f'{a.speed_rpm:.0f} r/min: {a.message}', flush=True)
             if tty:
                 print('\r\033[K' + status_line(log)[:220], end='', flush=True)
             elif now - last_print >= 1.0:

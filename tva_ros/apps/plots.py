@@ -26,6 +26,12 @@ from matplotlib import colors as mcolors  # noqa: E402
 from matplotlib.lines import Line2D  # noqa: E402
 from matplotlib.patches import Patch  # noqa: E402
 
+from tva_ros.core.config import VARIANT_TEXT  # noqa: E402
+from tva_ros.core.errors import ParameterError  # noqa: E402
+from tva_ros.core.excitation import RESONANT_ORDERS, main_orders  # noqa: E402
+from tva_ros.core.limits import Level  # noqa: E402
+from tva_ros.core.units import roman  # noqa: E402
+
 if TYPE_CHECKING:   # pragma: no cover - typing only
     from tva_ros.core.pipeline import Results, Solver
     from tva_ros.core.config import EngineConfig
@@ -35,7 +41,7 @@ DPI = 120
 PathLike = str | os.PathLike
 
 #: Orders plotted by default besides the main orders (the paper's figs 20-25).
-DEFAULT_ORDERS = (3.0, 4.5, 6.0, 7.5, 9.0)
+DEFAULT_ORDERS = RESONANT_ORDERS
 
 #: Standard file names written by ``plot_sweep_set``.
 SWEEP_FILES = {
@@ -51,39 +57,25 @@ PALETTE = ('tab:blue', 'tab:green', 'tab:purple', 'tab:brown', 'tab:pink', 'tab:
            'tab:olive', 'tab:gray', 'navy', 'black')
 
 LEVEL_COLOURS = ('#2ca02c', '#ffb000', '#d62728')     # OK green, WARN amber, ERROR red
-LEVEL_NAMES = ('OK', 'WARN', 'ERROR')
+LEVEL_NAMES = tuple(Level(i).name for i in range(len(LEVEL_COLOURS)))
 
-_VARIANT_TEXT = {'none': 'no damper', 'rubber': 'rubber damper', 'viscous': 'viscous damper'}
-_ROMAN = ((10, 'X'), (9, 'IX'), (5, 'V'), (4, 'IV'), (1, 'I'))
 
 
 # --------------------------------------------------------------------------- helpers
 
-def _roman(n: int) -> str:
-    out = ''
-    for v, s in _ROMAN:
-        while n >= v:
-            out += s
-            n -= v
-    return out
-
-
 def config_title(cfg: 'EngineConfig') -> str:
     """'<engine name> - <damper variant>' for plot titles."""
-    variant = _VARIANT_TEXT.get(cfg.variant)
+    variant = VARIANT_TEXT.get(cfg.variant)
     if variant is None:
         variant = f'configuration {Path(str(cfg.variant)).name}'
     return f'{cfg.engine.name}\n{variant}'
 
 
-def main_orders(cfg: 'EngineConfig | None', max_order: float = 12.0) -> tuple[float, ...]:
-    """Main (major) orders: multiples of cylinders / (strokes / 2), e.g. 3, 6, 9, 12 for an I6."""
+def _main_orders(cfg: 'EngineConfig | None', max_order: float) -> tuple[float, ...]:
+    """The main orders of the configuration's engine; of an in-line six four-stroke without one."""
     if cfg is None:
-        step = 3.0
-    else:
-        step = cfg.engine.cylinders / (cfg.engine.strokes / 2.0)
-    n = int(np.floor(max_order / step + 1e-9))
-    return tuple(float(step * i) for i in range(1, n + 1))
+        return main_orders(6, 4, max_order)
+    return main_orders(cfg.engine.cylinders, cfg.engine.strokes, max_order)
 
 
 def _order_text(k: float) -> str:
@@ -95,14 +87,14 @@ def _station_index(results: 'Results', station: str | int) -> tuple[int, str]:
     if isinstance(station, (int, np.integer)):
         return int(station), names[int(station)]
     if station not in names:
-        raise ValueError(f'unknown station {station!r} (stations: {", ".join(names)})')
+        raise ParameterError(f'unknown station {station!r} (stations: {", ".join(names)})')
     return names.index(station), station
 
 
 def _order_index(results: 'Results', order: float) -> int:
     idx = np.flatnonzero(np.isclose(results.orders, order))
     if idx.size == 0:
-        raise ValueError(f'order {order:g} is not computed (orders {results.orders[0]:g} .. '
+        raise ParameterError(f'order {order:g} is not computed (orders {results.orders[0]:g} .. '
                          f'{results.orders[-1]:g} in steps of 0.5)')
     return int(idx[0])
 
@@ -157,9 +149,9 @@ def plot_order_amplitudes(results: 'Results', station: str | int,
     cfg = results.config
     j, sname = _station_index(results, station)
     if orders is None:
-        orders = sorted(set(DEFAULT_ORDERS) | set(main_orders(cfg, float(results.orders[-1]))))
+        orders = sorted(set(DEFAULT_ORDERS) | set(_main_orders(cfg, float(results.orders[-1]))))
     orders = [float(k) for k in orders]
-    major = set(main_orders(cfg, float(results.orders[-1])))
+    major = set(_main_orders(cfg, float(results.orders[-1])))
     speed = results.speed_rpm
     amp = results.amplitude_deg[:, :, j]
 
@@ -248,7 +240,7 @@ def plot_order_map(results: 'Results', station: str | int,
         handles.append(Line2D([], [], color='red', lw=1.4,
                               label=f'above permissible {limit[-1]:g} deg'))
 
-    for k in main_orders(cfg, float(orders[-1])):
+    for k in _main_orders(cfg, float(orders[-1])):
         ax.axhline(k, color='white', lw=0.8, alpha=0.8, ls='-')
         ax.text(speed[-1], k, f' {k:g} ', color='white', fontsize=8, ha='right', va='bottom')
     if modes:
@@ -259,7 +251,7 @@ def plot_order_map(results: 'Results', station: str | int,
                 ax.plot(n, k, color='white', ls='--', lw=1.0)
                 inside = np.flatnonzero((k >= orders[0]) & (k <= orders[-1]))
                 i = inside[len(inside) // 2]
-                ax.text(n[i], k[i], f' mode {_roman(m.number)} ({m.frequency_hz:.0f} Hz)',
+                ax.text(n[i], k[i], f' mode {roman(m.number)} ({m.frequency_hz:.0f} Hz)',
                         color='white', fontsize=8, ha='left', va='bottom')
     if modes:
         handles.append(Line2D([], [], color='white', ls='--', lw=1.0,
@@ -409,7 +401,7 @@ def plot_campbell(modes: Sequence['Mode'], critical_speeds: Iterable['CriticalSp
     """
     orders = np.asarray(orders, dtype=float)
     lo, hi = float(speed_range_rpm[0]), float(speed_range_rpm[1])
-    majors = set(main_orders(config, float(orders.max())))
+    majors = set(_main_orders(config, float(orders.max())))
     fmax = float(orders.max()) * hi / 60.0 * 1.05
     n = np.array([0.0, hi])
 
@@ -428,7 +420,7 @@ def plot_campbell(modes: Sequence['Mode'], critical_speeds: Iterable['CriticalSp
     elastic = [m for m in modes if m.number > 0 and 0 < m.frequency_hz <= fmax]
     for m in elastic:
         ax.axhline(m.frequency_hz, color='tab:blue', ls='--', lw=1.1, zorder=1)
-        ax.text(0.01 * hi, m.frequency_hz, f'mode {_roman(m.number)}: {m.frequency_hz:.1f} Hz',
+        ax.text(0.01 * hi, m.frequency_hz, f'mode {roman(m.number)}: {m.frequency_hz:.1f} Hz',
                 color='tab:blue', fontsize=8, va='bottom', ha='left',
                 bbox=dict(facecolor='white', edgecolor='none', alpha=0.8, pad=0.5))
 
@@ -485,13 +477,13 @@ def plot_alarm_timeline(time_s: ArrayLike, speed_rpm: ArrayLike, levels: ArrayLi
     if lev.ndim == 1:
         lev = lev[None, :]
     if lev.shape[-1] != t.size or speed.size != t.size:
-        raise ValueError(f'time ({t.size}), speed ({speed.size}) and levels {lev.shape} '
+        raise ParameterError(f'time ({t.size}), speed ({speed.size}) and levels {lev.shape} '
                          'must have the same number of samples')
     n_chk = lev.shape[0]
     if names is None:
         names = [f'check {i + 1}' for i in range(n_chk)]
     if len(names) != n_chk:
-        raise ValueError(f'{len(names)} names for {n_chk} checks')
+        raise ParameterError(f'{len(names)} names for {n_chk} checks')
     lev = np.clip(lev.astype(int), 0, 2)
 
     strip_h = max(1.2, 0.32 * n_chk)

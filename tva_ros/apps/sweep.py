@@ -7,8 +7,9 @@ from pathlib import Path
 import numpy as np
 
 from tva_ros.core.pipeline import Results, Solver
+from tva_ros.core.excitation import RESONANT_ORDERS
 from tva_ros.core.limits import Level
-from tva_ros.core.model import roman
+from tva_ros.core.units import roman
 
 def load_rows(results: Results):
     """(speed_rpm, name, value, unit, permissible) for every load, every speed."""
@@ -61,9 +62,9 @@ def sweep_summary(results: Results, solver: Solver) -> str:
     """Printed summary: critical speeds in range, then the worst value of each load."""
     lines = ['natural frequencies (Hz): ' + ', '.join(f'{roman(m.number)} {m.frequency_hz:.1f}'
                                                    for m in solver.modes[1:6])]
-    major = [c for c in solver.critical_speeds if c.order in (3.0, 4.5, 6.0, 7.5, 9.0)]
-    lines.append('critical speeds, main orders (r/min): ' +
-                 ', '.join(f'{c.label} {c.speed_rpm:.0f}' for c in major))
+    resonant = [c for c in solver.critical_speeds if c.order in RESONANT_ORDERS]
+    lines.append(f'critical speeds of orders {", ".join(f"{k:g}" for k in RESONANT_ORDERS)} (r/min): '
+                 + ', '.join(f'{c.label} {c.speed_rpm:.0f}' for c in resonant))
     lines.append('')
     lines.append(f'{"load":34s} {"worst":>10s} {"unit":4s} {"at r/min":>8s} {"limit":>9s} {"used":>6s}  verdict')
     for r in worst_loads(results):

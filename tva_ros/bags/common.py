@@ -41,29 +41,28 @@ from rosbags.interfaces import (
     QosTime,
 )
 from rosbags.rosbag2.metadata import dump_qos_v9, parse_qos
-from rosbags.typesys import get_types_from_msg
+from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 from rosbags.typesys.store import Typestore
 from ruamel.yaml import YAML
+
+from tva_ros.core.errors import TvaError
+from tva_ros.core.qos import QOS_KINDS as CONTRACT_QOS
+from tva_ros.core.qos import QosKind
 
 #: rmw "infinite" duration as rosbag2 Jazzy writes it (sec, nsec).
 _INFINITE = QosTime(9223372036, 854775807)
 
 
-def _qos(reliability: QosReliability, durability: QosDurability, depth: int) -> Qos:
+def _qos(kind: QosKind) -> Qos:
+    """The rosbags Qos of a kind of the topic contract, as rosbag2 records a publisher's."""
     return Qos(
-        QosHistory.KEEP_LAST, depth, reliability, durability,
-        _INFINITE, _INFINITE, QosLiveliness.AUTOMATIC, _INFINITE, False,
+        QosHistory.KEEP_LAST, kind.depth, QosReliability[kind.reliability.upper()],
+        QosDurability[kind.durability.upper()], _INFINITE, _INFINITE, QosLiveliness.AUTOMATIC, _INFINITE, False,
     )
 
 
-#: Publisher QoS kinds used in tva_ros, as recorded in offered_qos_profiles.
-QOS_KINDS: dict[str, Qos] = {
-    # rclpy qos_profile_sensor_data: best effort, volatile, keep last 5.
-    'sensor': _qos(QosReliability.BEST_EFFORT, QosDurability.VOLATILE, 5),
-    'reliable': _qos(QosReliability.RELIABLE, QosDurability.VOLATILE, 10),
-    # Latched alarms/config: late subscribers get the last message.
-    'latched': _qos(QosReliability.RELIABLE, QosDurability.TRANSIENT_LOCAL, 1),
-}
+#: Publisher QoS kinds used in tva_ros (``tva_ros.core.qos``), as recorded in offered_qos_profiles.
+QOS_KINDS: dict[str, Qos] = {name: _qos(kind) for name, kind in CONTRACT_QOS.items()}
 
 #: Default longest time (wall seconds) a written message stays in memory before it is on disk.
 FLUSH_PERIOD_S = 0.5
@@ -71,7 +70,7 @@ FLUSH_PERIOD_S = 0.5
 _STREAM_WARNING = 'truncated MCAP: read by streaming the complete records only'
 
 
-class BagError(ValueError):
+class BagError(TvaError, ValueError):
     """A bag cannot be written or read; the message names the file and the problem."""
 
 
@@ -113,6 +112,15 @@ def _fsync_path(path: Path) -> None:
         os.fsync(fd)
     finally:
         os.close(fd)
+
+
+def typestore() -> Typestore:
+    """A new rosbags typestore of the ROS distribution the bags are written for (ROS 2 Jazzy).
+
+    The one place that names the distribution. New for each bag: a reader or writer registers
+    the message definitions of its bag's unknown types into its own store.
+    """
+    return get_typestore(Stores.ROS2_JAZZY)
 
 
 def _register_msgdef(store: Typestore, msgtype: str, msgdef: str, fmt: str = 'ros2msg') -> None:

@@ -9,10 +9,9 @@ from types import TracebackType
 from typing import Any
 
 from rosbags.rosbag2 import Reader
-from rosbags.typesys import Stores, get_typestore
 from ruamel.yaml import YAML
 
-from tva_ros.bags.common import _STREAM_WARNING, BagError, _register_msgdef
+from tva_ros.bags.common import _STREAM_WARNING, BagError, _register_msgdef, typestore
 
 
 # --------------------------------------------------------------------------- reading
@@ -169,7 +168,7 @@ class BagReader:
         self.truncated = truncated or any(isinstance(p, _StreamPart) for p in parts)
         self.topics: dict[str, str] = {}
         self.message_counts: dict[str, int] = {}
-        self.typestore = get_typestore(Stores.ROS2_JAZZY)
+        self.typestore = typestore()
         for part in parts:
             for topic, msgtype in part.topics().items():
                 self.topics.setdefault(topic, msgtype)

@@ -21,7 +21,6 @@ from rosbags.rosbag2 import (
     WriterError,
 )
 from rosbags.rosbag2.metadata import dump_qos_v9
-from rosbags.typesys import Stores, get_typestore
 
 from tva_ros.bags.common import (
     FLUSH_PERIOD_S,
@@ -30,6 +29,7 @@ from tva_ros.bags.common import (
     _fsync_path,
     _register_msgdef,
     qos_profiles,
+    typestore,
 )
 
 # --------------------------------------------------------------------------- writing
@@ -129,7 +129,7 @@ class BagWriter:
         self._start_ns: int | None = None
         self._end_ns = 0
         self._closed = False
-        self._typestore = get_typestore(Stores.ROS2_JAZZY)
+        self._typestore = typestore()
         try:
             self.out_dir.mkdir(parents=True, exist_ok=True)
             self._split: _Split | None = self._open_split()

@@ -20,6 +20,7 @@ from tva_ros.ros import topics as T
 from tva_ros.core.pipeline import Solver
 from tva_ros.core.config import VARIANTS, load_config
 from tva_ros.core.pressure import SyntheticPressure
+from tva_ros.sim.clock import cycle_period_s
 
 NOMINAL_RPM = 2550.0
 
@@ -92,7 +93,7 @@ def make_recording(path: Path, cycles: int, *, variant: str = 'rubber', n_sample
             p = 1.0 + (trace[None, :] - 1.0) * spread[:, None]
             w.write(T.SPEED.name, t_ns, bytes(serialize_message(Float64(data=float(n)))))
             w.write(T.PRESSURE.name, t_ns + 1000, bytes(serialize_message(pressure_message(p))))
-            t_ns += int(120.0 / n * 1e9)
+            t_ns += int(cycle_period_s(n) * 1e9)
     return path
 
 
@@ -114,7 +115,7 @@ def bench_analyze(cycles: int = 5000, repeat: int = 3) -> list[Row]:
             t2 = time.perf_counter()
             rates.append(len(a.time_s) / (t1 - t0))
             full.append(len(a.time_s) / (t2 - t0))
-    real_time = NOMINAL_RPM / 120.0
+    real_time = 1.0 / cycle_period_s(NOMINAL_RPM)          # cycles per second
     return [Row(f'analyze {cycles} cycles: read, pair, solve, monitor levels, tables', rates, 'cycles/s',
                 f'{statistics.median(rates) / real_time:.0f}x real time at {NOMINAL_RPM:.0f} r/min'),
             Row('analyze, also writing the results bag (all live topics)', full, 'cycles/s',
@@ -153,7 +154,7 @@ def bench_live(cycles_nominal: int = 120, factor: int = 10, repeat: int = 3) -> 
     os.environ.setdefault('ROS_DOMAIN_ID', str(int(np.random.default_rng().integers(101, 200))))
     cfg = load_config('rubber')
     trace = np.tile(SyntheticPressure(cfg.engine).traces_bar(NOMINAL_RPM), (cfg.engine.cylinders, 1))
-    period = 120.0 / NOMINAL_RPM
+    period = cycle_period_s(NOMINAL_RPM)
     sup = Supervisor([NodeSpec('solver', [sys.executable, '-m', 'tva_ros.ros.nodes.solver', '--ros-args',
                                           '-p', 'config:=rubber'])], output=None)
     ctx = rclpy.Context()

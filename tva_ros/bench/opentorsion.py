@@ -32,7 +32,6 @@ import contextlib
 import importlib
 import importlib.metadata
 import importlib.util
-import math
 import os
 import statistics
 import subprocess
@@ -49,6 +48,7 @@ from tva_ros.core.config import EngineConfig, RubberElement, Shaft, load_config
 from tva_ros.core.excitation import ORDERS
 from tva_ros.core.model import TorsionalModel
 from tva_ros.core.response import ModalSolver, solve_orders
+from tva_ros.core.units import rpm_to_rad_s
 
 #: What pip installs when openTorsion is missing (pinned, so the benchmark is reproducible).
 OPENTORSION_REQUIREMENT = 'opentorsion==0.3.2'
@@ -192,25 +192,6 @@ def _ot_solve(assembly: Any, c_func: Callable[[float], NDArray], omega: NDArray,
     return q.T.reshape(s, n_ord, n)
 
 
-def opentorsion_forced_response(cfg: EngineConfig, speeds_rpm: ArrayLike, excitation: NDArray,
-                                ot: ModuleType | None = None) -> NDArray:
-    """Complex station amplitudes (S, 24, n_stations), rad, computed by openTorsion.
-
-    ``excitation`` are the station torque phasors (S, 24, n_stations), Nm, as
-    ``Solver(cfg).excitation(pressure, omega)[1]`` returns them; orders are ``ORDERS``.
-    """
-    ot = ensure_opentorsion() if ot is None else ot
-    omega = np.asarray(speeds_rpm, dtype=float) * (2.0 * math.pi / 60.0)
-    assembly, c_func = build_assembly(cfg, ot)
-    return _ot_solve(assembly, c_func, omega, np.asarray(excitation, dtype=complex))
-
-
-def tva_forced_response(cfg: EngineConfig, speeds_rpm: ArrayLike, excitation: NDArray) -> NDArray:
-    """The same amplitudes from tva_ros (diagonalised state-space solve, as ``Solver`` uses)."""
-    omega = np.asarray(speeds_rpm, dtype=float) * (2.0 * math.pi / 60.0)
-    return ModalSolver(TorsionalModel(cfg)).solve(omega, excitation)
-
-
 def relative_difference(a: NDArray, b: NDArray) -> NDArray:
     """max_j |a_j - b_j| / max_j |b_j| over the stations: (S, 24), one per speed and order."""
     scale = np.abs(b).max(axis=-1)
@@ -232,7 +213,7 @@ def bench_inputs(cfg: EngineConfig, speeds_rpm: ArrayLike = BENCH_SPEEDS_RPM, n_
     speeds = np.asarray(speeds_rpm, dtype=float)
     trace = SyntheticPressure(cfg.engine).traces_bar(speeds, load, n_samples)       # (S, N)
     p = np.broadcast_to(trace[:, None, :], (speeds.size, cfg.engine.cylinders, n_samples))
-    omega = speeds * (2.0 * math.pi / 60.0)
+    omega = rpm_to_rad_s(speeds)
     _, exc = Solver(cfg).excitation(p, omega)
     return omega, exc
 
@@ -267,7 +248,7 @@ def compare(cfg: EngineConfig | str = 'none', speeds_rpm: ArrayLike = BENCH_SPEE
     if excitation is None:
         omega, excitation = bench_inputs(cfg, speeds)
     else:
-        omega = speeds * (2.0 * math.pi / 60.0)
+        omega = rpm_to_rad_s(speeds)
         excitation = np.asarray(excitation, dtype=complex)
     model = TorsionalModel(cfg)
     modal = ModalSolver(model)

@@ -6,7 +6,6 @@ parsed; nothing in a configuration is executed.
 """
 from __future__ import annotations
 
-import importlib.resources
 import math
 from dataclasses import dataclass, field, replace
 from functools import cached_property
@@ -15,10 +14,15 @@ from typing import Any
 
 import yaml
 
+from tva_ros.core.errors import TvaError
+from tva_ros.core.shipped import shipped_path
+
 VARIANTS = ('none', 'viscous', 'rubber')
+#: What each shipped variant is, for titles and summaries.
+VARIANT_TEXT = {'none': 'no damper', 'viscous': 'viscous damper', 'rubber': 'rubber damper'}
 
 
-class ConfigError(ValueError):
+class ConfigError(TvaError, ValueError):
     """A configuration file is missing, unreadable or inconsistent."""
 
 
@@ -199,8 +203,7 @@ def shipped_config_path(variant: str) -> Path:
     """Path of a configuration shipped with the package: 'none', 'viscous' or 'rubber'."""
     if variant not in VARIANTS:
         raise ConfigError(f'unknown damper variant {variant!r}: expected one of {", ".join(VARIANTS)}')
-    res = importlib.resources.files('tva_ros') / 'data' / 'config' / f'engine_{variant}.yaml'
-    return Path(str(res))
+    return shipped_path('config', f'engine_{variant}.yaml')
 
 
 def load_config(path_or_variant: str | Path) -> EngineConfig:

@@ -7,10 +7,8 @@ the crankcase (absolute minus ``crankcase_pressure_bar``, 1 bar for the paper's 
 """
 from __future__ import annotations
 
-from functools import lru_cache
-
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import NDArray
 
 from tva_ros.core.config import Engine
 from tva_ros.core.pressure import BAR, crank_grid_deg
@@ -18,6 +16,21 @@ from tva_ros.core.pressure import BAR, crank_grid_deg
 N_ORDERS = 24
 ORDERS = np.arange(1, N_ORDERS + 1) / 2.0          # 0.5, 1.0, ... 12.0
 MIN_SAMPLES = 2 * N_ORDERS + 2                      # Nyquist for order 12 over 720 deg
+
+#: The orders whose resonances the paper plots and discusses (figs 20-25): the default order
+#: set of the plots, the order panel of the dashboard and the critical speeds of a sweep summary.
+RESONANT_ORDERS = (3.0, 4.5, 6.0, 7.5, 9.0)
+
+
+def main_orders(cylinders: int, strokes: int = 4, max_order: float = float(ORDERS[-1])) -> tuple[float, ...]:
+    """Main (major) orders up to ``max_order``: the multiples of cylinders / (strokes / 2).
+
+    Their harmonics add in phase over all cylinders of an evenly firing engine; the others
+    largely cancel (3, 6, 9, 12 for an in-line six four-stroke).
+    """
+    step = cylinders / (strokes / 2.0)
+    n = int(np.floor(max_order / step + 1e-9))
+    return tuple(float(step * i) for i in range(1, n + 1))
 
 
 class Kinematics:
@@ -43,17 +56,6 @@ class Kinematics:
         return self._cache[n_samples]
 
 
-def cylinder_torque(kin: Kinematics, pressure_bar: NDArray, omega_rad_s: ArrayLike) -> NDArray:
-    """Crank-throw torque (Nm) on the pressure grid: (..., n_cyl, n_samples)."""
-    p = np.asarray(pressure_bar, dtype=float)
-    lever, inertia_shape = kin.factors(p.shape[-1])
-    e = kin.engine
-    gas = (p - e.crankcase_pressure_bar) * (BAR * e.piston_area_m2)
-    w2 = np.asarray(omega_rad_s, dtype=float) ** 2
-    w2 = w2.reshape(w2.shape + (1,) * (p.ndim - w2.ndim))
-    return gas * lever + w2 * inertia_shape
-
-
 def harmonics(torque: NDArray) -> tuple[NDArray, NDArray]:
     """Mean and complex amplitudes of orders 0.5 .. 12 of a torque over 720 deg (last axis)."""
     n = torque.shape[-1]
@@ -61,30 +63,9 @@ def harmonics(torque: NDArray) -> tuple[NDArray, NDArray]:
     return spec[..., 0].real / n, spec[..., 1:N_ORDERS + 1] * (2.0 / n)
 
 
-@lru_cache(maxsize=16)
-def _phase_matrix(firing: tuple[tuple[int, float], ...], n_stations: int,
-                  stations: tuple[int, ...]) -> NDArray:
-    """P[n, q, j]: harmonic n of cylinder q (in cylinder-number order) applied at station j."""
-    phases = np.array([phi for _, phi in firing])
-    p = np.zeros((N_ORDERS, len(firing), n_stations), dtype=complex)
-    for q, j in enumerate(stations):
-        p[:, q, j] = np.exp(-1j * ORDERS * phases[q])
-    return p
-
-
-def station_excitation(cyl_harmonics: NDArray, engine: Engine,
-                       cylinder_station: dict[int, int], n_stations: int) -> NDArray:
-    """Torque phasors per order at every station: (..., 24, n_stations) from (..., n_cyl, 24)."""
-    angles = engine.firing_angles_rad
-    cyls = tuple(range(1, engine.cylinders + 1))
-    firing = tuple((q, angles[q]) for q in cyls)
-    p = _phase_matrix(firing, n_stations, tuple(cylinder_station[q] for q in cyls))
-    return np.einsum('...qn,nqj->...nj', cyl_harmonics, p)
-
-
 class ExcitationOperator:
-    """Pressure traces to station torque phasors: the per-cycle hot path of the same quantity as
-    ``cylinder_torque`` -> ``harmonics`` -> ``station_excitation`` (tested equal).
+    """Pressure traces to station torque phasors: the per-cycle hot path (tested equal to the
+    textbook path: crank-throw torque on the grid -> ``harmonics`` -> phasing per cylinder).
 
     The gas torque is one product with the lever arm and one real FFT; the harmonics of the
     oscillating-inertia torque depend only on speed (omega^2 times a fixed shape) and are

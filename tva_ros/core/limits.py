@@ -1,4 +1,4 @@
-"""Permissible limits: each check with its value, warn and error thresholds, level and margin."""
+"""Permissible limits: each check with its value, warn and error thresholds, level and utilisation."""
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -9,9 +9,12 @@ from numpy.typing import NDArray
 
 
 class Level(IntEnum):
+    """Alarm level, the one definition: a check's verdict, the alarm's level and the byte of
+    its diagnostic status (mapped in ``tva_ros.ros.diagnostics``). STALE: no current results."""
     OK = 0
     WARN = 1
     ERROR = 2
+    STALE = 3
 
 
 @dataclass(frozen=True)
@@ -29,14 +32,5 @@ class Check:
                         np.where(self.value >= self.warn, Level.WARN, Level.OK))
 
     @property
-    def margin(self) -> NDArray:
-        """Fraction of the permissible value still available (negative when exceeded)."""
-        return 1.0 - self.value / self.error
-
-    @property
     def utilisation(self) -> NDArray:
         return self.value / self.error
-
-
-def level_name(level: int) -> str:
-    return Level(int(level)).name

@@ -9,49 +9,14 @@ C_a the absolute damping at the crank throws, and the silicone film's k(f) + i O
 """
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from tva_ros.core.config import EngineConfig, RubberElement, Shaft, ViscousElement
-
-KELVIN = 273.15
-
-
-@dataclass(frozen=True)
-class FilmLaw:
-    """The silicone law of one film at a fixed temperature: k(f) = k1 f^k_exp, c(f) = c1 f^c_exp.
-
-    The temperature terms (exponentials and exponents) are evaluated once, so a cycle costs two
-    powers of the speed (``ViscousSolver``).
-    """
-    k1: float        # Nm/rad at 1 Hz
-    k_exp: float
-    c1: float        # Nms/rad at 1 Hz
-    c_exp: float
-
-    @classmethod
-    def of(cls, elem: ViscousElement, temperature_C: float | None = None) -> 'FilmLaw':
-        t_k = (elem.film_temperature_C if temperature_C is None else temperature_C) + KELVIN
-        s = elem.silicone
-        return cls(k1=s.G01 * math.exp(s.B01 / t_k) * elem.clearance_factor_m3,
-                   k_exp=s.A01 - s.a11 / t_k,
-                   c1=s.G02 * math.exp(s.B02 / t_k) * elem.clearance_factor_m3 / (2.0 * math.pi),
-                   c_exp=s.a02 - s.a12 / t_k - 1.0)
-
-    def __call__(self, frequency_hz: ArrayLike) -> tuple[NDArray, NDArray]:
-        """Stiffness (Nm/rad) and damping (Nms/rad) at frequency f (Hz)."""
-        f = np.asarray(frequency_hz, dtype=float)
-        with np.errstate(divide='ignore', invalid='ignore'):
-            return self.k1 * f ** self.k_exp, self.c1 * f ** self.c_exp
-
-
-def viscous_film_properties(elem: ViscousElement, frequency_hz: ArrayLike,
-                            temperature_C: float | None = None) -> tuple[NDArray, NDArray]:
-    """Stiffness (Nm/rad) and damping (Nms/rad) of a silicone film at frequency f (Hz)."""
-    return FilmLaw.of(elem, temperature_C)(frequency_hz)
+from tva_ros.core.config import EngineConfig, RubberElement, Shaft
+from tva_ros.core.dampers import viscous_film_properties
+from tva_ros.core.units import roman
 
 
 @dataclass(frozen=True)
@@ -71,17 +36,6 @@ class CriticalSpeed:
     @property
     def label(self) -> str:
         return f'{self.order:g}/{roman(self.mode)}'
-
-
-def roman(n: int) -> str:
-    """Roman numeral used in resonance names (6/I, 7.5/II ...)."""
-    vals = [(10, 'X'), (9, 'IX'), (5, 'V'), (4, 'IV'), (1, 'I')]
-    out = ''
-    for v, s in vals:
-        while n >= v:
-            out += s
-            n -= v
-    return out or '0'
 
 
 class TorsionalModel:

@@ -11,19 +11,21 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from tva_ros.core import loads
+from tva_ros.core import dampers, loads
 from tva_ros.core.config import EngineConfig
+from tva_ros.core.errors import TvaError
 from tva_ros.core.excitation import MIN_SAMPLES, ORDERS, ExcitationOperator
 from tva_ros.core.limits import Check
 from tva_ros.core.model import CriticalSpeed, Mode, TorsionalModel
 from tva_ros.core.pressure import PressureModel
 from tva_ros.core.response import ModalSolver, ViscousSolver, extremes, solve_orders
+from tva_ros.core.units import rpm_to_rad_s
 
 MAX_PRESSURE_BAR = 400.0          # above any diesel peak: a reading beyond is a sensor fault
 MAX_SPEED_RPM = 1.0e5             # above any piston engine (nodes bound speeds to the configuration)
 
 
-class InputError(ValueError):
+class InputError(TvaError, ValueError):
     """A pressure trace or speed that cannot be solved; the message names the problem."""
 
 
@@ -33,10 +35,6 @@ class SectionLoad:
     mean_Nm: NDArray           # (S,)
     peak_Nm: NDArray           # (S,) max |T| over the cycle, mean included
     vibratory_peak_Nm: NDArray  # (S,) max |T - mean| over the cycle
-
-    @property
-    def order_amplitude_Nm(self) -> NDArray:
-        return np.abs(self.phasors_Nm)
 
 
 @dataclass(frozen=True)
@@ -141,9 +139,9 @@ class Solver:
                 self._cyl_to_section[q - 1, i] = float(j in ahead)
             if config.gear_train_station is not None and config.index(config.gear_train_station) in ahead:
                 self._section_const[i] = -config.engine.gear_train_torque_Nm
-        self._rubber_power = np.array([0.5 * e.loss_factor * e.stiffness_Nm_per_rad for e in self._rubber])
-        self._rubber_stress = np.array([e.stiffness_Nm_per_rad / e.shear_section_modulus_m3 for e in self._rubber])
-        factors = [loads.deformation_per_stress(e) for e in self._rubber]     # None: no ring geometry
+        self._rubber_power = np.array([dampers.rubber_power_factor(e) for e in self._rubber])
+        self._rubber_stress = np.array([dampers.shear_stress_per_rad(e) for e in self._rubber])
+        factors = [dampers.deformation_per_stress(e) for e in self._rubber]     # None: no ring geometry
         self._rubber_deform = [(i, f) for i, f in enumerate(factors) if f is not None]
         self._crank_stations = self.excitation.stations
         self._const_cache: dict[tuple[float, int], NDArray] = {}
@@ -182,19 +180,27 @@ class Solver:
         if hi > MAX_PRESSURE_BAR:
             raise InputError(f'pressure {hi:g} bar exceeds the plausible maximum of {MAX_PRESSURE_BAR:g} bar')
 
+    def validate_cycle(self, speed_rpm: float, pressure_bar: NDArray) -> None:
+        """InputError unless one cycle, speed (r/min) and pressure (n_cyl, N) bar abs, can be solved."""
+        self.validate(np.array([float(speed_rpm)]), np.asarray(pressure_bar, dtype=float)[None])
+
     # ---------------------------------------------------------------- solve
-    def solve(self, speed_rpm: ArrayLike, pressure_bar: ArrayLike) -> Results:
-        """Solve cycles: speed (S,) or scalar, pressure (S, n_cyl, N) or (n_cyl, N), bar abs."""
+    def solve(self, speed_rpm: ArrayLike, pressure_bar: ArrayLike, validated: bool = False) -> Results:
+        """Solve cycles: speed (S,) or scalar, pressure (S, n_cyl, N) or (n_cyl, N), bar abs.
+
+        ``validated``: the input already passed ``validate`` / ``validate_cycle`` (not checked again).
+        """
         speed = np.atleast_1d(np.asarray(speed_rpm, dtype=float))
         p = np.asarray(pressure_bar, dtype=float)
         if p.ndim == 2:
             p = p[None] if speed.shape[0] == 1 else np.broadcast_to(p, (speed.shape[0],) + p.shape)
-        self.validate(speed, p)
+        if not validated:
+            self.validate(speed, p)
         return self._solve(speed, p)
 
     def _solve(self, speed: NDArray, p: NDArray) -> Results:
         """Validated speeds (S,) and pressures (S, n_cyl or 1, N)."""
-        omega = speed * (2 * math.pi / 60.0)
+        omega = rpm_to_rad_s(speed)
         film = None
         if self.modal is not None:
             mean, harm = self.excitation.orders(p, omega)        # (S, n_cyl), (S, n_cyl, 24)
@@ -246,8 +252,8 @@ class Solver:
         for i, elem in enumerate(self._films):
             rel = derived[..., self._n_synth + i]
             damping = film[1] if film is not None else None
-            power[elem.name] = loads.damper_power_from_relative(elem, rel, omega, damping)
-            perm[elem.name] = loads.permissible_power(elem, speed)
+            power[elem.name] = dampers.damper_power(elem, rel, omega, damping)
+            perm[elem.name] = dampers.permissible_power(elem, speed)
         overall = np.degrees(peaks[:, n_sec + n_rub:])
         elastic_meas = np.degrees(np.abs(derived[..., -1]).max(axis=-1))
         res = Results(self.config, speed, theta, cyl_mean, sections, power, perm, shear, deform, overall)

@@ -6,7 +6,6 @@ as the ``/engine/cylinder_pressure`` topic. ``traces_bar`` takes many speeds at 
 """
 from __future__ import annotations
 
-import importlib.resources
 import math
 from dataclasses import dataclass
 from typing import Protocol
@@ -15,6 +14,8 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from tva_ros.core.config import Engine
+from tva_ros.core.errors import ParameterError
+from tva_ros.core.shipped import shipped_path
 
 BAR = 1.0e5
 
@@ -33,8 +34,8 @@ class PressureModel(Protocol):
 
 
 def _read_csv(name: str) -> NDArray:
-    res = importlib.resources.files('tva_ros') / 'data' / 'mendes2008' / name
-    rows = [line.split(';') for line in res.read_text(encoding='utf-8').splitlines() if line.strip()]
+    text = shipped_path('mendes2008', name).read_text(encoding='utf-8')
+    rows = [line.split(';') for line in text.splitlines() if line.strip()]
     return np.array(rows, dtype=float)
 
 
@@ -209,4 +210,4 @@ def make_pressure_model(name: str, engine: Engine) -> PressureModel:
         return DigitisedPressure(engine.crankcase_pressure_bar)
     if name == 'synthetic':
         return SyntheticPressure(engine)
-    raise ValueError(f'unknown pressure model {name!r}: expected digitised or synthetic')
+    raise ParameterError(f'unknown pressure model {name!r}: expected digitised or synthetic')

@@ -10,7 +10,8 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from tva_ros.core.excitation import ORDERS
-from tva_ros.core.model import FilmLaw, TorsionalModel
+from tva_ros.core.dampers import FilmLaw
+from tva_ros.core.model import TorsionalModel
 
 N_SYNTHESIS = 360     # points over the 720 deg cycle; with parabolic refinement peaks are within 0.1 %
 
@@ -150,7 +151,6 @@ def _synthesis_matrix(phi: NDArray) -> NDArray:
     return np.concatenate([np.cos(np.outer(ORDERS, phi)), -np.sin(np.outer(ORDERS, phi))]).astype(np.float32)
 
 
-_SYNTH = _synthesis_matrix(_PHI)
 # one sample before the first and after the last: every interior sample has both neighbours
 _SYNTH_PADDED = _synthesis_matrix(np.concatenate([[-_STEP], _PHI, [4.0 * np.pi]]))
 
@@ -159,17 +159,12 @@ def _stack(phasors: NDArray) -> NDArray:
     return np.concatenate([phasors.real, phasors.imag], axis=-1).astype(np.float32)
 
 
-def synthesise(phasors: NDArray) -> NDArray:
-    """Time history over one cycle of sum_n Re(X_n e^{i k_n phi}): (..., 24) -> (..., N_SYNTHESIS).
-
-    ``phasors`` has the order axis last. Single precision (relative error ~1e-7, far below
-    the 0.1 % of the peak sampling), which halves the cost of the largest product per cycle.
-    """
-    return _stack(phasors) @ _SYNTH
-
-
 def extremes(phasors: NDArray) -> tuple[NDArray, NDArray]:
     """Refined (max y, max -y) over the cycle of the synthesis of ``phasors`` (..., 24), all rows at once.
+
+    ``phasors`` has the order axis last; the synthesis is one single-precision matrix product
+    (relative error ~1e-7, far below the 0.1 % of the peak sampling), which halves the cost of
+    the largest product per cycle.
 
     The maximum of 360 samples (15 per period of order 12) is refined by a parabola through the
     extreme sample and its neighbours: within 0.1 % of a dense evaluation (0.07 % seen on the
@@ -191,7 +186,3 @@ def extremes(phasors: NDArray) -> tuple[NDArray, NDArray]:
     shift = np.divide(0.5 * slope, curv, out=np.zeros_like(curv), where=curv < 0)   # vertex offset
     vertex = (y0 - 0.25 * slope * shift).astype(np.float64)
     return vertex[:base.size].reshape(rows), vertex[base.size:].reshape(rows)
-
-
-def synthesis_angles_deg() -> NDArray:
-    return np.degrees(_PHI)

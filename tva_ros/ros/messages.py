@@ -13,7 +13,7 @@ from numpy.typing import NDArray
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension, MultiArrayLayout
 
 from tva_ros.core.pipeline import InputError, Results, Solver
-from tva_ros.core.model import roman
+from tva_ros.core.units import roman
 
 PRESSURE_DIMS = ('cylinder', 'crank_angle')
 
@@ -75,6 +75,16 @@ def decode_pressure(msg: Float64MultiArray, n_cylinders: int) -> NDArray:
     if data.size - offset != rows * cols:
         raise InputError(f'pressure data has {data.size - offset} values, layout says {rows} x {cols} = {rows * cols}')
     return data[offset:].reshape(rows, cols)
+
+
+def layout_key(msg: Float64MultiArray) -> tuple:
+    """The layout of an array message as a hashable value (for the duplicate rule)."""
+    return tuple((d.label, d.size, d.stride) for d in msg.layout.dim), msg.layout.data_offset
+
+
+def pressure_decoder(msg: Float64MultiArray, n_cylinders: int):
+    """``decode()`` for ``InputPairing.pressure``: (pressure_bar, layout key), or InputError."""
+    return lambda: (decode_pressure(msg, n_cylinders), layout_key(msg))
 
 
 def order_names() -> list[str]:
@@ -217,8 +227,8 @@ def cdr_bytes(msg) -> bytes:
         return bytes(serialize_message(msg))
     global _ROSBAGS_STORE
     if _ROSBAGS_STORE is None:
-        from rosbags.typesys import Stores, get_typestore
-        _ROSBAGS_STORE = get_typestore(Stores.ROS2_JAZZY)
+        from tva_ros.bags.common import typestore
+        _ROSBAGS_STORE = typestore()
     store = _ROSBAGS_STORE
     Time = store.types['builtin_interfaces/msg/Time']
     Header = store.types['std_msgs/msg/Header']

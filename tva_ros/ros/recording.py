@@ -21,9 +21,10 @@ from typing import Any
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
-from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.qos import QoSProfile
 
-from tva_ros.bags import FLUSH_PERIOD_S, QOS_KINDS, BagWriter
+from tva_ros.bags import FLUSH_PERIOD_S, BagWriter
+from tva_ros.ros.topics import qos_profile
 
 __all__ = ['TopicRecorder', 'subscription_qos', 'msgtype_name']
 
@@ -32,23 +33,8 @@ RECORDER_DEPTH = 1000    # deep reader queues: a busy moment of the owner must n
 
 
 def subscription_qos(kind: str, depth: int = RECORDER_DEPTH) -> QoSProfile:
-    """QoS a recorder subscribes with, matching a publisher of QoS ``kind``."""
-    if kind == 'sensor':
-        return QoSProfile(
-            history=HistoryPolicy.KEEP_LAST, depth=depth,
-            reliability=ReliabilityPolicy.BEST_EFFORT, durability=DurabilityPolicy.VOLATILE,
-        )
-    if kind == 'reliable':
-        return QoSProfile(
-            history=HistoryPolicy.KEEP_LAST, depth=depth,
-            reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE,
-        )
-    if kind == 'latched':
-        return QoSProfile(
-            history=HistoryPolicy.KEEP_LAST, depth=1,
-            reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL,
-        )
-    raise ValueError(f'unknown QoS kind {kind!r}: expected one of {sorted(QOS_KINDS)}')
+    """QoS a recorder subscribes with, matching a publisher of QoS ``kind`` (a deep queue)."""
+    return qos_profile(kind, depth)
 
 
 def msgtype_name(msg_class: type) -> str:

@@ -17,8 +17,9 @@ import tty
 from contextlib import contextmanager
 from pathlib import Path
 
-from tva_ros.ros import topics as T
 from tva_ros.bags import BagReader, open_bag
+from tva_ros.core.errors import ParameterError
+from tva_ros.ros import topics as T
 
 CONTRACT = {t.name: t for t in T.ALL}
 
@@ -28,7 +29,7 @@ def parse_remaps(items: list[str]) -> dict[str, str]:
     for item in items:
         old, sep, new = item.partition(':=')
         if not sep or not old.startswith('/') or not new.startswith('/'):
-            raise ValueError(f'--remap {item!r}: expected /old/topic:=/new/topic')
+            raise ParameterError(f'--remap {item!r}: expected /old/topic:=/new/topic')
         out[old] = new
     return out
 
@@ -87,10 +88,10 @@ def replay(bag_path: Path, *, rate: float = 1.0, start_s: float = 0.0, loop: boo
     from rclpy.node import Node
     from rosgraph_msgs.msg import Clock
     if rate <= 0:
-        raise ValueError(f'--rate must be positive, got {rate}')
+        raise ParameterError(f'--rate must be positive, got {rate}')
     wait_s = DISCOVERY_TIMEOUT_S if wait_s is None else wait_s
     if not wait_s >= 0:
-        raise ValueError(f'--wait must be >= 0 s, got {wait_s}')
+        raise ParameterError(f'--wait must be >= 0 s, got {wait_s}')
     stop = stop or threading.Event()
     remap = remap or {}
     pause = Pause()

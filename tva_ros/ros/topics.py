@@ -1,13 +1,16 @@
 """The topic contract of tva_ros: names, message types and QoS kinds in one place.
 
 The README's topic table is written from this module; nodes, recorder, replay and tests import
-it so that a name is spelt once. QoS kinds: ``sensor`` (best effort, volatile, keep last 5, as
-rclpy's qos_profile_sensor_data), ``reliable`` (reliable, volatile, keep last 10) and
-``latched`` (reliable, transient local, keep last 1: late subscribers get the last message).
+it so that a name is spelt once. QoS kinds (the table is ``tva_ros.core.qos``, shared with the
+bags): ``sensor`` (best effort, volatile, keep last 5, as rclpy's qos_profile_sensor_data),
+``reliable`` (reliable, volatile, keep last 10) and ``latched`` (reliable, transient local,
+keep last 1: late subscribers get the last message).
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
+
+from tva_ros.core.qos import QOS_KINDS, qos_kind
 
 
 @dataclass(frozen=True)
@@ -61,7 +64,10 @@ SCALAR_PULLEY = Topic('/tva/pulley_amplitude_deg', 'std_msgs/msg/Float64', 'reli
 DIAGNOSTICS = Topic('/diagnostics', 'diagnostic_msgs/msg/DiagnosticArray', 'reliable', '-',
                     'one status per check, "tva_monitor: <check>", values as KeyValue strings; about 1 Hz and on change')
 ALARM = Topic('/tva/alarm', 'diagnostic_msgs/msg/DiagnosticStatus', 'latched', '-',
-              'current alarm level and message; values: barred speed ranges predicted at the current load')
+              'current alarm: level (OK, WARN, ERROR, STALE) and message; values: kind '
+              '(ok|warn|approach|overload|stale), subject (the check, e.g. damper_power[ring1], or '
+              'barred_range[<low>-<high>], or solver), speed_rpm, speed_rate_rpm_per_s, barred_ranges (count), '
+              'barred_range[i] (the barred speed ranges predicted at the current load)')
 
 # A publisher counts a subscriber as matched before that subscriber has matched the publisher:
 # what is sent in between is lost on best-effort topics. Whoever waits for its subscribers
@@ -76,24 +82,16 @@ ALL = INPUTS + SOLVER_OUTPUTS + MONITOR_OUTPUTS
 
 
 def qos_profile(kind: str, depth: int | None = None):
-    """The rclpy QoSProfile of a QoS kind (imports rclpy lazily: the core stays ROS-free).
+    """The rclpy QoSProfile of a QoS kind (imports rclpy lazily: this module stays ROS-free).
 
-    ``depth`` overrides the history depth (deep reader queues for subscribers that must not drop).
+    ``depth`` overrides the history depth (deep reader queues for subscribers that must not
+    drop), except for a latched kind (``QosKind.history_depth``).
     """
-    from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy,
-                           qos_profile_sensor_data)
-    if kind == 'sensor':
-        if depth is None:
-            return qos_profile_sensor_data
-        return QoSProfile(depth=depth, reliability=ReliabilityPolicy.BEST_EFFORT,
-                          durability=DurabilityPolicy.VOLATILE, history=HistoryPolicy.KEEP_LAST)
-    if kind == 'reliable':
-        return QoSProfile(depth=depth or 10, reliability=ReliabilityPolicy.RELIABLE,
-                          durability=DurabilityPolicy.VOLATILE, history=HistoryPolicy.KEEP_LAST)
-    if kind == 'latched':
-        return QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
-                          durability=DurabilityPolicy.TRANSIENT_LOCAL, history=HistoryPolicy.KEEP_LAST)
-    raise ValueError(f'unknown QoS kind {kind!r}')
+    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+    k = qos_kind(kind)
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=k.history_depth(depth),
+                      reliability=ReliabilityPolicy[k.reliability.upper()],
+                      durability=DurabilityPolicy[k.durability.upper()])
 
 
 def message_class(type_name: str):
@@ -103,9 +101,7 @@ def message_class(type_name: str):
     return getattr(importlib.import_module(f'{pkg}.msg'), name)
 
 
-QOS_TEXT = {'sensor': 'sensor data (best effort, volatile, depth 5)',
-            'reliable': 'reliable, volatile, depth 10',
-            'latched': 'reliable, transient local, depth 1'}
+QOS_TEXT = {name: kind.text for name, kind in QOS_KINDS.items()}
 
 
 def markdown_table() -> str:

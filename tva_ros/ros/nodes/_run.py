@@ -8,11 +8,42 @@ from __future__ import annotations
 import signal
 import sys
 import threading
+from dataclasses import dataclass
+from typing import Any
 
 import rclpy
 from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException, ParameterException
 from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor, SingleThreadedExecutor
 from rclpy.signals import SignalHandlerOptions
+
+
+@dataclass(frozen=True)
+class Param:
+    """One row of a node's parameter table: name, default, what it means, its range."""
+    name: str
+    default: Any
+    description: str
+    range: tuple[float, float] | None = None     # inclusive; a float or integer range by the default's type
+    read_only: bool = False
+
+    def descriptor(self):
+        from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+        d = ParameterDescriptor(description=self.description, read_only=self.read_only)
+        if self.range is not None:
+            lo, hi = self.range
+            if isinstance(self.default, bool) or not isinstance(self.default, (int, float)):
+                raise TypeError(f'parameter {self.name}: a range needs a numeric default')
+            if isinstance(self.default, int):
+                d.integer_range = [IntegerRange(from_value=int(lo), to_value=int(hi), step=1)]
+            else:
+                d.floating_point_range = [FloatingPointRange(from_value=float(lo), to_value=float(hi))]
+        return d
+
+
+def declare_table(node, table: tuple[Param, ...]) -> None:
+    """Declare every parameter of a node's table (``declare_checked`` each: bad values exit 2)."""
+    for p in table:
+        declare_checked(node, p.name, p.default, p.descriptor())
 
 
 def declare_checked(node, name: str, default, descriptor):
@@ -35,6 +66,7 @@ def run_node(node_class, args: list[str] | None = None, threads: int = 1) -> int
 
     ``threads`` > 1 spins a multi-threaded executor, so that callback groups run concurrently.
     Before shutting down, ``node.drain(executor)`` runs if the node has it, then ``node.close()``.
+    Exit code: 2 for a start error (logged), else the node's ``exit_code`` (0 if it has none).
     """
     rclpy.init(args=sys.argv if args is None else args, signal_handler_options=SignalHandlerOptions.NO)
     stop = threading.Event()
@@ -54,7 +86,7 @@ def run_node(node_class, args: list[str] | None = None, threads: int = 1) -> int
         pass
     except SystemExit as exc:
         if exc.code not in (None, 0):
-            print(exc, file=sys.stderr)
+            rclpy.logging.get_logger('tva').error(str(exc))     # the message names node and problem
             return 2
     finally:
         if node is not None:
@@ -63,4 +95,4 @@ def run_node(node_class, args: list[str] | None = None, threads: int = 1) -> int
                 close()
             node.destroy_node()
         rclpy.try_shutdown()
-    return 0
+    return int(getattr(node, 'exit_code', 0))         # a node may fail after its start (source: 1)

@@ -20,52 +20,54 @@ from __future__ import annotations
 import math
 import threading
 import time
-from collections import deque
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from rclpy.serialization import deserialize_message
 from std_msgs.msg import Float64, Float64MultiArray
 
 from tva_ros.ros import topics as T
-from tva_ros.monitoring.alarms import LimitState, SpeedRange, approach_warning, predict_barred_ranges
+from tva_ros.monitoring.alarms import (Alarm, AlarmState, MonitorSettings, SpeedRange, approach_warning,
+                                      predict_barred_ranges)
+from tva_ros.monitoring.speed_trend import SpeedTrend
 from tva_ros.core.pipeline import InputError, Solver
 from tva_ros.core.config import ConfigError, load_config
-from tva_ros.ros.diagnostics import DIAG_LEVEL, HARDWARE_ID, check_status
+from tva_ros.ros.diagnostics import HARDWARE_ID, alarm_status, check_status
 from tva_ros.ros.diagnostics import key_values as _kv
 from tva_ros.core.limits import Level
 from tva_ros.ros.messages import decode_labelled, decode_pressure
-from tva_ros.ros.nodes._run import declare_checked, run_node
+from tva_ros.ros.nodes._run import Param, declare_table, run_node
 
 WATCHDOG_PERIOD_S = 0.1      # wall seconds between staleness checks (STALE at most this late)
 GRAPH_PERIOD_S = 0.5         # wall seconds between looks at the /tva/checks publishers
 SPEED_FRESH_S = 1.0          # /engine/speed older than this (wall s): use the solved cycles' speed
 
 
-def _float_param(lo: float, hi: float, text: str, read_only: bool = False) -> ParameterDescriptor:
-    return ParameterDescriptor(description=text, read_only=read_only,
-                               floating_point_range=[FloatingPointRange(from_value=lo, to_value=hi)])
+_D = MonitorSettings()          # the defaults tva analyze uses too
+PARAMETERS = (
+    Param('config', 'rubber', 'engine configuration (as the solver): variant name or YAML path', read_only=True),
+    Param('debounce_cycles', _D.debounce_cycles, 'consecutive cycles beyond a threshold before the level changes',
+          range=(1, 100)),
+    Param('hysteresis', _D.hysteresis, 'a level falls only below its threshold x (1 - hysteresis)', range=(0.0, 0.5)),
+    Param('stale_timeout_s', 1.5, 'no results for this long: checks STALE', range=(0.1, 60.0)),
+    Param('diagnostics_period_s', 1.0, 'period of /diagnostics', range=(0.1, 10.0), read_only=True),
+    Param('prediction_period_s', _D.prediction_period_s, 'period of the barred-range prediction', range=(0.1, 60.0),
+          read_only=True),
+    Param('prediction_step_rpm', _D.prediction_step_rpm, 'speed step of the predictive sweep', range=(1.0, 100.0),
+          read_only=True),
+    Param('lookahead_s', _D.lookahead_s, 'warn this long (engine time) before entering a barred range',
+          range=(0.0, 600.0)),
+    Param('approach_margin_rpm', _D.approach_margin_rpm, 'warn at least this close to a barred range',
+          range=(0.0, 1000.0)),
+)
 
 
 class MonitorNode(Node):
     def __init__(self, **kwargs):
         super().__init__('tva_monitor', **kwargs)
-        P = lambda name, default, descriptor: declare_checked(self, name, default, descriptor)  # noqa: E731
-        P('config', 'rubber', ParameterDescriptor(
-            description='engine configuration (as the solver): variant name or YAML path', read_only=True))
-        P('debounce_cycles', 3, ParameterDescriptor(
-            description='consecutive cycles beyond a threshold before the level changes',
-            integer_range=[IntegerRange(from_value=1, to_value=100, step=1)]))
-        P('hysteresis', 0.05, _float_param(0.0, 0.5, 'a level falls only below its threshold x (1 - hysteresis)'))
-        P('stale_timeout_s', 1.5, _float_param(0.1, 60.0, 'no results for this long: checks STALE'))
-        P('diagnostics_period_s', 1.0, _float_param(0.1, 10.0, 'period of /diagnostics', read_only=True))
-        P('prediction_period_s', 1.0, _float_param(0.1, 60.0, 'period of the barred-range prediction', read_only=True))
-        P('prediction_step_rpm', 10.0, _float_param(1.0, 100.0, 'speed step of the predictive sweep', read_only=True))
-        P('lookahead_s', 15.0, _float_param(0.0, 600.0, 'warn this long (engine time) before entering a barred range'))
-        P('approach_margin_rpm', 100.0, _float_param(0.0, 1000.0, 'warn at least this close to a barred range'))
+        declare_table(self, PARAMETERS)
         try:
             self.config = load_config(self.get_parameter('config').value)
         except ConfigError as exc:
@@ -74,9 +76,7 @@ class MonitorNode(Node):
         e = self.config.engine
         self.speeds = np.arange(e.speed_min_rpm, e.speed_max_rpm + 1e-9, self.get_parameter('prediction_step_rpm').value)
 
-        self.states: dict[str, LimitState] = {}
-        self.latest: dict[str, tuple[float, float, float, str]] = {}   # name -> value, warn, error, unit
-        self.units = {}
+        self.alarms = AlarmState()                  # debounced levels of every check, approach warning
         self.last_result_time: float | None = None
         self.results_received = 0
         self.gaps: int = 0
@@ -88,13 +88,11 @@ class MonitorNode(Node):
         self.speed_rpm = math.nan                   # latest /engine/speed (prediction, approach)
         self._speed_wall: float | None = None       # when it arrived (monotonic s)
         self.solved_speed_rpm = math.nan            # speed of the cycle the latest checks belong to
-        self.speed_history: deque[tuple[float, float]] = deque(maxlen=200)   # (engine time s, r/min)
+        self.speed_trend = SpeedTrend()             # (engine time s, r/min) -> rate
         self._pressure_msg: bytes | None = None     # the latest pressure, serialized (CDR)
         self.barred: list[SpeedRange] = []
-        self.approach: SpeedRange | None = None
         self.prediction_error = ''
         self._published_alarm: tuple | None = None
-        self._levels_published: dict[str, int] = {}
 
         self.pub_diag = self.create_publisher(DiagnosticArray, T.DIAGNOSTICS.name, T.qos_profile('reliable'))
         self.pub_alarm = self.create_publisher(DiagnosticStatus, T.ALARM.name, T.qos_profile(T.ALARM.qos))
@@ -129,14 +127,14 @@ class MonitorNode(Node):
         if math.isfinite(msg.data) and msg.data > 0:
             self.speed_rpm = msg.data
             self._speed_wall = time.monotonic()
-            self.speed_history.append((self._engine_time(), msg.data))
+            self.speed_trend.add(self._engine_time(), msg.data)
 
     def _on_solved_speed(self, msg: Float64) -> None:
         self.solved_speed_rpm = msg.data
         # /engine/speed is best effort (and its endpoints may match seconds late): without it,
         # the solved cycles' speed (reliable, one cycle behind) drives the approach warning
         if not self._engine_speed_fresh() and math.isfinite(msg.data) and msg.data > 0:
-            self.speed_history.append((self._engine_time(), msg.data))
+            self.speed_trend.add(self._engine_time(), msg.data)
 
     def _engine_speed_fresh(self) -> bool:
         return self._speed_wall is not None and time.monotonic() - self._speed_wall < SPEED_FRESH_S
@@ -169,16 +167,9 @@ class MonitorNode(Node):
         except ValueError as exc:
             self.get_logger().warning(f'malformed /tva/checks: {exc}', throttle_duration_sec=2.0)
             return
-        debounce = self.get_parameter('debounce_cycles').value
-        hyst = self.get_parameter('hysteresis').value
-        changed = False
-        for name, (value, warn, error) in zip(names, data):
-            state = self.states.setdefault(name, LimitState())
-            state.debounce, state.hysteresis = debounce, hyst
-            before = state.level
-            state.update(float(value), float(warn), float(error))
-            self.latest[name] = (float(value), float(warn), float(error))
-            changed |= state.level != before
+        self.alarms.debounce = self.get_parameter('debounce_cycles').value
+        self.alarms.hysteresis = self.get_parameter('hysteresis').value
+        changed = self.alarms.update(names, data)
         if changed or resumed:
             self._publish_diagnostics()
         self.publish_alarm()
@@ -227,13 +218,7 @@ class MonitorNode(Node):
     # ---------------------------------------------------------------- prediction
     def speed_rate(self) -> float:
         """Speed change rate (r/min per engine second) over the last ~2 s of speed messages."""
-        if len(self.speed_history) < 3:
-            return 0.0
-        t, n = np.array(self.speed_history).T
-        recent = t >= t[-1] - 2.0
-        if recent.sum() < 3 or np.ptp(t[recent]) <= 0:
-            return 0.0
-        return float(np.polyfit(t[recent], n[recent], 1)[0])
+        return self.speed_trend.rate_rpm_per_s()
 
     def _start_prediction(self) -> None:
         if self._pressure_msg is None or self._predicting.is_set():
@@ -264,10 +249,10 @@ class MonitorNode(Node):
             return
         with self._lock:
             self.barred, self.prediction_error = barred, ''
-            self.approach = None
+            self.alarms.approach = None
             speed = self.current_speed_rpm()
             if math.isfinite(speed):
-                self.approach = approach_warning(self.barred, speed, self.speed_rate(),
+                self.alarms.approach = approach_warning(self.barred, speed, self.speed_rate(),
                                                  self.get_parameter('lookahead_s').value,
                                                  self.get_parameter('approach_margin_rpm').value)
             self.publish_alarm()
@@ -277,53 +262,25 @@ class MonitorNode(Node):
         return (self.last_result_time is None
                 or time.monotonic() - self.last_result_time > self.get_parameter('stale_timeout_s').value)
 
-    def alarm_state(self) -> tuple[int, str, str]:
-        """(level, subject, message) of the alarm: the worst check, or the approach warning.
-
-        Level 3 is STALE. The subject (check name or barred range) identifies the alarm: the
-        latched topic is republished only when level, subject or the barred ranges change.
-        """
+    def alarm(self) -> Alarm:
+        """The current alarm (tva_ros.monitoring.alarms: the rule tva analyze and the console share)."""
+        stale = None
         if self.stale():
-            return 3, 'stale', ('no results from tva_solver' if self.last_result_time is None else
-                                f'no results from tva_solver for {time.monotonic() - self.last_result_time:.1f} s')
-        worst = max(self.states, key=lambda n: (self.states[n].level, self.latest[n][0] / self.latest[n][2]),
-                    default=None)
-        level = self.states[worst].level if worst else Level.OK
-        at = f'at {self.solved_speed_rpm:.0f} r/min'
-        if level == Level.ERROR:
-            v, _, e = self.latest[worst]
-            return int(level), worst, f'overload: {worst} {self._beyond(worst, v, e, "limit")} {at}'
-        if self.approach is not None:
-            return int(Level.WARN), f'approach {self.approach.low_rpm:.0f}', \
-                f'approaching barred speed range {self.approach.describe()}'
-        if level == Level.WARN:
-            v, w, _ = self.latest[worst]
-            return int(level), worst, f'{worst} {self._beyond(worst, v, w, "warning level")} {at}'
-        return int(Level.OK), '', 'all checks within limits'
-
-    def _beyond(self, name: str, value: float, threshold: float, what: str) -> str:
-        """'<value> above <what> <threshold>', or, while the level is held on the way down
-        (hysteresis and debounce), what it takes to fall."""
-        if value >= threshold:
-            return f'{value:.4g} above {what} {threshold:.4g}'
-        st = self.states[name]
-        return (f'{value:.4g}, back below {what} {threshold:.4g}: held until below '
-                f'{threshold * (1.0 - st.hysteresis):.4g} for {st.debounce} cycles')
+            stale = ('no results from tva_solver' if self.last_result_time is None else
+                     f'no results from tva_solver for {time.monotonic() - self.last_result_time:.1f} s')
+        return self.alarms.alarm(self.solved_speed_rpm, stale)
 
     def publish_alarm(self, force: bool = False) -> None:
-        level, subject, message = self.alarm_state()
-        key = (level, subject, tuple((r.low_rpm, r.high_rpm) for r in self.barred))
+        """Latched /tva/alarm, republished when its level, kind, subject or the barred ranges change."""
+        alarm = self.alarm()
+        key = alarm.key + (tuple((r.low_rpm, r.high_rpm) for r in self.barred),)
         if not force and key == self._published_alarm:
             return
         self._published_alarm = key
-        status = DiagnosticStatus(name='tva_monitor: alarm', hardware_id=HARDWARE_ID, message=message)
-        status.level = DiagnosticStatus.STALE if level == 3 else DIAG_LEVEL[Level(level)]
-        status.values = _kv(speed_rpm=self.current_speed_rpm(), speed_rate_rpm_per_s=self.speed_rate(),
-                            barred_ranges=str(len(self.barred)))
-        status.values += [KeyValue(key=f'barred_range[{i}]', value=r.describe()) for i, r in enumerate(self.barred)]
-        self.pub_alarm.publish(status)
-        if level in (1, 2):
-            self.get_logger().warning(f'ALARM {Level(level).name}: {message}')
+        self.pub_alarm.publish(alarm_status(alarm, self.barred, speed_rpm=self.current_speed_rpm(),
+                                            speed_rate_rpm_per_s=self.speed_rate()))
+        if alarm.level in (Level.WARN, Level.ERROR):
+            self.get_logger().warning(f'ALARM {alarm.level.name}: {alarm.message}')
 
     def publish_diagnostics(self) -> None:
         with self._lock:
@@ -333,13 +290,13 @@ class MonitorNode(Node):
         stale = self.stale()
         arr = DiagnosticArray()
         arr.header.stamp = self.get_clock().now().to_msg()
-        for name, state in sorted(self.states.items()):
-            value, warn, error = self.latest[name]
+        for name, state in sorted(self.alarms.states.items()):
+            value, warn, error = self.alarms.latest[name]
             arr.status.append(check_status(name, None if stale else state.level, value, warn, error,
                                            self.solved_speed_rpm))
         inputs = DiagnosticStatus(name='tva_monitor: inputs', hardware_id=HARDWARE_ID)
         inputs.level = DiagnosticStatus.STALE if stale else DiagnosticStatus.OK
-        message = self.alarm_state()[2] if stale else 'receiving solver results'
+        message = self.alarm().message if stale else 'receiving solver results'
         if stale and self._solver_gids and not self._solver_publishers:
             message += ' (tva_solver is not running)'
         if self.solver_restarts:
@@ -354,8 +311,8 @@ class MonitorNode(Node):
         pred = DiagnosticStatus(name='tva_monitor: prediction', hardware_id=HARDWARE_ID)
         if self.prediction_error:
             pred.level, pred.message = DiagnosticStatus.WARN, f'prediction failed: {self.prediction_error}'
-        elif self.approach is not None:
-            pred.level, pred.message = DiagnosticStatus.WARN, f'approaching {self.approach.describe()}'
+        elif self.alarms.approach is not None:
+            pred.level, pred.message = DiagnosticStatus.WARN, f'approaching {self.alarms.approach.describe()}'
         else:
             pred.level = DiagnosticStatus.OK
             pred.message = f'{len(self.barred)} barred speed range(s)' if self._pressure_msg else 'waiting for pressure'

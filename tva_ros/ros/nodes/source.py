@@ -25,30 +25,27 @@ Exit codes: 0 after Ctrl-C / SIGTERM or at the end of the profile with ``stop_at
 from __future__ import annotations
 
 import math
-import signal
-import sys
 import threading
 import time
+from dataclasses import replace
 from typing import Any
 
-import rclpy
-from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor, ParameterType,
-                                SetParametersResult)
-from rclpy.exceptions import (InvalidParameterTypeException, InvalidParameterValueException,
-                              ParameterException)
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rcl_interfaces.msg import SetParametersResult
 from rclpy.node import Node
 from rclpy.parameter import Parameter
-from rclpy.signals import SignalHandlerOptions
 from rosgraph_msgs.msg import Clock
 from std_msgs.msg import Float64
 
-from tva_ros.ros import topics
 from tva_ros.core.config import ConfigError, load_config
-from tva_ros.ros.messages import pressure_message
+from tva_ros.core.errors import ParameterError
 from tva_ros.core.pressure import make_pressure_model
-from tva_ros.sim.schedule import (CycleClock, CyclePressure, Perturbation, Ramp, Schedule, ScheduleError, Steady,
-                        load_schedule, resolve_schedule_path)
+from tva_ros.ros import topics
+from tva_ros.ros.messages import pressure_message
+from tva_ros.ros.nodes._run import Param, declare_checked, run_node
+from tva_ros.sim.clock import CycleClock
+from tva_ros.sim.cycle_pressure import CyclePressure
+from tva_ros.sim.perturbations import Perturbation
+from tva_ros.sim.schedule import Ramp, Schedule, ScheduleError, Steady, load_schedule, resolve_schedule_path
 
 NODE_NAME = 'tva_source'
 PROFILES = ('steady', 'ramp', 'schedule')
@@ -57,88 +54,88 @@ MAX_LAG_S = 0.5          # wall seconds behind schedule before re-anchoring
 STATUS_PERIOD_S = 5.0    # wall seconds between status log lines
 
 
-class SourceError(ValueError):
-    """Invalid parameters, configuration or schedule: the node cannot start."""
+class SourceError(ParameterError):
+    """Invalid parameters, configuration or schedule: the node cannot start (or a change is refused)."""
 
 
-def _float(lo: float, hi: float) -> dict:
-    return {'floating_point_range': [FloatingPointRange(from_value=float(lo), to_value=float(hi), step=0.0)]}
-
-
-def _int(lo: int, hi: int) -> dict:
-    return {'integer_range': [IntegerRange(from_value=int(lo), to_value=int(hi), step=1)]}
-
-
-# name: (default, description, range kwargs, read_only). read_only None = decided by the profile.
-PARAMETERS: dict[str, tuple[Any, str, dict, bool | None]] = {
-    'config': ('rubber', "engine configuration: variant 'none' | 'viscous' | 'rubber' or a YAML path", {}, True),
-    'pressure_model': ('synthetic', "'digitised' (paper Fig. 18/19) or 'synthetic' (single-zone cycle)", {}, True),
-    'profile': ('steady', "'steady' (speed_rpm, load), 'ramp' (ramp_*), 'schedule' (schedule_file)", {}, True),
-    'speed_rpm': (1800.0, 'steady speed (r/min); may be changed at run time with profile steady',
-                  _float(100.0, 5000.0), None),
-    'duration_s': (0.0, 'steady profile: duration in engine seconds (0 = unlimited)', _float(0.0, 1.0e7), True),
-    'ramp_from_rpm': (1000.0, 'ramp profile: start speed (r/min)', _float(100.0, 5000.0), True),
-    'ramp_to_rpm': (2550.0, 'ramp profile: end speed (r/min); below ramp_from_rpm = run-down',
-                    _float(100.0, 5000.0), True),
-    'ramp_rate_rpm_per_s': (50.0, 'ramp profile: speed rate (r/min per s of engine time)',
-                            _float(0.1, 10000.0), True),
-    'schedule_file': ('', 'schedule profile: YAML schedule (path, or a file name in the package config/)',
-                      {}, True),
-    'load': (1.0, 'fraction of full-load torque (steady and ramp profiles; the schedule file has its own)',
-             _float(0.0, 1.2), None),
-    'samples_per_cycle': (720, 'pressure samples per 720 deg cycle (N)', _int(50, 7200), True),
-    'time_scale': (1.0, 'engine time / wall time; != 1 also publishes /clock with engine time',
-                   _float(0.1, 100.0), True),
-    'cylinder_variation_pct': (0.0, 'fixed cylinder-to-cylinder spread of the pressure above crankcase (+- %)',
-                               _float(0.0, 20.0), True),
-    'cycle_variation_pct': (0.0, 'cycle-to-cycle variation (std, %) of the pressure above crankcase',
-                            _float(0.0, 20.0), False),
-    'noise_bar': (0.0, 'gaussian measurement noise (std, bar)', _float(0.0, 10.0), False),
-    'misfire_cylinder': (0, 'misfiring cylinder number (0 = none): its trace is the motored curve',
-                         _int(0, 16), False),
-    'misfire_probability': (1.0, 'probability of a misfire per cycle (1 = always)', _float(0.0, 1.0), False),
-    'seed': (0, 'random seed of the perturbations (-1 = from OS entropy)', _int(-1, 2**31 - 1), True),
-    'wait_for_subscribers': (0, 'hold engine time at 0 until this many subscribers on the pressure topic',
-                             _int(0, 100), True),
-    'loop': (False, 'repeat the profile when it ends', {}, True),
-    'stop_at_end': (False, 'exit (code 0) when the profile ends; otherwise hold the final point', {}, True),
-}
+#: The node's parameters. ``profile`` is declared first: the set-points of the steady profile
+#: (``STEADY_SETPOINTS``) may be changed at run time with profile steady, and are read-only else.
+PARAMETERS = (
+    Param('config', 'rubber', "engine configuration: variant 'none' | 'viscous' | 'rubber' or a YAML path",
+          read_only=True),
+    Param('pressure_model', 'synthetic', "'digitised' (paper Fig. 18/19) or 'synthetic' (single-zone cycle)",
+          read_only=True),
+    Param('profile', 'steady', "'steady' (speed_rpm, load), 'ramp' (ramp_*), 'schedule' (schedule_file)",
+          read_only=True),
+    Param('speed_rpm', 1800.0, 'steady speed (r/min); may be changed at run time with profile steady',
+          range=(100.0, 5000.0)),
+    Param('duration_s', 0.0, 'steady profile: duration in engine seconds (0 = unlimited)', range=(0.0, 1.0e7),
+          read_only=True),
+    Param('ramp_from_rpm', 1000.0, 'ramp profile: start speed (r/min)', range=(100.0, 5000.0), read_only=True),
+    Param('ramp_to_rpm', 2550.0, 'ramp profile: end speed (r/min); below ramp_from_rpm = run-down',
+          range=(100.0, 5000.0), read_only=True),
+    Param('ramp_rate_rpm_per_s', 50.0, 'ramp profile: speed rate (r/min per s of engine time)',
+          range=(0.1, 10000.0), read_only=True),
+    Param('schedule_file', '', 'schedule profile: YAML schedule (path, or the file name of a shipped schedule)',
+          read_only=True),
+    Param('load', 1.0, 'fraction of full-load torque (steady and ramp profiles; the schedule file has its own)',
+          range=(0.0, 1.2)),
+    Param('samples_per_cycle', 720, 'pressure samples per 720 deg cycle (N)', range=(50, 7200), read_only=True),
+    Param('time_scale', 1.0, 'engine time / wall time; != 1 also publishes /clock with engine time',
+          range=(0.1, 100.0), read_only=True),
+    Param('cylinder_variation_pct', 0.0, 'fixed cylinder-to-cylinder spread of the pressure above crankcase (+- %)',
+          range=(0.0, 20.0), read_only=True),
+    Param('cycle_variation_pct', 0.0, 'cycle-to-cycle variation (std, %) of the pressure above crankcase',
+          range=(0.0, 20.0)),
+    Param('noise_bar', 0.0, 'gaussian measurement noise (std, bar)', range=(0.0, 10.0)),
+    Param('misfire_cylinder', 0, 'misfiring cylinder number (0 = none): its trace is the motored curve',
+          range=(0, 16)),
+    Param('misfire_probability', 1.0, 'probability of a misfire per cycle (1 = always)', range=(0.0, 1.0)),
+    Param('seed', 0, 'random seed of the perturbations (-1 = from OS entropy)', range=(-1, 2**31 - 1),
+          read_only=True),
+    Param('wait_for_subscribers', 0, 'hold engine time at 0 until this many subscribers on the pressure topic',
+          range=(0, 100), read_only=True),
+    Param('loop', False, 'repeat the profile when it ends', read_only=True),
+    Param('stop_at_end', False, 'exit (code 0) when the profile ends; otherwise hold the final point',
+          read_only=True),
+)
+STEADY_SETPOINTS = ('speed_rpm', 'load')
 
 
 class SourceNode(Node):
-    """Publishes one speed and one pressure message per engine cycle (see module docstring)."""
+    """Publishes one speed and one pressure message per engine cycle (see module docstring).
+
+    The cycle loop (a thread) starts when an executor first spins the node, and stops in
+    ``close()``. Bad parameters raise SystemExit with the problem named (exit code 2).
+    """
 
     def __init__(self, **kwargs: Any):
         super().__init__(NODE_NAME, **kwargs)
         try:
             self._setup()
-        except Exception:
+        except SourceError as exc:
+            self.destroy_node()
+            raise SystemExit(f'{NODE_NAME}: {exc}') from None
+        except BaseException:
             self.destroy_node()
             raise
 
     # ------------------------------------------------------------------ set-up
-    def _declare(self, name: str) -> Any:
-        default, text, ranges, read_only = PARAMETERS[name]
-        if read_only is None:
-            read_only = self._profile != 'steady'
-        ptype = {bool: ParameterType.PARAMETER_BOOL, int: ParameterType.PARAMETER_INTEGER,
-                 float: ParameterType.PARAMETER_DOUBLE, str: ParameterType.PARAMETER_STRING}[type(default)]
-        desc = ParameterDescriptor(name=name, type=ptype, description=text, read_only=read_only, **ranges)
-        try:
-            return self.declare_parameter(name, default, desc).value
-        except InvalidParameterTypeException as exc:
-            kind = type(default).__name__.replace('float', 'double (write e.g. 1800.0)')
-            raise SourceError(f'parameter {name}: wrong type ({exc}); expected {kind}') from None
-        except InvalidParameterValueException as exc:
-            raise SourceError(f'parameter {name}: invalid value: {exc}') from None
-        except ParameterException as exc:
-            raise SourceError(f'parameter {name}: {exc}') from None
+    def _declare_parameters(self) -> dict[str, Any]:
+        """Declare the table, ``profile`` first (it decides whether the steady set-points are writable)."""
+        table = {p.name: p for p in PARAMETERS}
+        profile = table['profile']
+        self._profile = declare_checked(self, profile.name, profile.default, profile.descriptor()).value
+        values = {'profile': self._profile}
+        for p in PARAMETERS:
+            if p.name in STEADY_SETPOINTS:
+                p = replace(p, read_only=self._profile != 'steady')
+            if p.name != 'profile':
+                values[p.name] = declare_checked(self, p.name, p.default, p.descriptor()).value
+        return values
 
     def _setup(self) -> None:
-        self._profile = ''
-        self._profile = self._declare('profile')
-        values = {name: self._declare(name) for name in PARAMETERS if name != 'profile'}
-        values['profile'] = self._profile
+        values = self._declare_parameters()
         self.params = values
         if self._profile not in PROFILES:
             raise SourceError(f"parameter profile: {self._profile!r} is not one of {', '.join(PROFILES)}")
@@ -184,6 +181,7 @@ class SourceNode(Node):
         self._thread: threading.Thread | None = None
         self.add_on_set_parameters_callback(self._on_set)
         self.add_post_set_parameters_callback(self._post_set)
+        self._start_timer = self.create_timer(0.0, self._start_when_spun)
         self.get_logger().info(
             f"config {self.config.variant} ({engine.name}), model {values['pressure_model']}, "
             f"profile {self._profile}: {self._describe(self.schedule)}, N = {values['samples_per_cycle']}, "
@@ -252,6 +250,12 @@ class SourceNode(Node):
         self.get_logger().info('set ' + ', '.join(f'{p.name} = {p.value}' for p in params))
 
     # ------------------------------------------------------------------ cycle loop
+    def _start_when_spun(self) -> None:
+        """One-shot timer: the cycle loop starts with the first spin of the node."""
+        self.destroy_timer(self._start_timer)
+        if self._thread is None:
+            self.start()
+
     def start(self) -> None:
         self._thread = threading.Thread(target=self._run, name='tva_source_cycles', daemon=True)
         self._thread.start()
@@ -260,6 +264,15 @@ class SourceNode(Node):
         self._stop.set()
         if self._thread is not None:
             self._thread.join(timeout=5.0)
+
+    def close(self) -> None:
+        """Stop the cycle loop (before the context goes down: run_node) and log what was published."""
+        self.stop()
+        wall = max(self.wall_running_s, 1e-9)
+        self.get_logger().info(
+            f'published {self.cycles_published} cycles in {wall:.2f} s '
+            f'({self.cycles_published / wall:.1f}/s; engine time {self.cycle_clock.t:.3f} s, '
+            f'overruns {self.overruns})')
 
     def _next_cycle(self):
         with self._lock:
@@ -349,44 +362,8 @@ class SourceNode(Node):
 
 
 def main(args: list[str] | None = None) -> int:
-    # Our own SIGINT/SIGTERM handlers: stop the cycle loop first, log, then shut rclpy down
-    # (rclpy's handlers would invalidate the context under the publishing thread).
-    stop_requested = threading.Event()
-
-    def _request_stop(signum, frame) -> None:
-        stop_requested.set()
-
-    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
-    previous = {sig: signal.signal(sig, _request_stop) for sig in (signal.SIGINT, signal.SIGTERM)}
-    node: SourceNode | None = None
-    rc = 0
-    try:
-        node = SourceNode()
-        executor = SingleThreadedExecutor()
-        executor.add_node(node)
-        node.start()
-        while rclpy.ok() and not node.finished.is_set() and not stop_requested.is_set():
-            executor.spin_once(timeout_sec=0.1)
-        rc = node.exit_code
-    except SourceError as exc:
-        rclpy.logging.get_logger(NODE_NAME).error(str(exc))
-        rc = 2
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        if node is not None:
-            node.stop()
-            wall = max(node.wall_running_s, 1e-9)
-            node.get_logger().info(
-                f'published {node.cycles_published} cycles in {wall:.2f} s '
-                f'({node.cycles_published / wall:.1f}/s; engine time {node.cycle_clock.t:.3f} s, '
-                f'overruns {node.overruns})')
-            node.destroy_node()
-        rclpy.try_shutdown()
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
-    return rc
+    return run_node(SourceNode, args)
 
 
 if __name__ == '__main__':
-    sys.exit(main())
+    raise SystemExit(main())

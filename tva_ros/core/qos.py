@@ -1,0 +1,55 @@
+"""The QoS kinds of the topic contract as plain data: the one table, no ROS import.
+
+Every topic of ``tva_ros.ros.topics`` has one kind. Both sides read this table: the rclpy
+profiles of the nodes (``tva_ros.ros.topics.qos_profile``) and the rosbags ``Qos`` recorded in
+a bag's ``offered_qos_profiles`` (``tva_ros.bags.common.QOS_KINDS``), so they cannot drift.
+History is always keep-last.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from tva_ros.core.errors import ParameterError
+
+
+@dataclass(frozen=True)
+class QosKind:
+    reliability: str       # 'best_effort' | 'reliable'
+    durability: str        # 'volatile' | 'transient_local'
+    depth: int             # keep-last history depth
+    label: str = ''        # a usual name of the kind, for the topic table
+
+    @property
+    def latched(self) -> bool:
+        """Transient local: a late subscriber gets the last ``depth`` messages."""
+        return self.durability == 'transient_local'
+
+    def history_depth(self, depth: int | None = None) -> int:
+        """The kind's depth, or ``depth`` (a deeper queue for a reader that must not drop).
+
+        A latched kind keeps its own: its depth is how many past messages a late subscriber gets.
+        """
+        return self.depth if depth is None or self.latched else int(depth)
+
+    @property
+    def text(self) -> str:
+        """'best effort, volatile, depth 5' (with the label in front, if any)."""
+        text = f"{self.reliability.replace('_', ' ')}, {self.durability.replace('_', ' ')}, depth {self.depth}"
+        return f'{self.label} ({text})' if self.label else text
+
+
+QOS_KINDS: dict[str, QosKind] = {
+    # as rclpy's qos_profile_sensor_data
+    'sensor': QosKind('best_effort', 'volatile', 5, label='sensor data'),
+    'reliable': QosKind('reliable', 'volatile', 10),
+    # latched alarms and configuration-dependent outputs: late subscribers get the last message
+    'latched': QosKind('reliable', 'transient_local', 1),
+}
+
+
+def qos_kind(name: str) -> QosKind:
+    """The kind called ``name``; a ParameterError naming the known kinds otherwise."""
+    try:
+        return QOS_KINDS[name]
+    except KeyError:
+        raise ParameterError(f'unknown QoS kind {name!r}: expected one of {", ".join(QOS_KINDS)}') from None

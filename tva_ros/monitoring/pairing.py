@@ -1,0 +1,172 @@
+"""The one input rule: which speed a pressure cycle is solved with, and what is rejected why.
+
+Used by the live solver node (stamps = the publishers' source timestamps) and by ``tva analyze``
+(stamps = the bag's log times), so live and offline accept and reject the same cycles for the
+same reasons. Pure Python, no ROS.
+
+Every input message is either accepted or rejected with one of these reasons:
+
+- ``speed``: speed NaN / inf / <= 0 / above speed_max x (1 + speed_margin);
+- ``speed_jump``: more than ``max_step_rpm`` from the last accepted speed (within the timeout);
+  accepted when the next speed confirms the new level (a real step costs one cycle, a
+  one-message glitch is dropped);
+- ``no_speed``: a pressure without a usable speed before it (none yet, or the speed published
+  just before it was rejected);
+- ``stale_speed``: the last speed before the pressure is older than ``speed_timeout_s``;
+- ``pressure``: layout or values unusable (the decoder's or ``Solver.validate``'s message);
+- ``duplicate``: the same pressure (layout and data) as the last accepted one, paired with the
+  same speed message: a re-sent cycle, not solved twice;
+- ``out_of_order``: a message stamped before one already handled on the same input: results go
+  out in cycle order, a late one is dropped;
+- ``internal``: an unexpected exception while handling an input (counted by the caller).
+"""
+from __future__ import annotations
+
+import math
+from collections import Counter, deque
+from collections.abc import Callable, Hashable
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+
+from tva_ros.core.errors import ParameterError
+from tva_ros.core.pipeline import InputError
+
+MAX_SPEED_STEP_RPM = 500.0   # largest credible change between two consecutive speed messages
+SPEED_HISTORY = 200          # speeds kept for pairing (a backlog of this many is still paired right)
+DEFAULT_SPEED_MARGIN = 0.1   # accepted speeds: 0 < n <= speed_max x (1 + margin)
+DEFAULT_SPEED_TIMEOUT_S = 1.0
+
+REASONS = ('speed', 'speed_jump', 'no_speed', 'stale_speed', 'pressure', 'duplicate', 'out_of_order', 'internal')
+
+
+@dataclass(frozen=True)
+class Rejection:
+    """Why one input message was not used."""
+    reason: str       # one of REASONS
+    detail: str       # the problem in words, without the message time
+
+
+@dataclass(frozen=True)
+class Cycle:
+    """A pressure cycle paired with its speed, decoded and validated: ready to solve."""
+    stamp_ns: int
+    speed_rpm: float
+    speed_stamp_ns: int
+    pressure_bar: NDArray     # (cylinders, N)
+
+
+@dataclass
+class Rejections:
+    """Counts per reason, the last problem, and the first problem of each reason."""
+    counts: Counter = field(default_factory=Counter)
+    first: dict[str, str] = field(default_factory=dict)
+    last: str = ''
+
+    def add(self, rejection: Rejection, detail: str | None = None) -> None:
+        text = rejection.detail if detail is None else detail
+        self.counts[rejection.reason] += 1
+        self.first.setdefault(rejection.reason, text)
+        self.last = text
+
+    @property
+    def total(self) -> int:
+        return sum(self.counts.values())
+
+
+class InputPairing:
+    """Pairs each pressure with the last speed stamped at or before it, under the rules above.
+
+    ``speed`` and ``pressure`` return a ``Rejection`` for a message that is not used; the caller
+    counts it (``Rejections``) and logs it. Stamps are integers in ns on one clock per input pair.
+    """
+
+    def __init__(self, max_speed_rpm: float, speed_timeout_s: float = DEFAULT_SPEED_TIMEOUT_S,
+                 max_step_rpm: float = MAX_SPEED_STEP_RPM, history: int = SPEED_HISTORY):
+        if not max_speed_rpm > 0:
+            raise ParameterError(f'max_speed_rpm must be positive, got {max_speed_rpm!r}')
+        self.max_speed_rpm = float(max_speed_rpm)
+        self.speed_timeout_s = float(speed_timeout_s)
+        self.max_step_rpm = float(max_step_rpm)
+        # (stamp ns, r/min or None for a rejected speed, why it was rejected)
+        self._speeds: deque[tuple[int, float | None, str]] = deque(maxlen=history)
+        self._accepted: tuple[int, float] | None = None    # last accepted speed, for the step rule
+        self._step_candidate: float | None = None           # a speed step not yet confirmed
+        self._newest = {'speed': -1, 'pressure': -1}        # newest stamp handled per input
+        self._last_cycle: tuple[int, Hashable, NDArray] | None = None   # (speed stamp, layout, data)
+        self.confirmed_step: tuple[float, float] | None = None  # set when the last speed confirmed a step
+
+    def _in_order(self, which: str, stamp_ns: int) -> Rejection | None:
+        if stamp_ns < self._newest[which]:
+            return Rejection('out_of_order', f'{which} published {(self._newest[which] - stamp_ns) * 1e-6:.1f} ms '
+                                             f'before the last {which} already handled: dropped')
+        self._newest[which] = stamp_ns
+        return None
+
+    def speed(self, stamp_ns: int, speed_rpm: float) -> Rejection | None:
+        """Take one speed message; None if it was accepted."""
+        self.confirmed_step = None
+        late = self._in_order('speed', stamp_ns)
+        if late is not None:
+            return late
+        n = float(speed_rpm)
+        if not math.isfinite(n) or n <= 0 or n > self.max_speed_rpm:
+            return self._reject_speed(stamp_ns, Rejection(
+                'speed', f'speed {n!r} r/min outside 0 .. {self.max_speed_rpm:.0f}'))
+        ref = self._accepted
+        if (ref is not None and stamp_ns - ref[0] <= self.speed_timeout_s * 1e9
+                and abs(n - ref[1]) > self.max_step_rpm):
+            if self._step_candidate is None or abs(n - self._step_candidate) > self.max_step_rpm:
+                self._step_candidate = n
+                return self._reject_speed(stamp_ns, Rejection(
+                    'speed_jump', f'speed jumped {ref[1]:.0f} -> {n:.0f} r/min from one message to the next '
+                                  f'(more than {self.max_step_rpm:.0f}): accepted only when the next speed confirms it'))
+            self.confirmed_step = (ref[1], n)
+        self._step_candidate = None
+        self._accepted = (stamp_ns, n)
+        self._speeds.append((stamp_ns, n, ''))
+        return None
+
+    def _reject_speed(self, stamp_ns: int, rejection: Rejection) -> Rejection:
+        self._speeds.append((stamp_ns, None, rejection.detail))
+        return rejection
+
+    def paired_speed(self, stamp_ns: int) -> tuple[int, float] | Rejection:
+        """(stamp, r/min) of the last speed stamped at or before ``stamp_ns``, if usable."""
+        for t, n, why in reversed(self._speeds):
+            if t <= stamp_ns:
+                if stamp_ns - t > self.speed_timeout_s * 1e9:
+                    return Rejection('stale_speed', f'last speed before the pressure is {(stamp_ns - t) * 1e-9:.2f} s '
+                                                    f'old (speed_timeout_s {self.speed_timeout_s:g} s)')
+                if n is None:
+                    return Rejection('no_speed', f'the speed published before the pressure was rejected ({why})')
+                return t, n
+        return Rejection('no_speed', 'pressure arrived without a speed published before it')
+
+    def pressure(self, stamp_ns: int, decode: Callable[[], tuple[NDArray, Hashable]],
+                 validate: Callable[[float, NDArray], None] | None = None) -> Cycle | Rejection:
+        """Take one pressure message: paired, decoded, validated and not a duplicate -> a Cycle.
+
+        ``decode()`` returns (pressure_bar, layout key) or raises InputError; ``validate(speed,
+        pressure)`` (the solver's) raises InputError for a cycle that cannot be solved.
+        """
+        late = self._in_order('pressure', stamp_ns)
+        if late is not None:
+            return late
+        paired = self.paired_speed(stamp_ns)
+        if isinstance(paired, Rejection):
+            return paired
+        speed_stamp, speed = paired
+        try:
+            pressure, layout = decode()
+            if validate is not None:
+                validate(speed, pressure)
+        except InputError as exc:
+            return Rejection('pressure', str(exc))
+        last = self._last_cycle
+        if last is not None and last[0] == speed_stamp and last[1] == layout and np.array_equal(last[2], pressure):
+            return Rejection('duplicate', f'pressure identical to the last solved cycle and paired with the same '
+                                          f'speed message ({speed:.0f} r/min): not solved twice')
+        self._last_cycle = (speed_stamp, layout, pressure.copy())
+        return Cycle(stamp_ns, speed, speed_stamp, pressure)
