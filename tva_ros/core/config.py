@@ -76,6 +76,29 @@ class Shaft:
 
 
 @dataclass(frozen=True)
+class DamperThermal:
+    """Lumped thermal model of one damper element (``condition.thermal``).
+
+    The element is one body of heat capacity C cooled by forced convection from its faces,
+    h = 7.56 (pi D n / 60)^0.8 W/m^2K (method doc, section 6), times the cooling factor of fins;
+    the film (or rubber) runs ``internal_resistance_K_per_W`` x P above that body. Values and
+    their sources (or the assumptions) are stated in the YAML.
+    """
+    heat_capacity_J_per_K: float
+    cooling_area_m2: float
+    diameter_m: float
+    max_temperature_C: float
+    ambient_temperature_C: float
+    cooling_factor: float = 1.0
+    internal_resistance_K_per_W: float = 0.0
+    initial_temperature_C: float | None = None     # None: the ambient temperature
+
+    @property
+    def start_temperature_C(self) -> float:
+        return self.ambient_temperature_C if self.initial_temperature_C is None else self.initial_temperature_C
+
+
+@dataclass(frozen=True)
 class RubberElement:
     """Rubber ring of a rubber damper: hysteretic stiffness plus its strength data."""
     name: str
@@ -88,6 +111,7 @@ class RubberElement:
     permissible_power_W: float
     outer_radius_m: float | None = None
     thickness_m: float | None = None
+    thermal: DamperThermal | None = None
 
 
 @dataclass(frozen=True)
@@ -118,6 +142,7 @@ class ViscousElement:
     surface_temperature_C: float
     ambient_temperature_C: float
     cooling_factor: float
+    thermal: DamperThermal | None = None
 
 
 Connection = Shaft | RubberElement | ViscousElement
@@ -128,6 +153,33 @@ class Section:
     name: str
     front: str
     rear: str
+
+
+@dataclass(frozen=True)
+class SectionFatigue:
+    """Torque-to-stress factor and fatigue strength of one crankshaft section (``condition.fatigue``)."""
+    section: str
+    section_modulus_m3: float          # polar (torsional) section modulus W_p
+    stress_concentration: float        # fillet stress / nominal stress T / W_p
+    endurance_limit_MPa: float         # fully reversed shear stress amplitude at the knee
+
+    @property
+    def stress_per_torque_Pa_per_Nm(self) -> float:
+        return self.stress_concentration / self.section_modulus_m3
+
+
+@dataclass(frozen=True)
+class Fatigue:
+    """S-N curve and mean-stress correction for the crankshaft sections (``condition.fatigue``).
+
+    tau_a = tau_e (N_knee / N)^(1 / m) above the endurance limit; below it no damage, or the
+    slope ``slope_below_knee`` (Haibach) if given. Goodman: tau_eq = tau_a / (1 - |tau_m| / tau_u).
+    """
+    sn_slope: float
+    knee_cycles: float
+    ultimate_shear_strength_MPa: float
+    sections: tuple[SectionFatigue, ...]
+    slope_below_knee: float | None = None
 
 
 @dataclass(frozen=True)
@@ -160,6 +212,7 @@ class EngineConfig:
     gear_train_station: str | None
     limits: Limits
     variant: str = field(default='custom')
+    fatigue: Fatigue | None = None
 
     @cached_property
     def station_names(self) -> tuple[str, ...]:
@@ -396,7 +449,8 @@ def parse_config(data: Any, source: str = '<config>') -> EngineConfig:
                 r.number(c, 'shear_section_modulus_m3', path, positive=True),
                 r.number(c, 'permissible_power_W', path, positive=True),
                 r.number(c, 'outer_radius_m', path, positive=True, default=None),
-                r.number(c, 'thickness_m', path, positive=True, default=None)))
+                r.number(c, 'thickness_m', path, positive=True, default=None),
+                _thermal(r, c, path, None, None)))
         elif kind == 'viscous':
             sp = f'{path}.silicone'
             sil = r.mapping(r.get(c, 'silicone', path), sp)
@@ -414,6 +468,7 @@ def parse_config(data: Any, source: str = '<config>') -> EngineConfig:
                 r.number(c, 'surface_temperature_C', path),
                 r.number(c, 'ambient_temperature_C', path),
                 r.number(c, 'cooling_factor', path, positive=True))
+            elem = replace(elem, thermal=_thermal(r, c, path, elem.ambient_temperature_C, elem.cooling_factor))
             if elem.film_temperature_C <= -273.15:
                 raise r.fail(f'{path}.film_temperature_C', 'below absolute zero')
             if elem.surface_temperature_C <= elem.ambient_temperature_C:
@@ -472,7 +527,83 @@ def parse_config(data: Any, source: str = '<config>') -> EngineConfig:
         rubber_deformation_pct=r.band(lim, 'rubber_deformation_pct', 'limits') if has_rubber else None,
     )
     return EngineConfig(source, engine, tuple(stations), tuple(conns), ad_c, ad_st, sections, meas,
-                        gear, limits)
+                        gear, limits, fatigue=_fatigue(r, root, sections))
+
+
+_THERMAL_KEYS = ('heat_capacity_J_per_K', 'cooling_area_m2', 'diameter_m', 'max_temperature_C',
+                 'ambient_temperature_C', 'cooling_factor', 'internal_resistance_K_per_W',
+                 'initial_temperature_C')
+
+
+def _thermal(r: _Reader, conn: dict, path: str, ambient_C: float | None,
+             cooling_factor: float | None) -> DamperThermal | None:
+    """The optional ``thermal`` block of a damper element; a viscous element lends its ambient
+    temperature and cooling factor as defaults."""
+    if conn.get('thermal') is None:
+        return None
+    tp = f'{path}.thermal'
+    t = r.mapping(conn['thermal'], tp)
+    unknown = sorted(set(t) - set(_THERMAL_KEYS))
+    if unknown:
+        raise r.fail(f'{tp}.{unknown[0]}', f'unknown key (expected {", ".join(_THERMAL_KEYS)})')
+    ambient = r.number(t, 'ambient_temperature_C', tp, default=ambient_C)
+    if ambient is None:
+        raise r.fail(f'{tp}.ambient_temperature_C', 'missing')
+    out = DamperThermal(
+        heat_capacity_J_per_K=r.number(t, 'heat_capacity_J_per_K', tp, positive=True),
+        cooling_area_m2=r.number(t, 'cooling_area_m2', tp, positive=True),
+        diameter_m=r.number(t, 'diameter_m', tp, positive=True),
+        max_temperature_C=r.number(t, 'max_temperature_C', tp),
+        ambient_temperature_C=ambient,
+        cooling_factor=r.number(t, 'cooling_factor', tp, positive=True,
+                                default=1.0 if cooling_factor is None else cooling_factor),
+        internal_resistance_K_per_W=r.number(t, 'internal_resistance_K_per_W', tp, non_negative=True,
+                                             default=0.0),
+        initial_temperature_C=r.number(t, 'initial_temperature_C', tp, default=None))
+    for key in ('max_temperature_C', 'ambient_temperature_C', 'initial_temperature_C'):
+        v = getattr(out, key)
+        if v is not None and v <= -273.15:
+            raise r.fail(f'{tp}.{key}', f'below absolute zero ({v} C)')
+    if out.max_temperature_C <= out.ambient_temperature_C:
+        raise r.fail(f'{tp}.max_temperature_C', f'must exceed the ambient temperature ({out.ambient_temperature_C} C)')
+    return out
+
+
+_FATIGUE_KEYS = ('sn_slope', 'knee_cycles', 'ultimate_shear_strength_MPa', 'slope_below_knee', 'sections')
+_SECTION_FATIGUE_KEYS = ('section_modulus_m3', 'stress_concentration', 'endurance_limit_MPa')
+
+
+def _fatigue(r: _Reader, root: dict, sections: dict[str, Section]) -> Fatigue | None:
+    """The optional top-level ``fatigue`` block (S-N curve of the crankshaft sections)."""
+    if root.get('fatigue') is None:
+        return None
+    f = r.mapping(root['fatigue'], 'fatigue')
+    unknown = sorted(set(f) - set(_FATIGUE_KEYS))
+    if unknown:
+        raise r.fail(f'fatigue.{unknown[0]}', f'unknown key (expected {", ".join(_FATIGUE_KEYS)})')
+    raw = r.mapping(r.get(f, 'sections', 'fatigue'), 'fatigue.sections')
+    if not raw:
+        raise r.fail('fatigue.sections', 'expected at least one section')
+    out = []
+    for name, sdef in raw.items():
+        sp = f'fatigue.sections.{name}'
+        if name not in sections:
+            raise r.fail(sp, f'unknown section {name!r} (sections: {", ".join(sections)})')
+        sdef = r.mapping(sdef, sp)
+        unknown = sorted(set(sdef) - set(_SECTION_FATIGUE_KEYS))
+        if unknown:
+            raise r.fail(f'{sp}.{unknown[0]}', f'unknown key (expected {", ".join(_SECTION_FATIGUE_KEYS)})')
+        out.append(SectionFatigue(name, *(r.number(sdef, k, sp, positive=True) for k in _SECTION_FATIGUE_KEYS)))
+    fat = Fatigue(sn_slope=r.number(f, 'sn_slope', 'fatigue', positive=True),
+                  knee_cycles=r.number(f, 'knee_cycles', 'fatigue', positive=True),
+                  ultimate_shear_strength_MPa=r.number(f, 'ultimate_shear_strength_MPa', 'fatigue', positive=True),
+                  sections=tuple(out),
+                  slope_below_knee=r.number(f, 'slope_below_knee', 'fatigue', positive=True, default=None))
+    for s in out:
+        if s.endurance_limit_MPa >= fat.ultimate_shear_strength_MPa:
+            raise r.fail(f'fatigue.sections.{s.section}.endurance_limit_MPa',
+                         f'must be below ultimate_shear_strength_MPa ({fat.ultimate_shear_strength_MPa})')
+    return fat
 
 
 def _check_connected(names: list[str], conns: list[Connection], r: _Reader) -> None:

@@ -53,3 +53,20 @@ limits:
   front_end_torque_Nm: {warn: 1810.8, error: 2012.0}
   rear_end_torque_Nm: {warn: 4871.7, error: 5413.0}
   order_amplitude_deg: {warn: 0.20, error: 0.25}
+fatigue:
+  # Crankshaft fatigue (tva_ros.condition.fatigue). ASSUMPTIONS, not published by the paper:
+  # nominal shear stress T / W_p with W_p = pi d^3 / 16 of an assumed solid journal, front
+  # nose d = 62 mm, rear journal d = 85 mm; fillet stress = stress_concentration x nominal
+  # (1.6, a typical torsional fillet factor: the fillet geometry is not published). Endurance
+  # limit: IACS UR M53 journal-fillet fatigue strength sigma_DW = K (0.42 sB + 39.3)
+  # [0.264 + 1.073 D^-0.2 + (785 - sB) / 4900 + 196 / sB sqrt(1 / R_G)] for sB = 800 MPa,
+  # K = 1.05 (die-forged), R_G = 4 mm, in pure torsion tau_DW = sigma_DW / sqrt(3)
+  # (UR M53's equivalent stress). S-N slope 5 (shear S-N curves of EN 1993-1-9) to the knee at
+  # 1e7 cycles, Haibach slope 2 x 5 - 1 = 9 below it; Goodman with tau_u = sB / sqrt(3).
+  sn_slope: 5.0
+  knee_cycles: 1.0e+7
+  slope_below_knee: 9.0
+  ultimate_shear_strength_MPa: 461.9
+  sections:
+    front_end: {section_modulus_m3: 4.680e-5, stress_concentration: 1.6, endurance_limit_MPa: 194.2}
+    rear_end: {section_modulus_m3: 1.2058e-4, stress_concentration: 1.6, endurance_limit_MPa: 187.6}

@@ -44,6 +44,17 @@ connections:
     # outer rubber radius and thickness are not published; typical values, assumed
     outer_radius_m: 0.115
     thickness_m: 0.010
+    # Lumped thermal model (tva_ros.condition.thermal): NBR limit 120 C (the paper). ASSUMPTIONS:
+    # steel ring between radii 0.115 and 0.150 m (6.9 kg from its inertia, 460 J/kgK), cooled
+    # faces and rim 0.096 m^2, ambient 51 C as for the viscous damper; the rubber runs above
+    # the ring so that 250 W at 2200 r/min gives 120 C (the paper's thermal FE result).
+    thermal:
+      heat_capacity_J_per_K: 3200.0
+      cooling_area_m2: 0.096
+      diameter_m: 0.30
+      max_temperature_C: 120.0
+      ambient_temperature_C: 51.0
+      internal_resistance_K_per_W: 0.195
   - type: rubber
     name: ring2
     from: pulley
@@ -55,6 +66,14 @@ connections:
     permissible_power_W: 250.0
     outer_radius_m: 0.095
     thickness_m: 0.008
+    # as ring 1: ring between radii 0.095 and 0.120 m (2.3 kg), 0.056 m^2 cooled
+    thermal:
+      heat_capacity_J_per_K: 1070.0
+      cooling_area_m2: 0.056
+      diameter_m: 0.24
+      max_temperature_C: 120.0
+      ambient_temperature_C: 51.0
+      internal_resistance_K_per_W: 0.110
   - {type: shaft, from: pulley, to: gear_train, stiffness_Nm_per_rad: 1106000.0, loss_factor: 0.035}
   - {type: shaft, from: gear_train, to: crank1, stiffness_Nm_per_rad: 1631000.0, loss_factor: 0.035}
   - {type: shaft, from: crank1, to: crank2, stiffness_Nm_per_rad: 1253000.0, loss_factor: 0.035}
@@ -81,3 +100,20 @@ limits:
   damper_power_W: {warn_fraction: 0.9}   # of each ring's permissible power
   rubber_shear_stress_MPa: {warn: 0.3, error: 0.4}
   rubber_deformation_pct: {warn: 15.0, error: 20.0}
+fatigue:
+  # Crankshaft fatigue (tva_ros.condition.fatigue). ASSUMPTIONS, not published by the paper:
+  # nominal shear stress T / W_p with W_p = pi d^3 / 16 of an assumed solid journal, front
+  # nose d = 62 mm, rear journal d = 85 mm; fillet stress = stress_concentration x nominal
+  # (1.6, a typical torsional fillet factor: the fillet geometry is not published). Endurance
+  # limit: IACS UR M53 journal-fillet fatigue strength sigma_DW = K (0.42 sB + 39.3)
+  # [0.264 + 1.073 D^-0.2 + (785 - sB) / 4900 + 196 / sB sqrt(1 / R_G)] for sB = 800 MPa,
+  # K = 1.05 (die-forged), R_G = 4 mm, in pure torsion tau_DW = sigma_DW / sqrt(3)
+  # (UR M53's equivalent stress). S-N slope 5 (shear S-N curves of EN 1993-1-9) to the knee at
+  # 1e7 cycles, Haibach slope 2 x 5 - 1 = 9 below it; Goodman with tau_u = sB / sqrt(3).
+  sn_slope: 5.0
+  knee_cycles: 1.0e+7
+  slope_below_knee: 9.0
+  ultimate_shear_strength_MPa: 461.9
+  sections:
+    front_end: {section_modulus_m3: 4.680e-5, stress_concentration: 1.6, endurance_limit_MPa: 194.2}
+    rear_end: {section_modulus_m3: 1.2058e-4, stress_concentration: 1.6, endurance_limit_MPa: 187.6}

@@ -45,6 +45,18 @@ connections:
     surface_temperature_C: 100.0
     ambient_temperature_C: 51.0
     cooling_factor: 1.23   # cooling fins: 23 % above a plain damper (the paper)
+    # Lumped thermal model (tva_ros.condition.thermal); ambient 51 C and the fin factor 1.23
+    # above. Film limit 115 C (the paper). ASSUMPTIONS: diameter from the reference area taken
+    # as the two faces, A_d = 2 pi D^2 / 4; cooling area = A_d; heat capacity of about 20 kg of
+    # steel (ring 12 kg from its inertia 0.152 kg m^2 between radii 0.085 and 0.135 m, housing
+    # 8 kg) at 460 J/kgK plus 0.3 kg of silicone at 1500 J/kgK; the film runs 15 K above the
+    # housing at 950 W (the paper's 115 C film over 100 C surface at about the Iwamoto limit).
+    thermal:
+      heat_capacity_J_per_K: 9650.0
+      cooling_area_m2: 0.1396
+      diameter_m: 0.298
+      max_temperature_C: 115.0
+      internal_resistance_K_per_W: 0.016
   - {type: shaft, from: pulley, to: gear_train, stiffness_Nm_per_rad: 1106000.0, loss_factor: 0.035}
   - {type: shaft, from: gear_train, to: crank1, stiffness_Nm_per_rad: 1631000.0, loss_factor: 0.035}
   - {type: shaft, from: crank1, to: crank2, stiffness_Nm_per_rad: 1253000.0, loss_factor: 0.035}
@@ -69,3 +81,20 @@ limits:
   rear_end_torque_Nm: {warn: 4871.7, error: 5413.0}
   order_amplitude_deg: {warn: 0.20, error: 0.25}
   damper_power_W: {warn_fraction: 0.9}   # of the permissible power (Iwamoto)
+fatigue:
+  # Crankshaft fatigue (tva_ros.condition.fatigue). ASSUMPTIONS, not published by the paper:
+  # nominal shear stress T / W_p with W_p = pi d^3 / 16 of an assumed solid journal, front
+  # nose d = 62 mm, rear journal d = 85 mm; fillet stress = stress_concentration x nominal
+  # (1.6, a typical torsional fillet factor: the fillet geometry is not published). Endurance
+  # limit: IACS UR M53 journal-fillet fatigue strength sigma_DW = K (0.42 sB + 39.3)
+  # [0.264 + 1.073 D^-0.2 + (785 - sB) / 4900 + 196 / sB sqrt(1 / R_G)] for sB = 800 MPa,
+  # K = 1.05 (die-forged), R_G = 4 mm, in pure torsion tau_DW = sigma_DW / sqrt(3)
+  # (UR M53's equivalent stress). S-N slope 5 (shear S-N curves of EN 1993-1-9) to the knee at
+  # 1e7 cycles, Haibach slope 2 x 5 - 1 = 9 below it; Goodman with tau_u = sB / sqrt(3).
+  sn_slope: 5.0
+  knee_cycles: 1.0e+7
+  slope_below_knee: 9.0
+  ultimate_shear_strength_MPa: 461.9
+  sections:
+    front_end: {section_modulus_m3: 4.680e-5, stress_concentration: 1.6, endurance_limit_MPa: 194.2}
+    rear_end: {section_modulus_m3: 1.2058e-4, stress_concentration: 1.6, endurance_limit_MPa: 187.6}

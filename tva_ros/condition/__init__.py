@@ -1,0 +1,2 @@
+"""Condition monitoring (no ROS): misfire and imbalance, damper temperature, crankshaft fatigue,
+the safe operating envelope and the damper-health verdict. Pure numerics on top of ``core``."""
