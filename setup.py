@@ -19,7 +19,7 @@ setup(
         # pip install puts no generic names (source, solver, ...) on the user's PATH
         ('lib/' + PACKAGE, sorted(glob('executables/*'))),
     ],
-    install_requires=['setuptools', 'numpy', 'scipy', 'PyYAML'],
+    install_requires=['setuptools', 'numpy', 'scipy', 'PyYAML', 'fatpack'],
     zip_safe=False,
     maintainer='tva_ros developers',
     maintainer_email='tva_ros@example.org',
