@@ -166,3 +166,20 @@ def test_fatigue_bad_input():
     data['fatigue']['sn_slop'] = 5.0
     with pytest.raises(ConfigError, match=r'fatigue\.sn_slop: unknown key'):
         parse_config(data, 'x.yaml')
+
+
+def test_residue_cap_keeps_memory_bounded_on_a_diverging_history():
+    """A run-up's history diverges (each peak above the last): the residue grows with it. Capped,
+    its oldest part is counted as half cycles early: the same damage as counting it at the end."""
+    curve = SNCurve(100.0, 5.0, 1e7, 1e4, 9.0)
+    k = np.arange(20_000)
+    y = (50.0 + 100.0 * k / k.size) * np.where(k % 2, 1.0, -1.0) + 0.3 * np.sin(k)
+    runs = {}
+    for cap in (100_000, 200):
+        c = RainflowCounter(curve, max_residue=cap)
+        for part in np.array_split(y, 50):
+            c.add(part)
+        runs[cap] = c
+    assert runs[100_000].residue.size > 4000 and runs[200].residue.size <= 200
+    assert runs[200].total_damage == pytest.approx(runs[100_000].total_damage, rel=1e-9)
+    assert runs[200].total_damage > 0.0

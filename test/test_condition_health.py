@@ -37,7 +37,8 @@ def test_rubber_ring_stiffness_both_ways_and_loss_factor():
     assert cond['ring2', 'stiffness'].level == Level.ERROR           # softened by 35 %
     assert cond['ring1', 'loss_factor'].level == Level.OK
     assert cond['ring2', 'loss_factor'].level == Level.WARN
-    assert cond['ring2', 'stiffness'].text.startswith('rubber ring ring2 stiffness at 65 % of the configuration: overhaul')
+    assert cond['ring2', 'stiffness'].text.startswith(
+        'rubber ring ring2 stiffness at 65 % of the configuration: overhaul')
     assert worst(list(cond.values())) is cond['ring2', 'stiffness']
     assert worst([]) is None
 

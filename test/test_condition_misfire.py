@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 
 from tva_ros.condition.misfire import (EVENT_COLUMNS, MisfireDetector, MisfireInputError, MisfireSettings,
-                                       compare_cylinders, cylinder_volume_m3, default_order_mask,
+                                       cylinder_volume_m3, default_order_mask,
                                        identify_misfire, imep_bar, order_signatures)
 from tva_ros.core.config import load_config
 from tva_ros.core.excitation import ORDERS

@@ -130,7 +130,8 @@ def test_feedback_dwell_at_resonance_heats_the_film_and_lowers_the_power():
 def test_damper_temperature_state_and_limit_utilisation():
     state = DamperTemperature(VISCOUS)
     assert state.body_C == {FILM.name: 51.0}
-    res = Solver(VISCOUS).solve(2200.0, SyntheticPressure(VISCOUS.engine).traces_bar(2200.0, 1.0, 360)[None].repeat(6, 0))
+    trace = SyntheticPressure(VISCOUS.engine).traces_bar(2200.0, 1.0, 360)
+    res = Solver(VISCOUS).solve(2200.0, np.repeat(trace[None], 6, axis=0))
     film = state.update(1.0e6, res)[FILM.name]
     power = res.damper_power_W[FILM.name][0]
     assert film == pytest.approx(float(MODEL.steady_temperature_C(power, 2200.0)) + 0.016 * power, rel=1e-9)

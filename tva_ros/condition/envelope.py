@@ -17,8 +17,10 @@ speed the safe load is the last grid load before the first failing one (the mono
 zero load up), then refined by bisection between that pair, all speeds of an iteration in one
 batch, to ``tolerance``. The result passes by construction; a failing island narrower than the
 grid step above a passing grid load would be missed (the test checks against a grid four times
-finer). Loads are clipped at ``max_load``; at zero load the gas torque of the motored-like cycle
-and the inertia torque remain, so a speed can fail at any load.
+finer). Cost: about speeds x (grid loads + 5) cycle solves; for the advice on a barred range,
+pass only the speeds of that range. Loads are clipped at ``max_load``. At zero load the
+inertia torque remains (with the pressure model also the compression and the fuel that drives
+the gear train), so a speed near a resonance can fail at any load.
 """
 from __future__ import annotations
 
@@ -33,7 +35,7 @@ from tva_ros.core.limits import Level
 from tva_ros.core.pipeline import Results, Solver
 from tva_ros.core.pressure import PressureModel
 
-CHUNK_CYCLES = 512          # cycles per solve (bounds the memory of a 6-row pressure batch)
+CHUNK_CYCLES = 256          # cycles per solve (bounds the memory of a 6-row pressure batch)
 
 
 class EnvelopeInputError(ValueError):

@@ -20,7 +20,12 @@
   largest damage (or, without damage, the smallest safety factor); safety factor = tau_e / max
   tau_eq of the counted cycles.
 - Kept per section (bounded): the damage, the cycle count, the largest equivalent amplitude and
-  a histogram of the equivalent amplitudes (``HISTOGRAM_EDGES`` x tau_e).
+  a histogram of the equivalent amplitudes (``HISTOGRAM_EDGES`` x tau_e), the residue and the
+  reversals not yet counted. The library reprocesses the residue with every batch, and the
+  residue of a diverging history (a run-up: every cycle's peak above the last) grows with it,
+  so the monitor counts in batches of ``flush_reversals`` (a report counts what is pending) and
+  caps the residue at ``max_residue`` reversals: beyond it the oldest part is counted as half
+  cycles, as if the run ended there (an approximation only for runs that long).
 
 Assumptions: the torsional stress alone (the bending from the gas force, which UR M53 combines
 with it, is not in a torsional model); the synthesised steady-state torque of each cycle is
@@ -31,6 +36,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from functools import lru_cache
 
 import fatpack
 import numpy as np
@@ -49,6 +55,7 @@ class FatigueInputError(ValueError):
 
 # --------------------------------------------------------------------------- load history
 
+@lru_cache(maxsize=8)
 def _synthesis_matrix(n_points: int) -> NDArray:
     phi = np.linspace(0.0, 4.0 * np.pi, n_points, endpoint=False)
     return np.concatenate([np.cos(np.outer(ORDERS, phi)), -np.sin(np.outer(ORDERS, phi))])
@@ -139,6 +146,7 @@ class RainflowCounter:
     """Streaming rainflow count and Miner damage of one stress history (bounded memory)."""
     curve: SNCurve
     keep_cycles: bool = False                  # keep every counted cycle (tests, small runs)
+    max_residue: int = 20_000                  # reversals; the oldest beyond are counted as halves
     damage: float = 0.0                        # closed cycles only; see ``total_damage``
     cycles: float = 0.0
     max_equivalent_Pa: float = 0.0
@@ -155,6 +163,11 @@ class RainflowCounter:
         closed, self.residue = fatpack.find_rainflow_cycles(seq)
         if len(closed):
             self._count(np.abs(closed[:, 1] - closed[:, 0]), 0.5 * (closed[:, 0] + closed[:, 1]), 1.0)
+        if self.residue.size > self.max_residue:
+            cut = self.residue.size - self.max_residue // 2
+            old = self.residue[:cut + 1]
+            self._count(np.abs(np.diff(old)), 0.5 * (old[1:] + old[:-1]), 0.5)
+            self.residue = self.residue[cut:]
 
     def _count(self, rng: NDArray, mean: NDArray, count: float) -> None:
         amp = 0.5 * rng
@@ -224,14 +237,18 @@ class FatigueReport:
 class FatigueMonitor:
     """Cumulative fatigue of every configured section over a run, cycle batch by cycle batch."""
 
-    def __init__(self, config: EngineConfig, n_points: int = 360, keep_cycles: bool = False):
+    def __init__(self, config: EngineConfig, n_points: int = 360, keep_cycles: bool = False,
+                 flush_reversals: int = 2048, max_residue: int = 20_000):
         if config.fatigue is None:
             raise FatigueInputError(f'{config.source}: no fatigue block in the configuration')
         self.config = config
         self.n_points = n_points
+        self.flush_reversals = flush_reversals
         self.sections = {s.section: s for s in config.fatigue.sections}
-        self.counters = {name: RainflowCounter(SNCurve.of(config.fatigue, s), keep_cycles)
+        self.counters = {name: RainflowCounter(SNCurve.of(config.fatigue, s), keep_cycles, max_residue)
                          for name, s in self.sections.items()}
+        self._pending: dict[str, list[NDArray]] = {name: [] for name in self.sections}
+        self._pending_size = dict.fromkeys(self.sections, 0)
         self.engine_cycles = 0
 
     def add_cycles(self, section: str, phasors_Nm: ArrayLike, mean_Nm: ArrayLike) -> None:
@@ -239,7 +256,16 @@ class FatigueMonitor:
         if section not in self.counters:
             raise FatigueInputError(f'no fatigue data for section {section!r} (have {", ".join(self.counters)})')
         hist = torque_history(phasors_Nm, mean_Nm, self.n_points)
-        self.counters[section].add(cycle_extrema(hist) * self.sections[section].stress_per_torque_Pa_per_Nm)
+        ext = cycle_extrema(hist) * self.sections[section].stress_per_torque_Pa_per_Nm
+        self._pending[section].append(ext)
+        self._pending_size[section] += ext.size
+        if self._pending_size[section] >= self.flush_reversals:
+            self._flush(section)
+
+    def _flush(self, section: str) -> None:
+        if self._pending[section]:
+            self.counters[section].add(np.concatenate(self._pending[section]))
+            self._pending[section], self._pending_size[section] = [], 0
 
     def update(self, results: Results) -> None:
         """Feed every cycle of solved results, all sections."""
@@ -251,6 +277,7 @@ class FatigueMonitor:
     def report(self) -> FatigueReport:
         out = {}
         for name, c in self.counters.items():
+            self._flush(name)
             sf = c.safety_factor
             out[name] = SectionDamage(name, c.total_damage, c.cycles + 0.5 * max(c.residue.size - 1, 0),
                                       c.curve.endurance_Pa / sf / 1e6 if sf != math.inf else 0.0, sf)

@@ -89,7 +89,7 @@ def _judge(element: str, quantity: str, value: float, std: float, t: HealthThres
                              else (t.loss_factor_service, t.loss_factor_overhaul))
         level = Level.ERROR if value < overhaul else Level.WARN if value < service else Level.OK
         edges = [service, overhaul]
-        what, ref = ((f'damper viscosity', 'new') if quantity == 'viscosity'
+        what, ref = (('damper viscosity', 'new') if quantity == 'viscosity'
                      else (f'rubber ring {element} loss factor', 'the configuration'))
     certain = not any(lo < e < hi for e in edges)
     text = (f'{what} at {100 * value:.0f} % of {ref}: {VERDICT[level]} '

@@ -43,6 +43,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -70,6 +71,7 @@ def cylinder_volume_m3(engine: Engine, alpha_rad: ArrayLike, compression_ratio: 
     return vd / (compression_ratio - 1.0) + engine.piston_area_m2 * x
 
 
+@lru_cache(maxsize=16)
 def imep_weights(engine: Engine, n_samples: int) -> tuple[NDArray, NDArray]:
     """(net, gross) weights w (N,) with IMEP (bar) = p (bar) @ w on the topic grid.
 
@@ -82,7 +84,15 @@ def imep_weights(engine: Engine, n_samples: int) -> tuple[NDArray, NDArray]:
     v = cylinder_volume_m3(engine, np.radians(deg))
     net = (np.roll(v, -1) - np.roll(v, 1)) / (2.0 * engine.piston_area_m2 * engine.stroke_m)
     strokes = (deg < 180.0) | (deg >= 540.0)          # compression (-180 .. 0) and expansion (0 .. 180)
-    return net, np.where(strokes, net, 0.0)
+    gross = np.where(strokes, net, 0.0)
+    net.flags.writeable = gross.flags.writeable = False    # cached: shared by every call
+    return net, gross
+
+
+@lru_cache(maxsize=8)
+def _others(n_cyl: int) -> NDArray:
+    """Row i: the indices of every cylinder but i."""
+    return np.array([[j for j in range(n_cyl) if j != i] for i in range(n_cyl)])
 
 
 def imep_bar(pressure_bar: ArrayLike, engine: Engine, gross: bool = False) -> NDArray:
@@ -163,8 +173,9 @@ def compare_cylinders(pressure_bar: ArrayLike, engine: Engine,
         raise MisfireInputError('pressure is not finite (NaN or inf)')
     net_w, gross_w = imep_weights(engine, p.shape[-1])
     net, gross = p @ net_w, p @ gross_w                                   # (S, n_cyl)
-    others = np.array([[j for j in range(n_cyl) if j != i] for i in range(n_cyl)])
-    ref = np.median(gross[:, others], axis=-1)                            # (S, n_cyl)
+    rest = np.sort(gross[:, _others(n_cyl)], axis=-1)                    # (S, n_cyl, n_cyl - 1)
+    mid = (n_cyl - 2) // 2
+    ref = rest[..., mid] if n_cyl % 2 == 0 else 0.5 * (rest[..., mid] + rest[..., mid + 1])  # median
     evaluated = (ref >= settings.min_reference_imep_bar).all(axis=1)
     misfire = (gross < settings.misfire_fraction * ref) & evaluated[:, None]
     return CylinderImep(net, gross, ref, evaluated, misfire)
@@ -187,6 +198,7 @@ class MisfireDetector:
         self.imbalanced = np.zeros(n, dtype=bool)
         self.last: CylinderImep | None = None
         self._window = np.zeros((s.window_cycles, n), dtype=np.int32)      # ring buffer of misfires
+        self._window_count = np.zeros(n, dtype=np.int64)                   # its column sums
         self._rel = np.zeros((s.imbalance_cycles, n))                      # last relative IMEPs
         self._rel_ok = np.zeros((s.imbalance_cycles, n), dtype=bool)
         self._loss = np.full(n, np.nan)                                    # averaged IMEP loss
@@ -196,7 +208,7 @@ class MisfireDetector:
     def rate_per_1000(self) -> NDArray:
         """Misfire events per 1000 cycles over the last ``window_cycles`` cycles, per cylinder."""
         seen = min(self.cycles, self.settings.window_cycles)
-        return self._window.sum(axis=0) * (1000.0 / seen) if seen else np.zeros(self.engine.cylinders)
+        return self._window_count * (1000.0 / seen) if seen else np.zeros(self.engine.cylinders)
 
     @property
     def imbalance_loss(self) -> NDArray:
@@ -230,12 +242,15 @@ class MisfireDetector:
         self.last = cmp
         s, n_cyl = self.settings, self.engine.cylinders
         rel = cmp.relative
-        # misfire rate over the window: running sums over the buffer history and the batch
-        hist = np.roll(self._window, -(self.cycles % s.window_cycles), axis=0)  # oldest first
-        mis = cmp.misfire.astype(np.int32)
-        csum = np.cumsum(np.concatenate([hist, mis]), axis=0)
+        # misfire rate over the window: the running count plus what enters less what leaves;
+        # cycle c is kept at row c % w, so cycle c + i - w leaves as cycle c + i enters
         w = s.window_cycles
-        in_window = csum[w:] - csum[:-w] if size else csum[:0]
+        mis = cmp.misfire.astype(np.int32)
+        rows = (self.cycles + np.arange(min(size, w))) % w
+        leaving = self._window[rows]
+        if size > w:
+            leaving = np.concatenate([leaving, mis[:size - w]])
+        in_window = self._window_count + np.cumsum(mis - leaving, axis=0)
         seen = np.minimum(self.cycles + np.arange(1, size + 1), w)
         rate = in_window * (1000.0 / seen[:, None])                               # (S, n_cyl)
         # imbalance: moving mean of the relative gross IMEP of firing, non-misfire cycles
@@ -258,8 +273,10 @@ class MisfireDetector:
         prev = np.concatenate([self.imbalanced[None, :], state[:-1]])
         events = self._events(t, n, cmp, rate, loss, state, prev)
         # carry the state over
-        keep = np.concatenate([hist, mis])[-w:]
-        self._window = np.roll(keep, (self.cycles + size) % w, axis=0)
+        last = np.arange(max(size - w, 0), size)
+        self._window[(self.cycles + last) % w] = mis[last]
+        if size:
+            self._window_count = in_window[-1].copy()
         self._rel, self._rel_ok = vals[-m:], cnt[-m:].astype(bool)
         if size:
             self._loss = loss[-1]

@@ -78,11 +78,13 @@ class ThermalModel:
     def steady_temperature_C(self, power_W: ArrayLike, speed_rpm: ArrayLike) -> NDArray:
         """Body temperature where the convection carries the power away."""
         with np.errstate(divide='ignore'):
-            return self.params.ambient_temperature_C + np.asarray(power_W, dtype=float) / self.conductance_W_per_K(speed_rpm)
+            rise = np.asarray(power_W, dtype=float) / self.conductance_W_per_K(speed_rpm)
+        return self.params.ambient_temperature_C + rise
 
     def film_temperature_C(self, body_C: ArrayLike, power_W: ArrayLike) -> NDArray:
         """Film (or rubber) temperature: the body plus the internal conduction drop."""
-        return np.asarray(body_C, dtype=float) + self.params.internal_resistance_K_per_W * np.asarray(power_W, dtype=float)
+        drop = self.params.internal_resistance_K_per_W * np.asarray(power_W, dtype=float)
+        return np.asarray(body_C, dtype=float) + drop
 
     def step(self, body_C: ArrayLike, dt_s: ArrayLike, power_W: ArrayLike, speed_rpm: ArrayLike) -> NDArray:
         """Body temperature after dt with P and n held (exact, any dt >= 0; arrays broadcast)."""
