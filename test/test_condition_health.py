@@ -48,3 +48,15 @@ def test_bad_estimates_are_named():
         assess_damper({'f.viscosity_rel': (-0.1, 0.01)})
     with pytest.raises(HealthInputError, match='std'):
         assess_damper({'f.viscosity_rel': (0.8, float('nan'))})
+
+
+def test_condition_package_is_pure_numerics():
+    """No rclpy, *_msgs or ament behind any condition module (the package rule)."""
+    import subprocess
+    import sys
+    code = ('import sys, tva_ros.condition.misfire, tva_ros.condition.thermal, tva_ros.condition.fatigue, '
+            'tva_ros.condition.envelope, tva_ros.condition.health, tva_ros.condition.bench; '
+            'print(",".join(sorted(m for m in sys.modules if m.startswith(("rclpy", "ament")) '
+            'or m.endswith("_msgs"))))')
+    out = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == ''

@@ -4,7 +4,7 @@ import pytest
 
 from tva_ros.condition.misfire import (EVENT_COLUMNS, MisfireDetector, MisfireInputError, MisfireSettings,
                                        cylinder_volume_m3, default_order_mask,
-                                       identify_misfire, imep_bar, order_signatures)
+                                       identify_misfire, imep_bar, order_signatures, phasors_from_deg)
 from tva_ros.core.config import load_config
 from tva_ros.core.excitation import ORDERS
 from tva_ros.core.pipeline import Solver
@@ -200,7 +200,10 @@ def model_and_signatures(request):
 
 
 def _phasors(cfg, solver, p):
-    return solver.solve(SPEEDS, p).theta[..., cfg.index(cfg.measurement_station)]
+    """The phasors at the measurement station as the topics carry them (deg), back to rad."""
+    res = solver.solve(SPEEDS, p)
+    j = cfg.index(cfg.measurement_station)
+    return phasors_from_deg(res.amplitude_deg[..., j], res.phase_deg[..., j])
 
 
 def test_order_mask_is_the_non_major_low_orders():

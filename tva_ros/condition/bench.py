@@ -33,7 +33,7 @@ def _time(fn: Callable[[], object], repeats: int = 5) -> tuple[float, float, flo
 def _row(what: str, seconds: tuple[float, float, float], per: int = 1, unit: str = 'us') -> None:
     scale = {'us': 1e6, 'ms': 1e3}[unit] / per
     med, lo, hi = (s * scale for s in seconds)
-    print(f'{what:<58} {med:>9.1f} {unit}   ({lo:.1f} .. {hi:.1f})')
+    print(f'{what:<66} {med:>9.2f} {unit}   ({lo:.2f} .. {hi:.2f})')
 
 
 def main() -> None:
@@ -53,8 +53,8 @@ def main() -> None:
         for i in range(200):
             det.update(t[i], speeds[i], p[i])
     _row('misfire detector, one cycle per call, per cycle', _time(live_misfire), 200)
-    _row('misfire detector, 1000 cycles per call, per cycle', _time(lambda: MisfireDetector(engine).update(t, speeds, p)),
-         1000)
+    _row('misfire detector, 1000 cycles per call, per cycle',
+         _time(lambda: MisfireDetector(engine).update(t, speeds, p)), 1000)
     motored = motored_traces_bar(engine, speeds[:1], 1.0, 360)
     _row('order signatures at one speed (7 solves in one batch)',
          _time(lambda: order_signatures(solver, speeds[:1], base[:1], motored)))
@@ -69,7 +69,8 @@ def main() -> None:
         for r in cycles:
             mon.update(r)
     _row('fatigue, one cycle per call (2 sections), per cycle', _time(live_fatigue), 200)
-    _row('fatigue, 1000 cycles per call (2 sections), per cycle', _time(lambda: FatigueMonitor(rubber).update(res)), 1000)
+    _row('fatigue, 1000 cycles per call (2 sections), per cycle',
+         _time(lambda: FatigueMonitor(rubber).update(res)), 1000)
     thermal = ThermalModel(rubber.rubber_elements[0].thermal)
     _row('thermal step, one call', _time(lambda: thermal.step(60.0, 0.1, 300.0, 2000.0)))
     _row('thermal simulate, 10 000 steps in one call, per step',

@@ -313,6 +313,13 @@ class MisfireDetector:
 
 # --------------------------------------------------------------------------- from the orders
 
+def phasors_from_deg(amplitude_deg: ArrayLike, phase_deg: ArrayLike) -> NDArray:
+    """Complex phasors (rad) from the topic layout (``/tva/order_amplitude``, ``/tva/order_phase``:
+    theta(phi) = sum A cos(k phi + phase)), the convention of ``Results.theta``."""
+    phase = np.radians(np.asarray(phase_deg, dtype=float))
+    return np.radians(np.asarray(amplitude_deg, dtype=float)) * np.exp(1j * phase)
+
+
 def default_order_mask(cylinders: int, max_order: float = 4.5) -> NDArray:
     """The low orders where a healthy in-line engine's cylinders cancel: k <= max_order, k not a
     multiple of cylinders / 2 (the major orders 3, 6 ... of a six)."""
