@@ -95,12 +95,14 @@ def test_shipped_viscous_damper_is_consistent_with_the_iwamoto_limit():
 
 def test_damper_temperature_of_the_rubber_rings_follows_its_calibration():
     """Each ring's rubber reaches its 120 C limit at 250 W and 2200 r/min (how the shipped
-    internal resistance was set), with no feedback on the rubber."""
+    cooling factor was set: the paper's thermal FE result), with no feedback on the rubber; the time
+    constants come out at 5 and 15 minutes."""
     rubber = load_config('rubber')
     for elem in rubber.rubber_elements:
         m = ThermalModel(elem.thermal)
         body = m.steady_temperature_C(250.0, 2200.0)
         assert float(m.film_temperature_C(body, 250.0)) == pytest.approx(120.0, abs=0.2)
+        assert 200.0 < float(m.time_constant_s(2200.0)) < 1200.0
 
 
 def test_feedback_dwell_at_resonance_heats_the_film_and_lowers_the_power():

@@ -45,16 +45,17 @@ connections:
     outer_radius_m: 0.115
     thickness_m: 0.010
     # Lumped thermal model (tva_ros.condition.thermal): NBR limit 120 C (the paper). ASSUMPTIONS:
-    # steel ring between radii 0.115 and 0.150 m (6.9 kg from its inertia, 460 J/kgK), cooled
-    # faces and rim 0.096 m^2, ambient 51 C as for the viscous damper; the rubber runs above
-    # the ring so that 250 W at 2200 r/min gives 120 C (the paper's thermal FE result).
+    # one body, rubber and steel ring (ring between radii 0.115 and 0.150 m, 6.9 kg from its
+    # inertia, 460 J/kgK), cooled faces and rim 0.096 m^2, ambient 51 C as for the viscous
+    # damper. The conduction from the rubber to the cooled faces is folded into the cooling
+    # factor, set so that 250 W at 2200 r/min gives 120 C (the paper's thermal FE result).
     thermal:
       heat_capacity_J_per_K: 3200.0
       cooling_area_m2: 0.096
       diameter_m: 0.30
       max_temperature_C: 120.0
       ambient_temperature_C: 51.0
-      internal_resistance_K_per_W: 0.195
+      cooling_factor: 0.2934
   - type: rubber
     name: ring2
     from: pulley
@@ -73,7 +74,7 @@ connections:
       diameter_m: 0.24
       max_temperature_C: 120.0
       ambient_temperature_C: 51.0
-      internal_resistance_K_per_W: 0.110
+      cooling_factor: 0.6013
   - {type: shaft, from: pulley, to: gear_train, stiffness_Nm_per_rad: 1106000.0, loss_factor: 0.035}
   - {type: shaft, from: gear_train, to: crank1, stiffness_Nm_per_rad: 1631000.0, loss_factor: 0.035}
   - {type: shaft, from: crank1, to: crank2, stiffness_Nm_per_rad: 1253000.0, loss_factor: 0.035}
