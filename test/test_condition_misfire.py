@@ -9,8 +9,10 @@ from tva_ros.core.config import load_config
 from tva_ros.core.excitation import ORDERS
 from tva_ros.core.pipeline import Solver
 from tva_ros.core.pressure import DigitisedPressure, SyntheticPressure
-from tva_ros.sim.schedule import (CycleClock, CyclePressure, Perturbation, Ramp, Schedule, Steady,
-                                  motored_traces_bar)
+from tva_ros.sim.clock import CycleClock
+from tva_ros.sim.cycle_pressure import CyclePressure
+from tva_ros.sim.perturbations import Perturbation, motored_traces_bar
+from tva_ros.sim.schedule import Ramp, Schedule, Steady
 
 ENGINE = load_config('rubber').engine
 # the perturbations of a realistic source: 2 % fixed spread between cylinders, 3 % cycle-to-cycle

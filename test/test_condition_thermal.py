@@ -8,7 +8,7 @@ from scipy.integrate import solve_ivp
 from tva_ros.condition.thermal import (DamperTemperature, FilmFeedback, ThermalInputError, ThermalModel,
                                        convection_coefficient_W_per_m2K)
 from tva_ros.core.config import DamperThermal, load_config
-from tva_ros.core.loads import permissible_power
+from tva_ros.core.dampers import permissible_power
 from tva_ros.core.pipeline import Solver
 from tva_ros.core.pressure import SyntheticPressure
 

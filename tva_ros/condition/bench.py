@@ -13,12 +13,16 @@ import numpy as np
 
 from tva_ros.condition.envelope import envelope_from_model, envelope_from_pressure
 from tva_ros.condition.fatigue import FatigueMonitor
-from tva_ros.condition.misfire import MisfireDetector, identify_misfire, order_signatures
+from tva_ros.condition.misfire import (
+    MisfireDetector,
+    identify_misfire,
+    order_signatures,
+)
 from tva_ros.condition.thermal import FilmFeedback, ThermalModel
 from tva_ros.core.config import load_config
 from tva_ros.core.pipeline import Solver
 from tva_ros.core.pressure import SyntheticPressure
-from tva_ros.sim.schedule import motored_traces_bar
+from tva_ros.sim.perturbations import motored_traces_bar
 
 
 def _time(fn: Callable[[], object], repeats: int = 5) -> tuple[float, float, float]:

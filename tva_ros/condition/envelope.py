@@ -31,6 +31,7 @@ from typing import Callable
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from tva_ros.core.errors import TvaError
 from tva_ros.core.limits import Level
 from tva_ros.core.pipeline import Results, Solver
 from tva_ros.core.pressure import PressureModel
@@ -38,7 +39,7 @@ from tva_ros.core.pressure import PressureModel
 CHUNK_CYCLES = 256          # cycles per solve (bounds the memory of a 6-row pressure batch)
 
 
-class EnvelopeInputError(ValueError):
+class EnvelopeInputError(TvaError, ValueError):
     """Speeds, loads or a pressure that the envelope cannot be computed for."""
 
 

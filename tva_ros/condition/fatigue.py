@@ -43,13 +43,14 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from tva_ros.core.config import EngineConfig, Fatigue, SectionFatigue
+from tva_ros.core.errors import TvaError
 from tva_ros.core.excitation import ORDERS
 from tva_ros.core.pipeline import Results
 
 HISTOGRAM_EDGES = np.linspace(0.0, 2.0, 41)       # equivalent amplitude / endurance limit
 
 
-class FatigueInputError(ValueError):
+class FatigueInputError(TvaError, ValueError):
     """A load history, section or S-N setting that the fatigue calculation cannot use."""
 
 

@@ -28,12 +28,13 @@ import math
 from dataclasses import dataclass
 from typing import Mapping
 
+from tva_ros.core.errors import TvaError
 from tva_ros.core.limits import Level
 
 VERDICT = {Level.OK: 'ok', Level.WARN: 'service', Level.ERROR: 'overhaul'}
 
 
-class HealthInputError(ValueError):
+class HealthInputError(TvaError, ValueError):
     """An estimate or a threshold that cannot be judged."""
 
 

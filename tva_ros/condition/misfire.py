@@ -49,6 +49,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from tva_ros.core.config import Engine
+from tva_ros.core.errors import TvaError
 from tva_ros.core.excitation import ORDERS
 from tva_ros.core.pipeline import Solver
 from tva_ros.core.pressure import crank_grid_deg
@@ -56,7 +57,7 @@ from tva_ros.core.pressure import crank_grid_deg
 EVENT_COLUMNS = ('time_s', 'speed_rpm', 'kind', 'subject', 'value', 'unit', 'message')
 
 
-class MisfireInputError(ValueError):
+class MisfireInputError(TvaError, ValueError):
     """Pressure traces, phasors or settings that the misfire detection cannot use."""
 
 

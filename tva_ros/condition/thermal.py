@@ -38,7 +38,13 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from tva_ros.core.config import DamperThermal, EngineConfig, RubberElement, ViscousElement
+from tva_ros.core.config import (
+    DamperThermal,
+    EngineConfig,
+    RubberElement,
+    ViscousElement,
+)
+from tva_ros.core.errors import TvaError
 from tva_ros.core.pipeline import Results, Solver
 
 H_COEFFICIENT = 7.56      # W/m^2K per (m/s)^0.8, method doc section 6
@@ -46,7 +52,7 @@ H_EXPONENT = 0.8
 _BLOCK = 600.0            # largest exponent inside one block of the batched recursion
 
 
-class ThermalInputError(ValueError):
+class ThermalInputError(TvaError, ValueError):
     """A thermal step, element or temperature that the model cannot use."""
 
 

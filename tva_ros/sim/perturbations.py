@@ -85,6 +85,11 @@ def motored_model(engine: Engine):
     return SyntheticPressure(engine, replace(SyntheticCycle(), friction_mep_bar=-1.0e4))
 
 
+def motored_traces_bar(engine: Engine, speed_rpm, load=1.0, n_samples: int = 720) -> NDArray:
+    """Motored (compression-only) trace(s), bar abs, on the topic grid: a misfiring cylinder."""
+    return motored_model(engine).traces_bar(speed_rpm, load, n_samples)
+
+
 @dataclass(frozen=True)
 class Perturbation:
     """Settings of the perturbations applied to every cycle (all off by default)."""
