@@ -85,6 +85,10 @@ def test_pip_install_ships_package_data(repo_root: Path, tmp_path: Path) -> None
     if can_build_wheel_offline():
         cmd[4:4] = ['--no-build-isolation', '--no-index']
     run(cmd, tmp_path)
+    # no generic executable names (source, solver, ...) on the PATH of a pip install: only tva*
+    on_path = sorted(p.name for p in (target / 'bin').iterdir())
+    assert on_path and all(name.startswith('tva') for name in on_path), on_path
+    assert {'tva', 'tva-solver', 'tva-source', 'tva-monitor', 'tva-recorder'} <= set(on_path), on_path
     data = target / PACKAGE / 'data' / 'mendes2008'
     csvs = sorted(p.name for p in data.glob('*.csv'))
     assert {'pressure_2200rpm_digitised.csv', 'peak_pressure_vs_speed_digitised.csv'} <= set(
