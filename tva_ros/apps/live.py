@@ -155,13 +155,45 @@ class Observer:
         self.thread.join(timeout=2.0)
 
 
-def status_line(log: RunLog) -> str:
+def terminal_width(default: int = 100) -> int:
+    """Columns of the terminal (``COLUMNS`` if set, else the tty's, else ``default``)."""
+    import shutil
+    return shutil.get_terminal_size((default, 24)).columns
+
+
+def status_line(log: RunLog, width: int | None = None) -> str:
+    """The live line, at most ``width - 1`` characters (default: the terminal's width).
+
+    A line as wide as the terminal wraps on most terminals, and ``\\r`` then rewrites only its
+    last row: the line would scroll and repeat instead of updating in place. Fields are kept by
+    importance (engine time, speed, alarm level, end torques, damper power, largest orders) and
+    the alarm text gets the rest of the width.
+    """
+    width = terminal_width() if width is None else width
+    room = max(20, width - 1)
     v = log.latest
-    orders = ' '.join(f'{k:g}:{a:.3f}' for k, a in log.top_orders) or '-'
-    return (f't={log.engine_s:6.1f}s  n={v.get("speed_rpm", math.nan):6.0f} r/min  orders(deg) {orders:30s} '
-            f'front={v.get("front_end_torque_Nm", math.nan):6.0f} Nm rear={v.get("rear_end_torque_Nm", math.nan):6.0f} Nm '
-            f'damper={v.get("damper_power_W", math.nan):6.0f} W  [{LEVEL_NAMES.get(log.alarm_level, "?")}] '
-            f'{log.alarm_message[:90]}')
+    level = f'[{LEVEL_NAMES.get(log.alarm_level, "?")}]'
+    fields = {   # display order; importance is the order of `keep` below
+        't': f't={log.engine_s:6.1f}s',
+        'n': f'n={v.get("speed_rpm", math.nan):5.0f} r/min',
+        'orders': 'orders(deg) ' + (' '.join(f'{k:g}:{a:.3f}' for k, a in log.top_orders) or '-'),
+        'front': f'front={v.get("front_end_torque_Nm", math.nan):5.0f} Nm',
+        'rear': f'rear={v.get("rear_end_torque_Nm", math.nan):5.0f} Nm',
+        'damper': f'damper={v.get("damper_power_W", math.nan):4.0f} W',
+        'level': level,
+    }
+    keep = ['t', 'n', 'level', 'rear', 'front', 'damper', 'orders']
+    chosen: list[str] = []
+    for name in keep:
+        trial = chosen + [name]
+        if len('  '.join(fields[k] for k in fields if k in trial)) <= room:
+            chosen = trial
+    line = '  '.join(fields[k] for k in fields if k in chosen)
+    message = log.alarm_message
+    rest = room - len(line) - 1
+    if rest >= 8 and message:
+        line += ' ' + (message if len(message) <= rest else message[:rest - 3] + '...')
+    return line[:room]
 
 
 def describe_exit(code: int) -> str:
@@ -235,6 +267,7 @@ def run_live(specs: list[NodeSpec], *, show_line: bool, node_output, duration_s:
     printed_alarms = 0
     last_kind = None
     reported = 0
+    line_open = False        # the live line is on screen without its newline
 
     def report_events() -> None:
         nonlocal reported
@@ -263,16 +296,22 @@ def run_live(specs: list[NodeSpec], *, show_line: bool, node_output, duration_s:
                     last_kind = kind
             printed_alarms = len(log.alarms)
             if tty:
-                print('\r\033[K' + status_line(log)[:220], end='', flush=True)
+                print('\r\033[K' + status_line(log), end='', flush=True)
+                line_open = True
             elif now - last_print >= 1.0:
                 print(status_line(log), flush=True)
                 last_print = now
+        if show_line and tty:       # the final state stays on screen above what follows
+            print('\r\033[K' + status_line(log), flush=True)
+            line_open = False
+        elif show_line:
+            print(status_line(log), flush=True)
         report_events()
         code = sup.stop(stop[0] if stop else signal.SIGINT)
         if report is not None:
             report(('\r\033[K' if tty and show_line else '') + stop_text(sup))
     finally:
-        if tty and show_line:
+        if line_open:
             print()
         observer.close()
         signal.signal(signal.SIGINT, previous)
