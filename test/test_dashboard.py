@@ -321,7 +321,7 @@ def test_latched_topic_resent_to_late_subscriber(bridge, publisher):
 def test_main_process_clean_shutdown(sig):
     path = [str(REPO)] + ([os.environ['PYTHONPATH']] if os.environ.get('PYTHONPATH') else [])
     env = dict(os.environ, PYTHONUNBUFFERED='1', PYTHONPATH=os.pathsep.join(path))
-    proc = subprocess.Popen([sys.executable, '-m', 'tva_ros.apps.dashboard', '--port', '0'], env=env,
+    proc = subprocess.Popen([sys.executable, '-m', 'tva_ros.apps.dashboard', '--port', '0', '--http-port', '0'], env=env,
                             stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
         lines = []
@@ -351,7 +351,7 @@ def test_port_in_use_is_a_clear_error(capsys):
     with socket.socket() as s:
         s.bind(('127.0.0.1', 0))
         s.listen()
-        assert dashboard.main(['--port', str(s.getsockname()[1])]) == 2
+        assert dashboard.main(['--port', str(s.getsockname()[1]), '--no-web']) == 2
     assert 'Address already in use' in capsys.readouterr().err
 
 

@@ -158,8 +158,10 @@ def cmd_launch(args: argparse.Namespace) -> int:
     specs = node_specs(params, record)
     print(f'tva launch: source, solver and monitor with {params}' + (f', recording to {record}' if record else '')
           + ' (Ctrl-C stops)')
-    code, _, sup = run_live(specs, show_line=args.live, node_output=sys.stdout,
-                            on_exit='restart' if args.restart else 'shutdown')
+    from tva_ros.apps.web_dashboard import dashboard_while
+    with dashboard_while(args.dashboard, params):
+        code, _, sup = run_live(specs, show_line=args.live, node_output=sys.stdout,
+                                on_exit='restart' if args.restart else 'shutdown')
     for event in sup.events:
         print(f'node {event.name} exited with code {event.returncode} ({event.action})')
     _report_recording(record)
@@ -175,7 +177,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
     log_path = (record.parent if record else Path(args.out)) / 'demo_nodes.log'
     print(f'tva demo: run-up of the rubber-damper engine through its critical speeds ({params.name})')
     print(f'node output in {log_path}; recording to {record}\n')
-    with open(log_path, 'w') as node_log:
+    from tva_ros.apps.web_dashboard import dashboard_while
+    with open(log_path, 'w') as node_log, dashboard_while(args.dashboard, params):
         code, log, sup = run_live(specs, show_line=True, node_output=node_log)
     print(f'\n{log.cycles} cycles solved, {log.engine_s:.1f} s of engine time')
     warn, error = log.first(1), log.first(2)
@@ -277,12 +280,16 @@ def build_parser() -> argparse.ArgumentParser:
     la.add_argument('--network', action='store_true',
                     help='DDS discovery beyond this machine (an indicating system on another host); '
                          'default: ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST unless already set')
+    la.add_argument('--dashboard', nargs='?', const='127.0.0.1:8080', metavar='[HOST:]PORT',
+                    help='serve the live web dashboard (default http://127.0.0.1:8080/; localhost unless a HOST is given)')
     la.set_defaults(func=cmd_launch)
 
     d = sub.add_parser('demo', help='the live demo: accelerated run-up with alarms, recorded to MCAP')
     d.add_argument('--params', help='ROS parameter file (default: the shipped demo_params.yaml)')
     d.add_argument('--out', default='out', help='directory for the recording and the node log')
     d.add_argument('--record', help='recording directory (default: OUT/tva_<date>_<time>)')
+    d.add_argument('--dashboard', nargs='?', const='127.0.0.1:8080', metavar='[HOST:]PORT',
+                   help='serve the live web dashboard (default http://127.0.0.1:8080/; localhost unless a HOST is given)')
     d.set_defaults(func=cmd_demo)
 
     r = sub.add_parser('replay', help='play a recorded bag into the live graph (with /clock)')
@@ -318,7 +325,7 @@ def build_parser() -> argparse.ArgumentParser:
     tp.set_defaults(func=cmd_topics)
 
     db = sub.add_parser('dashboard', add_help=False,
-                        help='Foxglove WebSocket server relaying the tva topics (no ROS install needed)')
+                        help='live web dashboard (http://127.0.0.1:8080/) and Foxglove WebSocket bridge for the tva topics')
     db.set_defaults(func=None)
     return p
 

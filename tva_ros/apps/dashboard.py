@@ -1,32 +1,43 @@
-"""``tva dashboard``: relay the tva topics to Foxglove over its WebSocket protocol, no ROS install.
+"""``tva dashboard``: the live web page and a Foxglove WebSocket bridge for the tva topics.
 
-An rclpy node ``tva_foxglove_bridge`` subscribes *raw* to the topics of :mod:`tva_ros.ros.topics`
-(with each topic's QoS kind) and relays the CDR bytes untouched through a Foxglove WebSocket
-server (``foxglove-sdk``): one channel per topic, message encoding ``cdr``, schema encoding
-``ros2msg`` with the concatenated ``.msg`` definitions that rosbag2 writes into MCAP files
-(dependencies after a line of 80 ``=`` and ``MSG: pkg/Type``), log time = receive time on the
-node clock. Latched topics (transient local) are also latched for Foxglove: a client that
-subscribes later gets the last message at once.
+One rclpy node finds the running graph over DDS (discovery on this machine unless
+``--network``, as ``tva launch``) and subscribes *raw* to the topics of
+:mod:`tva_ros.ros.topics`, with each topic's QoS kind. Every message feeds
 
-The server binds to **localhost** (127.0.0.1) by default: nothing is exposed on the network.
-Pass ``--host 0.0.0.0`` (or a specific interface address) only when a remote machine must
-connect; the protocol has no authentication.
+- the **web dashboard** at ``http://127.0.0.1:8080/`` (:mod:`tva_ros.apps.web_dashboard`: speed,
+  alarm, diagnostics, orders, loads; served by the package, no internet needed), and
+- the **Foxglove bridge** on ``ws://127.0.0.1:8765``: the CDR bytes relayed untouched through a
+  ``foxglove-sdk`` server, one channel per topic, message encoding ``cdr``, schema encoding
+  ``ros2msg`` with the concatenated ``.msg`` definitions that rosbag2 writes into MCAP files
+  (dependencies after a line of 80 ``=`` and ``MSG: pkg/Type``), log time = receive time on the
+  node clock. Latched topics (transient local) are also latched for Foxglove: a client that
+  subscribes later gets the last message at once. Its public port is a small proxy
+  (:mod:`tva_ros.apps.foxglove_shim`) so that clients of both subprotocol names connect:
+  ``foxglove.sdk.v1`` (the Foxglove app) and ``foxglove.websocket.v1`` (Lichtblick, the npm
+  ``@foxglove/ws-protocol`` client), which the SDK alone refuses with HTTP 400.
 
-In Foxglove: *Open connection* > *Foxglove WebSocket* > ``ws://127.0.0.1:8765``, then
-*Layouts* > *Import* ``tva_ros/data/config/foxglove_layout.json`` (see :func:`layout_path`; it is
-the layout of the rubber configuration: ``tva dashboard --layout-out FILE --config X`` writes the
-one of another configuration).
+Both servers bind to **localhost** (127.0.0.1) by default: nothing is exposed on the network.
+Pass ``--host`` / ``--http-host 0.0.0.0`` (or an interface address) only when a remote machine
+must connect; neither has authentication.
+
+In Foxglove or Lichtblick: *Open connection* > *Foxglove WebSocket* > ``ws://127.0.0.1:8765``,
+then *Layouts* > *Import* ``tva_ros/data/config/foxglove_layout.json`` (see :func:`layout_path`;
+it is the layout of the rubber configuration: ``tva dashboard --layout-out FILE --config X``
+writes the one of another configuration).
 """
 from __future__ import annotations
 
 import argparse
 import importlib.resources
+import os
 import signal
 import sys
 import threading
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Iterable, Sequence
 
+from tva_ros.apps.web_server import DEFAULT_HTTP_HOST, DEFAULT_HTTP_PORT
 from tva_ros.ros import topics as T
 
 NODE_NAME = 'tva_foxglove_bridge'
@@ -138,7 +149,10 @@ class FoxgloveBridge:
     """The relay of one node: a Foxglove server, one channel and one raw subscription per topic.
 
     Subscription callbacks run in the executor spinning ``node``; the Foxglove server runs its
-    own (Rust) threads. :meth:`close` stops the server and drops the subscriptions.
+    own (Rust) threads on a private localhost port, behind the subprotocol proxy on
+    ``host:port`` (run by ``loop_thread``'s asyncio loop, its own if None). ``tap(topic, data,
+    pub_ns)``, if given, also gets every message of the topics in ``tap_topics`` (the web
+    dashboard). :meth:`close` stops the servers and drops the subscriptions.
     """
 
     # A latched message is re-sent this long after a client subscribes, from a timer thread
@@ -147,8 +161,13 @@ class FoxgloveBridge:
     LATCH_RESEND_DELAY_S = 0.05
 
     def __init__(self, node, host: str = DEFAULT_HOST, port: int = DEFAULT_PORT,
-                 topics: Iterable[T.Topic | str] | None = None):
+                 topics: Iterable[T.Topic | str] | None = None, *,
+                 tap: Callable[[str, bytes, int], None] | None = None, tap_topics: Iterable[str] = (),
+                 loop_thread=None):
         import foxglove
+
+        from tva_ros.apps.foxglove_shim import SubprotocolShim
+        from tva_ros.apps.web_server import LoopThread
 
         self.node = node
         self.topics = resolve_topics(topics)
@@ -168,17 +187,30 @@ class FoxgloveBridge:
             self.channels[topic.name] = channel
             if topic.qos == 'latched':
                 self._latched_ids.add(channel.id())
+        # the SDK server on a private localhost port; the public port is the subprotocol proxy
+        self._own_loop = loop_thread is None
+        self._loop_thread = loop_thread or LoopThread('tva_foxglove_shim')
+        self.server = None
         try:
-            self.server = foxglove.start_server(name=NODE_NAME, host=host, port=port, context=self._context,
+            self.server = foxglove.start_server(name=NODE_NAME, host='127.0.0.1', port=0, context=self._context,
                                                 server_listener=_LatchListener(self))
-        except RuntimeError as exc:  # FoxgloveError, e.g. 'Failed to bind port: Address already in use'
+            port_attr = self.server.port  # a property in foxglove-sdk 0.30, a method in its stubs
+            self.sdk_port = int(port_attr() if callable(port_attr) else port_attr)
+            self.shim = SubprotocolShim(self.sdk_port, host=host, port=port)
+            self._loop_thread.call(self.shim.start())
+        except (RuntimeError, OSError) as exc:  # FoxgloveError; 'Failed to bind port ...: Address already in use'
+            if self.server is not None:
+                self.server.stop()
+            if self._own_loop:
+                self._loop_thread.stop()
             for channel in self.channels.values():
                 channel.close()
             raise OSError(f'cannot start the Foxglove server on {host}:{port}: {exc}') from exc
         self._by_id = {c.id(): c for c in self.channels.values()}
         self.host = host
-        port_attr = self.server.port  # a property in foxglove-sdk 0.30, a method in its stubs
-        self.port = int(port_attr() if callable(port_attr) else port_attr)
+        self.port = self.shim.port
+        self._tap = tap
+        self._tap_topics = set(tap_topics) if tap is not None else set()
         self._subscriptions = [
             node.create_subscription(T.message_class(t.type), t.name, self._relay(t), T.qos_profile(t.qos),
                                      raw=True)
@@ -189,14 +221,17 @@ class FoxgloveBridge:
         channel_id = channel.id()
         latched = channel_id in self._latched_ids
         clock = self.node.get_clock()
+        tap = self._tap if topic.name in self._tap_topics else None
 
-        def relay(data: bytes) -> None:
+        def relay(data: bytes, info) -> None:
             log_time = clock.now().nanoseconds
             self.received[topic.name] += 1
             if latched:
                 with self._lock:
                     self._latched_last[channel_id] = (data, log_time)
             channel.log(data, log_time=log_time)
+            if tap is not None:
+                tap(topic.name, data, info.get('source_timestamp', 0))
         return relay
 
     def _on_client_subscribe(self, channel_id: int) -> None:
@@ -230,6 +265,11 @@ class FoxgloveBridge:
             timers, self._timers = self._timers, []
         for timer in timers:
             timer.cancel()
+        try:
+            self._loop_thread.call(self.shim.stop())
+        finally:
+            if self._own_loop:
+                self._loop_thread.stop()
         self.server.stop()
         for sub in self._subscriptions:
             self.node.destroy_subscription(sub)
@@ -238,20 +278,32 @@ class FoxgloveBridge:
             channel.close()
 
 
-def run_bridge(host: str = DEFAULT_HOST, port: int = DEFAULT_PORT,
-               topics: Iterable[T.Topic | str] | None = None,
-               stop_event: threading.Event | None = None, *,
-               on_ready: Callable[[FoxgloveBridge], None] | None = None) -> int:
-    """Run the ``tva_foxglove_bridge`` node and its Foxglove WebSocket server until stopped.
+@dataclass
+class Dashboard:
+    """What :func:`run_dashboard` runs: the Foxglove bridge and/or the web page (None if off)."""
+    bridge: FoxgloveBridge | None
+    web: object | None      # tva_ros.apps.web_dashboard.WebDashboard
 
-    Binds to ``host`` = 127.0.0.1 (localhost only) by default; ``0.0.0.0`` exposes the
-    unauthenticated server on every interface, use it only on request. ``port`` 0 picks a free
-    port. ``topics`` = names or :class:`tva_ros.ros.topics.Topic` (default: all of ``topics.ALL``).
+
+def run_dashboard(host: str = DEFAULT_HOST, port: int = DEFAULT_PORT, *,
+                  http_host: str = DEFAULT_HTTP_HOST, http_port: int | None = DEFAULT_HTTP_PORT,
+                  foxglove: bool = True, config: str | None = None,
+                  topics: Iterable[T.Topic | str] | None = None,
+                  stop_event: threading.Event | None = None,
+                  on_ready: Callable[[Dashboard], None] | None = None) -> int:
+    """Run the dashboard node (``tva_foxglove_bridge``) until stopped: Foxglove bridge and web page.
+
+    Binds both servers to 127.0.0.1 (localhost only) by default; ``0.0.0.0`` exposes the
+    unauthenticated servers on every interface, use it only on request. Port 0 picks a free
+    port; ``http_port=None`` runs no web page, ``foxglove=False`` no bridge. ``topics`` = what
+    the bridge relays (names or :class:`tva_ros.ros.topics.Topic`, default all of
+    ``topics.ALL``); the page subscribes to what it shows (sharing the bridge's subscriptions).
+    ``config`` (name or YAML path) gives the page its speed axis and measurement station.
 
     The node lives in its own rclpy Context (so this runs in a thread beside other nodes of the
     process) and installs no signal handlers: it stops when ``stop_event`` is set (``main``
-    sets it on Ctrl-C / SIGTERM) or the context is shut down. ``on_ready(bridge)`` is called
-    once the server listens (``bridge.port`` is the bound port). Returns 0.
+    sets it on Ctrl-C / SIGTERM) or the context is shut down. ``on_ready(dashboard)`` is called
+    once the servers listen (``dashboard.bridge.port``, ``dashboard.web.url``). Returns 0.
     """
     import rclpy
     from rclpy.context import Context
@@ -259,17 +311,37 @@ def run_bridge(host: str = DEFAULT_HOST, port: int = DEFAULT_PORT,
     from rclpy.node import Node
     from rclpy.signals import SignalHandlerOptions
 
+    from tva_ros.apps.web_server import LoopThread
+
+    if not foxglove and http_port is None:
+        raise ValueError('nothing to run: neither the Foxglove bridge nor the web page')
     stop_event = stop_event or threading.Event()
     context = Context()
     rclpy.init(context=context, signal_handler_options=SignalHandlerOptions.NO)
-    node = bridge = executor = None
+    node = bridge = web = executor = None
+    loop_thread = LoopThread('tva_dashboard')
     try:
         node = Node(NODE_NAME, context=context)
-        bridge = FoxgloveBridge(node, host=host, port=port, topics=topics)
-        node.get_logger().info(f'relaying {len(bridge.topics)} topics on {bridge.url} '
-                               f'(Foxglove: Open connection > Foxglove WebSocket; layout {layout_path()})')
+        if http_port is not None:
+            from tva_ros.apps.web_dashboard import WebDashboard
+            web = WebDashboard(http_host, http_port, config=config, loop_thread=loop_thread)
+        if foxglove:
+            relayed = resolve_topics(topics)
+            tap_topics = {t.name for t in web.topics} & {t.name for t in relayed} if web is not None else set()
+            bridge = FoxgloveBridge(node, host=host, port=port, topics=relayed, loop_thread=loop_thread,
+                                    tap=web.tap if web is not None else None, tap_topics=tap_topics)
+            node.get_logger().info(f'relaying {len(bridge.topics)} topics on {bridge.url} '
+                                   f'(Foxglove: Open connection > Foxglove WebSocket; layout {layout_path()})')
+            if web is not None:        # what the bridge does not relay, the page subscribes itself
+                missing = [t for t in web.topics if t.name not in tap_topics]
+                if missing:
+                    web.attach(node, missing)
+        elif web is not None:
+            web.attach(node)
+        if web is not None:
+            node.get_logger().info(f'web dashboard on {web.url}')
         if on_ready is not None:
-            on_ready(bridge)
+            on_ready(Dashboard(bridge, web))
         executor = SingleThreadedExecutor(context=context)
         executor.add_node(node)
         while context.ok() and not stop_event.is_set():
@@ -282,6 +354,11 @@ def run_bridge(host: str = DEFAULT_HOST, port: int = DEFAULT_PORT,
             counts = ', '.join(f'{k} {v}' for k, v in bridge.received.items() if v)
             node.get_logger().info(f'stopped; relayed {sum(bridge.received.values())} messages'
                                    + (f' ({counts})' if counts else ''))
+        if web is not None:
+            web.close()
+            node.get_logger().info(f'web dashboard stopped; {web.state.cycles_received} cycles received, '
+                                   f'{web.server.clients_served} browser connection(s)')
+        loop_thread.stop()
         if executor is not None:
             executor.shutdown(timeout_sec=1.0)
         if node is not None:
@@ -290,39 +367,72 @@ def run_bridge(host: str = DEFAULT_HOST, port: int = DEFAULT_PORT,
     return 0
 
 
+def run_bridge(host: str = DEFAULT_HOST, port: int = DEFAULT_PORT,
+               topics: Iterable[T.Topic | str] | None = None,
+               stop_event: threading.Event | None = None, *,
+               on_ready: Callable[[FoxgloveBridge], None] | None = None) -> int:
+    """The Foxglove bridge alone (:func:`run_dashboard` without the web page); ``on_ready(bridge)``."""
+    return run_dashboard(host, port, http_port=None, topics=topics, stop_event=stop_event,
+                         on_ready=None if on_ready is None else (lambda d: on_ready(d.bridge)))
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog='tva dashboard',
-        description='Relay the tva topics to Foxglove (WebSocket, cdr/ros2msg); no ROS install needed. '
-                    f'Import the layout {layout_path()} in Foxglove (Layouts > Import).')
+        description='The live web dashboard (http://127.0.0.1:8080/) and a Foxglove WebSocket bridge '
+                    '(ws://127.0.0.1:8765, cdr/ros2msg) for the running tva graph; no ROS install needed. '
+                    f'For Foxglove or Lichtblick, import the layout {layout_path()} (Layouts > Import).')
     p.add_argument('--host', default=DEFAULT_HOST,
-                   help=f'address to bind (default {DEFAULT_HOST}, localhost only; '
+                   help=f'address of the Foxglove WebSocket (default {DEFAULT_HOST}, localhost only; '
                         '0.0.0.0 exposes the unauthenticated server on every interface)')
-    p.add_argument('--port', type=int, default=DEFAULT_PORT, help=f'TCP port (default {DEFAULT_PORT}; 0 = any free)')
+    p.add_argument('--port', type=int, default=DEFAULT_PORT, help=f'its TCP port (default {DEFAULT_PORT}; 0 = any free)')
+    p.add_argument('--http-host', default=DEFAULT_HTTP_HOST,
+                   help=f'address of the web page (default {DEFAULT_HTTP_HOST}, localhost only; '
+                        '0.0.0.0 serves every interface, for other browsers on the test-cell network)')
+    p.add_argument('--http-port', type=int, default=DEFAULT_HTTP_PORT,
+                   help=f'its TCP port (default {DEFAULT_HTTP_PORT}; 0 = any free)')
+    p.add_argument('--no-foxglove', action='store_true', help='the web page only, no Foxglove bridge')
+    p.add_argument('--no-web', action='store_true', help='the Foxglove bridge only, no web page')
+    p.add_argument('--network', action='store_true',
+                   help='DDS discovery beyond this machine (as tva launch --network); default: '
+                        'ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST unless already set')
     p.add_argument('--layout-out', metavar='FILE',
                    help='write the Foxglove layout for --config to FILE and exit (no server)')
-    p.add_argument('--config', default='rubber',
-                   help='engine configuration of --layout-out: none, viscous, rubber or a YAML path (default rubber)')
+    p.add_argument('--config', default=None,
+                   help='engine configuration: none, viscous, rubber or a YAML path (the web page\'s speed axis; '
+                        'the layout of --layout-out; default rubber)')
     return p
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    from tva_ros.core.config import ConfigError, load_config
     if args.layout_out:
-        from tva_ros.core.config import ConfigError, load_config
         try:
-            out = write_layout(load_config(args.config), Path(args.layout_out))
+            out = write_layout(load_config(args.config or 'rubber'), Path(args.layout_out))
         except (ConfigError, OSError) as exc:
             print(f'tva dashboard: {exc}', file=sys.stderr)
             return 2
-        print(f'Foxglove layout for {args.config}: {out} (Foxglove: Layouts > Import)')
+        print(f'Foxglove layout for {args.config or "rubber"}: {out} (Foxglove: Layouts > Import)')
         return 0
+    if args.no_foxglove and args.no_web:
+        print('tva dashboard: --no-foxglove and --no-web leave nothing to run', file=sys.stderr)
+        return 2
+    if not args.network:                      # find the graph as tva launch / tva demo run it
+        os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
     stop = threading.Event()
     previous = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
+
+    def ready(d: Dashboard) -> None:
+        if d.bridge is not None:
+            print(f'Foxglove WebSocket server on {d.bridge.url}', flush=True)
+        if d.web is not None:
+            print(f'web dashboard on {d.web.url}', flush=True)
     try:
-        return run_bridge(host=args.host, port=args.port, stop_event=stop,
-                          on_ready=lambda b: print(f'Foxglove WebSocket server on {b.url}', flush=True))
-    except OSError as exc:  # e.g. port in use
+        return run_dashboard(host=args.host, port=args.port, http_host=args.http_host,
+                             http_port=None if args.no_web else args.http_port, foxglove=not args.no_foxglove,
+                             config=args.config, stop_event=stop, on_ready=ready)
+    except (OSError, ConfigError) as exc:  # e.g. port in use
         print(f'tva dashboard: {exc}', file=sys.stderr)
         return 2
     finally:
