@@ -20,6 +20,8 @@ setup(
         ('lib/' + PACKAGE, sorted(glob('executables/*'))),
     ],
     install_requires=['setuptools', 'numpy', 'scipy', 'PyYAML'],
+    # tva dashboard: the web page (websockets) and the Foxglove bridge (foxglove-sdk)
+    extras_require={'dashboard': ['websockets>=13', 'foxglove-sdk']},
     zip_safe=False,
     maintainer='tva_ros developers',
     maintainer_email='tva_ros@example.org',

@@ -2,7 +2,10 @@
 
 A publisher node in this process (own rclpy Context) publishes on the tva topics; the bridge
 runs in a thread; a minimal stdlib WebSocket client (foxglove.sdk.v1 = foxglove.websocket.v1 ops) checks
-the advertised channels and that a subscribed message's payload is the published CDR.
+the advertised channels and that a subscribed message's payload is the published CDR. Both
+subprotocol names are accepted (the SDK server sits behind tva_ros.apps.foxglove_shim); the npm
+reference client @foxglove/ws-protocol (installed into .cache/npm by scripts/install_test_deps.sh)
+connects with foxglove.websocket.v1 and receives the published bytes.
 """
 from __future__ import annotations
 
@@ -40,8 +43,11 @@ REPO = Path(__file__).resolve().parents[1]
 TIMEOUT_S = 20.0
 SEPARATOR = '=' * 80
 # foxglove-sdk 0.30 accepts only foxglove.sdk.v1[.1] (same ops and binary frames as the older
-# foxglove.websocket.v1, which it answers with 400): offer them all, like the Foxglove app.
+# foxglove.websocket.v1, which it answers with 400); the shim in front accepts both. Offer them
+# all, like the Foxglove app.
 PROTOCOLS = ('foxglove.sdk.v1', 'foxglove.websocket.v1')
+NPM_MODULES = REPO / '.cache' / 'npm' / 'node_modules'
+NPM_CLIENT = REPO / 'test' / 'js' / 'foxglove_client.js'
 
 
 # -- a minimal RFC 6455 client (text/binary frames, client masking, ping/pong) ---------------------
@@ -294,6 +300,108 @@ def test_advertise_and_relay(bridge, publisher):
               f'max {max(latencies) * 1e3:.1f} ms')
     finally:
         client.close()
+
+
+@pytest.mark.parametrize('offered, answered', [
+    ('foxglove.websocket.v1', 'foxglove.websocket.v1'),          # Lichtblick, @foxglove/ws-protocol
+    ('foxglove.sdk.v1', 'foxglove.sdk.v1'),                      # the Foxglove app
+    ('foxglove.sdk.v1, foxglove.websocket.v1', 'foxglove.sdk.v1'),
+])
+def test_both_subprotocols_accepted(bridge, offered, answered):
+    client = WsClient('127.0.0.1', bridge.port, protocol=offered)
+    try:
+        assert client.protocol == answered
+        info = client.recv_until(lambda m: isinstance(m, dict) and m.get('op') == 'serverInfo')
+        assert info['name'] == dashboard.NODE_NAME
+        assert set(advertised(client)) >= {t.name for t in topics.ALL}
+    finally:
+        client.close()
+
+
+def handshake_status(port: int, protocol: str | None) -> str:
+    """The status line the server answers a WebSocket upgrade offering ``protocol`` with."""
+    with socket.create_connection(('127.0.0.1', port), timeout=10) as s:
+        key = base64.b64encode(os.urandom(16)).decode()
+        extra = f'Sec-WebSocket-Protocol: {protocol}\r\n' if protocol else ''
+        s.sendall((f'GET / HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n'
+                   f'Sec-WebSocket-Key: {key}\r\nSec-WebSocket-Version: 13\r\n{extra}\r\n').encode())
+        head = b''
+        while b'\r\n' not in head:
+            chunk = s.recv(4096)
+            if not chunk:
+                break
+            head += chunk
+    return head.split(b'\r\n')[0].decode()
+
+
+def test_other_subprotocols_still_refused(bridge):
+    """The shim renames only foxglove.websocket.v1: anything else gets the SDK's own answer."""
+    assert ' 400 ' in handshake_status(bridge.port, 'some.other.v1')
+    assert ' 400 ' in handshake_status(bridge.port, None)
+    # why the shim is there: the SDK server itself refuses the older name (foxglove-sdk 0.30)
+    assert ' 400 ' in handshake_status(bridge.sdk_port, 'foxglove.websocket.v1')
+    assert ' 101 ' in handshake_status(bridge.port, 'foxglove.websocket.v1')
+    assert bridge.shim.connections['legacy'] >= 1 and bridge.shim.connections['passed'] >= 2
+
+
+def npm_client_missing() -> str | None:
+    import shutil
+    if shutil.which('node') is None:
+        return 'node is not installed'
+    if not (NPM_MODULES / '@foxglove' / 'ws-protocol').is_dir() or not (NPM_MODULES / 'ws').is_dir():
+        return f'@foxglove/ws-protocol / ws are not installed in {NPM_MODULES}'
+    return None
+
+
+def test_npm_ws_protocol_client_receives_the_published_bytes(bridge, publisher):
+    """The reference client (foxglove.websocket.v1 only) subscribes and gets the CDR as published."""
+    missing = npm_client_missing()
+    if missing:
+        import warnings
+        text = f'NPM FOXGLOVE CLIENT TEST SKIPPED: {missing}; run bash scripts/install_test_deps.sh'
+        warnings.warn(text)
+        pytest.skip(text)
+    node, pubs = publisher
+    env = dict(os.environ, NODE_PATH=str(NPM_MODULES))
+    proc = subprocess.Popen(['node', str(NPM_CLIENT), f'ws://127.0.0.1:{bridge.port}', topics.SCALAR_SPEED.name, '3'],
+                            env=env, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    lines: list[dict] = []
+    reader = threading.Thread(target=lambda: [lines.append(json.loads(ln)) for ln in proc.stdout if ln.startswith('{')],
+                              daemon=True)
+    reader.start()
+    try:
+        deadline = time.monotonic() + TIMEOUT_S
+        while not any(e['event'] == 'subscribed' for e in lines):
+            assert proc.poll() is None and time.monotonic() < deadline, lines
+            time.sleep(0.05)
+        wait_matched(bridge, pubs[topics.SCALAR_SPEED.name])
+        time.sleep(0.3)                       # the subscribe op is processed asynchronously by the server
+        values = [1234.5 + i for i in range(20)]
+        for v in values:                      # until the client has its 3 messages and exits
+            if proc.poll() is not None:
+                break
+            pubs[topics.SCALAR_SPEED.name].publish(Float64(data=v))
+            time.sleep(0.1)
+        proc.wait(TIMEOUT_S)
+        reader.join(5.0)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    events = [e['event'] for e in lines]
+    assert proc.returncode == 0, lines
+    upgrade = next(e for e in lines if e['event'] == 'upgrade')
+    assert upgrade['status'] == 101 and upgrade['protocol'] == 'foxglove.websocket.v1', upgrade
+    info = next(e for e in lines if e['event'] == 'serverInfo')
+    assert info['name'] == dashboard.NODE_NAME
+    channels = {c['topic']: c for e in lines if e['event'] == 'advertise' for c in e['channels']}
+    assert set(channels) >= {t.name for t in topics.ALL}
+    assert channels[topics.SCALAR_SPEED.name]['encoding'] == 'cdr'
+    assert channels[topics.SCALAR_SPEED.name]['schemaEncoding'] == 'ros2msg'
+    got = [deserialize_message(bytes.fromhex(e['hex']), Float64).data for e in lines if e['event'] == 'message']
+    assert len(got) == 3 and 'error' not in events, lines
+    assert got == values[values.index(got[0]):values.index(got[0]) + 3], got   # consecutive, as published
+    print(f'\n@foxglove/ws-protocol client (foxglove.websocket.v1) received {got}')
 
 
 def test_latched_topic_resent_to_late_subscriber(bridge, publisher):
