@@ -211,9 +211,13 @@ class FoxgloveBridge:
         self.port = self.shim.port
         self._tap = tap
         self._tap_topics = set(tap_topics) if tap is not None else set()
+        # without rclpy's default QoS-event handlers (the executor walks them all at every wake-up);
+        # an incompatible QoS is still reported on the publisher's side
+        from rclpy.event_handler import SubscriptionEventCallbacks
+        quiet = SubscriptionEventCallbacks(use_default_callbacks=False)
         self._subscriptions = [
             node.create_subscription(T.message_class(t.type), t.name, self._relay(t), T.qos_profile(t.qos),
-                                     raw=True)
+                                     raw=True, event_callbacks=quiet)
             for t in self.topics]
 
     def _relay(self, topic: T.Topic) -> Callable[[bytes], None]:
@@ -335,15 +339,18 @@ def run_dashboard(host: str = DEFAULT_HOST, port: int = DEFAULT_PORT, *,
             if web is not None:        # what the bridge does not relay, the page subscribes itself
                 missing = [t for t in web.topics if t.name not in tap_topics]
                 if missing:
-                    web.attach(node, missing)
+                    web.attach(node, missing, decimate=False)   # the bridge spins at the cycle rate
         elif web is not None:
-            web.attach(node)
+            web.attach(node)             # decimated: spun at the frame rate below
         if web is not None:
             node.get_logger().info(f'web dashboard on {web.url}')
         if on_ready is not None:
             on_ready(Dashboard(bridge, web))
         executor = SingleThreadedExecutor(context=context)
         executor.add_node(node)
+        if bridge is None:                # the page alone: the subscriber runs at the browser's rate
+            from tva_ros.apps.web_dashboard import spin_at_frame_rate
+            spin_at_frame_rate(executor, context, stop_event, web.server.min_interval_s, web.subscriptions)
         while context.ok() and not stop_event.is_set():
             executor.spin_once(timeout_sec=0.1)
     except (KeyboardInterrupt, ExternalShutdownException):

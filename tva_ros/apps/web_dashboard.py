@@ -14,12 +14,13 @@ from __future__ import annotations
 
 import contextlib
 import threading
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Iterable
 
 from tva_ros.apps.web_server import DEFAULT_HTTP_HOST, DEFAULT_HTTP_PORT, MAX_RATE_HZ, LoopThread, DashboardServer
-from tva_ros.apps.web_state import WEB_TOPICS, LiveState
+from tva_ros.apps.web_state import CYCLE_TOPICS, WEB_TOPICS, LiveState
 from tva_ros.ros import topics as T
 
 WEB_NODE_NAME = 'tva_web_dashboard'
@@ -99,14 +100,35 @@ class WebDashboard:
         """Feed one serialized message (from a subscription that exists anyway)."""
         self.state.on_raw(topic, data, pub_ns)
 
-    def attach(self, node, topics: Iterable[T.Topic] | None = None) -> None:
-        """Raw subscriptions on ``node`` to the topics the page shows (or ``topics`` of them), each with its QoS."""
+    def attach(self, node, topics: Iterable[T.Topic] | None = None, *, decimate: bool = True) -> None:
+        """Raw subscriptions on ``node`` to the topics the page shows (or ``topics`` of them), each with its QoS.
+
+        ``decimate``: the per-cycle topics get a reader queue of one message, so that a node spun
+        at the frame rate (:func:`spin_at_frame_rate`) takes only the newest of each, and DDS drops
+        the rest in between: the dashboard costs the graph what a browser can show, not the cycle
+        rate. /diagnostics keeps its queue (several publishers; every status counts).
+        """
+        from rclpy.event_handler import SubscriptionEventCallbacks
         self._node = node
-        for topic in self.topics if topics is None else topics:
+        # without rclpy's default QoS-event handlers: the executor walks every handler at each
+        # wake-up (a third of this node's CPU at 10x nominal); the publisher side still warns
+        # about an incompatible QoS
+        quiet = SubscriptionEventCallbacks(use_default_callbacks=False)
+        chosen = list(self.topics if topics is None else topics)
+        # the cycle's topics before its summary: the executor takes ready messages in this order
+        chosen.sort(key=lambda t: (t.name == T.SUMMARY.name, t.name not in {c.name for c in CYCLE_TOPICS}))
+        per_cycle = {t.name for t in CYCLE_TOPICS} | {T.SUMMARY.name}
+        for topic in chosen:
             def callback(data, info, _name=topic.name):
                 self.state.on_raw(_name, data, info.get('source_timestamp', 0))
+            depth = 1 if decimate and topic.name in per_cycle else None
             self._subscriptions.append(node.create_subscription(
-                T.message_class(topic.type), topic.name, callback, T.qos_profile(topic.qos), raw=True))
+                T.message_class(topic.type), topic.name, callback, T.qos_profile(topic.qos, depth=depth), raw=True,
+                event_callbacks=quiet))
+
+    @property
+    def subscriptions(self) -> int:
+        return len(self._subscriptions)
 
     def close(self) -> None:
         if self._node is not None:
@@ -168,6 +190,19 @@ def start_web_dashboard(host: str = DEFAULT_HTTP_HOST, port: int = DEFAULT_HTTP_
     return RunningDashboard(holder['dashboard'], thread, stop)
 
 
+def spin_at_frame_rate(executor, context, stop: threading.Event, period_s: float, entities: int) -> None:
+    """Spin in bursts, one per frame period: take what is ready (one message per decimated
+    queue), then sleep. The subscriber's callbacks run at the frame rate, not the cycle rate."""
+    while context.ok() and not stop.is_set():
+        t0 = time.monotonic()
+        executor.spin_once(timeout_sec=0.1)       # the first ready message (or 0.1 s)
+        for _ in range(entities + 2):             # the others ready by now
+            executor.spin_once(timeout_sec=0.0)
+        rest = period_s - (time.monotonic() - t0)
+        if rest > 0:
+            stop.wait(rest)
+
+
 def _spin_web_node(host: str, port: int, config: str | None, node_name: str, stop: threading.Event,
                    on_ready: Callable[[WebDashboard], None], **kwargs) -> None:
     import rclpy
@@ -186,8 +221,7 @@ def _spin_web_node(host: str, port: int, config: str | None, node_name: str, sto
         executor = SingleThreadedExecutor(context=context)
         executor.add_node(node)
         on_ready(dashboard)
-        while context.ok() and not stop.is_set():
-            executor.spin_once(timeout_sec=0.1)
+        spin_at_frame_rate(executor, context, stop, dashboard.server.min_interval_s, dashboard.subscriptions)
     except ExternalShutdownException:
         pass
     finally:

@@ -92,7 +92,7 @@ class DashboardServer:
         self._ticker: asyncio.Task | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
         self._new_cycle: asyncio.Event | None = None
-        self._wake_pending = False
+        self._armed = False
 
     @property
     def url(self) -> str:
@@ -128,27 +128,27 @@ class DashboardServer:
             await self._server.wait_closed()
 
     def _wake_threadsafe(self) -> None:
-        # called in the subscriber's thread on every new cycle: one wake-up call at a time
-        if not self._wake_pending and self._loop is not None:
-            self._wake_pending = True
+        # called in the subscriber's thread on every new cycle: the loop is woken only when the
+        # ticker waits for one (at most once per frame), not 200 times a second at 10x nominal
+        if self._armed and self._loop is not None:
+            self._armed = False
             try:
-                self._loop.call_soon_threadsafe(self._wake)
+                self._loop.call_soon_threadsafe(self._new_cycle.set)
             except RuntimeError:       # the loop is closed: shutting down
                 pass
-
-    def _wake(self) -> None:
-        self._wake_pending = False
-        self._new_cycle.set()
 
     # ------------------------------------------------------------------ frames
     async def _tick_loop(self) -> None:
         loop = asyncio.get_running_loop()
         last = 0.0
         while True:
-            try:
-                await asyncio.wait_for(self._new_cycle.wait(), timeout=HEARTBEAT_S)
-            except asyncio.TimeoutError:
-                pass
+            self._armed = True                  # first armed, then checked: no wake-up is missed
+            if not self.state.new_cycle_waiting():
+                try:
+                    await asyncio.wait_for(self._new_cycle.wait(), timeout=HEARTBEAT_S)
+                except asyncio.TimeoutError:
+                    pass
+            self._armed = False
             wait = last + self.min_interval_s - loop.time()
             if wait > 0:
                 await asyncio.sleep(wait)

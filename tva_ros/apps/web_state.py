@@ -303,6 +303,11 @@ class LiveState:
             wake()
 
     # ------------------------------------------------------------------ server thread
+    def new_cycle_waiting(self) -> bool:
+        """A cycle arrived that :meth:`tick` has not shown yet."""
+        cycle = self._cycle
+        return cycle is not None and cycle[T.SUMMARY.name].seq != self._cycle_seq_shown
+
     def last_summary_age_s(self) -> float | None:
         raw = self._raw.get(T.SUMMARY.name)
         return None if raw is None else self._clock() - raw.recv_wall
