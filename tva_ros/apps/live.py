@@ -183,13 +183,15 @@ def status_line(log: RunLog, width: int | None = None) -> str:
         'level': level,
     }
     keep = ['t', 'n', 'level', 'rear', 'front', 'damper', 'orders']
+    message = log.alarm_message
+    # the first 30 characters of the alarm text count for more than the order list
+    budget = room - min(len(message) + 1, 31) if message else room
     chosen: list[str] = []
-    for name in keep:
+    for i, name in enumerate(keep):
         trial = chosen + [name]
-        if len('  '.join(fields[k] for k in fields if k in trial)) <= room:
+        if len('  '.join(fields[k] for k in fields if k in trial)) <= (room if i < 3 else budget):
             chosen = trial
     line = '  '.join(fields[k] for k in fields if k in chosen)
-    message = log.alarm_message
     rest = room - len(line) - 1
     if rest >= 8 and message:
         line += ' ' + (message if len(message) <= rest else message[:rest - 3] + '...')

@@ -24,7 +24,7 @@ from tva_ros.apps.web_state import CYCLE_TOPICS, WEB_TOPICS, LiveState
 from tva_ros.ros import topics as T
 
 WEB_NODE_NAME = 'tva_web_dashboard'
-DEFAULT_SPEED_RANGE_RPM = (1000.0, 2550.0)      # the shipped engine's (used without a configuration)
+DEFAULT_CONFIG = 'rubber'
 
 
 def deserialize(type_name: str, data: bytes):
@@ -34,11 +34,10 @@ def deserialize(type_name: str, data: bytes):
 
 
 def engine_facts(config: str | None) -> tuple[tuple[float, float], str]:
-    """(speed range r/min, measurement station) of a configuration name or YAML path (None: defaults)."""
-    if config is None:
-        return DEFAULT_SPEED_RANGE_RPM, 'pulley'
+    """(speed range r/min, measurement station) of a configuration name or YAML path (None: the
+    shipped rubber configuration, whose engine the other shipped variants share)."""
     from tva_ros.core.config import load_config
-    cfg = load_config(config)
+    cfg = load_config(config or DEFAULT_CONFIG)
     return (cfg.engine.speed_min_rpm, cfg.engine.speed_max_rpm), cfg.measurement_station
 
 

@@ -34,7 +34,8 @@ MAX_RATE_HZ = 30.0          # frames per second to each browser, at most
 HEARTBEAT_S = 0.5           # a frame at least this often (status, STALE)
 CONTENT_TYPES = {'.html': 'text/html; charset=utf-8', '.js': 'text/javascript; charset=utf-8',
                  '.css': 'text/css; charset=utf-8', '.png': 'image/png', '.svg': 'image/svg+xml',
-                 '.txt': 'text/plain; charset=utf-8', '': 'text/plain; charset=utf-8'}
+                 '.txt': 'text/plain; charset=utf-8', '.LICENSE': 'text/plain; charset=utf-8',
+                 '': 'text/plain; charset=utf-8'}
 
 
 def static_dir() -> Path:
@@ -170,16 +171,20 @@ class DashboardServer:
         cursor = Cursor()
         self._clients.add(wake)
         self.clients_served += 1
+        closed = asyncio.ensure_future(ws.wait_closed())   # a browser that leaves (or the server stops)
         try:
-            while True:
+            while not closed.done():
                 frame = self.state.frame(cursor)
                 self.frames_built += 1
                 await ws.send(to_json(frame))
                 wake.clear()
-                await wake.wait()
+                woken = asyncio.ensure_future(wake.wait())
+                await asyncio.wait((woken, closed), return_when=asyncio.FIRST_COMPLETED)
+                woken.cancel()
         except ConnectionClosed:
             pass
         finally:
+            closed.cancel()
             self._clients.discard(wake)
 
     # ------------------------------------------------------------------ plain HTTP

@@ -142,8 +142,8 @@ def write_params(path: Path, source: dict, solver_sim_time: bool) -> Path:
     return path
 
 
-def run_rate(seconds: float = 10.0, factor: float = 10.0) -> dict[str, float]:
-    """The page at ``factor`` x the nominal cycle rate; prints and returns the numbers."""
+def run_rate(seconds: float = 10.0, factor: float = 10.0, playwright=None) -> dict[str, float]:
+    """The page at ``factor`` x the nominal cycle rate: its numbers (``playwright``: a running one to use)."""
     from tva_ros.apps.launcher import Supervisor
     from tva_ros.apps.live import node_specs
     os.environ.setdefault('ROS_DOMAIN_ID', str(101 + os.getpid() % 99))
@@ -154,7 +154,7 @@ def run_rate(seconds: float = 10.0, factor: float = 10.0) -> dict[str, float]:
     dash, url = start_dashboard_process()
     sup = Supervisor(node_specs(params, observer=False), output=None)
     try:
-        with browser() as context:
+        with browser(playwright) as context:
             page = context.new_page()
             page.goto(url)
             sup.start()

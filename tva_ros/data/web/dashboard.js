@@ -122,7 +122,7 @@
           const x = u.valToPos(m.x, 'x', true);
           ctx.strokeStyle = m.color || '#4a5fc1'; ctx.lineWidth = 1 * dpr; ctx.setLineDash([2 * dpr, 3 * dpr]);
           ctx.beginPath(); ctx.moveTo(x, top); ctx.lineTo(x, top + height); ctx.stroke();
-          ctx.fillStyle = m.color || '#4a5fc1'; ctx.fillText(m.label, x + 2 * dpr, top + 12 * dpr);
+          ctx.fillStyle = m.color || '#4a5fc1'; ctx.fillText(m.label, x + 2 * dpr, top + height - 3 * dpr);
         }
         ctx.restore();
       }],
