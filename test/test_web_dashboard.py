@@ -351,6 +351,19 @@ def test_the_page_loads_nothing_from_elsewhere():
     assert 'MIT License' in (static_dir() / 'vendor' / 'uPlot.LICENSE').read_text()
 
 
+def test_the_page_is_package_data():
+    """Every file of the page is matched by setup.py's package_data (a pip install ships it)."""
+    import ast
+    import fnmatch
+    tree = ast.parse((REPO / 'setup.py').read_text())
+    call = next(n for n in ast.walk(tree) if isinstance(n, ast.Call) and getattr(n.func, 'id', None) == 'setup')
+    globs = ast.literal_eval(next(k.value for k in call.keywords if k.arg == 'package_data').values[0])
+    files = [p.relative_to(REPO / 'tva_ros').as_posix() for p in static_dir().rglob('*') if p.is_file()]
+    assert {'data/web/index.html', 'data/web/dashboard.js', 'data/web/vendor/uPlot.iife.min.js'} <= set(files)
+    unshipped = [f for f in files if not any(fnmatch.fnmatchcase(f, g) and f.count('/') == g.count('/') for g in globs)]
+    assert not unshipped, unshipped
+
+
 def test_frames_are_decimated_and_lose_no_history(served):
     from websockets.sync.client import connect
     server, cycle = served
