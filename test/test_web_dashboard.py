@@ -466,6 +466,37 @@ def test_tva_dashboard_process_finds_the_graph():
     assert 'web dashboard stopped' in out
 
 
+def test_bridge_and_page_share_the_subscriptions():
+    """``tva dashboard`` with the Foxglove bridge: the page is fed by the bridge's own subscriptions."""
+    from tva_ros.apps.dashboard import run_dashboard
+    cycle = Cycle('viscous', 1700.0)
+    ready, stop, holder = threading.Event(), threading.Event(), {}
+    thread = threading.Thread(target=run_dashboard, kwargs=dict(
+        port=0, http_port=0, config='viscous', stop_event=stop,
+        on_ready=lambda d: (holder.update(d=d), ready.set())), daemon=True)
+    thread.start()
+    pub = Publisher()
+    try:
+        assert ready.wait(TIMEOUT_S), 'run_dashboard did not start'
+        d = holder['d']
+        assert d.bridge is not None and d.web is not None
+        assert d.web.subscriptions == 0, 'the page subscribes to nothing of its own beside the bridge'
+        pub.repeat(all_messages(cycle, cycle.alarm(DiagnosticStatus.OK, 'all checks within limits')))
+        deadline = time.monotonic() + TIMEOUT_S
+        snap = {}
+        while time.monotonic() < deadline and snap.get('speed_rpm') != 1700.0:
+            time.sleep(0.2)
+            snap = json.loads(http_get(d.web.url + 'api/state')[2])
+        assert snap.get('speed_rpm') == 1700.0, snap
+        assert snap['damper_power_W'] == cycle.summary['damper_power_W'] and snap['alarm_level'] == 0
+        assert d.bridge.received[T.SUMMARY.name] >= 1
+    finally:
+        pub.close()
+        stop.set()
+        thread.join(TIMEOUT_S)
+    assert not thread.is_alive()
+
+
 # ----------------------------------------------------------------------------- 4. the browser
 
 def need_browser() -> None:
