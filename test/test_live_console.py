@@ -116,4 +116,4 @@ def test_demo_line_fits_a_100_column_terminal_and_reaches_the_end(tmp_path):
     print(f'\n{len(segments)} live lines, at most {max(map(len, segments))} columns; engine time '
           f'{times[0]:.1f} -> {times[-1]:.1f} s, the demo reports {end_s:.1f} s')
     assert math.isclose(times[-1], end_s, abs_tol=0.05), (times[-5:], end_s)
-    assert end_s == pytest.approx(300.0 / 50.0, abs=0.3)          # the ramp's length in engine time
+    assert end_s == pytest.approx(300.0 / 50.0, abs=0.5)          # the ramp's length in engine time

@@ -19,7 +19,6 @@ from __future__ import annotations
 import json
 import math
 import re
-import subprocess
 import sys
 import threading
 import time

@@ -48,9 +48,8 @@ def browser_missing() -> str | None:
     """Why the browser cannot run here (None if it can)."""
     if chromium_path() is None:
         return 'chromium is not installed (Debian package chromium)'
-    try:
-        import playwright.sync_api  # noqa: F401
-    except ImportError:
+    import importlib.util
+    if importlib.util.find_spec('playwright') is None:
         return 'the playwright Python package is not installed'
     return None
 
