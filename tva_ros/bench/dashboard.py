@@ -182,21 +182,29 @@ def run_screenshot(path: Path, at_rpm: float = 2350.0) -> Path:
     os.environ.setdefault('ROS_DOMAIN_ID', str(101 + os.getpid() % 99))
     os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
     dash, url = start_dashboard_process()
-    sup = Supervisor(node_specs(shipped_params('demo_params.yaml'), observer=False), output=None)
+    specs = node_specs(shipped_params('demo_params.yaml'), observer=False)
+    nodes = Supervisor([s for s in specs if s.name != 'source'], output=None)
+    source = Supervisor([s for s in specs if s.name == 'source'], output=None)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     try:
         with browser() as context:
             page = context.new_page()
             page.goto(url)
-            page.wait_for_function("() => tvaStats.frames > 0", timeout=30_000)
-            sup.start()
+            nodes.start()
+            # the source once the page has the solver's and the monitor's latched topics: the
+            # dashboard's readers are matched, the run is on the page from its first cycle
+            page.wait_for_function("() => tvaState.topics['/tva/critical_speeds'] && tvaState.topics['/tva/alarm']",
+                                   timeout=60_000)
+            time.sleep(1.0)
+            source.start()
             page.wait_for_function(f"() => Number(document.querySelector('[data-tva=speed_rpm]').dataset.value) >= {at_rpm}",
                                    timeout=120_000)
             time.sleep(0.3)
             page.screenshot(path=str(path), full_page=True)
     finally:
-        sup.stop()
+        source.stop()
+        nodes.stop()
         dash.terminate()
         dash.communicate(timeout=20)
     return path
