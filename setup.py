@@ -9,7 +9,7 @@ setup(
     name=PACKAGE,
     version='0.1.0',
     packages=find_packages(exclude=['test']),
-    package_data={PACKAGE: ['data/mendes2008/*', 'data/config/*']},
+    package_data={PACKAGE: ['data/mendes2008/*', 'data/config/*', 'data/web/*', 'data/web/vendor/*']},
     data_files=[
         ('share/ament_index/resource_index/packages', ['resource/' + PACKAGE]),
         ('share/' + PACKAGE, ['package.xml']),
@@ -20,6 +20,8 @@ setup(
         ('lib/' + PACKAGE, sorted(glob('executables/*'))),
     ],
     install_requires=['setuptools', 'numpy', 'scipy', 'PyYAML', 'fatpack'],
+    # tva dashboard: the web page (websockets) and the Foxglove bridge (foxglove-sdk)
+    extras_require={'dashboard': ['websockets>=13', 'foxglove-sdk']},
     zip_safe=False,
     maintainer='tva_ros developers',
     maintainer_email='tva_ros@example.org',

@@ -4,6 +4,9 @@
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
 bash scripts/env.sh
+# the browser (Chromium, Playwright) and npm Foxglove-client test dependencies: never fails,
+# says LOUDLY what could not be installed (those tests then skip with a message)
+bash scripts/install_test_deps.sh
 
 targets=(test)
 for arg in "$@"; do
