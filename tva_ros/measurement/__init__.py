@@ -1,0 +1,6 @@
+"""The measured channel: torsional vibration from tooth timing, and the model calibrated to it.
+
+Pure numerics (no rclpy, no message types): ``encoder`` turns one engine cycle of encoder
+edge times into order amplitudes and phases at the encoder's station; ``calibration`` fits
+model parameters (absolute damping, damper properties) to measured order amplitudes.
+"""
