@@ -46,7 +46,8 @@ MIN_EDGES = MIN_SAMPLES            # distinct edges per cycle: 2 x 24 + 2, as fo
 MAX_GAP_DEG = 30.0                 # half a period of order 12: every half wave holds an edge
 MAX_SPEED_RPM = 1.0e5              # as the solver: above any piston engine
 ANGLE_TOL_DEG = 1e-6               # last edge = first + 720 within this
-DEFAULT_MAX_VIBRATION_DEG = 10.0   # |theta| beyond this: the times do not follow the angles
+DEFAULT_MAX_VIBRATION_DEG = 5.0    # |theta| beyond this: the times do not follow the angles
+DEFAULT_MAX_RESIDUAL_DEG = 0.1     # rms of the edges about orders 0.5 .. 12 beyond this: the same
 
 _N_SUMS = 2 * N_ORDERS + 1         # power sums S_0 .. S_48 (49 unknowns: a constant, cos and sin of 24 orders)
 RPM_TO_RAD_S = 2.0 * math.pi / 60.0
@@ -233,7 +234,8 @@ def solve_hermitian_toeplitz(row: NDArray, rhs: NDArray) -> NDArray:
     """
     n_sys, n = row.shape
     if n_sys < LEVINSON_MIN_BATCH:
-        return np.stack([scipy.linalg.solve_toeplitz((row[i].conj(), row[i]), rhs[i]) for i in range(n_sys)])
+        return np.stack([scipy.linalg.solve_toeplitz((row[i].conj(), row[i]), rhs[i], check_finite=False)
+                         for i in range(n_sys)])
     col_rev = np.ascontiguousarray(row.conj()[:, ::-1])      # col_rev[:, n-1-k] = T[k, 0]
     f = np.zeros((n_sys, n), dtype=complex)                   # forward vector of the leading block
     x = np.zeros((n_sys, n), dtype=complex)
@@ -318,21 +320,28 @@ class MeasuredOrders:
 
 def analyse(nominal_angle_deg: ArrayLike, time_s: ArrayLike, speed_rate_rpm_per_s: ArrayLike = 0.0, *,
             weight: NDArray | None = None, validate: bool = True,
-            max_vibration_deg: float | None = DEFAULT_MAX_VIBRATION_DEG) -> MeasuredOrders:
+            max_vibration_deg: float | None = DEFAULT_MAX_VIBRATION_DEG,
+            max_residual_deg: float | None = DEFAULT_MAX_RESIDUAL_DEG,
+            pitch: 'PitchCompensation | None' = None) -> MeasuredOrders:
     """Orders of B cycles: angles (E,) shared by all cycles (one wheel) or (B, E), times (B, E) or (E,).
 
     ``speed_rate_rpm_per_s`` (scalar or (B,)): the speed change inside each cycle, from
     consecutive cycles (``speed_rate_rpm_per_s()`` offline, ``SpeedRateTracker`` live).
     ``weight`` (B, E) of 0/1 marks padded edges (``analyse_cycles`` pads cycles of different
     wheels); with padding, pass ``validate=False`` and validate the cycles beforehand.
-    ``max_vibration_deg``: a cycle whose edges deviate more from the mean rotation is not a
-    vibration but times that do not belong to the angles (a tooth missed but still listed,
-    another wheel): EncoderError naming the cycle.
+    ``max_vibration_deg``, ``max_residual_deg``: a cycle whose edges deviate more from the mean
+    rotation, or scatter more about the fitted orders (pitch error and jitter leave about
+    0.002 deg rms, a tooth missed but still listed 0.4 deg), is not a vibration but times that
+    do not belong to the angles (a missed tooth, another wheel): EncoderError naming the cycle.
+    ``pitch``: the wheel's learned tooth-pitch errors, added to the nominal angles.
     """
     t = np.asarray(time_s, dtype=float)
     t = t[None] if t.ndim == 1 else t
     a = np.asarray(nominal_angle_deg, dtype=float)
-    a = np.broadcast_to(a, t.shape) if a.ndim == 1 else a
+    if a.ndim == 1 and t.ndim == 2 and a.shape[0] == t.shape[1]:
+        a = np.broadcast_to(a, t.shape)
+    if a.shape != t.shape:
+        raise EncoderError(f'angles and times must have the same shape (cycles, edges); got {a.shape} and {t.shape}')
     if validate:
         validate_edges(a, t)
     n_cycles = t.shape[0]
@@ -348,7 +357,7 @@ def analyse(nominal_angle_deg: ArrayLike, time_s: ArrayLike, speed_rate_rpm_per_
     alpha = rate * RPM_TO_RAD_S                                              # rad/s^2
     w0 = 4.0 * math.pi / duration - 0.5 * alpha * duration                   # rad/s at the first edge
     u = t * (w0[:, None] + 0.5 * alpha[:, None] * t)                          # mean rotation since edge 0
-    a_rad = np.radians(a)
+    a_rad = np.radians(a if pitch is None else pitch.true_angle_deg(a))
     phi = a_rad[:, :1] + u
     y = (a_rad - a_rad[:, :1]) - u
     # the closing edge repeats edge 0 (one period later): leave it out of the fit
@@ -361,12 +370,15 @@ def analyse(nominal_angle_deg: ArrayLike, time_s: ArrayLike, speed_rate_rpm_per_
     phasor = x0 * np.exp(-1j * np.outer(c, ORDERS))
     dev = np.abs(y - c[:, None]) if fit_w is None else np.abs(y - c[:, None]) * fit_w
     peak = np.degrees(dev.max(axis=1))
-    if max_vibration_deg is not None and (peak > max_vibration_deg).any():
-        i = int(np.flatnonzero(peak > max_vibration_deg)[0])
-        raise EncoderError(f'{"cycle %d: " % i if n_cycles > 1 else ""}edges deviate {peak[i]:.3g} deg from the mean '
-                           f'rotation (limit {max_vibration_deg:g} deg): the times do not follow the nominal angles '
-                           f'(a missing tooth still listed, another wheel)')
-    return MeasuredOrders(120.0 / duration, duration, rate.copy(), phasor, np.degrees(rms), peak)
+    resid = np.degrees(rms)
+    for value, limit, what in ((peak, max_vibration_deg, 'deviate'), (resid, max_residual_deg, 'scatter (rms)')):
+        if limit is not None and (value > limit).any():
+            i = int(np.flatnonzero(value > limit)[0])
+            raise EncoderError(f'{"cycle %d: " % i if n_cycles > 1 else ""}edges {what} {value[i]:.3g} deg '
+                               f'{"from the mean rotation" if what == "deviate" else "about orders 0.5 .. 12"} '
+                               f'(limit {limit:g} deg): the times do not follow the nominal angles (a missed tooth '
+                               f'still listed, another wheel)')
+    return MeasuredOrders(120.0 / duration, duration, rate.copy(), phasor, resid, peak)
 
 
 def analyse_cycles(cycles: Sequence[EncoderCycle], speed_rate_rpm_per_s: ArrayLike | None = None,
@@ -399,3 +411,67 @@ def analyse_cycles(cycles: Sequence[EncoderCycle], speed_rate_rpm_per_s: ArrayLi
 def speed_rate_rpm_per_s_of(cycles: Sequence[EncoderCycle]) -> NDArray:
     """``speed_rate_rpm_per_s`` of consecutive validated cycles."""
     return speed_rate_rpm_per_s(np.array([c.duration_s for c in cycles]))
+
+
+# --------------------------------------------------------------------------- tooth-pitch compensation
+
+PITCH_KEY_DEG = 1e-6          # nominal angles equal modulo 360 within this are the same edge
+
+
+@dataclass(frozen=True)
+class PitchCompensation:
+    """Fixed tooth-pitch errors of a wheel, by nominal edge angle modulo 360 deg.
+
+    A pitch error is the same at every revolution, so it lands on integer orders only, where it
+    is indistinguishable, in one run, from an engine's order-synchronous vibration (about
+    2 sigma / sqrt(teeth) per order: 0.0026 deg for 0.01 deg rms on a 60-2 wheel). It is
+    therefore learned from a calibration run whose vibration is known (``learn``): the wheel
+    spun without vibration (bench spindle, engine turned slowly), or with a reference's
+    phasors; time-synchronous averaging per edge (Resor, Trethewey and Maynard 2005) takes the
+    jitter down by the square root of the cycles averaged.
+    """
+    angle_mod360_deg: NDArray        # (P,) sorted
+    error_deg: NDArray               # (P,) true edge angle - nominal
+    cycles: int = 0                  # calibration cycles averaged
+
+    def true_angle_deg(self, nominal_angle_deg: NDArray) -> NDArray:
+        """Nominal angles + their learned pitch errors; EncoderError for an edge not in the table."""
+        key = np.mod(nominal_angle_deg, 360.0)
+        i = np.clip(np.searchsorted(self.angle_mod360_deg, key), 1, self.angle_mod360_deg.size - 1)
+        lo, hi = self.angle_mod360_deg[i - 1], self.angle_mod360_deg[i]
+        i = np.where(np.abs(key - lo) <= np.abs(key - hi), i - 1, i)
+        miss = np.abs(self.angle_mod360_deg[i] - key)
+        miss = np.minimum(miss, 360.0 - miss)
+        if (miss > PITCH_KEY_DEG).any():
+            bad = nominal_angle_deg[np.unravel_index(int(np.argmax(miss)), miss.shape)]
+            raise EncoderError(f'edge at {bad:g} deg is not in the pitch compensation table (learned on another wheel?)')
+        return nominal_angle_deg + self.error_deg[i]
+
+    @classmethod
+    def learn(cls, nominal_angle_deg: ArrayLike, time_s: ArrayLike, speed_rate_rpm_per_s: ArrayLike = 0.0,
+              known_phasor_rad: ArrayLike | None = None) -> 'PitchCompensation':
+        """Average, per edge, the deviation from the mean rotation less the known vibration.
+
+        Angles (E,) or (B, E) and times (B, E) of calibration cycles, validated;
+        ``known_phasor_rad`` (B, 24) or (24,) the vibration during the run (None: none).
+        """
+        t = np.atleast_2d(np.asarray(time_s, dtype=float))
+        a = np.broadcast_to(np.asarray(nominal_angle_deg, dtype=float), t.shape)
+        validate_edges(a, t)
+        n_cycles = t.shape[0]
+        rate = np.broadcast_to(np.asarray(speed_rate_rpm_per_s, dtype=float), (n_cycles,))
+        alpha = rate * RPM_TO_RAD_S
+        duration = t[:, -1]
+        u = t * ((4.0 * math.pi / duration - 0.5 * alpha * duration)[:, None] + 0.5 * alpha[:, None] * t)
+        a_rad = np.radians(a)
+        y = ((a_rad - a_rad[:, :1]) - u)[:, :-1]                  # theta - e + constant, closing edge out
+        if known_phasor_rad is not None:
+            x = np.broadcast_to(np.asarray(known_phasor_rad, dtype=complex), (n_cycles, N_ORDERS))
+            phi = a_rad[:, :1] + u[:, :-1]
+            # the known vibration at the edges (its constant phase offset is a second-order effect)
+            y = y - (np.exp(1j * phi[..., None] * ORDERS) * x[:, None, :]).real.sum(-1)
+        dev = -np.degrees(y - y.mean(axis=1, keepdims=True))     # e - its mean over the cycle
+        keys = np.round(np.mod(a[:, :-1], 360.0) / PITCH_KEY_DEG).astype(np.int64)
+        uniq, inv = np.unique(keys, return_inverse=True)
+        err = np.bincount(inv.ravel(), weights=dev.ravel()) / np.bincount(inv.ravel())
+        return cls(uniq * PITCH_KEY_DEG, err - err.mean(), n_cycles)
