@@ -72,6 +72,7 @@ class Parameter:
     lower: float
     upper: float
     apply: Callable[[EngineConfig, float], EngineConfig]
+    edit_yaml: Callable[[dict, float], None]       # the same change on a parsed configuration file
 
 
 def _replace_connections(config: EngineConfig, names: Iterable[str], **change: Callable[[object], float]
@@ -83,29 +84,47 @@ def _replace_connections(config: EngineConfig, names: Iterable[str], **change: C
     return replace(config, connections=conns)
 
 
+def _yaml_connections(doc: dict, names: Iterable[str]) -> list[dict]:
+    """The named connection entries of a parsed configuration file (unnamed: 'from-to')."""
+    names = set(names)
+    return [c for c in doc.get('connections', []) if c.get('name', f"{c.get('from')}-{c.get('to')}") in names]
+
+
+def _set_absolute_damping(doc: dict, v: float) -> None:
+    doc['absolute_damping']['damping_Nms_per_rad'] = float(v)
+
+
 def parameters(config: EngineConfig) -> dict[str, Parameter]:
     """Every parameter this configuration can fit, by name (see the module doc)."""
     out = {ABSOLUTE_DAMPING: Parameter(
         ABSOLUTE_DAMPING, 'Nms/rad', 'absolute damping at each crank throw (piston rings, oil film)',
         config.absolute_damping_Nms_per_rad, 1e-3, 1e3,
-        lambda cfg, v: replace(cfg, absolute_damping_Nms_per_rad=float(v)))}
+        lambda cfg, v: replace(cfg, absolute_damping_Nms_per_rad=float(v)), _set_absolute_damping)}
     rings = config.rubber_elements
     if rings:
         names = [r.name for r in rings]
+
+        def set_loss(doc: dict, v: float, names=names) -> None:
+            for c in _yaml_connections(doc, names):
+                c['loss_factor'] = float(v)
         out[RUBBER_LOSS_FACTOR] = Parameter(
             RUBBER_LOSS_FACTOR, '-', 'loss factor of every rubber ring of the damper',
             float(np.mean([r.loss_factor for r in rings])), 1e-3, 5.0,
-            lambda cfg, v, names=names: _replace_connections(cfg, names, loss_factor=lambda c: float(v)))
+            lambda cfg, v, names=names: _replace_connections(cfg, names, loss_factor=lambda c: float(v)), set_loss)
     for r in rings:
         out[f'{r.name}.stiffness_rel'] = Parameter(
             f'{r.name}.stiffness_rel', '-', f'stiffness of rubber ring {r.name} relative to the configuration',
             1.0, 0.05, 20.0,
             lambda cfg, v, n=r.name, k=r.stiffness_Nm_per_rad: _replace_connections(
-                cfg, [n], stiffness_Nm_per_rad=lambda c: k * float(v)))
+                cfg, [n], stiffness_Nm_per_rad=lambda c: k * float(v)),
+            lambda doc, v, n=r.name, k=r.stiffness_Nm_per_rad: [
+                c.__setitem__('stiffness_Nm_per_rad', k * float(v)) for c in _yaml_connections(doc, [n])])
         out[f'{r.name}.loss_factor_rel'] = Parameter(
             f'{r.name}.loss_factor_rel', '-', f'loss factor of rubber ring {r.name} relative to the configuration',
             1.0, 0.01, 50.0,
-            lambda cfg, v, n=r.name, d=r.loss_factor: _replace_connections(cfg, [n], loss_factor=lambda c: d * float(v)))
+            lambda cfg, v, n=r.name, d=r.loss_factor: _replace_connections(cfg, [n], loss_factor=lambda c: d * float(v)),
+            lambda doc, v, n=r.name, d=r.loss_factor: [
+                c.__setitem__('loss_factor', d * float(v)) for c in _yaml_connections(doc, [n])])
     for f in config.viscous_elements:
         # both silicone moduli scale with the clearance factor S (k = G_s S, c = G_v S / omega):
         # a thinner silicone (aged, overheated) is modelled as both moduli falling together
@@ -113,7 +132,9 @@ def parameters(config: EngineConfig) -> dict[str, Parameter]:
             f'{f.name}.viscosity_rel', '-', f'silicone viscosity of {f.name} relative to new '
             '(scales the film stiffness and damping together)', 1.0, 0.01, 20.0,
             lambda cfg, v, n=f.name, s=f.clearance_factor_m3: _replace_connections(
-                cfg, [n], clearance_factor_m3=lambda c: s * float(v)))
+                cfg, [n], clearance_factor_m3=lambda c: s * float(v)),
+            lambda doc, v, n=f.name, s=f.clearance_factor_m3: [
+                c.__setitem__('clearance_factor_m3', s * float(v)) for c in _yaml_connections(doc, [n])])
     return out
 
 
@@ -132,6 +153,27 @@ def apply_parameters(config: EngineConfig, values: Mapping[str, float]) -> Engin
             raise CalibrationError(f'{name} = {v:g} is outside {p.lower:g} .. {p.upper:g} {p.unit}')
         out = p.apply(out, v)
     return out
+
+
+def calibrated_config_yaml(config_path: str | Path, values: Mapping[str, float]) -> str:
+    """The configuration file at ``config_path`` with the fitted values written in, as YAML text.
+
+    Relative parameters are relative to that file's values. The result loads (``load_config``)
+    to ``apply_parameters(load_config(config_path), values)``; comments are not kept.
+    """
+    import yaml
+
+    from tva_ros.core.config import ConfigError, load_config, read_yaml, shipped_config_path, VARIANTS
+    path = shipped_config_path(str(config_path)) if str(config_path) in VARIANTS else Path(config_path)
+    config = load_config(config_path)
+    apply_parameters(config, values)                       # names and bounds checked
+    doc = read_yaml(path, ConfigError)
+    known = parameters(config)
+    for name, v in values.items():
+        known[name].edit_yaml(doc, float(v))
+    header = '# calibrated by tva_ros: ' + ', '.join(f'{n} = {float(v):.6g}' for n, v in values.items()) + \
+        f'\n# from {path}\n'
+    return header + yaml.safe_dump(doc, sort_keys=False)
 
 
 def _resolve(config: EngineConfig, names: Sequence[str]) -> list[Parameter]:
@@ -306,10 +348,10 @@ def fit_cycles(config: EngineConfig, speed_rpm: ArrayLike, pressure_bar: ArrayLi
     amplitude = np.asarray(amplitude_deg, dtype=float)
     _check_cycles(config, speed, pressure, amplitude)
     params = _resolve(config, fit)
-    j_station = config.index(station or config.measurement_station) if (station or config.measurement_station) \
-        in config.station_names else None
-    if j_station is None:
+    station = station or config.measurement_station
+    if station not in config.station_names:
         raise CalibrationError(f'unknown station {station!r} (stations: {", ".join(config.station_names)})')
+    j_station = config.index(station)
     solver = Solver(config)
     solver.validate(speed, pressure)
     mask = _selection(solver, speed, amplitude, weights, orders)
