@@ -32,7 +32,7 @@ from tva_ros.core.excitation import ORDERS  # noqa: E402
 from tva_ros.core.pipeline import Solver  # noqa: E402
 from tva_ros.core.pressure import SyntheticPressure  # noqa: E402
 from tva_ros.measurement.encoder import (EncoderCycle, EncoderError, MIN_EDGES, PitchCompensation,  # noqa: E402
-                                         SpeedRateTracker, analyse, analyse_cycles, fit_orders, solve_hermitian_toeplitz,
+                                         SpeedRateTracker, analyse, analyse_cycles, fit_orders, levinson_batch, solve_hermitian_toeplitz,
                                          speed_rate_rpm_per_s)
 from tva_ros.sim.encoder import Wheel, cycle_edges, ramp_cycles, run_edges, station_phasors  # noqa: E402
 
@@ -230,15 +230,15 @@ def test_fit_algebra_against_lstsq():
     rng = np.random.default_rng(0)
     phi = np.sort(rng.uniform(0, 4 * np.pi, (20, 90)), axis=1)
     y = rng.normal(size=(20, 90)) * 0.01
-    x, c, rms = fit_orders(phi, y)                          # 20 cycles: the vectorised Levinson
-    x1, c1, _ = fit_orders(phi[:3], y[:3])                  # 3 cycles: scipy's, one by one
+    x, c, rms = fit_orders(phi, y)                          # a batch
+    x1, c1, _ = fit_orders(phi[:1], y[:1])                  # the single-cycle path
     for i in range(20):
         a = np.concatenate([np.ones((90, 1)), np.cos(np.outer(phi[i], ORDERS)), np.sin(np.outer(phi[i], ORDERS))], 1)
         p, rss, *_ = np.linalg.lstsq(a, y[i], rcond=None)
         np.testing.assert_allclose(x[i], p[1:25] - 1j * p[25:], atol=1e-12)
         assert c[i] == pytest.approx(p[0], abs=1e-11)
         assert rms[i] == pytest.approx(math.sqrt(rss[0] / 90), rel=1e-6)
-    np.testing.assert_allclose(x1, x[:3], atol=1e-13)
+    np.testing.assert_allclose(x1, x[:1], atol=1e-13)
 
 
 def test_levinson_against_dense_solve():
@@ -247,6 +247,7 @@ def test_levinson_against_dense_solve():
     row = (z[:, :, None] ** np.arange(49)).sum(axis=1)      # Hermitian PD Toeplitz of power sums
     b = rng.normal(size=(16, 49)) + 1j * rng.normal(size=(16, 49))
     x = solve_hermitian_toeplitz(row, b)
+    np.testing.assert_allclose(levinson_batch(row, b), x, atol=1e-12)      # the fallback, vectorised
     i, j = np.meshgrid(np.arange(49), np.arange(49), indexing='ij')
     for s in range(16):
         t = np.where(j >= i, row[s][np.abs(j - i)], np.conj(row[s][np.abs(j - i)]))

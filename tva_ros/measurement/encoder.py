@@ -49,6 +49,11 @@ ANGLE_TOL_DEG = 1e-6               # last edge = first + 720 within this
 DEFAULT_MAX_VIBRATION_DEG = 5.0    # |theta| beyond this: the times do not follow the angles
 DEFAULT_MAX_RESIDUAL_DEG = 0.1     # rms of the edges about orders 0.5 .. 12 beyond this: the same
 
+try:        # scipy's compiled Levinson without its argument checks: a third of a cycle's time
+    from scipy.linalg._solve_toeplitz import levinson as _levinson
+except ImportError:         # pragma: no cover - a scipy that moved it: the public function
+    _levinson = None
+
 _N_SUMS = 2 * N_ORDERS + 1         # power sums S_0 .. S_48 (49 unknowns: a constant, cos and sin of 24 orders)
 RPM_TO_RAD_S = 2.0 * math.pi / 60.0
 
@@ -71,6 +76,14 @@ def validate_edges(nominal_angle_deg: NDArray, time_s: NDArray) -> None:
     resolved there (a 60-2 wheel has an 18 deg gap, a 36-1 wheel 20 deg).
     """
     a, t = nominal_angle_deg, time_s
+    if a.ndim == 2 and t.shape == a.shape and a.shape[1] - 1 >= MIN_EDGES:
+        # the common case in a few reductions (NaN fails every comparison, so it falls through
+        # to the checks below, which name the problem)
+        da, dt = a[:, 1:] - a[:, :-1], t[:, 1:] - t[:, :-1]
+        if (da.min() > 0 and dt.min() > 0 and da.max() <= MAX_GAP_DEG and not t[:, 0].any()
+                and np.abs(a[:, -1] - a[:, 0] - CYCLE_DEG).max() <= ANGLE_TOL_DEG
+                and 120.0 / MAX_SPEED_RPM <= t[:, -1].min() and t[:, -1].max() < math.inf):
+            return
     if a.ndim != 2 or t.shape != a.shape:
         raise EncoderError(f'angles and times must have the same shape (cycles, edges); got {a.shape} and {t.shape}')
     n_cycles, n_edges = a.shape
@@ -162,6 +175,10 @@ class EncoderCycle:
         """Mean speed over the cycle: 720 deg in ``duration_s``."""
         return 120.0 / self.duration_s
 
+    def orders(self, speed_rate_rpm_per_s: float = 0.0, **kwargs) -> 'MeasuredOrders':
+        """``analyse`` of this (validated) cycle: orders 0.5 .. 12 at the encoder's station."""
+        return analyse(self.nominal_angle_deg, self.time_s, speed_rate_rpm_per_s, validate=False, **kwargs)
+
 
 # --------------------------------------------------------------------------- speed rate
 
@@ -209,7 +226,7 @@ class SpeedRateTracker:
 # --------------------------------------------------------------------------- order fit
 
 CHUNK_EDGES = 8000           # edges per block (cycles x E): the (cycles, 49, E) powers stay in cache
-LEVINSON_MIN_BATCH = 12      # from this many cycles the vectorised Levinson beats one call per cycle
+LEVINSON_MIN_BATCH = 12      # without scipy's compiled Levinson: from this many systems vectorise
 
 
 def _powers(z: NDArray) -> NDArray:
@@ -228,14 +245,20 @@ def _powers(z: NDArray) -> NDArray:
 def solve_hermitian_toeplitz(row: NDArray, rhs: NDArray) -> NDArray:
     """x (B, n) of T x = rhs for B Hermitian Toeplitz matrices T[i, j] = row[j - i] (conj below).
 
-    Levinson recursion, vectorised over the batch: O(n^2) per system instead of the O(n^3) of
-    an LU, and no matrix is assembled. Stable for positive definite T, which a least-squares
-    normal matrix is. Small batches go through scipy's compiled Levinson one by one.
+    Levinson recursion: O(n^2) per system instead of the O(n^3) of an LU, and no matrix is
+    assembled; stable for positive definite T, which a least-squares normal matrix is.
+    scipy's compiled recursion one system at a time is the fastest here; without it, the
+    recursion vectorised over the batch (``levinson_batch``).
     """
+    n_sys = row.shape[0]
+    if _levinson is not None or n_sys < LEVINSON_MIN_BATCH:
+        return np.stack([_solve_toeplitz_one(row[i], rhs[i]) for i in range(n_sys)])
+    return levinson_batch(row, rhs)
+
+
+def levinson_batch(row: NDArray, rhs: NDArray) -> NDArray:
+    """``solve_hermitian_toeplitz`` by the Levinson recursion vectorised over the batch."""
     n_sys, n = row.shape
-    if n_sys < LEVINSON_MIN_BATCH:
-        return np.stack([scipy.linalg.solve_toeplitz((row[i].conj(), row[i]), rhs[i], check_finite=False)
-                         for i in range(n_sys)])
     col_rev = np.ascontiguousarray(row.conj()[:, ::-1])      # col_rev[:, n-1-k] = T[k, 0]
     f = np.zeros((n_sys, n), dtype=complex)                   # forward vector of the leading block
     x = np.zeros((n_sys, n), dtype=complex)
@@ -266,6 +289,30 @@ def _sums_block(angle_rad: NDArray, y: NDArray, w: NDArray) -> tuple[NDArray, ND
     return sums[..., 0] + 1j * sums[..., 1], sums[:, :N_ORDERS + 1, 2] + 1j * sums[:, :N_ORDERS + 1, 3]
 
 
+def _solve_toeplitz_one(row: NDArray, rhs: NDArray) -> NDArray:
+    """T x = rhs for one Hermitian Toeplitz T[i, j] = row[j - i]: scipy's Levinson (tested equal)."""
+    if _levinson is not None:
+        return _levinson(np.concatenate((row[:0:-1], row.conj())), rhs)[0]
+    return scipy.linalg.solve_toeplitz((row.conj(), row), rhs, check_finite=False)
+
+
+def _fit_one(angle_rad: NDArray, y: NDArray) -> tuple[NDArray, NDArray, NDArray]:
+    """``fit_orders`` of one unweighted cycle with as few array operations as possible (live path)."""
+    n_edges = y.size
+    powers = _powers(np.exp(0.5j * angle_rad)[None])[0].view(float)   # (49, 2E)
+    cols = np.zeros((n_edges, 2, 4))
+    cols[:, 0, 0] = cols[:, 1, 1] = 1.0
+    cols[:, 0, 2] = cols[:, 1, 3] = y
+    sums = powers @ cols.reshape(2 * n_edges, 4)                       # (49, 4)
+    row = sums[:, 0] + 1j * sums[:, 1]
+    ys = sums[:N_ORDERS + 1, 2] + 1j * sums[:N_ORDERS + 1, 3]
+    rhs = np.concatenate([ys[::-1], ys[1:].conj()])
+    u = _solve_toeplitz_one(row, rhs)
+    rss = float(y @ y) - float(np.vdot(u, rhs).real)
+    return (2.0 * u[None, N_ORDERS + 1:], np.array([u[N_ORDERS].real]),
+            np.array([math.sqrt(max(rss, 0.0) / n_edges)]))
+
+
 def fit_orders(angle_rad: NDArray, y: NDArray, weight: NDArray | None = None) -> tuple[NDArray, NDArray, NDArray]:
     """Least squares of samples y (B, E) at angles phi (B, E) on c + sum_n Re(X_n e^{i k_n phi}).
 
@@ -277,6 +324,8 @@ def fit_orders(angle_rad: NDArray, y: NDArray, weight: NDArray | None = None) ->
     T[n, j] = S_(j-n) of the power sums S_m = sum_k z_k^m and b_n = sum_k y_k z_k^-n. The sums
     cost O(E x 49) (module doc, step 4), the Levinson solve O(49^2).
     """
+    if weight is None and y.shape[0] == 1:
+        return _fit_one(angle_rad[0], y[0])
     w = np.ones_like(y) if weight is None else np.asarray(weight, dtype=float)
     n = y.shape[0]
     s = np.empty((n, _N_SUMS), dtype=complex)
@@ -339,13 +388,16 @@ def analyse(nominal_angle_deg: ArrayLike, time_s: ArrayLike, speed_rate_rpm_per_
     t = t[None] if t.ndim == 1 else t
     a = np.asarray(nominal_angle_deg, dtype=float)
     if a.ndim == 1 and t.ndim == 2 and a.shape[0] == t.shape[1]:
-        a = np.broadcast_to(a, t.shape)
+        a = a[None] if t.shape[0] == 1 else np.broadcast_to(a, t.shape)
     if a.shape != t.shape:
         raise EncoderError(f'angles and times must have the same shape (cycles, edges); got {a.shape} and {t.shape}')
     if validate:
         validate_edges(a, t)
     n_cycles = t.shape[0]
-    rate = np.broadcast_to(np.asarray(speed_rate_rpm_per_s, dtype=float), (n_cycles,))
+    if n_cycles == 1 and weight is None and np.ndim(speed_rate_rpm_per_s) == 0:
+        return _analyse_one(a[0], t[0], float(speed_rate_rpm_per_s), pitch, max_vibration_deg, max_residual_deg)
+    rate = np.asarray(speed_rate_rpm_per_s, dtype=float)
+    rate = np.full(n_cycles, float(rate)) if rate.ndim == 0 else np.broadcast_to(rate, (n_cycles,))
     if not np.all(np.isfinite(rate)):
         raise EncoderError('speed rate is not finite (NaN or inf)')
     if weight is None:
@@ -371,14 +423,40 @@ def analyse(nominal_angle_deg: ArrayLike, time_s: ArrayLike, speed_rate_rpm_per_
     dev = np.abs(y - c[:, None]) if fit_w is None else np.abs(y - c[:, None]) * fit_w
     peak = np.degrees(dev.max(axis=1))
     resid = np.degrees(rms)
+    _check_plausible(peak, resid, max_vibration_deg, max_residual_deg)
+    return MeasuredOrders(120.0 / duration, duration, rate.copy(), phasor, resid, peak)
+
+
+def _check_plausible(peak: NDArray, resid: NDArray, max_vibration_deg: float | None,
+                     max_residual_deg: float | None) -> None:
     for value, limit, what in ((peak, max_vibration_deg, 'deviate'), (resid, max_residual_deg, 'scatter (rms)')):
         if limit is not None and (value > limit).any():
             i = int(np.flatnonzero(value > limit)[0])
-            raise EncoderError(f'{"cycle %d: " % i if n_cycles > 1 else ""}edges {what} {value[i]:.3g} deg '
+            raise EncoderError(f'{"cycle %d: " % i if value.size > 1 else ""}edges {what} {value[i]:.3g} deg '
                                f'{"from the mean rotation" if what == "deviate" else "about orders 0.5 .. 12"} '
                                f'(limit {limit:g} deg): the times do not follow the nominal angles (a missed tooth '
                                f'still listed, another wheel)')
-    return MeasuredOrders(120.0 / duration, duration, rate.copy(), phasor, resid, peak)
+
+
+def _analyse_one(a: NDArray, t: NDArray, rate: float, pitch: 'PitchCompensation | None',
+                 max_vibration_deg: float | None, max_residual_deg: float | None) -> MeasuredOrders:
+    """``analyse`` of one validated cycle, (E,) angles and times, in scalar arithmetic where it can."""
+    if not math.isfinite(rate):
+        raise EncoderError('speed rate is not finite (NaN or inf)')
+    duration = float(t[-1])
+    alpha = rate * RPM_TO_RAD_S
+    w0 = 4.0 * math.pi / duration - 0.5 * alpha * duration
+    tt = t[:-1]                                          # the closing edge repeats edge 0
+    u = tt * (w0 + 0.5 * alpha * tt)
+    a_rad = (a[:-1] if pitch is None else pitch.true_angle_deg(a[:-1])) * (math.pi / 180.0)
+    a0 = float(a_rad[0])
+    y = a_rad - (a0 + u)
+    x0, c, rms = _fit_one(u + a0, y)
+    phasor = x0 * np.exp(-1j * c[0] * ORDERS)
+    peak = np.array([math.degrees(float(np.abs(y - c[0]).max()))])
+    resid = np.degrees(rms)
+    _check_plausible(peak, resid, max_vibration_deg, max_residual_deg)
+    return MeasuredOrders(np.array([120.0 / duration]), np.array([duration]), np.array([rate]), phasor, resid, peak)
 
 
 def analyse_cycles(cycles: Sequence[EncoderCycle], speed_rate_rpm_per_s: ArrayLike | None = None,
