@@ -31,6 +31,8 @@ from tva_ros.core.pressure import DigitisedPressure, SyntheticPressure  # noqa: 
 from tva_ros.measurement.calibration import (ABSOLUTE_DAMPING, RUBBER_LOSS_FACTOR, CalibrationAccumulator,  # noqa: E402
                                              CalibrationError, Peak, apply_parameters, calibrated_config_yaml,
                                              fit_cycles, fit_peaks, model_peaks, parameters, read_peaks)
+from tva_ros.core.excitation import ORDERS  # noqa: E402
+from tva_ros.measurement.comparison import ComparisonError, compare  # noqa: E402
 from tva_ros.measurement.encoder import analyse, speed_rate_rpm_per_s  # noqa: E402
 from tva_ros.sim.encoder import Wheel, ramp_cycles, run_edges, station_phasors  # noqa: E402
 
@@ -262,3 +264,35 @@ def test_bad_calibration_input_is_named(tmp_path):
         acc.add(speed[:3], pressure[:3, :, ::2], amp[:3])
     assert issubclass(CalibrationError, ValueError)
     assert acc.n_cycles == 3                                             # the rejected batch left no trace
+
+
+# --------------------------------------------------------------------------- model against measurement
+
+def test_model_against_measurement_flags_a_wrong_damping():
+    """Measured from the 3.0 Nms/rad engine: the shipped 2.0 model leaves the band at its
+    resonances (nowhere else); the true model stays inside it."""
+    speed, pressure, amp = runup('none', ((ABSOLUTE_DAMPING, 3.0),))
+    cfg = load_config('none')
+    # the measured phasors, redone from the cached run (amplitudes only are cached)
+    true_cfg = apply_parameters(cfg, {ABSOLUTE_DAMPING: 3.0})
+    rng = np.random.default_rng(0)
+    speeds, rates = ramp_cycles(1000.0, 2550.0, 25.0)
+    x = station_phasors(Solver(true_cfg).solve(speeds, pressure))
+    msgs = run_edges(Wheel.toothed(60, 2).with_pitch_errors(0.01, rng), speeds, rates, x, rng=rng)
+    measured = analyse(msgs[0, 0], msgs[:, 1], speed_rate_rpm_per_s(msgs[:, 1, -1]))
+    shipped = compare(measured, Solver(cfg).solve(measured.speed_rpm, pressure))
+    truth = compare(measured, Solver(true_cfg).solve(measured.speed_rpm, pressure))
+    band = dict(abs_deg=0.01, rel=0.05)
+    out = shipped.outside(**band)
+    assert out[:, list(ORDERS).index(6.0)].any()                      # 6/I: the model is 20 % high
+    crit = Solver(cfg).critical_speeds
+    near = np.zeros_like(out)
+    for c in crit:
+        near[:, list(ORDERS).index(c.order)] |= np.abs(shipped.speed_rpm - c.speed_rpm) <= 0.1 * c.speed_rpm
+    assert not (out & ~near).any()
+    assert truth.outside(**band).mean() < 0.001 and truth.outside(**band, phase=True).mean() < 0.001
+    np.testing.assert_allclose(shipped.residual_amplitude_deg, measured.amplitude_deg - shipped.model_amplitude_deg)
+    with pytest.raises(ComparisonError, match='not the same cycle'):         # paired 20 cycles apart
+        compare(analyse(msgs[0, 0], msgs[20:, 1], 25.0), Solver(cfg).solve(measured.speed_rpm[:-20], pressure[:-20]))
+    with pytest.raises(ComparisonError, match='against'):
+        compare(measured, Solver(cfg).solve(measured.speed_rpm[:3], pressure[:3]))

@@ -31,8 +31,9 @@ from tva_ros.core.config import load_config  # noqa: E402
 from tva_ros.core.excitation import ORDERS  # noqa: E402
 from tva_ros.core.pipeline import Solver  # noqa: E402
 from tva_ros.core.pressure import SyntheticPressure  # noqa: E402
-from tva_ros.measurement.encoder import (EncoderCycle, EncoderError, MIN_EDGES, PitchCompensation,  # noqa: E402
-                                         SpeedRateTracker, analyse, analyse_cycles, fit_orders, levinson_batch, solve_hermitian_toeplitz,
+from tva_ros.measurement.encoder import (MIN_EDGES, EncoderCycle, EncoderError,  # noqa: E402
+                                         PitchCompensation, SpeedRateTracker, analyse, analyse_cycles,
+                                         fit_orders, levinson_batch, solve_hermitian_toeplitz,
                                          speed_rate_rpm_per_s)
 from tva_ros.sim.encoder import Wheel, cycle_edges, ramp_cycles, run_edges, station_phasors  # noqa: E402
 
@@ -89,7 +90,8 @@ def accuracy_table(label: str, measured, truth) -> float:
     print(' order | truth max deg | amp err max | amp err p99 | complex err p99 | within tol')
     for j, k in enumerate(ORDERS):
         print(f' {k:5.1f} | {true_amp[:, j].max():13.4f} | {amp_err[:, j].max():11.5f} | '
-              f'{np.percentile(amp_err[:, j], 99):11.5f} | {np.percentile(err[:, j], 99):15.5f} | {ok[:, j].mean():9.1%}')
+              f'{np.percentile(amp_err[:, j], 99):11.5f} | {np.percentile(err[:, j], 99):15.5f} | '
+              f'{ok[:, j].mean():9.1%}')
     return float(ok.mean())
 
 
@@ -205,7 +207,8 @@ def resampled_fft(msg: np.ndarray, rate: float, n_grid: int = 1440) -> np.ndarra
     return x_grid * np.exp(-1j * ORDERS * (a[0] + c))
 
 
-@pytest.mark.parametrize('wheel', [Wheel.toothed(360), Wheel.toothed(60), Wheel.toothed(60, 2)], ids=['360', '60', '60-2'])
+@pytest.mark.parametrize('wheel', [Wheel.toothed(360), Wheel.toothed(60), Wheel.toothed(60, 2)],
+                         ids=['360', '60', '60-2'])
 def test_least_squares_agrees_with_resampling_and_fft(runup, wheel):
     speeds, rates, truth = runup
     sel = slice(0, None, 23)                                 # 40 cycles across the run-up
@@ -380,8 +383,10 @@ BAD = {
     'not numeric': (lambda: [['a', 'b'], ['c', 'd']], 'not a numeric array'),
     'NaN angle': (lambda: _broken(lambda m: m.__setitem__((0, 5), np.nan)), r'nominal angle is not finite .* edge 5'),
     'inf time': (lambda: _broken(lambda m: m.__setitem__((1, 7), np.inf)), r'time is not finite .* edge 7'),
-    'angles not increasing': (lambda: _broken(lambda m: m.__setitem__((0, 10), m[0, 9])), 'nominal angles must increase'),
-    'times not increasing': (lambda: _broken(lambda m: m.__setitem__((1, 10), m[1, 9] - 1e-6)), 'edge times must increase'),
+    'angles not increasing': (lambda: _broken(lambda m: m.__setitem__((0, 10), m[0, 9])),
+                              'nominal angles must increase'),
+    'times not increasing': (lambda: _broken(lambda m: m.__setitem__((1, 10), m[1, 9] - 1e-6)),
+                             'edge times must increase'),
     'first time not 0': (lambda: _broken(lambda m: m.__setitem__(1, m[1] + 0.5)), 'first must be 0'),
     'not 720 deg': (lambda: np.delete(good_message(), -1, axis=1), 'must be 720'),
     'cycle of 360 deg': (lambda: _broken(lambda m: m.__setitem__(0, m[0] * 0.5)), 'must be 720'),
@@ -424,3 +429,13 @@ def test_bad_rate_and_batch_shapes():
         analyse_cycles([])
     with pytest.raises(EncoderError, match='positive'):
         SpeedRateTracker().update(-1.0)
+
+
+def test_bench_encoder_reports_each_wheel():
+    from tva_ros.bench.encoder import bench_encoder
+    rows = bench_encoder(repeat=1, batch=12, calibration=False)
+    names = [r.what for r in rows]
+    assert names[0].startswith('one-cycle solve')
+    for wheel in ('60-2', '36-1', '360 teeth'):
+        assert sum(wheel in n for n in names) == 2                 # one cycle, and per cycle in a batch
+    assert all(v > 0 for r in rows for v in r.values)

@@ -47,7 +47,7 @@ import numpy as np
 import scipy.optimize
 from numpy.typing import ArrayLike, NDArray
 
-from tva_ros.core.config import EngineConfig, RubberElement, ViscousElement
+from tva_ros.core.config import EngineConfig
 from tva_ros.core.excitation import N_ORDERS, ORDERS
 from tva_ros.core.pipeline import Solver
 from tva_ros.core.pressure import DigitisedPressure, PressureModel
@@ -122,7 +122,8 @@ def parameters(config: EngineConfig) -> dict[str, Parameter]:
         out[f'{r.name}.loss_factor_rel'] = Parameter(
             f'{r.name}.loss_factor_rel', '-', f'loss factor of rubber ring {r.name} relative to the configuration',
             1.0, 0.01, 50.0,
-            lambda cfg, v, n=r.name, d=r.loss_factor: _replace_connections(cfg, [n], loss_factor=lambda c: d * float(v)),
+            lambda cfg, v, n=r.name, d=r.loss_factor: _replace_connections(
+                cfg, [n], loss_factor=lambda c: d * float(v)),
             lambda doc, v, n=r.name, d=r.loss_factor: [
                 c.__setitem__('loss_factor', d * float(v)) for c in _yaml_connections(doc, [n])])
     for f in config.viscous_elements:
@@ -358,7 +359,8 @@ def fit_cycles(config: EngineConfig, speed_rpm: ArrayLike, pressure_bar: ArrayLi
     used = mask.any(axis=1)
     if mask.sum() < len(params) + 1:
         raise CalibrationError(f'only {int(mask.sum())} measured order value(s) lie near a resonance (within '
-                               f'{weights.window:.0%} of a critical speed, at least {weights.min_amplitude_deg:g} deg): '
+                               f'{weights.window:.0%} of a critical speed, at least '
+                               f'{weights.min_amplitude_deg:g} deg): '
                                f'{len(params)} parameter(s) cannot be fitted; run through a resonance')
     speed_u, pressure_u, mask_u = speed[used], pressure[used], mask[used]
     measured = amplitude[used][mask_u]

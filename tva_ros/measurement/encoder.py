@@ -22,8 +22,13 @@ Method, per cycle (all cycles of a batch in one set of array operations):
    basis does not change when phi is shifted by a constant, so the unknown phi_0 costs nothing:
    the fitted constant c gives it, and the phasors are turned by e^{-i k_n c} afterwards.
 4. The 49 x 49 normal equations come from the 49 power sums S_m = sum_k z_k^m, z_k =
-   e^{i phi_k / 2} (products of two harmonics are harmonics of order sum and difference), so a
-   cycle costs O(E x 49) plus one small solve, whatever the number of teeth.
+   e^{i phi_k / 2} (products of two harmonics are harmonics of order sum and difference): in
+   complex form they are one Hermitian Toeplitz system, solved by the Levinson recursion. A
+   cycle costs O(E x 49) plus O(49^2), whatever the number of teeth.
+
+Fixed tooth-pitch errors land on integer orders (about 2 sigma / sqrt(teeth) each, 0.0026 deg
+for 0.01 deg rms on a 60-2 wheel); ``PitchCompensation`` learns them from a calibration run and
+removes that floor. ``SpeedRateTracker`` gives the live path its speed rate.
 
 Convention (as the model's ``Results``): theta(phi) = sum_n A_n cos(k_n phi + phase_n), phi the
 crank angle from cylinder 1's firing TDC, theta the absolute angle as a pickup measures it;
@@ -522,7 +527,8 @@ class PitchCompensation:
         miss = np.minimum(miss, 360.0 - miss)
         if (miss > PITCH_KEY_DEG).any():
             bad = nominal_angle_deg[np.unravel_index(int(np.argmax(miss)), miss.shape)]
-            raise EncoderError(f'edge at {bad:g} deg is not in the pitch compensation table (learned on another wheel?)')
+            raise EncoderError(f'edge at {bad:g} deg is not in the pitch compensation table '
+                               f'(learned on another wheel?)')
         return nominal_angle_deg + self.error_deg[i]
 
     @classmethod
