@@ -150,7 +150,8 @@ def test_incremental_calibration_improves_and_stays_bounded():
     assert acc.fit()[ABSOLUTE_DAMPING][0] == pytest.approx(value, rel=1e-6)   # same bin means
     one = CalibrationAccumulator(cfg)
     one.add(speed[0], pressure[0], amp[0])                        # a single cycle
-    assert one.n_cycles == 1
+    one.add(3000.0, pressure[0], amp[0])                          # beyond the engine's speed range
+    assert one.n_cycles == 1 and one.rejected == 1
 
 
 # --------------------------------------------------------------------------- resonance peaks

@@ -369,7 +369,7 @@ def fit_cycles(config: EngineConfig, speed_rpm: ArrayLike, pressure_bar: ArrayLi
     n_independent = float(sum(len(np.unique(bins[mask_u[:, j]])) for j in range(N_ORDERS)))
 
     def residual_fn(cfg: EngineConfig) -> tuple[NDArray, NDArray]:
-        res = Solver(cfg)._solve(speed_u, pressure_u)
+        res = Solver(cfg).solve(speed_u, pressure_u)
         model = np.degrees(np.abs(res.theta[:, :, j_station]))[mask_u]
         return (model - measured) / sigma, model - measured
 

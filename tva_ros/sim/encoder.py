@@ -119,7 +119,8 @@ def run_edges(wheel: Wheel, speed_rpm: ArrayLike, speed_rate_rpm_per_s: ArrayLik
     rates (B,) r/min/s inside each cycle, true vibration phasors (B, 24) rad at the station.
 
     ``rng`` draws the jitter and the counter phase (None: no jitter, counter phase 0);
-    ``counter_hz`` None: exact times. Pitch errors are the wheel's.
+    ``counter_hz`` None: exact times. Pitch errors are the wheel's. Each cycle is drawn on its
+    own: the closing edge of one cycle and the first of the next get independent jitter.
     """
     x = np.atleast_2d(np.asarray(phasor_rad, dtype=complex))
     n_cycles = x.shape[0]
