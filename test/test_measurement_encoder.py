@@ -325,6 +325,7 @@ def test_batch_equals_single_cycles_and_mixed_wheels(runup):
     np.testing.assert_allclose(mixed.phasor_rad[0::2], batch.phasor_rad, atol=1e-13)
     np.testing.assert_allclose(mixed.phasor_rad[1::2], sep_b, atol=1e-13)
     np.testing.assert_allclose(mixed.speed_rpm[1::2], 120.0 / b[:, 1, -1], rtol=1e-14)
+    np.testing.assert_allclose(cycles[2].orders(rates[sel][1]).phasor_rad[0], batch.phasor_rad[1], atol=1e-13)
 
 
 def test_wheels_and_disturbances_of_the_simulator():
