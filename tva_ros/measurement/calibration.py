@@ -48,6 +48,7 @@ import scipy.optimize
 from numpy.typing import ArrayLike, NDArray
 
 from tva_ros.core.config import EngineConfig
+from tva_ros.core.errors import TvaError
 from tva_ros.core.excitation import N_ORDERS, ORDERS
 from tva_ros.core.pipeline import Solver
 from tva_ros.core.pressure import DigitisedPressure, PressureModel
@@ -56,7 +57,7 @@ ABSOLUTE_DAMPING = 'absolute_damping_Nms_per_rad'
 RUBBER_LOSS_FACTOR = 'rubber_loss_factor'
 
 
-class CalibrationError(ValueError):
+class CalibrationError(TvaError, ValueError):
     """Calibration input that cannot be fitted; the message names the problem."""
 
 
@@ -164,7 +165,13 @@ def calibrated_config_yaml(config_path: str | Path, values: Mapping[str, float])
     """
     import yaml
 
-    from tva_ros.core.config import ConfigError, load_config, read_yaml, shipped_config_path, VARIANTS
+    from tva_ros.core.config import (
+        VARIANTS,
+        ConfigError,
+        load_config,
+        read_yaml,
+        shipped_config_path,
+    )
     path = shipped_config_path(str(config_path)) if str(config_path) in VARIANTS else Path(config_path)
     config = load_config(config_path)
     apply_parameters(config, values)                       # names and bounds checked

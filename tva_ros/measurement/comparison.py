@@ -12,12 +12,13 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from tva_ros.core.errors import TvaError
 from tva_ros.core.excitation import ORDERS
 from tva_ros.core.pipeline import Results
 from tva_ros.measurement.encoder import MeasuredOrders
 
 
-class ComparisonError(ValueError):
+class ComparisonError(TvaError, ValueError):
     """Measured orders and model results that cannot be compared; the message names the problem."""
 
 

@@ -44,6 +44,7 @@ import numpy as np
 import scipy.linalg
 from numpy.typing import ArrayLike, NDArray
 
+from tva_ros.core.errors import TvaError
 from tva_ros.core.excitation import MIN_SAMPLES, N_ORDERS, ORDERS
 
 CYCLE_DEG = 720.0
@@ -63,7 +64,7 @@ _N_SUMS = 2 * N_ORDERS + 1         # power sums S_0 .. S_48 (49 unknowns: a cons
 RPM_TO_RAD_S = 2.0 * math.pi / 60.0
 
 
-class EncoderError(ValueError):
+class EncoderError(TvaError, ValueError):
     """An encoder cycle that cannot be analysed; the message names the problem."""
 
 
