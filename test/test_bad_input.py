@@ -349,10 +349,7 @@ def test_node_missing_and_stale_speed(node):
 
 
 def test_node_unexpected_exception_is_counted(node):
-    bad = Float64MultiArray()
-    bad.layout.dim.append(MultiArrayDimension(label='cylinder', size=N_CYL, stride=0))
-    bad.layout.dim.append(MultiArrayDimension(label='crank_angle', size=360, stride=0))
-    bad.data = good_pressure(360).ravel().tolist()
+    bad = pressure_message(good_pressure(360))          # a good message ...
     node.solver.solve = lambda *a, **k: 1 / 0           # a bug in the core must not stop the node
     f = Feed(node)
     f.speed(0, 1500.0)

@@ -6,6 +6,7 @@ parsed; nothing in a configuration is executed.
 """
 from __future__ import annotations
 
+import difflib
 import math
 from dataclasses import dataclass, field, replace
 from functools import cached_property
@@ -288,11 +289,60 @@ def read_yaml(path: Path, error: type[Exception]) -> Any:
         raise error(f'{path}: not valid YAML: {exc}') from None
 
 
+class _Keys(dict):
+    """A YAML mapping that remembers which keys the parser asked for (present or not).
+
+    The keys the parser reads are the declared ones: a key of the file that no code asked for
+    is unknown (a typo of an optional key would otherwise switch its check off silently). A
+    mapping whose keys are names (iterated: sections, fatigue sections) counts as all read.
+    """
+
+    def __init__(self, data: dict, path: str):
+        super().__init__(data)
+        self.path = path
+        self.asked: set = set()
+
+    def __contains__(self, key: object) -> bool:
+        self.asked.add(key)
+        return super().__contains__(key)
+
+    def __getitem__(self, key: Any) -> Any:
+        self.asked.add(key)
+        return super().__getitem__(key)
+
+    def get(self, key: Any, default: Any = None) -> Any:
+        self.asked.add(key)
+        return super().get(key, default)
+
+    def _all(self) -> None:
+        self.asked.update(super().keys())
+
+    def items(self):  # noqa: ANN201 - dict's
+        self._all()
+        return super().items()
+
+    def keys(self):  # noqa: ANN201 - dict's
+        self._all()
+        return super().keys()
+
+    def values(self):  # noqa: ANN201 - dict's
+        self._all()
+        return super().values()
+
+    def __iter__(self):  # noqa: ANN204 - dict's
+        self._all()
+        return super().__iter__()
+
+    def unknown(self) -> list:
+        return [k for k in dict.keys(self) if k not in self.asked]
+
+
 class _Reader:
     """Typed access to a YAML mapping that reports errors with the file and full key path."""
 
     def __init__(self, source: str):
         self.source = source
+        self._mappings: list[_Keys] = []
 
     def fail(self, key: str, problem: str) -> ConfigError:
         return ConfigError(f'{self.source}: {key}: {problem}')
@@ -300,7 +350,20 @@ class _Reader:
     def mapping(self, data: Any, key: str) -> dict:
         if not isinstance(data, dict):
             raise self.fail(key, f'expected a mapping, got {type(data).__name__}')
-        return data
+        if isinstance(data, _Keys):
+            return data
+        tracked = _Keys(data, key)
+        self._mappings.append(tracked)
+        return tracked
+
+    def check_unknown_keys(self) -> None:
+        """ConfigError for the first key of the file that the parser never asked for."""
+        for m in self._mappings:
+            for key in m.unknown():
+                known = sorted(str(k) for k in m.asked if k in dict.keys(m) or isinstance(k, str))
+                close = difflib.get_close_matches(str(key), known, n=1, cutoff=0.6)
+                hint = f"; did you mean {close[0]!r}?" if close else f' (known keys: {", ".join(known)})'
+                raise self.fail(m.path, f'unknown key {key!r}{hint}')
 
     def get(self, data: dict, key: str, path: str, default: Any = ...) -> Any:
         if key not in data or data[key] is None:
@@ -529,8 +592,13 @@ def parse_config(data: Any, source: str = '<config>') -> EngineConfig:
         rubber_shear_stress_MPa=r.band(lim, 'rubber_shear_stress_MPa', 'limits') if has_rubber else None,
         rubber_deformation_pct=r.band(lim, 'rubber_deformation_pct', 'limits') if has_rubber else None,
     )
-    return EngineConfig(source, engine, tuple(stations), tuple(conns), ad_c, ad_st, sections, meas,
-                        gear, limits, fatigue=_fatigue(r, root, sections))
+    # limits of a damper kind the configuration lacks are declared (a shared limits block), not used
+    for key in ('damper_power_W', 'rubber_shear_stress_MPa', 'rubber_deformation_pct'):
+        _ = key in lim
+    cfg = EngineConfig(source, engine, tuple(stations), tuple(conns), ad_c, ad_st, sections, meas,
+                       gear, limits, fatigue=_fatigue(r, root, sections))
+    r.check_unknown_keys()
+    return cfg
 
 
 _THERMAL_KEYS = ('heat_capacity_J_per_K', 'cooling_area_m2', 'diameter_m', 'max_temperature_C',

@@ -23,6 +23,10 @@ from tva_ros.core.units import rpm_to_rad_s
 
 MAX_PRESSURE_BAR = 400.0          # above any diesel peak: a reading beyond is a sensor fault
 MAX_SPEED_RPM = 1.0e5             # above any piston engine (nodes bound speeds to the configuration)
+#: Upper bound on samples per cycle: 7200 = 0.1 deg crank-angle resolution, ten times the usual
+#: 0.5 deg indicating system. A larger message is refused before it is solved, so one huge
+#: message cannot take a node's memory (the monitor's prediction grows with the samples).
+MAX_SAMPLES = 7200
 
 
 class InputError(TvaError, ValueError):
@@ -171,6 +175,9 @@ class Solver:
         if pressure_bar.shape[2] < MIN_SAMPLES:
             raise InputError(f'pressure has {pressure_bar.shape[2]} samples per cycle, at least '
                              f'{MIN_SAMPLES} are needed for order {ORDERS[-1]:g}')
+        if pressure_bar.shape[2] > MAX_SAMPLES:
+            raise InputError(f'pressure has {pressure_bar.shape[2]} samples per cycle, at most {MAX_SAMPLES} '
+                             f'(0.1 deg) are accepted')
         lo, hi = float(pressure_bar.min()), float(pressure_bar.max())   # NaN propagates into both
         if not (math.isfinite(lo) and math.isfinite(hi)):
             bad = np.argwhere(~np.isfinite(pressure_bar))[0]

@@ -12,7 +12,7 @@ import numpy as np
 from numpy.typing import NDArray
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension, MultiArrayLayout
 
-from tva_ros.core.pipeline import InputError, Results, Solver
+from tva_ros.core.pipeline import MAX_SAMPLES, InputError, Results, Solver
 from tva_ros.core.units import roman
 
 PRESSURE_DIMS = ('cylinder', 'crank_angle')
@@ -70,10 +70,19 @@ def decode_pressure(msg: Float64MultiArray, n_cylinders: int) -> NDArray:
     rows, cols = dims[0].size, dims[1].size
     if rows != n_cylinders:
         raise InputError(f'pressure has {rows} cylinder rows, the engine has {n_cylinders}')
-    data = np.asarray(msg.data, dtype=np.float64)
+    if cols > MAX_SAMPLES:      # before touching the data: one huge message must not cost memory
+        raise InputError(f'pressure has {cols} samples per cycle, at most {MAX_SAMPLES} (0.1 deg) are accepted')
+    # row-major (cylinder, crank_angle): stride[0] = rows x cols, stride[1] = cols (REP 'MultiArrayLayout')
+    strides = (dims[0].stride, dims[1].stride)
+    if strides != (rows * cols, cols):
+        raise InputError(f'pressure layout strides are {strides}, a row-major {rows} x {cols} array has '
+                         f'{(rows * cols, cols)} (column-major or padded layouts are not accepted)')
     offset = msg.layout.data_offset
-    if data.size - offset != rows * cols:
-        raise InputError(f'pressure data has {data.size - offset} values, layout says {rows} x {cols} = {rows * cols}')
+    n = len(msg.data)
+    if n - offset != rows * cols:
+        raise InputError(f'pressure data has {n - offset} values after data_offset {offset}, '
+                         f'layout says {rows} x {cols} = {rows * cols}')
+    data = np.asarray(msg.data, dtype=np.float64)
     return data[offset:].reshape(rows, cols)
 
 
