@@ -4,6 +4,12 @@ from glob import glob
 from setuptools import find_packages, setup
 
 PACKAGE = 'tva_ros'
+# ROS 2 Jazzy from pip wheels (a colcon build on a ROS install has them already)
+ROS = ['ros-jazzy-rclpy', 'ros-jazzy-common-interfaces', 'ros-jazzy-rmw-fastrtps-cpp']
+RUNTIME = ['setuptools', 'numpy', 'scipy', 'PyYAML', 'fatpack', 'tqdm', 'matplotlib', 'mcap', 'rosbags',
+           'foxglove-sdk'] + ROS
+# test-only: hypothesis, independent references (rainflow, mcap-ros2-support, pinned openTorsion)
+TEST = ['pytest', 'hypothesis', 'rainflow', 'mcap-ros2-support', 'opentorsion==0.3.2']
 
 setup(
     name=PACKAGE,
@@ -19,13 +25,14 @@ setup(
         # pip install puts no generic names (source, solver, ...) on the user's PATH
         ('lib/' + PACKAGE, sorted(glob('executables/*'))),
     ],
-    install_requires=['setuptools', 'numpy', 'scipy', 'PyYAML', 'fatpack'],
+    # what `tva` and the nodes import at run time (requirements.txt: the same, plus the test tools)
+    install_requires=RUNTIME,
+    extras_require={'test': TEST},
     zip_safe=False,
     maintainer='tva_ros developers',
     maintainer_email='tva_ros@example.org',
     description='Online crankshaft torsional vibration monitoring for engine dynamometers.',
     license='MIT',
-    tests_require=['pytest'],
     entry_points={
         'console_scripts': [
             'tva = tva_ros.apps.cli:main',

@@ -17,7 +17,8 @@ _tva_env() (
         && "$venv/bin/python" -c '' 2>/dev/null; then
         return 0
     fi
-    echo "env.sh: installing into $venv (quiet; errors are shown)" >&2
+    echo "env.sh: installing tva_ros and its dependencies into $venv (first run or changed requirements:" \
+         "about 1.5 min, quiet; errors are shown)" >&2
     rm -f "$stamp"
     if [[ "${TVA_ENV_FRESH:-0}" == 1 ]] || ! "$venv/bin/python" -c '' 2>/dev/null; then
         python3.11 -m venv --clear "$venv"  # empties the directory but keeps it (and the lock)

@@ -1,8 +1,14 @@
-"""The no-damper forced response agrees with openTorsion's (installed for the benchmark only)."""
+"""The no-damper forced response agrees with openTorsion's.
+
+openTorsion is a pinned test dependency (requirements.txt, installed with the rest by
+scripts/env.sh): this cross-check, the suite's only third-party numerical reference, always
+runs; it fails (never skips) when openTorsion is missing.
+"""
 from __future__ import annotations
 
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -14,14 +20,17 @@ from tva_ros.core.excitation import ORDERS
 from tva_ros.core.model import TorsionalModel
 from tva_ros.core.response import ModalSolver, solve_orders
 
+REPO = Path(__file__).resolve().parents[1]
+
 
 @pytest.fixture(scope='module')
 def ot():
-    """openTorsion from the cache dir (~/.cache/tva_ros/opentorsion), installed on first use."""
-    try:
-        return bo.ensure_opentorsion()
-    except bo.OpenTorsionUnavailable as exc:
-        pytest.skip(f'openTorsion cannot be installed (no network or package index?): {exc}')
+    """openTorsion as installed with the test requirements, at the pinned version."""
+    import opentorsion
+    pinned = next(line.strip() for line in (REPO / 'requirements.txt').read_text().splitlines()
+                  if line.strip().startswith('opentorsion=='))
+    assert pinned == bo.OPENTORSION_REQUIREMENT
+    return opentorsion
 
 
 @pytest.fixture(scope='module')

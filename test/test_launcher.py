@@ -87,7 +87,7 @@ def test_crash_is_reported_and_others_shut_down(caplog: pytest.LogCaptureFixture
 def test_restart_mode_restarts_up_to_max(tmp_path: Path) -> None:
     """In restart mode a failing node runs 1 + max_restarts times, then the run ends."""
     counter = tmp_path / 'runs.txt'
-    flaky = f'open({str(counter)!r}, "a").write("x\\n"); raise SystemExit(2)'
+    flaky = f'open({str(counter)!r}, "a").write("x\\n"); raise SystemExit(3)'
     specs = [NodeSpec('steady', py(WAITER)), NodeSpec('flaky', py(flaky))]
     sup = Supervisor(specs, on_exit='restart', max_restarts=2, output=None,
                      stop_timeout=5, restart_delay=0.0)
@@ -95,7 +95,7 @@ def test_restart_mode_restarts_up_to_max(tmp_path: Path) -> None:
     deadline = time.monotonic() + 30
     while sup.poll() and time.monotonic() < deadline:
         time.sleep(0.05)
-    assert sup.returncode == 2
+    assert sup.returncode == 3
     assert counter.read_text().count('x') == 3
     assert [e.action for e in sup.events] == ['restart', 'restart', 'shutdown']
     assert 'got SIGINT' in sup.tail('steady')

@@ -177,11 +177,10 @@ def cmd_launch(args: argparse.Namespace) -> int:
     _discovery(args.network)
     params = _params_file(args.params, 'tva_params.yaml')
     record = _record_dir(args.record, None)
-    specs = node_specs(params, record)
+    specs = node_specs(params, record, restart_source=args.restart)
     print(f'tva launch: source, solver and monitor with {params}' + (f', recording to {record}' if record else '')
           + ' (Ctrl-C stops)')
-    code, _, sup = run_live(specs, show_line=args.live, node_output=sys.stdout,
-                            on_exit='restart' if args.restart else 'shutdown')
+    code, log, sup = run_live(specs, show_line=args.live, node_output=sys.stdout)
     for event in sup.events:
         print(f'node {event.name} exited with code {event.returncode} ({event.action})')
     _report_recording(record)
@@ -199,7 +198,9 @@ def cmd_demo(args: argparse.Namespace) -> int:
     print(f'node output in {log_path}; recording to {record}\n')
     with open(log_path, 'w') as node_log:
         code, log, sup = run_live(specs, show_line=True, node_output=node_log)
-    print(f'\n{log.cycles} cycles solved, {log.engine_s:.1f} s of engine time')
+    solved = log.cycles if log.solved is None else log.solved
+    print(f'\n{solved} cycles solved (by the solver; {log.cycles} results seen by this console), '
+          f'{log.engine_s:.1f} s of engine time')
     warn, error = log.first(1), log.first(2)
     for name, ev in (('first warning', warn), ('first overload error', error)):
         if ev is None:
@@ -282,7 +283,8 @@ def build_parser() -> argparse.ArgumentParser:
     la.add_argument('--params', help='ROS parameter file (default: the shipped tva_params.yaml)')
     la.add_argument('--record', help='record all tva topics to this new bag directory')
     la.add_argument('--live', action='store_true', help='print a live status line')
-    la.add_argument('--restart', action='store_true', help='restart a node that exits (default: shut all down)')
+    la.add_argument('--restart', action='store_true',
+                    help='restart the source too when it exits (solver, monitor and recorder always are)')
     la.add_argument('--network', action='store_true',
                     help='DDS discovery beyond this machine (an indicating system on another host); '
                          'default: ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST unless already set')

@@ -19,27 +19,53 @@ from tva_ros.core.limits import Level
 from tva_ros.monitoring.alarms import Alarm
 
 NODES = ('solver', 'monitor', 'source')          # the source last: the others are up when data flows
+#: Stop order, upstream first: each node works off what the ones before it sent (the end of a run)
+STOP_ORDER = ('source', 'solver', 'monitor', 'recorder')
+#: Restarted when they exit (a crashed recorder must not take the monitoring down); the source's
+#: end is the end of the run (``tva launch --restart``: the source is restarted as well)
+RESTARTED = ('solver', 'monitor', 'recorder')
 SIM_TIME_LIMIT_S = 1e8      # stamps below are sim (engine) time, above wall-clock epoch time
 
 
+def restart_dir(record_dir: Path, restart: int) -> Path:
+    """Bag directory of the recorder's ``restart``-th restart: ``<record_dir>_restart<n>`` beside it."""
+    return record_dir.with_name(f'{record_dir.name}_restart{restart}')
+
+
 def node_specs(params_file: Path, record_dir: Path | None = None,
-               overrides: dict[str, list[str]] | None = None, observer: bool = True) -> list[NodeSpec]:
+               overrides: dict[str, list[str]] | None = None, observer: bool = True,
+               restart_source: bool = False) -> list[NodeSpec]:
     """argv of each node: ``python -m tva_ros.ros.nodes.<node> --ros-args --params-file FILE [-p ...]``.
 
-    With ``record_dir`` the recorder node is started first, so that it sees everything.
+    With ``record_dir`` the recorder node is started first, so that it sees everything; restarted
+    after a crash, it records into a new bag beside it (:func:`restart_dir`), the gap between the
+    two reported by the launcher and in the new recorder's diagnostics. Solver, monitor and
+    recorder are restarted when they exit; the source only with ``restart_source``.
     """
     specs = []
     nodes = (('recorder',) if record_dir is not None else ()) + NODES
-    for node in nodes:
+
+    def argv_of(node: str, extra: list[str]) -> list[str]:
         argv = [sys.executable, '-m', f'tva_ros.ros.nodes.{node}', '--ros-args', '--params-file', str(params_file)]
-        extra = list((overrides or {}).get(node, []))
-        if node == 'recorder':
-            extra.append(f'record_dir:={record_dir}')
-        if node == 'source':      # hold the profile until solver, monitor, observer (and recorder) listen
-            extra.insert(0, f'wait_for_subscribers:={2 + observer + (record_dir is not None)}')
         for p in extra:
             argv += ['-p', p]
-        specs.append(NodeSpec(node, argv))
+        return argv
+
+    for node in nodes:
+        extra = list((overrides or {}).get(node, []))
+        if node == 'source':      # hold the profile until solver, monitor, observer (and recorder) listen
+            extra.insert(0, f'wait_for_subscribers:={2 + observer + (record_dir is not None)}')
+        policy = 'restart' if node in RESTARTED or restart_source else 'shutdown'
+        restart_argv = None
+        if node == 'recorder':
+            assert record_dir is not None
+            base = list(extra)
+            extra = base + [f'record_dir:={record_dir}']
+
+            def restart_argv(n: int, base=base, record_dir=record_dir) -> list[str]:
+                return argv_of('recorder', base + [f'record_dir:={restart_dir(record_dir, n)}',
+                                                   f'continues:={record_dir if n == 1 else restart_dir(record_dir, n - 1)}'])
+        specs.append(NodeSpec(node, argv_of(node, extra), on_exit=policy, restart_argv=restart_argv))
     return specs
 
 
@@ -71,6 +97,8 @@ class RunLog:
     alarm_level: int = 3
     alarm_message: str = 'waiting for the monitor'
     top_orders: list[tuple[float, float]] = field(default_factory=list)
+    solved: int | None = None             # the solver's own count (its diagnostics), not what the console saw
+    rejected: int | None = None
 
     def first(self, level: int) -> AlarmEvent | None:
         return next((a for a in self.alarms if a.level == level), None)
@@ -100,6 +128,9 @@ class Observer:
         self.node.create_subscription(Float64MultiArray, T.AMPLITUDE.name, self._on_amplitude,
                                       T.qos_profile(T.AMPLITUDE.qos))
         self.node.create_subscription(DiagnosticStatus, T.ALARM.name, self._on_alarm, T.qos_profile(T.ALARM.qos))
+        from diagnostic_msgs.msg import DiagnosticArray
+        self.node.create_subscription(DiagnosticArray, T.DIAGNOSTICS.name, self._on_diagnostics,
+                                      T.qos_profile('reliable', depth=50))
         # counted by the source's wait_for_subscribers: created once the observer has discovered
         # the solver's and the monitor's publishers, so the run starts when it can see all of it
         self._counted = False
@@ -146,6 +177,14 @@ class Observer:
         top = sorted(range(len(orders)), key=lambda i: -amp[i])[:3]
         self.log.top_orders = [(orders[i], float(amp[i])) for i in top]
 
+    def _on_diagnostics(self, msg) -> None:
+        for st in msg.status:
+            if st.name == 'tva_solver: input':
+                values = {kv.key: kv.value for kv in st.values}
+                if 'processed_cycles' in values:
+                    self.log.solved = int(values['processed_cycles'])
+                    self.log.rejected = int(values.get('rejected_cycles', 0))
+
     def _on_alarm(self, msg) -> None:
         from tva_ros.ros.diagnostics import alarm_of
         alarm = alarm_of(msg)
@@ -186,6 +225,13 @@ def event_text(sup: Supervisor, index: int) -> str:
     if event.action == 'restart':
         n = sum(1 for e in sup.events[:index + 1] if e.name == event.name and e.action == 'restart')
         what = f'restarting it (restart {n} of {sup.max_restarts})'
+        spec = next((s for s in sup.specs if s.name == event.name), None)
+        if spec is not None and spec.restart_argv is not None:
+            new_dir = next((a.split(':=', 1)[1] for a in spec.restart_argv(n) if a.startswith('record_dir:=')), None)
+            if new_dir:
+                what += f', recording continues in {new_dir} (the gap is lost)'
+        if event.name != 'source':
+            what += '; the other nodes carry on'
     else:
         what = 'shutting down the other nodes'
         if sup.on_exit == 'restart':
@@ -227,11 +273,17 @@ def run_live(specs: list[NodeSpec], *, show_line: bool, node_output, duration_s:
     """
     import signal
     log = RunLog()
-    sup = Supervisor(specs, output=node_output, on_exit=on_exit)
+    sup = Supervisor(specs, output=node_output, on_exit=on_exit,
+                     stop_order=[n for n in STOP_ORDER if n in {s.name for s in specs}])
     observer = Observer(log)
     stop = []
-    previous = signal.signal(signal.SIGINT, lambda *_: stop.append(signal.SIGINT))
-    prev_term = signal.signal(signal.SIGTERM, lambda *_: stop.append(signal.SIGTERM))
+    def on_signal(signum, _frame) -> None:
+        if stop:               # a second signal: do not wait any longer
+            sup.kill()
+        stop.append(signum)
+    previous = signal.signal(signal.SIGINT, on_signal)
+    prev_term = signal.signal(signal.SIGTERM, on_signal)
+    prev_hup = signal.signal(signal.SIGHUP, on_signal)      # a dropped ssh session: a clean stop
     tty = sys.stdout.isatty()
     t0 = time.monotonic()
     last_print = 0.0
@@ -270,13 +322,16 @@ def run_live(specs: list[NodeSpec], *, show_line: bool, node_output, duration_s:
                 print(status_line(log), flush=True)
                 last_print = now
         report_events()
-        code = sup.stop(stop[0] if stop else signal.SIGINT)
+        code = sup.stop(signal.SIGINT if not stop or stop[0] == signal.SIGHUP else stop[0])
         if report is not None:
             report(('\r\033[K' if tty and show_line else '') + stop_text(sup))
+        time.sleep(0.3)        # the solver's last diagnostics (its final counts) reach the observer
     finally:
+        sup.close()
         if tty and show_line:
             print()
         observer.close()
         signal.signal(signal.SIGINT, previous)
         signal.signal(signal.SIGTERM, prev_term)
+        signal.signal(signal.SIGHUP, prev_hup)
     return code, log, sup

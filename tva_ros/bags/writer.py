@@ -34,6 +34,13 @@ from tva_ros.bags.common import (
 
 # --------------------------------------------------------------------------- writing
 
+#: The claim file of a bag being written (see ``BagWriter._claim_dir``).
+CLAIM_FILE = '.tva_recording'
+
+
+class BagClaimError(BagError):
+    """Another writer has claimed the bag directory (two recorders on one new directory)."""
+
 
 @dataclass
 class _Topic:
@@ -130,8 +137,13 @@ class BagWriter:
         self._end_ns = 0
         self._closed = False
         self._typestore = typestore()
+        self._claim: Path | None = None
         try:
             self.out_dir.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise BagError(f'{self.out_dir}: cannot create bag: {exc}') from exc
+        self._claim_dir()
+        try:
             self._split: _Split | None = self._open_split()
         except (OSError, WriterError) as exc:
             raise BagError(f'{self.out_dir}: cannot create bag: {exc}') from exc
@@ -257,6 +269,12 @@ class BagWriter:
         if self._closed:
             return
         self._closed = True
+        try:
+            self._close()
+        finally:
+            self._release_claim()
+
+    def _close(self) -> None:
         split, self._split = self._split, None
         if self.failed:
             # the file is closed already (as it was at the failure); list the complete splits
@@ -287,6 +305,37 @@ class BagWriter:
         self.close()
 
     # -- internals
+    def _claim_dir(self) -> None:
+        """Make this writer the only one of ``out_dir``: an O_EXCL claim file, atomic on POSIX.
+
+        Two recorders started at once on one new directory both pass the emptiness check above;
+        only one can create the claim file, the other gets BagClaimError (and writes nothing).
+        The file is removed when the bag is closed (the directory is not empty then).
+        """
+        claim = self.out_dir / CLAIM_FILE
+        try:
+            fd = os.open(claim, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+        except FileExistsError:
+            raise BagClaimError(f'{self.out_dir}: another recorder is writing this bag already '
+                                f'({claim} exists): give a new directory') from None
+        except OSError as exc:
+            raise BagError(f'{self.out_dir}: cannot create bag: {exc}') from exc
+        with os.fdopen(fd, 'w') as fh:
+            fh.write(f'{os.getpid()}\n')
+        self._claim = claim
+        others = [p.name for p in self.out_dir.iterdir() if p.name != CLAIM_FILE]
+        if others:         # created between the emptiness check and the claim
+            claim.unlink()
+            self._claim = None
+            raise BagClaimError(f'{self.out_dir}: another recorder is writing this bag already '
+                                f'({", ".join(sorted(others)[:3])}): give a new directory')
+
+    def _release_claim(self) -> None:
+        if self._claim is not None:
+            with suppress(OSError):
+                self._claim.unlink()
+            self._claim = None
+
     def _check_open(self) -> None:
         if self._closed:
             raise BagError(f'{self.out_dir}: bag writer is closed')

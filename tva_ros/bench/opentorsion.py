@@ -122,6 +122,8 @@ def ensure_opentorsion(target_dir: Path | str | None = None,
     loaded = sys.modules.get('opentorsion')
     if loaded is not None:
         return loaded
+    if target_dir is None and importlib.util.find_spec('opentorsion') is not None:
+        return importlib.import_module('opentorsion')     # the pinned test dependency (requirements.txt)
     target = Path(target_dir).expanduser() if target_dir is not None else default_cache_dir()
     if not _installed(target):
         with _install_lock(target):

@@ -18,7 +18,18 @@ Every input message is either accepted or rejected with one of these reasons:
   same speed message: a re-sent cycle, not solved twice;
 - ``out_of_order``: a message stamped before one already handled on the same input: results go
   out in cycle order, a late one is dropped;
+- ``several_sources``: the messages of an input come from more than one publisher at once (two
+  engines on one domain, a forgotten source): a pressure could be paired with another engine's
+  speed, so nothing is solved until one publisher is left (:class:`PublisherStreams`);
 - ``internal``: an unexpected exception while handling an input (counted by the caller).
+
+More than one publisher: rclpy (Jazzy, 7.1) gives a subscription callback the publisher's
+sequence number but not its GID, so the live solver tells publishers apart by their sequence
+numbers (each publisher counts 1, 2, 3 ...: two publishers interleaved are two runs) and names
+them from the graph (node names, GIDs, types). A bag keeps neither GIDs nor sequence numbers:
+offline (``tva analyze``) every message of a topic counts as one source; what it can tell is
+what the live solver reported (its ``tva_solver: input`` diagnostics are in the bag) and a
+speed that alternates between two levels (rejected by the ``speed_jump`` rule above 500 r/min).
 """
 from __future__ import annotations
 
@@ -38,7 +49,10 @@ SPEED_HISTORY = 200          # speeds kept for pairing (a backlog of this many i
 DEFAULT_SPEED_MARGIN = 0.1   # accepted speeds: 0 < n <= speed_max x (1 + margin)
 DEFAULT_SPEED_TIMEOUT_S = 1.0
 
-REASONS = ('speed', 'speed_jump', 'no_speed', 'stale_speed', 'pressure', 'duplicate', 'out_of_order', 'internal')
+REASONS = ('speed', 'speed_jump', 'no_speed', 'stale_speed', 'pressure', 'duplicate', 'out_of_order',
+           'several_sources', 'internal')
+STREAM_TIMEOUT_S = 2.0      # a publisher whose messages stopped this long ago is gone (a restarted source)
+MAX_SEQUENCE_GAP = 1000     # messages lost between two of one publisher, at most
 
 
 @dataclass(frozen=True)
@@ -128,6 +142,11 @@ class InputPairing:
         self._speeds.append((stamp_ns, n, ''))
         return None
 
+    def reject_speed(self, stamp_ns: int, rejection: Rejection) -> Rejection:
+        """Record a speed rejected by the caller (e.g. ``several_sources``): no pressure pairs with it."""
+        self._in_order('speed', stamp_ns)
+        return self._reject_speed(stamp_ns, rejection)
+
     def _reject_speed(self, stamp_ns: int, rejection: Rejection) -> Rejection:
         self._speeds.append((stamp_ns, None, rejection.detail))
         return rejection
@@ -170,3 +189,36 @@ class InputPairing:
                                           f'speed message ({speed:.0f} r/min): not solved twice')
         self._last_cycle = (speed_stamp, layout, pressure.copy())
         return Cycle(stamp_ns, speed, speed_stamp, pressure)
+
+
+class PublisherStreams:
+    """How many publishers an input's messages come from now, from their sequence numbers.
+
+    Each publisher numbers its messages 1, 2, 3 ...; a message continues the stream whose last
+    number is the largest one below its own (at most ``max_gap`` below: lost messages), else it
+    starts a new stream. A stream without a message for ``timeout_s`` (receive time, s) is gone:
+    a restarted publisher starting again at 1 is one stream, not two. ``active`` > 1 means two
+    publishers are sending at the same time. Pure Python: the caller passes the times.
+    """
+
+    def __init__(self, timeout_s: float = STREAM_TIMEOUT_S, max_gap: int = MAX_SEQUENCE_GAP):
+        self.timeout_s = float(timeout_s)
+        self.max_gap = int(max_gap)
+        self._streams: list[list[float]] = []       # [last sequence number, last receive time]
+
+    def add(self, sequence: int | None, now_s: float) -> int:
+        """Take one message (its publication sequence number, None if unknown); the active count."""
+        self._streams = [st for st in self._streams if now_s - st[1] <= self.timeout_s]
+        if sequence is None:
+            return self.active
+        below = [st for st in self._streams if st[0] < sequence <= st[0] + self.max_gap]
+        if below:
+            stream = max(below, key=lambda st: st[0])
+            stream[0], stream[1] = sequence, now_s
+        else:
+            self._streams.append([sequence, now_s])
+        return self.active
+
+    @property
+    def active(self) -> int:
+        return len(self._streams)

@@ -23,7 +23,7 @@ from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from rclpy.qos import QoSProfile
 
-from tva_ros.bags import FLUSH_PERIOD_S, BagWriter
+from tva_ros.bags import FLUSH_PERIOD_S, BagClaimError, BagWriter
 from tva_ros.ros.topics import qos_profile
 
 __all__ = ['TopicRecorder', 'subscription_qos', 'msgtype_name']
@@ -66,6 +66,7 @@ class TopicRecorder:
         self.message_counts: dict[str, int] = dict.fromkeys(topics, 0)
         self.write_errors = 0
         self.error: str | None = None
+        self.close_error: str | None = None
         self._lock = threading.Lock()
         self._closed = False
         self.writer: BagWriter | None = None
@@ -74,6 +75,8 @@ class TopicRecorder:
             for topic, (msg_class, kind) in topics.items():
                 self.writer.add_topic(topic, msgtype_name(msg_class), kind)
             self.writer.flush()  # schemas and channels on disk: a bag killed now still opens
+        except BagClaimError:
+            raise                 # another recorder has this directory: the caller fails loudly
         except Exception as exc:  # noqa: BLE001 - reported, not raised
             self._fail(str(exc) if 'cannot create bag' in str(exc) else f'cannot create bag {self.out_dir}: {exc}')
         # own callback group: with a multi-threaded executor the owner's slow callbacks
@@ -127,6 +130,12 @@ class TopicRecorder:
         return on_message
 
     @property
+    def readable_messages(self) -> int:
+        """Messages a reader gets back from the bag (metadata.yaml): after a failed write, fewer
+        than ``message_counts`` (taken), since the failed file's messages are not listed."""
+        return sum(self.writer.message_counts.values()) if self.writer is not None else 0
+
+    @property
     def paths(self) -> list[Path]:
         """Bag files written so far."""
         return list(self.writer.paths) if self.writer else []
@@ -147,4 +156,8 @@ class TopicRecorder:
                 try:
                     self.writer.close()
                 except Exception as exc:  # noqa: BLE001
-                    self._fail(f'closing bag {self.out_dir} failed: {exc}')
+                    message = f'closing bag {self.out_dir} failed: {exc}'
+                    if self.error is None:
+                        self.error = message
+                    self.close_error = message
+                    self.node.get_logger().error(message)     # not throttled: the last word of the bag

@@ -1,13 +1,19 @@
 """Common entry point of the tva nodes: init, spin, clean shutdown on Ctrl-C and SIGTERM.
 
 The signals are handled here, not by rclpy, so that a node can finish its work before the
-context goes down (the recorder drains its queues and closes the bag: nothing recorded is lost).
+context goes down (the recorder drains its queues and closes the bag: nothing recorded is lost;
+the solver and the monitor work off what is still queued: the end of a run is not lost).
+
+Started by ``tva launch`` / ``tva demo``, a node stops the same clean way when the launcher's
+process is gone, however it died (``launcher.watch_parent``: watchdog pipe + parent-death signal).
 """
 from __future__ import annotations
 
 import signal
 import sys
 import threading
+import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -15,6 +21,11 @@ import rclpy
 from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException, ParameterException
 from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor, SingleThreadedExecutor
 from rclpy.signals import SignalHandlerOptions
+
+from tva_ros.apps.launcher import watch_parent
+
+DRAIN_QUIET_S = 0.3          # drain until nothing was handled for this long ...
+DRAIN_MAX_S = 10.0           # ... but no longer than this
 
 
 @dataclass(frozen=True)
@@ -61,17 +72,39 @@ def declare_checked(node, name: str, default, descriptor):
         raise SystemExit(f'{label}: parameter {name}: {exc}') from None
 
 
+def drain_until_quiet(executor, progress: Callable[[], int], quiet_s: float = DRAIN_QUIET_S,
+                      max_s: float = DRAIN_MAX_S) -> int:
+    """Spin until ``progress()`` (a count of handled messages) stayed the same for ``quiet_s``.
+
+    What the reader queues still hold when the stop comes is handled, not dropped. Returns how
+    many messages were handled while draining.
+    """
+    start = progress()
+    deadline = time.monotonic() + max_s
+    last, quiet_since = start, time.monotonic()
+    while time.monotonic() < deadline:
+        executor.spin_once(timeout_sec=0.05)
+        now_count = progress()
+        if now_count != last:
+            last, quiet_since = now_count, time.monotonic()
+        elif time.monotonic() - quiet_since > quiet_s:
+            break
+    return last - start
+
+
 def run_node(node_class, args: list[str] | None = None, threads: int = 1) -> int:
     """Run one node until Ctrl-C / SIGTERM; a SystemExit from its constructor is a clear error.
 
     ``threads`` > 1 spins a multi-threaded executor, so that callback groups run concurrently.
-    Before shutting down, ``node.drain(executor)`` runs if the node has it, then ``node.close()``.
+    Before shutting down, ``node.drain(executor)`` runs if the node has it (else, for a node with
+    ``progress()``, :func:`drain_until_quiet`), then ``node.close()``.
     Exit code: 2 for a start error (logged), else the node's ``exit_code`` (0 if it has none).
     """
     rclpy.init(args=sys.argv if args is None else args, signal_handler_options=SignalHandlerOptions.NO)
     stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
+    for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
         signal.signal(sig, lambda *_: stop.set())
+    watch_parent(stop.set)
     node = None
     try:
         node = node_class()
@@ -80,8 +113,11 @@ def run_node(node_class, args: list[str] | None = None, threads: int = 1) -> int
         while not stop.is_set() and rclpy.ok() and not getattr(node, 'finished', threading.Event()).is_set():
             executor.spin_once(timeout_sec=0.1)
         drain = getattr(node, 'drain', None)
+        progress = getattr(node, 'progress', None)
         if drain is not None:
             drain(executor)
+        elif progress is not None:
+            drain_until_quiet(executor, progress)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except SystemExit as exc:

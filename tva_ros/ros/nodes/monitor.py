@@ -119,6 +119,10 @@ class MonitorNode(Node):
         self.create_timer(self.get_parameter('prediction_period_s').value, self._start_prediction)
         self.publish_alarm(force=True)
 
+    def progress(self) -> int:
+        """Solver results taken so far: the stop drains the queue until this stays the same."""
+        return self.results_received
+
     # ---------------------------------------------------------------- inputs
     def _engine_time(self) -> float:
         return self.get_clock().now().nanoseconds * 1e-9

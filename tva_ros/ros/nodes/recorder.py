@@ -14,7 +14,6 @@ the disk, so after kill -9 or a power cut at most about that much is lost; ``tva
 """
 from __future__ import annotations
 
-import time
 from pathlib import Path
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
@@ -23,13 +22,10 @@ from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 
 from tva_ros.ros import topics as T
-from tva_ros.bags import FLUSH_PERIOD_S
+from tva_ros.bags import FLUSH_PERIOD_S, BagClaimError
 from tva_ros.ros.diagnostics import HARDWARE_ID, key_values
 from tva_ros.ros.recording import TopicRecorder
 from tva_ros.ros.nodes._run import run_node
-
-DRAIN_QUIET_S = 0.3          # drain until no message arrived for this long ...
-DRAIN_MAX_S = 5.0            # ... but no longer than this
 
 
 def check_record_dir(text: str) -> Path:
@@ -76,16 +72,27 @@ class RecorderNode(Node):
         self.declare_parameter('fsync', True, ParameterDescriptor(
             description='wait at every flush until the data is on the disk (survives a power cut)',
             read_only=True))
+        self.declare_parameter('continues', '', ParameterDescriptor(
+            description='bag directory this recording continues (set by the launcher after a recorder crash)',
+            read_only=True))
         out = check_record_dir(self.get_parameter('record_dir').value)
         size_mb = self.get_parameter('max_size_mb').value
         duration = self.get_parameter('max_duration_s').value
         flush_period = self.get_parameter('flush_period_s').value
         topics = {t.name: (T.message_class(t.type), t.qos) for t in T.ALL}
         self.pub_diag = self.create_publisher(DiagnosticArray, T.DIAGNOSTICS.name, T.qos_profile('reliable'))
-        self.recorder = TopicRecorder(self, out, topics, flush_period_s=flush_period or None,
-                                      fsync=self.get_parameter('fsync').value,
-                                      max_bag_size_bytes=int(size_mb * 1e6) if size_mb > 0 else None,
-                                      max_bag_duration_s=duration if duration > 0 else None)
+        try:
+            self.recorder = TopicRecorder(self, out, topics, flush_period_s=flush_period or None,
+                                          fsync=self.get_parameter('fsync').value,
+                                          max_bag_size_bytes=int(size_mb * 1e6) if size_mb > 0 else None,
+                                          max_bag_duration_s=duration if duration > 0 else None)
+        except BagClaimError as exc:       # two recorders on one new directory: the second one fails
+            raise SystemExit(f'tva_recorder: {exc}') from None
+        # restarted by the launcher after a crash: this bag continues that one (the gap between
+        # the two is the time between the last message there and the first one here)
+        self.continues = self.get_parameter('continues').value
+        if self.continues:
+            self.get_logger().warning(f'restarted after a crash: recording continues from {self.continues} in {out}')
         self._reported_error: str | None = None
         self.create_timer(1.0, self.publish_diagnostics)
         # an error is reported at once (wall clock: also with use_sim_time and no /clock)
@@ -105,30 +112,33 @@ class RecorderNode(Node):
         else:
             st.level, st.message = DiagnosticStatus.OK, f'recording to {rec.out_dir}'
         writer = rec.writer
-        st.values = key_values(messages=str(sum(rec.message_counts.values())), write_errors=str(rec.write_errors),
-                               files=str(len(rec.paths)),
-                               flush_mode=writer.flush_mode if writer else 'none')
+        values = dict(messages=str(sum(rec.message_counts.values())), write_errors=str(rec.write_errors),
+                      files=str(len(rec.paths)), flush_mode=writer.flush_mode if writer else 'none')
+        if rec.error and writer is not None:
+            # what a reader gets back: the messages of the complete chunks, not what was taken
+            values['readable_messages'] = str(rec.readable_messages)
+        if self.continues:
+            values['continues_from'] = self.continues
+        st.values = key_values(**values)
         arr = DiagnosticArray(status=[st])
         arr.header.stamp = self.get_clock().now().to_msg()
         self.pub_diag.publish(arr)
 
-    def drain(self, executor) -> None:
-        """Take what the reader queues still hold (the graph is stopping at the same time)."""
-        deadline = time.monotonic() + DRAIN_MAX_S
-        last_total, quiet_since = -1, time.monotonic()
-        while time.monotonic() < deadline:
-            executor.spin_once(timeout_sec=0.05)
-            total = sum(self.recorder.message_counts.values())
-            if total != last_total:
-                last_total, quiet_since = total, time.monotonic()
-            elif time.monotonic() - quiet_since > DRAIN_QUIET_S:
-                break
+    def progress(self) -> int:
+        """Messages taken so far (written or counted as write errors): what the drain watches."""
+        return sum(self.recorder.message_counts.values()) + self.recorder.write_errors
 
     def close(self) -> None:
-        self.recorder.close()
-        counts = self.recorder.message_counts
-        self.get_logger().info(f'bag closed: {sum(counts.values())} messages in '
-                               f'{", ".join(str(p) for p in self.recorder.paths)}')
+        rec = self.recorder
+        rec.close()
+        taken = sum(rec.message_counts.values())
+        files = ", ".join(str(p) for p in rec.paths)
+        if rec.error:
+            self.get_logger().error(f'bag closed after an error: {rec.readable_messages} of {taken} messages readable '
+                                    f'in {files} ({rec.write_errors} write errors; {rec.error})')
+        else:
+            self.get_logger().info(f'bag closed: {rec.readable_messages} messages in {files}')
+        self.publish_diagnostics()
 
 
 def main(args: list[str] | None = None) -> int:

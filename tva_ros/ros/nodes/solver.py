@@ -20,8 +20,8 @@ from std_msgs.msg import Float64, Float64MultiArray
 from tva_ros.ros import topics as T
 from tva_ros.core.pipeline import Solver
 from tva_ros.core.config import ConfigError, load_config
-from tva_ros.monitoring.pairing import (DEFAULT_SPEED_MARGIN, DEFAULT_SPEED_TIMEOUT_S, InputPairing, Rejection,
-                                        Rejections)
+from tva_ros.monitoring.pairing import (DEFAULT_SPEED_MARGIN, DEFAULT_SPEED_TIMEOUT_S, InputPairing,
+                                        PublisherStreams, Rejection, Rejections)
 from tva_ros.ros.messages import ResultMessages, cycle_messages, pressure_decoder
 from tva_ros.ros.nodes._run import Param, declare_table, run_node
 
@@ -62,7 +62,13 @@ class SolverNode(Node):
         self.rejections = Rejections()               # rejected input messages per reason
         self.lost: Counter[str] = Counter()          # messages DDS reported lost, per input topic
         self.last_rejection = ''
+        self.speeds_taken = 0
         self._logged: dict[str, tuple[float, int]] = {}   # reason -> (last log time, count then)
+        # more than one publisher per input: told apart by their sequence numbers (live) and
+        # named from the graph (node, GID, type), see tva_ros.monitoring.pairing
+        self.streams = {T.SPEED.name: PublisherStreams(), T.PRESSURE.name: PublisherStreams()}
+        self.input_publishers: dict[str, list[tuple[str, str, str]]] = {}   # topic -> (node, gid, type)
+        self.graph_problems: list[str] = []
         # a pressure is paired with the last speed published before it, by the publishers'
         # timestamps, so a backlog in the reader queues cannot mis-pair them (the rule of tva analyze)
         self.pairing = InputPairing(
@@ -141,6 +147,10 @@ class SolverNode(Node):
     # (the reasons and the rule: tva_ros.monitoring.pairing), ``lost[<input>]`` for what DDS
     # reports lost before it reached the node.
     def _reject(self, rejection: Rejection) -> None:
+        if rejection.reason in ('no_speed', 'stale_speed'):
+            wrong = [p for p in self.graph_problems if f'on {T.SPEED.name},' in p]
+            if wrong:        # not a stale speed: a speed of the wrong type, which never arrives
+                rejection = Rejection(rejection.reason, f'no usable speed: {wrong[0]}')
         self.rejections.add(rejection)
         reason, detail = rejection.reason, rejection.detail
         self.last_rejection = detail
@@ -165,8 +175,31 @@ class SolverNode(Node):
             self.get_logger().warning(self.last_rejection, throttle_duration_sec=LOG_PERIOD_S)
         return SubscriptionEventCallbacks(message_lost=lost)
 
+    def _several_sources(self) -> Rejection | None:
+        """A Rejection while an input's messages come from more than one publisher at once."""
+        many = [t for t, st in self.streams.items() if st.active > 1]
+        if not many:
+            return None
+        pubs = '; '.join(f'{t}: {self._publishers_text(t)}' for t in many)
+        return Rejection('several_sources', f'messages from {max(self.streams[t].active for t in many)} publishers '
+                                            f'at once ({pubs}): a pressure could be paired with another engine\'s '
+                                            f'speed, nothing is solved until one is left')
+
+    def _publishers_text(self, topic: str) -> str:
+        pubs = self.input_publishers.get(topic)
+        if not pubs:
+            return 'publishers not yet in the graph'
+        return ', '.join(f'{node} (gid {gid})' for node, gid, _ in pubs)
+
     def _on_speed(self, msg: Float64, info: dict) -> None:
         try:
+            self.speeds_taken += 1
+            self.streams[T.SPEED.name].add(info.get('publication_sequence_number'), time.monotonic())
+            several = self._several_sources()
+            if several is not None:
+                self.pairing.reject_speed(info['source_timestamp'], several)
+                self._reject(several)
+                return
             rejection = self.pairing.speed(info['source_timestamp'], msg.data)
             if rejection is not None:
                 self._reject(rejection)
@@ -182,9 +215,40 @@ class SolverNode(Node):
             self.get_logger().info(f'pressure resumed after {now - self._last_pressure_wall:.1f} s')
         self._last_pressure_wall = now
         try:
+            self.streams[T.PRESSURE.name].add(info.get('publication_sequence_number'), now)
+            several = self._several_sources()
+            if several is not None:
+                self._reject(several)
+                return
             self._handle_pressure(msg, info['source_timestamp'])
         except Exception as exc:                # noqa: BLE001 - the node must go on
             self._reject(Rejection('internal', f'pressure message: {type(exc).__name__}: {exc}'))
+
+    def check_graph(self) -> list[str]:
+        """Publishers of the inputs from the graph: the problems (several, wrong message type)."""
+        problems = []
+        for topic in T.INPUTS:
+            try:
+                infos = self.get_publishers_info_by_topic(topic.name)
+            except Exception:             # noqa: BLE001 - the graph cannot be read while shutting down
+                return self.graph_problems
+            pubs = [(f'{i.node_namespace.rstrip("/")}/{i.node_name}', bytes(i.endpoint_gid).hex()[:24], i.topic_type)
+                    for i in infos]
+            self.input_publishers[topic.name] = pubs
+            wrong = [p for p in pubs if p[2] != topic.type]
+            for node, gid, kind in wrong:
+                problems.append(f'{node} (gid {gid}) publishes {kind} on {topic.name}, expected {topic.type}: '
+                                f'its messages are not received')
+            right = [p for p in pubs if p[2] == topic.type]
+            if len(right) > 1:
+                problems.append(f'{len(right)} publishers of {topic.name}: '
+                                + ', '.join(f'{node} (gid {gid})' for node, gid, _ in right))
+        if problems != self.graph_problems:
+            for p in problems:
+                if p not in self.graph_problems:
+                    self.get_logger().warning(f'input graph: {p}')
+        self.graph_problems = problems
+        return problems
 
     def _handle_pressure(self, msg: Float64MultiArray, stamp: int) -> None:
         t0 = time.perf_counter()
@@ -196,6 +260,16 @@ class SolverNode(Node):
         results = self.solver.solve(cycle.speed_rpm, cycle.pressure_bar, validated=True)
         self.publish_results(results, (time.perf_counter() - t0) * 1e3)
         self.processed += 1
+
+    def progress(self) -> int:
+        """Input messages handled so far (solved or rejected): the stop drains until this stays."""
+        return self.processed + self.rejections.total + self.speeds_taken
+
+    def close(self) -> None:
+        """Last diagnostics (the final counts) and a log line of what was solved."""
+        self._publish_diagnostics()
+        self.get_logger().info(f'stopped: {self.processed} cycles solved, {self.rejections.total} input messages '
+                               f'rejected')
 
     # ---------------------------------------------------------------- outputs
     def publish_results(self, r, solve_ms: float) -> None:
@@ -218,10 +292,16 @@ class SolverNode(Node):
         total_rejected = self.rejections.total
         stale = self.stale()
         self._stale_reported = stale
+        problems = self.check_graph()
         if stale:
             status.level = DiagnosticStatus.STALE
             status.message = ('waiting for pressure' if self._last_pressure_wall is None
                               else f'no pressure for {time.monotonic() - self._last_pressure_wall:.1f} s')
+            wrong = [p for p in problems if 'expected' in p]
+            if wrong:
+                status.message += f': {wrong[0]}'
+        elif problems:
+            status.level, status.message = DiagnosticStatus.WARN, f'input publishers: {"; ".join(problems)}'
         elif (total_rejected or self.lost) and self.last_rejection:
             status.level, status.message = DiagnosticStatus.WARN, f'rejected input: {self.last_rejection}'
         else:
@@ -230,6 +310,8 @@ class SolverNode(Node):
                          KeyValue(key='rejected_cycles', value=str(total_rejected))]
         status.values += [KeyValue(key=f'rejected[{k}]', value=str(v)) for k, v in sorted(self.rejected.items())]
         status.values += [KeyValue(key=f'lost[{k}]', value=str(v)) for k, v in sorted(self.lost.items())]
+        status.values += [KeyValue(key=f'publishers[{t}]', value='; '.join(f'{n} gid {g} {k}' for n, g, k in pubs))
+                          for t, pubs in sorted(self.input_publishers.items())]
         arr = DiagnosticArray(status=[status])
         arr.header.stamp = self.get_clock().now().to_msg()
         self.pub_diag.publish(arr)
