@@ -9,6 +9,7 @@ from __future__ import annotations
 import signal
 import threading
 import time
+import traceback
 from pathlib import Path
 from typing import Any, Callable
 
@@ -21,7 +22,14 @@ from tva_ros.apps.launcher import NodeSpec, Supervisor
 
 
 class SpinningNode:
-    """A node in its own Context, spun by a daemon thread until ``close()``."""
+    """A node in its own Context, spun by a daemon thread until ``close()``.
+
+    An exception in a callback is not swallowed: it is kept, spinning goes on, and the test fails
+    with its traceback at the next ``check()``, ``NodeGraph.wait`` or ``close()`` (a broken
+    callback must not show up only as a timeout, or not at all).
+    """
+
+    _alive: list['SpinningNode'] = []
 
     def __init__(self, name: str):
         self.context = Context()
@@ -29,19 +37,37 @@ class SpinningNode:
         self.node = Node(name, context=self.context)
         self.executor = SingleThreadedExecutor(context=self.context)
         self.executor.add_node(self.node)
+        self.errors: list[str] = []
         self._thread = threading.Thread(target=self._spin, name=f'{name}-spin', daemon=True)
         self._thread.start()
+        SpinningNode._alive.append(self)
 
     def _spin(self) -> None:
-        try:
-            while self.context.ok():
+        while self.context.ok():
+            try:
                 self.executor.spin_once(timeout_sec=0.05)
-        except Exception:               # context shut down while spinning
-            pass
+            except Exception:                                   # noqa: BLE001 - kept for the test
+                if not self.context.ok():                       # shut down while spinning: the end
+                    return
+                self.errors.append(traceback.format_exc())
+
+    def check(self) -> None:
+        """AssertionError with the traceback of the first callback exception, if there was one."""
+        if self.errors:
+            raise AssertionError(f'{len(self.errors)} exception(s) in callbacks of {self.node.get_name()}:\n'
+                                 f'{self.errors[0]}')
+
+    @classmethod
+    def check_all(cls) -> None:
+        for n in list(cls._alive):
+            n.check()
 
     def close(self) -> None:
         rclpy.try_shutdown(context=self.context)
         self._thread.join(timeout=5.0)
+        if self in SpinningNode._alive:
+            SpinningNode._alive.remove(self)
+        self.check()
 
 
 class NodeGraph:
@@ -89,6 +115,7 @@ class NodeGraph:
             if self.poll_supervisors:
                 for sup in self.sups:
                     sup.poll()
+            SpinningNode.check_all()
             value = cond()
             if value:
                 return value
