@@ -60,11 +60,17 @@ def read_cycles(bag: BagReader, solver: Solver, remap: dict[str, str] | None = N
     out = CycleInputs()
     pairing = InputPairing(cfg.engine.speed_max_rpm * (1 + speed_margin), speed_timeout_s)
     wanted = {T.PRESSURE.name: T.PRESSURE.type, T.SPEED.name: T.SPEED.type}
+    clock = LogTimes()
     try:
         for topic, t_ns, msgtype, raw in bag.messages(list(wanted), remap, types=wanted):
+            clock.add(topic, t_ns)
+            try:                  # a damaged message costs that message only: counted, the rest goes on
+                msg = bag.deserialize(raw, msgtype)
+            except BagError as exc:
+                out.reject(Rejection('undecodable', str(exc).split(': ', 1)[-1]), t_ns, topic)
+                continue
             if keep_raw:
                 out.raw.append((topic, t_ns, raw))
-            msg = bag.deserialize(raw, msgtype)
             if topic == T.SPEED.name:
                 rejection = pairing.speed(t_ns, msg.data)
                 if rejection is not None:
@@ -79,7 +85,52 @@ def read_cycles(bag: BagReader, solver: Solver, remap: dict[str, str] | None = N
             out.pressure_bar.append(cycle.pressure_bar)
     except BagError as exc:
         out.problems.append(f'reading stopped early, analysing the part read so far: {exc}')
+    if out.rejections.counts['undecodable']:
+        out.problems.append(f'{out.rejections.counts["undecodable"]} message(s) could not be decoded (damaged '
+                            f'bag): left out, the worst loads may be missing from those cycles')
+    out.problems += clock.problems()
     return out
+
+
+LOG_TIME_JUMP_S = 5.0            # a gap in one topic's log times longer than this is reported
+
+
+class LogTimes:
+    """Log times per topic that go backwards or jump (a clock reset, a recorder restart, a gap).
+
+    Seen in the order the messages are read: an intact bag is read in log-time order (rosbags),
+    where a clock set back cannot show (the two stretches interleave, and the pairing rejects
+    what does not fit as out_of_order or speed_jump); a bag cut short is streamed as written.
+    """
+
+    def __init__(self, jump_s: float = LOG_TIME_JUMP_S):
+        self.jump_ns = int(jump_s * 1e9)
+        self.last: dict[str, int] = {}
+        self.backwards: dict[str, list[float]] = {}     # topic -> [count, largest step back s, at s]
+        self.jumps: dict[str, list[float]] = {}
+        self.first_ns: int | None = None                # times in the notes count from the first message
+
+    def add(self, topic: str, t_ns: int) -> None:
+        if self.first_ns is None:
+            self.first_ns = t_ns
+        last = self.last.get(topic)
+        self.last[topic] = t_ns
+        if last is None:
+            return
+        step = t_ns - last
+        for kind, hit in ((self.backwards, step < 0), (self.jumps, step > self.jump_ns)):
+            if hit:
+                entry = kind.setdefault(topic, [0, 0.0, 0.0])
+                entry[0] += 1
+                if abs(step) * 1e-9 > entry[1]:
+                    entry[1], entry[2] = abs(step) * 1e-9, (t_ns - self.first_ns) * 1e-9
+
+    def problems(self) -> list[str]:
+        out = [f'{topic}: log time went backwards {n:.0f} time(s), by up to {s:.3f} s (at t={t:.3f} s)'
+               for topic, (n, s, t) in sorted(self.backwards.items())]
+        out += [f'{topic}: log time jumped {n:.0f} time(s) by more than {self.jump_ns * 1e-9:g} s, up to {s:.1f} s '
+                f'(at t={t:.3f} s)' for topic, (n, s, t) in sorted(self.jumps.items())]
+        return out
 
 
 @dataclass

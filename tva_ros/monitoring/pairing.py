@@ -21,6 +21,8 @@ Every input message is either accepted or rejected with one of these reasons:
 - ``several_sources``: the messages of an input come from more than one publisher at once (two
   engines on one domain, a forgotten source): a pressure could be paired with another engine's
   speed, so nothing is solved until one publisher is left (:class:`PublisherStreams`);
+- ``undecodable``: offline, a message whose bytes cannot be deserialized (a damaged bag): that
+  message only is left out (live, DDS never delivers such a message);
 - ``internal``: an unexpected exception while handling an input (counted by the caller).
 
 More than one publisher: rclpy (Jazzy, 7.1) gives a subscription callback the publisher's
@@ -50,7 +52,7 @@ DEFAULT_SPEED_MARGIN = 0.1   # accepted speeds: 0 < n <= speed_max x (1 + margin
 DEFAULT_SPEED_TIMEOUT_S = 1.0
 
 REASONS = ('speed', 'speed_jump', 'no_speed', 'stale_speed', 'pressure', 'duplicate', 'out_of_order',
-           'several_sources', 'internal')
+           'several_sources', 'undecodable', 'internal')
 STREAM_TIMEOUT_S = 2.0      # a publisher whose messages stopped this long ago is gone (a restarted source)
 MAX_SEQUENCE_GAP = 1000     # messages lost between two of one publisher, at most
 
