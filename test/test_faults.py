@@ -244,7 +244,7 @@ def test_solver_kill9_restarted_monitor_carries_on(tmp_path, probe, nodes):
 
 
 def test_shutdown_mode_reports_exit_and_stops_the_rest(tmp_path, probe, nodes):
-    specs = node_specs(write_params(tmp_path / 'params.yaml'))
+    specs = node_specs(write_params(tmp_path / 'params.yaml'), restart=False)     # no per-node restart policy
     sup = nodes.start(specs, on_exit='shutdown')
     nodes.wait(lambda: len(probe.msgs(T.SUMMARY.name)) >= 15, START_TIMEOUT_S, 'results')
     t_kill = time.monotonic()

@@ -34,13 +34,14 @@ def restart_dir(record_dir: Path, restart: int) -> Path:
 
 def node_specs(params_file: Path, record_dir: Path | None = None,
                overrides: dict[str, list[str]] | None = None, observer: bool = True,
-               restart_source: bool = False) -> list[NodeSpec]:
+               restart_source: bool = False, restart: bool = True) -> list[NodeSpec]:
     """argv of each node: ``python -m tva_ros.ros.nodes.<node> --ros-args --params-file FILE [-p ...]``.
 
     With ``record_dir`` the recorder node is started first, so that it sees everything; restarted
     after a crash, it records into a new bag beside it (:func:`restart_dir`), the gap between the
     two reported by the launcher and in the new recorder's diagnostics. Solver, monitor and
-    recorder are restarted when they exit; the source only with ``restart_source``.
+    recorder are restarted when they exit; the source only with ``restart_source``. With
+    ``restart=False`` no node has a policy of its own: the Supervisor's ``on_exit`` decides.
     """
     specs = []
     nodes = (('recorder',) if record_dir is not None else ()) + NODES
@@ -55,7 +56,7 @@ def node_specs(params_file: Path, record_dir: Path | None = None,
         extra = list((overrides or {}).get(node, []))
         if node == 'source':      # hold the profile until solver, monitor, observer (and recorder) listen
             extra.insert(0, f'wait_for_subscribers:={2 + observer + (record_dir is not None)}')
-        policy = 'restart' if node in RESTARTED or restart_source else 'shutdown'
+        policy = ('restart' if node in RESTARTED or restart_source else 'shutdown') if restart else None
         restart_argv = None
         if node == 'recorder':
             assert record_dir is not None

@@ -17,7 +17,7 @@ import tty
 from contextlib import contextmanager
 from pathlib import Path
 
-from tva_ros.bags import BagReader, open_bag
+from tva_ros.bags import BagError, BagReader, open_bag
 from tva_ros.core.errors import ParameterError
 from tva_ros.ros import topics as T
 
@@ -102,6 +102,15 @@ def replay(bag_path: Path, *, rate: float = 1.0, start_s: float = 0.0, loop: boo
     try:
         with open_bag(bag_path) as bag:
             selected = _select_topics(bag, topics, remap)
+            if not sum(bag.message_counts.get(t, 0) for t in selected) and not bag.truncated:
+                raise BagError(f'{bag_path}: no messages to replay (topics: '
+                               + (', '.join(sorted(selected)) or 'none') + ')')
+            for old in selected:        # played as recorded, but said: the nodes will not take it
+                new = remap.get(old, old)
+                if new in CONTRACT and bag.topics[old] != CONTRACT[new].type and not quiet:
+                    print(f'note: {new} is {bag.topics[old]} in the bag, the topic contract says '
+                          f'{CONTRACT[new].type}: subscribers of the contract type will not receive it',
+                          file=sys.stderr)
             pubs = {}
             for old in selected:
                 new = remap.get(old, old)
