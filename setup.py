@@ -6,7 +6,7 @@ from setuptools import find_packages, setup
 PACKAGE = 'tva_ros'
 # ROS 2 Jazzy from pip wheels (a colcon build on a ROS install has them already)
 ROS = ['ros-jazzy-rclpy', 'ros-jazzy-common-interfaces', 'ros-jazzy-rmw-fastrtps-cpp']
-RUNTIME = ['setuptools', 'numpy', 'scipy', 'PyYAML', 'fatpack', 'tqdm', 'matplotlib', 'mcap', 'rosbags',
+RUNTIME = ['setuptools', 'numpy', 'scipy', 'PyYAML', 'ruamel.yaml', 'fatpack', 'tqdm', 'matplotlib', 'mcap', 'rosbags',
            'foxglove-sdk'] + ROS
 # test-only: hypothesis, independent references (rainflow, mcap-ros2-support, pinned openTorsion)
 TEST = ['pytest', 'hypothesis', 'rainflow', 'mcap-ros2-support', 'opentorsion==0.3.2']

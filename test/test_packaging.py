@@ -131,3 +131,77 @@ def test_launch_file_compiles(repo_root: Path) -> None:
     if not path.exists():
         pytest.skip('no launch file')
     compile(path.read_text(encoding='utf-8'), str(path), 'exec')
+
+
+# ------------------------------------------------------------------ runtime dependencies
+def third_party_imports(package_dir: Path) -> set[str]:
+    """Top-level modules imported anywhere in the package that are neither stdlib nor the package."""
+    found: set[str] = set()
+    for path in package_dir.rglob('*.py'):
+        for node in ast.walk(ast.parse(path.read_text(encoding='utf-8'))):
+            if isinstance(node, ast.Import):
+                found.update(a.name.split('.')[0] for a in node.names)
+            elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+                found.add(node.module.split('.')[0])
+    return {m for m in found if m not in sys.stdlib_module_names and m not in (PACKAGE, '__future__')}
+
+
+def requirement_name(req: str) -> str:
+    import re
+    return re.split(r'[<>=!~\[; ]', req, maxsplit=1)[0].lower().replace('_', '-')
+
+
+def test_install_requires_declares_every_runtime_import(repo_root: Path) -> None:
+    """Every third-party module tva_ros imports comes from a distribution in install_requires."""
+    import importlib.metadata as md
+    tree = ast.parse((repo_root / 'setup.py').read_text(encoding='utf-8'))
+    lists: dict = {}
+    for n in tree.body:      # the requirement lists of setup.py (ROS, RUNTIME = [...] + ROS, TEST)
+        if isinstance(n, ast.Assign) and all(isinstance(t, ast.Name) and t.id.isupper() for t in n.targets):
+            exec(compile(ast.Module([n], []), 'setup.py', 'exec'), {}, lists)
+    declared = {requirement_name(r) for r in lists['RUNTIME'] + lists['ROS']}
+    dists = md.packages_distributions()
+    missing = {}
+    for module in sorted(third_party_imports(repo_root / PACKAGE)):
+        owners = {d.lower().replace('_', '-') for d in dists.get(module, [])}
+        assert owners, f'{module} is imported by tva_ros but no installed distribution provides it'
+        # the ROS wheels: one distribution per ROS package (ros-std-msgs ...), pulled in by the ros-jazzy-* ones
+        if not owners & declared and not any(o.startswith('ros-') for o in owners):
+            missing[module] = sorted(owners)
+    assert not missing, f'imported by tva_ros but not in install_requires: {missing}'
+    reqs = {requirement_name(l) for l in (repo_root / 'requirements.txt').read_text().splitlines()
+            if l.strip() and not l.startswith('#')}
+    assert declared - {'setuptools'} <= reqs, 'requirements.txt must hold the runtime dependencies too'
+    test_extra = {requirement_name(r) for r in lists['TEST']}
+    assert test_extra <= reqs and 'opentorsion' in test_extra
+
+
+def test_pip_install_into_a_fresh_venv_gives_a_working_tva(repo_root: Path, tmp_path: Path) -> None:
+    """`pip install .` (with its dependencies) into an empty venv: `tva` on the venv's PATH works.
+
+    Uses pip's configured indexes / wheel cache (about a minute); the same interpreter version as
+    the test environment.
+    """
+    src = copy_source(repo_root, tmp_path / 'src')
+    venv = tmp_path / 'venv'
+    run([sys.executable, '-m', 'venv', str(venv)], tmp_path)
+    py = venv / 'bin' / 'python'
+    proc = subprocess.run([str(py), '-m', 'pip', 'install', '-q', '--disable-pip-version-check', str(src)],
+                          cwd=tmp_path, capture_output=True, text=True, timeout=900, stdin=subprocess.DEVNULL)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    tva = venv / 'bin' / 'tva'
+    assert tva.is_file(), sorted(p.name for p in (venv / 'bin').iterdir())
+    env = {k: v for k, v in os.environ.items() if k not in ('PYTHONPATH', 'VIRTUAL_ENV')}
+    env['PATH'] = f'{venv / "bin"}:{env.get("PATH", "")}'
+    out = subprocess.run(['tva', 'modes', 'rubber', '--json'], cwd=tmp_path, env=env, capture_output=True,
+                         text=True, timeout=120)
+    assert out.returncode == 0 and '"natural_frequencies_hz"' in out.stdout, out
+    sweep = subprocess.run(['tva', 'sweep', 'none', '--out', str(tmp_path / 'sweep'), '--rpm-step', '250',
+                            '--no-plots'], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300)
+    assert sweep.returncode == 0, sweep.stderr                # tqdm, PyYAML, numpy from install_requires
+    assert (tmp_path / 'sweep' / 'amplitudes.csv').is_file()
+    modules = sorted(third_party_imports(repo_root / PACKAGE))
+    check = subprocess.run([str(py), '-c', 'import importlib, sys; [importlib.import_module(m) for m in sys.argv[1:]]; '
+                            'import tva_ros.apps.live, tva_ros.ros.nodes.solver, tva_ros.apps.dashboard', *modules],
+                           cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300)
+    assert check.returncode == 0, check.stderr[-2000:]       # rclpy & co. for tva launch, foxglove for dashboard
