@@ -319,6 +319,6 @@ def test_tva_launch_restart_prints_events(tmp_path):
     stopped = next((l for l in lines if l.startswith('[launch] stopped:')), '')
     print(f'\n{event}\n{stopped}\nexit code {proc.returncode}')
     assert event == ('[launch] node solver exited unexpectedly: killed by SIGKILL (exit code 137); '
-                     'restarting it (restart 1 of 3)'), event
+                     'restarting it (restart 1 of 3); the other nodes carry on'), event
     assert stopped == ('[launch] stopped: solver exit code 0, monitor exit code 0, source exit code 0'), text[-3000:]
     assert proc.returncode == 0, text[-3000:]
