@@ -419,10 +419,25 @@ def test_invalid_parameters_exit_nonzero():
                 proc.wait()
     print(f"\nsolver exit {procs['solver'].returncode}: {out['solver'].strip()}")
     print(f"source exit {procs['source'].returncode}: {out['source'].strip()}")
-    assert procs['solver'].returncode != 0
-    assert '/nonexistent.yaml' in out['solver']
-    assert procs['source'].returncode != 0
-    assert 'samples_per_cycle' in out['source']
+    # the README: a node that cannot start exits with code 2 and logs `<node>: <file>: <key>: <problem>`
+    assert procs['solver'].returncode == 2
+    assert re.search(r'^\[ERROR\] \[[0-9.]+\] \[tva\]: tva_solver: /nonexistent.yaml: file not found$',
+                     out['solver'], re.M), out['solver']
+    assert procs['source'].returncode == 2
+    assert re.search(r'^\[ERROR\] \[[0-9.]+\] \[tva\]: tva_source: parameter samples_per_cycle: invalid value: '
+                     r'.*out of range\. Min: 50, Max: 7200, value: 10', out['source'], re.M), out['source']
+
+
+def test_broken_configuration_exits_2_with_file_key_problem(tmp_path):
+    """`file: key: problem` at node start, exactly, and exit code 2 (the README's bad-input table)."""
+    bad = tmp_path / 'engine.yaml'
+    bad.write_text('engine: {cylinders: 0}\n')
+    proc = subprocess.run(_node_argv('monitor', f'config:={bad}'), env=dict(os.environ), stdin=subprocess.DEVNULL,
+                          capture_output=True, text=True, timeout=START_TIMEOUT_S)
+    text = proc.stdout + proc.stderr
+    assert proc.returncode == 2, text
+    assert re.search(rf'^\[ERROR\] \[[0-9.]+\] \[tva\]: tva_monitor: {re.escape(str(bad))}: engine.cylinders: '
+                     rf'expected a positive integer, got 0$', text, re.M), text
 
 
 def _set_film(probe: Probe, graph: NodeGraph, value: float):
