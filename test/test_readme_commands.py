@@ -57,3 +57,29 @@ def test_row_lists_exactly_the_options_of_the_parser(verb):
 def test_debug_option_is_documented():
     assert '`tva --debug VERB ...`' in README.read_text(encoding='utf-8')
     assert any(a.option_strings == ['--debug'] for a in cli.build_parser()._actions)
+
+
+def test_demo_paragraph_names_the_ranges_the_demo_predicts():
+    """The barred ranges the README gives for the demo are those the monitor predicts on its run-up."""
+    import numpy as np
+    from tva_ros.core.config import load_config
+    from tva_ros.core.pipeline import Solver
+    from tva_ros.core.pressure import SyntheticPressure
+    from tva_ros.monitoring.alarms import predict_barred_ranges
+    text = ' '.join(README.read_text(encoding='utf-8').split())
+    m = re.search(r'about (\d+) \.\.\. (\d+) r/min and (\d+) \.\.\. (\d+) r/min', text)
+    assert m, 'the demo paragraph gives no barred ranges'
+    stated = [(int(m[1]), int(m[2])), (int(m[3]), int(m[4]))]
+    cfg = load_config('rubber')                       # config/demo_params.yaml: rubber, synthetic, full load
+    solver = Solver(cfg)
+    speeds = np.arange(cfg.engine.speed_min_rpm, cfg.engine.speed_max_rpm + 1e-9, 10.0)
+    def predicted(n: float):
+        p = np.tile(SyntheticPressure(cfg.engine).traces_bar(n, 1.0), (cfg.engine.cylinders, 1))
+        ranges = predict_barred_ranges(solver, p, speeds)
+        assert [r.check for r in ranges] == ['damper_power[ring1]'] * 2, ranges
+        return ranges
+    for n in np.arange(1500.0, 2551.0, 150.0):       # predicted from the pressure at each speed of the run-up
+        for r, (lo, hi) in zip(predicted(n), stated):
+            assert abs(r.low_rpm - lo) <= 60 and abs(r.high_rpm - hi) <= 60, (n, r, lo, hi)
+    early = predicted(1000.0)[1].low_rpm
+    assert f'from the pressure at 1000 r/min the second one starts at {early:.0f} r/min' in text
