@@ -67,19 +67,23 @@ def test_demo_paragraph_names_the_ranges_the_demo_predicts():
     from tva_ros.core.pressure import SyntheticPressure
     from tva_ros.monitoring.alarms import predict_barred_ranges
     text = ' '.join(README.read_text(encoding='utf-8').split())
-    m = re.search(r'about (\d+) \.\.\. (\d+) r/min and (\d+) \.\.\. (\d+) r/min', text)
+    m = re.search(r'on the way up about (\d+) \.\.\. (\d+) r/min, and then (\d+) \.\.\. (\d+) r/min', text)
     assert m, 'the demo paragraph gives no barred ranges'
-    stated = [(int(m[1]), int(m[2])), (int(m[3]), int(m[4]))]
+    first, second = (int(m[1]), int(m[2])), (int(m[3]), int(m[4]))
     cfg = load_config('rubber')                       # config/demo_params.yaml: rubber, synthetic, full load
     solver = Solver(cfg)
     speeds = np.arange(cfg.engine.speed_min_rpm, cfg.engine.speed_max_rpm + 1e-9, 10.0)
+
     def predicted(n: float):
         p = np.tile(SyntheticPressure(cfg.engine).traces_bar(n, 1.0), (cfg.engine.cylinders, 1))
-        ranges = predict_barred_ranges(solver, p, speeds)
-        assert [r.check for r in ranges] == ['damper_power[ring1]'] * 2, ranges
-        return ranges
-    for n in np.arange(1500.0, 2551.0, 150.0):       # predicted from the pressure at each speed of the run-up
-        for r, (lo, hi) in zip(predicted(n), stated):
-            assert abs(r.low_rpm - lo) <= 60 and abs(r.high_rpm - hi) <= 60, (n, r, lo, hi)
-    early = predicted(1000.0)[1].low_rpm
-    assert f'from the pressure at 1000 r/min the second one starts at {early:.0f} r/min' in text
+        return [(r.low_rpm, r.high_rpm) for r in predict_barred_ranges(solver, p, speeds)
+                if r.check == 'damper_power[ring1]']
+    for n in (1100.0, 1200.0, 1300.0):               # approaching the first range
+        lo, hi = predicted(n)[0]
+        assert abs(lo - first[0]) <= 20 and abs(hi - first[1]) <= 20, (n, lo, hi)
+    for n in (1450.0, 1550.0, 1650.0):               # past it, approaching the second
+        lo, hi = predicted(n)[-1]
+        assert abs(lo - second[0]) <= 20 and abs(hi - second[1]) <= 20, (n, lo, hi)
+    top = re.search(r'narrows to about (\d+) \.\.\. (\d+) r/min', text)
+    lo, hi = predicted(2500.0)[-1]
+    assert abs(lo - int(top[1])) <= 20 and abs(hi - int(top[2])) <= 20, (lo, hi)
