@@ -447,7 +447,14 @@ def test_full_disk_reports_error_and_keeps_running(tmp_path: Path, graph: Graph)
             with open_bag(out) as reader:
                 assert reader.truncated
                 counters = [int(v) for _, v in _values(reader, T.SCALAR_SPEED.name)]
+                readable = sum(1 for _ in reader.messages())
         assert counters and counters == list(range(len(counters)))
+        # the recorder's last word gives that count (read back), not what it took, and is not throttled away
+        log = (tmp_path / 'recorder.log').read_text()
+        closed = re.search(r'bag closed after an error: (\d+) of (\d+) messages readable in .*\((\d+) write errors; ',
+                           log)
+        assert closed, log[-3000:]
+        assert int(closed[1]) == readable and int(closed[2]) > readable and int(closed[3]) > 0, closed[0]
     finally:
         if proc is not None:
             stop(proc)

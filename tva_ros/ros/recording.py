@@ -135,6 +135,20 @@ class TopicRecorder:
         than ``message_counts`` (taken), since the failed file's messages are not listed."""
         return sum(self.writer.message_counts.values()) if self.writer is not None else 0
 
+    def count_readable(self) -> int:
+        """Messages a reader gets back from the bag now, counted by reading it (after an error:
+        the complete splits plus the complete chunks of the failed file, as ``open_bag`` streams it)."""
+        import warnings
+
+        from tva_ros.bags import open_bag
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter('ignore')     # 'truncated MCAP': expected after a failed write
+                with open_bag(self.out_dir) as bag:
+                    return sum(1 for _ in bag.messages())
+        except Exception:  # noqa: BLE001 - nothing readable at all
+            return 0
+
     @property
     def paths(self) -> list[Path]:
         """Bag files written so far."""

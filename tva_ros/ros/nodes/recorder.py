@@ -94,6 +94,7 @@ class RecorderNode(Node):
         if self.continues:
             self.get_logger().warning(f'restarted after a crash: recording continues from {self.continues} in {out}')
         self._reported_error: str | None = None
+        self.readable: int | None = None
         self.create_timer(1.0, self.publish_diagnostics)
         # an error is reported at once (wall clock: also with use_sim_time and no /clock)
         self.create_timer(0.2, self._report_new_error, clock=Clock(clock_type=ClockType.STEADY_TIME))
@@ -115,8 +116,9 @@ class RecorderNode(Node):
         values = dict(messages=str(sum(rec.message_counts.values())), write_errors=str(rec.write_errors),
                       files=str(len(rec.paths)), flush_mode=writer.flush_mode if writer else 'none')
         if rec.error and writer is not None:
-            # what a reader gets back: the messages of the complete chunks, not what was taken
-            values['readable_messages'] = str(rec.readable_messages)
+            # what a reader gets back, not what was taken: while running, the complete files
+            # (metadata.yaml); at the close, counted by reading the bag back
+            values['readable_messages'] = str(self.readable if self.readable is not None else rec.readable_messages)
         if self.continues:
             values['continues_from'] = self.continues
         st.values = key_values(**values)
@@ -134,8 +136,9 @@ class RecorderNode(Node):
         taken = sum(rec.message_counts.values())
         files = ", ".join(str(p) for p in rec.paths)
         if rec.error:
-            self.get_logger().error(f'bag closed after an error: {rec.readable_messages} of {taken} messages readable '
-                                    f'in {files} ({rec.write_errors} write errors; {rec.error})')
+            self.readable = rec.count_readable()        # read back: what a reader really gets
+            self.get_logger().error(f'bag closed after an error: {self.readable} of {taken + rec.write_errors} '
+                                    f'messages readable in {files} ({rec.write_errors} write errors; {rec.error})')
         else:
             self.get_logger().info(f'bag closed: {rec.readable_messages} messages in {files}')
         self.publish_diagnostics()
