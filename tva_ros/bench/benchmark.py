@@ -285,6 +285,8 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog='tva bench', description=__doc__)
     p.add_argument('--quick', action='store_true', help='fewer repeats and cycles (a smoke run)')
     p.add_argument('--skip', nargs='*', default=[], choices=['core', 'analyze', 'live', 'opentorsion'])
+    p.add_argument('--hog', type=int, default=0, metavar='N',
+                   help='run the live part again with N cores kept busy (dropped cycles under load)')
     args = p.parse_args(argv)
     repeat = 3 if args.quick else 7
     print(f'tva bench: {os.cpu_count()} cores, {platform.processor() or platform.machine()}, '
@@ -297,6 +299,16 @@ def main(argv: list[str] | None = None) -> int:
         rows += bench_analyze(1000 if args.quick else 5000, 2 if args.quick else 3)
     if 'live' not in args.skip:
         rows += bench_live(40 if args.quick else 120, 10, 2 if args.quick else 3)
+        if args.hog:          # the same with cores busy with other work (the tests' busy machine)
+            import subprocess
+            hogs = [subprocess.Popen([sys.executable, '-c', 'while 1: pass']) for _ in range(args.hog)]
+            try:
+                loaded = bench_live(40 if args.quick else 120, 10, 2 if args.quick else 3)
+            finally:
+                for h in hogs:
+                    h.kill()
+                    h.wait()
+            rows += [Row(f'{r.what}, {args.hog} core(s) busy', r.values, r.unit, r.note) for r in loaded]
     if 'opentorsion' not in args.skip:
         rows += bench_opentorsion(repeat)
     print_machine_state('after')
