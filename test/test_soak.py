@@ -153,7 +153,10 @@ class SoakResult:
             lines += ['  ' + w[:300] for w in self.warnings[:10]]
         return '\n'.join(lines)
 
-    def problems(self) -> list[str]:
+    def problems(self, count_dds_losses: bool = True) -> list[str]:
+        """What fails the soak. ``count_dds_losses=False`` (the test in the suite, on a machine busy
+        with other work): best-effort input that DDS reports lost is a figure of the report, not a
+        failure; a cycle neither solved, rejected nor reported lost still fails (nothing unaccounted)."""
         out = []
         for name, f in self.rss_figures().items():
             if f['growth'] >= MAX_GROWTH_MB:
@@ -163,6 +166,9 @@ class SoakResult:
         if self.published <= 0 or self.solver_processed < 0 or self.monitor_received < 0:
             out.append('counts missing')
         for what, n in self.drops().items():
+            if what == 'source -> solver' and not count_dds_losses:
+                n -= sum(self.lost.values())
+                what += ' without a DDS loss report'
             if n != 0:
                 out.append(f'{n} cycles dropped {what}')
         if self.solver_rejected:          # nothing in this profile is invalid: a rejection is a fault too
@@ -348,7 +354,7 @@ def test_soak(tmp_path):
     record = os.environ.get('TVA_SOAK_RECORD', '') not in ('', '0')
     res = run_soak(engine_s, time_scale, tmp_path, record=record)
     print('\n' + res.report())
-    problems = res.problems()
+    problems = res.problems(count_dds_losses=False)      # losses under load: a figure (scripts/soak.sh counts them)
     assert not problems, '\n'.join(problems) + '\n' + res.report()
 
 
