@@ -4,6 +4,14 @@ from glob import glob
 from setuptools import find_packages, setup
 
 PACKAGE = 'tva_ros'
+# ROS 2 Jazzy from pip wheels (a colcon build on a ROS install has them already)
+ROS = ['ros-jazzy-rclpy', 'ros-jazzy-common-interfaces', 'ros-jazzy-rmw-fastrtps-cpp']
+RUNTIME = ['setuptools', 'numpy', 'scipy', 'PyYAML', 'ruamel.yaml', 'fatpack', 'tqdm', 'matplotlib', 'mcap', 'rosbags',
+           'foxglove-sdk', 'websockets>=13'] + ROS
+# test-only: hypothesis, independent references (rainflow, mcap-ros2-support, pinned openTorsion)
+# optional: the browser-driven dashboard benchmark and tests (tva_ros.bench.dashboard; uses the system Chromium)
+BROWSER = ['playwright>=1.45,<2']
+TEST = ['pytest', 'hypothesis', 'rainflow', 'mcap-ros2-support', 'opentorsion==0.3.2']
 
 setup(
     name=PACKAGE,
@@ -19,15 +27,14 @@ setup(
         # pip install puts no generic names (source, solver, ...) on the user's PATH
         ('lib/' + PACKAGE, sorted(glob('executables/*'))),
     ],
-    install_requires=['setuptools', 'numpy', 'scipy', 'PyYAML', 'fatpack'],
-    # tva dashboard: the web page (websockets) and the Foxglove bridge (foxglove-sdk)
-    extras_require={'dashboard': ['websockets>=13', 'foxglove-sdk']},
+    # what `tva` and the nodes import at run time (requirements.txt: the same, plus the test tools)
+    install_requires=RUNTIME,
+    extras_require={'test': TEST, 'browser': BROWSER},
     zip_safe=False,
     maintainer='tva_ros developers',
     maintainer_email='tva_ros@example.org',
     description='Online crankshaft torsional vibration monitoring for engine dynamometers.',
     license='MIT',
-    tests_require=['pytest'],
     entry_points={
         'console_scripts': [
             'tva = tva_ros.apps.cli:main',

@@ -244,7 +244,7 @@ def test_solver_kill9_restarted_monitor_carries_on(tmp_path, probe, nodes):
 
 
 def test_shutdown_mode_reports_exit_and_stops_the_rest(tmp_path, probe, nodes):
-    specs = node_specs(write_params(tmp_path / 'params.yaml'))
+    specs = node_specs(write_params(tmp_path / 'params.yaml'), restart=False)     # no per-node restart policy
     sup = nodes.start(specs, on_exit='shutdown')
     nodes.wait(lambda: len(probe.msgs(T.SUMMARY.name)) >= 15, START_TIMEOUT_S, 'results')
     t_kill = time.monotonic()
@@ -319,6 +319,6 @@ def test_tva_launch_restart_prints_events(tmp_path):
     stopped = next((l for l in lines if l.startswith('[launch] stopped:')), '')
     print(f'\n{event}\n{stopped}\nexit code {proc.returncode}')
     assert event == ('[launch] node solver exited unexpectedly: killed by SIGKILL (exit code 137); '
-                     'restarting it (restart 1 of 3)'), event
+                     'restarting it (restart 1 of 3); the other nodes carry on'), event
     assert stopped == ('[launch] stopped: solver exit code 0, monitor exit code 0, source exit code 0'), text[-3000:]
     assert proc.returncode == 0, text[-3000:]
