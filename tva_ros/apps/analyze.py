@@ -11,6 +11,7 @@ import math
 import sys
 import time
 import warnings
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -18,7 +19,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from tva_ros.ros import topics as T
-from tva_ros.monitoring.alarms import AlarmTimeline, MonitorSettings, replay_alarms
+from tva_ros.monitoring.alarms import AlarmReplay, AlarmTimeline, MonitorSettings
 from tva_ros.core.pipeline import Results, Solver, concat_results
 from tva_ros.bags import BagError, BagReader, BagWriter, open_bag
 from tva_ros.core.config import EngineConfig
@@ -32,11 +33,12 @@ BATCH = 256                      # cycles per batched solve
 
 @dataclass
 class CycleInputs:
-    """Pressure cycles of a bag paired with their speeds by the live solver's rule."""
+    """What the pairing made of a bag: the paired cycles' stamps and speeds, the rejections.
+
+    The pressures and raw messages are not kept: the bag is streamed in batches (``Batch``).
+    """
     time_ns: list[int] = field(default_factory=list)
     speed_rpm: list[float] = field(default_factory=list)
-    pressure_bar: list[NDArray] = field(default_factory=list)
-    raw: list[tuple[str, int, bytes]] = field(default_factory=list)   # input messages for the results bag
     rejections: Rejections = field(default_factory=Rejections)
     problems: list[str] = field(default_factory=list)                 # notes on the bag as a whole
 
@@ -48,18 +50,28 @@ class CycleInputs:
         self.rejections.add(rejection, f'{what} at t={t_ns * 1e-9:.3f} s: {rejection.detail}')
 
 
-def read_cycles(bag: BagReader, solver: Solver, remap: dict[str, str] | None = None,
-                speed_timeout_s: float = DEFAULT_SPEED_TIMEOUT_S, speed_margin: float = DEFAULT_SPEED_MARGIN,
-                keep_raw: bool = True) -> CycleInputs:
-    """Pair every pressure message of a bag with its speed: ``InputPairing``, the live solver's rule.
+@dataclass
+class Batch:
+    """Up to ``BATCH`` paired cycles of a streamed bag, and the raw input messages read with them."""
+    time_ns: list[int] = field(default_factory=list)
+    speed_rpm: list[float] = field(default_factory=list)
+    pressure_bar: list[NDArray] = field(default_factory=list)
+    raw: list[tuple[str, int, bytes]] = field(default_factory=list)   # for the results bag
+
+
+def stream_cycles(bag: BagReader, solver: Solver, inputs: CycleInputs, remap: dict[str, str] | None = None,
+                  speed_timeout_s: float = DEFAULT_SPEED_TIMEOUT_S, speed_margin: float = DEFAULT_SPEED_MARGIN,
+                  keep_raw: bool = False, batch: int = BATCH) -> Iterator[Batch]:
+    """Pair every pressure message of a bag with its speed (``InputPairing``, the live solver's
+    rule) and yield the paired cycles in batches; rejections and problems go into ``inputs``.
 
     The stamps are the bag's log times (the recorder takes speed before pressure, so in a bag the
     pair keeps its order); the speed bound is the configuration's maximum x (1 + speed_margin).
     """
     cfg = solver.config
-    out = CycleInputs()
     pairing = InputPairing(cfg.engine.speed_max_rpm * (1 + speed_margin), speed_timeout_s)
     wanted = {T.PRESSURE.name: T.PRESSURE.type, T.SPEED.name: T.SPEED.type}
+    out = Batch()
     try:
         for topic, t_ns, msgtype, raw in bag.messages(list(wanted), remap, types=wanted):
             if keep_raw:
@@ -68,18 +80,24 @@ def read_cycles(bag: BagReader, solver: Solver, remap: dict[str, str] | None = N
             if topic == T.SPEED.name:
                 rejection = pairing.speed(t_ns, msg.data)
                 if rejection is not None:
-                    out.reject(rejection, t_ns, 'speed')
+                    inputs.reject(rejection, t_ns, 'speed')
                 continue
             cycle = pairing.pressure(t_ns, pressure_decoder(msg, cfg.engine.cylinders), solver.validate_cycle)
             if isinstance(cycle, Rejection):
-                out.reject(cycle, t_ns, 'pressure')
+                inputs.reject(cycle, t_ns, 'pressure')
                 continue
+            inputs.time_ns.append(t_ns)
+            inputs.speed_rpm.append(cycle.speed_rpm)
             out.time_ns.append(t_ns)
             out.speed_rpm.append(cycle.speed_rpm)
             out.pressure_bar.append(cycle.pressure_bar)
+            if len(out.time_ns) >= batch:
+                yield out
+                out = Batch()
     except BagError as exc:
-        out.problems.append(f'reading stopped early, analysing the part read so far: {exc}')
-    return out
+        inputs.problems.append(f'reading stopped early, analysing the part read so far: {exc}')
+    if out.time_ns or out.raw:
+        yield out
 
 
 @dataclass
@@ -91,6 +109,8 @@ class Analysis:
     timeline: AlarmTimeline     # the monitor's levels and alarms over the run (its own code)
     inputs: CycleInputs
     elapsed_s: float
+    bag_path: Path | None = None
+    timings: dict[str, float] = field(default_factory=dict)   # seconds per stage
 
     @property
     def levels(self) -> NDArray:
@@ -102,25 +122,18 @@ class Analysis:
         return len(self.time_s) / self.elapsed_s if self.elapsed_s > 0 else math.inf
 
 
-def solve_cycles(solver: Solver, inputs: CycleInputs, progress: bool = False) -> tuple[Results, list[int]]:
-    """Batched solve of the paired (already validated) cycles, in cycle order."""
-    speeds = np.asarray(inputs.speed_rpm)
-    order = range(0, len(speeds), BATCH)
-    if progress:
-        from tqdm import tqdm
-        order = tqdm(order, desc='analyze', unit='batch', total=math.ceil(len(speeds) / BATCH))
+def solve_batch(solver: Solver, speed_rpm: NDArray, pressure_bar: list[NDArray]) -> Results:
+    """Batched solve of paired (already validated) cycles, in cycle order (one solve per grid size)."""
+    by_size: dict[int, list[int]] = {}
+    for i, p in enumerate(pressure_bar):                 # a batch needs one grid size
+        by_size.setdefault(p.shape[1], []).append(i)
+    if len(by_size) == 1:
+        return solver.solve(speed_rpm, np.stack(pressure_bar), validated=True)
     parts, kept = [], []
-    for start in order:
-        idx = list(range(start, min(start + BATCH, len(speeds))))
-        by_size: dict[int, list[int]] = {}
-        for i in idx:                         # a batch needs one grid size
-            by_size.setdefault(inputs.pressure_bar[i].shape[1], []).append(i)
-        for group in by_size.values():
-            parts.append(solver.solve(speeds[group], np.stack([inputs.pressure_bar[i] for i in group]), validated=True))
-            kept.extend(group)
-    results = concat_results(parts)
-    order_kept = np.argsort(kept, kind='stable')
-    return _take(results, order_kept), [kept[i] for i in order_kept]
+    for group in by_size.values():
+        parts.append(solver.solve(speed_rpm[group], np.stack([pressure_bar[i] for i in group]), validated=True))
+        kept.extend(group)
+    return _take(concat_results(parts), np.argsort(kept, kind='stable'))
 
 
 def _take(r: Results, idx: NDArray) -> Results:
@@ -130,73 +143,178 @@ def _take(r: Results, idx: NDArray) -> Results:
     return concat_results([r.cycle(int(i)) for i in idx])
 
 
+class _Clock:
+    """Seconds spent per stage, summed over the batches."""
+
+    def __init__(self) -> None:
+        self.spent: dict[str, float] = {}
+        self._t = time.perf_counter()
+
+    def lap(self, stage: str) -> None:
+        now = time.perf_counter()
+        self.spent[stage] = self.spent.get(stage, 0.0) + now - self._t
+        self._t = now
+
+
 def analyze(bag_path: Path, config: EngineConfig, remap: dict[str, str] | None = None,
-            progress: bool = False, settings: MonitorSettings = MonitorSettings()) -> Analysis:
-    """Read, pair and solve every cycle of a bag, and run the monitor's alarm logic over it."""
+            progress: bool = False, settings: MonitorSettings = MonitorSettings(),
+            results_bag: Path | None = None) -> Analysis:
+    """Read, pair and solve every cycle of a bag, and run the monitor's alarm logic over it.
+
+    The bag is streamed: each batch is solved and fed to the alarm logic as it is read, and, with
+    ``results_bag`` (a directory to create), written out with the recomputed outputs, so memory
+    holds the results of the run but neither its pressures nor its raw messages.
+    """
     t0 = time.perf_counter()
+    clock = _Clock()
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter('always')
         bag = open_bag(bag_path)
     solver = Solver(config)
-    with bag:
-        inputs = read_cycles(bag, solver, remap)
-        if bag.truncated:
-            inputs.problems.insert(0, f'{bag_path} is truncated (recording cut short): analysing what was recorded'
-                                   + (f' ({caught[0].message})' if caught else ''))
-    if not inputs.time_ns:
-        why = inputs.problems + list(inputs.rejections.first.values())
-        raise BagError(f'{bag_path}: no usable cycle: ' + ('; '.join(why) or 'no pressure messages'))
-    results, kept = solve_cycles(solver, inputs, progress)
-    t_ns = np.asarray(inputs.time_ns)[kept]
+    inputs = CycleInputs()
+    replay = AlarmReplay(solver, settings)
+    parts: list[Results] = []
+    writer = ResultsBagWriter(results_bag, solver) if results_bag is not None else None
+    bar = None
+    if progress:
+        from tqdm import tqdm
+        bar = tqdm(desc='analyze', unit='cycle')
+    try:
+        with bag:
+            clock.lap('open')
+            for b in stream_cycles(bag, solver, inputs, remap, keep_raw=writer is not None):
+                clock.lap('read')
+                if writer is not None:
+                    writer.inputs(b.raw)
+                if not b.time_ns:
+                    continue
+                speeds = np.asarray(b.speed_rpm)
+                r = solve_batch(solver, speeds, b.pressure_bar)
+                clock.lap('solve')
+                t_ns = np.asarray(b.time_ns, dtype=np.int64)
+                levels = replay.feed((t_ns - inputs.time_ns[0]) * 1e-9, r.speed_rpm, r.checks,
+                                     b.pressure_bar)
+                clock.lap('alarms')
+                if writer is not None:
+                    writer.cycles(r, t_ns, levels, replay.changes)
+                    clock.lap('results bag')
+                parts.append(r)
+                if bar is not None:
+                    bar.update(len(b.time_ns))
+            if bag.truncated:
+                inputs.problems.insert(0, f'{bag_path} is truncated (recording cut short): analysing what was '
+                                       'recorded' + (f' ({caught[0].message})' if caught else ''))
+        if not inputs.time_ns:
+            why = inputs.problems + list(inputs.rejections.first.values())
+            raise BagError(f'{bag_path}: no usable cycle: ' + ('; '.join(why) or 'no pressure messages'))
+    finally:
+        if bar is not None:
+            bar.close()
+        if writer is not None:
+            writer.close(ok=bool(parts))
+            clock.lap('results bag')
+    results = concat_results(parts) if len(parts) > 1 else parts[0]
+    clock.lap('solve')
+    t_ns = np.asarray(inputs.time_ns, dtype=np.int64)
     time_s = (t_ns - t_ns[0]) * 1e-9
-    timeline = replay_alarms(solver, time_s, results.speed_rpm, results.checks,
-                             [inputs.pressure_bar[k] for k in kept], settings)
-    return Analysis(config, solver, time_s, results, timeline, inputs, time.perf_counter() - t0)
+    return Analysis(config, solver, time_s, results, replay.timeline(), inputs, time.perf_counter() - t0,
+                    Path(bag_path), clock.spent)
 
 
 # ------------------------------------------------------------------------- outputs
 
-def write_results_bag(a: Analysis, out_dir: Path) -> Path:
-    """A bag with the inputs as recorded and the solver outputs and diagnostics recomputed."""
-    from builtin_interfaces.msg import Time
-    from diagnostic_msgs.msg import DiagnosticArray
+class ResultsBagWriter:
+    """The results bag, written as the analysis goes: the inputs as recorded, the solver outputs
+    and diagnostics recomputed, the monitor's alarm at every change (the live topics)."""
 
-    from tva_ros.ros.diagnostics import alarm_status, check_status
-    from tva_ros.ros.messages import ResultMessages, cdr_bytes, cycle_messages
-    path = out_dir / 'results_bag'
-    if (path / 'metadata.yaml').exists():          # a previous analysis: replace it
-        import shutil
-        shutil.rmtree(path)
-    msgs = ResultMessages(a.solver)
-    t0_ns = a.inputs.time_ns[0] if a.inputs.time_ns else 0
-    with BagWriter(path) as w:
+    def __init__(self, path: Path, solver: Solver):
+        from tva_ros.ros.messages import BatchEncoder, ResultMessages
+        if (path / 'metadata.yaml').exists():          # a previous analysis: replace it
+            import shutil
+            shutil.rmtree(path)
+        self.path = path
+        self.solver = solver
+        self.msgs = ResultMessages(solver)
+        self.encoder = BatchEncoder(self.msgs)
+        self._w = BagWriter(path)
+        self._w.__enter__()
         for t in T.INPUTS + T.SOLVER_OUTPUTS + (T.DIAGNOSTICS, T.ALARM):
-            w.add_topic(t.name, t.type, t.qos)
-        for topic, t_ns, raw in a.inputs.raw:
-            w.write(topic, t_ns, raw)
-        w.write(T.MODES.name, t0_ns, cdr_bytes((msgs.modes())))
-        w.write(T.CRITICAL.name, t0_ns, cdr_bytes((msgs.critical_speeds())))
-        stamps = np.asarray(a.inputs.time_ns)
-        kept_ns = (a.time_s * 1e9).astype(np.int64) + (stamps[0] if len(stamps) else 0)
-        next_diag = -math.inf
-        alarms = {i: (alarm, barred) for i, alarm, barred in a.timeline.changes}
-        for i, t_ns in enumerate(kept_ns):
-            r = a.results.cycle(i)
-            stamp = Time(sec=int(t_ns // 1_000_000_000), nanosec=int(t_ns % 1_000_000_000))
-            for topic, msg in cycle_messages(msgs, r, 0.0, stamp):
-                w.write(topic, int(t_ns), cdr_bytes((msg)))
-            levels = a.levels[:, i]
-            if t_ns >= next_diag or (i and np.any(levels != a.levels[:, i - 1])):
+            self._w.add_topic(t.name, t.type, t.qos)
+        self._cycles = 0
+        self._changes = 0                    # alarm changes written so far
+        self._next_diag = -math.inf
+        self._last_levels: NDArray | None = None
+
+    def inputs(self, raw: list[tuple[str, int, bytes]]) -> None:
+        self._w.write_many(raw)
+
+    def cycles(self, r: Results, t_ns: NDArray, levels: NDArray,
+               changes: list[tuple[int, object, list]]) -> None:
+        """The next cycles' outputs: results ``r``, stamps (ns), (checks, n) levels; ``changes``:
+        the alarm changes so far (cycle index over the run, alarm, barred ranges)."""
+        from builtin_interfaces.msg import Time
+        from diagnostic_msgs.msg import DiagnosticArray
+
+        from tva_ros.ros.diagnostics import alarm_status, check_status
+        from tva_ros.ros.messages import cdr_bytes
+        msgs = self.msgs
+        records: list[tuple[str, int, bytes]] = []
+        if self._cycles == 0:
+            records.append((T.MODES.name, int(t_ns[0]), cdr_bytes(msgs.modes())))
+            records.append((T.CRITICAL.name, int(t_ns[0]), cdr_bytes(msgs.critical_speeds())))
+        alarms = {i: (alarm, barred) for i, alarm, barred in changes[self._changes:]}
+        self._changes = len(changes)
+        encoded = self.encoder.encode(r, t_ns)        # cycle_messages' bytes, the whole batch at once
+        for j, t in enumerate(t_ns.tolist()):
+            i = self._cycles + j
+            records.extend((topic, t, data) for topic, data in encoded[j])
+            lv = levels[:, j]
+            if t >= self._next_diag or (self._last_levels is not None and np.any(lv != self._last_levels)):
+                rc = r.cycle(j)
+                stamp = Time(sec=t // 1_000_000_000, nanosec=t % 1_000_000_000)
                 arr = DiagnosticArray()
                 arr.header.stamp = stamp
-                arr.status = [check_status(c.name, Level(int(lv)), float(c.value[0]), float(c.warn[0]),
-                                           float(c.error[0]), float(r.speed_rpm[0]))
-                              for c, lv in zip(r.checks, levels)]
-                w.write(T.DIAGNOSTICS.name, int(t_ns), cdr_bytes((arr)))
-                next_diag = t_ns + 1_000_000_000
+                arr.status = [check_status(c.name, Level(int(v)), float(c.value[0]), float(c.warn[0]),
+                                           float(c.error[0]), float(rc.speed_rpm[0]))
+                              for c, v in zip(rc.checks, lv)]
+                records.append((T.DIAGNOSTICS.name, t, cdr_bytes(arr)))
+                self._next_diag = t + 1_000_000_000
+            self._last_levels = lv
             if i in alarms:
                 alarm, barred = alarms[i]
-                w.write(T.ALARM.name, int(t_ns), cdr_bytes(alarm_status(alarm, barred, speed_rpm=float(r.speed_rpm[0]))))
+                records.append((T.ALARM.name, t, cdr_bytes(alarm_status(alarm, barred,
+                                                                        speed_rpm=float(r.speed_rpm[j])))))
+        self._w.write_many(records)
+        self._cycles += len(t_ns)
+
+    def close(self, ok: bool = True) -> None:
+        """Finish the bag; ``ok=False`` (nothing analysed): remove it."""
+        self._w.__exit__(None, None, None)
+        if not ok:
+            import shutil
+            shutil.rmtree(self.path, ignore_errors=True)
+
+
+def write_results_bag(a: Analysis, out_dir: Path) -> Path:
+    """The results bag of a finished analysis: a second streaming pass over its input bag."""
+    path = out_dir / 'results_bag'
+    w = ResultsBagWriter(path, a.solver)
+    wanted = {T.PRESSURE.name: T.PRESSURE.type, T.SPEED.name: T.SPEED.type}
+    try:
+        with open_bag(a.bag_path) as bag:
+            chunk: list[tuple[str, int, bytes]] = []
+            for topic, t_ns, _, raw in bag.messages(list(wanted), None, types=wanted):
+                chunk.append((topic, t_ns, raw))
+                if len(chunk) >= 4 * BATCH:
+                    w.inputs(chunk)
+                    chunk = []
+            w.inputs(chunk)
+        t_ns = np.asarray(a.inputs.time_ns, dtype=np.int64)
+        for start in range(0, len(t_ns), BATCH):
+            sl = slice(start, start + BATCH)
+            w.cycles(a.results.cycles(sl), t_ns[sl], a.levels[:, sl], a.timeline.changes)
+    finally:
+        w.close()
     return path
 
 
@@ -219,19 +337,24 @@ def write_tables(a: Analysis, out_dir: Path) -> list[Path]:
 
 
 def write_plots(a: Analysis, out_dir: Path) -> list[Path]:
+    """The five plots, of the speed-bin envelope (``apps.envelope``): fast and legible at any length,
+    and every worst value of the summary is a point of a plotted curve."""
     from tva_ros.apps import plots
-    by_speed = _take(a.results, np.argsort(a.results.speed_rpm, kind='stable'))
+    from tva_ros.apps.envelope import speed_envelope
+    env, extra = speed_envelope(a.results, {'elastic_deg': a.solver.elastic_amplitude_deg(a.results)})
     station = a.config.measurement_station
-    out = [plots.plot_order_amplitudes(by_speed, station, path=out_dir / 'order_amplitudes.png',
+    out = [plots.plot_order_amplitudes(env, station, path=out_dir / 'order_amplitudes.png',
                                        critical_speeds=a.solver.critical_speeds,
-                                       limit_deg=a.config.limits.order_amplitude_deg),
-           plots.plot_order_map(by_speed, station, out_dir / 'order_map.png', modes=a.solver.modes),
-           plots.plot_end_torques(by_speed, out_dir / 'end_torques.png')]
-    damper = plots.plot_damper(by_speed, out_dir / 'damper.png')
+                                       limit_deg=a.config.limits.order_amplitude_deg,
+                                       elastic_deg=extra['elastic_deg']),
+           plots.plot_order_map(env, station, out_dir / 'order_map.png', modes=a.solver.modes),
+           plots.plot_end_torques(env, out_dir / 'end_torques.png')]
+    damper = plots.plot_damper(env, out_dir / 'damper.png')
     if damper is not None:
         out.append(damper)
     out.append(plots.plot_alarm_timeline(a.time_s, a.results.speed_rpm, a.levels, out_dir / 'alarm_timeline.png',
-                                         names=[c.name for c in a.results.checks]))
+                                         names=[c.name for c in a.results.checks],
+                                         alarm_levels=a.timeline.alarm_levels(len(a.time_s))))
     return out
 
 
@@ -259,14 +382,20 @@ def summary_text(a: Analysis, bag_path: Path) -> str:
 
 
 def run_analyze(bag_path: Path, out_dir: Path, config: EngineConfig, remap: dict[str, str] | None = None,
-                plots: bool = True, results_bag: bool = True) -> Analysis:
-    """The whole ``tva analyze``: analysis, results bag, tables, plots, summary.txt."""
+                plots: bool = True, results_bag: bool = True, progress: bool | None = None) -> Analysis:
+    """The whole ``tva analyze``: analysis (with the results bag written as it streams), tables,
+    plots, summary.txt; ``Analysis.timings`` has the seconds of each stage."""
     out_dir.mkdir(parents=True, exist_ok=True)
-    a = analyze(bag_path, config, remap, progress=sys.stderr.isatty())
-    if results_bag:
-        write_results_bag(a, out_dir)
+    progress = sys.stderr.isatty() if progress is None else progress
+    a = analyze(bag_path, config, remap, progress=progress,
+                results_bag=out_dir / 'results_bag' if results_bag else None)
+    clock = _Clock()
     write_tables(a, out_dir)
+    clock.lap('tables')
     if plots:
         write_plots(a, out_dir)
+        clock.lap('plots')
     (out_dir / 'summary.txt').write_text(summary_text(a, bag_path) + '\n')
+    clock.lap('summary')
+    a.timings.update(clock.spent)
     return a

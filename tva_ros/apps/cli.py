@@ -228,13 +228,39 @@ def cmd_replay(args: argparse.Namespace) -> int:
 def cmd_analyze(args: argparse.Namespace) -> int:
     from tva_ros.apps.analyze import run_analyze, summary_text
     from tva_ros.ros.replay import parse_remaps
+    if len(args.bag) > 1 or args.workers is not None or args.scheduler is not None:
+        return _analyze_fleet(args)
     cfg = load_config(args.config)
-    a = run_analyze(Path(args.bag), Path(args.out), cfg, parse_remaps(args.remap), plots=not args.no_plots,
+    a = run_analyze(Path(args.bag[0]), Path(args.out), cfg, parse_remaps(args.remap), plots=not args.no_plots,
                     results_bag=not args.no_bag)
-    print(summary_text(a, Path(args.bag)))
+    print(summary_text(a, Path(args.bag[0])))
     print(f'\nwrote {args.out}/: summary.txt, cycles.csv, amplitudes.csv'
           + ('' if args.no_bag else ', results_bag/') + ('' if args.no_plots else ' and plots'))
     return 0
+
+
+def _analyze_fleet(args: argparse.Namespace) -> int:
+    """Several runs: one subfolder each, DIR/fleet.csv and DIR/fleet_trends.png."""
+    import time
+
+    from tva_ros.apps.fleet import run_fleet
+    if args.remap:
+        raise ParameterError('--remap applies to one bag; analyse runs with other topic names one by one')
+    load_config(args.config)                      # a bad configuration fails here, not in every worker
+    t0 = time.perf_counter()
+    rows = run_fleet(args.bag, args.out, args.config, workers=args.workers, scheduler=args.scheduler,
+                     plots=not args.no_plots, results_bag=not args.no_bag)
+    where = f'Dask scheduler {args.scheduler}' if args.scheduler else f'{args.workers or os.cpu_count()} local worker(s)'
+    failed = [r for r in rows if r.get('failure')]
+    print(f'{len(rows)} runs analysed in {time.perf_counter() - t0:.1f} s on {where}; '
+          f'{len(failed)} failed')
+    for r in rows:
+        verdicts = [k for k, v in r.items() if k.startswith('verdict[') and v == 'FAIL']
+        state = r['failure'] or ('FAIL: ' + ', '.join(v[8:-1] for v in verdicts) if verdicts else 'pass')
+        print(f'  {r["run"]:24s} {r.get("cycles", 0):>7} cycles  {state}')
+    print(f'\nwrote {args.out}/: fleet.csv' + ('' if args.no_plots else ', fleet_trends.png')
+          + ' and one subfolder per run')
+    return 1 if failed else 0
 
 
 def cmd_recover(args: argparse.Namespace) -> int:
@@ -307,13 +333,18 @@ def build_parser() -> argparse.ArgumentParser:
     r.set_defaults(func=cmd_replay)
 
     a = sub.add_parser('analyze', help='recompute a recorded run offline: results bag, tables, plots, summary')
-    a.add_argument('bag', help='bag directory, or a single .mcap / .db3 file')
+    a.add_argument('bag', nargs='+', help='bag directory, or a single .mcap / .db3 file; several: one run each '
+                   '(DIR/<run>/, DIR/fleet.csv, DIR/fleet_trends.png)')
     a.add_argument('--out', required=True, help='output directory')
     a.add_argument('--config', default='rubber', help='configuration to compute with (another damper variant)')
     a.add_argument('--remap', action='append', default=[], metavar='OLD:=NEW',
                    help='topic names in the bag that differ from /engine/speed, /engine/cylinder_pressure')
     a.add_argument('--no-plots', action='store_true')
     a.add_argument('--no-bag', action='store_true', help='do not write the results bag')
+    a.add_argument('--workers', type=int, default=None, metavar='N',
+                   help='several runs: local worker processes (default: one per core)')
+    a.add_argument('--scheduler', default=None, metavar='ADDRESS',
+                   help='several runs: a Dask distributed scheduler (tcp://host:8786) instead of local workers')
     a.set_defaults(func=cmd_analyze)
 
     rc = sub.add_parser('recover', help='rebuild index, summary and metadata.yaml of a bag cut short')

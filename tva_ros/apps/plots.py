@@ -43,6 +43,10 @@ PathLike = str | os.PathLike
 #: Orders plotted by default besides the main orders (the paper's figs 20-25).
 DEFAULT_ORDERS = RESONANT_ORDERS
 
+#: Orders of the order-amplitude plot besides the main orders: the resonant ones and 1.5, often
+#: among the three largest at the pulley of an in-line six.
+PLOT_ORDERS = (1.5,) + RESONANT_ORDERS
+
 #: Standard file names written by ``plot_sweep_set``.
 SWEEP_FILES = {
     'order_amplitudes': 'order_amplitudes.png',
@@ -138,22 +142,29 @@ def plot_order_amplitudes(results: 'Results', station: str | int,
                           orders: Sequence[float] | None = None,
                           path: PathLike = 'order_amplitudes.png',
                           critical_speeds: Iterable['CriticalSpeed'] | None = None,
-                          limit_deg=None) -> Path:
+                          limit_deg=None, elastic_deg: ArrayLike | None = None) -> Path:
     """Order amplitudes (deg, zero-to-peak) at ``station`` against speed, one line per order.
 
-    ``orders`` defaults to 3, 4.5, 6, 7.5, 9 plus the main orders (12 for an in-line six).
+    ``orders`` defaults to 1.5, 3, 4.5, 6, 7.5, 9 plus the main orders (12 for an in-line six).
     ``limit_deg``: a ``Band`` (warn/error), a (warn, error) pair or one value, drawn dashed.
     ``critical_speeds``: resonances of the plotted orders are marked by vertical dotted lines
     in the colour of their order, labelled like '6/I'.
+    ``elastic_deg`` (S, 24): the order amplitudes of the station's elastic angle (relative to the
+    rigid-body rotation, ``Solver.elastic_amplitude_deg``), which the limit applies to: then the
+    orders drawn are those, the checked value (their maximum over all orders) is drawn in black
+    against the limit, and the largest absolute amplitude, labelled as such, in grey.
     """
     cfg = results.config
     j, sname = _station_index(results, station)
     if orders is None:
-        orders = sorted(set(DEFAULT_ORDERS) | set(_main_orders(cfg, float(results.orders[-1]))))
+        orders = sorted(set(PLOT_ORDERS) | set(_main_orders(cfg, float(results.orders[-1]))))
     orders = [float(k) for k in orders]
     major = set(_main_orders(cfg, float(results.orders[-1])))
     speed = results.speed_rpm
-    amp = results.amplitude_deg[:, :, j]
+    absolute = results.amplitude_deg[:, :, j]
+    amp = absolute if elastic_deg is None else np.asarray(elastic_deg, dtype=float)
+    if amp.shape != absolute.shape:
+        raise ParameterError(f'elastic_deg has shape {amp.shape}, expected {absolute.shape} (speeds, orders)')
 
     fig, ax = plt.subplots(figsize=(10, 6), constrained_layout=True)
     colour = {}
@@ -164,6 +175,13 @@ def plot_order_amplitudes(results: 'Results', station: str | int,
                 lw=2.2 if k in major else 1.4, label=f'order {_order_text(k)}')
 
     ymax = float(np.max(amp[:, [_order_index(results, k) for k in orders]])) if orders else 1.0
+    if elastic_deg is not None:
+        checked = amp.max(axis=1)
+        ax.plot(speed, checked, color='black', lw=1.6,
+                label=f'checked: elastic angle, max over all orders (peak {checked.max():.3g} deg)')
+        ax.plot(speed, absolute.max(axis=1), color='0.6', lw=1.0, ls='-.',
+                label='absolute angle, max over all orders (not checked)')
+        ymax = max(ymax, float(checked.max()), float(absolute.max()))
     band = _band(limit_deg)
     if len(band) == 2:
         lines = ((band[1], 'red', 'permissible'), (band[0], 'darkorange', 'warning'))
@@ -194,9 +212,11 @@ def plot_order_amplitudes(results: 'Results', station: str | int,
 
     _speed_axis(ax, speed)
     ax.set_xlabel('engine speed, r/min')
-    ax.set_ylabel(f'order amplitude at {sname}, deg (zero-to-peak)')
-    ax.set_title(f'Torsional vibration order amplitudes at {sname}\n{config_title(cfg)}',
-                 fontsize=11)
+    what = 'elastic angle' if elastic_deg is not None else 'order amplitude'
+    ax.set_ylabel(f'{what} at {sname}, deg (zero-to-peak per order)')
+    ax.set_title(f'Torsional vibration order amplitudes at {sname}'
+                 + (' (elastic angle: relative to the rigid-body rotation)' if elastic_deg is not None else '')
+                 + f'\n{config_title(cfg)}', fontsize=11)
     ax.legend(loc='upper left', bbox_to_anchor=(1.01, 1.0), fontsize=9, frameon=True,
               title='orders / limits', title_fontsize=9)
     return _save(fig, path)
@@ -466,11 +486,16 @@ def plot_campbell(modes: Sequence['Mode'], critical_speeds: Iterable['CriticalSp
 
 def plot_alarm_timeline(time_s: ArrayLike, speed_rpm: ArrayLike, levels: ArrayLike,
                         path: PathLike = 'alarm_timeline.png',
-                        names: Sequence[str] | None = None, title: str | None = None) -> Path:
+                        names: Sequence[str] | None = None, title: str | None = None,
+                        alarm_levels: ArrayLike | None = None) -> Path:
     """Speed against time on top, below one OK/WARN/ERROR strip per check.
 
     ``levels``: (checks, time) ints 0 = OK, 1 = WARN, 2 = ERROR (a 1-D array is one check).
+    ``alarm_levels`` (time,): the monitor's alarm level, predictive approach warnings included
+    (``AlarmTimeline.alarm_levels``), drawn as the top strip. Any length: the strips are drawn
+    as one cell per run of unchanged levels and the speed line keeps every extreme.
     """
+    from tva_ros.apps.envelope import decimate_minmax
     t = np.asarray(time_s, dtype=float)
     speed = np.asarray(speed_rpm, dtype=float)
     lev = np.asarray(levels)
@@ -484,13 +509,21 @@ def plot_alarm_timeline(time_s: ArrayLike, speed_rpm: ArrayLike, levels: ArrayLi
         names = [f'check {i + 1}' for i in range(n_chk)]
     if len(names) != n_chk:
         raise ParameterError(f'{len(names)} names for {n_chk} checks')
+    names = list(names)
+    if alarm_levels is not None:
+        alarm = np.asarray(alarm_levels)
+        if alarm.shape != (t.size,):
+            raise ParameterError(f'alarm_levels has shape {alarm.shape}, expected ({t.size},)')
+        lev = np.vstack([alarm[None, :], lev])
+        names = ['ALARM (incl. approach WARN)'] + names
+        n_chk += 1
     lev = np.clip(lev.astype(int), 0, 2)
 
     strip_h = max(1.2, 0.32 * n_chk)
     fig, (ax1, ax2) = plt.subplots(2, 1, sharex=True, figsize=(10, 3.6 + strip_h),
                                    gridspec_kw={'height_ratios': [3.0, strip_h]},
                                    constrained_layout=True)
-    ax1.plot(t, speed, color='tab:blue', lw=1.5)
+    ax1.plot(*decimate_minmax(t, speed), color='tab:blue', lw=1.5)
     ax1.set_ylabel('engine speed, r/min')
     ax1.grid(True, alpha=0.4)
     ax1.set_title(title or 'Recorded run: speed and alarm levels', fontsize=11)
@@ -503,13 +536,17 @@ def plot_alarm_timeline(time_s: ArrayLike, speed_rpm: ArrayLike, levels: ArrayLi
     cmap = mcolors.ListedColormap(LEVEL_COLOURS)
     norm = mcolors.BoundaryNorm([-0.5, 0.5, 1.5, 2.5], 3)
     if t.size:
-        ax2.pcolormesh(t_edges, np.arange(n_chk + 1) - 0.5, lev, cmap=cmap, norm=norm,
+        # one cell per run of samples with unchanged levels: the same picture, few cells
+        change = np.flatnonzero(np.any(lev[:, 1:] != lev[:, :-1], axis=0)) + 1
+        first = np.concatenate([[0], change])
+        edges = np.concatenate([t_edges[first], [t_edges[-1]]])
+        ax2.pcolormesh(edges, np.arange(n_chk + 1) - 0.5, lev[:, first], cmap=cmap, norm=norm,
                        shading='flat')
     ax2.set_yticks(np.arange(n_chk))
     ax2.set_yticklabels(names, fontsize=8)
     ax2.set_ylim(n_chk - 0.5, -0.5)                   # first check on top
     for y in np.arange(n_chk - 1) + 0.5:
-        ax2.axhline(y, color='white', lw=1.0)
+        ax2.axhline(y, color='white', lw=2.0 if (alarm_levels is not None and y == 0.5) else 1.0)
     ax2.set_xlabel('time, s')
     ax2.set_xlim(t_edges[0], t_edges[-1])
     ax2.grid(True, axis='x', alpha=0.3, color='black')
@@ -531,7 +568,9 @@ def plot_sweep_set(results: 'Results', solver: 'Solver', out_dir: PathLike) -> l
     written = [
         plot_order_amplitudes(results, station, path=out / SWEEP_FILES['order_amplitudes'],
                               critical_speeds=solver.critical_speeds,
-                              limit_deg=cfg.limits.order_amplitude_deg),
+                              limit_deg=cfg.limits.order_amplitude_deg,
+                              elastic_deg=solver.elastic_amplitude_deg(results)
+                              if hasattr(solver, 'elastic_amplitude_deg') else None),
         plot_order_map(results, station, out / SWEEP_FILES['order_map'], modes=solver.modes),
         plot_end_torques(results, out / SWEEP_FILES['end_torques']),
     ]

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import io
 import os
+import struct
 import time
 import warnings
 from collections.abc import Iterable, Mapping
@@ -211,6 +212,70 @@ class BagWriter:
                 raise self._fail('flush', exc) from exc
             self._pending_since = None
         elif self.flush_period_s is not None and time.monotonic() - self._pending_since >= self.flush_period_s:
+            self.flush()
+
+    def write_many(self, records: Iterable[tuple[str, int, bytes]]) -> None:
+        """``write`` for many (topic, timestamp_ns, CDR bytes) records: the same bag, faster.
+
+        rosbags' MCAP writer spends some 40 us of Python per message; a results bag has 14 per
+        cycle. Without size or duration splitting and with rosbags' chunk internals as
+        expected (``_chunk_api``), the message records are appended to the pending chunk here
+        with one struct per record, exactly as ``McapWriter.write`` lays them out (tested: the
+        same file bytes); otherwise this is a loop over ``write``.
+        """
+        split = self._split
+        storage = getattr(getattr(split, 'writer', None), 'storage', None)
+        fast = (split is not None and not self.failed and self.max_bag_size_bytes is None
+                and self.max_duration_ns is None and storage is not None and _chunk_api(storage)
+                and isinstance(getattr(storage, 'channel_stats', None), Mapping)
+                and isinstance(getattr(split.writer, 'counts', None), Mapping)
+                and hasattr(storage, 'message_start_time') and hasattr(split.writer, 'min_timestamp')
+                and 'MESSAGE' not in str(getattr(split.writer, 'compression_mode', '')))
+        if not fast:
+            for topic, t_ns, data in records:
+                self.write(topic, t_ns, data)
+            return
+        self._check_open()
+        records = list(records)
+        if not records:
+            return
+        unknown = {r[0] for r in records} - set(self._topics)
+        if unknown:
+            raise BagError(f'{self.out_dir}: topic {sorted(unknown)[0]} was not added (added: {sorted(self._topics)})')
+        writer = split.writer
+        ids = {topic: conn.id for topic, conn in split.connections.items()}
+        head = struct.Struct('<BQHIQQ').pack        # opcode, record length, channel, sequence, log/publish time
+        try:
+            chunk = storage.chunk
+            for topic, t_ns, data in records:
+                cid = ids[topic]
+                chunk.msgs[cid].append((t_ns, chunk.bio.tell()))
+                chunk.message_start_time = min(t_ns, chunk.message_start_time)
+                chunk.message_end_time = max(t_ns, chunk.message_end_time)
+                chunk.bio.write(head(0x05, 22 + len(data), cid, 0, t_ns, t_ns))
+                chunk.bio.write(data)
+                storage.channel_stats[cid] += 1
+                writer.counts[cid] += 1
+                split.topic_counts[topic] += 1
+                self.message_counts[topic] += 1
+                split.approx_bytes += len(data) + 31
+                if chunk.bio.tell() > 2 ** 20:
+                    storage.close_chunk()
+                    self._flush_file(split)
+                    chunk = storage.chunk
+        except Exception as exc:
+            raise self._fail('write', exc) from exc
+        lo, hi = min(r[1] for r in records), max(r[1] for r in records)
+        storage.message_start_time = min(lo, storage.message_start_time)
+        storage.message_end_time = max(hi, storage.message_end_time)
+        writer.min_timestamp = min(lo, writer.min_timestamp)
+        writer.max_timestamp = max(hi, writer.max_timestamp)
+        split.count += len(records)
+        split.start_ns = lo if split.start_ns is None else min(split.start_ns, lo)
+        split.end_ns = max(split.end_ns, hi)
+        if self._pending_since is None:
+            self._pending_since = time.monotonic()
+        if self.flush_period_s is not None and time.monotonic() - self._pending_since >= self.flush_period_s:
             self.flush()
 
     def flush(self) -> bool:

@@ -109,6 +109,22 @@ class ExcitationOperator:
         mean = spec[..., 0].real / n + (means[0] + w2 * means[1])
         return mean, harm
 
+    def orders_held(self, pressure_bar: NDArray, omega_rad_s: NDArray) -> tuple[NDArray, NDArray]:
+        """As ``orders`` for pressures (P, n_cyl, N) each held at every speed omega (S,): one FFT each.
+
+        The gas torque's harmonics do not depend on speed; only the oscillating-inertia part
+        does (omega^2 times a fixed spectrum), so each trace is transformed once. Returns
+        (P, S, n_cyl) means and (P, S, n_cyl, 24) harmonics.
+        """
+        n = pressure_bar.shape[-1]
+        gas_lever, scale, means, harm_c, harm_i = self._operators(n)
+        w2 = (omega_rad_s ** 2)[:, None]
+        spec = np.fft.rfft(pressure_bar * gas_lever, axis=-1)[:, None]          # (P, 1, n_cyl, N/2+1)
+        # the same operations, in the same order, as ``orders`` on the broadcast pressure
+        harm = spec[..., 1:N_ORDERS + 1] * scale + (harm_c + w2[..., None] * harm_i)
+        mean = spec[..., 0].real / n + (means[0] + w2 * means[1])
+        return mean, harm
+
     def __call__(self, pressure_bar: NDArray, omega_rad_s: NDArray) -> tuple[NDArray, NDArray]:
         """(mean torque (S, n_cyl), station phasors (S, 24, n_stations)) for pressure (S, n_cyl, N)."""
         mean, harm = self.orders(pressure_bar, omega_rad_s)

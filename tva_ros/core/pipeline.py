@@ -70,7 +70,10 @@ class Results:
 
     def cycle(self, i: int) -> 'Results':
         """The results of cycle (speed) i alone, as S = 1 views."""
-        sl = slice(i, i + 1)
+        return self.cycles(slice(i, i + 1))
+
+    def cycles(self, sl: slice) -> 'Results':
+        """The results of the cycles (speeds) of a slice, as views."""
         return Results(self.config, self.speed_rpm[sl], self.theta[sl], self.cylinder_mean_Nm[sl],
                        {k: SectionLoad(v.phasors_Nm[sl], v.mean_Nm[sl], v.peak_Nm[sl], v.vibratory_peak_Nm[sl])
                         for k, v in self.sections.items()},
@@ -224,15 +227,73 @@ class Solver:
         self.validate(speeds, trace, rows=1)
         return self._solve(speeds, trace)          # one FFT per speed, phased per cylinder
 
+    def check_sweep(self, pressure_bar: ArrayLike, speeds_rpm: ArrayLike) -> list[Check]:
+        """The checks of a pressure (n_cyl, N) held at every speed of a grid (S,): arrays (S,).
+
+        The barred-range prediction of the monitor: what the checks would be at each speed with
+        the current load. Pressures (P, n_cyl, N) give arrays (P, S), all in one batch. Same
+        values as ``solve(speeds, broadcast pressure).checks`` (tested), at a fraction of the
+        cost: the gas-torque harmonics do not depend on speed, so each pressure is transformed
+        once (only the oscillating-inertia part scales with omega^2), and the station angles
+        that no check reads (``overall_deg``) are not synthesised over the cycle.
+        """
+        speeds = np.atleast_1d(np.asarray(speeds_rpm, dtype=float))
+        p = np.asarray(pressure_bar, dtype=float)
+        single = p.ndim == 2
+        if single:
+            p = p[None]
+        if p.ndim != 3 or p.shape[0] == 0:
+            raise InputError(f'pressure must be (cylinders, samples) or (pressures, cylinders, samples) '
+                             f'for a check sweep, got shape {np.shape(pressure_bar)}')
+        if speeds.ndim != 1 or speeds.size == 0:
+            raise InputError(f'a check sweep needs a 1-d array of speeds, got shape {speeds.shape}')
+        ends = np.array([speeds.min(), speeds.max()] * p.shape[0])     # NaN propagates into both
+        self.validate(ends, np.repeat(p, 2, axis=0))
+        n_p, n_s = p.shape[0], speeds.size
+        if self.modal is None:                                    # several films: the plain path
+            tiled = np.broadcast_to(p[:, None], (n_p, n_s) + p.shape[1:]).reshape((n_p * n_s,) + p.shape[1:])
+            checks = self._solve(np.tile(speeds, n_p), tiled).checks
+        else:
+            omega1 = rpm_to_rad_s(speeds)
+            mean, harm = self.excitation.orders_held(p, omega1)        # (P, S, n_cyl), (P, S, n_cyl, 24)
+            mean = mean.reshape(n_p * n_s, -1)
+            harm = harm.reshape((n_p * n_s,) + harm.shape[2:])
+            speed, omega = np.tile(speeds, n_p), np.tile(omega1, n_p)
+            film = None
+            if isinstance(self.modal, ViscousSolver):
+                film = self.modal.film_at_orders(omega)
+                theta = self.modal.solve_at(omega, np.swapaxes(harm, 1, 2), self._crank_stations, film)
+            else:
+                theta = self.modal.solve_at(omega, np.swapaxes(harm, 1, 2), self._crank_stations)
+            checks = self._loads(speed, omega, theta, mean, film, stations=False).checks
+        if single:
+            return checks
+        shape = (n_p, n_s)
+        return [Check(c.name, c.unit, c.value.reshape(shape), np.broadcast_to(c.warn, (n_p * n_s,)).reshape(shape),
+                      np.broadcast_to(c.error, (n_p * n_s,)).reshape(shape)) for c in checks]
+
+    def elastic_amplitude_deg(self, r: Results) -> NDArray:
+        """Order amplitudes (S, 24) of the measurement station's elastic angle, deg zero-to-peak.
+
+        The angle relative to the rigid-body rotation (the inertia-weighted mean of all
+        stations), which the order-amplitude check limits: its value is the largest of these.
+        """
+        return np.degrees(np.abs(r.theta @ self._derive[:, -1]))
+
     # ---------------------------------------------------------------- loads and limits
     def _loads(self, speed: NDArray, omega: NDArray, theta: NDArray, cyl_mean: NDArray,
-               film: tuple[NDArray, NDArray] | None = None) -> Results:
-        """Loads of S solved cycles; ``film``: (k, c) (S, 24) of a single viscous film, if known."""
+               film: tuple[NDArray, NDArray] | None = None, stations: bool = True) -> Results:
+        """Loads of S solved cycles; ``film``: (k, c) (S, 24) of a single viscous film, if known.
+
+        ``stations=False``: the station angles are not synthesised (``overall_deg`` is NaN);
+        every check is computed as usual.
+        """
         n_sec, n_rub = len(self._sections), len(self._rubber)
         derived = theta @ self._derive                             # (S, 24, cols)
         sec_mean = cyl_mean @ self._cyl_to_section + self._section_const        # (S, n_sec)
         # sections, rubber rings and all stations synthesised over the cycle in one product
-        hi, lo = extremes(np.swapaxes(derived[..., :self._n_synth], -1, -2))
+        n_synth = self._n_synth if stations else n_sec + n_rub
+        hi, lo = extremes(np.swapaxes(derived[..., :n_synth], -1, -2))
         peaks = np.maximum(hi, lo)
         sec_peak = np.maximum(hi[:, :n_sec] + sec_mean, lo[:, :n_sec] - sec_mean)
         sections = {name: SectionLoad(derived[..., i], sec_mean[:, i], sec_peak[:, i], peaks[:, i])
@@ -254,7 +315,8 @@ class Solver:
             damping = film[1] if film is not None else None
             power[elem.name] = dampers.damper_power(elem, rel, omega, damping)
             perm[elem.name] = dampers.permissible_power(elem, speed)
-        overall = np.degrees(peaks[:, n_sec + n_rub:])
+        overall = (np.degrees(peaks[:, n_sec + n_rub:]) if stations
+                   else np.full((speed.shape[0], self.model.n_stations), np.nan))
         elastic_meas = np.degrees(np.abs(derived[..., -1]).max(axis=-1))
         res = Results(self.config, speed, theta, cyl_mean, sections, power, perm, shear, deform, overall)
         res.checks.extend(self._checks(res, elastic_meas))

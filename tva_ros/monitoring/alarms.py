@@ -72,23 +72,33 @@ class SpeedRange:
 def predict_barred_ranges(solver: Solver, pressure_bar: NDArray, speeds_rpm: NDArray,
                           level: Level = Level.ERROR) -> list[SpeedRange]:
     """Contiguous speed ranges where any check reaches ``level`` with this pressure at every speed."""
-    p = np.broadcast_to(pressure_bar, (speeds_rpm.size,) + pressure_bar.shape)
-    results = solver.solve(speeds_rpm, p)
-    util = np.array([c.utilisation for c in results.checks])                 # (checks, S)
-    levels = np.array([c.level for c in results.checks])
-    hit = (levels >= level).any(axis=0)
-    ranges = []
-    edges = np.flatnonzero(np.diff(np.concatenate([[0], hit.astype(int), [0]])))
-    for start, stop in zip(edges[::2], edges[1::2]):
-        seg = slice(start, stop)
-        masked = np.where(levels[:, seg] >= level, util[:, seg], -np.inf)
-        ci, si = np.unravel_index(np.argmax(masked), masked.shape)
-        c = results.checks[ci]
-        i = start + si
-        ranges.append(SpeedRange(float(speeds_rpm[start]), float(speeds_rpm[stop - 1]), level, c.name,
-                                 float(c.value[i]), c.unit, float(c.error[i] if level == Level.ERROR else c.warn[i]),
-                                 float(speeds_rpm[i])))
-    return ranges
+    return predict_barred_ranges_many(solver, np.asarray(pressure_bar)[None], speeds_rpm, level)[0]
+
+
+def predict_barred_ranges_many(solver: Solver, pressures_bar: NDArray, speeds_rpm: NDArray,
+                               level: Level = Level.ERROR) -> list[list[SpeedRange]]:
+    """``predict_barred_ranges`` for each of pressures (P, n_cyl, N), all in one batched solve."""
+    speeds_rpm = np.asarray(speeds_rpm, dtype=float)
+    checks = solver.check_sweep(pressures_bar, speeds_rpm)     # (P, S) arrays: one FFT per pressure
+    util = np.array([c.utilisation for c in checks])                 # (checks, P, S)
+    levels = np.array([c.level for c in checks])
+    out = []
+    for k in range(util.shape[1]):
+        hit = (levels[:, k] >= level).any(axis=0)
+        ranges = []
+        edges = np.flatnonzero(np.diff(np.concatenate([[0], hit.astype(int), [0]])))
+        for start, stop in zip(edges[::2], edges[1::2]):
+            seg = slice(start, stop)
+            masked = np.where(levels[:, k, seg] >= level, util[:, k, seg], -np.inf)
+            ci, si = np.unravel_index(np.argmax(masked), masked.shape)
+            c = checks[ci]
+            i = start + si
+            ranges.append(SpeedRange(float(speeds_rpm[start]), float(speeds_rpm[stop - 1]), level, c.name,
+                                     float(c.value[k, i]), c.unit,
+                                     float(c.error[k, i] if level == Level.ERROR else c.warn[k, i]),
+                                     float(speeds_rpm[i])))
+        out.append(ranges)
+    return out
 
 
 def approach_warning(ranges: list[SpeedRange], speed_rpm: float, rate_rpm_per_s: float,
@@ -219,6 +229,77 @@ class AlarmTimeline:
         return out
 
 
+PREDICTIONS_PER_SOLVE = 16      # barred-range predictions batched into one check sweep
+
+
+class AlarmReplay:
+    """The monitor's alarm logic over solved cycles in engine time, fed chunk by chunk.
+
+    ``tva analyze`` streams a bag: each batch of solved cycles is fed as it comes, so that
+    neither the pressures nor the raw messages of the whole run are kept. The result does not
+    depend on how the run is cut into chunks (the state carries over; tested).
+    """
+
+    def __init__(self, solver: Solver, settings: MonitorSettings = MonitorSettings()):
+        from tva_ros.monitoring.speed_trend import SpeedTrend
+        e = solver.config.engine
+        self.solver = solver
+        self.settings = settings
+        self.grid = np.arange(e.speed_min_rpm, e.speed_max_rpm + 1e-9, settings.prediction_step_rpm)
+        self.state = AlarmState(settings.debounce_cycles, settings.hysteresis)
+        self.trend = SpeedTrend()
+        self.changes: list[tuple[int, Alarm, list[SpeedRange]]] = []
+        self._levels: list[NDArray] = []
+        self._barred: list[SpeedRange] = []
+        self._next_prediction = -np.inf
+        self._last_key = None
+        self.cycles = 0
+
+    def feed(self, time_s: NDArray, speed_rpm: NDArray, checks: list, pressure_bar=None) -> NDArray:
+        """The next cycles, in order: their (checks, cycles) debounced levels.
+
+        ``checks``: the ``Check`` list of these cycles (arrays over cycles); ``pressure_bar``
+        (cycles, cylinders, N), or None for no barred-range prediction.
+        """
+        names = [c.name for c in checks]
+        values = np.stack([np.stack([c.value, c.warn, c.error], axis=-1) for c in checks], axis=1)
+        st, settings = self.state, self.settings
+        levels = np.zeros((len(names), len(time_s)), dtype=int)
+        predicted: dict[int, list[SpeedRange]] = {}
+        if pressure_bar is not None:
+            # which cycles predict depends on engine time alone: find them, then one batched solve
+            due, nxt = [], self._next_prediction
+            for i, t in enumerate(np.asarray(time_s, dtype=float).tolist()):
+                if t >= nxt:
+                    due.append(i)
+                    nxt = t + settings.prediction_period_s
+            for start in range(0, len(due), PREDICTIONS_PER_SOLVE):
+                part = due[start:start + PREDICTIONS_PER_SOLVE]
+                pressures = np.stack([pressure_bar[i] for i in part])
+                predicted.update(zip(part, predict_barred_ranges_many(self.solver, pressures, self.grid)))
+        for i, (t, n) in enumerate(zip(time_s, speed_rpm)):
+            self.trend.add(float(t), float(n))
+            st.update(names, values[i])
+            levels[:, i] = [st.states[name].level for name in names]
+            if i in predicted:
+                self._barred = predicted[i]
+                st.approach = approach_warning(self._barred, float(n), self.trend.rate_rpm_per_s(),
+                                               settings.lookahead_s, settings.approach_margin_rpm)
+                self._next_prediction = t + settings.prediction_period_s
+            alarm = st.alarm(float(n))
+            key = alarm.key + (tuple((r.low_rpm, r.high_rpm) for r in self._barred),)
+            if key != self._last_key:
+                self.changes.append((self.cycles + i, alarm, self._barred))
+                self._last_key = key
+        self.cycles += len(time_s)
+        self._levels.append(levels)
+        return levels
+
+    def timeline(self) -> AlarmTimeline:
+        levels = np.concatenate(self._levels, axis=1) if self._levels else np.zeros((0, 0), dtype=int)
+        return AlarmTimeline(levels, list(self.changes))
+
+
 def replay_alarms(solver: Solver, time_s: NDArray, speed_rpm: NDArray, checks: list, pressure_bar=None,
                   settings: MonitorSettings = MonitorSettings()) -> AlarmTimeline:
     """Run the monitor's alarm logic over solved cycles in engine time, as the node does live.
@@ -228,30 +309,6 @@ def replay_alarms(solver: Solver, time_s: NDArray, speed_rpm: NDArray, checks: l
     ``prediction_period_s`` of engine time from that cycle's pressure (as the node does from the
     latest pressure); the speed rate is the same ``SpeedTrend`` fit.
     """
-    from tva_ros.monitoring.speed_trend import SpeedTrend
-    names = [c.name for c in checks]
-    values = np.stack([np.stack([c.value, c.warn, c.error], axis=-1) for c in checks], axis=1)  # (S, checks, 3)
-    e = solver.config.engine
-    grid = np.arange(e.speed_min_rpm, e.speed_max_rpm + 1e-9, settings.prediction_step_rpm)
-    state = AlarmState(settings.debounce_cycles, settings.hysteresis)
-    trend = SpeedTrend()
-    levels = np.zeros((len(names), len(time_s)), dtype=int)
-    changes: list[tuple[int, Alarm, list[SpeedRange]]] = []
-    barred: list[SpeedRange] = []
-    next_prediction = -np.inf
-    last_key = None
-    for i, (t, n) in enumerate(zip(time_s, speed_rpm)):
-        trend.add(float(t), float(n))
-        state.update(names, values[i])
-        levels[:, i] = [state.states[name].level for name in names]
-        if pressure_bar is not None and t >= next_prediction:
-            barred = predict_barred_ranges(solver, pressure_bar[i], grid)
-            state.approach = approach_warning(barred, float(n), trend.rate_rpm_per_s(), settings.lookahead_s,
-                                              settings.approach_margin_rpm)
-            next_prediction = t + settings.prediction_period_s
-        alarm = state.alarm(float(n))
-        key = alarm.key + (tuple((r.low_rpm, r.high_rpm) for r in barred),)
-        if key != last_key:
-            changes.append((i, alarm, barred))
-            last_key = key
-    return AlarmTimeline(levels, changes)
+    replay = AlarmReplay(solver, settings)
+    replay.feed(time_s, speed_rpm, checks, pressure_bar)
+    return replay.timeline()

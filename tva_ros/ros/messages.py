@@ -238,3 +238,79 @@ def cdr_bytes(msg) -> bytes:
                      name=list(msg.name), position=np.asarray(msg.position, dtype=np.float64),
                      velocity=np.asarray(msg.velocity, dtype=np.float64), effort=np.asarray(msg.effort, dtype=np.float64))
     return bytes(store.serialize_cdr(obj, 'sensor_msgs/msg/JointState'))
+
+
+class BatchEncoder:
+    """The CDR bytes of ``cycle_messages`` for many cycles at once (``tva analyze``'s results bag).
+
+    Building an rclpy message per topic and cycle costs most of the results bag's time. The
+    bytes of a message differ between cycles only in its float64 payload (and, for the summary,
+    the stamp), so each topic's bytes are a template from one message serialized the ordinary
+    way plus the payload of the whole batch computed in one numpy operation. Tested byte for
+    byte against ``cdr_bytes`` of ``cycle_messages``.
+    """
+
+    def __init__(self, m: ResultMessages):
+        self.m = m
+        self._templates: list[tuple[str, bytes, bytes, int]] | None = None   # topic, head, tail, stamp at
+
+    def _payloads(self, r: Results) -> list[NDArray]:
+        """Per topic, in ``cycle_messages`` order: the float64 payload of every cycle, (S, k)."""
+        m, s = self.m, r.speed_rpm.shape[0]
+        meas = m.solver.config.index(m.solver.config.measurement_station)
+        amp = r.amplitude_deg
+        pulley = amp[:, :, meas]
+        k = np.argmax(pulley, axis=1)
+        front, rear = r.sections['front_end'].peak_Nm, r.sections['rear_end'].peak_Nm
+        damper_total = sum(p for p in r.damper_power_W.values()) if r.damper_power_W else np.zeros(s)
+        nan = np.full(s, np.nan)
+        sections = np.stack([np.stack([r.sections[n].peak_Nm, r.sections[n].mean_Nm, r.sections[n].vibratory_peak_Nm],
+                                      axis=-1) for n in m.sections], axis=1)
+        damper = np.stack([np.stack([r.damper_power_W[e], r.permissible_power_W[e],
+                                     r.shear_stress_Pa[e] / 1e6 if e in r.shear_stress_Pa else nan,
+                                     r.deformation_pct[e] if e in r.deformation_pct else nan], axis=-1)
+                           for e in m.elements], axis=1) if m.elements else np.zeros((s, 0, 4))
+        checks = np.stack([np.stack([np.broadcast_to(c.value, s), np.broadcast_to(c.warn, s),
+                                     np.broadcast_to(c.error, s)], axis=-1) for c in r.checks], axis=1)
+        pulley_max = pulley[np.arange(s), k]
+        summary = np.stack([r.speed_rpm, front, rear, damper_total, r.orders[k], pulley_max, np.zeros(s)], axis=-1)
+        flat = [r.speed_rpm, amp, np.degrees(np.angle(r.theta)), r.overall_deg, sections, damper, checks,
+                front, rear, damper_total, pulley_max, summary]
+        return [np.ascontiguousarray(x, dtype=np.float64).reshape(s, -1) for x in flat]
+
+    def _learn(self, r: Results) -> None:
+        """Templates from the first cycle's messages, serialized by ``cdr_bytes``."""
+        from builtin_interfaces.msg import Time
+        stamp = Time(sec=0x12345678, nanosec=0x0abcdef0)
+        msgs = cycle_messages(self.m, r.cycle(0), 0.0, stamp)
+        payloads = [p[0] for p in self._payloads(r.cycle(0))]
+        out = []
+        for (topic, msg), data in zip(msgs, payloads):
+            raw = cdr_bytes(msg)
+            body = data.tobytes()
+            at = raw.rfind(body)
+            if at < 0:
+                raise RuntimeError(f'{topic}: payload not found in its serialized message')
+            stamp_at = raw.find(np.array([stamp.sec, stamp.nanosec], dtype='<u4').tobytes())
+            out.append((topic, raw[:at], raw[at + len(body):], stamp_at if type(msg).__name__ == 'JointState' else -1))
+        self._templates = out
+
+    def encode(self, r: Results, stamps_ns: NDArray) -> list[list[tuple[str, bytes]]]:
+        """For every cycle of ``r``: [(topic, CDR bytes)] in ``cycle_messages`` order."""
+        if self._templates is None:
+            self._learn(r)
+        payloads = self._payloads(r)
+        stamps = np.asarray(stamps_ns, dtype=np.int64)
+        sec_ns = np.stack([stamps // 1_000_000_000, stamps % 1_000_000_000], axis=-1).astype('<u4')
+        out: list[list[tuple[str, bytes]]] = [[] for _ in range(len(stamps))]
+        for (topic, head, tail, stamp_at), data in zip(self._templates, payloads):
+            rows = data.tobytes()
+            width = data.shape[1] * 8
+            for j in range(len(stamps)):
+                body = rows[j * width:(j + 1) * width]
+                if stamp_at >= 0:
+                    h = head[:stamp_at] + sec_ns[j].tobytes() + head[stamp_at + 8:]
+                    out[j].append((topic, h + body + tail))
+                else:
+                    out[j].append((topic, head + body + tail))
+        return out
