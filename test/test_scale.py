@@ -327,3 +327,35 @@ def test_fleet_cli_bad_run_and_trends(fleet_bags, tmp_path):
     code, out, err = run_cli(['analyze', *fleet_bags[:2], '--out', tmp_path / 'p', '--scheduler',
                               'tcp://127.0.0.1:1', '--no-bag', '--no-plots'])
     assert code == 2 and 'Dask scheduler' in err
+
+
+# ----------------------------------------------------------------------------- torque curve
+
+def test_full_load_torque_is_smooth_and_monotone_between_points():
+    cfg = load_config('rubber')
+    e = cfg.engine
+    model = SyntheticPressure(e)
+    xs, ys = np.asarray(e.full_load_speed_rpm), np.asarray(e.full_load_torque_Nm)
+    np.testing.assert_allclose(model.full_load_torque_Nm(xs), ys, rtol=1e-12)        # through the points
+    for a, b, ya, yb in zip(xs[:-1], xs[1:], ys[:-1], ys[1:]):                       # no overshoot
+        t = model.full_load_torque_Nm(np.linspace(a, b, 200))
+        assert t.min() >= min(ya, yb) - 1e-9 and t.max() <= max(ya, yb) + 1e-9
+        d = np.diff(t)
+        assert np.all(d >= -1e-9) or np.all(d <= 1e-9), f'not monotone on {a:g} .. {b:g}'
+    h = 0.01
+    for n in (2200.0, 2400.0):          # one-sided slopes agree (the linear curve jumps here)
+        left = (model.full_load_torque_Nm(n) - model.full_load_torque_Nm(n - h)) / h
+        right = (model.full_load_torque_Nm(n + h) - model.full_load_torque_Nm(n)) / h
+        lin_l = (np.interp(n, xs, ys) - np.interp(n - h, xs, ys)) / h
+        lin_r = (np.interp(n + h, xs, ys) - np.interp(n, xs, ys)) / h
+        assert abs(left - right) < 0.01 * abs(lin_l - lin_r)
+    assert model.full_load_torque_Nm(100.0) == pytest.approx(ys[0], rel=1e-12)
+    assert model.full_load_torque_Nm(9000.0) == pytest.approx(ys[-1], rel=1e-12)
+
+
+def test_bench_analyze_rows():
+    from tva_ros.bench.benchmark import bench_analyze
+    rows = bench_analyze(cycles=150, repeat=1)
+    assert [r.unit for r in rows] == ['cycles/s', 'cycles/s', 'MB', 'MB']
+    assert all(v > 0 and math.isfinite(v) for r in rows for v in r.values)
+    assert 'plots' in rows[0].note and 'results bag' in rows[0].note

@@ -15,6 +15,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from numpy.typing import NDArray
 
 from tva_ros.ros import topics as T
 from tva_ros.core.pipeline import Solver
@@ -98,28 +99,32 @@ def make_recording(path: Path, cycles: int, *, variant: str = 'rubber', n_sample
 
 
 def bench_analyze(cycles: int = 5000, repeat: int = 3) -> list[Row]:
-    """``tva analyze`` on a long recording: the analysis itself, and with the results bag."""
-    from tva_ros.apps.analyze import analyze, write_results_bag, write_tables
-    cfg = load_config('rubber')
+    """``tva analyze`` of a foreign recording (rosbags-written, 6 x 720 pressure per cycle) as a
+    user waits for it: the whole command (results bag, tables, plots, summary) beside the
+    analysis alone (``--no-plots --no-bag``), each in a fresh interpreter, imports excluded,
+    with the peak resident memory (``tva_ros.bench.end_to_end``)."""
+    from tva_ros.bench.end_to_end import measure, write_foreign_recording
     with tempfile.TemporaryDirectory() as tmp:
-        bag = make_recording(Path(tmp) / 'long', cycles)
-        rates, full = [], []
+        bag = write_foreign_recording(Path(tmp) / 'foreign', cycles)
+        whole, alone = [], []
         for i in range(repeat):
-            t0 = time.perf_counter()
-            a = analyze(bag, cfg)
-            write_tables(a, Path(tmp))
-            t1 = time.perf_counter()
-            out = Path(tmp) / f'out{i}'
-            out.mkdir()
-            write_results_bag(a, out)
-            t2 = time.perf_counter()
-            rates.append(len(a.time_s) / (t1 - t0))
-            full.append(len(a.time_s) / (t2 - t0))
+            whole.append(measure(bag, Path(tmp) / f'whole{i}'))
+            alone.append(measure(bag, Path(tmp) / f'alone{i}', plots=False, results_bag=False))
     real_time = 1.0 / cycle_period_s(NOMINAL_RPM)          # cycles per second
-    return [Row(f'analyze {cycles} cycles: read, pair, solve, monitor levels, tables', rates, 'cycles/s',
-                f'{statistics.median(rates) / real_time:.0f}x real time at {NOMINAL_RPM:.0f} r/min'),
-            Row('analyze, also writing the results bag (all live topics)', full, 'cycles/s',
-                f'{statistics.median(full) / real_time:.0f}x real time at {NOMINAL_RPM:.0f} r/min')]
+    rate_w = [m['cycles'] / m['wall_s'] for m in whole]
+    rate_a = [m['cycles'] / m['wall_s'] for m in alone]
+    ratio = statistics.median(m['wall_s'] for m in whole) / statistics.median(m['wall_s'] for m in alone)
+    stages = ', '.join(f'{k} {statistics.median(m["stages_s"].get(k, 0.0) for m in whole):.2f}'
+                       for k in whole[0]['stages_s'])
+    return [Row(f'tva analyze {cycles} cycles, whole command (results bag, tables, plots)', rate_w, 'cycles/s',
+                f'end to end, what a user waits for; {ratio:.2f}x the analysis alone; stages (s): {stages}'),
+            Row(f'tva analyze {cycles} cycles, analysis alone (--no-plots --no-bag)', rate_a, 'cycles/s',
+                f'read, pair, solve, monitor levels and predictions, tables; '
+                f'{statistics.median(rate_a) / real_time:.0f}x real time at {NOMINAL_RPM:.0f} r/min'),
+            Row(f'tva analyze {cycles} cycles, peak resident memory, whole command', [m['peak_rss_mb'] for m in whole],
+                'MB', 'the bag is streamed'),
+            Row(f'tva analyze {cycles} cycles, peak resident memory, analysis alone', [m['peak_rss_mb'] for m in alone],
+                'MB')]
 
 
 def _proc_cpu_s(pid: int) -> float:
@@ -134,12 +139,17 @@ def _proc_peak_rss_mb(pid: int) -> float:
     return math.nan
 
 
-def bench_live(cycles_nominal: int = 120, factor: int = 10, repeat: int = 3) -> list[Row]:
+def bench_live(cycles_nominal: int = 120, factor: int = 10, repeat: int = 3, executor: str = 'single',
+               headroom: tuple[int, ...] = (20, 30, 40, 60, 80), headroom_s: float = 2.0) -> list[Row]:
     """Latency from publishing a cycle's pressure to receiving the solver's summary, across processes.
 
-    The solver runs as its own process (rubber configuration); this process publishes speed and
-    pressure at the cycle rate of 2550 r/min (and ``factor`` times it) and receives
-    /tva/summary. Each cycle has a unique speed, which identifies its result.
+    The solver runs as its own process (rubber configuration; ``executor`` 'single' or 'events',
+    rclpy's EventsExecutor); this process publishes speed and pressure at the cycle rate of
+    2550 r/min (and ``factor`` times it) and receives /tva/summary. Each cycle has a unique
+    speed, which identifies its result. The solver's CPU per cycle is set beside the one-cycle
+    solve of the same cycle in this process. Headroom: ``headroom_s`` of cycles at each rate of
+    ``headroom`` (multiples of nominal, rising, until cycles are dropped): the highest rate
+    sustained without a drop, as achieved (the publisher here may fall short of the target).
     """
     import threading
 
@@ -155,8 +165,11 @@ def bench_live(cycles_nominal: int = 120, factor: int = 10, repeat: int = 3) -> 
     cfg = load_config('rubber')
     trace = np.tile(SyntheticPressure(cfg.engine).traces_bar(NOMINAL_RPM), (cfg.engine.cylinders, 1))
     period = cycle_period_s(NOMINAL_RPM)
+    from tva_ros.ros.nodes._run import EXECUTOR_ENV
     sup = Supervisor([NodeSpec('solver', [sys.executable, '-m', 'tva_ros.ros.nodes.solver', '--ros-args',
-                                          '-p', 'config:=rubber'])], output=None)
+                                          '-p', 'config:=rubber'], env={EXECUTOR_ENV: executor})], output=None)
+    core = Solver(cfg)
+    solve_s = statistics.median(_timeit(lambda: core.solve(NOMINAL_RPM - 1.0, trace), 5, 100))
     ctx = rclpy.Context()
     rclpy.init(args=[], context=ctx)
     node = Node('tva_bench', context=ctx)
@@ -188,28 +201,45 @@ def bench_live(cycles_nominal: int = 120, factor: int = 10, repeat: int = 3) -> 
         time.sleep(0.5)
         pid = sup.pids['solver']
         peak_mb = {}
+        per_cycle_cpu: list[float] = []
+
+        def drive(k: float, n: int, base_rpm: float) -> tuple[NDArray, int, float, float, float]:
+            """n cycles at k x nominal: latencies (ms), dropped, CPU % of a core, CPU s, achieved rate."""
+            sent: dict[float, float] = {}
+            cpu0, wall0 = _proc_cpu_s(pid), time.perf_counter()
+            t_next = time.perf_counter()
+            for i in range(n):
+                speed = base_rpm - 1e-3 * (i + 1)
+                pub_speed.publish(Float64(data=speed))
+                sent[speed] = time.perf_counter()
+                pub_p.publish(msg)
+                t_next += period / k
+                delay = t_next - time.perf_counter()
+                if delay > 0:
+                    time.sleep(delay)
+            sent_wall = time.perf_counter() - wall0
+            time.sleep(0.5)
+            wall = time.perf_counter() - wall0 - 0.5
+            cpu = _proc_cpu_s(pid) - cpu0
+            lat = np.array([received[s] - t for s, t in sent.items() if s in received]) * 1e3
+            return lat, len(sent) - len(lat), 100 * cpu / wall, cpu, n / sent_wall
+
         for label, k, n in (('nominal', 1, cycles_nominal), (f'{factor}x nominal', factor, cycles_nominal * factor)):
             for rep in range(repeat):
-                sent: dict[float, float] = {}
-                cpu0, wall0 = _proc_cpu_s(pid), time.perf_counter()
-                t_next = time.perf_counter()
-                for i in range(n):
-                    speed = NOMINAL_RPM - 1e-3 * (i + 1) - 10.0 * rep - 100.0 * (k > 1)
-                    pub_speed.publish(Float64(data=speed))
-                    sent[speed] = time.perf_counter()
-                    pub_p.publish(msg)
-                    t_next += period / k
-                    delay = t_next - time.perf_counter()
-                    if delay > 0:
-                        time.sleep(delay)
-                time.sleep(0.5)
-                wall = time.perf_counter() - wall0 - 0.5
-                cpu = _proc_cpu_s(pid) - cpu0
-                lat = np.array([received[s] - t for s, t in sent.items() if s in received]) * 1e3
-                dropped = len(sent) - len(lat)
+                lat, dropped, share, cpu, _ = drive(k, n, NOMINAL_RPM - 10.0 * rep - 100.0 * (k > 1))
+                if k > 1:
+                    per_cycle_cpu.append(cpu / n)
                 rows.append((label, rep, np.percentile(lat, 50) if lat.size else math.nan,
-                             np.percentile(lat, 99) if lat.size else math.nan, dropped, 100 * cpu / wall))
+                             np.percentile(lat, 99) if lat.size else math.nan, dropped, share))
             peak_mb[label] = _proc_peak_rss_mb(pid)       # VmHWM: the peak since the start, so far
+        sustained, tried = 0.0, []
+        for j, k in enumerate(headroom):
+            n = max(50, int(headroom_s * k / period))
+            _, dropped, share, _, achieved = drive(k, n, NOMINAL_RPM - 300.0 - 20.0 * j)
+            tried.append(f'{k}x: {achieved * period:.0f}x achieved, {dropped} dropped, {share:.0f} % CPU')
+            if dropped:
+                break
+            sustained = max(sustained, achieved * period)
     finally:
         spinning.set()
         spinner.join(timeout=2)
@@ -225,6 +255,14 @@ def bench_live(cycles_nominal: int = 120, factor: int = 10, repeat: int = 3) -> 
         out.append(Row(f'solver CPU share, {label}', [r[5] for r in rs], '% of one core'))
     for label, mb in peak_mb.items():
         out.append(Row(f'solver peak resident memory (VmHWM), after the {label} runs', [mb], 'MB'))
+    if per_cycle_cpu:
+        out.append(Row(f'solver CPU per cycle at {factor}x nominal ({executor} executor)',
+                       [c * 1e6 for c in per_cycle_cpu], 'us',
+                       f'{statistics.median(per_cycle_cpu) / solve_s:.1f}x the one-cycle solve here '
+                       f'({solve_s * 1e6:.0f} us; goal <= 3x)'))
+    if headroom:
+        out.append(Row(f'highest sustained rate without drops ({executor} executor)', [sustained],
+                       'x nominal', f'at {NOMINAL_RPM:.0f} r/min, goal >= 30x; ' + '; '.join(tried)))
     return out
 
 
@@ -285,6 +323,8 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog='tva bench', description=__doc__)
     p.add_argument('--quick', action='store_true', help='fewer repeats and cycles (a smoke run)')
     p.add_argument('--skip', nargs='*', default=[], choices=['core', 'analyze', 'live', 'opentorsion'])
+    p.add_argument('--executor', choices=['single', 'events', 'both'], default='both',
+                   help="the live solver's rclpy executor (default: measure both)")
     args = p.parse_args(argv)
     repeat = 3 if args.quick else 7
     print(f'tva bench: {os.cpu_count()} cores, {platform.processor() or platform.machine()}, '
@@ -294,9 +334,11 @@ def main(argv: list[str] | None = None) -> int:
     if 'core' not in args.skip:
         rows += bench_core(repeat)
     if 'analyze' not in args.skip:
-        rows += bench_analyze(1000 if args.quick else 5000, 2 if args.quick else 3)
+        rows += bench_analyze(1000 if args.quick else 5000, 1 if args.quick else 3)
     if 'live' not in args.skip:
-        rows += bench_live(40 if args.quick else 120, 10, 2 if args.quick else 3)
+        for ex in (['single', 'events'] if args.executor == 'both' else [args.executor]):
+            rows += bench_live(40 if args.quick else 120, 10, 2 if args.quick else 3, executor=ex,
+                               headroom=(20, 40) if args.quick else (20, 30, 40, 60, 80))
     if 'opentorsion' not in args.skip:
         rows += bench_opentorsion(repeat)
     print_machine_state('after')

@@ -122,6 +122,7 @@ class SyntheticPressure:
         self.engine = engine
         self.cycle = cycle or SyntheticCycle()
         self._cache: dict[int, tuple] = {}
+        self._torque_curve = None
 
     # ---------------------------------------------------------------- geometry
     def _volume(self, alpha_rad: NDArray) -> NDArray:
@@ -171,8 +172,19 @@ class SyntheticPressure:
         return 1.0 + (c.boost_max_bar - 1.0) * rise * np.clip(load, 0.0, None) ** 1.5
 
     def full_load_torque_Nm(self, speed_rpm: ArrayLike) -> NDArray:
+        """Full-load brake torque through the configuration's points, held at the end values.
+
+        Monotone piecewise-cubic Hermite interpolation (PCHIP, Fritsch-Carlson): through every
+        point, no overshoot between them (a flat stretch stays flat), and a continuous slope,
+        so the swept amplitudes have no kink at the points (a piecewise-linear curve put kinks
+        at 2200 and 2400 r/min, where its slope jumps).
+        """
         e = self.engine
-        return np.interp(np.asarray(speed_rpm, dtype=float), e.full_load_speed_rpm, e.full_load_torque_Nm)
+        if self._torque_curve is None:
+            from scipy.interpolate import PchipInterpolator
+            self._torque_curve = PchipInterpolator(e.full_load_speed_rpm, e.full_load_torque_Nm)
+        lo, hi = e.full_load_speed_rpm[0], e.full_load_speed_rpm[-1]
+        return self._torque_curve(np.clip(np.asarray(speed_rpm, dtype=float), lo, hi))
 
     def target_imep_bar(self, speed_rpm: ArrayLike, load: ArrayLike = 1.0) -> NDArray:
         """IMEP that delivers load x full-load brake torque plus friction and gear train."""

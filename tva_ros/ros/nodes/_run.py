@@ -5,6 +5,7 @@ context goes down (the recorder drains its queues and closes the bag: nothing re
 """
 from __future__ import annotations
 
+import os
 import signal
 import sys
 import threading
@@ -61,6 +62,26 @@ def declare_checked(node, name: str, default, descriptor):
         raise SystemExit(f'{label}: parameter {name}: {exc}') from None
 
 
+#: ``TVA_EXECUTOR=events``: single-threaded nodes spin rclpy's EventsExecutor (experimental in
+#: Jazzy: events from the middleware's callbacks instead of a wait set rebuilt on every wake-up);
+#: ``tva bench`` measures both.
+EXECUTOR_ENV = 'TVA_EXECUTOR'
+
+
+def make_executor(threads: int = 1):
+    """The executor of a node process: multi-threaded for ``threads`` > 1, else single-threaded
+    or, with ``TVA_EXECUTOR=events``, the EventsExecutor."""
+    if threads > 1:
+        return MultiThreadedExecutor(num_threads=threads)
+    kind = os.environ.get(EXECUTOR_ENV, 'single')
+    if kind == 'events':
+        from rclpy.experimental.events_executor import EventsExecutor
+        return EventsExecutor()
+    if kind != 'single':
+        raise SystemExit(f'{EXECUTOR_ENV}={kind!r}: expected single or events')
+    return SingleThreadedExecutor()
+
+
 def run_node(node_class, args: list[str] | None = None, threads: int = 1) -> int:
     """Run one node until Ctrl-C / SIGTERM; a SystemExit from its constructor is a clear error.
 
@@ -75,7 +96,7 @@ def run_node(node_class, args: list[str] | None = None, threads: int = 1) -> int
     node = None
     try:
         node = node_class()
-        executor = MultiThreadedExecutor(num_threads=threads) if threads > 1 else SingleThreadedExecutor()
+        executor = make_executor(threads)
         executor.add_node(node)
         while not stop.is_set() and rclpy.ok() and not getattr(node, 'finished', threading.Event()).is_set():
             executor.spin_once(timeout_sec=0.1)
