@@ -323,8 +323,9 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog='tva bench', description=__doc__)
     p.add_argument('--quick', action='store_true', help='fewer repeats and cycles (a smoke run)')
     p.add_argument('--skip', nargs='*', default=[], choices=['core', 'analyze', 'live', 'opentorsion'])
-    p.add_argument('--executor', choices=['single', 'events', 'both'], default='both',
-                   help="the live solver's rclpy executor (default: measure both)")
+    p.add_argument('--executor', choices=['single', 'events', 'both'], default='single',
+                   help="the live solver's rclpy executor (events: rclpy's experimental EventsExecutor, which "
+                        "fails in the solver with rclpy 7.1.6)")
     args = p.parse_args(argv)
     repeat = 3 if args.quick else 7
     print(f'tva bench: {os.cpu_count()} cores, {platform.processor() or platform.machine()}, '

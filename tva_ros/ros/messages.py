@@ -6,7 +6,7 @@ A labelled ``Float64MultiArray`` names its axis and entries in the dimension lab
 from __future__ import annotations
 
 import array
-from collections.abc import Sequence
+from collections.abc import Container, Sequence
 
 import numpy as np
 from numpy.typing import NDArray
@@ -163,29 +163,37 @@ class ResultMessages:
         }
 
 
-def cycle_messages(m: ResultMessages, r: Results, solve_ms: float, stamp) -> list[tuple[str, object]]:
+def cycle_messages(m: ResultMessages, r: Results, solve_ms: float, stamp,
+                   topics: Container[str] | None = None) -> list[tuple[str, object]]:
     """Every per-cycle solver output as (topic name, message), in publishing order.
 
     ``stamp`` (builtin_interfaces/Time) goes into the summary header. Shared by the solver node
-    and ``tva analyze``, so that live and offline results are the same messages.
+    and ``tva analyze``, so that live and offline results are the same messages. ``topics``:
+    build only these (the solver skips topics that no one subscribes to).
     """
     from sensor_msgs.msg import JointState
     from std_msgs.msg import Float64
 
     from tva_ros.ros import topics as T
+
+    def want(topic) -> bool:
+        return topics is None or topic.name in topics
     values = m.summary_values(r, solve_ms)
-    summary = JointState(name=list(values), position=list(values.values()))
-    summary.header.stamp = stamp
     # the solved speed first (the monitor pairs the checks with it), the summary last: once it
     # arrives, the whole cycle has been published
-    out = [(T.SCALAR_SPEED.name, Float64(data=values['speed_rpm'])),
-           (T.AMPLITUDE.name, m.amplitude(r)), (T.PHASE.name, m.phase(r)), (T.OVERALL.name, m.overall(r)),
-           (T.SECTION_TORQUE.name, m.section_torque(r)), (T.DAMPER.name, m.damper(r)),
-           (T.CHECKS.name, m.checks(r))]
+    builders = ((T.SCALAR_SPEED, lambda: Float64(data=values['speed_rpm'])), (T.AMPLITUDE, lambda: m.amplitude(r)),
+                (T.PHASE, lambda: m.phase(r)), (T.OVERALL, lambda: m.overall(r)),
+                (T.SECTION_TORQUE, lambda: m.section_torque(r)), (T.DAMPER, lambda: m.damper(r)),
+                (T.CHECKS, lambda: m.checks(r)))
+    out = [(topic.name, build()) for topic, build in builders if want(topic)]
     for topic, key in ((T.SCALAR_FRONT, 'front_end_torque_Nm'), (T.SCALAR_REAR, 'rear_end_torque_Nm'),
                        (T.SCALAR_DAMPER, 'damper_power_W'), (T.SCALAR_PULLEY, 'pulley_max_amplitude_deg')):
-        out.append((topic.name, Float64(data=values[key])))
-    out.append((T.SUMMARY.name, summary))
+        if want(topic):
+            out.append((topic.name, Float64(data=values[key])))
+    if want(T.SUMMARY):
+        summary = JointState(name=list(values), position=list(values.values()))
+        summary.header.stamp = stamp
+        out.append((T.SUMMARY.name, summary))
     return out
 
 

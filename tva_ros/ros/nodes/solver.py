@@ -199,7 +199,10 @@ class SolverNode(Node):
 
     # ---------------------------------------------------------------- outputs
     def publish_results(self, r, solve_ms: float) -> None:
-        for topic, msg in cycle_messages(self.messages, r, solve_ms, self.get_clock().now().to_msg()):
+        # lazily: a per-cycle topic (volatile) that no one subscribes to is neither built nor sent
+        # (a recorder subscribes to every topic, so a recording has them all)
+        wanted = {t for t, pub in self.publishers_by_topic.items() if pub.get_subscription_count()}
+        for topic, msg in cycle_messages(self.messages, r, solve_ms, self.get_clock().now().to_msg(), wanted):
             self.publishers_by_topic[topic].publish(msg)
 
     def stale(self) -> bool:
