@@ -359,3 +359,19 @@ def test_bench_analyze_rows():
     assert [r.unit for r in rows] == ['cycles/s', 'cycles/s', 'MB', 'MB']
     assert all(v > 0 and math.isfinite(v) for r in rows for v in r.values)
     assert 'plots' in rows[0].note and 'results bag' in rows[0].note
+
+
+def test_results_bag_streamed_equals_second_pass(fleet_bags, tmp_path):
+    """The results bag written while streaming and the one of ``write_results_bag`` (a second pass
+    over the input bag) hold the same messages, topic by topic."""
+    from tva_ros.apps.analyze import analyze, write_results_bag
+    from tva_ros.bags import open_bag
+    a = analyze(fleet_bags[0], load_config('rubber'), results_bag=tmp_path / 'streamed')
+    second = write_results_bag(a, tmp_path / 'later')
+
+    def content(path):     # decoded: rclpy leaves CDR padding bytes unset, so bytes may differ
+        with open_bag(path) as bag, np.printoptions(threshold=np.inf):
+            return sorted((topic, t, repr(bag.deserialize(raw, mt))) for topic, t, mt, raw in bag.messages(list(bag.topics)))
+    got, want = content(second), content(tmp_path / 'streamed')
+    assert len(got) > 14 * 90
+    assert got == want

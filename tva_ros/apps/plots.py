@@ -215,8 +215,9 @@ def plot_order_amplitudes(results: 'Results', station: str | int,
     what = 'elastic angle' if elastic_deg is not None else 'order amplitude'
     ax.set_ylabel(f'{what} at {sname}, deg (zero-to-peak per order)')
     ax.set_title(f'Torsional vibration order amplitudes at {sname}'
-                 + (' (elastic angle: relative to the rigid-body rotation)' if elastic_deg is not None else '')
-                 + f'\n{config_title(cfg)}', fontsize=11)
+                 + ('\nelastic angle (relative to the rigid-body rotation): the checked quantity'
+                    if elastic_deg is not None else '')
+                 + f'\n{config_title(cfg)}', fontsize=10)
     ax.legend(loc='upper left', bbox_to_anchor=(1.01, 1.0), fontsize=9, frameon=True,
               title='orders / limits', title_fontsize=9)
     return _save(fig, path)
