@@ -375,3 +375,21 @@ def test_results_bag_streamed_equals_second_pass(fleet_bags, tmp_path):
     got, want = content(second), content(tmp_path / 'streamed')
     assert len(got) > 14 * 90
     assert got == want
+
+
+def test_results_buffer_equals_concat():
+    from tva_ros.core.pipeline import ResultsBuffer, _arrays, concat_results
+    cfg = load_config('viscous')
+    s = Solver(cfg)
+    parts = [s.solve(np.linspace(1000 + 100 * k, 1100 + 100 * k, n), np.stack([pressure(cfg)] * n))
+             for k, n in enumerate((5, 1, 7, 3))]
+    for capacity in (0, 6, 16, 100):                     # too small (grows by doubling), exact, ample
+        buf = ResultsBuffer(capacity)
+        for p in parts:
+            buf.add(p)
+        got, want = _arrays(buf.results()), _arrays(concat_results(parts))
+        assert len(got) == len(want) > 20
+        for g, w in zip(got, want):
+            assert g.shape == w.shape and np.array_equal(g, w)
+    with pytest.raises(ValueError, match='no results'):
+        ResultsBuffer(3).results()

@@ -22,7 +22,7 @@ from numpy.typing import NDArray
 
 from tva_ros.ros import topics as T
 from tva_ros.monitoring.alarms import AlarmReplay, AlarmTimeline, MonitorSettings
-from tva_ros.core.pipeline import Results, Solver, concat_results
+from tva_ros.core.pipeline import Results, ResultsBuffer, Solver, concat_results
 from tva_ros.bags import BagError, BagReader, BagWriter, open_bag
 from tva_ros.core.config import EngineConfig
 from tva_ros.core.limits import Level
@@ -175,7 +175,7 @@ def analyze(bag_path: Path, config: EngineConfig, remap: dict[str, str] | None =
     solver = Solver(config)
     inputs = CycleInputs()
     replay = AlarmReplay(solver, settings)
-    parts: list[Results] = []
+    parts: ResultsBuffer | None = None
     writer = ResultsBagWriter(results_bag, solver) if results_bag is not None else None
     bar = None
     if progress:
@@ -183,6 +183,8 @@ def analyze(bag_path: Path, config: EngineConfig, remap: dict[str, str] | None =
         bar = tqdm(desc='analyze', unit='cycle')
     try:
         with bag:
+            wanted = {k for k in bag.topics if (remap or {}).get(k, k) == T.PRESSURE.name}
+            parts = ResultsBuffer(sum(bag.message_counts.get(k, 0) for k in wanted))
             clock.lap('open')
             for b in stream_cycles(bag, solver, inputs, remap, keep_raw=writer is not None):
                 clock.lap('read')
@@ -200,7 +202,7 @@ def analyze(bag_path: Path, config: EngineConfig, remap: dict[str, str] | None =
                 if writer is not None:
                     writer.cycles(r, t_ns, levels, replay.changes)
                     clock.lap('results bag')
-                parts.append(r)
+                parts.add(r)
                 if bar is not None:
                     bar.update(len(b.time_ns))
             if bag.truncated:
@@ -213,10 +215,9 @@ def analyze(bag_path: Path, config: EngineConfig, remap: dict[str, str] | None =
         if bar is not None:
             bar.close()
         if writer is not None:
-            writer.close(ok=bool(parts))
+            writer.close(ok=parts is not None and parts.size > 0)
             clock.lap('results bag')
-    results = concat_results(parts) if len(parts) > 1 else parts[0]
-    clock.lap('solve')
+    results = parts.results()
     t_ns = np.asarray(inputs.time_ns, dtype=np.int64)
     time_s = (t_ns - t_ns[0]) * 1e-9
     return Analysis(config, solver, time_s, results, replay.timeline(), inputs, time.perf_counter() - t0,

@@ -376,3 +376,61 @@ def concat_results(parts: list[Results]) -> Results:
                    cat([p.cylinder_mean_Nm for p in parts]), sections, join('damper_power_W'),
                    join('permissible_power_W'), join('shear_stress_Pa'), join('deformation_pct'),
                    cat([p.overall_deg for p in parts]), checks)
+
+
+def _map_arrays(r: Results, f) -> Results:
+    """A Results whose every per-cycle array is f(array) (same structure)."""
+    return Results(r.config, f(r.speed_rpm), f(r.theta), f(r.cylinder_mean_Nm),
+                   {k: SectionLoad(f(v.phasors_Nm), f(v.mean_Nm), f(v.peak_Nm), f(v.vibratory_peak_Nm))
+                    for k, v in r.sections.items()},
+                   {k: f(v) for k, v in r.damper_power_W.items()},
+                   {k: f(v) for k, v in r.permissible_power_W.items()},
+                   {k: f(v) for k, v in r.shear_stress_Pa.items()},
+                   {k: f(v) for k, v in r.deformation_pct.items()}, f(r.overall_deg),
+                   [Check(c.name, c.unit, f(c.value), f(c.warn), f(c.error)) for c in r.checks])
+
+
+def _arrays(r: Results) -> list[NDArray]:
+    """Every per-cycle array of a Results, in ``_map_arrays`` order."""
+    out: list[NDArray] = []
+    _map_arrays(r, lambda a: out.append(a) or a)
+    return out
+
+
+class ResultsBuffer:
+    """The results of a run, batch after batch, in arrays allocated for ``capacity`` cycles.
+
+    ``concat_results`` of all batches holds every batch and the joined copy at once (twice the
+    run's results at the peak); this copies each batch into place as it comes (grown by
+    doubling if the capacity was short), and ``results()`` returns views of the filled part.
+    """
+
+    def __init__(self, capacity: int):
+        self.capacity = max(int(capacity), 1)
+        self.size = 0
+        self._buf: Results | None = None
+
+    def add(self, r: Results) -> None:
+        n = r.speed_rpm.shape[0]
+        if self._buf is None:
+            cap = max(self.capacity, n)
+            self._buf = _map_arrays(r, lambda a: np.empty((cap,) + np.shape(a)[1:], dtype=np.asarray(a).dtype))
+            self.capacity = cap
+        elif self.size + n > self.capacity:
+            cap = max(2 * self.capacity, self.size + n)
+            old, size = self._buf, self.size
+
+            def grow(a: NDArray) -> NDArray:
+                b = np.empty((cap,) + a.shape[1:], dtype=a.dtype)
+                b[:size] = a[:size]
+                return b
+            self._buf = _map_arrays(old, grow)
+            self.capacity = cap
+        for dst, src in zip(_arrays(self._buf), _arrays(r)):
+            dst[self.size:self.size + n] = src
+        self.size += n
+
+    def results(self) -> Results:
+        if self._buf is None:
+            raise ValueError('no results added')
+        return _map_arrays(self._buf, lambda a: a[:self.size])
