@@ -26,6 +26,9 @@ from tva_ros.core.limits import Level
 from tva_ros.monitoring.pairing import (DEFAULT_SPEED_MARGIN, DEFAULT_SPEED_TIMEOUT_S, InputPairing, Rejection,
                                         Rejections)
 from tva_ros.ros.messages import pressure_decoder
+from tva_ros.condition.misfire import EVENT_COLUMNS
+from tva_ros.condition.pipeline import (ConditionCycles, ConditionMonitor, ConditionSettings, slice_results,
+                                        concat_conditions, solve_run)
 
 BATCH = 256                      # cycles per batched solve
 
@@ -91,6 +94,8 @@ class Analysis:
     timeline: AlarmTimeline     # the monitor's levels and alarms over the run (its own code)
     inputs: CycleInputs
     elapsed_s: float
+    condition: ConditionCycles | None = None    # per-cycle condition outputs (misfire, temperature, fatigue)
+    monitor: ConditionMonitor | None = None     # the condition pipeline's state at the end of the run
 
     @property
     def levels(self) -> NDArray:
@@ -131,7 +136,8 @@ def _take(r: Results, idx: NDArray) -> Results:
 
 
 def analyze(bag_path: Path, config: EngineConfig, remap: dict[str, str] | None = None,
-            progress: bool = False, settings: MonitorSettings = MonitorSettings()) -> Analysis:
+            progress: bool = False, settings: MonitorSettings = MonitorSettings(),
+            condition: ConditionSettings = ConditionSettings()) -> Analysis:
     """Read, pair and solve every cycle of a bag, and run the monitor's alarm logic over it."""
     t0 = time.perf_counter()
     with warnings.catch_warnings(record=True) as caught:
@@ -146,12 +152,37 @@ def analyze(bag_path: Path, config: EngineConfig, remap: dict[str, str] | None =
     if not inputs.time_ns:
         why = inputs.problems + list(inputs.rejections.first.values())
         raise BagError(f'{bag_path}: no usable cycle: ' + ('; '.join(why) or 'no pressure messages'))
-    results, kept = solve_cycles(solver, inputs, progress)
-    t_ns = np.asarray(inputs.time_ns)[kept]
-    time_s = (t_ns - t_ns[0]) * 1e-9
-    timeline = replay_alarms(solver, time_s, results.speed_rpm, results.checks,
-                             [inputs.pressure_bar[k] for k in kept], settings)
-    return Analysis(config, solver, time_s, results, timeline, inputs, time.perf_counter() - t0)
+    monitor = ConditionMonitor(config, condition)
+    if monitor.feedback is None:
+        results, kept = solve_cycles(solver, inputs, progress)
+        t_ns = np.asarray(inputs.time_ns)[kept]
+        time_s = (t_ns - t_ns[0]) * 1e-9
+        pressures = [inputs.pressure_bar[k] for k in kept]
+        cond = feed_conditions(monitor, time_s, results, pressures)
+    else:        # each cycle solved with the film at its modelled temperature, as the live node
+        t_ns = np.asarray(inputs.time_ns)
+        time_s = (t_ns - t_ns[0]) * 1e-9
+        pressures = inputs.pressure_bar
+        results, parts = solve_run(monitor, solver, time_s, np.asarray(inputs.speed_rpm), pressures, BATCH)
+        cond = concat_conditions(parts)
+    results.checks.extend(cond.checks)         # the damper temperature checks, as on /tva/checks live
+    timeline = replay_alarms(solver, time_s, results.speed_rpm, results.checks, pressures, settings,
+                             (cond.misfire_rate_per_1000, cond.imbalanced, cond.imbalance_loss), cond.model_film_C)
+    return Analysis(config, solver, time_s, results, timeline, inputs, time.perf_counter() - t0, cond, monitor)
+
+
+def feed_conditions(monitor: ConditionMonitor, time_s: NDArray, results: Results,
+                    pressures: list[NDArray]) -> ConditionCycles:
+    """Feed solved cycles to the condition pipeline in batches of one grid size, in cycle order."""
+    parts, i = [], 0
+    while i < len(time_s):
+        j = i + 1
+        while j < len(time_s) and j - i < BATCH and pressures[j].shape == pressures[i].shape:
+            j += 1
+        parts.append(monitor.update(time_s[i:j], results.speed_rpm[i:j], np.stack(pressures[i:j]),
+                                    slice_results(results, i, j)))
+        i = j
+    return concat_conditions(parts)
 
 
 # ------------------------------------------------------------------------- outputs
@@ -168,9 +199,13 @@ def write_results_bag(a: Analysis, out_dir: Path) -> Path:
         import shutil
         shutil.rmtree(path)
     msgs = ResultMessages(a.solver)
+    cond_msgs = None
+    if a.condition is not None:
+        from tva_ros.ros.condition_messages import ConditionMessages
+        cond_msgs = ConditionMessages(a.monitor)
     t0_ns = a.inputs.time_ns[0] if a.inputs.time_ns else 0
     with BagWriter(path) as w:
-        for t in T.INPUTS + T.SOLVER_OUTPUTS + (T.DIAGNOSTICS, T.ALARM):
+        for t in T.INPUTS + T.SOLVER_OUTPUTS + (T.DIAGNOSTICS, T.ALARM):   # SOLVER_OUTPUTS: with the condition topics
             w.add_topic(t.name, t.type, t.qos)
         for topic, t_ns, raw in a.inputs.raw:
             w.write(topic, t_ns, raw)
@@ -185,6 +220,9 @@ def write_results_bag(a: Analysis, out_dir: Path) -> Path:
             stamp = Time(sec=int(t_ns // 1_000_000_000), nanosec=int(t_ns % 1_000_000_000))
             for topic, msg in cycle_messages(msgs, r, 0.0, stamp):
                 w.write(topic, int(t_ns), cdr_bytes((msg)))
+            if cond_msgs is not None:
+                for topic, msg in cond_msgs.cycle_messages(a.condition, i, a.results):
+                    w.write(topic, int(t_ns), cdr_bytes(msg))
             levels = a.levels[:, i]
             if t_ns >= next_diag or (i and np.any(levels != a.levels[:, i - 1])):
                 arr = DiagnosticArray()
@@ -215,7 +253,50 @@ def write_tables(a: Analysis, out_dir: Path) -> list[Path]:
         w.writerow(['time_s', 'speed_rpm'] + [f'order_{k:g}_deg[{a.config.measurement_station}]' for k in r.orders])
         for i in range(len(a.time_s)):
             w.writerow([f'{a.time_s[i]:.6f}', f'{r.speed_rpm[i]:.2f}'] + [f'{v:.6g}' for v in amp[i]])
-    return [out_dir / 'cycles.csv', out_dir / 'amplitudes.csv']
+    paths = [out_dir / 'cycles.csv', out_dir / 'amplitudes.csv']
+    if a.condition is not None:
+        paths.append(write_events(a, out_dir / 'events.csv'))
+    return paths
+
+
+def write_events(a: Analysis, path: Path) -> Path:
+    """events.csv: one row per condition event (misfire, imbalance on / off), in cycle order."""
+    with open(path, 'w', newline='') as f:
+        w = csv.writer(f)
+        w.writerow(EVENT_COLUMNS)
+        for e in a.condition.events:
+            w.writerow([f'{e.time_s:.6f}', f'{e.speed_rpm:.2f}', e.kind, e.subject, f'{e.value:.6g}', e.unit,
+                        e.message])
+    return path
+
+
+def condition_summary(a: Analysis) -> list[str]:
+    """The summary's condition lines: misfires per cylinder, damper temperatures, fatigue."""
+    if a.condition is None:
+        return []
+    c, m = a.condition, a.monitor
+    d = m.misfire
+    lines = ['', 'condition monitoring']
+    counts = ', '.join(f'cylinder {q + 1} {int(n)}' for q, n in enumerate(d.misfires) if n)
+    lines.append(f'misfire events: {int(d.misfires.sum())} in {d.cycles} cycles ({d.evaluated_cycles} evaluated)'
+                 + (f': {counts}' if counts else ''))
+    kinds = {}
+    for e in c.events:
+        kinds[e.kind] = kinds.get(e.kind, 0) + 1
+    if kinds.get('imbalance'):
+        lines.append(f'imbalance events: {kinds["imbalance"]}')
+    for name, film in c.film_C.items():
+        p = m.temperature.models[name].params
+        lines.append(f'damper temperature [{name}]: {film[0]:.1f} -> {film[-1]:.1f} C, max {film.max():.1f} C '
+                     f'(limit {p.max_temperature_C:.0f} C)')
+    rep = m.fatigue_report()
+    if rep is not None:
+        lines.append(f'{"fatigue section":34s} {"damage":>10s} {"cycles":>8s} {"max tau_eq MPa":>15s} {"safety":>7s}')
+        for s in rep.sections.values():
+            lines.append(f'{s.section:34s} {s.damage:10.3g} {s.cycles:8.0f} {s.max_equivalent_MPa:15.4g} '
+                         f'{s.safety_factor:7.2f}')
+        lines.append(rep.describe())
+    return lines
 
 
 def write_plots(a: Analysis, out_dir: Path) -> list[Path]:
@@ -251,6 +332,7 @@ def summary_text(a: Analysis, bag_path: Path) -> str:
         verdict = 'FAIL' if row['level'] == 'ERROR' else 'pass'
         lines.append(f'{row["name"]:34s} {row["value"]:10.4g} {row["unit"]:4s} {row["speed_rpm"]:8.0f} '
                      f'{row["limit"]:9.4g} {100 * row["utilisation"]:5.0f}%  {verdict}')
+    lines += condition_summary(a)
     first_error = np.flatnonzero(a.levels.max(axis=0) == int(Level.ERROR))
     if first_error.size:
         i = first_error[0]

@@ -197,7 +197,8 @@ class MisfireDetector:
         self.evaluated_cycles = 0
         self.misfires = np.zeros(n, dtype=int)            # misfire events per cylinder, whole run
         self.imbalanced = np.zeros(n, dtype=bool)
-        self.last: CylinderImep | None = None
+        self.last: CylinderImep | None = None               # the last update's cycles
+        self.last_rate = self.last_loss = self.last_imbalanced = None     # (S, n_cyl) of the last update
         self._window = np.zeros((s.window_cycles, n), dtype=np.int32)      # ring buffer of misfires
         self._window_count = np.zeros(n, dtype=np.int64)                   # its column sums
         self._rel = np.zeros((s.imbalance_cycles, n))                      # last relative IMEPs
@@ -273,6 +274,7 @@ class MisfireDetector:
                          self.imbalanced[None, :])
         prev = np.concatenate([self.imbalanced[None, :], state[:-1]])
         events = self._events(t, n, cmp, rate, loss, state, prev)
+        self.last_rate, self.last_loss, self.last_imbalanced = rate, loss, state.astype(bool)   # per cycle
         # carry the state over
         last = np.arange(max(size - w, 0), size)
         self._window[(self.cycles + last) % w] = mis[last]

@@ -7,12 +7,17 @@
   load) over the speed range and returns the speed ranges in which a check would reach ERROR
   (barred) or WARN, each with its worst predicted load.
 - ``approach_warning`` warns while the engine moves towards a barred range, before it enters.
-- ``AlarmState``: the levels of all checks and the approach warning -> the one current
-  ``Alarm`` (level, kind, subject, text), as the monitor node publishes it, ``tva analyze``
-  writes it and the console prints it: consumers read ``kind`` and ``subject``, never the prose.
+- ``AlarmState``: the levels of all checks, the approach warning and the condition alarms
+  (misfire, imbalance, damper health, model mismatch) -> the one current ``Alarm`` (level,
+  kind, subject, text), as the monitor node publishes it, ``tva analyze`` writes it and the
+  console prints it: consumers read ``kind`` and ``subject``, never the prose.
+- ``misfire_alarm``: the misfire / imbalance alarm of one cycle's per-cylinder state (rate per
+  1000 cycles, imbalance flags), from ``/tva/cylinder_imep`` live and from the condition
+  pipeline offline.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -60,10 +65,16 @@ class SpeedRange:
     unit: str
     limit: float
     worst_speed_rpm: float
+    advice: str = ''         # what makes the range safe (the safe operating envelope), if known
 
     def describe(self) -> str:
         return (f'{self.low_rpm:.0f}-{self.high_rpm:.0f} r/min: {self.check} up to {self.worst_value:.4g} '
                 f'{self.unit} at {self.worst_speed_rpm:.0f} r/min (limit {self.limit:.4g} {self.unit})')
+
+    def with_advice(self, advice: str) -> 'SpeedRange':
+        """The range with the envelope's advice ('2000-2100 r/min passes at <= 45 % load')."""
+        from dataclasses import replace
+        return replace(self, advice=advice)
 
     def contains(self, speed_rpm: float) -> bool:
         return self.low_rpm <= speed_rpm <= self.high_rpm
@@ -112,6 +123,41 @@ def approach_warning(ranges: list[SpeedRange], speed_rpm: float, rate_rpm_per_s:
     return best
 
 
+ADVICE_GRID_STEP = 0.1      # load grid of the advice's envelope (fraction of the current load)
+ADVICE_TOLERANCE = 0.01     # its bisection tolerance: the advice is good to about 1 % of the load
+
+
+def advise(solver: Solver, pressure_bar: NDArray, ranges: list[SpeedRange], speed_rpm: float,
+           approach: SpeedRange | None, step_rpm: float, envelopes: bool = False,
+           previous: list[SpeedRange] = ()):
+    """The barred ranges with the envelope's advice for the two that an alarm shows: the one
+    approached and the one the engine is in (``condition.envelope.envelope_from_pressure`` over
+    the range's speeds only, at the prediction step: the current pressure scaled).
+
+    A range of ``previous`` (the last prediction's) with the same bounds and level keeps its
+    advice (an envelope costs about 1 ms per speed: it is recomputed when the range moves, which
+    a change of load does). Returns (ranges, approach), and with ``envelopes`` also the
+    ``Envelope`` of each range advised anew.
+    """
+    known = {(r.low_rpm, r.high_rpm, r.level): r.advice for r in previous if r.advice}
+    from tva_ros.condition.envelope import envelope_from_pressure
+    out, envs = [], []
+    for r in ranges:
+        if (r == approach or r.contains(speed_rpm)) and (r.low_rpm, r.high_rpm, r.level) in known:
+            r = r.with_advice(known[(r.low_rpm, r.high_rpm, r.level)])
+        elif r == approach or r.contains(speed_rpm):
+            speeds = np.arange(r.low_rpm, r.high_rpm + 1e-9, step_rpm)
+            env = envelope_from_pressure(solver, pressure_bar, speeds, grid_step=ADVICE_GRID_STEP,
+                                         tolerance=ADVICE_TOLERANCE, level=r.level)
+            r = r.with_advice(env.advice(r.low_rpm, r.high_rpm))
+            envs.append(env)
+        if r.advice:
+            if approach is not None and (approach.low_rpm, approach.high_rpm) == (r.low_rpm, r.high_rpm):
+                approach = r
+        out.append(r)
+    return (out, approach, envs) if envelopes else (out, approach)
+
+
 # ------------------------------------------------------------------------- the alarm
 
 @dataclass(frozen=True)
@@ -125,8 +171,49 @@ class MonitorSettings:
     approach_margin_rpm: float = 100.0
 
 
-#: Alarm kinds: what an alarm is about (``Alarm.kind``).
-KINDS = ('ok', 'warn', 'approach', 'overload', 'stale')
+#: Alarm kinds: what an alarm is about (``Alarm.kind``), in the order of precedence (first wins):
+#: stale (no results), overload (a check at ERROR), temperature (the damper temperature check at
+#: ERROR, or at WARN below), damper_health (ERROR: overhaul), misfire, approach (heading into a
+#: barred range), warn (a check at WARN), imbalance, damper_health (WARN: service),
+#: model_mismatch, ok. ``damper_health`` and ``model_mismatch`` are set by the measured channel
+#: (issue 11), through ``AlarmState.set_condition``.
+KINDS = ('ok', 'warn', 'approach', 'overload', 'stale', 'misfire', 'imbalance', 'temperature', 'damper_health',
+         'model_mismatch')
+CONDITION_KINDS = ('misfire', 'imbalance', 'damper_health', 'model_mismatch')
+#: checks whose alarm has a kind of its own (check name prefix -> kind)
+CHECK_KINDS = {'damper_temperature[': 'temperature'}
+
+
+def check_kind(name: str, default: str) -> str:
+    """The alarm kind of a check at WARN or ERROR ('temperature' for damper_temperature[..])."""
+    for prefix, kind in CHECK_KINDS.items():
+        if name.startswith(prefix):
+            return kind
+    return default
+
+
+def misfire_alarm(rate_per_1000: NDArray, imbalanced: NDArray, imbalance_loss: NDArray) -> tuple['Alarm | None', 'Alarm | None']:
+    """(misfire alarm, imbalance alarm) of one cycle's per-cylinder state (arrays (n_cyl,)).
+
+    Misfire: WARN while any cylinder has misfired within the detector's window (rate > 0),
+    subject the cylinder with the highest rate; imbalance: WARN while a cylinder is flagged,
+    subject the one with the largest loss.
+    """
+    rate = np.asarray(rate_per_1000, dtype=float)
+    flags = np.asarray(imbalanced, dtype=bool)
+    loss = np.asarray(imbalance_loss, dtype=float)
+    mis = imb = None
+    if (rate > 0).any():
+        q = int(np.argmax(rate))
+        more = [f'{i + 1}' for i in np.flatnonzero(rate > 0) if i != q]
+        tail = f'; also cylinder {", ".join(more)}' if more else ''
+        mis = Alarm(Level.WARN, 'misfire', f'cylinder {q + 1}',
+                    f'misfire: cylinder {q + 1} misfires ({rate[q]:.0f} per 1000 cycles{tail})')
+    if flags.any():
+        q = int(np.nanargmax(np.where(flags, np.nan_to_num(loss, nan=0.0), -np.inf)))
+        imb = Alarm(Level.WARN, 'imbalance', f'cylinder {q + 1}',
+                    f'imbalance: cylinder {q + 1} IMEP {100 * loss[q]:.0f} % below the other cylinders')
+    return mis, imb
 
 
 @dataclass(frozen=True)
@@ -153,13 +240,30 @@ class AlarmState:
 
     ``update`` takes one cycle's checks (name, value, warn, error); ``approach`` is set by the
     prediction; ``alarm`` composes the current ``Alarm``. The worst check wins (by level, then by
-    utilisation); ERROR beats an approach warning, which beats a WARN check.
+    utilisation); the precedence of the kinds is that of ``KINDS``' comment: an ERROR check first,
+    then damper health at ERROR, a misfire, an approach warning, a WARN check, then the other
+    condition alarms. ``condition`` holds the current condition alarms by kind
+    (``set_condition``); ``barred`` the latest predicted ranges (with the envelope's advice,
+    appended to an overload inside a barred range).
     """
     debounce: int = 3
     hysteresis: float = 0.05
     states: dict[str, LimitState] = field(default_factory=dict)
     latest: dict[str, tuple[float, float, float]] = field(default_factory=dict)   # value, warn, error
     approach: SpeedRange | None = None
+    condition: dict[str, Alarm] = field(default_factory=dict)
+    barred: list[SpeedRange] = field(default_factory=list)
+
+    def set_condition(self, kind: str, alarm: Alarm | None) -> bool:
+        """Set (or clear, None) the condition alarm of ``kind``; True if its key changed."""
+        if kind not in CONDITION_KINDS:
+            raise ValueError(f'condition alarm kind must be one of {CONDITION_KINDS}, got {kind!r}')
+        before = self.condition.get(kind)
+        if alarm is None:
+            self.condition.pop(kind, None)
+        else:
+            self.condition[kind] = alarm
+        return (before.key if before else None) != (alarm.key if alarm else None)
 
     def update(self, names: list[str], values: NDArray) -> bool:
         """One cycle's checks, ``values`` (checks, 3) = value, warn, error; True if a level changed."""
@@ -184,15 +288,30 @@ class AlarmState:
                     default=None)
         level = self.states[worst].level if worst else Level.OK
         at = f'at {speed_rpm:.0f} r/min'
+        cond = self.condition
         if level == Level.ERROR:
             v, _, e = self.latest[worst]
-            return Alarm(level, 'overload', worst, f'overload: {worst} {self._beyond(worst, v, e, "limit")} {at}')
+            kind = check_kind(worst, 'overload')
+            inside = next((r for r in self.barred if r.contains(speed_rpm) and r.advice), None)
+            advice = f'; {inside.advice}' if inside is not None else ''
+            return Alarm(level, kind, worst, f'{kind}: {worst} {self._beyond(worst, v, e, "limit")} {at}{advice}')
+        health = cond.get('damper_health')
+        if health is not None and health.level == Level.ERROR:
+            return health
+        if 'misfire' in cond:
+            return cond['misfire']
         if self.approach is not None:
+            advice = f': {self.approach.advice}' if self.approach.advice else ''
             return Alarm(Level.WARN, 'approach', range_subject(self.approach),
-                         f'approaching barred speed range {self.approach.describe()}')
+                         f'approaching barred speed range {self.approach.describe()}{advice}')
         if level == Level.WARN:
             v, w, _ = self.latest[worst]
-            return Alarm(level, 'warn', worst, f'{worst} {self._beyond(worst, v, w, "warning level")} {at}')
+            kind = check_kind(worst, 'warn')
+            prefix = 'temperature: ' if kind == 'temperature' else ''
+            return Alarm(level, kind, worst, f'{prefix}{worst} {self._beyond(worst, v, w, "warning level")} {at}')
+        for kind in ('imbalance', 'damper_health', 'model_mismatch'):
+            if kind in cond:
+                return cond[kind]
         return Alarm(Level.OK, 'ok', '', 'all checks within limits')
 
     def _beyond(self, name: str, value: float, threshold: float, what: str) -> str:
@@ -203,6 +322,21 @@ class AlarmState:
         st = self.states[name]
         return (f'{value:.4g}, back below {what} {threshold:.4g}: held until below '
                 f'{threshold * (1.0 - st.hysteresis):.4g} for {st.debounce} cycles')
+
+
+_PREDICTORS: dict[tuple[int, float], Solver] = {}
+
+
+def prediction_solver(solver: Solver, film_C: float) -> Solver:
+    """``solver``'s configuration with the viscous film at ``film_C`` (cached): the prediction
+    uses the damper temperature the solver runs with."""
+    key = (id(solver.config), float(film_C))
+    s = _PREDICTORS.get(key)
+    if s is None:
+        if len(_PREDICTORS) > 64:
+            _PREDICTORS.clear()
+        s = _PREDICTORS[key] = Solver(solver.config.with_film_temperature(film_C))
+    return s
 
 
 @dataclass
@@ -220,13 +354,17 @@ class AlarmTimeline:
 
 
 def replay_alarms(solver: Solver, time_s: NDArray, speed_rpm: NDArray, checks: list, pressure_bar=None,
-                  settings: MonitorSettings = MonitorSettings()) -> AlarmTimeline:
+                  settings: MonitorSettings = MonitorSettings(), misfire_state: tuple | None = None,
+                  model_film_C: NDArray | None = None) -> AlarmTimeline:
     """Run the monitor's alarm logic over solved cycles in engine time, as the node does live.
 
     ``checks``: the ``Check`` list of the solved cycles (arrays over cycles). ``pressure_bar``
     (cycles, cylinders, N) enables the barred-range prediction, once every
     ``prediction_period_s`` of engine time from that cycle's pressure (as the node does from the
-    latest pressure); the speed rate is the same ``SpeedTrend`` fit.
+    latest pressure); the speed rate is the same ``SpeedTrend`` fit. ``misfire_state``: (rate per
+    1000, imbalanced, imbalance loss), each (cycles, cylinders), from the condition pipeline: the
+    misfire and imbalance alarms. ``model_film_C`` (cycles,): the film temperature each cycle was
+    solved with (NaN: the configured one), which the prediction then uses too.
     """
     from tva_ros.monitoring.speed_trend import SpeedTrend
     names = [c.name for c in checks]
@@ -244,10 +382,19 @@ def replay_alarms(solver: Solver, time_s: NDArray, speed_rpm: NDArray, checks: l
         trend.add(float(t), float(n))
         state.update(names, values[i])
         levels[:, i] = [state.states[name].level for name in names]
+        if misfire_state is not None:
+            mis, imb = misfire_alarm(misfire_state[0][i], misfire_state[1][i], misfire_state[2][i])
+            state.set_condition('misfire', mis)
+            state.set_condition('imbalance', imb)
         if pressure_bar is not None and t >= next_prediction:
-            barred = predict_barred_ranges(solver, pressure_bar[i], grid)
-            state.approach = approach_warning(barred, float(n), trend.rate_rpm_per_s(), settings.lookahead_s,
-                                              settings.approach_margin_rpm)
+            film = math.nan if model_film_C is None else float(model_film_C[i])
+            predictor = solver if math.isnan(film) else prediction_solver(solver, film)
+            barred = predict_barred_ranges(predictor, pressure_bar[i], grid)
+            approach = approach_warning(barred, float(n), trend.rate_rpm_per_s(), settings.lookahead_s,
+                                        settings.approach_margin_rpm)
+            barred, state.approach = advise(predictor, pressure_bar[i], barred, float(n), approach,
+                                            settings.prediction_step_rpm, previous=state.barred)
+            state.barred = barred
             next_prediction = t + settings.prediction_period_s
         alarm = state.alarm(float(n))
         key = alarm.key + (tuple((r.low_rpm, r.high_rpm) for r in barred),)

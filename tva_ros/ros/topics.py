@@ -60,14 +60,34 @@ SCALAR_DAMPER = Topic('/tva/damper_power_W', 'std_msgs/msg/Float64', 'reliable',
 SCALAR_PULLEY = Topic('/tva/pulley_amplitude_deg', 'std_msgs/msg/Float64', 'reliable', 'deg',
                       'largest order amplitude at the measurement station (pulley)')
 
+# condition monitoring outputs of the solver (tva_ros.condition.pipeline), one set per cycle
+CYLINDER_IMEP = Topic('/tva/cylinder_imep', 'std_msgs/msg/Float64MultiArray', 'reliable',
+                      'bar, bar, -, 0/1, per 1000 cycles, -, 0/1',
+                      'dim[0] "cylinder:1,...,<n>" x dim[1] "quantity:net_imep_bar,gross_imep_bar,relative,misfire,'
+                      'misfire_rate_per_1000,imbalance_loss,imbalanced": relative = gross IMEP / median of the other '
+                      'cylinders; the rate over the last 1000 cycles; imbalance_loss NaN until enough cycles')
+DAMPER_TEMPERATURE = Topic('/tva/damper_temperature', 'std_msgs/msg/Float64MultiArray', 'reliable', 'C, C, W, C, C',
+                           'dim[0] "element:<damper elements with a thermal block>" x dim[1] "quantity:film_C,body_C,'
+                           'power_W,max_C,model_C": lumped model over engine time; model_C = film temperature the '
+                           'cycle was solved with (NaN: the configured one)')
+FATIGUE = Topic('/tva/fatigue', 'std_msgs/msg/Float64MultiArray', 'reliable', '-, -, MPa, -',
+                'dim[0] "section:<sections with fatigue data>" x dim[1] "quantity:damage,cycles,max_equivalent_MPa,'
+                'safety_factor": cumulative Miner damage since the solver started; every 20 cycles')
+
 # monitor outputs
 DIAGNOSTICS = Topic('/diagnostics', 'diagnostic_msgs/msg/DiagnosticArray', 'reliable', '-',
                     'one status per check, "tva_monitor: <check>", values as KeyValue strings; about 1 Hz and on change')
 ALARM = Topic('/tva/alarm', 'diagnostic_msgs/msg/DiagnosticStatus', 'latched', '-',
               'current alarm: level (OK, WARN, ERROR, STALE) and message; values: kind '
-              '(ok|warn|approach|overload|stale), subject (the check, e.g. damper_power[ring1], or '
-              'barred_range[<low>-<high>], or solver), speed_rpm, speed_rate_rpm_per_s, barred_ranges (count), '
+              '(ok|warn|approach|overload|stale|misfire|imbalance|temperature|damper_health|model_mismatch, '
+              'precedence: stale, overload/temperature ERROR, damper_health ERROR, misfire, approach, warn/'
+              'temperature WARN, imbalance, damper_health, model_mismatch), subject (the check, e.g. '
+              'damper_power[ring1], or barred_range[<low>-<high>], cylinder <N>, or solver), speed_rpm, speed_rate_rpm_per_s, barred_ranges (count), '
               'barred_range[i] (the barred speed ranges predicted at the current load)')
+ENVELOPE = Topic('/tva/envelope', 'std_msgs/msg/Float64MultiArray', 'reliable', 'r/min, -',
+                 'dim[0] "speed" (S) x dim[1] "quantity:speed_rpm,safe_load": highest scale of the current '
+                 'pressure above crankcase (1 = the current load) at which every check passes, at the speeds of '
+                 'the barred ranges the alarm shows; with the prediction (empty: none advised)')
 
 # A publisher counts a subscriber as matched before that subscriber has matched the publisher:
 # what is sent in between is lost on best-effort topics. Whoever waits for its subscribers
@@ -77,7 +97,9 @@ DISCOVERY_SETTLE_S = 0.5
 INPUTS = (SPEED, PRESSURE)      # speed first: a recorder subscribes (and takes) in this order
 SOLVER_OUTPUTS = (AMPLITUDE, PHASE, OVERALL, SECTION_TORQUE, DAMPER, CHECKS, SUMMARY, MODES, CRITICAL,
                   SCALAR_SPEED, SCALAR_FRONT, SCALAR_REAR, SCALAR_DAMPER, SCALAR_PULLEY)
-MONITOR_OUTPUTS = (DIAGNOSTICS, ALARM)
+CONDITION_OUTPUTS = (CYLINDER_IMEP, DAMPER_TEMPERATURE, FATIGUE)
+SOLVER_OUTPUTS += CONDITION_OUTPUTS
+MONITOR_OUTPUTS = (DIAGNOSTICS, ALARM, ENVELOPE)
 ALL = INPUTS + SOLVER_OUTPUTS + MONITOR_OUTPUTS
 
 

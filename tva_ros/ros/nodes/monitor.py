@@ -29,8 +29,8 @@ from rclpy.serialization import deserialize_message
 from std_msgs.msg import Float64, Float64MultiArray
 
 from tva_ros.ros import topics as T
-from tva_ros.monitoring.alarms import (Alarm, AlarmState, MonitorSettings, SpeedRange, approach_warning,
-                                      predict_barred_ranges)
+from tva_ros.monitoring.alarms import (Alarm, AlarmState, MonitorSettings, SpeedRange, advise, approach_warning,
+                                      misfire_alarm, predict_barred_ranges, prediction_solver)
 from tva_ros.monitoring.speed_trend import SpeedTrend
 from tva_ros.core.pipeline import InputError, Solver
 from tva_ros.core.config import ConfigError, load_config
@@ -39,6 +39,7 @@ from tva_ros.ros.diagnostics import key_values as _kv
 from tva_ros.core.limits import Level
 from tva_ros.ros.messages import decode_labelled, decode_pressure
 from tva_ros.ros.nodes._run import Param, declare_table, run_node
+from tva_ros.ros.condition_messages import envelope_message
 
 WATCHDOG_PERIOD_S = 0.1      # wall seconds between staleness checks (STALE at most this late)
 GRAPH_PERIOD_S = 0.5         # wall seconds between looks at the /tva/checks publishers
@@ -101,6 +102,14 @@ class MonitorNode(Node):
                                  T.qos_profile(T.SCALAR_SPEED.qos, depth=200))
         self.create_subscription(Float64MultiArray, T.CHECKS.name, self._on_checks, T.qos_profile(T.CHECKS.qos, depth=200))
         self.create_subscription(Float64, T.SPEED.name, self._on_speed, T.qos_profile(T.SPEED.qos))
+        # condition monitoring: the misfire / imbalance alarm, and the film temperature the solver
+        # runs with (the prediction uses it too)
+        self.model_film_C = math.nan
+        self.pub_envelope = self.create_publisher(Float64MultiArray, T.ENVELOPE.name, T.qos_profile(T.ENVELOPE.qos))
+        self.create_subscription(Float64MultiArray, T.CYLINDER_IMEP.name, self._on_cylinder_imep,
+                                 T.qos_profile(T.CYLINDER_IMEP.qos, depth=200))
+        self.create_subscription(Float64MultiArray, T.DAMPER_TEMPERATURE.name, self._on_damper_temperature,
+                                 T.qos_profile(T.DAMPER_TEMPERATURE.qos))
         # raw: only the latest pressure is used, once per prediction; deserializing every cycle's
         # (cylinders x N) array would cost more than everything else the monitor does
         self.create_subscription(Float64MultiArray, T.PRESSURE.name, self._on_pressure, T.qos_profile(T.PRESSURE.qos),
@@ -145,6 +154,28 @@ class MonitorNode(Node):
 
     def _on_pressure(self, raw: bytes) -> None:
         self._pressure_msg = raw            # deserialized and decoded only when the prediction runs
+
+    def _on_cylinder_imep(self, msg: Float64MultiArray) -> None:
+        try:
+            axes, data = decode_labelled(msg)
+            q = axes[1][1]
+            rate, flags, loss = (data[:, q.index(k)] for k in ('misfire_rate_per_1000', 'imbalanced', 'imbalance_loss'))
+        except (ValueError, IndexError) as exc:
+            self.get_logger().warning(f'malformed {T.CYLINDER_IMEP.name}: {exc}', throttle_duration_sec=2.0)
+            return
+        mis, imb = misfire_alarm(rate, flags > 0.5, loss)
+        with self._lock:
+            changed = self.alarms.set_condition('misfire', mis) | self.alarms.set_condition('imbalance', imb)
+            if changed:
+                self.publish_alarm()
+
+    def _on_damper_temperature(self, msg: Float64MultiArray) -> None:
+        try:
+            axes, data = decode_labelled(msg)
+            if data.shape[0]:
+                self.model_film_C = float(data[0, axes[1][1].index('model_C')])
+        except (ValueError, IndexError) as exc:
+            self.get_logger().warning(f'malformed {T.DAMPER_TEMPERATURE.name}: {exc}', throttle_duration_sec=2.0)
 
     def _on_checks(self, msg: Float64MultiArray) -> None:
         with self._lock:
@@ -243,18 +274,27 @@ class MonitorNode(Node):
         try:
             pressure = decode_pressure(deserialize_message(raw, Float64MultiArray), self.config.engine.cylinders)
             self.solver.validate(np.array([1.0]), pressure[None])
-            barred = predict_barred_ranges(self.solver, pressure, self.speeds)
+            film = self.model_film_C        # the film temperature the solver runs with (film_feedback)
+            predictor = self.solver if math.isnan(film) else prediction_solver(self.solver, film)
+            barred = predict_barred_ranges(predictor, pressure, self.speeds)
         except InputError as exc:
             self.prediction_error = str(exc)
             return
+        speed = self.current_speed_rpm()
+        approach = None
+        if math.isfinite(speed):
+            approach = approach_warning(barred, speed, self.speed_rate(), self.get_parameter('lookahead_s').value,
+                                        self.get_parameter('approach_margin_rpm').value)
+        # the safe operating envelope of the ranges the alarm shows: what makes them pass
+        barred, approach, envelopes = advise(predictor, pressure, barred, speed, approach,
+                                             self.get_parameter('prediction_step_rpm').value, envelopes=True,
+                                             previous=self.barred)
+        if envelopes:
+            self.pub_envelope.publish(envelope_message(envelopes))
         with self._lock:
             self.barred, self.prediction_error = barred, ''
-            self.alarms.approach = None
-            speed = self.current_speed_rpm()
-            if math.isfinite(speed):
-                self.alarms.approach = approach_warning(self.barred, speed, self.speed_rate(),
-                                                 self.get_parameter('lookahead_s').value,
-                                                 self.get_parameter('approach_margin_rpm').value)
+            self.alarms.barred = barred
+            self.alarms.approach = approach
             self.publish_alarm()
 
     # ---------------------------------------------------------------- outputs

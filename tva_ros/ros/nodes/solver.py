@@ -24,6 +24,10 @@ from tva_ros.monitoring.pairing import (DEFAULT_SPEED_MARGIN, DEFAULT_SPEED_TIME
                                         Rejections)
 from tva_ros.ros.messages import ResultMessages, cycle_messages, pressure_decoder
 from tva_ros.ros.nodes._run import Param, declare_table, run_node
+from tva_ros.condition.misfire import MisfireSettings
+from tva_ros.condition.pipeline import ConditionInputError, ConditionMonitor, ConditionSettings
+from tva_ros.core.errors import TvaError
+from tva_ros.ros.condition_messages import ConditionMessages, condition_status
 
 QUEUE_DEPTH = 500          # reader queue of the inputs (cycles): a burst of 200 cycles is caught up
 LOG_PERIOD_S = 2.0         # each rejection reason is logged at most this often (all are counted)
@@ -36,6 +40,12 @@ PARAMETERS = (
     Param('speed_timeout_s', DEFAULT_SPEED_TIMEOUT_S, 'a speed older than this is not used: the cycle is rejected',
           range=(0.01, 60.0)),
     Param('stale_timeout_s', 1.5, 'no pressure for this long (wall time): input diagnostics STALE', range=(0.1, 60.0)),
+    Param('film_feedback', False, 'viscous film at its modelled temperature (tva_ros.condition.thermal): the '
+          'solver follows the damper temperature; excludes film_temperature_C', read_only=True),
+    Param('misfire_fraction', MisfireSettings.misfire_fraction, "a cylinder misfires below this fraction of the "
+          "others' median gross IMEP", range=(0.05, 0.95), read_only=True),
+    Param('imbalance_fraction', MisfireSettings.imbalance_fraction, 'imbalance: mean gross IMEP loss against '
+          'the others above this fraction (must be below 1 - misfire_fraction)', range=(0.01, 0.9), read_only=True),
     Param('speed_margin', DEFAULT_SPEED_MARGIN,
           'accepted speeds: 0 < n <= speed_max_rpm x (1 + margin) of the configuration', range=(0.0, 1.0),
           read_only=True),
@@ -55,6 +65,19 @@ class SolverNode(Node):
         if problem:
             raise SystemExit(f'tva_solver: {problem}')
         self._build(film)
+        try:
+            settings = ConditionSettings(
+                misfire=MisfireSettings(misfire_fraction=self.get_parameter('misfire_fraction').value,
+                                        imbalance_fraction=self.get_parameter('imbalance_fraction').value),
+                film_feedback=self.get_parameter('film_feedback').value)
+            if settings.film_feedback and not math.isnan(film):
+                raise ConditionInputError('film_feedback and film_temperature_C exclude each other: the film '
+                                          'temperature is either modelled or set')
+            self.condition = ConditionMonitor(self.base_config, settings)
+        except TvaError as exc:
+            raise SystemExit(f'tva_solver: {exc}') from None
+        self.condition_messages = ConditionMessages(self.condition)
+        self._condition_last = None
         self.add_on_set_parameters_callback(self._on_params)
         self.add_post_set_parameters_callback(self._post_params)
 
@@ -106,6 +129,8 @@ class SolverNode(Node):
         for p in params:
             if p.name == 'film_temperature_C':
                 problem = self._film_problem(p.value)
+                if not problem and self.condition.feedback is not None:
+                    problem = 'film_temperature_C: the film follows its modelled temperature (film_feedback)'
                 if problem:
                     return SetParametersResult(successful=False, reason=problem)
         return SetParametersResult(successful=True)
@@ -193,8 +218,18 @@ class SolverNode(Node):
         if isinstance(cycle, Rejection):
             self._reject(cycle)
             return
-        results = self.solver.solve(cycle.speed_rpm, cycle.pressure_bar, validated=True)
+        results = self.condition.solver(self.solver).solve(cycle.speed_rpm, cycle.pressure_bar, validated=True)
+        # the condition pipeline (misfire, damper temperature, fatigue) over engine time; its
+        # checks (damper temperature) join the core's on /tva/checks
+        t_s = self.get_clock().now().nanoseconds * 1e-9
+        last = self.condition.last_time_s
+        cond = self.condition.update(t_s if last is None else max(t_s, last), cycle.speed_rpm,
+                                     cycle.pressure_bar, results)
+        results.checks.extend(cond.checks)
+        self._condition_last = cond
         self.publish_results(results, (time.perf_counter() - t0) * 1e3)
+        for topic, msg in self.condition_messages.cycle_messages(cond, 0, results):
+            self.publishers_by_topic[topic].publish(msg)
         self.processed += 1
 
     # ---------------------------------------------------------------- outputs
@@ -230,7 +265,7 @@ class SolverNode(Node):
                          KeyValue(key='rejected_cycles', value=str(total_rejected))]
         status.values += [KeyValue(key=f'rejected[{k}]', value=str(v)) for k, v in sorted(self.rejected.items())]
         status.values += [KeyValue(key=f'lost[{k}]', value=str(v)) for k, v in sorted(self.lost.items())]
-        arr = DiagnosticArray(status=[status])
+        arr = DiagnosticArray(status=[status, condition_status(self.condition, self._condition_last)])
         arr.header.stamp = self.get_clock().now().to_msg()
         self.pub_diag.publish(arr)
         self.last_rejection = ''
