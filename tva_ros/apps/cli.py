@@ -93,7 +93,17 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     print(f'{cfg.engine.name}: {variant}, {args.pressure} pressure, load {args.load:g}')
     print(f'{len(speeds)} speeds {speeds[0]:.0f} .. {speeds[-1]:.0f} r/min solved in {solve_s * 1e3:.0f} ms\n')
     print(sweep_summary(results, solver))
-    print(f'\nwrote {out}/amplitudes.csv, loads.csv, modes.csv' + (f' and {len(pngs)} plots' if pngs else ''))
+    # the safe operating envelope of the same pressure model (tva_ros.condition.envelope)
+    from tva_ros.apps.sweep import envelope_summary, write_envelope
+    from tva_ros.condition.envelope import envelope_from_model
+    envelope = envelope_from_model(solver, pressure, speeds, max_load=max(args.load, 1.0), n_samples=args.samples)
+    write_envelope(envelope, out)
+    if not args.no_plots:
+        from tva_ros.apps.plots import plot_envelope
+        pngs.append(plot_envelope(envelope, cfg, out / 'envelope.png'))
+    print('\n' + envelope_summary(envelope))
+    print(f'\nwrote {out}/amplitudes.csv, loads.csv, modes.csv, envelope.csv'
+          + (f' and {len(pngs)} plots' if pngs else ''))
     return 0
 
 

@@ -545,3 +545,29 @@ def plot_sweep_set(results: 'Results', solver: 'Solver', out_dir: PathLike) -> l
     written.append(plot_campbell(solver.modes, crit, results.orders, (lo, hi),
                                  out / SWEEP_FILES['campbell'], config=cfg))
     return written
+
+
+def plot_envelope(envelope, config: 'EngineConfig | None' = None,
+                  path: PathLike = 'envelope.png') -> Path:
+    """The safe operating envelope (``tva_ros.condition.envelope.Envelope``): the highest load at
+    which every check passes against speed, the region above it shaded, coloured by the check
+    that limits it."""
+    speed = np.asarray(envelope.speed_rpm, dtype=float)
+    safe = 100.0 * np.asarray(envelope.safe_load, dtype=float)
+    top = 100.0 * envelope.max_load
+    fig, ax = plt.subplots(figsize=(10, 4.6), constrained_layout=True)
+    ax.fill_between(speed, 0.0, safe, color='#2ca02c', alpha=0.25, step='mid', label='every check passes')
+    ax.plot(speed, safe, color='tab:blue', lw=2, drawstyle='steps-mid', label='highest safe load')
+    limiting = np.array(envelope.limiting_check)
+    for k, name in enumerate(sorted({n for n in limiting if n})):
+        sel = limiting == name
+        ax.fill_between(speed, safe, top, where=sel, step='mid', alpha=0.35,
+                        color=PALETTE[(k + 2) % len(PALETTE)], label=f'fails: {name}')
+    ax.set_ylim(0, 1.05 * top)
+    ax.set_ylabel('load, % ' + ('of full-load torque' if envelope.basis == 'load' else 'of the current load'))
+    ax.set_xlabel('engine speed, r/min')
+    _speed_axis(ax, speed)
+    ax.legend(loc='lower left', fontsize=9)
+    title = 'Safe operating envelope: highest load at which every check passes'
+    ax.set_title(title + (f'\n{config_title(config)}' if config is not None else ''), fontsize=11)
+    return _save(fig, path)

@@ -72,3 +72,29 @@ def sweep_summary(results: Results, solver: Solver) -> str:
         lines.append(f'{r["name"]:34s} {r["value"]:10.4g} {r["unit"]:4s} {r["speed_rpm"]:8.0f} '
                      f'{r["limit"]:9.4g} {100 * r["utilisation"]:5.0f}%  {verdict}')
     return '\n'.join(lines)
+
+
+def write_envelope(envelope, out: Path) -> Path:
+    """envelope.csv: speed_rpm, safe_load (fraction of full load), limiting_check (fails above it)."""
+    path = out / 'envelope.csv'
+    with open(path, 'w', newline='') as f:
+        w = csv.writer(f)
+        w.writerow(['speed_rpm', 'safe_load', 'limiting_check'])
+        for n, s, c in zip(envelope.speed_rpm, envelope.safe_load, envelope.limiting_check):
+            w.writerow([f'{n:g}', f'{s:.4f}', c])
+    return path
+
+
+def envelope_summary(envelope) -> str:
+    """The speed ranges where the envelope is below full load, each with its advice."""
+    below = envelope.safe_load < envelope.max_load
+    lines = ['safe operating envelope (highest load at which every check passes):']
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], below.astype(int), [0]])))
+    if not edges.size:
+        lines.append(f'  every speed passes at {100 * envelope.max_load:.0f} % load')
+    for a, b in zip(edges[::2], edges[1::2]):
+        lo, hi = float(envelope.speed_rpm[a]), float(envelope.speed_rpm[b - 1])
+        i = a + int(np.argmin(envelope.safe_load[a:b]))
+        lines.append(f'  {envelope.advice(lo, hi)} (lowest at {envelope.speed_rpm[i]:.0f} r/min: '
+                     f'{envelope.limiting_check[i] or "-"})')
+    return '\n'.join(lines)
