@@ -203,9 +203,14 @@ def cmd_demo(args: argparse.Namespace) -> int:
     _discovery(False)
     params = _params_file(args.params, 'demo_params.yaml')
     record = _record_dir(args.record, Path(args.out))
-    specs = node_specs(params, record)
+    overrides = {}
+    if args.misfire:         # the source's misfire simulation: the cylinder's trace is the motored one
+        overrides['source'] = [f'misfire_cylinder:={args.misfire}', f'misfire_probability:={args.misfire_probability}']
+    specs = node_specs(params, record, overrides)
     log_path = (record.parent if record else Path(args.out)) / 'demo_nodes.log'
-    print(f'tva demo: run-up of the rubber-damper engine through its critical speeds ({params.name})')
+    print(f'tva demo: run-up of the rubber-damper engine through its critical speeds ({params.name})'
+          + (f', cylinder {args.misfire} misfiring in {100 * args.misfire_probability:g} % of its cycles'
+             if args.misfire else ''))
     print(f'node output in {log_path}; recording to {record}\n')
     with open(log_path, 'w') as node_log:
         code, log, sup = run_live(specs, show_line=True, node_output=node_log)
@@ -218,6 +223,9 @@ def cmd_demo(args: argparse.Namespace) -> int:
             print(f'{name}: t={ev.engine_s:.1f} s at {ev.speed_rpm:.0f} r/min: {ev.message}')
     for k, (v, n) in sorted(log.maxima.items()):
         print(f'max {k:28s} {v:10.4g} at {n:.0f} r/min')
+    misfire = log.first_kind('misfire')
+    print(log.misfire_text() + (f'; first misfire alarm t={misfire.engine_s:.1f} s: {misfire.message}'
+                                if misfire is not None else ''))
     for event in sup.events:
         if event.returncode != 0:
             print(f'node {event.name} exited with code {event.returncode}: see {log_path}')
@@ -302,6 +310,10 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument('--params', help='ROS parameter file (default: the shipped demo_params.yaml)')
     d.add_argument('--out', default='out', help='directory for the recording and the node log')
     d.add_argument('--record', help='recording directory (default: OUT/tva_<date>_<time>)')
+    d.add_argument('--misfire', type=int, default=0, metavar='CYLINDER',
+                   help='let this cylinder misfire (the source simulation; 0 = none)')
+    d.add_argument('--misfire-probability', type=float, default=0.05,
+                   help='with --misfire: probability of a misfire per cycle (default 0.05)')
     d.set_defaults(func=cmd_demo)
 
     r = sub.add_parser('replay', help='play a recorded bag into the live graph (with /clock)')

@@ -71,9 +71,21 @@ class RunLog:
     alarm_level: int = 3
     alarm_message: str = 'waiting for the monitor'
     top_orders: list[tuple[float, float]] = field(default_factory=list)
+    misfires: dict[int, int] = field(default_factory=dict)           # cylinder -> misfire cycles seen
+    misfire_rate: dict[int, float] = field(default_factory=dict)     # cylinder -> latest rate per 1000
 
     def first(self, level: int) -> AlarmEvent | None:
         return next((a for a in self.alarms if a.level == level), None)
+
+    def first_kind(self, kind: str) -> AlarmEvent | None:
+        return next((a for a in self.alarms if a.alarm.kind == kind), None)
+
+    def misfire_text(self) -> str:
+        """'misfires: cylinder 3 in 41 cycles (28 per 1000 cycles at the end)', or 'misfires: none'."""
+        if not self.misfires:
+            return 'misfires: none'
+        return 'misfires: ' + ', '.join(f'cylinder {q} in {n} cycles ({self.misfire_rate.get(q, 0.0):.0f} per 1000 '
+                                        f'cycles at the end)' for q, n in sorted(self.misfires.items()))
 
 
 class Observer:
@@ -100,6 +112,8 @@ class Observer:
         self.node.create_subscription(Float64MultiArray, T.AMPLITUDE.name, self._on_amplitude,
                                       T.qos_profile(T.AMPLITUDE.qos))
         self.node.create_subscription(DiagnosticStatus, T.ALARM.name, self._on_alarm, T.qos_profile(T.ALARM.qos))
+        self.node.create_subscription(Float64MultiArray, T.CYLINDER_IMEP.name, self._on_cylinder_imep,
+                                      T.qos_profile(T.CYLINDER_IMEP.qos))
         # counted by the source's wait_for_subscribers: created once the observer has discovered
         # the solver's and the monitor's publishers, so the run starts when it can see all of it
         self._counted = False
@@ -145,6 +159,16 @@ class Observer:
         amp = data[:, col]
         top = sorted(range(len(orders)), key=lambda i: -amp[i])[:3]
         self.log.top_orders = [(orders[i], float(amp[i])) for i in top]
+
+    def _on_cylinder_imep(self, msg) -> None:
+        axes, data = self._decode(msg)
+        q = axes[1][1]
+        mis, rate = data[:, q.index('misfire')], data[:, q.index('misfire_rate_per_1000')]
+        for i in range(data.shape[0]):
+            if mis[i] > 0.5:
+                self.log.misfires[i + 1] = self.log.misfires.get(i + 1, 0) + 1
+            if i + 1 in self.log.misfires:
+                self.log.misfire_rate[i + 1] = float(rate[i])
 
     def _on_alarm(self, msg) -> None:
         from tva_ros.ros.diagnostics import alarm_of

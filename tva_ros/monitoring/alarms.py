@@ -173,8 +173,8 @@ class MonitorSettings:
 
 #: Alarm kinds: what an alarm is about (``Alarm.kind``), in the order of precedence (first wins):
 #: stale (no results), overload (a check at ERROR), temperature (the damper temperature check at
-#: ERROR, or at WARN below), damper_health (ERROR: overhaul), misfire, approach (heading into a
-#: barred range), warn (a check at WARN), imbalance, damper_health (WARN: service),
+#: ERROR, or at WARN below), damper_health (ERROR: overhaul), approach (heading into a barred
+#: range: about to be an overload), misfire, warn (a check at WARN), imbalance, damper_health (WARN: service),
 #: model_mismatch, ok. ``damper_health`` and ``model_mismatch`` are set by the measured channel
 #: (issue 11), through ``AlarmState.set_condition``.
 KINDS = ('ok', 'warn', 'approach', 'overload', 'stale', 'misfire', 'imbalance', 'temperature', 'damper_health',
@@ -241,7 +241,7 @@ class AlarmState:
     ``update`` takes one cycle's checks (name, value, warn, error); ``approach`` is set by the
     prediction; ``alarm`` composes the current ``Alarm``. The worst check wins (by level, then by
     utilisation); the precedence of the kinds is that of ``KINDS``' comment: an ERROR check first,
-    then damper health at ERROR, a misfire, an approach warning, a WARN check, then the other
+    then damper health at ERROR, an approach warning, a misfire, a WARN check, then the other
     condition alarms. ``condition`` holds the current condition alarms by kind
     (``set_condition``); ``barred`` the latest predicted ranges (with the envelope's advice,
     appended to an overload inside a barred range).
@@ -298,12 +298,12 @@ class AlarmState:
         health = cond.get('damper_health')
         if health is not None and health.level == Level.ERROR:
             return health
-        if 'misfire' in cond:
-            return cond['misfire']
         if self.approach is not None:
             advice = f': {self.approach.advice}' if self.approach.advice else ''
             return Alarm(Level.WARN, 'approach', range_subject(self.approach),
                          f'approaching barred speed range {self.approach.describe()}{advice}')
+        if 'misfire' in cond:
+            return cond['misfire']
         if level == Level.WARN:
             v, w, _ = self.latest[worst]
             kind = check_kind(worst, 'warn')

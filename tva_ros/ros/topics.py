@@ -80,7 +80,7 @@ DIAGNOSTICS = Topic('/diagnostics', 'diagnostic_msgs/msg/DiagnosticArray', 'reli
 ALARM = Topic('/tva/alarm', 'diagnostic_msgs/msg/DiagnosticStatus', 'latched', '-',
               'current alarm: level (OK, WARN, ERROR, STALE) and message; values: kind '
               '(ok|warn|approach|overload|stale|misfire|imbalance|temperature|damper_health|model_mismatch, '
-              'precedence: stale, overload/temperature ERROR, damper_health ERROR, misfire, approach, warn/'
+              'precedence: stale, overload/temperature ERROR, damper_health ERROR, approach, misfire, warn/'
               'temperature WARN, imbalance, damper_health, model_mismatch), subject (the check, e.g. '
               'damper_power[ring1], or barred_range[<low>-<high>], cylinder <N>, or solver), speed_rpm, speed_rate_rpm_per_s, barred_ranges (count), '
               'barred_range[i] (the barred speed ranges predicted at the current load)')
