@@ -2,7 +2,7 @@
 
 Prints the median and the range over repeats of: the misfire detector per cycle (one cycle at
 a time, as live, and batched, as offline), the order-based identification, the fatigue counter
-per cycle, the thermal step and the safe operating envelope (rubber damper, 1000 ... 2550 r/min).
+per cycle, the whole per-cycle condition pipeline, the thermal step and the safe operating envelope (rubber damper, 1000 ... 2550 r/min).
 """
 from __future__ import annotations
 
@@ -75,6 +75,15 @@ def main() -> None:
     _row('fatigue, one cycle per call (2 sections), per cycle', _time(live_fatigue), 200)
     _row('fatigue, 1000 cycles per call (2 sections), per cycle',
          _time(lambda: FatigueMonitor(rubber).update(res)), 1000)
+    from tva_ros.condition.pipeline import ConditionMonitor
+
+    def live_pipeline():
+        mon = ConditionMonitor(rubber)
+        for i, r in enumerate(cycles):
+            mon.update(t[i], speeds[i], p[i], r)
+    _row('condition pipeline (misfire, temperature, fatigue), one cycle per call', _time(live_pipeline), 200)
+    _row('condition pipeline, 1000 cycles per call, per cycle',
+         _time(lambda: ConditionMonitor(rubber).update(t, speeds, p, res)), 1000)
     thermal = ThermalModel(rubber.rubber_elements[0].thermal)
     _row('thermal step, one call', _time(lambda: thermal.step(60.0, 0.1, 300.0, 2000.0)))
     _row('thermal simulate, 10 000 steps in one call, per step',
