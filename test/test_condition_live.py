@@ -105,3 +105,48 @@ def test_misfire_live_alarm_and_live_equals_analyze(tmp_path, probe, graph):
         rows = [r for r in csv.DictReader(f) if r['kind'] == 'misfire']
     assert len(rows) == flags.sum()
     assert {r['subject'] for r in rows} == {f'cylinder {MISFIRE_CYL}'}
+
+
+def test_film_feedback_live_solves_with_the_modelled_film_temperature(tmp_path, probe, graph):
+    """Viscous damper, ``film_feedback``: a 1300 r/min dwell heats the film; each cycle's damper
+    power is that of the solver with the film at the published ``model_C`` (recomputed here from
+    the source's pressure), and the natural frequencies are republished as the film heats."""
+    from rclpy.parameter import Parameter
+    from rclpy.parameter_client import AsyncParameterClient
+
+    from tva_ros.core.config import load_config
+    from tva_ros.core.pipeline import Solver
+    from tva_ros.core.pressure import SyntheticPressure
+    sim = {'use_sim_time': True}
+    params = write_params(tmp_path / 'params.yaml', {'config': 'viscous'},
+                          tva_source=dict(STEADY_SOURCE, speed_rpm=1300.0, time_scale=10.0, samples_per_cycle=720),
+                          tva_solver=dict(sim, film_feedback=True), tva_monitor=sim)
+    specs = node_specs(params)
+    temps = probe.listen(T.DAMPER_TEMPERATURE)
+    damper = probe.listen(T.DAMPER)
+    modes = probe.listen(T.MODES)
+    start_staged(graph, probe, specs)
+    # the first cycle is solved at the start temperature, the next with the film above the body
+    graph.wait(lambda: len(temps) > 10 and _array(temps[-1][1])[0, 4] >= _array(temps[1][1])[0, 4] + 2.0, 90.0,
+               'the modelled film 2 K warmer')
+    client = AsyncParameterClient(probe.node, 'tva_solver')
+    assert client.wait_for_services(timeout_sec=10.0)
+    future = client.set_parameters([Parameter('film_temperature_C', Parameter.Type.DOUBLE, 80.0)])
+    graph.wait(future.done, 10.0, 'the SetParameters response')
+    refused = future.result().results[0]
+    graph.stop(signal.SIGINT)
+    assert not refused.successful and 'film_feedback' in refused.reason
+    n = min(len(temps), len(damper))
+    model_C = np.array([_array(m)[0, 4] for _, m in temps[:n]])
+    power = np.array([_array(m)[0, 0] for _, m in damper[:n]])
+    print(f'\nfilm (model) {model_C[0]:.1f} -> {model_C[-1]:.1f} C over {n} cycles; damper power '
+          f'{power[0]:.1f} -> {power[-1]:.1f} W; natural frequencies published {len(modes)} times')
+    cfg = load_config('viscous')
+    trace = np.tile(SyntheticPressure(cfg.engine).traces_bar(1300.0, 1.0, 720), (6, 1))
+    for k in sorted({0, n // 2, n - 1}):
+        want = Solver(cfg.with_film_temperature(model_C[k])).solve(1300.0, trace).damper_power_W['viscous_damper'][0]
+        rel_close([power[k]], [want], f'damper power at cycle {k} (film {model_C[k]} C)')
+    assert len(set(model_C)) >= 4 and np.all(np.diff(model_C) >= 0)
+    assert len(modes) >= 3
+    first, last = _array(modes[0][1]), _array(modes[-1][1])
+    assert not np.allclose(first, last)

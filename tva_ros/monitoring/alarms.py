@@ -293,8 +293,8 @@ class AlarmState:
             v, _, e = self.latest[worst]
             kind = check_kind(worst, 'overload')
             inside = next((r for r in self.barred if r.contains(speed_rpm) and r.advice), None)
-            advice = f'; {inside.advice}' if inside is not None else ''
-            return Alarm(level, kind, worst, f'{kind}: {worst} {self._beyond(worst, v, e, "limit")} {at}{advice}')
+            advice = f' ({inside.advice})' if inside is not None else ''
+            return Alarm(level, kind, worst, f'{kind}: {worst} {self._beyond(worst, v, e, "limit")}{advice} {at}')
         health = cond.get('damper_health')
         if health is not None and health.level == Level.ERROR:
             return health

@@ -78,6 +78,7 @@ class SolverNode(Node):
             raise SystemExit(f'tva_solver: {exc}') from None
         self.condition_messages = ConditionMessages(self.condition)
         self._condition_last = None
+        self._modes_solver = self.solver            # whose natural frequencies were published last
         self.add_on_set_parameters_callback(self._on_params)
         self.add_post_set_parameters_callback(self._post_params)
 
@@ -218,7 +219,14 @@ class SolverNode(Node):
         if isinstance(cycle, Rejection):
             self._reject(cycle)
             return
-        results = self.condition.solver(self.solver).solve(cycle.speed_rpm, cycle.pressure_bar, validated=True)
+        solver = self.condition.solver(self.solver)     # with film_feedback: the film at its temperature
+        if solver is not self._modes_solver:              # the film law moved the natural frequencies
+            self._modes_solver = solver
+            if solver is not self.solver:
+                m = ResultMessages(solver)
+                self.publishers_by_topic[T.MODES.name].publish(m.modes())
+                self.publishers_by_topic[T.CRITICAL.name].publish(m.critical_speeds())
+        results = solver.solve(cycle.speed_rpm, cycle.pressure_bar, validated=True)
         # the condition pipeline (misfire, damper temperature, fatigue) over engine time; its
         # checks (damper temperature) join the core's on /tva/checks
         t_s = self.get_clock().now().nanoseconds * 1e-9
