@@ -65,8 +65,10 @@ def test_misfire_live_alarm_and_live_equals_analyze(tmp_path, probe, graph):
     recorded = [msg for _, msg in read_topic(record, T.CYLINDER_IMEP.name)]
     data = np.array([_array(msg) for msg in recorded])             # (S, 6, 7)
     flags = data[:, :, 3] > 0.5
-    first_misfire = int(np.flatnonzero(flags[:, MISFIRE_CYL - 1])[0])
-    assert int(m.group(1)) == round(data[first_misfire, MISFIRE_CYL - 1, 4])
+    # the alarm's rate is the solver's rate of one of cylinder 3's misfire cycles (the first one
+    # the monitor saw: a reliable topic, but the recorder may have matched it a moment later)
+    rates = {round(r) for r in data[flags[:, MISFIRE_CYL - 1], MISFIRE_CYL - 1, 4]}
+    assert int(m.group(1)) in rates, (m.group(1), sorted(rates))
     # only cylinder 3 misfires; a misfire cycle's gross IMEP is near zero against ~19 bar
     assert flags[:, MISFIRE_CYL - 1].sum() >= 3 and flags.sum() == flags[:, MISFIRE_CYL - 1].sum()
     assert (data[flags[:, MISFIRE_CYL - 1], MISFIRE_CYL - 1, 1] < 1.0).all()
@@ -83,7 +85,8 @@ def test_misfire_live_alarm_and_live_equals_analyze(tmp_path, probe, graph):
     code, stdout, stderr = run_cli(['analyze', record, '--out', out, '--no-plots'])
     assert code == 0, stderr
     offline = [msg for _, msg in read_topic(out / 'results_bag', T.CYLINDER_IMEP.name)]
-    assert len(offline) == len(recorded)
+    assert len(offline) == len(recorded), (f'{len(offline)} cycles analysed, {len(recorded)} recorded: the '
+                                           f'recording misses inputs or outputs')
     for i, (g, w) in enumerate(zip(offline, recorded)):
         assert [d.label for d in g.layout.dim] == [d.label for d in w.layout.dim]
         rel_close(_array(g), _array(w), f'{T.CYLINDER_IMEP.name}[{i}]')
