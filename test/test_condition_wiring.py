@@ -346,3 +346,18 @@ def test_sweep_envelope_passes_at_its_safe_load(tmp_path):
     below = safe < 1.0
     assert (levels(np.minimum(safe + 0.01, 1.0))[below] == Level.ERROR).all()
     assert re.search(r'\d+-\d+ r/min passes at <= \d+ % load \(lowest at \d+ r/min: damper_power\[ring1\]\)', stdout)
+
+
+def test_analyze_with_film_feedback_follows_the_film_temperature(misfire_analysis, tmp_path):
+    _, bag, _ = misfire_analysis
+    code, stdout, stderr = run_cli(['analyze', bag, '--out', tmp_path, '--config', 'viscous', '--film-feedback',
+                                    '--no-plots'])
+    assert code == 0, stderr
+    msgs = [m for _, m in read_topic(tmp_path / 'results_bag', '/tva/damper_temperature')]
+    model_C = np.array([np.asarray(m.data)[4] for m in msgs])
+    film = np.array([np.asarray(m.data)[0] for m in msgs])
+    assert np.isfinite(model_C).all() and model_C[-1] > model_C[0]      # not monotone: a misfire cycle dissipates less
+    assert np.all(np.abs(model_C[1:] - film[:-1]) <= 0.25 + 1e-9)     # solved with the last film temperature, quantised
+    assert 'damper temperature [viscous_damper]' in stdout
+    code, _, stderr = run_cli(['analyze', bag, '--out', tmp_path / 'x', '--film-feedback', '--no-plots', '--no-bag'])
+    assert code == 2 and 'film_feedback' in stderr                  # rubber: no viscous film to feed back

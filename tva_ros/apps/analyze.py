@@ -341,10 +341,11 @@ def summary_text(a: Analysis, bag_path: Path) -> str:
 
 
 def run_analyze(bag_path: Path, out_dir: Path, config: EngineConfig, remap: dict[str, str] | None = None,
-                plots: bool = True, results_bag: bool = True) -> Analysis:
+                plots: bool = True, results_bag: bool = True,
+                condition: ConditionSettings = ConditionSettings()) -> Analysis:
     """The whole ``tva analyze``: analysis, results bag, tables, plots, summary.txt."""
     out_dir.mkdir(parents=True, exist_ok=True)
-    a = analyze(bag_path, config, remap, progress=sys.stderr.isatty())
+    a = analyze(bag_path, config, remap, progress=sys.stderr.isatty(), condition=condition)
     if results_bag:
         write_results_bag(a, out_dir)
     write_tables(a, out_dir)

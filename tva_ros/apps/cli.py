@@ -247,10 +247,11 @@ def cmd_analyze(args: argparse.Namespace) -> int:
     from tva_ros.apps.analyze import run_analyze, summary_text
     from tva_ros.ros.replay import parse_remaps
     cfg = load_config(args.config)
+    from tva_ros.condition.pipeline import ConditionSettings
     a = run_analyze(Path(args.bag), Path(args.out), cfg, parse_remaps(args.remap), plots=not args.no_plots,
-                    results_bag=not args.no_bag)
+                    results_bag=not args.no_bag, condition=ConditionSettings(film_feedback=args.film_feedback))
     print(summary_text(a, Path(args.bag)))
-    print(f'\nwrote {args.out}/: summary.txt, cycles.csv, amplitudes.csv'
+    print(f'\nwrote {args.out}/: summary.txt, cycles.csv, amplitudes.csv, events.csv'
           + ('' if args.no_bag else ', results_bag/') + ('' if args.no_plots else ' and plots'))
     return 0
 
@@ -336,6 +337,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help='topic names in the bag that differ from /engine/speed, /engine/cylinder_pressure')
     a.add_argument('--no-plots', action='store_true')
     a.add_argument('--no-bag', action='store_true', help='do not write the results bag')
+    a.add_argument('--film-feedback', action='store_true',
+                   help='solve each cycle with the viscous film at its modelled temperature (as the solver '
+                        'node with film_feedback)')
     a.set_defaults(func=cmd_analyze)
 
     rc = sub.add_parser('recover', help='rebuild index, summary and metadata.yaml of a bag cut short')
