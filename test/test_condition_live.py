@@ -149,9 +149,7 @@ def test_film_feedback_live_solves_with_the_modelled_film_temperature(tmp_path, 
     for k in sorted({0, n // 2, n - 1}):
         want = Solver(cfg.with_film_temperature(model_C[k])).solve(1300.0, trace).damper_power_W['viscous_damper'][0]
         rel_close([power[k]], [want], f'damper power at cycle {k} (film {model_C[k]} C)')
-    # rising, except a flip back by one 0.5 K step where the film sits on a quantisation boundary
-    # (the power changes a little with the film's step, and with it the film's conduction drop)
-    assert len(set(model_C)) >= 4 and np.all(np.diff(model_C) >= -0.5 - 1e-9) and model_C[-1] > model_C[1]
+    assert len(set(model_C)) >= 4 and np.all(np.diff(model_C) >= 0)     # the quantisation's hysteresis: no flip-flop
     assert len(modes) >= 3
     first, last = _array(modes[0][1]), _array(modes[-1][1])
     assert not np.allclose(first, last)

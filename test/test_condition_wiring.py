@@ -357,7 +357,7 @@ def test_analyze_with_film_feedback_follows_the_film_temperature(misfire_analysi
     model_C = np.array([np.asarray(m.data)[4] for m in msgs])
     film = np.array([np.asarray(m.data)[0] for m in msgs])
     assert np.isfinite(model_C).all() and model_C[-1] > model_C[0]      # not monotone: a misfire cycle dissipates less
-    assert np.all(np.abs(model_C[1:] - film[:-1]) <= 0.25 + 1e-9)     # solved with the last film temperature, quantised
+    assert np.all(np.abs(model_C[1:] - film[:-1]) < 0.75 * 0.5 + 1e-9)    # the last film temperature, quantised
     assert 'damper temperature [viscous_damper]' in stdout
     code, _, stderr = run_cli(['analyze', bag, '--out', tmp_path / 'x', '--film-feedback', '--no-plots', '--no-bag'])
     assert code == 2 and 'film_feedback' in stderr                  # rubber: no viscous film to feed back

@@ -11,8 +11,8 @@ over the run:
   to a cycle is the time since the previous one, with that cycle's damper power and speed held
   over it (zero-order hold); with ``film_feedback`` the viscous film's temperature is fed back
   into the film law: ``solver()`` is the solver with the film at its current temperature
-  (``thermal.FilmFeedback``, quantised to ``film_resolution_K``), the one the next cycle is
-  solved with;
+  (``thermal.FilmFeedback``, quantised to ``film_resolution_K`` with a hysteresis of a quarter
+  step), the one the next cycle is solved with;
 - the cumulative fatigue damage per crankshaft section (``fatigue.FatigueMonitor``), with the
   worst section and the safety factor against the endurance limit;
 - the extra checks, ``Check`` objects next to the core's: ``damper_temperature[<element>]``
@@ -107,19 +107,26 @@ class ConditionMonitor:
             except ThermalInputError as exc:
                 raise ConditionInputError(f'film_feedback: {exc}') from None
         self.temperature = self.feedback.temperatures if self.feedback else DamperTemperature(self.config)
+        self._film_key = math.nan
+        if self.feedback:
+            r = self.settings.film_resolution_K
+            self._film_key = round(self.feedback.film_temperature_C / r) * r
         self.fatigue = FatigueMonitor(self.config) if self.config.fatigue is not None else None
 
     # ---------------------------------------------------------------- the solver
     def solver(self, base: Solver) -> Solver:
         """The solver for the next cycle: ``base``, or with the feedback the film at its temperature."""
-        return self.feedback.solver() if self.feedback else base
+        return self.feedback.solver(self._film_key) if self.feedback else base
 
     def model_film_C(self) -> float:
-        """The film temperature the next cycle is solved with (NaN: the configured one)."""
-        if not self.feedback:
-            return math.nan
-        r = self.settings.film_resolution_K
-        return round(self.feedback.film_temperature_C / r) * r
+        """The film temperature the next cycle is solved with (NaN: the configured one): the
+        film's temperature quantised to ``film_resolution_K``, moved only once the film is 0.75
+        of a step away from it (a film on a rounding boundary does not flip every cycle)."""
+        return self._film_key
+
+    def _next_film_key(self, film_C: ArrayLike) -> NDArray:
+        """Whether each film temperature moves the quantised one (the hysteresis of ``model_film_C``)."""
+        return np.abs(np.asarray(film_C, dtype=float) - self._film_key) >= 0.75 * self.settings.film_resolution_K
 
     # ---------------------------------------------------------------- update
     def update(self, time_s: ArrayLike, speed_rpm: ArrayLike, pressure_bar: ArrayLike,
@@ -163,6 +170,9 @@ class ConditionMonitor:
                     reports.append((b, self.fatigue.report()))
         self.last_time_s = float(t[-1])
         self.events += len(events)
+        if self.feedback and self._next_film_key(self.feedback.film_temperature_C):
+            r = self.settings.film_resolution_K
+            self._film_key = round(self.feedback.film_temperature_C / r) * r
         return ConditionCycles(events, cmp.net_bar, cmp.gross_bar, cmp.relative, cmp.misfire,
                                d.last_rate, d.last_loss, d.last_imbalanced, film, body, model_C,
                                self.temperature_checks(film), reports)
@@ -218,9 +228,7 @@ def _accepted(monitor: ConditionMonitor, time_s: NDArray, res: Results) -> int:
     dt = np.diff(np.concatenate([[prev], time_s]))
     p = np.asarray(res.damper_power_W[name], dtype=float)
     body = model.simulate(dt, p, res.speed_rpm, start_C=monitor.temperature.body_C[name])
-    r = monitor.settings.film_resolution_K
-    keys = np.round(model.film_temperature_C(body, p) / r) * r
-    changed = np.flatnonzero(keys != monitor.model_film_C())
+    changed = np.flatnonzero(monitor._next_film_key(model.film_temperature_C(body, p)))
     return int(changed[0]) + 1 if changed.size else len(time_s)
 
 
