@@ -7,8 +7,9 @@ cycle (fatigue every 20 cycles); its misfire flags are the cycles the source mad
 ``misfire: cylinder 3 misfires (R per 1000 cycles)`` with kind ``misfire``, subject
 ``cylinder 3`` and R the solver's rate at that cycle; the solver's diagnostics count the misfires
 per cylinder; ``tva analyze`` of the recording gives the same cylinder IMEP messages and fatigue
-reports (1e-9) and the same damper temperatures (to the engine-time stamps: the live node uses
-its clock, the analysis the bag's log times), and one events.csv row per misfire.
+reports (1e-9) and the same damper temperatures (the steps are the cycles' durations; the live node uses
+its clock, the analysis the bag's log times: equal but after a gap), and one events.csv row per
+misfire.
 """
 from __future__ import annotations
 
@@ -103,6 +104,10 @@ def test_misfire_live_alarm_and_live_equals_analyze(tmp_path, probe, graph):
     print(f'ring1 film {temp_live[0, 0, 0]:.3f} -> {temp_live[-1, 0, 0]:.3f} C live, '
           f'{temp_off[-1, 0, 0]:.3f} C offline')
     assert rise > 0
+    # the steps are the cycles' durations on both sides (the clocks only tell a gap), so the
+    # temperatures agree unless the live solver lagged by more than gap_s (1 s) on the busy machine
+    diff = np.abs(temp_off[:, :, 0] - temp_live[:, :, 0]).max()
+    print(f'live - offline film temperature: max {diff:.2e} K')
     np.testing.assert_allclose(temp_off[:, :, 0], temp_live[:, :, 0], atol=0.02 * rise + 1e-6)
     with open(out / 'events.csv', newline='') as f:
         rows = [r for r in csv.DictReader(f) if r['kind'] == 'misfire']

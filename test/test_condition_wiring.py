@@ -121,10 +121,11 @@ def test_batched_equals_cycle_by_cycle_and_temperature_against_closed_form():
     power = res.damper_power_W[ring.name]
     g = 0.2934 * 0.096 * 7.56 * (math.pi * 0.30 * n[0] / 60.0) ** 0.8
     assert g == pytest.approx(0.2934 * 0.096 * float(convection_coefficient_W_per_m2K(0.30, n[0])))
-    # the exact response to the held powers: a sum of first-order steps (superposition)
-    elapsed = t - t[0]
+    # the exact response to the powers held over each cycle's duration 120 / n: a sum of
+    # first-order steps (superposition)
     tau = 3200.0 / g
-    dt = np.diff(np.concatenate([[0.0], elapsed]))
+    dt = 120.0 / n
+    elapsed = np.cumsum(dt)
     rise = np.array([np.sum(power[:k + 1] / g * (np.exp(-(elapsed[k] - elapsed[:k + 1]) / tau)
                                                  - np.exp(-(elapsed[k] - elapsed[:k + 1] + dt[:k + 1]) / tau)))
                      for k in range(len(t))])
@@ -361,3 +362,12 @@ def test_analyze_with_film_feedback_follows_the_film_temperature(misfire_analysi
     assert 'damper temperature [viscous_damper]' in stdout
     code, _, stderr = run_cli(['analyze', bag, '--out', tmp_path / 'x', '--film-feedback', '--no-plots', '--no-bag'])
     assert code == 2 and 'film_feedback' in stderr                  # rubber: no viscous film to feed back
+
+
+def test_temperature_steps_are_cycle_durations_and_gaps_count():
+    """A cycle stands for its own duration 120 / n whatever the clock jitter; after a gap (cycles
+    not received) for the time since the previous one."""
+    mon = ConditionMonitor(RUBBER)
+    n = np.array([1000.0, 1000.0, 1000.0, 1000.0])
+    t = np.array([0.0, 0.12 + 0.3, 0.24 + 0.3, 30.0])          # a 0.3 s late cycle, then a 29.8 s gap
+    np.testing.assert_allclose(mon.steps_s(t, n), [0.12, 0.12, 0.12, 30.0 - 0.54])

@@ -7,9 +7,9 @@ over the run:
 - misfire and imbalance (``misfire.MisfireDetector``): the events (one ``Event`` per misfire
   cycle and cylinder, imbalance on / off), the misfire rate per 1000 cycles per cylinder and the
   imbalance flags, per cycle (what the alarm is made from);
-- the damper temperatures (``thermal.DamperTemperature``) integrated over engine time: the step
-  to a cycle is the time since the previous one, with that cycle's damper power and speed held
-  over it (zero-order hold); with ``film_feedback`` the viscous film's temperature is fed back
+- the damper temperatures (``thermal.DamperTemperature``) integrated over engine time: each
+  cycle's damper power and speed held over the cycle's own duration 120 / n (zero-order hold;
+  after a gap in the cycles, over the time since the previous one: ``steps_s``); with ``film_feedback`` the viscous film's temperature is fed back
   into the film law: ``solver()`` is the solver with the film at its current temperature
   (``thermal.FilmFeedback``, quantised to ``film_resolution_K`` with a hysteresis of a quarter
   step), the one the next cycle is solved with;
@@ -55,6 +55,7 @@ class ConditionSettings:
     film_resolution_K: float = 0.5
     temperature_warn_fraction: float = 0.9
     fatigue_report_cycles: int = 20         # a fatigue report (published) every this many cycles
+    gap_s: float = 1.0                      # cycles further apart than their duration + this: a gap
 
     def __post_init__(self) -> None:
         if isinstance(self.fatigue_report_cycles, bool) or not isinstance(self.fatigue_report_cycles, int) \
@@ -145,8 +146,7 @@ class ConditionMonitor:
         d = self.misfire
         cmp = d.last
         # temperatures: S exact steps in one batched recursion per element
-        prev = t[0] if self.last_time_s is None else self.last_time_s
-        dt = np.diff(np.concatenate([[prev], t]))
+        dt = self.steps_s(t, results.speed_rpm)
         film, body = {}, {}
         for name, model in self.temperature.models.items():
             p = np.asarray(results.damper_power_W[name], dtype=float)
@@ -176,6 +176,18 @@ class ConditionMonitor:
         return ConditionCycles(events, cmp.net_bar, cmp.gross_bar, cmp.relative, cmp.misfire,
                                d.last_rate, d.last_loss, d.last_imbalanced, film, body, model_C,
                                self.temperature_checks(film), reports)
+
+    def steps_s(self, time_s: NDArray, speed_rpm: NDArray) -> NDArray:
+        """The engine time each cycle stands for: its own duration 120 / n (a four-stroke cycle),
+        or, after a gap (the time since the previous cycle beyond the duration by more than
+        ``gap_s``: cycles not received), the time since the previous cycle. From the data, not
+        the clocks, so that live (the node's clock when it solves) and offline (the bag's log
+        times) integrate the same steps."""
+        duration = 120.0 / np.asarray(speed_rpm, dtype=float)
+        t = np.asarray(time_s, dtype=float)
+        prev = t[0] if self.last_time_s is None else self.last_time_s
+        since = np.diff(np.concatenate([[prev], t]))
+        return np.where(since > duration + self.settings.gap_s, since, duration)
 
     def temperature_checks(self, film_C: dict[str, NDArray]) -> list[Check]:
         """``damper_temperature[<element>]`` of cycles' film temperatures (arrays over cycles)."""
@@ -224,8 +236,7 @@ def _accepted(monitor: ConditionMonitor, time_s: NDArray, res: Results) -> int:
     fb = monitor.feedback
     name = fb.element.name
     model = monitor.temperature.models[name]
-    prev = time_s[0] if monitor.last_time_s is None else monitor.last_time_s
-    dt = np.diff(np.concatenate([[prev], time_s]))
+    dt = monitor.steps_s(time_s, res.speed_rpm)
     p = np.asarray(res.damper_power_W[name], dtype=float)
     body = model.simulate(dt, p, res.speed_rpm, start_C=monitor.temperature.body_C[name])
     changed = np.flatnonzero(monitor._next_film_key(model.film_temperature_C(body, p)))
