@@ -29,6 +29,9 @@ from tva_ros.core.limits import Level
 from tva_ros.monitoring.pairing import (DEFAULT_SPEED_MARGIN, DEFAULT_SPEED_TIMEOUT_S, InputPairing, Rejection,
                                         Rejections)
 from tva_ros.ros.messages import pressure_decoder
+from tva_ros.condition.misfire import EVENT_COLUMNS
+from tva_ros.condition.pipeline import (ConditionCycles, ConditionMonitor, ConditionSettings, concat_conditions,
+                                        slice_conditions, slice_results, solve_run)
 
 BATCH = 256                      # cycles per batched solve
 
@@ -164,6 +167,8 @@ class Analysis:
     elapsed_s: float
     bag_path: Path | None = None
     timings: dict[str, float] = field(default_factory=dict)   # seconds per stage
+    condition: ConditionCycles | None = None    # per-cycle condition outputs (misfire, temperature, fatigue)
+    monitor: ConditionMonitor | None = None     # the condition pipeline's state at the end of the run
 
     @property
     def levels(self) -> NDArray:
@@ -211,12 +216,14 @@ class _Clock:
 
 def analyze(bag_path: Path, config: EngineConfig, remap: dict[str, str] | None = None,
             progress: bool = False, settings: MonitorSettings = MonitorSettings(),
-            results_bag: Path | None = None) -> Analysis:
-    """Read, pair and solve every cycle of a bag, and run the monitor's alarm logic over it.
+            results_bag: Path | None = None, condition: ConditionSettings = ConditionSettings()) -> Analysis:
+    """Read, pair and solve every cycle of a bag, and run the condition pipeline and the monitor's
+    alarm logic over it.
 
-    The bag is streamed: each batch is solved and fed to the alarm logic as it is read, and, with
-    ``results_bag`` (a directory to create), written out with the recomputed outputs, so memory
-    holds the results of the run but neither its pressures nor its raw messages.
+    The bag is streamed: each batch is solved, fed to the condition pipeline and the alarm logic
+    as it is read, and, with ``results_bag`` (a directory to create), written out with the
+    recomputed outputs, so memory holds the results of the run but neither its pressures nor its
+    raw messages.
     """
     t0 = time.perf_counter()
     clock = _Clock()
@@ -227,7 +234,9 @@ def analyze(bag_path: Path, config: EngineConfig, remap: dict[str, str] | None =
     inputs = CycleInputs()
     replay = AlarmReplay(solver, settings)
     parts: ResultsBuffer | None = None
-    writer = ResultsBagWriter(results_bag, solver) if results_bag is not None else None
+    monitor = ConditionMonitor(config, condition)
+    cond_parts: list[ConditionCycles] = []
+    writer = ResultsBagWriter(results_bag, solver, monitor) if results_bag is not None else None
     bar = None
     if progress:
         from tqdm import tqdm
@@ -244,16 +253,26 @@ def analyze(bag_path: Path, config: EngineConfig, remap: dict[str, str] | None =
                 if not b.time_ns:
                     continue
                 speeds = np.asarray(b.speed_rpm)
-                r = solve_batch(solver, speeds, b.pressure_bar)
-                clock.lap('solve')
                 t_ns = np.asarray(b.time_ns, dtype=np.int64)
-                levels = replay.feed((t_ns - inputs.time_ns[0]) * 1e-9, r.speed_rpm, r.checks,
-                                     b.pressure_bar)
+                time_s = (t_ns - inputs.time_ns[0]) * 1e-9
+                if monitor.feedback is None:
+                    r = solve_batch(solver, speeds, b.pressure_bar)
+                    clock.lap('solve')
+                    cond = feed_conditions(monitor, time_s, r, b.pressure_bar)
+                else:    # each cycle solved with the film at its modelled temperature, as the live node
+                    r, cond_batches = solve_run(monitor, solver, time_s, speeds, b.pressure_bar, BATCH)
+                    cond = concat_conditions(cond_batches)
+                r.checks.extend(cond.checks)        # the damper temperature checks, as on /tva/checks live
+                clock.lap('condition')
+                levels = replay.feed(time_s, r.speed_rpm, r.checks, b.pressure_bar,
+                                     (cond.misfire_rate_per_1000, cond.imbalanced, cond.imbalance_loss),
+                                     cond.model_film_C)
                 clock.lap('alarms')
                 if writer is not None:
-                    writer.cycles(r, t_ns, levels, replay.changes)
+                    writer.cycles(r, t_ns, levels, replay.changes, cond)
                     clock.lap('results bag')
                 parts.add(r)
+                cond_parts.append(cond)
                 if bar is not None:
                     bar.update(len(b.time_ns))
             if bag.truncated:
@@ -272,7 +291,22 @@ def analyze(bag_path: Path, config: EngineConfig, remap: dict[str, str] | None =
     t_ns = np.asarray(inputs.time_ns, dtype=np.int64)
     time_s = (t_ns - t_ns[0]) * 1e-9
     return Analysis(config, solver, time_s, results, replay.timeline(), inputs, time.perf_counter() - t0,
-                    Path(bag_path), clock.spent)
+                    Path(bag_path), clock.spent, concat_conditions(cond_parts), monitor)
+
+
+def feed_conditions(monitor: ConditionMonitor, time_s: NDArray, results: Results,
+                    pressures: list[NDArray]) -> ConditionCycles:
+    """Feed solved cycles to the condition pipeline in batches of one grid size, in cycle order."""
+    parts, i = [], 0
+    while i < len(time_s):
+        j = i + 1
+        while j < len(time_s) and j - i < BATCH and pressures[j].shape == pressures[i].shape:
+            j += 1
+        parts.append(monitor.update(time_s[i:j], results.speed_rpm[i:j], np.stack(pressures[i:j]),
+                                    slice_results(results, i, j)))
+        i = j
+    return concat_conditions(parts)
+
 
 
 # ------------------------------------------------------------------------- outputs
@@ -281,7 +315,8 @@ class ResultsBagWriter:
     """The results bag, written as the analysis goes: the inputs as recorded, the solver outputs
     and diagnostics recomputed, the monitor's alarm at every change (the live topics)."""
 
-    def __init__(self, path: Path, solver: Solver):
+    def __init__(self, path: Path, solver: Solver, monitor: ConditionMonitor | None = None):
+        from tva_ros.ros.condition_messages import ConditionMessages
         from tva_ros.ros.messages import BatchEncoder, ResultMessages
         if (path / 'metadata.yaml').exists():          # a previous analysis: replace it
             import shutil
@@ -290,9 +325,10 @@ class ResultsBagWriter:
         self.solver = solver
         self.msgs = ResultMessages(solver)
         self.encoder = BatchEncoder(self.msgs)
+        self.cond_msgs = ConditionMessages(monitor) if monitor is not None else None
         self._w = BagWriter(path)
         self._w.__enter__()
-        for t in T.INPUTS + T.SOLVER_OUTPUTS + (T.DIAGNOSTICS, T.ALARM):
+        for t in T.INPUTS + T.SOLVER_OUTPUTS + (T.DIAGNOSTICS, T.ALARM):   # SOLVER_OUTPUTS: with the condition topics
             self._w.add_topic(t.name, t.type, t.qos)
         self._cycles = 0
         self._changes = 0                    # alarm changes written so far
@@ -303,9 +339,10 @@ class ResultsBagWriter:
         self._w.write_many(raw)
 
     def cycles(self, r: Results, t_ns: NDArray, levels: NDArray,
-               changes: list[tuple[int, object, list]]) -> None:
+               changes: list[tuple[int, object, list]], cond: ConditionCycles | None = None) -> None:
         """The next cycles' outputs: results ``r``, stamps (ns), (checks, n) levels; ``changes``:
-        the alarm changes so far (cycle index over the run, alarm, barred ranges)."""
+        the alarm changes so far (cycle index over the run, alarm, barred ranges); ``cond``: these
+        cycles' condition outputs (their topics)."""
         from builtin_interfaces.msg import Time
         from diagnostic_msgs.msg import DiagnosticArray
 
@@ -322,6 +359,8 @@ class ResultsBagWriter:
         for j, t in enumerate(t_ns.tolist()):
             i = self._cycles + j
             records.extend((topic, t, data) for topic, data in encoded[j])
+            if cond is not None and self.cond_msgs is not None:
+                records.extend((topic, t, cdr_bytes(msg)) for topic, msg in self.cond_msgs.cycle_messages(cond, j, r))
             lv = levels[:, j]
             if t >= self._next_diag or (self._last_levels is not None and np.any(lv != self._last_levels)):
                 rc = r.cycle(j)
@@ -352,7 +391,7 @@ class ResultsBagWriter:
 def write_results_bag(a: Analysis, out_dir: Path) -> Path:
     """The results bag of a finished analysis: a second streaming pass over its input bag."""
     path = out_dir / 'results_bag'
-    w = ResultsBagWriter(path, a.solver)
+    w = ResultsBagWriter(path, a.solver, a.monitor)
     wanted = {T.PRESSURE.name: T.PRESSURE.type, T.SPEED.name: T.SPEED.type}
     try:
         with open_bag(a.bag_path) as bag:
@@ -366,7 +405,8 @@ def write_results_bag(a: Analysis, out_dir: Path) -> Path:
         t_ns = np.asarray(a.inputs.time_ns, dtype=np.int64)
         for start in range(0, len(t_ns), BATCH):
             sl = slice(start, start + BATCH)
-            w.cycles(a.results.cycles(sl), t_ns[sl], a.levels[:, sl], a.timeline.changes)
+            cond = None if a.condition is None else slice_conditions(a.condition, sl.start, sl.start + BATCH)
+            w.cycles(a.results.cycles(sl), t_ns[sl], a.levels[:, sl], a.timeline.changes, cond)
     finally:
         w.close()
     return path
@@ -387,7 +427,50 @@ def write_tables(a: Analysis, out_dir: Path) -> list[Path]:
         w.writerow(['time_s', 'speed_rpm'] + [f'order_{k:g}_deg[{a.config.measurement_station}]' for k in r.orders])
         for i in range(len(a.time_s)):
             w.writerow([f'{a.time_s[i]:.6f}', f'{r.speed_rpm[i]:.2f}'] + [f'{v:.6g}' for v in amp[i]])
-    return [out_dir / 'cycles.csv', out_dir / 'amplitudes.csv']
+    paths = [out_dir / 'cycles.csv', out_dir / 'amplitudes.csv']
+    if a.condition is not None:
+        paths.append(write_events(a, out_dir / 'events.csv'))
+    return paths
+
+
+def write_events(a: Analysis, path: Path) -> Path:
+    """events.csv: one row per condition event (misfire, imbalance on / off), in cycle order."""
+    with open(path, 'w', newline='') as f:
+        w = csv.writer(f)
+        w.writerow(EVENT_COLUMNS)
+        for e in a.condition.events:
+            w.writerow([f'{e.time_s:.6f}', f'{e.speed_rpm:.2f}', e.kind, e.subject, f'{e.value:.6g}', e.unit,
+                        e.message])
+    return path
+
+
+def condition_summary(a: Analysis) -> list[str]:
+    """The summary's condition lines: misfires per cylinder, damper temperatures, fatigue."""
+    if a.condition is None:
+        return []
+    c, m = a.condition, a.monitor
+    d = m.misfire
+    lines = ['', 'condition monitoring']
+    counts = ', '.join(f'cylinder {q + 1} {int(n)}' for q, n in enumerate(d.misfires) if n)
+    lines.append(f'misfire events: {int(d.misfires.sum())} in {d.cycles} cycles ({d.evaluated_cycles} evaluated)'
+                 + (f': {counts}' if counts else ''))
+    kinds = {}
+    for e in c.events:
+        kinds[e.kind] = kinds.get(e.kind, 0) + 1
+    if kinds.get('imbalance'):
+        lines.append(f'imbalance events: {kinds["imbalance"]}')
+    for name, film in c.film_C.items():
+        p = m.temperature.models[name].params
+        lines.append(f'damper temperature [{name}]: {film[0]:.1f} -> {film[-1]:.1f} C, max {film.max():.1f} C '
+                     f'(limit {p.max_temperature_C:.0f} C)')
+    rep = m.fatigue_report()
+    if rep is not None:
+        lines.append(f'{"fatigue section":34s} {"damage":>10s} {"cycles":>8s} {"max tau_eq MPa":>15s} {"safety":>7s}')
+        for s in rep.sections.values():
+            lines.append(f'{s.section:34s} {s.damage:10.3g} {s.cycles:8.0f} {s.max_equivalent_MPa:15.4g} '
+                         f'{s.safety_factor:7.2f}')
+        lines.append(rep.describe())
+    return lines
 
 
 def write_plots(a: Analysis, out_dir: Path, parallel: bool = True) -> list[Path]:
@@ -455,6 +538,7 @@ def summary_text(a: Analysis, bag_path: Path) -> str:
         verdict = 'FAIL' if row['level'] == 'ERROR' else 'pass'
         lines.append(f'{row["name"]:34s} {row["value"]:10.4g} {row["unit"]:4s} {row["speed_rpm"]:8.0f} '
                      f'{row["limit"]:9.4g} {100 * row["utilisation"]:5.0f}%  {verdict}')
+    lines += condition_summary(a)
     first_error = np.flatnonzero(a.levels.max(axis=0) == int(Level.ERROR))
     if first_error.size:
         i = first_error[0]
@@ -463,13 +547,14 @@ def summary_text(a: Analysis, bag_path: Path) -> str:
 
 
 def run_analyze(bag_path: Path, out_dir: Path, config: EngineConfig, remap: dict[str, str] | None = None,
-                plots: bool = True, results_bag: bool = True, progress: bool | None = None) -> Analysis:
+                plots: bool = True, results_bag: bool = True, progress: bool | None = None,
+                condition: ConditionSettings = ConditionSettings()) -> Analysis:
     """The whole ``tva analyze``: analysis (with the results bag written as it streams), tables,
     plots, summary.txt; ``Analysis.timings`` has the seconds of each stage."""
     out_dir.mkdir(parents=True, exist_ok=True)
     progress = sys.stderr.isatty() if progress is None else progress
     a = analyze(bag_path, config, remap, progress=progress,
-                results_bag=out_dir / 'results_bag' if results_bag else None)
+                results_bag=out_dir / 'results_bag' if results_bag else None, condition=condition)
     clock = _Clock()
     write_tables(a, out_dir)
     clock.lap('tables')

@@ -93,7 +93,17 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     print(f'{cfg.engine.name}: {variant}, {args.pressure} pressure, load {args.load:g}')
     print(f'{len(speeds)} speeds {speeds[0]:.0f} .. {speeds[-1]:.0f} r/min solved in {solve_s * 1e3:.0f} ms\n')
     print(sweep_summary(results, solver))
-    print(f'\nwrote {out}/amplitudes.csv, loads.csv, modes.csv' + (f' and {len(pngs)} plots' if pngs else ''))
+    # the safe operating envelope of the same pressure model (tva_ros.condition.envelope)
+    from tva_ros.apps.sweep import envelope_summary, write_envelope
+    from tva_ros.condition.envelope import envelope_from_model
+    envelope = envelope_from_model(solver, pressure, speeds, max_load=max(args.load, 1.0), n_samples=args.samples)
+    write_envelope(envelope, out)
+    if not args.no_plots:
+        from tva_ros.apps.plots import plot_envelope
+        pngs.append(plot_envelope(envelope, cfg, out / 'envelope.png'))
+    print('\n' + envelope_summary(envelope))
+    print(f'\nwrote {out}/amplitudes.csv, loads.csv, modes.csv, envelope.csv'
+          + (f' and {len(pngs)} plots' if pngs else ''))
     return 0
 
 
@@ -194,9 +204,14 @@ def cmd_demo(args: argparse.Namespace) -> int:
     _discovery(False)
     params = _params_file(args.params, 'demo_params.yaml')
     record = _record_dir(args.record, Path(args.out))
-    specs = node_specs(params, record)
+    overrides = {}
+    if args.misfire:         # the source's misfire simulation: the cylinder's trace is the motored one
+        overrides['source'] = [f'misfire_cylinder:={args.misfire}', f'misfire_probability:={args.misfire_probability}']
+    specs = node_specs(params, record, overrides)
     log_path = (record.parent if record else Path(args.out)) / 'demo_nodes.log'
-    print(f'tva demo: run-up of the rubber-damper engine through its critical speeds ({params.name})')
+    print(f'tva demo: run-up of the rubber-damper engine through its critical speeds ({params.name})'
+          + (f', cylinder {args.misfire} misfiring in {100 * args.misfire_probability:g} % of its cycles'
+             if args.misfire else ''))
     print(f'node output in {log_path}; recording to {record}\n')
     from tva_ros.apps.web_dashboard import dashboard_while
     with open(log_path, 'w') as node_log, dashboard_while(args.dashboard, params):
@@ -212,6 +227,9 @@ def cmd_demo(args: argparse.Namespace) -> int:
             print(f'{name}: t={ev.engine_s:.1f} s at {ev.speed_rpm:.0f} r/min: {ev.message}')
     for k, (v, n) in sorted(log.maxima.items()):
         print(f'max {k:28s} {v:10.4g} at {n:.0f} r/min')
+    misfire = log.first_kind('misfire')
+    print(log.misfire_text() + (f'; first misfire alarm t={misfire.engine_s:.1f} s: {misfire.message}'
+                                if misfire is not None else ''))
     for event in sup.events:
         if event.returncode != 0:
             print(f'node {event.name} exited with code {event.returncode}: see {log_path}')
@@ -235,10 +253,11 @@ def cmd_analyze(args: argparse.Namespace) -> int:
     if len(args.bag) > 1 or args.workers is not None or args.scheduler is not None:
         return _analyze_fleet(args)
     cfg = load_config(args.config)
+    from tva_ros.condition.pipeline import ConditionSettings
     a = run_analyze(Path(args.bag[0]), Path(args.out), cfg, parse_remaps(args.remap), plots=not args.no_plots,
-                    results_bag=not args.no_bag)
+                    results_bag=not args.no_bag, condition=ConditionSettings(film_feedback=args.film_feedback))
     print(summary_text(a, Path(args.bag[0])))
-    print(f'\nwrote {args.out}/: summary.txt, cycles.csv, amplitudes.csv'
+    print(f'\nwrote {args.out}/: summary.txt, cycles.csv, amplitudes.csv, events.csv'
           + ('' if args.no_bag else ', results_bag/') + ('' if args.no_plots else ' and plots'))
     return 0
 
@@ -250,6 +269,8 @@ def _analyze_fleet(args: argparse.Namespace) -> int:
     from tva_ros.apps.fleet import run_fleet
     if args.remap:
         raise ParameterError('--remap applies to one bag; analyse runs with other topic names one by one')
+    if args.film_feedback:
+        raise ParameterError('--film-feedback applies to one bag; analyse such runs one by one')
     load_config(args.config)                      # a bad configuration fails here, not in every worker
     t0 = time.perf_counter()
     rows = run_fleet(args.bag, args.out, args.config, workers=args.workers, scheduler=args.scheduler,
@@ -327,6 +348,10 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument('--record', help='recording directory (default: OUT/tva_<date>_<time>)')
     d.add_argument('--dashboard', nargs='?', const='127.0.0.1:8080', metavar='[HOST:]PORT',
                    help='serve the live web dashboard (default http://127.0.0.1:8080/; localhost unless a HOST is given)')
+    d.add_argument('--misfire', type=int, default=0, metavar='CYLINDER',
+                   help='let this cylinder misfire (the source simulation; 0 = none)')
+    d.add_argument('--misfire-probability', type=float, default=0.05,
+                   help='with --misfire: probability of a misfire per cycle (default 0.05)')
     d.set_defaults(func=cmd_demo)
 
     r = sub.add_parser('replay', help='play a recorded bag into the live graph (with /clock)')
@@ -354,6 +379,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help='several runs: local worker processes (default: one per core)')
     a.add_argument('--scheduler', default=None, metavar='ADDRESS',
                    help='several runs: a Dask distributed scheduler (tcp://host:8786) instead of local workers')
+    a.add_argument('--film-feedback', action='store_true',
+                   help='solve each cycle with the viscous film at its modelled temperature (as the solver '
+                        'node with film_feedback)')
     a.set_defaults(func=cmd_analyze)
 
     rc = sub.add_parser('recover', help='rebuild index, summary and metadata.yaml of a bag cut short')
