@@ -263,8 +263,9 @@ class Solver:
             if isinstance(self.modal, ViscousSolver):
                 film = self.modal.film_at_orders(omega)
                 theta = self.modal.solve_at(omega, np.swapaxes(harm, 1, 2), self._crank_stations, film)
-            else:
-                theta = self.modal.solve_at(omega, np.swapaxes(harm, 1, 2), self._crank_stations)
+            else:                      # the grid's denominators once for all pressures
+                theta = self.modal.solve_at(omega, np.swapaxes(harm, 1, 2), self._crank_stations,
+                                            self.modal.denominators(omega1))
             checks = self._loads(speed, omega, theta, mean, film, stations=False).checks
         if single:
             return checks

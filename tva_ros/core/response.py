@@ -60,12 +60,21 @@ class ModalSolver:
         """Same result as ``solve_orders`` for (..., 24, n) excitation."""
         return self._modal(omega_rad_s, excitation @ self.P)
 
-    def solve_at(self, omega_rad_s: ArrayLike, loads: NDArray, stations: NDArray) -> NDArray:
-        """As ``solve`` for torques (..., 24, k) applied only at ``stations`` (the crank throws)."""
-        return self._modal(omega_rad_s, self.loads_at(loads, stations))
+    def solve_at(self, omega_rad_s: ArrayLike, loads: NDArray, stations: NDArray,
+                 denominators: NDArray | None = None) -> NDArray:
+        """As ``solve`` for torques (..., 24, k) applied only at ``stations`` (the crank throws).
 
-    def _modal(self, omega_rad_s: ArrayLike, modal_loads: NDArray) -> NDArray:
-        return (modal_loads / self.denominators(omega_rad_s)) @ self.Q
+        ``denominators``: ``denominators(grid)`` of a speed grid (G, 24, 2n) when the loads are
+        P sets of that grid, (P * G, 24, k) with omega the grid tiled P times: computed once
+        for every set (the barred-range prediction), the same values.
+        """
+        return self._modal(omega_rad_s, self.loads_at(loads, stations), denominators)
+
+    def _modal(self, omega_rad_s: ArrayLike, modal_loads: NDArray, denominators: NDArray | None = None) -> NDArray:
+        if denominators is None:
+            return (modal_loads / self.denominators(omega_rad_s)) @ self.Q
+        sets = modal_loads.reshape((-1,) + denominators.shape)          # (P, G, 24, 2n) view
+        return ((sets / denominators) @ self.Q).reshape(modal_loads.shape[:-1] + (self.Q.shape[1],))
 
     def denominators(self, omega_rad_s: ArrayLike) -> NDArray:
         """i Omega_n - lambda_r for every order and mode: (..., 24, 2n)."""
