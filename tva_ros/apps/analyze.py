@@ -8,8 +8,6 @@ from __future__ import annotations
 
 import csv
 import math
-import multiprocessing
-import os
 import sys
 import time
 import warnings
@@ -339,53 +337,30 @@ def write_tables(a: Analysis, out_dir: Path) -> list[Path]:
     return [out_dir / 'cycles.csv', out_dir / 'amplitudes.csv']
 
 
-def write_plots(a: Analysis, out_dir: Path, parallel: bool = True) -> list[Path]:
+def write_plots(a: Analysis, out_dir: Path) -> list[Path]:
     """The five plots, of the speed-bin envelope (``apps.envelope``): fast and legible at any length,
     and every worst value of the summary is a point of a plotted curve.
 
-    ``parallel``: on a machine with several cores, half of the figures are drawn by a forked
-    process at the same time (matplotlib is single-threaded; each figure costs some 0.3 s of
-    layout and PNG encoding whatever the run's length).
+    (Drawing half of them in a forked process was tried: slower here, the fork of a large heap
+    and two shared cores cost more than the 0.4 s a figure takes.)
     """
     from tva_ros.apps import plots
     from tva_ros.apps.envelope import speed_envelope
     env, extra = speed_envelope(a.results, {'elastic_deg': a.solver.elastic_amplitude_deg(a.results)})
     station = a.config.measurement_station
-    names = [c.name for c in a.results.checks]
-    alarm = a.timeline.alarm_levels(len(a.time_s))
-    jobs = [lambda: plots.plot_order_amplitudes(env, station, path=out_dir / 'order_amplitudes.png',
-                                                critical_speeds=a.solver.critical_speeds,
-                                                limit_deg=a.config.limits.order_amplitude_deg,
-                                                elastic_deg=extra['elastic_deg']),
-            lambda: plots.plot_order_map(env, station, out_dir / 'order_map.png', modes=a.solver.modes),
-            lambda: plots.plot_end_torques(env, out_dir / 'end_torques.png'),
-            lambda: plots.plot_damper(env, out_dir / 'damper.png'),
-            lambda: plots.plot_alarm_timeline(a.time_s, a.results.speed_rpm, a.levels, out_dir / 'alarm_timeline.png',
-                                              names=names, alarm_levels=alarm)]
-    expected = [out_dir / n for n in ('order_amplitudes.png', 'order_map.png', 'end_torques.png', 'damper.png',
-                                      'alarm_timeline.png')]
-    mine = list(range(len(jobs)))
-    child = None
-    if parallel and (os.cpu_count() or 1) > 1 and not multiprocessing.current_process().daemon \
-            and 'fork' in multiprocessing.get_all_start_methods():
-        theirs = [1, 3]
-        mine = [i for i in mine if i not in theirs]
-        child = multiprocessing.get_context('fork').Process(target=_draw, args=([jobs[i] for i in theirs],))
-        child.start()
-    out = {i: jobs[i]() for i in mine}
-    if child is not None:
-        child.join()
-        for i in theirs:
-            if child.exitcode != 0:                    # the forked drawing failed: draw here
-                out[i] = jobs[i]()
-            else:
-                out[i] = expected[i] if expected[i].exists() else None
-    return [out[i] for i in sorted(out) if out[i] is not None]
-
-
-def _draw(jobs: list) -> None:
-    for job in jobs:
-        job()
+    out = [plots.plot_order_amplitudes(env, station, path=out_dir / 'order_amplitudes.png',
+                                       critical_speeds=a.solver.critical_speeds,
+                                       limit_deg=a.config.limits.order_amplitude_deg,
+                                       elastic_deg=extra['elastic_deg']),
+           plots.plot_order_map(env, station, out_dir / 'order_map.png', modes=a.solver.modes),
+           plots.plot_end_torques(env, out_dir / 'end_torques.png')]
+    damper = plots.plot_damper(env, out_dir / 'damper.png')
+    if damper is not None:
+        out.append(damper)
+    out.append(plots.plot_alarm_timeline(a.time_s, a.results.speed_rpm, a.levels, out_dir / 'alarm_timeline.png',
+                                         names=[c.name for c in a.results.checks],
+                                         alarm_levels=a.timeline.alarm_levels(len(a.time_s))))
+    return out
 
 
 def summary_text(a: Analysis, bag_path: Path) -> str:
