@@ -237,8 +237,9 @@ def test_wrong_type_speed_publisher_is_named(rclpy_context):
     try:
         _, pressure = g.engine('cell_d')
         g.wait(lambda: pressure.get_subscription_count()
-               and any(i.topic_type == 'std_msgs/msg/String' for i in g.solver.get_publishers_info_by_topic(T.SPEED.name)),
-               30.0, 'the pressure matched and the String publisher in the graph')
+               and any(i.topic_type == 'std_msgs/msg/String' and i.node_name == 'cell_c'
+                       for i in g.solver.get_publishers_info_by_topic(T.SPEED.name)),
+               30.0, 'the pressure matched and the String publisher (with its node name) in the graph')
         g.solver._publish_diagnostics()
         for k in range(5):
             pressure.publish(pressure_message(good_pressure(360) + 1e-3 * k))

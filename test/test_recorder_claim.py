@@ -39,11 +39,12 @@ def test_two_writers_on_one_new_directory(tmp_path, trial):
     go.set()
     for p in procs:
         p.join(timeout=30)
-    got = sorted(results.get(timeout=5) for _ in procs)
+    got = [results.get(timeout=5) for _ in procs]
+    assert got.count('ok') == 1, got
+    loser = next(g for g in got if g != 'ok')
     # the loser either lost the claim, or came late enough to see the winner's files
-    assert (got[0].startswith(f'claim: {out}: another recorder is writing this bag already')
-            or got[0] == f'other: {out}: exists already and is not an empty directory'), got
-    assert got[1] == 'ok', got
+    assert (loser.startswith(f'claim: {out}: another recorder is writing this bag already')
+            or loser == f'other: {out}: exists already and is not an empty directory'), got
     assert not (out / CLAIM_FILE).exists()                 # released at close
     assert (out / 'metadata.yaml').is_file()
 

@@ -167,7 +167,7 @@ class SoakResult:
             out.append('counts missing')
         for what, n in self.drops().items():
             if what == 'source -> solver' and not count_dds_losses:
-                n -= sum(self.lost.values())
+                n -= self.lost.get('pressure', 0)        # a lost pressure is a lost cycle (a lost speed: rejected)
                 what += ' without a DDS loss report'
             if n != 0:
                 out.append(f'{n} cycles dropped {what}')

@@ -232,8 +232,9 @@ class SolverNode(Node):
                 infos = self.get_publishers_info_by_topic(topic.name)
             except Exception:             # noqa: BLE001 - the graph cannot be read while shutting down
                 return self.graph_problems
-            pubs = [(f'{i.node_namespace.rstrip("/")}/{i.node_name}', bytes(i.endpoint_gid).hex()[:24], i.topic_type)
-                    for i in infos]
+            # the node of an endpoint is known a little after the endpoint itself (its discovery data)
+            pubs = [('an unknown node' if 'UNKNOWN' in i.node_name else f'{i.node_namespace.rstrip("/")}/{i.node_name}',
+                     bytes(i.endpoint_gid).hex()[:24], i.topic_type) for i in infos]
             self.input_publishers[topic.name] = pubs
             wrong = [p for p in pubs if p[2] != topic.type]
             for node, gid, kind in wrong:
