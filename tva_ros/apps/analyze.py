@@ -25,7 +25,7 @@ from tva_ros.core.config import EngineConfig
 from tva_ros.core.limits import Level
 from tva_ros.monitoring.pairing import (DEFAULT_SPEED_MARGIN, DEFAULT_SPEED_TIMEOUT_S, InputPairing, Rejection,
                                         Rejections)
-from tva_ros.ros.messages import pressure_decoder
+from tva_ros.ros.messages import encoder_decoder, pressure_decoder
 
 BATCH = 256                      # cycles per batched solve
 
@@ -39,6 +39,9 @@ class CycleInputs:
     raw: list[tuple[str, int, bytes]] = field(default_factory=list)   # input messages for the results bag
     rejections: Rejections = field(default_factory=Rejections)
     problems: list[str] = field(default_factory=list)                 # notes on the bag as a whole
+    encoders: list[dict] = field(default_factory=list)                # per cycle: topic -> EncoderCycle
+    gaps: list[bool] = field(default_factory=list)                    # per cycle: pressures rejected before it
+    encoder_topics: list[str] = field(default_factory=list)           # the encoder topics read
 
     @property
     def rejected(self) -> dict[str, int]:
@@ -50,7 +53,7 @@ class CycleInputs:
 
 def read_cycles(bag: BagReader, solver: Solver, remap: dict[str, str] | None = None,
                 speed_timeout_s: float = DEFAULT_SPEED_TIMEOUT_S, speed_margin: float = DEFAULT_SPEED_MARGIN,
-                keep_raw: bool = True) -> CycleInputs:
+                keep_raw: bool = True, encoder_topics: list[str] | None = None) -> CycleInputs:
     """Pair every pressure message of a bag with its speed: ``InputPairing``, the live solver's rule.
 
     The stamps are the bag's log times (the recorder takes speed before pressure, so in a bag the
@@ -60,6 +63,10 @@ def read_cycles(bag: BagReader, solver: Solver, remap: dict[str, str] | None = N
     out = CycleInputs()
     pairing = InputPairing(cfg.engine.speed_max_rpm * (1 + speed_margin), speed_timeout_s)
     wanted = {T.PRESSURE.name: T.PRESSURE.type, T.SPEED.name: T.SPEED.type}
+    inverse = {new: old for old, new in (remap or {}).items()}
+    present = [t for t in (encoder_topics or []) if t in bag.topics or inverse.get(t) in bag.topics]
+    out.encoder_topics = present
+    wanted.update({t: T.ENCODER.type for t in present})
     try:
         for topic, t_ns, msgtype, raw in bag.messages(list(wanted), remap, types=wanted):
             if keep_raw:
@@ -70,13 +77,22 @@ def read_cycles(bag: BagReader, solver: Solver, remap: dict[str, str] | None = N
                 if rejection is not None:
                     out.reject(rejection, t_ns, 'speed')
                 continue
+            if topic != T.PRESSURE.name:              # an encoder
+                rejection = pairing.encoder(topic, t_ns, encoder_decoder(msg))
+                if rejection is not None:
+                    out.reject(rejection, t_ns, topic)
+                continue
             cycle = pairing.pressure(t_ns, pressure_decoder(msg, cfg.engine.cylinders), solver.validate_cycle)
+            for enc_topic, rejection in pairing.encoder_rejections:
+                out.reject(rejection, t_ns, enc_topic)
             if isinstance(cycle, Rejection):
                 out.reject(cycle, t_ns, 'pressure')
                 continue
             out.time_ns.append(t_ns)
             out.speed_rpm.append(cycle.speed_rpm)
             out.pressure_bar.append(cycle.pressure_bar)
+            out.encoders.append(cycle.encoders)
+            out.gaps.append(cycle.gap)
     except BagError as exc:
         out.problems.append(f'reading stopped early, analysing the part read so far: {exc}')
     return out
@@ -91,6 +107,7 @@ class Analysis:
     timeline: AlarmTimeline     # the monitor's levels and alarms over the run (its own code)
     inputs: CycleInputs
     elapsed_s: float
+    measured: object = None     # measurement.channel.Measured at the encoders' stations, or None (no encoder)
 
     @property
     def levels(self) -> NDArray:
@@ -131,15 +148,23 @@ def _take(r: Results, idx: NDArray) -> Results:
 
 
 def analyze(bag_path: Path, config: EngineConfig, remap: dict[str, str] | None = None,
-            progress: bool = False, settings: MonitorSettings = MonitorSettings()) -> Analysis:
-    """Read, pair and solve every cycle of a bag, and run the monitor's alarm logic over it."""
+            progress: bool = False, settings: MonitorSettings = MonitorSettings(),
+            encoders: list | None = None) -> Analysis:
+    """Read, pair and solve every cycle of a bag, and run the monitor's alarm logic over it.
+
+    ``encoders`` (``measurement.channel.EncoderSpec``; default ``/engine/crank_encoder`` at the
+    measurement station): those in the bag are measured (``Analysis.measured``), as the solver
+    node does live.
+    """
+    from tva_ros.measurement.channel import MeasuredChannel
+    channel = MeasuredChannel(config, encoders)
     t0 = time.perf_counter()
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter('always')
         bag = open_bag(bag_path)
     solver = Solver(config)
     with bag:
-        inputs = read_cycles(bag, solver, remap)
+        inputs = read_cycles(bag, solver, remap, encoder_topics=channel.topics)
         if bag.truncated:
             inputs.problems.insert(0, f'{bag_path} is truncated (recording cut short): analysing what was recorded'
                                    + (f' ({caught[0].message})' if caught else ''))
@@ -151,7 +176,16 @@ def analyze(bag_path: Path, config: EngineConfig, remap: dict[str, str] | None =
     time_s = (t_ns - t_ns[0]) * 1e-9
     timeline = replay_alarms(solver, time_s, results.speed_rpm, results.checks,
                              [inputs.pressure_bar[k] for k in kept], settings)
-    return Analysis(config, solver, time_s, results, timeline, inputs, time.perf_counter() - t0)
+    measured = None
+    if inputs.encoder_topics and any(inputs.encoders):
+        specs = [s for s in channel.specs if s.topic in inputs.encoder_topics]
+        channel = MeasuredChannel(config, specs)
+        measured, rejected = channel.process_batch([inputs.encoders[k] for k in kept], results,
+                                                   [inputs.gaps[k] for k in kept])
+        for b, topic, why in rejected:
+            reason = 'encoder_cycle' if 'another cycle' in why else 'encoder'
+            inputs.reject(Rejection(reason, why), int(t_ns[b]), topic)
+    return Analysis(config, solver, time_s, results, timeline, inputs, time.perf_counter() - t0, measured)
 
 
 # ------------------------------------------------------------------------- outputs
@@ -215,7 +249,33 @@ def write_tables(a: Analysis, out_dir: Path) -> list[Path]:
         w.writerow(['time_s', 'speed_rpm'] + [f'order_{k:g}_deg[{a.config.measurement_station}]' for k in r.orders])
         for i in range(len(a.time_s)):
             w.writerow([f'{a.time_s[i]:.6f}', f'{r.speed_rpm[i]:.2f}'] + [f'{v:.6g}' for v in amp[i]])
-    return [out_dir / 'cycles.csv', out_dir / 'amplitudes.csv']
+    out = [out_dir / 'cycles.csv', out_dir / 'amplitudes.csv']
+    if a.measured is not None:
+        out.append(write_measured_csv(a, out_dir / 'measured.csv'))
+    return out
+
+
+MEASURED_COLUMNS = ['time_s', 'speed_rpm', 'order', 'station', 'amplitude_deg', 'phase_deg', 'model_amplitude_deg',
+                    'model_phase_deg']
+
+
+def write_measured_csv(a: Analysis, path: Path) -> Path:
+    """measured.csv: one row per solved cycle with an encoder, order and encoder station."""
+    m = a.measured
+    b, s = np.nonzero(m.present)                                       # cycle-major, station within
+    n_orders = len(m.orders)
+    bb, ss = np.repeat(b, n_orders), np.repeat(s, n_orders)
+    kk = np.tile(np.arange(n_orders), b.size)
+    cols = [np.char.mod('%.6f', a.time_s[bb]), np.char.mod('%.2f', a.results.speed_rpm[bb]),
+            np.char.mod('%g', np.asarray(m.orders)[kk]), np.asarray(m.stations, dtype=object)[ss].astype(str)]
+    cols += [np.char.mod('%.6g', v[bb, ss, kk]) for v in (m.amplitude_deg, m.phase_deg, m.model_amplitude_deg,
+                                                            m.model_phase_deg)]
+    with open(path, 'w', newline='') as f:
+        f.write(','.join(MEASURED_COLUMNS) + '\n')
+        if b.size:
+            rows = np.stack(cols, axis=1)
+            f.write('\n'.join(','.join(r) for r in rows) + '\n')
+    return path
 
 
 def write_plots(a: Analysis, out_dir: Path) -> list[Path]:
@@ -230,6 +290,9 @@ def write_plots(a: Analysis, out_dir: Path) -> list[Path]:
     damper = plots.plot_damper(by_speed, out_dir / 'damper.png')
     if damper is not None:
         out.append(damper)
+    if a.measured is not None and a.measured.present.any():
+        out.append(plots.plot_measured_orders(a.results.speed_rpm, a.measured, out_dir / 'measured_orders.png',
+                                              critical_speeds=a.solver.critical_speeds))
     out.append(plots.plot_alarm_timeline(a.time_s, a.results.speed_rpm, a.levels, out_dir / 'alarm_timeline.png',
                                          names=[c.name for c in a.results.checks]))
     return out
@@ -243,6 +306,11 @@ def summary_text(a: Analysis, bag_path: Path) -> str:
              f'analysed in {a.elapsed_s:.2f} s ({a.cycles_per_s:.0f} cycles/s)']
     if a.inputs.rejected:
         lines.append('rejected: ' + ', '.join(f'{k} {v}' for k, v in sorted(a.inputs.rejected.items())))
+    if a.measured is not None:
+        m = a.measured
+        lines.append(f'measured: {int(m.present.any(axis=1).sum())} cycles with an encoder at '
+                     f'{", ".join(m.stations)}; rms |measured - model| over orders '
+                     f'{float(np.sqrt(np.nanmean(m.residual_amplitude_deg ** 2))):.4f} deg (measured.csv)')
     lines += [f'note: {p}' for p in a.inputs.problems]
     lines += [f'first rejected [{k}]: {v}' for k, v in sorted(a.inputs.rejections.first.items())]
     lines.append('')
@@ -259,10 +327,10 @@ def summary_text(a: Analysis, bag_path: Path) -> str:
 
 
 def run_analyze(bag_path: Path, out_dir: Path, config: EngineConfig, remap: dict[str, str] | None = None,
-                plots: bool = True, results_bag: bool = True) -> Analysis:
+                plots: bool = True, results_bag: bool = True, encoders: list | None = None) -> Analysis:
     """The whole ``tva analyze``: analysis, results bag, tables, plots, summary.txt."""
     out_dir.mkdir(parents=True, exist_ok=True)
-    a = analyze(bag_path, config, remap, progress=sys.stderr.isatty())
+    a = analyze(bag_path, config, remap, progress=sys.stderr.isatty(), encoders=encoders)
     if results_bag:
         write_results_bag(a, out_dir)
     write_tables(a, out_dir)

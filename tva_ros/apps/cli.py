@@ -233,10 +233,39 @@ def cmd_analyze(args: argparse.Namespace) -> int:
     from tva_ros.ros.replay import parse_remaps
     cfg = load_config(args.config)
     a = run_analyze(Path(args.bag), Path(args.out), cfg, parse_remaps(args.remap), plots=not args.no_plots,
-                    results_bag=not args.no_bag)
+                    results_bag=not args.no_bag, encoders=_encoder_specs(args.encoder, cfg))
     print(summary_text(a, Path(args.bag)))
     print(f'\nwrote {args.out}/: summary.txt, cycles.csv, amplitudes.csv'
+          + (', measured.csv' if a.measured is not None else '')
           + ('' if args.no_bag else ', results_bag/') + ('' if args.no_plots else ' and plots'))
+    return 0
+
+
+def _encoder_specs(items: list[str] | None, cfg):
+    """--encoder TOPIC[=STATION] options -> EncoderSpecs (None: /engine/crank_encoder at the measurement station)."""
+    from tva_ros.measurement.channel import parse_encoders
+    return parse_encoders(','.join(items), cfg) if items else None
+
+
+def cmd_calibrate(args: argparse.Namespace) -> int:
+    from tva_ros.apps.calibrate import calibrate_bags, calibrate_peaks, write_calibration
+    from tva_ros.core.errors import ParameterError
+    cfg = load_config(args.config)
+    fit = [n.strip() for n in args.fit.split(',') if n.strip()] if args.fit else None
+    if args.peaks:
+        if args.bags:
+            raise ParameterError('give either bags or --peaks FILE, not both')
+        run = calibrate_peaks(Path(args.peaks), cfg, fit)
+    else:
+        if not args.bags:
+            raise ParameterError('give one or more bags, or --peaks FILE')
+        if not args.out and not args.write_config:
+            raise ParameterError('--out DIR is required with bags (or --write-config FILE)')
+        run = calibrate_bags([Path(b) for b in args.bags], cfg, fit, _encoder_specs(args.encoder, cfg))
+    print(run.summary())
+    for path in write_calibration(run, cfg, args.config, Path(args.out) if args.out else None,
+                                  Path(args.write_config) if args.write_config else None):
+        print(f'wrote {path}')
     return 0
 
 
@@ -321,7 +350,20 @@ def build_parser() -> argparse.ArgumentParser:
                    help='topic names in the bag that differ from /engine/speed, /engine/cylinder_pressure')
     a.add_argument('--no-plots', action='store_true')
     a.add_argument('--no-bag', action='store_true', help='do not write the results bag')
+    a.add_argument('--encoder', action='append', metavar='TOPIC[=STATION]',
+                   help='encoder topic and its station (default /engine/crank_encoder at the measurement station)')
     a.set_defaults(func=cmd_analyze)
+
+    cb = sub.add_parser('calibrate', help='fit absolute damping / damper condition to measured orders (bags or peaks)')
+    cb.add_argument('bags', nargs='*', help='bags with an encoder topic (one estimate from all of them)')
+    cb.add_argument('--config', default='rubber', help='configuration to calibrate (variant or YAML path)')
+    cb.add_argument('--out', help='output directory: calibration.yaml')
+    cb.add_argument('--peaks', help='CSV of measured resonance peaks: order,speed_rpm,amplitude_deg[,label]')
+    cb.add_argument('--fit', help="parameters, comma-separated (default: no damper the absolute damping, a damper "
+                                  "its condition; with --peaks the absolute damping)")
+    cb.add_argument('--write-config', metavar='FILE', help='write a calibrated copy of the configuration')
+    cb.add_argument('--encoder', action='append', metavar='TOPIC[=STATION]', help='as for analyze')
+    cb.set_defaults(func=cmd_calibrate)
 
     rc = sub.add_parser('recover', help='rebuild index, summary and metadata.yaml of a bag cut short')
     rc.add_argument('bag')

@@ -545,3 +545,44 @@ def plot_sweep_set(results: 'Results', solver: 'Solver', out_dir: PathLike) -> l
     written.append(plot_campbell(solver.modes, crit, results.orders, (lo, hi),
                                  out / SWEEP_FILES['campbell'], config=cfg))
     return written
+
+
+def plot_measured_orders(speed_rpm: ArrayLike, measured, path: PathLike = 'measured_orders.png',
+                         orders: Sequence[float] | None = None, station: str | None = None,
+                         critical_speeds: Iterable['CriticalSpeed'] | None = None) -> Path:
+    """Measured against model order amplitudes over speed at an encoder's station, side by side
+    (the paper's Figs 20, measured, and 21, calculated): the same orders, colours and scale.
+
+    ``measured``: a ``measurement.channel.Measured`` of the cycles at ``speed_rpm``; ``station``
+    defaults to its first encoder's.
+    """
+    speed = np.asarray(speed_rpm, dtype=float)
+    stations = measured.stations
+    station = station or stations[0]
+    if station not in stations:
+        raise ParameterError(f'no encoder at station {station!r} (encoders at {", ".join(stations)})')
+    s = stations.index(station)
+    orders = [float(k) for k in (DEFAULT_ORDERS if orders is None else orders)]
+    idx = [int(round(2 * k)) - 1 for k in orders]
+    have = measured.present[:, s]
+    by_speed = np.argsort(speed, kind='stable')
+    fig, (ax_m, ax_c) = plt.subplots(1, 2, figsize=(14, 5.5), sharey=True, constrained_layout=True)
+    ymax = 0.0
+    for i, (k, j) in enumerate(zip(orders, idx)):
+        c = PALETTE[i % len(PALETTE)]
+        ax_m.plot(speed[have], measured.amplitude_deg[have, s, j], '.', ms=2.5, color=c, label=f'order {_order_text(k)}')
+        ax_c.plot(speed[by_speed], measured.model_amplitude_deg[by_speed, s, j], color=c, lw=1.6,
+                  label=f'order {_order_text(k)}')
+        ymax = max(ymax, float(np.nanmax(measured.model_amplitude_deg[:, s, j])),
+                   float(np.nanmax(measured.amplitude_deg[have, s, j], initial=0.0)))
+    for ax, title in ((ax_m, f'measured (encoder) at the {station}'), (ax_c, f'model at the {station}')):
+        for cs in critical_speeds or ():
+            if cs.order in orders and speed.min() <= cs.speed_rpm <= speed.max():
+                ax.axvline(cs.speed_rpm, color=PALETTE[orders.index(cs.order) % len(PALETTE)], ls=':', lw=1.0)
+        ax.set_title(title)
+        ax.set_xlabel('engine speed (r/min)')
+        ax.grid(True, alpha=0.3)
+    ax_m.set_ylabel('order amplitude (deg, zero-to-peak)')
+    ax_m.set_ylim(0, 1.1 * ymax if ymax > 0 else 1.0)
+    ax_c.legend(loc='upper left', fontsize=8)
+    return _save(fig, path)

@@ -126,7 +126,7 @@ class MonitorSettings:
 
 
 #: Alarm kinds: what an alarm is about (``Alarm.kind``).
-KINDS = ('ok', 'warn', 'approach', 'overload', 'stale')
+KINDS = ('ok', 'warn', 'approach', 'overload', 'stale', 'model_mismatch', 'damper_health')
 
 
 @dataclass(frozen=True)
@@ -160,6 +160,44 @@ class AlarmState:
     states: dict[str, LimitState] = field(default_factory=dict)
     latest: dict[str, tuple[float, float, float]] = field(default_factory=dict)   # value, warn, error
     approach: SpeedRange | None = None
+    # measured channel (issue 11): model against measurement per station, and the damper's condition
+    mismatch: dict[str, LimitState] = field(default_factory=dict)          # station -> band ratio state
+    mismatch_latest: dict[str, tuple[float, str]] = field(default_factory=dict)   # station -> (ratio, worst order)
+    damper_health: tuple[Level, str, str] | None = None                     # (level, subject, text)
+
+    def update_mismatch(self, station: str, ratio: float, order: float) -> bool:
+        """One cycle's worst |measured - model| / band at ``station`` (above 1: outside the band),
+        debounced like a check (WARN only); True if the level changed. NaN (not measured): no change."""
+        if ratio != ratio:
+            return False
+        state = self.mismatch.setdefault(station, LimitState())
+        state.debounce, state.hysteresis = self.debounce, self.hysteresis
+        before = state.level
+        state.update(float(ratio), 1.0, float('inf'))
+        self.mismatch_latest[station] = (float(ratio), f'order {order:g}')
+        return state.level != before
+
+    def set_damper_health(self, level: Level, subject: str, text: str) -> bool:
+        """The damper's condition from the calibration (``condition.health``); True if it changed."""
+        new = (level, subject, text) if level > Level.OK else None
+        changed = (new and new[:2]) != (self.damper_health and self.damper_health[:2])
+        self.damper_health = new
+        return bool(changed)
+
+    def measured_alarm(self) -> Alarm | None:
+        """WARN ``model_mismatch`` (subject '<station>/order <k>') or ``damper_health`` (subject the
+        damper parameter), or None."""
+        bad = [s for s, st in self.mismatch.items() if st.level >= Level.WARN]
+        if bad:
+            station = max(bad, key=lambda s: self.mismatch_latest[s][0])
+            ratio, order = self.mismatch_latest[station]
+            return Alarm(Level.WARN, 'model_mismatch', f'{station}/{order}',
+                         f'model and measurement disagree at the {station}, {order}: residual {ratio:.2g} x the band '
+                         f'(the model no longer describes this engine: damper, configuration?)')
+        if self.damper_health is not None:
+            _, subject, text = self.damper_health
+            return Alarm(Level.WARN, 'damper_health', subject, text)
+        return None
 
     def update(self, names: list[str], values: NDArray) -> bool:
         """One cycle's checks, ``values`` (checks, 3) = value, warn, error; True if a level changed."""
@@ -193,6 +231,9 @@ class AlarmState:
         if level == Level.WARN:
             v, w, _ = self.latest[worst]
             return Alarm(level, 'warn', worst, f'{worst} {self._beyond(worst, v, w, "warning level")} {at}')
+        measured = self.measured_alarm()
+        if measured is not None:
+            return measured
         return Alarm(Level.OK, 'ok', '', 'all checks within limits')
 
     def _beyond(self, name: str, value: float, threshold: float, what: str) -> str:

@@ -18,14 +18,24 @@ Every input message is either accepted or rejected with one of these reasons:
   same speed message: a re-sent cycle, not solved twice;
 - ``out_of_order``: a message stamped before one already handled on the same input: results go
   out in cycle order, a late one is dropped;
-- ``internal``: an unexpected exception while handling an input (counted by the caller).
+- ``internal``: an unexpected exception while handling an input (counted by the caller);
+- ``encoder``: an encoder cycle (``/engine/crank_encoder``, issue 11) whose layout or values are
+  unusable (the decoder's ``EncoderError``, or edges that do not follow the nominal angles);
+- ``encoder_cycle``: an encoder message from another cycle: published after the pressure of its
+  cycle was handled, followed by a second encoder message before that pressure came, left
+  when its pressure was rejected, or with a mean speed that is not its cycle's.
+
+Encoders: an encoder message belongs to the cycle of the pressure that follows it (it is
+published before that cycle's pressure, as the speed is): ``encoder`` keeps it pending, and
+the next accepted ``Cycle`` carries it in ``encoders`` (by topic). A ``Cycle`` after rejected
+pressures has ``gap`` True (the encoders' speed rate restarts there).
 """
 from __future__ import annotations
 
 import math
 from collections import Counter, deque
 from collections.abc import Callable, Hashable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from numpy.typing import NDArray
@@ -38,7 +48,8 @@ SPEED_HISTORY = 200          # speeds kept for pairing (a backlog of this many i
 DEFAULT_SPEED_MARGIN = 0.1   # accepted speeds: 0 < n <= speed_max x (1 + margin)
 DEFAULT_SPEED_TIMEOUT_S = 1.0
 
-REASONS = ('speed', 'speed_jump', 'no_speed', 'stale_speed', 'pressure', 'duplicate', 'out_of_order', 'internal')
+REASONS = ('speed', 'speed_jump', 'no_speed', 'stale_speed', 'pressure', 'duplicate', 'out_of_order', 'internal',
+           'encoder', 'encoder_cycle')
 
 
 @dataclass(frozen=True)
@@ -55,6 +66,8 @@ class Cycle:
     speed_rpm: float
     speed_stamp_ns: int
     pressure_bar: NDArray     # (cylinders, N)
+    encoders: dict = field(default_factory=dict)   # topic -> encoder cycle published before this pressure
+    gap: bool = False         # pressure messages were rejected since the previous Cycle
 
 
 @dataclass
@@ -96,9 +109,14 @@ class InputPairing:
         self._newest = {'speed': -1, 'pressure': -1}        # newest stamp handled per input
         self._last_cycle: tuple[int, Hashable, NDArray] | None = None   # (speed stamp, layout, data)
         self.confirmed_step: tuple[float, float] | None = None  # set when the last speed confirmed a step
+        self._encoders: dict[str, tuple[int, object]] = {}  # topic -> (stamp, decoded cycle) pending
+        self._last_pressure_ns = -1                          # stamp of the last pressure handled
+        self._gap = False                                   # a pressure was rejected since the last Cycle
+        #: encoder messages rejected while handling the last pressure (drained by the caller)
+        self.encoder_rejections: list[tuple[str, Rejection]] = []
 
     def _in_order(self, which: str, stamp_ns: int) -> Rejection | None:
-        if stamp_ns < self._newest[which]:
+        if stamp_ns < self._newest.setdefault(which, -1):
             return Rejection('out_of_order', f'{which} published {(self._newest[which] - stamp_ns) * 1e-6:.1f} ms '
                                              f'before the last {which} already handled: dropped')
         self._newest[which] = stamp_ns
@@ -151,9 +169,54 @@ class InputPairing:
         ``decode()`` returns (pressure_bar, layout key) or raises InputError; ``validate(speed,
         pressure)`` (the solver's) raises InputError for a cycle that cannot be solved.
         """
+        self.encoder_rejections = []
+        result = self._pressure(stamp_ns, decode, validate)
+        pending = {k: v for k, v in self._encoders.items() if v[0] <= stamp_ns}
+        for topic in pending:
+            del self._encoders[topic]
+        if isinstance(result, Rejection):
+            if result.reason != 'out_of_order':
+                self._gap = True
+                self.encoder_rejections += [(topic, Rejection(
+                    'encoder_cycle', f'the pressure of its cycle was rejected ({result.reason})')) for topic in pending]
+            else:
+                self._encoders.update(pending)        # a late pressure does not take the next cycle's encoder
+            return result
+        result = replace(result, encoders={topic: cyc for topic, (_, cyc) in pending.items()}, gap=self._gap)
+        self._gap = False
+        return result
+
+    def encoder(self, topic: str, stamp_ns: int, decode: Callable[[], object]) -> Rejection | None:
+        """Take one encoder message of ``topic``: decoded (``decode()`` returns the cycle or raises
+        an ``InputError`` / ``ValueError`` naming the problem) and kept for the next pressure.
+
+        Returns the rejection of this message, or of the pending one it supersedes (both
+        ``encoder_cycle``), or None.
+        """
+        late = self._in_order(topic, stamp_ns)
+        if late is not None:
+            return late
+        if stamp_ns <= self._last_pressure_ns:
+            return Rejection('encoder_cycle', f'{topic} published {(self._last_pressure_ns - stamp_ns) * 1e-6:.1f} ms '
+                                              f'before the pressure already handled: it belongs to another cycle')
+        try:
+            cycle = decode()
+        except ValueError as exc:            # InputError, EncoderError: the decoder's message
+            return Rejection('encoder', str(exc))
+        previous = self._encoders.get(topic)
+        self._encoders[topic] = (stamp_ns, cycle)
+        if previous is not None:
+            return Rejection('encoder_cycle', f'{topic}: two encoder messages before one pressure; the earlier one '
+                                              f'({(stamp_ns - previous[0]) * 1e-6:.1f} ms before) belongs to a cycle '
+                                              f'without pressure: dropped')
+        return None
+
+    def _pressure(self, stamp_ns: int, decode: Callable[[], tuple[NDArray, Hashable]],
+                  validate: Callable[[float, NDArray], None] | None) -> Cycle | Rejection:
         late = self._in_order('pressure', stamp_ns)
         if late is not None:
             return late
+        self._last_pressure_ns = stamp_ns
         paired = self.paired_speed(stamp_ns)
         if isinstance(paired, Rejection):
             return paired

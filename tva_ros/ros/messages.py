@@ -238,3 +238,75 @@ def cdr_bytes(msg) -> bytes:
                      name=list(msg.name), position=np.asarray(msg.position, dtype=np.float64),
                      velocity=np.asarray(msg.velocity, dtype=np.float64), effort=np.asarray(msg.effort, dtype=np.float64))
     return bytes(store.serialize_cdr(obj, 'sensor_msgs/msg/JointState'))
+
+
+# --------------------------------------------------------------------------- measured channel (issue 11)
+
+ENCODER_DIMS = ('quantity', 'edge')
+ENCODER_QUANTITIES = ['nominal_angle_deg', 'time_s']
+
+
+def encoder_message(edges: NDArray) -> Float64MultiArray:
+    """The /engine/crank_encoder message of one cycle: (2, E) = nominal angles (deg), times (s)."""
+    return labelled_array([(ENCODER_DIMS[0], ENCODER_QUANTITIES), (ENCODER_DIMS[1], int(edges.shape[1]))], edges)
+
+
+def decode_encoder(msg: Float64MultiArray):
+    """The ``EncoderCycle`` of an encoder message, validated by ``tva_ros.measurement.encoder``;
+    ``EncoderError`` naming the problem (layout, non-increasing angles or times, too few edges, NaN)."""
+    from tva_ros.measurement.encoder import EncoderCycle, EncoderError
+    dims = msg.layout.dim
+    if len(dims) != 2:
+        raise EncoderError(f'encoder layout has {len(dims)} dimension(s), expected 2 '
+                           f'(quantity:{",".join(ENCODER_QUANTITIES)} x edge)')
+    label, names = axis_names(dims[0])
+    if label != ENCODER_DIMS[0] or names != ENCODER_QUANTITIES or dims[0].size != 2:
+        raise EncoderError(f'encoder dim[0] is {dims[0].label!r} (size {dims[0].size}), expected '
+                           f'"quantity:{",".join(ENCODER_QUANTITIES)}" (size 2)')
+    if dims[1].label.partition(':')[0] != ENCODER_DIMS[1]:
+        raise EncoderError(f'encoder dim[1] label is {dims[1].label!r}, expected "edge"')
+    data = np.asarray(msg.data, dtype=np.float64)[msg.layout.data_offset:]
+    if data.size != 2 * dims[1].size:
+        raise EncoderError(f'encoder data has {data.size} values, layout says 2 x {dims[1].size} = {2 * dims[1].size}')
+    return EncoderCycle.from_array(data.reshape(2, dims[1].size))
+
+
+def encoder_decoder(msg: Float64MultiArray):
+    """``decode()`` for ``InputPairing.encoder``."""
+    return lambda: decode_encoder(msg)
+
+
+class MeasuredMessages:
+    """The per-cycle measured-channel messages of one ``MeasuredChannel`` (layouts built once)."""
+
+    RESIDUAL_QUANTITIES = ['model_amplitude_deg', 'model_phase_deg', 'amplitude_residual_deg', 'phasor_residual_deg']
+    CALIBRATION_QUANTITIES = ['value', 'std', 'configured', 'cycles_used', 'rms_residual_deg']
+
+    def __init__(self, stations: Sequence[str]):
+        orders = order_names()
+        self._grid = labelled_layout([('order', orders), ('station', list(stations))])
+        self._residual = labelled_layout([('order', orders), ('station', list(stations)),
+                                          ('quantity', self.RESIDUAL_QUANTITIES)])
+
+    def messages(self, m) -> list[tuple[str, Float64MultiArray]]:
+        """(topic, message) of one cycle's ``Measured`` (b = 0), in publishing order."""
+        from tva_ros.ros import topics as T
+        amp = m.amplitude_deg[0].T                                   # (24, S)
+        resid = np.stack([m.model_amplitude_deg[0].T, m.model_phase_deg[0].T, m.residual_amplitude_deg[0].T,
+                          m.residual_phasor_deg[0].T], axis=-1)     # (24, S, 4)
+        return [(T.MEASURED_AMPLITUDE.name, filled(self._grid, amp)),
+                (T.MEASURED_PHASE.name, filled(self._grid, m.phase_deg[0].T)),
+                (T.ORDER_RESIDUAL.name, filled(self._residual, resid))]
+
+    def calibration(self, cal) -> Float64MultiArray:
+        """/tva/calibration of a ``Calibration``."""
+        rows = [[v, s, i, cal.n_cycles_used, cal.rms_residual_deg]
+                for v, s, i in zip(cal.value, cal.std, cal.initial)]
+        return labelled_array([('parameter', list(cal.names)), ('quantity', self.CALIBRATION_QUANTITIES)],
+                              np.array(rows, dtype=float).reshape(len(cal.names), 5))
+
+
+def decode_calibration(msg: Float64MultiArray) -> dict[str, dict[str, float]]:
+    """/tva/calibration -> {parameter: {value, std, configured, cycles_used, rms_residual_deg}}."""
+    axes, data = decode_labelled(msg)
+    return {name: dict(zip(axes[1][1], map(float, row))) for name, row in zip(axes[0][1], data)}

@@ -27,6 +27,12 @@ PRESSURE = Topic('/engine/cylinder_pressure', 'std_msgs/msg/Float64MultiArray', 
                  'dim[0] "cylinder" (cylinders, in cylinder-number order) x dim[1] "crank_angle" '
                  '(N samples at 720 m / N deg, m = 0..N-1, 0 = that cylinder\'s firing TDC); one message per cycle')
 SPEED = Topic('/engine/speed', 'std_msgs/msg/Float64', 'sensor', 'r/min', 'mean crankshaft speed')
+ENCODER = Topic('/engine/crank_encoder', 'std_msgs/msg/Float64MultiArray', 'sensor', 'deg, s',
+                'dim[0] "quantity:nominal_angle_deg,time_s" (2) x dim[1] "edge" (E), row-major: row 0 each tooth edge\'s '
+                'nominal crank angle from cylinder 1\'s firing TDC, increasing; row 1 the edge times relative to the '
+                'first edge; the last edge is the first of the next cycle (+720 deg); one message per cycle, '
+                'published before that cycle\'s pressure (as the speed); missing teeth simply absent. Station: the '
+                'configuration\'s measurement_station (solver parameter encoders: more encoders, e.g. a flywheel one)')
 CLOCK = Topic('/clock', 'rosgraph_msgs/msg/Clock', 'sensor', 's', 'simulated time (source faster than real time, replay)')
 
 # solver outputs, one set per cycle
@@ -60,13 +66,28 @@ SCALAR_DAMPER = Topic('/tva/damper_power_W', 'std_msgs/msg/Float64', 'reliable',
 SCALAR_PULLEY = Topic('/tva/pulley_amplitude_deg', 'std_msgs/msg/Float64', 'reliable', 'deg',
                       'largest order amplitude at the measurement station (pulley)')
 
+# measured channel (solver outputs, per cycle with an encoder; stations = the encoders')
+MEASURED_AMPLITUDE = Topic('/tva/measured_order_amplitude', 'std_msgs/msg/Float64MultiArray', 'reliable',
+                           'deg (zero-to-peak)', 'dim[0] "order:0.5,1,...,12" (24) x dim[1] "station:<encoder stations>": '
+                           'measured from the encoder edges (absolute angle; NaN where that encoder\'s cycle was rejected)')
+MEASURED_PHASE = Topic('/tva/measured_order_phase', 'std_msgs/msg/Float64MultiArray', 'reliable', 'deg',
+                       'as /tva/measured_order_amplitude; the convention of /tva/order_phase')
+ORDER_RESIDUAL = Topic('/tva/order_residual', 'std_msgs/msg/Float64MultiArray', 'reliable', 'deg',
+                       'dim[0] "order:0.5,...,12" x dim[1] "station:<encoder stations>" x dim[2] "quantity:'
+                       'model_amplitude_deg,model_phase_deg,amplitude_residual_deg,phasor_residual_deg": the model '
+                       'beside the measurement, residual = measured - model (amplitude) and |measured - model| (phasor)')
+CALIBRATION = Topic('/tva/calibration', 'std_msgs/msg/Float64MultiArray', 'latched', 'unit of each parameter',
+                    'dim[0] "parameter:absolute_damping_Nms_per_rad,<damper>.viscosity_rel|<ring>.stiffness_rel,...'
+                    '" x dim[1] "quantity:value,std,configured,cycles_used,rms_residual_deg": the live fit to the '
+                    'measured orders (speed bins), refitted as cycles arrive')
+
 # monitor outputs
 DIAGNOSTICS = Topic('/diagnostics', 'diagnostic_msgs/msg/DiagnosticArray', 'reliable', '-',
                     'one status per check, "tva_monitor: <check>", values as KeyValue strings; about 1 Hz and on change')
 ALARM = Topic('/tva/alarm', 'diagnostic_msgs/msg/DiagnosticStatus', 'latched', '-',
               'current alarm: level (OK, WARN, ERROR, STALE) and message; values: kind '
-              '(ok|warn|approach|overload|stale), subject (the check, e.g. damper_power[ring1], or '
-              'barred_range[<low>-<high>], or solver), speed_rpm, speed_rate_rpm_per_s, barred_ranges (count), '
+              '(ok|warn|approach|overload|stale|model_mismatch|damper_health), subject (the check, e.g. damper_power[ring1], or '
+              'barred_range[<low>-<high>], or solver, or <station>/order <k>, or <damper>.viscosity), speed_rpm, speed_rate_rpm_per_s, barred_ranges (count), '
               'barred_range[i] (the barred speed ranges predicted at the current load)')
 
 # A publisher counts a subscriber as matched before that subscriber has matched the publisher:
@@ -74,11 +95,14 @@ ALARM = Topic('/tva/alarm', 'diagnostic_msgs/msg/DiagnosticStatus', 'latched', '
 # (the source's wait_for_subscribers, tva replay) waits this much longer before sending.
 DISCOVERY_SETTLE_S = 0.5
 
-INPUTS = (SPEED, PRESSURE)      # speed first: a recorder subscribes (and takes) in this order
+INPUTS = (SPEED, ENCODER, PRESSURE)   # speed and encoder first: a recorder subscribes (and takes) in this order
 SOLVER_OUTPUTS = (AMPLITUDE, PHASE, OVERALL, SECTION_TORQUE, DAMPER, CHECKS, SUMMARY, MODES, CRITICAL,
                   SCALAR_SPEED, SCALAR_FRONT, SCALAR_REAR, SCALAR_DAMPER, SCALAR_PULLEY)
+MEASURED_OUTPUTS = (MEASURED_AMPLITUDE, MEASURED_PHASE, ORDER_RESIDUAL, CALIBRATION)
 MONITOR_OUTPUTS = (DIAGNOSTICS, ALARM)
-ALL = INPUTS + SOLVER_OUTPUTS + MONITOR_OUTPUTS
+ALL = INPUTS + SOLVER_OUTPUTS + MEASURED_OUTPUTS + MONITOR_OUTPUTS
+#: published only when an encoder is (source parameter encoder_wheel, or a dyno's encoder)
+NEED_ENCODER = (ENCODER,) + MEASURED_OUTPUTS
 
 
 def qos_profile(kind: str, depth: int | None = None):
@@ -106,7 +130,8 @@ QOS_TEXT = {name: kind.text for name, kind in QOS_KINDS.items()}
 
 def markdown_table() -> str:
     """The README's topic table, written from this module (``tva topics``)."""
-    groups = (('input', INPUTS + (CLOCK,)), ('solver', SOLVER_OUTPUTS), ('monitor', MONITOR_OUTPUTS))
+    groups = (('input', INPUTS + (CLOCK,)), ('solver', SOLVER_OUTPUTS), ('solver (measured)', MEASURED_OUTPUTS),
+              ('monitor', MONITOR_OUTPUTS))
     lines = ['| topic | type | from | units | layout | QoS |', '|---|---|---|---|---|---|']
     for who, group in groups:
         for t in group:

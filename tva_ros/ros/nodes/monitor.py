@@ -39,6 +39,7 @@ from tva_ros.ros.diagnostics import key_values as _kv
 from tva_ros.core.limits import Level
 from tva_ros.ros.messages import decode_labelled, decode_pressure
 from tva_ros.ros.nodes._run import Param, declare_table, run_node
+from tva_ros.ros.nodes import monitor_measured as _measured
 
 WATCHDOG_PERIOD_S = 0.1      # wall seconds between staleness checks (STALE at most this late)
 GRAPH_PERIOD_S = 0.5         # wall seconds between looks at the /tva/checks publishers
@@ -67,7 +68,7 @@ PARAMETERS = (
 class MonitorNode(Node):
     def __init__(self, **kwargs):
         super().__init__('tva_monitor', **kwargs)
-        declare_table(self, PARAMETERS)
+        declare_table(self, PARAMETERS + _measured.PARAMETERS)
         try:
             self.config = load_config(self.get_parameter('config').value)
         except ConfigError as exc:
@@ -116,6 +117,7 @@ class MonitorNode(Node):
         # the previous one is done: checks, diagnostics and /clock are handled meanwhile
         self._lock = threading.RLock()
         self._predicting = threading.Event()
+        self.measured = _measured.MonitorMeasured(self, self.alarms, self._lock, self._on_measured_change)
         self.create_timer(self.get_parameter('prediction_period_s').value, self._start_prediction)
         self.publish_alarm(force=True)
 
@@ -173,6 +175,11 @@ class MonitorNode(Node):
         if changed or resumed:
             self._publish_diagnostics()
         self.publish_alarm()
+
+    def _on_measured_change(self) -> None:
+        with self._lock:
+            self._publish_diagnostics()
+            self.publish_alarm()
 
     # ---------------------------------------------------------------- faults
     def _watchdog(self) -> None:
@@ -318,6 +325,7 @@ class MonitorNode(Node):
             pred.message = f'{len(self.barred)} barred speed range(s)' if self._pressure_msg else 'waiting for pressure'
         pred.values = [KeyValue(key=f'barred_range[{i}]', value=r.describe()) for i, r in enumerate(self.barred)]
         arr.status.append(pred)
+        arr.status += self.measured.statuses()
         self.pub_diag.publish(arr)
 
 

@@ -24,6 +24,7 @@ from tva_ros.monitoring.pairing import (DEFAULT_SPEED_MARGIN, DEFAULT_SPEED_TIME
                                         Rejections)
 from tva_ros.ros.messages import ResultMessages, cycle_messages, pressure_decoder
 from tva_ros.ros.nodes._run import Param, declare_table, run_node
+from tva_ros.ros.nodes import measured as _measured
 
 QUEUE_DEPTH = 500          # reader queue of the inputs (cycles): a burst of 200 cycles is caught up
 LOG_PERIOD_S = 2.0         # each rejection reason is logged at most this often (all are counted)
@@ -45,7 +46,7 @@ PARAMETERS = (
 class SolverNode(Node):
     def __init__(self, **kwargs):
         super().__init__('tva_solver', **kwargs)
-        declare_table(self, PARAMETERS)
+        declare_table(self, PARAMETERS + _measured.PARAMETERS)
         try:
             self.base_config = load_config(self.get_parameter('config').value)
         except ConfigError as exc:
@@ -80,6 +81,8 @@ class SolverNode(Node):
         # deep reader queues: a busy moment (2 cores shared with the rest) is caught up, not dropped
         self.create_subscription(Float64, T.SPEED.name, self._on_speed, T.qos_profile(T.SPEED.qos, depth=QUEUE_DEPTH),
                                  event_callbacks=self._lost_events('speed'))
+        # the encoders between speed and pressure: taken before the pressure they belong to
+        self.measured = _measured.MeasuredIO(self, self.base_config, QUEUE_DEPTH, self._lost_events)
         self.create_subscription(Float64MultiArray, T.PRESSURE.name, self._on_pressure,
                                  T.qos_profile(T.PRESSURE.qos, depth=QUEUE_DEPTH),
                                  event_callbacks=self._lost_events('pressure'))
@@ -190,12 +193,14 @@ class SolverNode(Node):
         t0 = time.perf_counter()
         cycle = self.pairing.pressure(stamp, pressure_decoder(msg, self.base_config.engine.cylinders),
                                       self.solver.validate_cycle)
+        self.measured.after_pressure()
         if isinstance(cycle, Rejection):
             self._reject(cycle)
             return
         results = self.solver.solve(cycle.speed_rpm, cycle.pressure_bar, validated=True)
         self.publish_results(results, (time.perf_counter() - t0) * 1e3)
         self.processed += 1
+        self.measured.on_cycle(cycle, results)
 
     # ---------------------------------------------------------------- outputs
     def publish_results(self, r, solve_ms: float) -> None:
@@ -231,6 +236,9 @@ class SolverNode(Node):
         status.values += [KeyValue(key=f'rejected[{k}]', value=str(v)) for k, v in sorted(self.rejected.items())]
         status.values += [KeyValue(key=f'lost[{k}]', value=str(v)) for k, v in sorted(self.lost.items())]
         arr = DiagnosticArray(status=[status])
+        encoder = self.measured.status(dict(self.rejected))
+        if encoder is not None:
+            arr.status.append(encoder)
         arr.header.stamp = self.get_clock().now().to_msg()
         self.pub_diag.publish(arr)
         self.last_rejection = ''

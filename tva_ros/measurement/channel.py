@@ -1,0 +1,374 @@
+"""The measured channel cycle by cycle: encoder cycles -> orders at their stations -> beside the model.
+
+One rule for the live solver node and ``tva analyze`` (pure numerics, no ROS): which encoder
+sits on which station (``EncoderSpec``, ``parse_encoders``), the speed rate each cycle is
+analysed with (``SpeedRateTracker``'s backward difference, restarted after any cycle that was
+lost or rejected), the plausibility limits of ``measurement.encoder.analyse``, and the
+comparison with the model (``measurement.comparison.compare``). Live, ``MeasuredChannel.process``
+takes one solved cycle; offline, ``MeasuredChannel.process_batch`` takes a whole run in one
+batched analysis per encoder and gives the same numbers (test_measured_live).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Mapping, Sequence
+
+import numpy as np
+from numpy.typing import NDArray
+
+from tva_ros.core.config import EngineConfig
+from tva_ros.core.errors import TvaError
+from tva_ros.core.excitation import N_ORDERS, ORDERS
+from tva_ros.core.pipeline import Results
+from tva_ros.measurement.comparison import compare
+from tva_ros.measurement.encoder import (
+    DEFAULT_MAX_RESIDUAL_DEG,
+    DEFAULT_MAX_VIBRATION_DEG,
+    EncoderCycle,
+    EncoderError,
+    SpeedRateTracker,
+    analyse,
+)
+
+DEFAULT_TOPIC = '/engine/crank_encoder'
+#: the encoder's mean speed may differ this much from the cycle's speed message (else: another cycle)
+DEFAULT_SPEED_TOLERANCE_RPM = 10.0
+#: model mismatch band: |measured - model| > abs + rel x model amplitude (defaults: the paper's
+#: own model-against-measurement agreement is of this order, Figs 20/21; an assumption)
+DEFAULT_MISMATCH_ABS_DEG = 0.03
+DEFAULT_MISMATCH_REL = 0.3
+
+
+class ChannelError(TvaError, ValueError):
+    """An encoder specification that cannot be used; the message names the problem."""
+
+
+@dataclass(frozen=True)
+class EncoderSpec:
+    """One encoder: the topic its cycles arrive on and the station it measures."""
+    topic: str
+    station: str
+
+
+def parse_encoders(text: str, config: EngineConfig) -> tuple[EncoderSpec, ...]:
+    """``'topic[=station],...'`` -> specs; a topic without a station measures the configuration's
+    ``measurement_station``; '' means no encoder. E.g. ``/engine/crank_encoder,/engine/flywheel_encoder=flywheel``.
+    """
+    specs: list[EncoderSpec] = []
+    for item in (s.strip() for s in str(text).split(',')):
+        if not item:
+            continue
+        topic, _, station = item.partition('=')
+        topic, station = topic.strip(), (station.strip() or config.measurement_station)
+        if not topic.startswith('/') or ' ' in topic:
+            raise ChannelError(f'encoder {item!r}: the topic must be an absolute ROS name (e.g. {DEFAULT_TOPIC})')
+        if station not in config.station_names:
+            raise ChannelError(f'encoder {topic}: unknown station {station!r} (stations: '
+                               f'{", ".join(config.station_names)})')
+        if any(s.topic == topic for s in specs):
+            raise ChannelError(f'encoder topic {topic} listed twice')
+        specs.append(EncoderSpec(topic, station))
+    return tuple(specs)
+
+
+def default_encoders(config: EngineConfig) -> tuple[EncoderSpec, ...]:
+    """``/engine/crank_encoder`` at the configuration's measurement station (the pulley when shipped)."""
+    return (EncoderSpec(DEFAULT_TOPIC, config.measurement_station),)
+
+
+@dataclass(frozen=True)
+class MismatchBand:
+    """Model and measurement disagree where |measured - model amplitude| > abs_deg + rel x model."""
+    abs_deg: float = DEFAULT_MISMATCH_ABS_DEG
+    rel: float = DEFAULT_MISMATCH_REL
+
+    def __post_init__(self) -> None:
+        if not (self.abs_deg > 0 and math.isfinite(self.abs_deg) and 0 <= self.rel < math.inf):
+            raise ChannelError(f'mismatch band needs abs_deg > 0 and rel >= 0, got {self.abs_deg}, {self.rel}')
+
+    def ratio(self, amplitude_deg: NDArray, model_amplitude_deg: NDArray) -> NDArray:
+        """|measured - model| / band: above 1 outside the band (same shape; NaN where not measured)."""
+        return np.abs(amplitude_deg - model_amplitude_deg) / (self.abs_deg + self.rel * model_amplitude_deg)
+
+
+@dataclass(frozen=True)
+class Measured:
+    """Solved cycles (B) measured at the encoders' stations (S): NaN where a cycle had no valid encoder."""
+    specs: tuple[EncoderSpec, ...]
+    present: NDArray                 # (B, S) bool
+    edges: NDArray                   # (B, S) distinct edges per cycle (0 where absent)
+    amplitude_deg: NDArray           # (B, S, 24)
+    phase_deg: NDArray
+    model_amplitude_deg: NDArray     # (B, S, 24) the model's at the same stations (always filled)
+    model_phase_deg: NDArray
+    residual_phasor_deg: NDArray     # (B, S, 24) |measured - model| as phasors
+
+    orders = ORDERS
+
+    @property
+    def stations(self) -> list[str]:
+        return [s.station for s in self.specs]
+
+    @property
+    def residual_amplitude_deg(self) -> NDArray:
+        return self.amplitude_deg - self.model_amplitude_deg
+
+    def mismatch(self, band: MismatchBand) -> tuple[NDArray, NDArray]:
+        """Per cycle the worst band ratio (B,) (NaN if nothing measured) and its (station, order) index (B, 2)."""
+        r = band.ratio(self.amplitude_deg, self.model_amplitude_deg).reshape(len(self.present), -1)
+        filled = np.where(np.isnan(r), -np.inf, r)
+        k = np.argmax(filled, axis=1) if r.shape[1] else np.zeros(len(r), dtype=int)
+        worst = filled[np.arange(len(r)), k] if r.shape[1] else np.full(len(r), -np.inf)
+        worst = np.where(np.isfinite(worst), worst, np.nan)
+        return worst, np.stack(np.divmod(k, N_ORDERS), axis=1)
+
+
+def _empty(specs: Sequence[EncoderSpec], n: int) -> dict[str, NDArray]:
+    s = len(specs)
+    nan = np.full((n, s, N_ORDERS), np.nan)
+    return dict(present=np.zeros((n, s), dtype=bool), edges=np.zeros((n, s), dtype=int),
+                amplitude_deg=nan.copy(), phase_deg=nan.copy(), residual_phasor_deg=nan.copy())
+
+
+def _rate(prev_duration: float, duration: float) -> float:
+    """``SpeedRateTracker``'s backward difference (the same arithmetic)."""
+    return (120.0 / duration - 120.0 / prev_duration) / (0.5 * (duration + prev_duration))
+
+
+class MeasuredChannel:
+    """The encoders of one configuration: per solved cycle, their orders beside the model's.
+
+    A cycle's encoder is rejected (``EncoderError``, reported by ``process``) when its edges do
+    not follow the nominal angles (``measurement.encoder.analyse``'s plausibility limits). The
+    speed rate of a cycle comes from the previous one (backward difference); after a cycle
+    without a usable encoder (absent, rejected, or a pressure lost in between: ``gap``) it is 0.
+    """
+
+    def __init__(self, config: EngineConfig, specs: Sequence[EncoderSpec] | None = None, *,
+                 max_vibration_deg: float = DEFAULT_MAX_VIBRATION_DEG,
+                 max_residual_deg: float = DEFAULT_MAX_RESIDUAL_DEG,
+                 speed_tolerance_rpm: float = DEFAULT_SPEED_TOLERANCE_RPM):
+        self.config = config
+        self.specs = tuple(default_encoders(config) if specs is None else specs)
+        self.index = {s.topic: i for i, s in enumerate(self.specs)}
+        self.station_index = np.array([config.index(s.station) for s in self.specs], dtype=int)
+        self.max_vibration_deg = max_vibration_deg
+        self.max_residual_deg = max_residual_deg
+        self.speed_tolerance_rpm = speed_tolerance_rpm
+        self.trackers = {s.topic: SpeedRateTracker() for s in self.specs}
+
+    @property
+    def topics(self) -> list[str]:
+        return [s.topic for s in self.specs]
+
+    # ------------------------------------------------------------------ live: one cycle
+    def process(self, encoders: Mapping[str, EncoderCycle], results: Results, gap: bool = False
+                ) -> tuple[Measured, dict[str, str]]:
+        """One solved cycle (``results`` of 1 cycle) with its encoder cycles by topic.
+
+        Returns the measurement and the rejected encoders (topic -> reason text).
+        ``gap``: cycles were lost since the previous call (the speed rate restarts).
+        """
+        out = _empty(self.specs, 1)
+        rejected: dict[str, str] = {}
+        speed = float(results.speed_rpm[0])
+        for topic, tracker in self.trackers.items():
+            cycle = encoders.get(topic)
+            if gap or cycle is None:
+                tracker.reset()
+            if cycle is None:
+                continue
+            i = self.index[topic]
+            problem = self._speed_problem(cycle.speed_rpm, speed)
+            if problem:
+                tracker.reset()
+                rejected[topic] = problem
+                continue
+            rate = tracker.update(cycle.duration_s)
+            try:
+                m = cycle.orders(rate, max_vibration_deg=self.max_vibration_deg,
+                                 max_residual_deg=self.max_residual_deg)
+            except EncoderError as exc:
+                tracker.reset()
+                rejected[topic] = str(exc)
+                continue
+            self._fill(out, 0, i, m.phasor_rad[0], results.theta[0, :, self.station_index[i]], cycle.n_edges)
+        return self._measured(out, results), rejected
+
+    def _speed_problem(self, encoder_rpm: float, solved_rpm: float) -> str:
+        if abs(encoder_rpm - solved_rpm) > self.speed_tolerance_rpm:
+            return (f'encoder cycle at {encoder_rpm:.1f} r/min against the speed message of its cycle '
+                    f'{solved_rpm:.1f} r/min (tolerance {self.speed_tolerance_rpm:g}): a message from another cycle')
+        return ''
+
+    @staticmethod
+    def _fill(out: dict, b, i, phasor: NDArray, model: NDArray, edges) -> None:
+        out['present'][b, i] = True
+        out['edges'][b, i] = edges
+        out['amplitude_deg'][b, i] = np.degrees(np.abs(phasor))
+        out['phase_deg'][b, i] = np.degrees(np.angle(phasor))
+        out['residual_phasor_deg'][b, i] = np.degrees(np.abs(phasor - model))
+
+    def _measured(self, out: dict, results: Results) -> Measured:
+        model = results.theta[:, :, self.station_index]                   # (B, 24, S)
+        model = np.moveaxis(model, 2, 1)                                  # (B, S, 24)
+        return Measured(self.specs, out['present'], out['edges'], out['amplitude_deg'], out['phase_deg'],
+                        np.degrees(np.abs(model)), np.degrees(np.angle(model)), out['residual_phasor_deg'])
+
+    # ------------------------------------------------------------------ offline: a run
+    def process_batch(self, encoders: Sequence[Mapping[str, EncoderCycle]], results: Results,
+                      gaps: Sequence[bool] | None = None) -> tuple[Measured, list[tuple[int, str, str]]]:
+        """B solved cycles in order, ``encoders[b]`` the encoder cycles of cycle b by topic; the same
+        numbers as B calls of ``process`` (one batched analysis per encoder and wheel size).
+
+        Returns the measurement and the rejected encoders as (cycle, topic, reason).
+        """
+        n = len(encoders)
+        if results.speed_rpm.shape[0] != n:
+            raise ChannelError(f'{n} cycles of encoders against {results.speed_rpm.shape[0]} solved')
+        gaps = np.zeros(n, dtype=bool) if gaps is None else np.asarray(gaps, dtype=bool)
+        out = _empty(self.specs, n)
+        rejected: list[tuple[int, str, str]] = []
+        for topic, i in self.index.items():
+            idx = [b for b in range(n) if topic in encoders[b]]
+            cycles = [encoders[b][topic] for b in idx]
+            ok = np.ones(len(idx), dtype=bool)
+            for k, (b, c) in enumerate(zip(idx, cycles)):
+                problem = self._speed_problem(c.speed_rpm, float(results.speed_rpm[b]))
+                if problem:
+                    ok[k] = False
+                    rejected.append((b, topic, problem))
+            phasor, why = self._analyse_run(np.array(idx, dtype=int), cycles, ok, gaps)
+            for k, b in enumerate(idx):
+                if why[k]:
+                    rejected.append((b, topic, why[k]))
+                elif ok[k]:
+                    self._fill(out, b, i, phasor[k], results.theta[b, :, self.station_index[i]], cycles[k].n_edges)
+        rejected.sort(key=lambda r: (r[0], self.index[r[1]]))
+        return self._measured(out, results), rejected
+
+    def _analyse_run(self, idx: NDArray, cycles: list[EncoderCycle], ok: NDArray, gaps: NDArray
+                     ) -> tuple[NDArray, list[str]]:
+        """Phasors (K, 24) of one encoder's cycles (solved-cycle indices ``idx``); ok False: not analysed.
+
+        The rate of cycle k needs cycle k-1 usable, which the analysis itself decides (the
+        plausibility limits): analyse all, then re-analyse those whose predecessor failed, until stable.
+        """
+        k_all = len(cycles)
+        phasor = np.full((k_all, N_ORDERS), np.nan, dtype=complex)
+        why = [''] * k_all
+        if not k_all:
+            return phasor, why
+        dur = np.array([c.duration_s for c in cycles])
+        usable = ok.copy()
+        analysed_rate = np.full(k_all, np.nan)
+        while True:
+            # consecutive: the previous solved cycle, no gap before this one, the previous one usable
+            prev_ok = np.zeros(k_all, dtype=bool)
+            prev_ok[1:] = (idx[1:] == idx[:-1] + 1) & usable[:-1]
+            prev_ok &= ~gaps[idx]
+            rates = np.zeros(k_all)
+            j = np.flatnonzero(prev_ok)
+            rates[j] = _rate(dur[j - 1], dur[j])
+            todo = np.flatnonzero(ok & (rates != analysed_rate))       # not analysed yet, or rate changed
+            if not todo.size:
+                break
+            for group in _by_size(cycles, todo):
+                a = np.stack([cycles[k].nominal_angle_deg for k in group])
+                t = np.stack([cycles[k].time_s for k in group])
+                m = analyse(a, t, rates[group], validate=False, max_vibration_deg=None, max_residual_deg=None)
+                phasor[group] = m.phasor_rad
+                analysed_rate[group] = rates[group]
+                for k, peak, resid in zip(group, m.peak_deviation_deg, m.residual_rms_deg):
+                    why[k] = _implausible(peak, resid, self.max_vibration_deg, self.max_residual_deg)
+                    usable[k] = not why[k]
+        return phasor, why
+
+
+def _by_size(cycles: list[EncoderCycle], which: NDArray) -> list[NDArray]:
+    sizes = np.array([cycles[k].time_s.size for k in which], dtype=int)
+    return [which[sizes == s] for s in np.unique(sizes)]
+
+
+def _implausible(peak: float, resid: float, max_vibration_deg: float | None, max_residual_deg: float | None) -> str:
+    """The text of ``measurement.encoder``'s plausibility error for one cycle ('' if plausible)."""
+    try:
+        from tva_ros.measurement.encoder import _check_plausible
+        _check_plausible(np.array([peak]), np.array([resid]), max_vibration_deg, max_residual_deg)
+    except EncoderError as exc:
+        return str(exc)
+    return ''
+
+
+# --------------------------------------------------------------------------- live calibration
+
+AUTO = 'auto'
+
+
+def calibration_parameters(config: EngineConfig, text: str = AUTO) -> list[str]:
+    """The parameters to fit: ``'auto'`` = without a damper the absolute damping (the paper's
+    step: "running the engine without TVD"), with one the damper's condition (each silicone
+    film's ``viscosity_rel``, each rubber ring's ``stiffness_rel``), the absolute damping held
+    at its configured (calibrated) value: fitted together they trade off (on a simulated
+    viscous run-up 4.2 +- 0.6 Nms/rad for a true 2.0); '' = none; else a comma-separated list of
+    ``calibration.parameters`` names."""
+    from tva_ros.measurement.calibration import ABSOLUTE_DAMPING, parameters
+    text = str(text).strip()
+    if not text:
+        return []
+    if text == AUTO:
+        damper = ([f'{f.name}.viscosity_rel' for f in config.viscous_elements]
+                  + [f'{r.name}.stiffness_rel' for r in config.rubber_elements])
+        return damper or [ABSOLUTE_DAMPING]
+    names = [n.strip() for n in text.split(',') if n.strip()]
+    known = parameters(config)
+    bad = [n for n in names if n not in known]
+    if bad:
+        raise ChannelError(f'calibration parameter(s) {", ".join(bad)} unknown for {config.source} '
+                           f'(available: {", ".join(known)})')
+    return names
+
+
+class LiveCalibration:
+    """The calibration estimate as cycles arrive: ``CalibrationAccumulator`` speed bins, refitted
+    every ``period_cycles`` measured cycles once enough of them lie near a resonance."""
+
+    def __init__(self, config: EngineConfig, names: Sequence[str], station: str, *, bin_rpm: float = 10.0,
+                 period_cycles: int = 50):
+        from tva_ros.measurement.calibration import CalibrationAccumulator
+        if period_cycles < 1:
+            raise ChannelError(f'calibration period must be at least 1 cycle, got {period_cycles}')
+        self.names = list(names)
+        self.station = station
+        self.j_station = config.index(station)
+        self.period_cycles = int(period_cycles)
+        self.accumulator = CalibrationAccumulator(config, bin_rpm)
+        self.latest = None                 # the last Calibration
+        self.problem = 'no cycle measured yet'
+        self._since_fit = 0
+
+    def add(self, speed_rpm: float, pressure_bar: NDArray, amplitude_deg: NDArray) -> bool:
+        """One measured cycle ((cyl, N) pressure, (24,) amplitudes at the station); True when a refit is due."""
+        self.accumulator.add(speed_rpm, pressure_bar, amplitude_deg)
+        self._since_fit += 1
+        return self._since_fit >= self.period_cycles
+
+    def fit(self):
+        """Refit on the accumulated bins: the ``Calibration``, or None (``problem`` says why)."""
+        from tva_ros.measurement.calibration import CalibrationError
+        self._since_fit = 0
+        try:
+            self.latest = self.accumulator.fit(self.names, station=self.station)
+            self.problem = ''
+        except CalibrationError as exc:
+            self.problem = str(exc)
+            return None
+        return self.latest
+
+
+def health_estimates(calibration) -> dict[str, tuple[float, float]]:
+    """name -> (value, std) of a ``Calibration`` (or of a decoded /tva/calibration), for ``assess_damper``."""
+    if isinstance(calibration, Mapping):
+        return {n: (q['value'], q['std']) for n, q in calibration.items()}
+    return {n: calibration[n] for n in calibration.names}

@@ -1,0 +1,54 @@
+"""A measured run of a "true" engine: speeds, pressures and encoder messages of a ramp (no ROS).
+
+The true engine may differ from the configuration the solver uses (other absolute damping,
+an aged damper: ``truth``, parameter names of ``measurement.calibration.parameters``); its
+vibration at the encoder's station is turned into edge times by ``sim.encoder.run_edges`` with
+the disturbances of a dyno (pitch errors, jitter, counter). Used by the tests, the benchmark
+and ``tva_ros.ros.input_bag`` to make bags as a dyno records them.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Mapping
+
+import numpy as np
+from numpy.typing import NDArray
+
+from tva_ros.core.config import EngineConfig
+from tva_ros.core.pipeline import Solver
+from tva_ros.core.pressure import SyntheticPressure
+from tva_ros.sim.encoder import DEFAULT_COUNTER_HZ, DEFAULT_JITTER_S, Wheel, ramp_cycles, run_edges, station_phasors
+
+
+@dataclass(frozen=True)
+class MeasuredRun:
+    speed_rpm: NDArray        # (B,) mean speed of each cycle
+    rate_rpm_per_s: NDArray   # (B,)
+    pressure_bar: NDArray     # (B, cylinders, N)
+    edges: NDArray            # (B, 2, E) encoder messages
+    true_config: EngineConfig
+
+    @property
+    def duration_s(self) -> NDArray:
+        return 120.0 / self.speed_rpm
+
+
+def measured_ramp(config: EngineConfig, truth: Mapping[str, float], start_rpm: float = 1000.0,
+                  end_rpm: float = 2550.0, rate_rpm_per_s: float = 25.0, *, station: str | None = None,
+                  wheel: Wheel | None = None, seed: int = 0, load: float = 1.0, cycle_variation: float = 0.02,
+                  pitch_rms_deg: float = 0.01, jitter_s: float = DEFAULT_JITTER_S,
+                  counter_hz: float | None = DEFAULT_COUNTER_HZ, n_samples: int = 720) -> MeasuredRun:
+    """A constant-rate ramp of the true engine ``apply_parameters(config, truth)``, 60-2 wheel by default."""
+    from tva_ros.measurement.calibration import apply_parameters
+    true_cfg = apply_parameters(config, dict(truth))
+    speeds, rates = ramp_cycles(start_rpm, end_rpm, rate_rpm_per_s)
+    rng = np.random.default_rng(seed)
+    base = SyntheticPressure(config.engine).traces_bar(speeds, load, n_samples)
+    scale = 1.0 + cycle_variation * rng.standard_normal((speeds.size, config.engine.cylinders))
+    crank = config.engine.crankcase_pressure_bar
+    pressure = crank + (base[:, None, :] - crank) * scale[:, :, None]
+    x = station_phasors(Solver(true_cfg).solve(speeds, pressure), station)
+    wheel = (wheel or Wheel.toothed(60, 2)).with_pitch_errors(pitch_rms_deg, rng) if pitch_rms_deg else \
+        (wheel or Wheel.toothed(60, 2))
+    edges = run_edges(wheel, speeds, rates, x, rng=rng, counter_hz=counter_hz, jitter_s=jitter_s)
+    return MeasuredRun(speeds, rates, pressure, edges, true_cfg)
