@@ -82,10 +82,19 @@ def calibrate_bags(bags: Sequence[Path], config: EngineConfig, fit: Sequence[str
     return CalibrationRun(cal, _conditions(cal), sources, station)
 
 
-def calibrate_peaks(path: Path, config: EngineConfig, fit: Sequence[str] | None = None) -> CalibrationRun:
-    """The fit to a peak table (default: the absolute damping alone, as the paper)."""
-    cal = fit_peaks(config, read_peaks(path), list(fit) if fit else [ABSOLUTE_DAMPING])
-    return CalibrationRun(cal, _conditions(cal), [str(path)], config.measurement_station)
+def calibrate_peaks(path: Path, config: EngineConfig, fit: Sequence[str] | None = None,
+                    orders: Sequence[float] | None = None) -> CalibrationRun:
+    """The fit to a peak table (default: the absolute damping alone, as the paper); ``orders``:
+    only the peaks of these orders (e.g. 6: the main resonance, where the excitation is best known)."""
+    from tva_ros.measurement.calibration import CalibrationError
+    peaks = read_peaks(path)
+    if orders:
+        peaks = [p for p in peaks if p.order in set(map(float, orders))]
+        if not peaks:
+            raise CalibrationError(f'{path}: no peak of order(s) {", ".join(map(str, orders))}')
+    cal = fit_peaks(config, peaks, list(fit) if fit else [ABSOLUTE_DAMPING])
+    label = str(path) + (f' (orders {", ".join(f"{float(k):g}" for k in orders)})' if orders else '')
+    return CalibrationRun(cal, _conditions(cal), [label], config.measurement_station)
 
 
 def write_calibration(run: CalibrationRun, config: EngineConfig, config_arg: str, out_dir: Path | None,

@@ -255,7 +255,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     if args.peaks:
         if args.bags:
             raise ParameterError('give either bags or --peaks FILE, not both')
-        run = calibrate_peaks(Path(args.peaks), cfg, fit)
+        run = calibrate_peaks(Path(args.peaks), cfg, fit, args.orders)
     else:
         if not args.bags:
             raise ParameterError('give one or more bags, or --peaks FILE')
@@ -361,6 +361,7 @@ def build_parser() -> argparse.ArgumentParser:
     cb.add_argument('--peaks', help='CSV of measured resonance peaks: order,speed_rpm,amplitude_deg[,label]')
     cb.add_argument('--fit', help="parameters, comma-separated (default: no damper the absolute damping, a damper "
                                   "its condition; with --peaks the absolute damping)")
+    cb.add_argument('--orders', type=float, nargs='+', help='with --peaks: only the peaks of these orders')
     cb.add_argument('--write-config', metavar='FILE', help='write a calibrated copy of the configuration')
     cb.add_argument('--encoder', action='append', metavar='TOPIC[=STATION]', help='as for analyze')
     cb.set_defaults(func=cmd_calibrate)
