@@ -354,12 +354,26 @@ class LiveCalibration:
         self._since_fit += 1
         return self._since_fit >= self.period_cycles
 
-    def fit(self):
-        """Refit on the accumulated bins: the ``Calibration``, or None (``problem`` says why)."""
+    def snapshot(self):
+        """The bin means to fit (copies: the accumulator may go on meanwhile), or None (``problem``)."""
         from tva_ros.measurement.calibration import CalibrationError
         self._since_fit = 0
         try:
-            self.latest = self.accumulator.fit(self.names, station=self.station)
+            return self.accumulator.binned()
+        except CalibrationError as exc:
+            self.problem = str(exc)
+            return None
+
+    def fit(self, snapshot=None):
+        """Refit on the accumulated bins (or a ``snapshot``): the ``Calibration``, or None (``problem`` says why)."""
+        from tva_ros.measurement.calibration import CalibrationError, fit_cycles
+        snap = self.snapshot() if snapshot is None else snapshot
+        if snap is None:
+            return None
+        speed, pressure, amplitude, _ = snap
+        try:
+            self.latest = fit_cycles(self.accumulator.config, speed, pressure, amplitude, self.names,
+                                     station=self.station)
             self.problem = ''
         except CalibrationError as exc:
             self.problem = str(exc)

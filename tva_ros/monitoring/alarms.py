@@ -185,8 +185,11 @@ class AlarmState:
         return bool(changed)
 
     def measured_alarm(self) -> Alarm | None:
-        """WARN ``model_mismatch`` (subject '<station>/order <k>') or ``damper_health`` (subject the
-        damper parameter), or None."""
+        """WARN ``damper_health`` (subject the damper parameter: the diagnosis comes first) or
+        ``model_mismatch`` (subject '<station>/order <k>'), or None."""
+        if self.damper_health is not None:
+            _, subject, text = self.damper_health
+            return Alarm(Level.WARN, 'damper_health', subject, text)
         bad = [s for s, st in self.mismatch.items() if st.level >= Level.WARN]
         if bad:
             station = max(bad, key=lambda s: self.mismatch_latest[s][0])
@@ -194,9 +197,6 @@ class AlarmState:
             return Alarm(Level.WARN, 'model_mismatch', f'{station}/{order}',
                          f'model and measurement disagree at the {station}, {order}: residual {ratio:.2g} x the band '
                          f'(the model no longer describes this engine: damper, configuration?)')
-        if self.damper_health is not None:
-            _, subject, text = self.damper_health
-            return Alarm(Level.WARN, 'damper_health', subject, text)
         return None
 
     def update(self, names: list[str], values: NDArray) -> bool:

@@ -52,3 +52,50 @@ def measured_ramp(config: EngineConfig, truth: Mapping[str, float], start_rpm: f
         (wheel or Wheel.toothed(60, 2))
     edges = run_edges(wheel, speeds, rates, x, rng=rng, counter_hz=counter_hz, jitter_s=jitter_s)
     return MeasuredRun(speeds, rates, pressure, edges, true_cfg)
+
+
+def parse_wheel(text: str) -> Wheel:
+    """'60-2', '36-1', '360' (teeth, none missing) or 'zebra:90' (zebra tape, butt joint: 1 edge out)."""
+    t = str(text).strip()
+    try:
+        if t.startswith('zebra:'):
+            return Wheel.zebra(int(t[6:]))
+        teeth, _, missing = t.partition('-')
+        return Wheel.toothed(int(teeth), int(missing or 0))
+    except ValueError as exc:
+        raise ValueError(f"encoder wheel {text!r}: expected 'teeth-missing' (60-2), 'teeth' (360) or "
+                         f"'zebra:stripes' ({exc})") from None
+
+
+class EncoderSource:
+    """Encoder messages cycle by cycle, from a "true" engine (the source node's encoder channel).
+
+    ``cycle(speed_rpm, pressure_bar)`` solves the true engine for that cycle's pressure and
+    turns its vibration at ``station`` into the edges of ``wheel`` with the disturbances; the
+    speed rate inside the cycle is the backward difference of consecutive cycles' speeds.
+    """
+
+    def __init__(self, config: EngineConfig, truth: Mapping[str, float], wheel: Wheel, *, station: str | None = None,
+                 pitch_rms_deg: float = 0.01, jitter_s: float = DEFAULT_JITTER_S,
+                 counter_hz: float | None = DEFAULT_COUNTER_HZ, seed: int | None = 0):
+        from tva_ros.measurement.calibration import apply_parameters
+        self.true_config = apply_parameters(config, dict(truth))
+        self.solver = Solver(self.true_config)
+        self.j = self.true_config.index(station or config.measurement_station)
+        self.rng = np.random.default_rng(seed)
+        self.wheel = wheel.with_pitch_errors(pitch_rms_deg, self.rng) if pitch_rms_deg > 0 else wheel
+        self.jitter_s, self.counter_hz = jitter_s, counter_hz
+        self._last: float | None = None
+
+    def reset(self) -> None:
+        """The next cycle does not follow the last one (a jump, a restart): its rate is 0."""
+        self._last = None
+
+    def cycle(self, speed_rpm: float, pressure_bar: NDArray) -> NDArray:
+        x = self.solver.solve(speed_rpm, pressure_bar).theta[0, :, self.j]
+        last, self._last = self._last, float(speed_rpm)
+        if last is not None and abs(speed_rpm - last) > 100.0:      # a jump (loop restart): not a ramp
+            last = None
+        rate = 0.0 if last is None else (speed_rpm - last) / (60.0 / speed_rpm + 60.0 / last)
+        return run_edges(self.wheel, [speed_rpm], [rate], x[None], rng=self.rng, counter_hz=self.counter_hz,
+                         jitter_s=self.jitter_s)[0]

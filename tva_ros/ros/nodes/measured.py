@@ -37,7 +37,7 @@ PARAMETERS = (
           range=(0.1, 1000.0), read_only=True),
     Param('calibrate', AUTO, "parameters fitted live to the first encoder's orders: 'auto' (no damper: the "
           "absolute damping; a damper: its condition), '' (none) or names, comma-separated", read_only=True),
-    Param('calibration_period_cycles', 50, 'measured cycles between refits of the live calibration',
+    Param('calibration_period_cycles', 100, 'measured cycles between refits of the live calibration',
           range=(1, 100000), read_only=True),
     Param('calibration_bin_rpm', 10.0, 'speed bin of the live calibration (each bin counts once)',
           range=(1.0, 500.0), read_only=True),
@@ -122,8 +122,9 @@ class MeasuredIO:
 
     def _fit(self) -> None:
         try:
-            with self._lock:
-                cal = self.calibration.fit()
+            with self._lock:                   # the bins only: the fit itself runs unlocked
+                snap = self.calibration.snapshot()
+            cal = self.calibration.fit(snap) if snap is not None else None
             if cal is not None:
                 self.pubs[T.CALIBRATION.name].publish(self.messages.calibration(cal))
         except Exception as exc:                # noqa: BLE001 - a failed fit must not kill the thread silently

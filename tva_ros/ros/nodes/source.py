@@ -40,7 +40,7 @@ from tva_ros.core.config import ConfigError, load_config
 from tva_ros.core.errors import ParameterError
 from tva_ros.core.pressure import make_pressure_model
 from tva_ros.ros import topics
-from tva_ros.ros.messages import pressure_message
+from tva_ros.ros.messages import encoder_message, pressure_message
 from tva_ros.ros.nodes._run import Param, declare_checked, run_node
 from tva_ros.sim.clock import CycleClock
 from tva_ros.sim.cycle_pressure import CyclePressure
@@ -98,6 +98,16 @@ PARAMETERS = (
     Param('loop', False, 'repeat the profile when it ends', read_only=True),
     Param('stop_at_end', False, 'exit (code 0) when the profile ends; otherwise hold the final point',
           read_only=True),
+    Param('encoder_wheel', '', "publish /engine/crank_encoder from this wheel: '60-2', '36-1', '360', 'zebra:90' "
+          "('' = no encoder)", read_only=True),
+    Param('encoder_true_parameters', '', "the true engine the encoder measures, 'name=value,...' "
+          "(absolute_damping_Nms_per_rad=3.0, viscous_damper.viscosity_rel=0.62, ring1.stiffness_rel=0.8; "
+          "'' = the configuration)", read_only=True),
+    Param('encoder_pitch_error_deg', 0.01, 'fixed tooth-pitch errors of the wheel (rms, deg)', range=(0.0, 1.0),
+          read_only=True),
+    Param('encoder_jitter_s', 0.2e-6, 'edge timing jitter (rms, s)', range=(0.0, 1e-4), read_only=True),
+    Param('encoder_counter_hz', 80.0e6, 'edge timestamp counter frequency (Hz; 0 = exact times)',
+          range=(0.0, 1e10), read_only=True),
 )
 STEADY_SETPOINTS = ('speed_rpm', 'load')
 
@@ -163,6 +173,7 @@ class SourceNode(Node):
         t0 = time.perf_counter()
         self.pressure.prepare(self.schedule)
         prep_ms = (time.perf_counter() - t0) * 1e3
+        self.encoder = self._encoder_source(values, seed)
         self.cycle_clock = CycleClock(self.schedule, loop=values['loop'])
         self.time_scale = float(values['time_scale'])
         self.publish_clock = self.time_scale != 1.0
@@ -170,6 +181,9 @@ class SourceNode(Node):
         self.pub_speed = self.create_publisher(Float64, topics.SPEED.name, topics.qos_profile(topics.SPEED.qos))
         self.pub_pressure = self.create_publisher(
             topics.message_class(topics.PRESSURE.type), topics.PRESSURE.name, topics.qos_profile(topics.PRESSURE.qos))
+        self.pub_encoder = (self.create_publisher(topics.message_class(topics.ENCODER.type), topics.ENCODER.name,
+                                                  topics.qos_profile(topics.ENCODER.qos))
+                            if self.encoder is not None else None)
         self.pub_clock = (self.create_publisher(Clock, topics.CLOCK.name, topics.qos_profile(topics.CLOCK.qos))
                           if self.publish_clock else None)
 
@@ -187,6 +201,27 @@ class SourceNode(Node):
             f"profile {self._profile}: {self._describe(self.schedule)}, N = {values['samples_per_cycle']}, "
             f"time_scale {self.time_scale:g}{' (publishing /clock)' if self.publish_clock else ''}, "
             f"traces precomputed in {prep_ms:.0f} ms")
+
+    def _encoder_source(self, v: dict, seed: int):
+        """The encoder channel (``sim.measured_run.EncoderSource``), or None without ``encoder_wheel``."""
+        if not v['encoder_wheel']:
+            return None
+        from tva_ros.measurement.calibration import CalibrationError
+        from tva_ros.sim.measured_run import EncoderSource, parse_wheel
+        truth = {}
+        for item in (i.strip() for i in v['encoder_true_parameters'].split(',')):
+            if item:
+                name, _, value = item.partition('=')
+                try:
+                    truth[name.strip()] = float(value)
+                except ValueError:
+                    raise SourceError(f"parameter encoder_true_parameters: {item!r} is not 'name=value'") from None
+        try:
+            return EncoderSource(self.config, truth, parse_wheel(v['encoder_wheel']),
+                                 pitch_rms_deg=v['encoder_pitch_error_deg'], jitter_s=v['encoder_jitter_s'],
+                                 counter_hz=v['encoder_counter_hz'] or None, seed=None if seed < 0 else seed + 1)
+        except (ValueError, CalibrationError) as exc:
+            raise SourceError(f'encoder: {exc}') from None
 
     @staticmethod
     def _perturbation(v: dict) -> Perturbation:
@@ -328,6 +363,8 @@ class SourceNode(Node):
             with self._lock:
                 data = self.pressure.cycle(cycle.speed_rpm, cycle.load)
             msg = pressure_message(data)
+            enc_msg = (encoder_message(self.encoder.cycle(cycle.speed_rpm, data))
+                       if self.encoder is not None else None)
             t_end = cycle.t_end_s
             deadline = wall0 + (t_end - eng0) / ts
             delay = deadline - time.monotonic()
@@ -346,6 +383,8 @@ class SourceNode(Node):
                 self.pub_clock.publish(clock_msg)
             speed_msg.data = float(cycle.speed_rpm)
             self.pub_speed.publish(speed_msg)
+            if enc_msg is not None:          # before the pressure of its cycle, as the speed
+                self.pub_encoder.publish(enc_msg)
             self.pub_pressure.publish(msg)
             self.cycles_published += 1
             now = time.monotonic()
