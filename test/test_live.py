@@ -367,7 +367,8 @@ def test_recording_to_bag(tmp_path, probe, graph):
             if topic == T.PRESSURE.name and pressure_mcap is None:
                 pressure_mcap = m.ros_msg
 
-    produced = [t for t in T.ALL if t is not T.CLOCK]        # time_scale 1: no /clock
+    # time_scale 1: no /clock; no encoder in these params: no measured channel
+    produced = [t for t in T.ALL if t is not T.CLOCK and t not in T.NEED_ENCODER]
     print(f'\nbag {record.name}: {sum(counts_rb.values())} messages in {", ".join(p.name for p in mcaps)}')
     for t in T.ALL:
         print(f'  {t.name:32s} rosbags {counts_rb[t.name]:5d}  mcap {counts_mcap[t.name]:5d}')
