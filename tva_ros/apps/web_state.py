@@ -41,7 +41,8 @@ HISTORY_ROWS = 36_000           # 20 min at 30 rows/s; the oldest half is droppe
 MAIN_ORDERS = (3.0, 4.5, 6.0, 7.5, 9.0)     # the in-line six's resonating orders (Fig. 20, the layout)
 
 #: Topics the page listens to (its panel registry is keyed by these names).
-WEB_TOPICS = (T.SUMMARY, T.AMPLITUDE, T.DAMPER, T.CHECKS, T.MODES, T.CRITICAL, T.DIAGNOSTICS, T.ALARM)
+WEB_TOPICS = (T.SUMMARY, T.AMPLITUDE, T.DAMPER, T.CHECKS, T.MODES, T.CRITICAL, T.DIAGNOSTICS, T.ALARM,
+              T.MEASURED_AMPLITUDE, T.ORDER_RESIDUAL, T.CALIBRATION)     # the measured channel (issue 11)
 #: Published before /tva/summary in every solver cycle: bound to the summary that follows them.
 CYCLE_TOPICS = (T.AMPLITUDE, T.DAMPER, T.CHECKS)
 

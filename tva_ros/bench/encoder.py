@@ -2,7 +2,8 @@
 
 ``bench_encoder()`` prints a table (median and spread over repeats, as ``tva bench``) and
 returns its rows, for ``tva bench`` to include. Nothing is asserted: the numbers are for the
-reader. Run alone: ``python -m tva_ros.bench.encoder``.
+reader. Run alone: ``python -m tva_ros.bench.encoder``; ``bench_measured_wiring()`` (``--wiring``)
+times the channel as wired into the solver node and ``tva analyze``.
 """
 from __future__ import annotations
 
@@ -62,9 +63,52 @@ def bench_encoder(repeat: int = 7, batch: int = 500, calibration: bool = True) -
     return rows
 
 
-def main() -> int:
+def bench_measured_wiring(repeat: int = 7, cycles_end_rpm: float = 2550.0) -> list[Row]:
+    """The wired channel: the solver node's per-cycle encoder work (decode the message, validate,
+    orders, beside the model) against the solve of the same cycle, and ``tva analyze`` throughput
+    on a run-up bag with and without the encoder topic (no results bag, no plots)."""
+    import tempfile
+    from pathlib import Path
+
+    from tva_ros.apps.analyze import analyze
+    from tva_ros.measurement.channel import MeasuredChannel
+    from tva_ros.ros.input_bag import write_input_bag
+    from tva_ros.ros.messages import decode_encoder, encoder_message
+    from tva_ros.sim.measured_run import measured_ramp
+    cfg = load_config('rubber')
+    solver = Solver(cfg)
+    run = measured_ramp(cfg, {}, 1000.0, cycles_end_rpm, 25.0)
+    k = len(run.speed_rpm) // 2
+    res = solver.solve(run.speed_rpm[k], run.pressure_bar[k])
+    msg = encoder_message(run.edges[k])
+    channel = MeasuredChannel(cfg)
+    rows = [Row('one-cycle solve, rubber (reference)',
+                [x * 1e6 for x in _timeit(lambda: solver.solve(run.speed_rpm[k], run.pressure_bar[k],
+                                                               validated=True), repeat, 200)], 'us', 'as the node')]
+
+    def per_cycle() -> None:
+        channel.process({'/engine/crank_encoder': decode_encoder(msg)}, res)
+    rows.append(Row('encoder per cycle in the solver node, 60-2', [x * 1e6 for x in _timeit(per_cycle, repeat, 200)],
+                    'us', 'message decoded and validated, orders, model beside, residual'))
+    with tempfile.TemporaryDirectory() as tmp:
+        with_enc = write_input_bag(Path(tmp) / 'with', run)
+        without = write_input_bag(Path(tmp) / 'without', run, encoder=False)
+        for name, bag in (('with the encoder topic', with_enc), ('without (pressure and speed)', without)):
+            times = []
+            for _ in range(max(1, repeat // 3)):
+                t0 = time.perf_counter()
+                analyze(bag, cfg)
+                times.append(time.perf_counter() - t0)
+            rows.append(Row(f'tva analyze of {len(run.speed_rpm)} cycles, {name}',
+                            [len(run.speed_rpm) / t for t in times], 'cycles/s', 'read, pair, solve, measure, alarms'))
+    return rows
+
+
+def main(argv: list[str] | None = None) -> int:
+    import sys
+    argv = sys.argv[1:] if argv is None else argv
     print_machine_state('before')
-    rows = bench_encoder()
+    rows = bench_measured_wiring() if '--wiring' in argv else bench_encoder()
     print_machine_state('after')
     print_table(rows, 'measured channel')
     return 0

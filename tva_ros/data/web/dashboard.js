@@ -19,6 +19,7 @@
   const T = {
     summary: '/tva/summary', amplitude: '/tva/order_amplitude', damper: '/tva/damper', checks: '/tva/checks',
     critical: '/tva/critical_speeds', diagnostics: '/diagnostics', alarm: '/tva/alarm',
+    measured: '/tva/measured_order_amplitude', residual: '/tva/order_residual', calibration: '/tva/calibration',
   };
   const COLORS = ['#1f5fbf', '#d9480f', '#2b8a3e', '#8e44ad', '#c2255c', '#0b7285', '#795548', '#495057'];
 
@@ -41,6 +42,7 @@
   // ------------------------------------------------------------------ helpers
   const $ = (sel) => document.querySelector(sel);
   const finite = (v) => typeof v === 'number' && Number.isFinite(v);
+  const fmt = (v, digits) => (finite(v) ? (digits ? v.toPrecision(digits) : v.toFixed(0)) : '—');
 
   function setNumber(name, value, digits) {
     for (const el of document.querySelectorAll(`[data-tva="${name}"]`)) {
@@ -381,6 +383,41 @@
         return tr;
       });
       body.replaceChildren(...rows);
+    },
+  });
+
+  // the measured channel: main orders measured against the model at the first encoder's station,
+  // the latched calibration estimate and the monitor's damper health
+  registerPanel({
+    id: 'measured', topics: [T.measured, T.residual, T.calibration, T.diagnostics],
+    update() {
+      const m = msgOf(T.measured), r = msgOf(T.residual), c = msgOf(T.calibration), d = msgOf(T.diagnostics);
+      const body = $('#measured tbody');
+      if (m && r && m.axes.length === 2 && r.axes.length === 3) {
+        const orders = m.axes[0].names, stations = m.axes[1].names, ns = stations.length;
+        const si = Math.max(0, stations.indexOf(station()));
+        setText('measured_station', stations[si] || '');
+        const rows = [];
+        orders.forEach((name, k) => {
+          if (!(state.meta && state.meta.main_orders || []).includes(Number(name))) return;
+          const meas = m.data[k * ns + si], model = r.data[(k * ns + si) * 4];
+          const tr = document.createElement('tr');
+          for (const v of [`${name}`, fmt(meas, 4), fmt(model, 4), finite(meas) && finite(model) ? fmt(meas - model, 4) : '—']) {
+            const td = document.createElement('td'); td.textContent = v; tr.appendChild(td);
+          }
+          rows.push(tr);
+        });
+        body.replaceChildren(...rows);
+      }
+      if (c && c.axes.length === 2) {
+        const names = c.axes[0].names, q = c.axes[1].names, nq = q.length;
+        const at = (i, key) => c.data[i * nq + q.indexOf(key)];
+        const text = names.map((n, i) => `${n} = ${fmt(at(i, 'value'), 4)} ± ${fmt(at(i, 'std'), 2)} `
+          + `(configured ${fmt(at(i, 'configured'), 4)})`).join('; ');
+        setText('calibration', names.length ? `${text}; ${fmt(at(0, 'cycles_used'), 0)} speed bins` : 'no parameter');
+      }
+      const h = d && d.status.find((st) => st.name === 'tva_monitor: damper_health');
+      if (h) setText('damper_health', `${LEVELS[h.level] || h.level}: ${h.message}`, h.level);
     },
   });
 
