@@ -301,3 +301,18 @@ def test_calibrate_from_the_papers_peaks(repo_root, tmp_path):
     doc = yaml.safe_load((tmp_path / 'calibration.yaml').read_text())
     d = doc['absolute_damping_Nms_per_rad']
     assert abs(d['value'] - 2.0) < 2 * d['std'] and 1.0 < d['value'] < 3.0
+
+
+def test_results_bag_carries_the_measured_topics(bags, tmp_path):
+    from tva_ros.apps.analyze import run_analyze
+    from tva_ros.bags import open_bag
+    from tva_ros.ros.messages import decode_labelled
+    a = run_analyze(bags['aged'], tmp_path, load_config('viscous'), plots=False)
+    with open_bag(tmp_path / 'results_bag') as bag:
+        counts = bag.message_counts
+        first = next(iter(bag.messages([T.MEASURED_AMPLITUDE.name])))
+        amp = decode_labelled(bag.deserialize(first[3], first[2]))[1]
+    n = int(a.measured.present[:, 0].sum())
+    assert counts[T.ENCODER.name] == counts[T.PRESSURE.name] == len(a.time_s)
+    assert counts[T.MEASURED_AMPLITUDE.name] == counts[T.ORDER_RESIDUAL.name] == n == len(a.time_s)
+    assert np.array_equal(amp[:, 0], a.measured.amplitude_deg[0, 0])

@@ -206,6 +206,15 @@ def write_results_bag(a: Analysis, out_dir: Path) -> Path:
     with BagWriter(path) as w:
         for t in T.INPUTS + T.SOLVER_OUTPUTS + (T.DIAGNOSTICS, T.ALARM):
             w.add_topic(t.name, t.type, t.qos)
+        for topic in a.inputs.encoder_topics:          # an encoder on another topic (a flywheel one)
+            if topic not in {t.name for t in T.INPUTS}:
+                w.add_topic(topic, T.ENCODER.type, T.ENCODER.qos)
+        measured_msgs = None
+        if a.measured is not None:
+            from tva_ros.ros.messages import MeasuredMessages
+            measured_msgs = MeasuredMessages(a.measured.stations)
+            for t in T.MEASURED_OUTPUTS[:3]:
+                w.add_topic(t.name, t.type, t.qos)
         for topic, t_ns, raw in a.inputs.raw:
             w.write(topic, t_ns, raw)
         w.write(T.MODES.name, t0_ns, cdr_bytes((msgs.modes())))
@@ -219,6 +228,9 @@ def write_results_bag(a: Analysis, out_dir: Path) -> Path:
             stamp = Time(sec=int(t_ns // 1_000_000_000), nanosec=int(t_ns % 1_000_000_000))
             for topic, msg in cycle_messages(msgs, r, 0.0, stamp):
                 w.write(topic, int(t_ns), cdr_bytes((msg)))
+            if measured_msgs is not None and a.measured.present[i].any():
+                for topic, msg in measured_msgs.messages(a.measured.cycle(i)):
+                    w.write(topic, int(t_ns), cdr_bytes(msg))
             levels = a.levels[:, i]
             if t_ns >= next_diag or (i and np.any(levels != a.levels[:, i - 1])):
                 arr = DiagnosticArray()

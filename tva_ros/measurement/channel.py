@@ -114,6 +114,12 @@ class Measured:
     def residual_amplitude_deg(self) -> NDArray:
         return self.amplitude_deg - self.model_amplitude_deg
 
+    def cycle(self, i: int) -> 'Measured':
+        """Cycle ``i`` alone (B = 1), as ``process`` gives it live."""
+        sl = slice(i, i + 1)
+        return Measured(self.specs, self.present[sl], self.edges[sl], self.amplitude_deg[sl], self.phase_deg[sl],
+                        self.model_amplitude_deg[sl], self.model_phase_deg[sl], self.residual_phasor_deg[sl])
+
     def mismatch(self, band: MismatchBand) -> tuple[NDArray, NDArray]:
         """Per cycle the worst band ratio (B,) (NaN if nothing measured) and its (station, order) index (B, 2)."""
         r = band.ratio(self.amplitude_deg, self.model_amplitude_deg).reshape(len(self.present), -1)
