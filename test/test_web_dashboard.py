@@ -123,7 +123,8 @@ def test_state_hands_the_page_exactly_the_published_numbers(variant):
     assert frame['type'] == 'hello' and not frame['status']['errors'], frame['status']
     json.dumps(frame, allow_nan=False)                                    # valid JSON: no NaN anywhere
     topics = frame['topics']
-    assert set(topics) == {t.name for t in W.WEB_TOPICS}
+    # every web topic this solver cycle publishes (no encoder here: the measured ones are in test_measured_web)
+    assert set(topics) == {t.name for t in W.WEB_TOPICS if t not in T.NEED_ENCODER}
     assert topics[T.SUMMARY.name]['msg']['values'] == cycle.summary       # exact, every name
     assert topics[T.SUMMARY.name]['msg']['stamp_s'] == 12.5
     amp = topics[T.AMPLITUDE.name]['msg']

@@ -414,7 +414,7 @@
         const at = (i, key) => c.data[i * nq + q.indexOf(key)];
         const text = names.map((n, i) => `${n} = ${fmt(at(i, 'value'), 4)} ± ${fmt(at(i, 'std'), 2)} `
           + `(configured ${fmt(at(i, 'configured'), 4)})`).join('; ');
-        setText('calibration', names.length ? `${text}; ${fmt(at(0, 'cycles_used'), 0)} speed bins` : 'no parameter');
+        setText('calibration', names.length ? `${text}; ${fmt(at(0, 'cycles_used'), 0)} speed bins used` : 'no parameter');
       }
       const h = d && d.status.find((st) => st.name === 'tva_monitor: damper_health');
       if (h) setText('damper_health', `${LEVELS[h.level] || h.level}: ${h.message}`, h.level);
