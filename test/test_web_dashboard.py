@@ -228,7 +228,8 @@ def test_each_browser_gets_what_changed_since_its_last_frame():
     state.tick()
     a, b = W.Cursor(), W.Cursor()
     first = state.frame(a)
-    assert first['type'] == 'hello' and len(first['topics']) == len(W.WEB_TOPICS)
+    assert first['type'] == 'hello' and len(first['topics']) == len([t for t in W.WEB_TOPICS
+                                                                     if t not in T.NEED_ENCODER])
     again = state.frame(a)
     assert again['type'] == 'frame' and again['topics'] == {} and 'history' not in again
     for stamp in (13.0, 13.1, 13.2):                              # three more cycles

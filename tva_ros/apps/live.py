@@ -71,6 +71,8 @@ class RunLog:
     alarm_level: int = 3
     alarm_message: str = 'waiting for the monitor'
     top_orders: list[tuple[float, float]] = field(default_factory=list)
+    calibration: str = ''          # the latest /tva/calibration, in words, with the damper's verdict
+    damper_verdict: str = ''
 
     def first(self, level: int) -> AlarmEvent | None:
         return next((a for a in self.alarms if a.level == level), None)
@@ -100,6 +102,8 @@ class Observer:
         self.node.create_subscription(Float64MultiArray, T.AMPLITUDE.name, self._on_amplitude,
                                       T.qos_profile(T.AMPLITUDE.qos))
         self.node.create_subscription(DiagnosticStatus, T.ALARM.name, self._on_alarm, T.qos_profile(T.ALARM.qos))
+        self.node.create_subscription(Float64MultiArray, T.CALIBRATION.name, self._on_calibration,
+                                      T.qos_profile(T.CALIBRATION.qos))
         # counted by the source's wait_for_subscribers: created once the observer has discovered
         # the solver's and the monitor's publishers, so the run starts when it can see all of it
         self._counted = False
@@ -145,6 +149,20 @@ class Observer:
         amp = data[:, col]
         top = sorted(range(len(orders)), key=lambda i: -amp[i])[:3]
         self.log.top_orders = [(orders[i], float(amp[i])) for i in top]
+
+    def _on_calibration(self, msg) -> None:
+        from tva_ros.condition.health import assess_damper, worst
+        from tva_ros.measurement.channel import health_estimates
+        from tva_ros.ros.messages import decode_calibration
+        try:
+            cal = decode_calibration(msg)
+            w = worst(assess_damper(health_estimates(cal)))
+        except Exception:         # noqa: BLE001 - the console shows what it can
+            return
+        text = '; '.join(f"{n} = {q['value']:.4g} +- {q['std']:.2g} (configured {q['configured']:.4g})"
+                         for n, q in cal.items())
+        self.log.damper_verdict = w.text if w else ''
+        self.log.calibration = text + (f'; damper: {w.text}' if w else '')
 
     def _on_alarm(self, msg) -> None:
         from tva_ros.ros.diagnostics import alarm_of
@@ -270,6 +288,7 @@ def run_live(specs: list[NodeSpec], *, show_line: bool, node_output, duration_s:
     t0 = time.monotonic()
     last_print = 0.0
     printed_alarms = 0
+    printed_verdict = None
     last_key = None
     reported = 0
     line_open = False        # the live line is on screen without its newline
@@ -299,6 +318,11 @@ def run_live(specs: list[NodeSpec], *, show_line: bool, node_output, duration_s:
                 prefix = '\r\033[K' if tty else ''
                 print(f'{prefix}ALARM {a.alarm.level.name} at t={a.engine_s:.1f} s, '
                       f'{a.speed_rpm:.0f} r/min: {a.message}', flush=True)
+            verdict = log.damper_verdict.split(' (95 %')[0]
+            if log.calibration and verdict != printed_verdict:      # the first estimate, a new verdict
+                printed_verdict = verdict
+                print(f"{chr(13) + chr(27) + '[K' if tty else ''}CALIBRATION at t={log.engine_s:.1f} s: "
+                      f'{log.calibration}', flush=True)
             if tty:
                 print('\r\033[K' + status_line(log), end='', flush=True)
                 line_open = True
@@ -310,6 +334,8 @@ def run_live(specs: list[NodeSpec], *, show_line: bool, node_output, duration_s:
             line_open = False
         elif show_line:
             print(status_line(log), flush=True)
+        if show_line and log.calibration:
+            print(f'calibration (final): {log.calibration}', flush=True)
         report_events()
         code = sup.stop(stop[0] if stop else signal.SIGINT)
         if report is not None:
