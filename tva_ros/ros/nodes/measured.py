@@ -37,7 +37,7 @@ PARAMETERS = (
           range=(0.1, 1000.0), read_only=True),
     Param('calibrate', AUTO, "parameters fitted live to the first encoder's orders: 'auto' (no damper: the "
           "absolute damping; a damper: its condition), '' (none) or names, comma-separated", read_only=True),
-    Param('calibration_period_cycles', 100, 'measured cycles between refits of the live calibration',
+    Param('calibration_period_cycles', 200, 'measured cycles between refits of the live calibration',
           range=(1, 100000), read_only=True),
     Param('calibration_bin_rpm', 10.0, 'speed bin of the live calibration (each bin counts once)',
           range=(1.0, 500.0), read_only=True),
