@@ -208,6 +208,8 @@ def test_bad_encoder_input_is_counted_and_the_node_lives(tmp_path, probe, graph)
     st = graph.wait(counted, 20.0, 'the bad encoder messages counted')
     print(f"\n{st['message']}")
     assert level_of_name(st['level']) == 'WARN' and 'rejected encoder 5, encoder_cycle 2' in st['message']
+    assert 'expected "quantity:nominal_angle_deg,time_s"' in st['first_rejected[encoder]']
+    assert 'two encoder messages before one pressure' in st['first_rejected[encoder_cycle]']
     assert len(amp) == 3                                       # the first, the double one's second, the last
     assert graph.exit_codes()['solver'] is None                # alive
 

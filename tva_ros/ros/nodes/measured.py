@@ -134,7 +134,7 @@ class MeasuredIO:
             self._fitting.clear()
 
     # ------------------------------------------------------------------ diagnostics
-    def status(self, rejected: dict) -> DiagnosticStatus | None:
+    def status(self, rejected: dict, first: dict | None = None) -> DiagnosticStatus | None:
         """'tva_solver: encoder': cycles measured, edges per cycle, rejected and why, the calibration."""
         if not self.channel.specs:
             return None
@@ -156,6 +156,8 @@ class MeasuredIO:
             values[f'cycles_without_encoder[{spec.topic}]'] = self.cycles_without[spec.topic]
         for k in ('encoder', 'encoder_cycle'):
             values[f'rejected[{k}]'] = rejected.get(k, 0)
+            if first and k in first:
+                values[f'first_rejected[{k}]'] = first[k]          # why, in words
         cal = self.calibration
         if cal is not None:
             values['calibration'] = (cal.latest.summary().replace('\n', '; ') if cal.latest is not None

@@ -236,7 +236,7 @@ class SolverNode(Node):
         status.values += [KeyValue(key=f'rejected[{k}]', value=str(v)) for k, v in sorted(self.rejected.items())]
         status.values += [KeyValue(key=f'lost[{k}]', value=str(v)) for k, v in sorted(self.lost.items())]
         arr = DiagnosticArray(status=[status])
-        encoder = self.measured.status(dict(self.rejected))
+        encoder = self.measured.status(dict(self.rejected), self.rejections.first)
         if encoder is not None:
             arr.status.append(encoder)
         arr.header.stamp = self.get_clock().now().to_msg()
