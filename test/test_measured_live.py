@@ -122,6 +122,10 @@ def test_live_chain_calibrates_an_aged_damper(tmp_path, probe, graph):
     print(f'damper health: {health.message}; alarm: {alarms[-1].message}')
     assert 'rubber ring ring1 stiffness at 8' in health.message and 'service' in health.message
     assert kv(alarms[-1])['kind'] == 'overload'
+    # the aged ring moves the 3rd order's resonance: model and measurement disagree there (WARN)
+    mismatch = [s for arr in diags for s in arr.status if s.name == 'tva_monitor: model_mismatch[pulley]']
+    assert mismatch and any(level_of(s) == DiagnosticStatus.WARN for s in mismatch)
+    print('model mismatch: ' + next(s.message for s in mismatch if level_of(s) == DiagnosticStatus.WARN))
     # the measured orders: 24 x 1 station, the residual beside them, and the encoder diagnostics
     axes, a = decode_labelled(amp[-1])
     assert axes[1] == ('station', ['pulley']) and a.shape == (24, 1) and np.all(np.isfinite(a))

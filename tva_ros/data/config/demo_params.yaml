@@ -1,7 +1,6 @@
 # The README demo: a full-load run-up of the rubber-damper engine through its critical speeds,
 # 1000 -> 2550 r/min at 25 r/min per second (62 s of engine time), run 5x faster than real time.
 # The source publishes /clock; solver and monitor follow it (use_sim_time). The source also
-# publishes the crank encoder of an aged damper (below). The source also
 # publishes the crank encoder of an aged damper (below).
 /**:
   ros__parameters:
