@@ -316,3 +316,13 @@ def test_results_bag_carries_the_measured_topics(bags, tmp_path):
     assert counts[T.ENCODER.name] == counts[T.PRESSURE.name] == len(a.time_s)
     assert counts[T.MEASURED_AMPLITUDE.name] == counts[T.ORDER_RESIDUAL.name] == n == len(a.time_s)
     assert np.array_equal(amp[:, 0], a.measured.amplitude_deg[0, 0])
+
+
+def test_bench_rows_of_the_wired_channel():
+    """``bench_measured_wiring`` gives its four rows with finite numbers (no timing asserted)."""
+    from tva_ros.bench.encoder import bench_measured_wiring
+    rows = bench_measured_wiring(repeat=3, cycles_end_rpm=1300.0)
+    names = [r.what for r in rows]
+    assert len(rows) == 4 and 'encoder per cycle in the solver node, 60-2' in names
+    assert any('with the encoder topic' in n for n in names) and any('without' in n for n in names)
+    assert all(np.all(np.isfinite(r.values)) and min(r.values) > 0 for r in rows)
