@@ -226,7 +226,8 @@ def bags(tmp_path_factory):
     plain = write_input_bag(root / 'none_3Nms_no_encoder', run('none', (('absolute_damping_Nms_per_rad', 3.0),)),
                             encoder=False)
     aged = write_input_bag(root / 'viscous_aged', run('viscous', (('viscous_damper.viscosity_rel', 0.62),), seed=1))
-    return {'none3': none3, 'plain': plain, 'aged': aged}
+    healthy = write_input_bag(root / 'viscous_healthy', run('viscous', (), seed=2))
+    return {'none3': none3, 'plain': plain, 'aged': aged, 'healthy': healthy}
 
 
 def test_analyze_writes_measured_csv_and_plot(bags, tmp_path):
@@ -326,3 +327,15 @@ def test_bench_rows_of_the_wired_channel():
     assert len(rows) == 4 and 'encoder per cycle in the solver node, 60-2' in names
     assert any('with the encoder topic' in n for n in names) and any('without' in n for n in names)
     assert all(np.all(np.isfinite(r.values)) and min(r.values) > 0 for r in rows)
+
+
+def test_analyze_applies_the_monitors_mismatch_rule(bags):
+    """The aged silicone (62 %) leaves the band near the 6/II resonance; the healthy damper, measured
+    with every disturbance, never does (debounced as the monitor)."""
+    from tva_ros.apps.analyze import mismatch_lines
+    cfg = load_config('viscous')
+    aged = mismatch_lines(analyze(bags['aged'], cfg))[0]
+    healthy = mismatch_lines(analyze(bags['healthy'], cfg))[0]
+    print(f'\naged: {aged}\nhealthy: {healthy}')
+    assert 'WARN' in aged and 'pulley/order 6' in aged
+    assert healthy.startswith('model mismatch: none')

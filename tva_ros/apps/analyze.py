@@ -310,6 +310,34 @@ def write_plots(a: Analysis, out_dir: Path) -> list[Path]:
     return out
 
 
+def mismatch_lines(a: Analysis, settings: MonitorSettings = MonitorSettings()) -> list[str]:
+    """The monitor's model_mismatch rule over the run (its default band, debounce, hysteresis): when
+    the WARN would have been raised, and for how many cycles."""
+    from tva_ros.measurement.channel import MismatchBand
+    from tva_ros.monitoring.alarms import AlarmState
+    m, band = a.measured, MismatchBand()
+    ratio = band.ratio(m.amplitude_deg, m.model_amplitude_deg)              # (B, S, 24)
+    state = AlarmState(settings.debounce_cycles, settings.hysteresis)
+    first, warn = None, 0
+    for i in range(ratio.shape[0]):
+        for s, station in enumerate(m.stations):
+            r = ratio[i, s]
+            if np.isfinite(r).any():
+                k = int(np.nanargmax(r))
+                state.update_mismatch(station, float(r[k]), float(m.orders[k]))
+        alarm = state.measured_alarm()
+        if alarm is not None:
+            warn += 1
+            if first is None:
+                first = (i, alarm)
+    if first is None:
+        return [f'model mismatch: none (band {band.abs_deg:g} deg + {band.rel:.0%}, debounce {settings.debounce_cycles})']
+    i, alarm = first
+    return [f'model mismatch: WARN in {warn} of {ratio.shape[0]} cycles (band {band.abs_deg:g} deg + {band.rel:.0%}, '
+            f'debounce {settings.debounce_cycles}); first at t={a.time_s[i]:.1f} s, '
+            f'{a.results.speed_rpm[i]:.0f} r/min: {alarm.subject}']
+
+
 def summary_text(a: Analysis, bag_path: Path) -> str:
     from tva_ros.apps.sweep import worst_loads
     lines = [f'{bag_path}: {len(a.time_s)} cycles, {a.time_s[-1]:.1f} s, '
@@ -323,6 +351,7 @@ def summary_text(a: Analysis, bag_path: Path) -> str:
         lines.append(f'measured: {int(m.present.any(axis=1).sum())} cycles with an encoder at '
                      f'{", ".join(m.stations)}; rms |measured - model| over orders '
                      f'{float(np.sqrt(np.nanmean(m.residual_amplitude_deg ** 2))):.4f} deg (measured.csv)')
+        lines += mismatch_lines(a)
     lines += [f'note: {p}' for p in a.inputs.problems]
     lines += [f'first rejected [{k}]: {v}' for k, v in sorted(a.inputs.rejections.first.items())]
     lines.append('')
