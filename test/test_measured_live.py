@@ -220,3 +220,28 @@ def test_bad_encoder_input_is_counted_and_the_node_lives(tmp_path, probe, graph)
 
 def level_of_name(level: bytes) -> str:
     return {DiagnosticStatus.OK: 'OK', DiagnosticStatus.WARN: 'WARN'}.get(level, repr(level))
+
+
+@pytest.mark.parametrize('param, words', [
+    ('encoder_wheel:=abc', "encoder wheel 'abc'"),
+    ('encoder_true_parameters:=ring1.stiffness_rel', "is not 'name=value'"),
+    ('encoder_true_parameters:=nonsense=1.0', "unknown parameter 'nonsense'"),
+])
+def test_source_encoder_parameters_are_checked(param, words):
+    import os
+    import subprocess
+    import sys
+    out = subprocess.run([sys.executable, '-m', 'tva_ros.ros.nodes.source', '--ros-args', '-p', 'encoder_wheel:=60-2',
+                          '-p', param], env=dict(os.environ), capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2 and words in out.stdout + out.stderr, out.stdout + out.stderr
+
+
+def test_solver_encoder_parameters_are_checked():
+    import os
+    import subprocess
+    import sys
+    for param, words in (('encoders:=/engine/x=rear', "unknown station 'rear'"),
+                         ('calibrate:=nonsense', 'calibration parameter(s) nonsense unknown')):
+        out = subprocess.run([sys.executable, '-m', 'tva_ros.ros.nodes.solver', '--ros-args', '-p', param],
+                             env=dict(os.environ), capture_output=True, text=True, timeout=60)
+        assert out.returncode == 2 and words in out.stdout + out.stderr, out.stdout + out.stderr
