@@ -339,3 +339,27 @@ def test_analyze_applies_the_monitors_mismatch_rule(bags):
     print(f'\naged: {aged}\nhealthy: {healthy}')
     assert 'WARN' in aged and 'pulley/order 6' in aged
     assert healthy.startswith('model mismatch: none')
+
+
+def test_a_second_encoder_at_the_flywheel(tmp_path):
+    """Two encoders (pulley and flywheel) in one bag: each station measured, each against the true
+    model at its own station (truth = configuration here, no pitch errors)."""
+    cfg = load_config('rubber')
+    pulley = measured_ramp(cfg, {}, 1900.0, 2100.0, 50.0, pitch_rms_deg=0.0, seed=4)
+    fly = measured_ramp(cfg, {}, 1900.0, 2100.0, 50.0, pitch_rms_deg=0.0, seed=4, station='flywheel')
+    assert np.array_equal(pulley.pressure_bar, fly.pressure_bar)
+    bag = write_input_bag(tmp_path / 'two', pulley, extra_encoders={'/engine/flywheel_encoder': fly.edges})
+    out = tmp_path / 'a'
+    assert cli.main(['analyze', str(bag), '--config', 'rubber', '--out', str(out), '--no-bag', '--no-plots',
+                     '--encoder', '/engine/crank_encoder', '--encoder', '/engine/flywheel_encoder=flywheel']) == 0
+    rows = list(csv.DictReader(open(out / 'measured.csv')))
+    assert {r['station'] for r in rows} == {'pulley', 'flywheel'} and len(rows) == 2 * 24 * len(pulley.speed_rpm)
+    m = analyze(bag, cfg, encoders=parse_encoders('/engine/crank_encoder,/engine/flywheel_encoder=flywheel', cfg)).measured
+    assert m.stations == ['pulley', 'flywheel'] and m.present.all()
+    ok = m.present.copy()
+    ok[0] = False                                      # the first cycle: speed rate unknown (0)
+    err = np.abs(m.amplitude_deg - m.model_amplitude_deg)[ok]
+    within = err <= 0.02 * m.model_amplitude_deg[ok] + 0.004
+    assert within.mean() >= 0.99
+    # the stations differ: the flywheel barely moves at the pulley's 6/II-ring resonance
+    assert np.nanmax(m.amplitude_deg[:, 1]) < 0.5 * np.nanmax(m.amplitude_deg[:, 0])
