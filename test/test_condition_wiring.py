@@ -206,8 +206,9 @@ def test_alarm_precedence_of_the_kinds():
     s.set_condition('misfire', mis)
     s.approach = approach_warning(ranges, 1650.0, 20.0, 15.0, 100.0)
     assert s.approach is not None and s.alarm(1650.0).kind == 'approach'
-    s.set_condition('damper_health', Alarm(Level.ERROR, 'damper_health', 'viscous_damper', 'overhaul'))
-    assert s.alarm(1650.0).kind == 'damper_health'
+    assert s.set_damper_health(Level.ERROR, 'viscous_damper.viscosity', 'damper viscosity at 45 % of new: overhaul')
+    a = s.alarm(1650.0)
+    assert (a.level, a.kind, a.subject) == (Level.ERROR, 'damper_health', 'viscous_damper.viscosity')
     with pytest.raises(ValueError, match='condition alarm kind'):
         s.set_condition('overload', None)
     # the damper temperature check alarms with its own kind

@@ -11,25 +11,37 @@ import math
 import sys
 import time
 import warnings
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 from numpy.typing import NDArray
 
-from tva_ros.ros import topics as T
-from tva_ros.monitoring.alarms import AlarmReplay, AlarmTimeline, MonitorSettings
-from tva_ros.core.pipeline import Results, ResultsBuffer, Solver, concat_results
 from tva_ros.bags import BagError, BagReader, BagWriter, open_bag
+from tva_ros.condition.misfire import EVENT_COLUMNS
+from tva_ros.condition.pipeline import (
+    ConditionCycles,
+    ConditionMonitor,
+    ConditionSettings,
+    concat_conditions,
+    slice_conditions,
+    slice_results,
+    solve_run,
+)
 from tva_ros.core.config import EngineConfig
 from tva_ros.core.limits import Level
-from tva_ros.monitoring.pairing import (DEFAULT_SPEED_MARGIN, DEFAULT_SPEED_TIMEOUT_S, InputPairing, Rejection,
-                                        Rejections)
-from tva_ros.ros.messages import pressure_decoder
-from tva_ros.condition.misfire import EVENT_COLUMNS
-from tva_ros.condition.pipeline import (ConditionCycles, ConditionMonitor, ConditionSettings, concat_conditions,
-                                        slice_conditions, slice_results, solve_run)
+from tva_ros.core.pipeline import Results, ResultsBuffer, Solver, concat_results
+from tva_ros.monitoring.alarms import AlarmReplay, AlarmTimeline, MonitorSettings
+from tva_ros.monitoring.pairing import (
+    DEFAULT_SPEED_MARGIN,
+    DEFAULT_SPEED_TIMEOUT_S,
+    InputPairing,
+    Rejection,
+    Rejections,
+)
+from tva_ros.ros import topics as T
+from tva_ros.ros.messages import encoder_decoder, pressure_decoder
 
 BATCH = 256                      # cycles per batched solve
 
@@ -44,6 +56,10 @@ class CycleInputs:
     speed_rpm: list[float] = field(default_factory=list)
     rejections: Rejections = field(default_factory=Rejections)
     problems: list[str] = field(default_factory=list)                 # notes on the bag as a whole
+    encoders: list[dict] = field(default_factory=list)                # per cycle: topic -> EncoderCycle
+    gaps: list[bool] = field(default_factory=list)                    # per cycle: pressures rejected before it
+    encoder_topics: list[str] = field(default_factory=list)           # the encoder topics read
+    pressure_bar: list[NDArray] | None = None     # per cycle, only when asked for (tva calibrate fits from them)
 
     @property
     def rejected(self) -> dict[str, int]:
@@ -64,9 +80,12 @@ class Batch:
 
 def stream_cycles(bag: BagReader, solver: Solver, inputs: CycleInputs, remap: dict[str, str] | None = None,
                   speed_timeout_s: float = DEFAULT_SPEED_TIMEOUT_S, speed_margin: float = DEFAULT_SPEED_MARGIN,
-                  keep_raw: bool = False, batch: int = BATCH) -> Iterator[Batch]:
+                  keep_raw: bool = False, batch: int = BATCH, encoder_topics: list[str] | None = None
+                  ) -> Iterator[Batch]:
     """Pair every pressure message of a bag with its speed (``InputPairing``, the live solver's
-    rule) and yield the paired cycles in batches; rejections and problems go into ``inputs``.
+    rule) and yield the paired cycles in batches; rejections and problems go into ``inputs``, and
+    so do the encoder cycles of ``encoder_topics`` (issue 11) that the bag has, paired with their
+    cycles by the same rule (``inputs.encoders``: the measured channel needs the whole run).
 
     The stamps are the bag's log times (the recorder takes speed before pressure, so in a bag the
     pair keeps its order); the speed bound is the configuration's maximum x (1 + speed_margin).
@@ -76,6 +95,10 @@ def stream_cycles(bag: BagReader, solver: Solver, inputs: CycleInputs, remap: di
     wanted = {T.PRESSURE.name: T.PRESSURE.type, T.SPEED.name: T.SPEED.type}
     clock = LogTimes()
     out = Batch()
+    inverse = {new: old for old, new in (remap or {}).items()}
+    present = [t for t in (encoder_topics or []) if t in bag.topics or inverse.get(t) in bag.topics]
+    inputs.encoder_topics = present
+    wanted.update({t: T.ENCODER.type for t in present})
     try:
         for topic, t_ns, msgtype, raw in bag.messages(list(wanted), remap, types=wanted):
             clock.add(topic, t_ns)
@@ -91,15 +114,26 @@ def stream_cycles(bag: BagReader, solver: Solver, inputs: CycleInputs, remap: di
                 if rejection is not None:
                     inputs.reject(rejection, t_ns, 'speed')
                 continue
+            if topic != T.PRESSURE.name:              # an encoder
+                rejection = pairing.encoder(topic, t_ns, encoder_decoder(msg))
+                if rejection is not None:
+                    inputs.reject(rejection, t_ns, topic)
+                continue
             cycle = pairing.pressure(t_ns, pressure_decoder(msg, cfg.engine.cylinders), solver.validate_cycle)
+            for enc_topic, rejection in pairing.encoder_rejections:
+                inputs.reject(rejection, t_ns, enc_topic)
             if isinstance(cycle, Rejection):
                 inputs.reject(cycle, t_ns, 'pressure')
                 continue
             inputs.time_ns.append(t_ns)
             inputs.speed_rpm.append(cycle.speed_rpm)
+            if inputs.pressure_bar is not None:
+                inputs.pressure_bar.append(cycle.pressure_bar)
             out.time_ns.append(t_ns)
             out.speed_rpm.append(cycle.speed_rpm)
             out.pressure_bar.append(cycle.pressure_bar)
+            inputs.encoders.append(cycle.encoders)
+            inputs.gaps.append(cycle.gap)
             if len(out.time_ns) >= batch:
                 yield out
                 out = Batch()
@@ -167,6 +201,8 @@ class Analysis:
     timings: dict[str, float] = field(default_factory=dict)   # seconds per stage
     condition: ConditionCycles | None = None    # per-cycle condition outputs (misfire, temperature, fatigue)
     monitor: ConditionMonitor | None = None     # the condition pipeline's state at the end of the run
+    measured: object = None     # measurement.channel.Measured at the encoders' stations, or None (no encoder)
+    remap: dict[str, str] | None = None         # the topic remapping the bag was read with
 
     @property
     def levels(self) -> NDArray:
@@ -214,15 +250,24 @@ class _Clock:
 
 def analyze(bag_path: Path, config: EngineConfig, remap: dict[str, str] | None = None,
             progress: bool = False, settings: MonitorSettings = MonitorSettings(),
-            results_bag: Path | None = None, condition: ConditionSettings = ConditionSettings()) -> Analysis:
-    """Read, pair and solve every cycle of a bag, and run the condition pipeline and the monitor's
-    alarm logic over it.
+            results_bag: Path | None = None, condition: ConditionSettings = ConditionSettings(),
+            encoders: list | None = None, keep_pressure: bool = False) -> Analysis:
+    """Read, pair and solve every cycle of a bag, and run the condition pipeline, the measured
+    channel and the monitor's alarm logic over it.
 
     The bag is streamed: each batch is solved, fed to the condition pipeline and the alarm logic
     as it is read, and, with ``results_bag`` (a directory to create), written out with the
     recomputed outputs, so memory holds the results of the run but neither its pressures nor its
-    raw messages.
+    raw messages. ``encoders`` (``measurement.channel.EncoderSpec``; default
+    ``/engine/crank_encoder`` at the measurement station): those in the bag are measured
+    (``Analysis.measured``), as the solver node does live; the measurement needs the whole run
+    (each cycle's speed rate comes from its neighbours), so the encoder cycles are kept (about
+    1 kB per cycle for a 60-2 wheel) and the results bag of such a run is written after it.
+    ``keep_pressure``: keep every cycle's pressure in ``inputs.pressure_bar`` (memory grows with
+    the run; ``tva calibrate`` fits from them).
     """
+    from tva_ros.measurement.channel import MeasuredChannel
+    channel = MeasuredChannel(config, encoders)
     t0 = time.perf_counter()
     clock = _Clock()
     with warnings.catch_warnings(record=True) as caught:
@@ -230,11 +275,13 @@ def analyze(bag_path: Path, config: EngineConfig, remap: dict[str, str] | None =
         bag = open_bag(bag_path)
     solver = Solver(config)
     inputs = CycleInputs()
+    inputs = CycleInputs(pressure_bar=[] if keep_pressure else None)
     replay = AlarmReplay(solver, settings)
     parts: ResultsBuffer | None = None
     monitor = ConditionMonitor(config, condition)
     cond_parts: list[ConditionCycles] = []
-    writer = ResultsBagWriter(results_bag, solver, monitor) if results_bag is not None else None
+    measuring = False          # the bag has an encoder topic: the results bag is written after the run
+    writer = None
     bar = None
     if progress:
         from tqdm import tqdm
@@ -243,8 +290,13 @@ def analyze(bag_path: Path, config: EngineConfig, remap: dict[str, str] | None =
         with bag:
             wanted = {k for k in bag.topics if (remap or {}).get(k, k) == T.PRESSURE.name}
             parts = ResultsBuffer(sum(bag.message_counts.get(k, 0) for k in wanted))
+            renamed = {(remap or {}).get(k, k) for k in bag.topics}
+            measuring = any(topic in renamed for topic in channel.topics)
+            if results_bag is not None and not measuring:
+                writer = ResultsBagWriter(results_bag, solver, monitor)
             clock.lap('open')
-            for b in stream_cycles(bag, solver, inputs, remap, keep_raw=writer is not None):
+            for b in stream_cycles(bag, solver, inputs, remap, keep_raw=writer is not None,
+                                   encoder_topics=channel.topics):
                 clock.lap('read')
                 if writer is not None:
                     writer.inputs(b.raw)
@@ -288,8 +340,21 @@ def analyze(bag_path: Path, config: EngineConfig, remap: dict[str, str] | None =
     results = parts.results()
     t_ns = np.asarray(inputs.time_ns, dtype=np.int64)
     time_s = (t_ns - t_ns[0]) * 1e-9
-    return Analysis(config, solver, time_s, results, replay.timeline(), inputs, time.perf_counter() - t0,
-                    Path(bag_path), clock.spent, concat_conditions(cond_parts), monitor)
+    measured = None
+    if inputs.encoder_topics and any(inputs.encoders):
+        specs = [s for s in channel.specs if s.topic in inputs.encoder_topics]
+        measured, rejected = MeasuredChannel(config, specs).process_batch(inputs.encoders, results, inputs.gaps)
+        for b, topic, why in rejected:
+            reason = 'encoder_cycle' if 'another cycle' in why else 'encoder'
+            inputs.reject(Rejection(reason, why), int(t_ns[b]), topic)
+        clock.lap('measured')
+    a = Analysis(config, solver, time_s, results, replay.timeline(), inputs, time.perf_counter() - t0,
+                 Path(bag_path), clock.spent, concat_conditions(cond_parts), monitor, measured, remap)
+    if results_bag is not None and measuring:
+        _write_results_bag(a, results_bag)
+        clock.lap('results bag')
+        a.elapsed_s = time.perf_counter() - t0
+    return a
 
 
 def feed_conditions(monitor: ConditionMonitor, time_s: NDArray, results: Results,
@@ -313,9 +378,10 @@ class ResultsBagWriter:
     """The results bag, written as the analysis goes: the inputs as recorded, the solver outputs
     and diagnostics recomputed, the monitor's alarm at every change (the live topics)."""
 
-    def __init__(self, path: Path, solver: Solver, monitor: ConditionMonitor | None = None):
+    def __init__(self, path: Path, solver: Solver, monitor: ConditionMonitor | None = None,
+                 encoder_topics: Sequence[str] = (), measured_stations: Sequence[str] | None = None):
         from tva_ros.ros.condition_messages import ConditionMessages
-        from tva_ros.ros.messages import BatchEncoder, ResultMessages
+        from tva_ros.ros.messages import BatchEncoder, MeasuredMessages, ResultMessages
         if (path / 'metadata.yaml').exists():          # a previous analysis: replace it
             import shutil
             shutil.rmtree(path)
@@ -328,6 +394,14 @@ class ResultsBagWriter:
         self._w.__enter__()
         for t in T.INPUTS + T.SOLVER_OUTPUTS + (T.DIAGNOSTICS, T.ALARM):   # SOLVER_OUTPUTS: with the condition topics
             self._w.add_topic(t.name, t.type, t.qos)
+        for topic in encoder_topics:                   # an encoder on another topic (a flywheel one)
+            if topic not in {t.name for t in T.INPUTS}:
+                self._w.add_topic(topic, T.ENCODER.type, T.ENCODER.qos)
+        self.measured_msgs = None
+        if measured_stations is not None:
+            self.measured_msgs = MeasuredMessages(list(measured_stations))
+            for t in T.MEASURED_OUTPUTS[:3]:           # the calibration is live only (tva calibrate offline)
+                self._w.add_topic(t.name, t.type, t.qos)
         self._cycles = 0
         self._changes = 0                    # alarm changes written so far
         self._next_diag = -math.inf
@@ -337,10 +411,11 @@ class ResultsBagWriter:
         self._w.write_many(raw)
 
     def cycles(self, r: Results, t_ns: NDArray, levels: NDArray,
-               changes: list[tuple[int, object, list]], cond: ConditionCycles | None = None) -> None:
+               changes: list[tuple[int, object, list]], cond: ConditionCycles | None = None,
+               measured=None) -> None:
         """The next cycles' outputs: results ``r``, stamps (ns), (checks, n) levels; ``changes``:
         the alarm changes so far (cycle index over the run, alarm, barred ranges); ``cond``: these
-        cycles' condition outputs (their topics)."""
+        cycles' condition outputs (their topics); ``measured``: their ``Measured`` (issue 11)."""
         from builtin_interfaces.msg import Time
         from diagnostic_msgs.msg import DiagnosticArray
 
@@ -359,6 +434,8 @@ class ResultsBagWriter:
             records.extend((topic, t, data) for topic, data in encoded[j])
             if cond is not None and self.cond_msgs is not None:
                 records.extend((topic, t, cdr_bytes(msg)) for topic, msg in self.cond_msgs.cycle_messages(cond, j, r))
+            if measured is not None and self.measured_msgs is not None and measured.present[j].any():
+                records.extend((topic, t, cdr_bytes(msg)) for topic, msg in self.measured_msgs.messages(measured.cycle(j)))
             lv = levels[:, j]
             if t >= self._next_diag or (self._last_levels is not None and np.any(lv != self._last_levels)):
                 rc = r.cycle(j)
@@ -387,14 +464,20 @@ class ResultsBagWriter:
 
 
 def write_results_bag(a: Analysis, out_dir: Path) -> Path:
-    """The results bag of a finished analysis: a second streaming pass over its input bag."""
-    path = out_dir / 'results_bag'
-    w = ResultsBagWriter(path, a.solver, a.monitor)
+    """The results bag of a finished analysis, ``out_dir/results_bag``: a second streaming pass
+    over its input bag."""
+    return _write_results_bag(a, out_dir / 'results_bag')
+
+
+def _write_results_bag(a: Analysis, path: Path) -> Path:
+    m = a.measured
+    w = ResultsBagWriter(path, a.solver, a.monitor, a.inputs.encoder_topics, m.stations if m is not None else None)
     wanted = {T.PRESSURE.name: T.PRESSURE.type, T.SPEED.name: T.SPEED.type}
+    wanted.update({topic: T.ENCODER.type for topic in a.inputs.encoder_topics})
     try:
         with open_bag(a.bag_path) as bag:
             chunk: list[tuple[str, int, bytes]] = []
-            for topic, t_ns, _, raw in bag.messages(list(wanted), None, types=wanted):
+            for topic, t_ns, _, raw in bag.messages(list(wanted), a.remap, types=wanted):
                 chunk.append((topic, t_ns, raw))
                 if len(chunk) >= 4 * BATCH:
                     w.inputs(chunk)
@@ -404,7 +487,8 @@ def write_results_bag(a: Analysis, out_dir: Path) -> Path:
         for start in range(0, len(t_ns), BATCH):
             sl = slice(start, start + BATCH)
             cond = None if a.condition is None else slice_conditions(a.condition, sl.start, sl.start + BATCH)
-            w.cycles(a.results.cycles(sl), t_ns[sl], a.levels[:, sl], a.timeline.changes, cond)
+            w.cycles(a.results.cycles(sl), t_ns[sl], a.levels[:, sl], a.timeline.changes, cond,
+                     None if m is None else m.rows(sl.start, sl.start + BATCH))
     finally:
         w.close()
     return path
@@ -428,6 +512,8 @@ def write_tables(a: Analysis, out_dir: Path) -> list[Path]:
     paths = [out_dir / 'cycles.csv', out_dir / 'amplitudes.csv']
     if a.condition is not None:
         paths.append(write_events(a, out_dir / 'events.csv'))
+    if a.measured is not None:
+        paths.append(write_measured_csv(a, out_dir / 'measured.csv'))
     return paths
 
 
@@ -471,6 +557,29 @@ def condition_summary(a: Analysis) -> list[str]:
     return lines
 
 
+MEASURED_COLUMNS = ['time_s', 'speed_rpm', 'order', 'station', 'amplitude_deg', 'phase_deg', 'model_amplitude_deg',
+                    'model_phase_deg']
+
+
+def write_measured_csv(a: Analysis, path: Path) -> Path:
+    """measured.csv: one row per solved cycle with an encoder, order and encoder station."""
+    m = a.measured
+    b, s = np.nonzero(m.present)                                       # cycle-major, station within
+    n_orders = len(m.orders)
+    bb, ss = np.repeat(b, n_orders), np.repeat(s, n_orders)
+    kk = np.tile(np.arange(n_orders), b.size)
+    cols = [np.char.mod('%.6f', a.time_s[bb]), np.char.mod('%.2f', a.results.speed_rpm[bb]),
+            np.char.mod('%g', np.asarray(m.orders)[kk]), np.asarray(m.stations, dtype=object)[ss].astype(str)]
+    cols += [np.char.mod('%.6g', v[bb, ss, kk]) for v in (m.amplitude_deg, m.phase_deg, m.model_amplitude_deg,
+                                                            m.model_phase_deg)]
+    with open(path, 'w', newline='') as f:
+        f.write(','.join(MEASURED_COLUMNS) + '\n')
+        if b.size:
+            rows = np.stack(cols, axis=1)
+            f.write('\n'.join(','.join(r) for r in rows) + '\n')
+    return path
+
+
 def write_plots(a: Analysis, out_dir: Path) -> list[Path]:
     """The five plots, of the speed-bin envelope (``apps.envelope``): fast and legible at any length,
     and every worst value of the summary is a point of a plotted curve.
@@ -491,10 +600,41 @@ def write_plots(a: Analysis, out_dir: Path) -> list[Path]:
     damper = plots.plot_damper(env, out_dir / 'damper.png')
     if damper is not None:
         out.append(damper)
+    if a.measured is not None and a.measured.present.any():
+        out.append(plots.plot_measured_orders(a.results.speed_rpm, a.measured, out_dir / 'measured_orders.png',
+                                              critical_speeds=a.solver.critical_speeds))
     out.append(plots.plot_alarm_timeline(a.time_s, a.results.speed_rpm, a.levels, out_dir / 'alarm_timeline.png',
                                          names=[c.name for c in a.results.checks],
                                          alarm_levels=a.timeline.alarm_levels(len(a.time_s))))
     return out
+
+
+def mismatch_lines(a: Analysis, settings: MonitorSettings = MonitorSettings()) -> list[str]:
+    """The monitor's model_mismatch rule over the run (its default band, debounce, hysteresis): when
+    the WARN would have been raised, and for how many cycles."""
+    from tva_ros.measurement.channel import MismatchBand
+    from tva_ros.monitoring.alarms import AlarmState
+    m, band = a.measured, MismatchBand()
+    ratio = band.ratio(m.amplitude_deg, m.model_amplitude_deg)              # (B, S, 24)
+    state = AlarmState(settings.debounce_cycles, settings.hysteresis)
+    first, warn = None, 0
+    for i in range(ratio.shape[0]):
+        for s, station in enumerate(m.stations):
+            r = ratio[i, s]
+            if np.isfinite(r).any():
+                k = int(np.nanargmax(r))
+                state.update_mismatch(station, float(r[k]), float(m.orders[k]))
+        alarm = state.measured_alarm()
+        if alarm is not None:
+            warn += 1
+            if first is None:
+                first = (i, alarm)
+    if first is None:
+        return [f'model mismatch: none (band {band.abs_deg:g} deg + {band.rel:.0%}, debounce {settings.debounce_cycles})']
+    i, alarm = first
+    return [f'model mismatch: WARN in {warn} of {ratio.shape[0]} cycles (band {band.abs_deg:g} deg + {band.rel:.0%}, '
+            f'debounce {settings.debounce_cycles}); first at t={a.time_s[i]:.1f} s, '
+            f'{a.results.speed_rpm[i]:.0f} r/min: {alarm.subject}']
 
 
 def summary_text(a: Analysis, bag_path: Path) -> str:
@@ -505,6 +645,12 @@ def summary_text(a: Analysis, bag_path: Path) -> str:
              f'analysed in {a.elapsed_s:.2f} s ({a.cycles_per_s:.0f} cycles/s)']
     if a.inputs.rejected:
         lines.append('rejected: ' + ', '.join(f'{k} {v}' for k, v in sorted(a.inputs.rejected.items())))
+    if a.measured is not None:
+        m = a.measured
+        lines.append(f'measured: {int(m.present.any(axis=1).sum())} cycles with an encoder at '
+                     f'{", ".join(m.stations)}; rms |measured - model| over orders '
+                     f'{float(np.sqrt(np.nanmean(m.residual_amplitude_deg ** 2))):.4f} deg (measured.csv)')
+        lines += mismatch_lines(a)
     lines += [f'note: {p}' for p in a.inputs.problems]
     lines += [f'first rejected [{k}]: {v}' for k, v in sorted(a.inputs.rejections.first.items())]
     lines.append('')
@@ -523,13 +669,14 @@ def summary_text(a: Analysis, bag_path: Path) -> str:
 
 def run_analyze(bag_path: Path, out_dir: Path, config: EngineConfig, remap: dict[str, str] | None = None,
                 plots: bool = True, results_bag: bool = True, progress: bool | None = None,
-                condition: ConditionSettings = ConditionSettings()) -> Analysis:
+                condition: ConditionSettings = ConditionSettings(), encoders: list | None = None) -> Analysis:
     """The whole ``tva analyze``: analysis (with the results bag written as it streams), tables,
     plots, summary.txt; ``Analysis.timings`` has the seconds of each stage."""
     out_dir.mkdir(parents=True, exist_ok=True)
     progress = sys.stderr.isatty() if progress is None else progress
     a = analyze(bag_path, config, remap, progress=progress,
-                results_bag=out_dir / 'results_bag' if results_bag else None, condition=condition)
+                results_bag=out_dir / 'results_bag' if results_bag else None, condition=condition,
+                encoders=encoders)
     clock = _Clock()
     write_tables(a, out_dir)
     clock.lap('tables')

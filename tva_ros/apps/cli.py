@@ -255,9 +255,11 @@ def cmd_analyze(args: argparse.Namespace) -> int:
     cfg = load_config(args.config)
     from tva_ros.condition.pipeline import ConditionSettings
     a = run_analyze(Path(args.bag[0]), Path(args.out), cfg, parse_remaps(args.remap), plots=not args.no_plots,
-                    results_bag=not args.no_bag, condition=ConditionSettings(film_feedback=args.film_feedback))
+                    results_bag=not args.no_bag, condition=ConditionSettings(film_feedback=args.film_feedback),
+                    encoders=_encoder_specs(args.encoder, cfg))
     print(summary_text(a, Path(args.bag[0])))
     print(f'\nwrote {args.out}/: summary.txt, cycles.csv, amplitudes.csv, events.csv'
+          + (', measured.csv' if a.measured is not None else '')
           + ('' if args.no_bag else ', results_bag/') + ('' if args.no_plots else ' and plots'))
     return 0
 
@@ -269,8 +271,8 @@ def _analyze_fleet(args: argparse.Namespace) -> int:
     from tva_ros.apps.fleet import run_fleet
     if args.remap:
         raise ParameterError('--remap applies to one bag; analyse runs with other topic names one by one')
-    if args.film_feedback:
-        raise ParameterError('--film-feedback applies to one bag; analyse such runs one by one')
+    if args.film_feedback or args.encoder:
+        raise ParameterError('--film-feedback and --encoder apply to one bag; analyse such runs one by one')
     load_config(args.config)                      # a bad configuration fails here, not in every worker
     t0 = time.perf_counter()
     rows = run_fleet(args.bag, args.out, args.config, workers=args.workers, scheduler=args.scheduler,
@@ -286,6 +288,32 @@ def _analyze_fleet(args: argparse.Namespace) -> int:
     print(f'\nwrote {args.out}/: fleet.csv' + ('' if args.no_plots else ', fleet_trends.png')
           + ' and one subfolder per run')
     return 1 if failed else 0
+def _encoder_specs(items: list[str] | None, cfg):
+    """--encoder TOPIC[=STATION] options -> EncoderSpecs (None: /engine/crank_encoder at the measurement station)."""
+    from tva_ros.measurement.channel import parse_encoders
+    return parse_encoders(','.join(items), cfg) if items else None
+
+
+def cmd_calibrate(args: argparse.Namespace) -> int:
+    from tva_ros.apps.calibrate import calibrate_bags, calibrate_peaks, write_calibration
+    from tva_ros.core.errors import ParameterError
+    cfg = load_config(args.config)
+    fit = [n.strip() for n in args.fit.split(',') if n.strip()] if args.fit else None
+    if args.peaks:
+        if args.bags:
+            raise ParameterError('give either bags or --peaks FILE, not both')
+        run = calibrate_peaks(Path(args.peaks), cfg, fit, args.orders)
+    else:
+        if not args.bags:
+            raise ParameterError('give one or more bags, or --peaks FILE')
+        if not args.out and not args.write_config:
+            raise ParameterError('--out DIR is required with bags (or --write-config FILE)')
+        run = calibrate_bags([Path(b) for b in args.bags], cfg, fit, _encoder_specs(args.encoder, cfg))
+    print(run.summary())
+    for path in write_calibration(run, cfg, args.config, Path(args.out) if args.out else None,
+                                  Path(args.write_config) if args.write_config else None):
+        print(f'wrote {path}')
+    return 0
 
 
 def cmd_recover(args: argparse.Namespace) -> int:
@@ -382,7 +410,21 @@ def build_parser() -> argparse.ArgumentParser:
     a.add_argument('--film-feedback', action='store_true',
                    help='solve each cycle with the viscous film at its modelled temperature (as the solver '
                         'node with film_feedback)')
+    a.add_argument('--encoder', action='append', metavar='TOPIC[=STATION]',
+                   help='encoder topic and its station (default /engine/crank_encoder at the measurement station)')
     a.set_defaults(func=cmd_analyze)
+
+    cb = sub.add_parser('calibrate', help='fit absolute damping / damper condition to measured orders (bags or peaks)')
+    cb.add_argument('bags', nargs='*', help='bags with an encoder topic (one estimate from all of them)')
+    cb.add_argument('--config', default='rubber', help='configuration to calibrate (variant or YAML path)')
+    cb.add_argument('--out', help='output directory: calibration.yaml')
+    cb.add_argument('--peaks', help='CSV of measured resonance peaks: order,speed_rpm,amplitude_deg[,label]')
+    cb.add_argument('--fit', help="parameters, comma-separated (default: no damper the absolute damping, a damper "
+                                  "its condition; with --peaks the absolute damping)")
+    cb.add_argument('--orders', type=float, nargs='+', help='with --peaks: only the peaks of these orders')
+    cb.add_argument('--write-config', metavar='FILE', help='write a calibrated copy of the configuration')
+    cb.add_argument('--encoder', action='append', metavar='TOPIC[=STATION]', help='as for analyze')
+    cb.set_defaults(func=cmd_calibrate)
 
     rc = sub.add_parser('recover', help='rebuild index, summary and metadata.yaml of a bag cut short')
     rc.add_argument('bag')

@@ -102,6 +102,8 @@ class RunLog:
     rejected: int | None = None
     misfires: dict[int, int] = field(default_factory=dict)           # cylinder -> misfire cycles seen
     misfire_rate: dict[int, float] = field(default_factory=dict)     # cylinder -> latest rate per 1000
+    calibration: str = ''          # the latest /tva/calibration, in words, with the damper's verdict
+    damper_verdict: str = ''
 
     def first(self, level: int) -> AlarmEvent | None:
         return next((a for a in self.alarms if a.level == level), None)
@@ -146,6 +148,8 @@ class Observer:
                                       T.qos_profile('reliable', depth=50))
         self.node.create_subscription(Float64MultiArray, T.CYLINDER_IMEP.name, self._on_cylinder_imep,
                                       T.qos_profile(T.CYLINDER_IMEP.qos))
+        self.node.create_subscription(Float64MultiArray, T.CALIBRATION.name, self._on_calibration,
+                                      T.qos_profile(T.CALIBRATION.qos))
         # counted by the source's wait_for_subscribers: created once the observer has discovered
         # the solver's and the monitor's publishers, so the run starts when it can see all of it
         self._counted = False
@@ -199,6 +203,7 @@ class Observer:
                 if 'processed_cycles' in values:
                     self.log.solved = int(values['processed_cycles'])
                     self.log.rejected = int(values.get('rejected_cycles', 0))
+
     def _on_cylinder_imep(self, msg) -> None:
         axes, data = self._decode(msg)
         q = axes[1][1]
@@ -208,6 +213,20 @@ class Observer:
                 self.log.misfires[i + 1] = self.log.misfires.get(i + 1, 0) + 1
             if i + 1 in self.log.misfires:
                 self.log.misfire_rate[i + 1] = float(rate[i])
+
+    def _on_calibration(self, msg) -> None:
+        from tva_ros.condition.health import assess_damper, worst
+        from tva_ros.measurement.channel import health_estimates
+        from tva_ros.ros.messages import decode_calibration
+        try:
+            cal = decode_calibration(msg)
+            w = worst(assess_damper(health_estimates(cal)))
+        except Exception:         # noqa: BLE001 - the console shows what it can
+            return
+        text = '; '.join(f"{n} = {q['value']:.4g} +- {q['std']:.2g} (configured {q['configured']:.4g})"
+                         for n, q in cal.items())
+        self.log.damper_verdict = w.text if w else ''
+        self.log.calibration = text + (f'; damper: {w.text}' if w else '')
 
     def _on_alarm(self, msg) -> None:
         from tva_ros.ros.diagnostics import alarm_of
@@ -346,6 +365,7 @@ def run_live(specs: list[NodeSpec], *, show_line: bool, node_output, duration_s:
     t0 = time.monotonic()
     last_print = 0.0
     printed_alarms = 0
+    printed_verdict = None
     last_key = None
     reported = 0
     line_open = False        # the live line is on screen without its newline
@@ -375,6 +395,11 @@ def run_live(specs: list[NodeSpec], *, show_line: bool, node_output, duration_s:
                 prefix = '\r\033[K' if tty else ''
                 print(f'{prefix}ALARM {a.alarm.level.name} at t={a.engine_s:.1f} s, '
                       f'{a.speed_rpm:.0f} r/min: {a.message}', flush=True)
+            verdict = log.damper_verdict.split(' (95 %')[0]
+            if log.calibration and verdict != printed_verdict:      # the first estimate, a new verdict
+                printed_verdict = verdict
+                print(f"{chr(13) + chr(27) + '[K' if tty else ''}CALIBRATION at t={log.engine_s:.1f} s: "
+                      f'{log.calibration}', flush=True)
             if tty:
                 print('\r\033[K' + status_line(log), end='', flush=True)
                 line_open = True
@@ -386,6 +411,8 @@ def run_live(specs: list[NodeSpec], *, show_line: bool, node_output, duration_s:
             line_open = False
         elif show_line:
             print(status_line(log), flush=True)
+        if show_line and log.calibration:
+            print(f'calibration (final): {log.calibration}', flush=True)
         report_events()
         code = sup.stop(signal.SIGINT if not stop or stop[0] == signal.SIGHUP else stop[0])
         if report is not None:

@@ -186,10 +186,10 @@ class MonitorSettings:
 #: ERROR, or at WARN below), damper_health (ERROR: overhaul), approach (heading into a barred
 #: range: about to be an overload), misfire, warn (a check at WARN), imbalance, damper_health (WARN: service),
 #: model_mismatch, ok. ``damper_health`` and ``model_mismatch`` are set by the measured channel
-#: (issue 11), through ``AlarmState.set_condition``.
+#: (issue 11), through ``AlarmState.set_damper_health`` and ``update_mismatch``.
 KINDS = ('ok', 'warn', 'approach', 'overload', 'stale', 'misfire', 'imbalance', 'temperature', 'damper_health',
          'model_mismatch')
-CONDITION_KINDS = ('misfire', 'imbalance', 'damper_health', 'model_mismatch')
+CONDITION_KINDS = ('misfire', 'imbalance')
 #: checks whose alarm has a kind of its own (check name prefix -> kind)
 CHECK_KINDS = {'damper_temperature[': 'temperature'}
 
@@ -274,6 +274,44 @@ class AlarmState:
         else:
             self.condition[kind] = alarm
         return (before.key if before else None) != (alarm.key if alarm else None)
+    # measured channel (issue 11): model against measurement per station, and the damper's condition
+    mismatch: dict[str, LimitState] = field(default_factory=dict)          # station -> band ratio state
+    mismatch_latest: dict[str, tuple[float, str]] = field(default_factory=dict)   # station -> (ratio, worst order)
+    damper_health: tuple[Level, str, str] | None = None                     # (level, subject, text)
+
+    def update_mismatch(self, station: str, ratio: float, order: float) -> bool:
+        """One cycle's worst |measured - model| / band at ``station`` (above 1: outside the band),
+        debounced like a check (WARN only); True if the level changed. NaN (not measured): no change."""
+        if ratio != ratio:
+            return False
+        state = self.mismatch.setdefault(station, LimitState())
+        state.debounce, state.hysteresis = self.debounce, self.hysteresis
+        before = state.level
+        state.update(float(ratio), 1.0, float('inf'))
+        self.mismatch_latest[station] = (float(ratio), f'order {order:g}')
+        return state.level != before
+
+    def set_damper_health(self, level: Level, subject: str, text: str) -> bool:
+        """The damper's condition from the calibration (``condition.health``); True if it changed."""
+        new = (level, subject, text) if level > Level.OK else None
+        changed = (new and new[:2]) != (self.damper_health and self.damper_health[:2])
+        self.damper_health = new
+        return bool(changed)
+
+    def measured_alarm(self) -> Alarm | None:
+        """WARN ``damper_health`` (subject the damper parameter: the diagnosis comes first) or
+        ``model_mismatch`` (subject '<station>/order <k>'), or None."""
+        if self.damper_health is not None:
+            level, subject, text = self.damper_health
+            return Alarm(level, 'damper_health', subject, text)
+        bad = [s for s, st in self.mismatch.items() if st.level >= Level.WARN]
+        if bad:
+            station = max(bad, key=lambda s: self.mismatch_latest[s][0])
+            ratio, order = self.mismatch_latest[station]
+            return Alarm(Level.WARN, 'model_mismatch', f'{station}/{order}',
+                         f'model and measurement disagree at the {station}, {order}: residual {ratio:.2g} x the band '
+                         f'(the model no longer describes this engine: damper, configuration?)')
+        return None
 
     def update(self, names: list[str], values: NDArray) -> bool:
         """One cycle's checks, ``values`` (checks, 3) = value, warn, error; True if a level changed."""
@@ -305,9 +343,8 @@ class AlarmState:
             inside = next((r for r in self.barred if r.contains(speed_rpm) and r.advice), None)
             advice = f' ({inside.advice})' if inside is not None else ''
             return Alarm(level, kind, worst, f'{kind}: {worst} {self._beyond(worst, v, e, "limit")}{advice} {at}')
-        health = cond.get('damper_health')
-        if health is not None and health.level == Level.ERROR:
-            return health
+        if self.damper_health is not None and self.damper_health[0] == Level.ERROR:
+            return self.measured_alarm()
         if self.approach is not None:
             advice = f': {self.approach.advice}' if self.approach.advice else ''
             return Alarm(Level.WARN, 'approach', range_subject(self.approach),
@@ -319,9 +356,11 @@ class AlarmState:
             kind = check_kind(worst, 'warn')
             prefix = 'temperature: ' if kind == 'temperature' else ''
             return Alarm(level, kind, worst, f'{prefix}{worst} {self._beyond(worst, v, w, "warning level")} {at}')
-        for kind in ('imbalance', 'damper_health', 'model_mismatch'):
-            if kind in cond:
-                return cond[kind]
+        if 'imbalance' in cond:
+            return cond['imbalance']
+        measured = self.measured_alarm()
+        if measured is not None:
+            return measured
         return Alarm(Level.OK, 'ok', '', 'all checks within limits')
 
     def _beyond(self, name: str, value: float, threshold: float, what: str) -> str:

@@ -28,6 +28,7 @@ from tva_ros.condition.misfire import MisfireSettings
 from tva_ros.condition.pipeline import ConditionInputError, ConditionMonitor, ConditionSettings
 from tva_ros.core.errors import TvaError
 from tva_ros.ros.condition_messages import ConditionMessages, condition_status
+from tva_ros.ros.nodes import measured as _measured
 
 QUEUE_DEPTH = 500          # reader queue of the inputs (cycles): a burst of 200 cycles is caught up
 LOG_PERIOD_S = 2.0         # each rejection reason is logged at most this often (all are counted)
@@ -55,7 +56,7 @@ PARAMETERS = (
 class SolverNode(Node):
     def __init__(self, **kwargs):
         super().__init__('tva_solver', **kwargs)
-        declare_table(self, PARAMETERS)
+        declare_table(self, PARAMETERS + _measured.PARAMETERS)
         try:
             self.base_config = load_config(self.get_parameter('config').value)
         except ConfigError as exc:
@@ -110,6 +111,8 @@ class SolverNode(Node):
         # deep reader queues: a busy moment (2 cores shared with the rest) is caught up, not dropped
         self.create_subscription(Float64, T.SPEED.name, self._on_speed, T.qos_profile(T.SPEED.qos, depth=QUEUE_DEPTH),
                                  event_callbacks=self._lost_events('speed'))
+        # the encoders between speed and pressure: taken before the pressure they belong to
+        self.measured = _measured.MeasuredIO(self, self.base_config, QUEUE_DEPTH, self._lost_events)
         self.create_subscription(Float64MultiArray, T.PRESSURE.name, self._on_pressure,
                                  T.qos_profile(T.PRESSURE.qos, depth=QUEUE_DEPTH),
                                  event_callbacks=self._lost_events('pressure'))
@@ -281,6 +284,7 @@ class SolverNode(Node):
         t0 = time.perf_counter()
         cycle = self.pairing.pressure(stamp, pressure_decoder(msg, self.base_config.engine.cylinders),
                                       self.solver.validate_cycle)
+        self.measured.after_pressure()
         if isinstance(cycle, Rejection):
             self._reject(cycle)
             return
@@ -304,6 +308,7 @@ class SolverNode(Node):
         for topic, msg in self.condition_messages.cycle_messages(cond, 0, results):
             self.publishers_by_topic[topic].publish(msg)
         self.processed += 1
+        self.measured.on_cycle(cycle, results)
 
     def progress(self) -> int:
         """Input messages handled so far (solved or rejected): the stop drains until this stays."""
@@ -360,6 +365,9 @@ class SolverNode(Node):
         status.values += [KeyValue(key=f'publishers[{t}]', value='; '.join(f'{n} gid {g} {k}' for n, g, k in pubs))
                           for t, pubs in sorted(self.input_publishers.items())]
         arr = DiagnosticArray(status=[status, condition_status(self.condition, self._condition_last)])
+        encoder = self.measured.status(dict(self.rejected), self.rejections.first)
+        if encoder is not None:
+            arr.status.append(encoder)
         arr.header.stamp = self.get_clock().now().to_msg()
         self.pub_diag.publish(arr)
         self.last_rejection = ''
