@@ -11,6 +11,8 @@ RUNTIME = ['setuptools', 'numpy', 'scipy', 'PyYAML', 'ruamel.yaml', 'fatpack', '
 # test-only: hypothesis, independent references (rainflow, mcap-ros2-support, pinned openTorsion)
 # optional: the browser-driven dashboard benchmark and tests (tva_ros.bench.dashboard; uses the system Chromium)
 BROWSER = ['playwright>=1.45,<2']
+# optional: many runs on a Dask distributed cluster (tva analyze --scheduler)
+FLEET = ['dask[distributed]']
 TEST = ['pytest', 'hypothesis', 'rainflow', 'mcap-ros2-support', 'opentorsion==0.3.2']
 
 setup(
@@ -29,7 +31,7 @@ setup(
     ],
     # what `tva` and the nodes import at run time (requirements.txt: the same, plus the test tools)
     install_requires=RUNTIME,
-    extras_require={'test': TEST, 'browser': BROWSER},
+    extras_require={'test': TEST, 'browser': BROWSER, 'fleet': FLEET},
     zip_safe=False,
     maintainer='tva_ros developers',
     maintainer_email='tva_ros@example.org',

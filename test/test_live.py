@@ -260,6 +260,7 @@ def test_rubber_runup_predictive_warning_then_overload(tmp_path, probe, graph):
         events.append((t, eng, speed[-1] if speed else math.nan, n_solved, level_of(m), m.message, kv(m)))
     probe.on_message[T.ALARM.name] = on_alarm
     probe.listen(T.ALARM)
+    envelopes = probe.listen(T.ENVELOPE)
     t_source = start_staged(graph, probe, specs)
 
     def overload():
@@ -287,6 +288,14 @@ def test_rubber_runup_predictive_warning_then_overload(tmp_path, probe, graph):
     assert 1800.0 < low < high, (low, high)
     n_warn = engine_speed(first)
     assert n_warn < low, f'approach warning at {n_warn:.0f} r/min, not before the range {low:g}-{high:g}'
+    # the monitor's safe operating envelope of the range approached (/tva/envelope, issue 12): its
+    # speeds inside the barred range, and there a safe load below the current one (which fails)
+    from tva_ros.ros.messages import decode_labelled
+    assert envelopes, 'no /tva/envelope with the approach warning'
+    axes, env = decode_labelled(envelopes[0][1])
+    assert axes[1] == ('quantity', ['speed_rpm', 'safe_load']) and env.shape[0] >= 1
+    inside = (env[:, 0] >= low - 10.0) & (env[:, 0] <= high + 10.0)
+    assert inside.any() and np.all((env[inside, 1] >= 0.0) & (env[inside, 1] < 1.0)), env
     err = next(e for e in events if e[4] == DiagnosticStatus.ERROR and e[5].startswith('overload'))
     n_err = engine_speed(err)
     assert err[0] > first[0], 'the overload error came before the approach warning'

@@ -110,7 +110,7 @@ def test_demo_line_fits_a_100_column_terminal_and_reaches_the_end(tmp_path):
     assert not too_wide, too_wide[:3]
     times = [float(re.match(r't=\s*([0-9.]+)s', s).group(1)) for s in segments]
     assert times == sorted(times), 'engine time went backwards on the live line'
-    m = re.search(r'(\d+) cycles solved, ([0-9.]+) s of engine time', text)
+    m = re.search(r'(\d+) cycles solved[^\n]*?, ([0-9.]+) s of engine time', text)
     assert m, out[-3000:]
     end_s = float(m.group(2))
     print(f'\n{len(segments)} live lines, at most {max(map(len, segments))} columns; engine time '

@@ -90,6 +90,7 @@ def test_live_chain_calibrates_an_aged_damper(tmp_path, probe, graph):
         tva_solver={'use_sim_time': True, 'calibration_period_cycles': 40},
         tva_monitor={'use_sim_time': True})
     amp = probe.listen(T.MEASURED_AMPLITUDE)
+    phase = probe.listen(T.MEASURED_PHASE)
     resid = probe.listen(T.ORDER_RESIDUAL)
     cal = probe.listen(T.CALIBRATION)
     alarms = probe.listen(T.ALARM)
@@ -131,6 +132,16 @@ def test_live_chain_calibrates_an_aged_damper(tmp_path, probe, graph):
     assert axes[1] == ('station', ['pulley']) and a.shape == (24, 1) and np.all(np.isfinite(a))
     axes, r = decode_labelled(resid[-1])
     assert r.shape == (24, 1, 4) and np.allclose(a[:, 0] - r[:, 0, 0], r[:, 0, 2], atol=1e-12)
+    # the phases: the k-th message of each (reliable) topic is the k-th measured cycle; amplitude and
+    # phase of the measurement and of the model give the published phasor residual
+    k = min(len(amp), len(phase), len(resid)) - 1
+    _, a_k = decode_labelled(amp[k])
+    axes, ph = decode_labelled(phase[k])
+    _, r_k = decode_labelled(resid[k])
+    assert axes[1] == ('station', ['pulley']) and ph.shape == (24, 1) and np.all(np.abs(ph) <= 180.0)
+    measured = a_k[:, 0] * np.exp(1j * np.radians(ph[:, 0]))
+    model = r_k[:, 0, 0] * np.exp(1j * np.radians(r_k[:, 0, 1]))
+    np.testing.assert_allclose(np.abs(measured - model), r_k[:, 0, 3], atol=1e-9)
     st = graph.wait(lambda: encoder_status(diags), 10.0, 'tva_solver: encoder')
     assert st['edges_per_cycle[/engine/crank_encoder]'] == '116' and int(st['measured_cycles']) > 50
 

@@ -150,8 +150,8 @@ def third_party_imports(package_dir: Path) -> set[str]:
     return {m for m in found if m not in sys.stdlib_module_names and m not in (PACKAGE, '__future__')}
 
 
-# imported (lazily) only by optional tools, declared as extras in setup.py: the browser benchmark
-OPTIONAL_MODULES = {'playwright'}
+# imported (lazily) only by optional tools, declared as extras in setup.py: the browser benchmark, Dask
+OPTIONAL_MODULES = {'playwright': 'playwright', 'dask': 'dask', 'distributed': 'dask'}   # module -> extra
 
 
 def requirement_name(req: str) -> str:
@@ -167,10 +167,12 @@ def test_install_requires_declares_every_runtime_import(repo_root: Path) -> None
     for n in tree.body:      # the requirement lists of setup.py (ROS, RUNTIME = [...] + ROS, TEST)
         if isinstance(n, ast.Assign) and all(isinstance(t, ast.Name) and t.id.isupper() for t in n.targets):
             exec(compile(ast.Module([n], []), 'setup.py', 'exec'), {}, lists)
-    declared = {requirement_name(r) for r in lists['RUNTIME'] + lists['ROS'] + lists['BROWSER']}
+    declared = {requirement_name(r) for r in lists['RUNTIME'] + lists['ROS'] + lists['BROWSER'] + lists['FLEET']}
     dists = md.packages_distributions()
     missing = {}
-    for module in sorted(third_party_imports(repo_root / PACKAGE)):
+    extras = {requirement_name(r) for r in lists['BROWSER'] + lists['FLEET']}
+    assert set(OPTIONAL_MODULES.values()) <= extras, 'an optional module without its extra in setup.py'
+    for module in sorted(third_party_imports(repo_root / PACKAGE) - set(OPTIONAL_MODULES)):
         owners = {d.lower().replace('_', '-') for d in dists.get(module, [])}
         assert owners, f'{module} is imported by tva_ros but no installed distribution provides it'
         # the ROS wheels: one distribution per ROS package (ros-std-msgs ...), pulled in by the ros-jazzy-* ones
@@ -209,7 +211,7 @@ def test_pip_install_into_a_fresh_venv_gives_a_working_tva(repo_root: Path, tmp_
                             '--no-plots'], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300)
     assert sweep.returncode == 0, sweep.stderr                # tqdm, PyYAML, numpy from install_requires
     assert (tmp_path / 'sweep' / 'amplitudes.csv').is_file()
-    modules = sorted(third_party_imports(repo_root / PACKAGE) - OPTIONAL_MODULES)
+    modules = sorted(third_party_imports(repo_root / PACKAGE) - set(OPTIONAL_MODULES))
     check = subprocess.run([str(py), '-c', 'import importlib, sys; [importlib.import_module(m) for m in sys.argv[1:]]; '
                             'import tva_ros.apps.live, tva_ros.ros.nodes.solver, tva_ros.apps.dashboard', *modules],
                            cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300)

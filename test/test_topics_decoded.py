@@ -123,8 +123,17 @@ def test_loads_checks_and_scalars_decoded(rubber):
     assert axes[0] == ('element', ['ring1', 'ring2'])
     np.testing.assert_allclose(damper[:, 0], [r.damper_power_W[e][0] for e in ('ring1', 'ring2')], rtol=1e-12)
     axes, checks = decode_labelled(got[T.CHECKS.name])
-    assert axes[0][1] == [c.name for c in r.checks] and axes[1] == ('quantity', ['value', 'warn', 'error'])
-    np.testing.assert_allclose(checks, [[c.value[0], c.warn[0], c.error[0]] for c in r.checks], rtol=1e-12)
+    core = len(r.checks)
+    assert axes[0][1][:core] == [c.name for c in r.checks] and axes[1] == ('quantity', ['value', 'warn', 'error'])
+    np.testing.assert_allclose(checks[:core], [[c.value[0], c.warn[0], c.error[0]] for c in r.checks], rtol=1e-12)
+    # then the condition pipeline's damper temperature checks (issue 12): limits from the thermal
+    # blocks, WARN at 90 % of the rise above ambient; a few seconds cannot heat a damper measurably
+    thermal = {e.name: e.thermal for e in r.config.dampers if getattr(e, 'thermal', None) is not None}
+    assert axes[0][1][core:] == [f'damper_temperature[{e}]' for e in thermal]
+    for (value, warn, error), th in zip(checks[core:], thermal.values()):
+        rise = th.max_temperature_C - th.ambient_temperature_C
+        assert error == th.max_temperature_C and warn == pytest.approx(th.ambient_temperature_C + 0.9 * rise)
+        assert th.ambient_temperature_C <= value < th.ambient_temperature_C + 0.5
     summary = dict(zip(got[T.SUMMARY.name].name, got[T.SUMMARY.name].position))
     assert got[T.SCALAR_SPEED.name].data == summary['speed_rpm'] == SPEED
     assert got[T.SCALAR_FRONT.name].data == summary['front_end_torque_Nm'] == pytest.approx(
