@@ -38,7 +38,7 @@ from tva_ros.condition.thermal import DamperTemperature, FilmFeedback, ThermalIn
 from tva_ros.core.config import EngineConfig
 from tva_ros.core.errors import TvaError
 from tva_ros.core.limits import Check
-from tva_ros.core.pipeline import Results, SectionLoad, Solver, concat_results
+from tva_ros.core.pipeline import Results, Solver, concat_results
 
 TEMPERATURE_CHECK = 'damper_temperature'
 
@@ -251,16 +251,7 @@ def slice_results(res: Results, a: int, b: int) -> Results:
     """Cycles a .. b - 1 of results (the same object for all of them)."""
     if a == 0 and b == res.speed_rpm.shape[0]:
         return res
-    sl = slice(a, b)
-    return Results(res.config, res.speed_rpm[sl], res.theta[sl], res.cylinder_mean_Nm[sl],
-                   {k: SectionLoad(v.phasors_Nm[sl], v.mean_Nm[sl], v.peak_Nm[sl], v.vibratory_peak_Nm[sl])
-                    for k, v in res.sections.items()},
-                   {k: v[sl] for k, v in res.damper_power_W.items()},
-                   {k: v[sl] for k, v in res.permissible_power_W.items()},
-                   {k: v[sl] for k, v in res.shear_stress_Pa.items()},
-                   {k: v[sl] for k, v in res.deformation_pct.items()},
-                   res.overall_deg[sl],
-                   [Check(c.name, c.unit, c.value[sl], c.warn[sl], c.error[sl]) for c in res.checks])
+    return res.cycles(slice(a, b))
 
 
 def concat_conditions(parts: list[ConditionCycles]) -> ConditionCycles:

@@ -21,7 +21,6 @@ from tva_ros.core.config import EngineConfig
 from tva_ros.core.errors import TvaError
 from tva_ros.core.excitation import N_ORDERS, ORDERS
 from tva_ros.core.pipeline import Results
-from tva_ros.measurement.comparison import compare
 from tva_ros.measurement.encoder import (
     DEFAULT_MAX_RESIDUAL_DEG,
     DEFAULT_MAX_VIBRATION_DEG,
