@@ -318,7 +318,8 @@ class SolverNode(Node):
         """Last diagnostics (the final counts) and a log line of what was solved."""
         self._publish_diagnostics()
         self.get_logger().info(f'stopped: {self.processed} cycles solved, {self.rejections.total} input messages '
-                               f'rejected')
+                               f'rejected, {self.lost["pressure"]} pressure message(s) lost before reaching the '
+                               f'node (reported by DDS)')
 
     # ---------------------------------------------------------------- outputs
     def publish_results(self, r, solve_ms: float) -> None:
