@@ -10,6 +10,8 @@ import signal
 import threading
 import time
 import traceback
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, Callable
 
@@ -163,3 +165,18 @@ def level_of(status) -> bytes:
 
 def kv(status) -> dict[str, str]:
     return {v.key: v.value for v in status.values}
+
+
+@contextmanager
+def recording_solver(context) -> Iterator[Any]:
+    """A SolverNode in ``context``, in-process, whose ``solved`` lists the speed of every cycle it
+    published (the input rules are driven through its subscription callbacks)."""
+    from tva_ros.ros.nodes.solver import SolverNode
+    node = SolverNode(context=context)
+    node.solved = []
+    publish = node.publish_results
+    node.publish_results = lambda r, ms: (node.solved.append(float(r.speed_rpm[0])), publish(r, ms))
+    try:
+        yield node
+    finally:
+        node.destroy_node()

@@ -39,6 +39,7 @@ rclpy = pytest.importorskip('rclpy')
 
 from std_msgs.msg import Float64, Float64MultiArray, MultiArrayDimension  # noqa: E402
 
+from graph_support import recording_solver  # noqa: E402
 from tva_ros.ros import topics as T  # noqa: E402
 from tva_ros.core.pipeline import MAX_PRESSURE_BAR, InputError, Solver  # noqa: E402
 from tva_ros.core.config import load_config  # noqa: E402
@@ -263,13 +264,8 @@ MS = 1_000_000          # ns
 
 @pytest.fixture()
 def node(rclpy_context):
-    from tva_ros.ros.nodes.solver import SolverNode
-    n = SolverNode(context=rclpy_context)
-    n.solved = []
-    publish = n.publish_results
-    n.publish_results = lambda r, ms: (n.solved.append(float(r.speed_rpm[0])), publish(r, ms))
-    yield n
-    n.destroy_node()
+    with recording_solver(rclpy_context) as node:
+        yield node
 
 
 class Feed:

@@ -19,6 +19,7 @@ rclpy = pytest.importorskip('rclpy')
 
 from std_msgs.msg import Float64  # noqa: E402
 
+from graph_support import recording_solver  # noqa: E402
 from tva_ros.apps.analyze import analyze  # noqa: E402
 from tva_ros.bags import BagWriter  # noqa: E402
 from tva_ros.core.config import load_config  # noqa: E402
@@ -72,13 +73,8 @@ def sequence() -> list[tuple[str, int, object]]:
 
 @pytest.fixture()
 def solver_node(rclpy_context):
-    from tva_ros.ros.nodes.solver import SolverNode
-    node = SolverNode(context=rclpy_context)
-    node.solved = []
-    publish = node.publish_results
-    node.publish_results = lambda r, ms: (node.solved.append(float(r.speed_rpm[0])), publish(r, ms))
-    yield node
-    node.destroy_node()
+    with recording_solver(rclpy_context) as node:
+        yield node
 
 
 def test_live_and_offline_accept_and_reject_the_same(solver_node, tmp_path: Path) -> None:

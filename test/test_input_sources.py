@@ -20,6 +20,7 @@ pytest.importorskip('rclpy')
 
 from std_msgs.msg import Float64, Float64MultiArray  # noqa: E402
 
+from graph_support import recording_solver  # noqa: E402
 from tva_ros.core.pipeline import MAX_SAMPLES, InputError  # noqa: E402
 from tva_ros.core.pressure import DigitisedPressure  # noqa: E402
 from tva_ros.monitoring.pairing import PublisherStreams  # noqa: E402
@@ -90,13 +91,8 @@ def test_samples_per_cycle_bound():
 # =========================================================================== 2. the node in-process
 @pytest.fixture()
 def node(rclpy_context):
-    from tva_ros.ros.nodes.solver import SolverNode
-    n = SolverNode(context=rclpy_context)
-    n.solved = []
-    publish = n.publish_results
-    n.publish_results = lambda r, ms: (n.solved.append(float(r.speed_rpm[0])), publish(r, ms))
-    yield n
-    n.destroy_node()
+    with recording_solver(rclpy_context) as node:
+        yield node
 
 
 def test_interleaved_engines_are_never_paired_across(node):
