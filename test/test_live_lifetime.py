@@ -44,6 +44,18 @@ def alive(pid: int) -> bool:
         return False
 
 
+def recorded(bag_dir: Path, topic: str) -> int:
+    """Messages of ``topic`` already on the disk in a bag being recorded (0 before the first flush)."""
+    import warnings
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter('ignore')
+            with open_bag(bag_dir) as bag:
+                return bag.message_counts.get(topic, 0)
+    except Exception:       # not created yet, or no complete chunk yet
+        return 0
+
+
 class Launch:
     """`tva launch` as a subprocess, its output collected line by line."""
 
@@ -86,7 +98,8 @@ def test_sigkill_of_tva_launch_leaves_no_node_and_a_closed_bag(tmp_path):
         run.wait(lambda: run.line(r'subscriber\(s\) matched'), START_TIMEOUT_S, 'the source to start')
         nodes = {p: c for p, c in children_of(run.proc.pid).items() if 'tva_ros.ros.nodes.' in c}
         assert len(nodes) == 4, nodes
-        time.sleep(1.0)
+        # the recorder has written pressure (on a loaded machine that can take a while after the match)
+        run.wait(lambda: recorded(record, T.PRESSURE.name), START_TIMEOUT_S, 'the first pressure in the bag')
         os.kill(run.proc.pid, signal.SIGKILL)         # no chance to clean up: the OS tells the nodes
         run.proc.wait(timeout=10)
         deadline = time.monotonic() + 30.0
@@ -110,7 +123,7 @@ def test_recorder_crash_is_restarted_and_the_end_of_the_run_is_solved(tmp_path):
     run = Launch('--params', str(params), '--record', str(record))
     try:
         run.wait(lambda: run.line(r'subscriber\(s\) matched'), START_TIMEOUT_S, 'the source to start')
-        time.sleep(1.5)
+        run.wait(lambda: recorded(record, T.PRESSURE.name), START_TIMEOUT_S, 'the first pressure in the bag')
         recorder = [p for p, c in children_of(run.proc.pid).items() if 'tva_ros.ros.nodes.recorder' in c]
         assert len(recorder) == 1
         os.kill(recorder[0], signal.SIGKILL)
