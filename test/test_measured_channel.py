@@ -182,14 +182,13 @@ def test_measured_equals_the_true_model_and_live_equals_batch():
     within = err <= 0.02 * batch.model_amplitude_deg[ok, 0] + 0.004
     print(f'\n{within.mean():.2%} of (cycle, order) values within 2 % + 0.004 deg of the model')
     assert within.mean() >= 0.99
-    # within the default mismatch band, except where the speed rate restarts (0: the first cycle,
-    # after the rejected one, after the one without encoder): there the run-up's speed change
-    # shows as a false 0.5th order (about 0.1 deg at 25 r/min/s), which the alarm's debounce absorbs
+    # within the default mismatch band, except at the first cycle, which has no speed rate (0):
+    # there the run-up's speed change shows as a false 0.5th order (about 0.1 deg at 25 r/min/s),
+    # which the alarm's debounce absorbs. After the rejected cycle and the one without encoder
+    # (41, 81) the rate is differenced across the gap with the last good cycle: no false order.
     worst, where = batch.mismatch(MismatchBand())
-    restart = [0, 41, 81]
-    assert np.isnan(worst[[40, 80]]).all() and (worst[restart] > 0.6).all()
-    assert np.nanmax(np.delete(worst, restart)) < 0.3
-    assert set(where[restart, 1]) == {0}                 # order 0.5
+    assert np.isnan(worst[[40, 80]]).all() and worst[0] > 0.6 and where[0, 1] == 0      # order 0.5
+    assert np.nanmax(worst[1:]) < 0.3 and max(worst[41], worst[81]) < 0.1
 
 
 # --------------------------------------------------------------------------- alarms

@@ -57,7 +57,7 @@ class CycleInputs:
     rejections: Rejections = field(default_factory=Rejections)
     problems: list[str] = field(default_factory=list)                 # notes on the bag as a whole
     encoders: list[dict] = field(default_factory=list)                # per cycle: topic -> EncoderCycle
-    gaps: list[bool] = field(default_factory=list)                    # per cycle: pressures rejected before it
+    gaps: list[int] = field(default_factory=list)                     # per cycle: pressures rejected before it
     encoder_topics: list[str] = field(default_factory=list)           # the encoder topics read
     pressure_bar: list[NDArray] | None = None     # per cycle, only when asked for (tva calibrate fits from them)
 
@@ -133,7 +133,7 @@ def stream_cycles(bag: BagReader, solver: Solver, inputs: CycleInputs, remap: di
             out.speed_rpm.append(cycle.speed_rpm)
             out.pressure_bar.append(cycle.pressure_bar)
             inputs.encoders.append(cycle.encoders)
-            inputs.gaps.append(cycle.gap)
+            inputs.gaps.append(getattr(cycle, 'skipped', int(cycle.gap)))
             if len(out.time_ns) >= batch:
                 yield out
                 out = Batch()
@@ -251,7 +251,7 @@ class _Clock:
 def analyze(bag_path: Path, config: EngineConfig, remap: dict[str, str] | None = None,
             progress: bool = False, settings: MonitorSettings = MonitorSettings(),
             results_bag: Path | None = None, condition: ConditionSettings = ConditionSettings(),
-            encoders: list | None = None, keep_pressure: bool = False) -> Analysis:
+            encoders: list | None = None, keep_pressure: bool = False, pitch: dict | None = None) -> Analysis:
     """Read, pair and solve every cycle of a bag, and run the condition pipeline, the measured
     channel and the monitor's alarm logic over it.
 
@@ -264,10 +264,11 @@ def analyze(bag_path: Path, config: EngineConfig, remap: dict[str, str] | None =
     (each cycle's speed rate comes from its neighbours), so the encoder cycles are kept (about
     1 kB per cycle for a 60-2 wheel) and the results bag of such a run is written after it.
     ``keep_pressure``: keep every cycle's pressure in ``inputs.pressure_bar`` (memory grows with
-    the run; ``tva calibrate`` fits from them).
+    the run; ``tva calibrate`` fits from them). ``pitch``: encoder topic -> wheel calibration
+    (``measurement.wheel``, ``--pitch-file``), applied by ``MeasuredChannel`` as live.
     """
     from tva_ros.measurement.channel import MeasuredChannel
-    channel = MeasuredChannel(config, encoders)
+    channel = MeasuredChannel(config, encoders, pitch=pitch)
     t0 = time.perf_counter()
     clock = _Clock()
     with warnings.catch_warnings(record=True) as caught:
@@ -343,7 +344,9 @@ def analyze(bag_path: Path, config: EngineConfig, remap: dict[str, str] | None =
     measured = None
     if inputs.encoder_topics and any(inputs.encoders):
         specs = [s for s in channel.specs if s.topic in inputs.encoder_topics]
-        measured, rejected = MeasuredChannel(config, specs).process_batch(inputs.encoders, results, inputs.gaps)
+        wheels = {t: w for t, w in channel.wheel_files.items() if t in inputs.encoder_topics}
+        measured, rejected = MeasuredChannel(config, specs, pitch=wheels).process_batch(inputs.encoders, results,
+                                                                                       inputs.gaps)
         for b, topic, why in rejected:
             reason = 'encoder_cycle' if 'another cycle' in why else 'encoder'
             inputs.reject(Rejection(reason, why), int(t_ns[b]), topic)
@@ -669,14 +672,15 @@ def summary_text(a: Analysis, bag_path: Path) -> str:
 
 def run_analyze(bag_path: Path, out_dir: Path, config: EngineConfig, remap: dict[str, str] | None = None,
                 plots: bool = True, results_bag: bool = True, progress: bool | None = None,
-                condition: ConditionSettings = ConditionSettings(), encoders: list | None = None) -> Analysis:
+                condition: ConditionSettings = ConditionSettings(), encoders: list | None = None,
+                pitch: dict | None = None) -> Analysis:
     """The whole ``tva analyze``: analysis (with the results bag written as it streams), tables,
     plots, summary.txt; ``Analysis.timings`` has the seconds of each stage."""
     out_dir.mkdir(parents=True, exist_ok=True)
     progress = sys.stderr.isatty() if progress is None else progress
     a = analyze(bag_path, config, remap, progress=progress,
                 results_bag=out_dir / 'results_bag' if results_bag else None, condition=condition,
-                encoders=encoders)
+                encoders=encoders, pitch=pitch)
     clock = _Clock()
     write_tables(a, out_dir)
     clock.lap('tables')

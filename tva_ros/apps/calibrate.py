@@ -53,14 +53,14 @@ def _conditions(cal: Calibration) -> list:
 
 
 def calibrate_bags(bags: Sequence[Path], config: EngineConfig, fit: Sequence[str] | None = None,
-                   encoders: list | None = None) -> CalibrationRun:
+                   encoders: list | None = None, pitch: dict | None = None) -> CalibrationRun:
     """One fit from the measured cycles of every bag (``fit`` None: ``calibration_parameters`` 'auto')."""
     from tva_ros.apps.analyze import analyze
     names = list(fit) if fit else calibration_parameters(config)
     speeds, pressures, amps, sources = [], [], [], []
     station = None
     for bag in bags:
-        a = analyze(Path(bag), config, encoders=encoders, keep_pressure=True)
+        a = analyze(Path(bag), config, encoders=encoders, keep_pressure=True, pitch=pitch)
         m = a.measured
         if m is None or not m.present[:, 0].any():
             raise BagError(f'{bag}: no usable encoder cycle (topic {", ".join(s.topic for s in (encoders or [])) or "/engine/crank_encoder"}): '

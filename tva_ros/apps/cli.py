@@ -256,7 +256,8 @@ def cmd_analyze(args: argparse.Namespace) -> int:
     from tva_ros.condition.pipeline import ConditionSettings
     a = run_analyze(Path(args.bag[0]), Path(args.out), cfg, parse_remaps(args.remap), plots=not args.no_plots,
                     results_bag=not args.no_bag, condition=ConditionSettings(film_feedback=args.film_feedback),
-                    encoders=_encoder_specs(args.encoder, cfg))
+                    encoders=_encoder_specs(args.encoder, cfg),
+                    pitch=_pitch_files(args.pitch_file, _encoder_specs(args.encoder, cfg), cfg))
     print(summary_text(a, Path(args.bag[0])))
     print(f'\nwrote {args.out}/: summary.txt, cycles.csv, amplitudes.csv, events.csv'
           + (', measured.csv' if a.measured is not None else '')
@@ -275,8 +276,9 @@ def _analyze_fleet(args: argparse.Namespace) -> int:
         raise ParameterError('--film-feedback and --encoder apply to one bag; analyse such runs one by one')
     load_config(args.config)                      # a bad configuration fails here, not in every worker
     t0 = time.perf_counter()
+    _pitch_files(args.pitch_file, None, load_config(args.config))    # a bad file fails here, not in every worker
     rows = run_fleet(args.bag, args.out, args.config, workers=args.workers, scheduler=args.scheduler,
-                     plots=not args.no_plots, results_bag=not args.no_bag)
+                     plots=not args.no_plots, results_bag=not args.no_bag, pitch_files=args.pitch_file or ())
     where = f'Dask scheduler {args.scheduler}' if args.scheduler else f'{args.workers or os.cpu_count()} local worker(s)'
     failed = [r for r in rows if r.get('failure')]
     print(f'{len(rows)} runs analysed in {time.perf_counter() - t0:.1f} s on {where}; '
@@ -308,11 +310,31 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
             raise ParameterError('give one or more bags, or --peaks FILE')
         if not args.out and not args.write_config:
             raise ParameterError('--out DIR is required with bags (or --write-config FILE)')
-        run = calibrate_bags([Path(b) for b in args.bags], cfg, fit, _encoder_specs(args.encoder, cfg))
+        specs = _encoder_specs(args.encoder, cfg)
+        run = calibrate_bags([Path(b) for b in args.bags], cfg, fit, specs, _pitch_files(args.pitch_file, specs, cfg))
     print(run.summary())
     for path in write_calibration(run, cfg, args.config, Path(args.out) if args.out else None,
                                   Path(args.write_config) if args.write_config else None):
         print(f'wrote {path}')
+    return 0
+
+
+def _pitch_files(items: list[str] | None, specs, cfg) -> dict | None:
+    """--pitch-file [TOPIC=]FILE options -> topic -> WheelCalibration (None: none)."""
+    if not items:
+        return None
+    from tva_ros.measurement.channel import default_encoders
+    from tva_ros.measurement.wheel import parse_pitch_files
+    return parse_pitch_files(items, [s.topic for s in (specs or default_encoders(cfg))])
+
+
+def cmd_calibrate_wheel(args: argparse.Namespace) -> int:
+    from tva_ros.apps.calibrate_wheel import calibrate_wheel
+    cfg = load_config(args.config)
+    specs = _encoder_specs([args.encoder] if args.encoder else None, cfg)
+    cal = calibrate_wheel([Path(b) for b in args.bags], cfg, specs[0] if specs else None, args.config)
+    print(cal.summary())
+    print(f'wrote {cal.save(Path(args.out))}')
     return 0
 
 
@@ -412,6 +434,9 @@ def build_parser() -> argparse.ArgumentParser:
                         'node with film_feedback)')
     a.add_argument('--encoder', action='append', metavar='TOPIC[=STATION]',
                    help='encoder topic and its station (default /engine/crank_encoder at the measurement station)')
+    a.add_argument('--pitch-file', action='append', metavar='[TOPIC=]FILE',
+                   help='wheel calibration of tva calibrate-wheel, applied to that encoder (no TOPIC: the topic it '
+                        'was learned on, or the only encoder); refused for another wheel')
     a.set_defaults(func=cmd_analyze)
 
     cb = sub.add_parser('calibrate', help='fit absolute damping / damper condition to measured orders (bags or peaks)')
@@ -424,7 +449,24 @@ def build_parser() -> argparse.ArgumentParser:
     cb.add_argument('--orders', type=float, nargs='+', help='with --peaks: only the peaks of these orders')
     cb.add_argument('--write-config', metavar='FILE', help='write a calibrated copy of the configuration')
     cb.add_argument('--encoder', action='append', metavar='TOPIC[=STATION]', help='as for analyze')
+    cb.add_argument('--pitch-file', action='append', metavar='[TOPIC=]FILE', help='as for analyze')
     cb.set_defaults(func=cmd_calibrate)
+
+    cw = sub.add_parser('calibrate-wheel', help="learn an encoder wheel's tooth-pitch errors from a calibration run",
+                        description='Learn the tooth-pitch errors of an encoder wheel from calibration bags (the same '
+                        'wheel, a low-vibration run: motored, or low speed far from resonances). Each edge\'s '
+                        'deviation from the mean rotation is averaged over the cycles after subtracting the model\'s '
+                        'predicted vibration of each cycle; the model\'s error then enters the file only times the '
+                        'small vibration of that run. Prints the rms pitch error, the per-edge standard error, the '
+                        'largest model vibration at an integer order and a warning when the run is not a good '
+                        'calibration run. Apply the file with tva analyze --pitch-file or the solver parameter '
+                        'encoder_pitch_files.')
+    cw.add_argument('bags', nargs='+', help='calibration bags with the encoder topic (one wheel)')
+    cw.add_argument('--config', default='rubber', help='configuration whose model vibration is subtracted')
+    cw.add_argument('--out', required=True, help='wheel calibration file to write (YAML)')
+    cw.add_argument('--encoder', metavar='TOPIC[=STATION]',
+                    help='the encoder (default /engine/crank_encoder at the measurement station)')
+    cw.set_defaults(func=cmd_calibrate_wheel)
 
     rc = sub.add_parser('recover', help='rebuild index, summary and metadata.yaml of a bag cut short')
     rc.add_argument('bag')

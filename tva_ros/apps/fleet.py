@@ -79,17 +79,30 @@ def damper_power_at_critical(a, window: float = 0.015) -> dict[str, float]:
     return {name: float(p[near].max()) if near.any() else math.nan for name, p in a.results.damper_power_W.items()}
 
 
-def analyze_run(bag: str, out_dir: str, config: str, plots: bool = True, results_bag: bool = True) -> dict:
-    """The whole ``tva analyze`` of one bag into ``out_dir``; its fleet.csv row (``failure`` set on error)."""
+def analyze_run(bag: str, out_dir: str, config: str, plots: bool = True, results_bag: bool = True,
+                pitch_files: Sequence[str] = ()) -> dict:
+    """The whole ``tva analyze`` of one bag into ``out_dir``; its fleet.csv row (``failure`` set on error).
+    ``pitch_files``: ``--pitch-file`` items ([TOPIC=]FILE) for the default encoder."""
     from tva_ros.apps.analyze import run_analyze
     from tva_ros.core.config import load_config
     from tva_ros.core.errors import TvaError
     try:
+        pitch = None
+        if pitch_files:
+            from tva_ros.measurement.channel import DEFAULT_TOPIC
+            from tva_ros.measurement.wheel import parse_pitch_files
+            pitch = parse_pitch_files(list(pitch_files), [DEFAULT_TOPIC])
         a = run_analyze(Path(bag), Path(out_dir), load_config(config), plots=plots, results_bag=results_bag,
-                        progress=False)
+                        progress=False, pitch=pitch)
     except (TvaError, OSError) as exc:          # a bad run is a row, not the end of the fleet
         return {'bag': str(bag), 'failure': f'{type(exc).__name__}: {exc}'}
     return run_row(a, Path(bag))
+
+
+def _absolute_pitch(item: str) -> str:
+    """[TOPIC=]FILE with FILE made absolute (workers may run elsewhere)."""
+    topic, sep, file = str(item).partition('=')
+    return f'{topic}={Path(file).resolve()}' if sep else str(Path(item).resolve())
 
 
 def run_names(bags: Sequence[Path]) -> list[str]:
@@ -106,18 +119,20 @@ def run_names(bags: Sequence[Path]) -> list[str]:
 
 def run_fleet(bags: Sequence[Path | str], out_dir: Path | str, config: str = 'rubber', *,
               workers: int | None = None, scheduler: str | None = None, plots: bool = True,
-              results_bag: bool = True, task: RunTask = analyze_run) -> list[dict]:
+              results_bag: bool = True, task: RunTask = analyze_run, pitch_files: Sequence[str] = ()) -> list[dict]:
     """Analyse every bag into ``out_dir/<run>/``; write fleet.csv and the trend plots; the rows.
 
     ``workers``: local processes (default: the cores; 1 = in this process). ``scheduler``: a
     Dask distributed scheduler address (tcp://host:8786) instead of the local pool.
+    ``pitch_files``: wheel calibrations ([TOPIC=]FILE) applied to every run (one wheel).
     """
     if not bags:
         raise ParameterError('no bag given')
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     names = run_names([Path(b) for b in bags])
-    args = [(str(Path(b).resolve()), str((out / n).resolve()), str(config), plots, results_bag)
+    pitch = tuple(_absolute_pitch(p) for p in pitch_files)
+    args = [(str(Path(b).resolve()), str((out / n).resolve()), str(config), plots, results_bag) + ((pitch,) if pitch else ())
             for b, n in zip(bags, names)]
     if scheduler is not None:
         rows = _on_dask(scheduler, task, args)

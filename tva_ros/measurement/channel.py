@@ -2,8 +2,9 @@
 
 One rule for the live solver node and ``tva analyze`` (pure numerics, no ROS): which encoder
 sits on which station (``EncoderSpec``, ``parse_encoders``), the speed rate each cycle is
-analysed with (``SpeedRateTracker``'s backward difference, restarted after any cycle that was
-lost or rejected), the plausibility limits of ``measurement.encoder.analyse``, and the
+analysed with (``SpeedRateTracker``'s backward difference with the last good cycle, across a
+short gap of lost or rejected cycles), the wheel's tooth-pitch calibration (``pitch``, a
+``measurement.wheel`` file per encoder topic), the plausibility limits of ``measurement.encoder.analyse``, and the
 comparison with the model (``measurement.comparison.compare``). Live, ``MeasuredChannel.process``
 takes one solved cycle; offline, ``MeasuredChannel.process_batch`` takes a whole run in one
 batched analysis per encoder and gives the same numbers (test_measured_live).
@@ -26,8 +27,10 @@ from tva_ros.measurement.encoder import (
     DEFAULT_MAX_VIBRATION_DEG,
     EncoderCycle,
     EncoderError,
+    PitchCompensation,
     SpeedRateTracker,
     analyse,
+    rates_across_gaps,
 )
 
 DEFAULT_TOPIC = '/engine/crank_encoder'
@@ -140,24 +143,23 @@ def _empty(specs: Sequence[EncoderSpec], n: int) -> dict[str, NDArray]:
                 amplitude_deg=nan.copy(), phase_deg=nan.copy(), residual_phasor_deg=nan.copy())
 
 
-def _rate(prev_duration: float, duration: float) -> float:
-    """``SpeedRateTracker``'s backward difference (the same arithmetic)."""
-    return (120.0 / duration - 120.0 / prev_duration) / (0.5 * (duration + prev_duration))
-
-
 class MeasuredChannel:
     """The encoders of one configuration: per solved cycle, their orders beside the model's.
 
     A cycle's encoder is rejected (``EncoderError``, reported by ``process``) when its edges do
-    not follow the nominal angles (``measurement.encoder.analyse``'s plausibility limits). The
-    speed rate of a cycle comes from the previous one (backward difference); after a cycle
-    without a usable encoder (absent, rejected, or a pressure lost in between: ``gap``) it is 0.
+    not follow the nominal angles (``measurement.encoder.analyse``'s plausibility limits), or
+    do not fit the encoder's wheel calibration. The speed rate of a cycle is the backward
+    difference with the last good one, across up to ``MAX_RATE_GAP_CYCLES`` cycles without a
+    usable encoder (absent, rejected, a pressure rejected in between: ``gap``); 0 after a
+    longer gap. ``pitch``: topic -> ``PitchCompensation`` (or ``measurement.wheel.WheelCalibration``)
+    of that encoder's wheel, applied to its nominal angles.
     """
 
     def __init__(self, config: EngineConfig, specs: Sequence[EncoderSpec] | None = None, *,
                  max_vibration_deg: float = DEFAULT_MAX_VIBRATION_DEG,
                  max_residual_deg: float = DEFAULT_MAX_RESIDUAL_DEG,
-                 speed_tolerance_rpm: float = DEFAULT_SPEED_TOLERANCE_RPM):
+                 speed_tolerance_rpm: float = DEFAULT_SPEED_TOLERANCE_RPM,
+                 pitch: Mapping[str, object] | None = None):
         self.config = config
         self.specs = tuple(default_encoders(config) if specs is None else specs)
         self.index = {s.topic: i for i, s in enumerate(self.specs)}
@@ -166,42 +168,53 @@ class MeasuredChannel:
         self.max_residual_deg = max_residual_deg
         self.speed_tolerance_rpm = speed_tolerance_rpm
         self.trackers = {s.topic: SpeedRateTracker() for s in self.specs}
+        self.wheel_files: dict[str, object] = dict(pitch or {})
+        unknown = [t for t in self.wheel_files if t not in self.index]
+        if unknown:
+            raise ChannelError(f'wheel calibration for {", ".join(unknown)}, which is not an encoder topic here '
+                               f'({", ".join(self.index) or "no encoder"})')
+        self.pitch: dict[str, PitchCompensation] = {t: getattr(w, 'pitch', w) for t, w in self.wheel_files.items()}
 
     @property
     def topics(self) -> list[str]:
         return [s.topic for s in self.specs]
 
     # ------------------------------------------------------------------ live: one cycle
-    def process(self, encoders: Mapping[str, EncoderCycle], results: Results, gap: bool = False
+    def process(self, encoders: Mapping[str, EncoderCycle], results: Results, gap: int = 0
                 ) -> tuple[Measured, dict[str, str]]:
         """One solved cycle (``results`` of 1 cycle) with its encoder cycles by topic.
 
         Returns the measurement and the rejected encoders (topic -> reason text).
-        ``gap``: cycles were lost since the previous call (the speed rate restarts).
+        ``gap``: pressures rejected since the previous call (a count; True = 1): the speed rate is
+        differenced across them.
         """
         out = _empty(self.specs, 1)
         rejected: dict[str, str] = {}
         speed = float(results.speed_rpm[0])
         for topic, tracker in self.trackers.items():
             cycle = encoders.get(topic)
-            if gap or cycle is None:
-                tracker.reset()
+            if gap:
+                tracker.skip(int(gap))              # pressures rejected since the last cycle
             if cycle is None:
+                tracker.skip()
                 continue
             i = self.index[topic]
-            problem = self._speed_problem(cycle.speed_rpm, speed)
+            pitch = self.pitch.get(topic)
+            problem = (self._speed_problem(cycle.speed_rpm, speed)
+                       or (pitch.wheel_problem(cycle.nominal_angle_deg)[0] if pitch is not None else ''))
             if problem:
-                tracker.reset()
+                tracker.skip()
                 rejected[topic] = problem
                 continue
-            rate = tracker.update(cycle.duration_s)
+            rate = tracker.rate(cycle.duration_s)
             try:
                 m = cycle.orders(rate, max_vibration_deg=self.max_vibration_deg,
-                                 max_residual_deg=self.max_residual_deg)
+                                 max_residual_deg=self.max_residual_deg, pitch=pitch)
             except EncoderError as exc:
-                tracker.reset()
+                tracker.skip()
                 rejected[topic] = str(exc)
                 continue
+            tracker.accept(cycle.duration_s)
             self._fill(out, 0, i, m.phasor_rad[0], results.theta[0, :, self.station_index[i]], cycle.n_edges)
         return self._measured(out, results), rejected
 
@@ -227,16 +240,18 @@ class MeasuredChannel:
 
     # ------------------------------------------------------------------ offline: a run
     def process_batch(self, encoders: Sequence[Mapping[str, EncoderCycle]], results: Results,
-                      gaps: Sequence[bool] | None = None) -> tuple[Measured, list[tuple[int, str, str]]]:
+                      gaps: Sequence[int] | None = None) -> tuple[Measured, list[tuple[int, str, str]]]:
         """B solved cycles in order, ``encoders[b]`` the encoder cycles of cycle b by topic; the same
         numbers as B calls of ``process`` (one batched analysis per encoder and wheel size).
 
-        Returns the measurement and the rejected encoders as (cycle, topic, reason).
+        Returns the measurement and the rejected encoders as (cycle, topic, reason). ``gaps``: per
+        cycle the pressures rejected before it (counts, or bools). An encoder none of whose cycles
+        fits its wheel calibration: ``measurement.wheel.WheelFileError`` (the file is of another wheel).
         """
         n = len(encoders)
         if results.speed_rpm.shape[0] != n:
             raise ChannelError(f'{n} cycles of encoders against {results.speed_rpm.shape[0]} solved')
-        gaps = np.zeros(n, dtype=bool) if gaps is None else np.asarray(gaps, dtype=bool)
+        gaps = np.zeros(n, dtype=np.int64) if gaps is None else np.asarray(gaps).astype(np.int64)
         out = _empty(self.specs, n)
         rejected: list[tuple[int, str, str]] = []
         for topic, i in self.index.items():
@@ -248,7 +263,10 @@ class MeasuredChannel:
                 if problem:
                     ok[k] = False
                     rejected.append((b, topic, problem))
-            phasor, why = self._analyse_run(np.array(idx, dtype=int), cycles, ok, gaps)
+            pitch = self.pitch.get(topic)
+            if pitch is not None and cycles:
+                self._check_wheel(topic, pitch, cycles, idx, ok, rejected)
+            phasor, why = self._analyse_run(topic, np.array(idx, dtype=int), cycles, ok, gaps)
             for k, b in enumerate(idx):
                 if why[k]:
                     rejected.append((b, topic, why[k]))
@@ -257,7 +275,25 @@ class MeasuredChannel:
         rejected.sort(key=lambda r: (r[0], self.index[r[1]]))
         return self._measured(out, results), rejected
 
-    def _analyse_run(self, idx: NDArray, cycles: list[EncoderCycle], ok: NDArray, gaps: NDArray
+    def _check_wheel(self, topic: str, pitch: PitchCompensation, cycles: list[EncoderCycle], idx: list[int],
+                     ok: NDArray, rejected: list) -> None:
+        """Reject (ok False) the cycles that do not fit the wheel calibration; none fitting: the
+        file is refused (WheelFileError)."""
+        from tva_ros.measurement.wheel import WheelFileError
+        fits = np.zeros(len(cycles), dtype=bool)
+        for group in _by_size(cycles, np.arange(len(cycles))):
+            why = pitch.wheel_problem(np.stack([cycles[k].nominal_angle_deg for k in group]))
+            for k, w in zip(group, why):
+                fits[k] = not w
+                if w and ok[k]:
+                    ok[k] = False
+                    rejected.append((idx[k], topic, w))
+        if not fits.any():
+            source = getattr(self.wheel_files.get(topic), 'source', '') or 'the wheel calibration'
+            first = next(w for w in pitch.wheel_problem(cycles[0].nominal_angle_deg))
+            raise WheelFileError(f'{source} does not fit the wheel of {topic}: {first}')
+
+    def _analyse_run(self, topic: str, idx: NDArray, cycles: list[EncoderCycle], ok: NDArray, gaps: NDArray
                      ) -> tuple[NDArray, list[str]]:
         """Phasors (K, 24) of one encoder's cycles (solved-cycle indices ``idx``); ok False: not analysed.
 
@@ -272,21 +308,18 @@ class MeasuredChannel:
         dur = np.array([c.duration_s for c in cycles])
         usable = ok.copy()
         analysed_rate = np.full(k_all, np.nan)
+        pitch = self.pitch.get(topic)
         while True:
-            # consecutive: the previous solved cycle, no gap before this one, the previous one usable
-            prev_ok = np.zeros(k_all, dtype=bool)
-            prev_ok[1:] = (idx[1:] == idx[:-1] + 1) & usable[:-1]
-            prev_ok &= ~gaps[idx]
-            rates = np.zeros(k_all)
-            j = np.flatnonzero(prev_ok)
-            rates[j] = _rate(dur[j - 1], dur[j])
+            # the backward difference with the last usable cycle, across a short gap (the tracker's rule)
+            rates = rates_across_gaps(idx, dur, usable, gaps, self.trackers[topic].max_gap_cycles)
             todo = np.flatnonzero(ok & (rates != analysed_rate))       # not analysed yet, or rate changed
             if not todo.size:
                 break
             for group in _by_size(cycles, todo):
                 a = np.stack([cycles[k].nominal_angle_deg for k in group])
                 t = np.stack([cycles[k].time_s for k in group])
-                m = analyse(a, t, rates[group], validate=False, max_vibration_deg=None, max_residual_deg=None)
+                m = analyse(a, t, rates[group], validate=False, max_vibration_deg=None, max_residual_deg=None,
+                            pitch=pitch)
                 phasor[group] = m.phasor_rad
                 analysed_rate[group] = rates[group]
                 for k, peak, resid in zip(group, m.peak_deviation_deg, m.residual_rms_deg):

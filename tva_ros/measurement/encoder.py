@@ -207,26 +207,104 @@ def speed_rate_rpm_per_s(duration_s: ArrayLike) -> NDArray:
     return np.gradient(120.0 / dur, centre)
 
 
-class SpeedRateTracker:
-    """Live speed rate from consecutive cycles: the backward difference of the last two speeds.
+#: cycles without a usable encoder (lost, rejected, absent) across which the speed rate is still
+#: differenced with the last good cycle; after a longer gap it restarts at 0
+MAX_RATE_GAP_CYCLES = 4
 
-    ``update(duration_s)`` returns the rate to use for that cycle (0 for the first, or after
-    ``reset`` when a cycle was lost: the rate of non-consecutive cycles would be wrong).
+
+def rate_across(prev_duration_s: ArrayLike, duration_s: ArrayLike, steps: ArrayLike = 1) -> NDArray:
+    """Backward difference of the mean speed (r/min/s) between two cycles ``steps`` cycles apart.
+
+    Consecutive cycles (``steps`` 1) are centred (T_j + T_k) / 2 apart. Across ``steps - 1``
+    cycles that have no usable encoder, their durations are taken as the mean of the two
+    (speed is smooth over a few cycles), so the centres are steps (T_j + T_k) / 2 apart: the
+    error is second order in the duration change, far below the jitter's.
+    """
+    p, d = np.asarray(prev_duration_s, dtype=float), np.asarray(duration_s, dtype=float)
+    return (120.0 / d - 120.0 / p) / (0.5 * np.asarray(steps, dtype=float) * (d + p))
+
+
+class SpeedRateTracker:
+    """Live speed rate from the last good cycle: the backward difference of their mean speeds.
+
+    ``rate(duration_s)`` is the rate for a cycle (0 for the first); ``accept(duration_s)`` keeps
+    that cycle as the last good one; ``skip(cycles)`` notes cycles without a usable encoder
+    (absent, rejected, a pressure rejected in between): the next rate differences across them
+    (``rate_across``) while at most ``max_gap_cycles`` were skipped, else restarts at 0. (A
+    rate restarted at 0 in a 25 r/min/s run-up leaves a false 0.5th order of about 0.1 deg.)
+    ``update(d)`` = ``rate(d)`` then ``accept(d)``; ``reset`` forgets the last good cycle.
+    ``rates_across_gaps`` gives the same numbers for a whole run at once.
     """
 
-    def __init__(self) -> None:
+    def __init__(self, max_gap_cycles: int = MAX_RATE_GAP_CYCLES) -> None:
+        if max_gap_cycles < 0:
+            raise EncoderError(f'max_gap_cycles must be >= 0, got {max_gap_cycles}')
+        self.max_gap_cycles = int(max_gap_cycles)
         self._last: float | None = None
+        self._skipped = 0
 
     def reset(self) -> None:
         self._last = None
+        self._skipped = 0
 
-    def update(self, duration_s: float) -> float:
+    def skip(self, cycles: int = 1) -> None:
+        """``cycles`` engine cycles passed without a usable encoder since the last good one."""
+        if cycles < 0:
+            raise EncoderError(f'skipped cycles must be >= 0, got {cycles}')
+        self._skipped += int(cycles)
+        if self._skipped > self.max_gap_cycles:
+            self.reset()
+
+    def rate(self, duration_s: float) -> float:
         if not (math.isfinite(duration_s) and duration_s > 0):
             raise EncoderError(f'cycle duration must be positive and finite, got {duration_s}')
-        last, self._last = self._last, float(duration_s)
-        if last is None:
+        if self._last is None:
             return 0.0
-        return (120.0 / duration_s - 120.0 / last) / (0.5 * (duration_s + last))
+        return float(rate_across(self._last, duration_s, self._skipped + 1))
+
+    def accept(self, duration_s: float) -> None:
+        self._last = float(duration_s)
+        self._skipped = 0
+
+    def update(self, duration_s: float) -> float:
+        r = self.rate(duration_s)
+        self.accept(duration_s)
+        return r
+
+
+def rates_across_gaps(position: ArrayLike, duration_s: ArrayLike, usable: ArrayLike,
+                      skipped_before: ArrayLike | None = None,
+                      max_gap_cycles: int = MAX_RATE_GAP_CYCLES) -> NDArray:
+    """The rates ``SpeedRateTracker`` gives K encoder cycles of a run, all at once.
+
+    ``position`` (K,) increasing: each encoder cycle's index among the run's solved cycles;
+    ``duration_s`` (K,); ``usable`` (K,) bool: the cycle is a good one to difference with;
+    ``skipped_before`` (n_solved,) ints: cycles lost before each solved cycle (pressures
+    rejected), None for none. Cycle k takes the last usable cycle j < k, ``steps`` = solved
+    cycles from j to k plus the pressures lost between them; 0 without one or when more than
+    ``max_gap_cycles`` cycles lie between.
+    """
+    pos = np.asarray(position, dtype=np.int64)
+    dur = np.asarray(duration_s, dtype=float)
+    ok = np.asarray(usable, dtype=bool)
+    k_all = pos.size
+    rates = np.zeros(k_all)
+    if k_all < 2:
+        return rates
+    last = np.where(ok, np.arange(k_all), -1)
+    prev = np.empty(k_all, dtype=np.int64)
+    prev[0] = -1
+    prev[1:] = np.maximum.accumulate(last)[:-1]               # last usable index before k
+    has = prev >= 0
+    j = np.where(has, prev, 0)
+    steps = pos - pos[j]
+    if skipped_before is not None:
+        lost = np.concatenate([[0], np.cumsum(np.asarray(skipped_before, dtype=np.int64))])   # lost[b]: before b
+        steps = steps + lost[pos + 1] - lost[pos[j] + 1]
+    has &= (steps >= 1) & (steps - 1 <= max_gap_cycles)
+    i = np.flatnonzero(has)
+    rates[i] = rate_across(dur[j[i]], dur[i], steps[i])
+    return rates
 
 
 # --------------------------------------------------------------------------- order fit
@@ -517,15 +595,52 @@ class PitchCompensation:
     angle_mod360_deg: NDArray        # (P,) sorted
     error_deg: NDArray               # (P,) true edge angle - nominal
     cycles: int = 0                  # calibration cycles averaged
+    std_error_deg: NDArray | None = None   # (P,) standard error of each edge's mean (None: not known)
 
-    def true_angle_deg(self, nominal_angle_deg: NDArray) -> NDArray:
-        """Nominal angles + their learned pitch errors; EncoderError for an edge not in the table."""
+    @property
+    def edges_per_revolution(self) -> int:
+        return int(self.angle_mod360_deg.size)
+
+    def _lookup(self, nominal_angle_deg: NDArray) -> tuple[NDArray, NDArray]:
+        """Table index of each angle and its distance (deg) from that entry's key (modulo 360)."""
         key = np.mod(nominal_angle_deg, 360.0)
         i = np.clip(np.searchsorted(self.angle_mod360_deg, key), 1, self.angle_mod360_deg.size - 1)
         lo, hi = self.angle_mod360_deg[i - 1], self.angle_mod360_deg[i]
         i = np.where(np.abs(key - lo) <= np.abs(key - hi), i - 1, i)
         miss = np.abs(self.angle_mod360_deg[i] - key)
-        miss = np.minimum(miss, 360.0 - miss)
+        # the first entry seen from just below 360 deg
+        wrap = np.abs(self.angle_mod360_deg[0] + 360.0 - key)
+        i = np.where(wrap < miss, 0, i)
+        return i, np.minimum(miss, wrap)
+
+    def wheel_problem(self, nominal_angle_deg: NDArray) -> list[str]:
+        """Per cycle (rows of (B, E) angles, the closing edge included) why this table does not
+        fit its wheel ('' where it does): each revolution must have exactly the table's edges.
+
+        A table of another wheel is refused here, not silently applied: a 360-edge table covers
+        every edge of a 60-2 wheel by key, but not by count.
+        """
+        a = np.atleast_2d(np.asarray(nominal_angle_deg, dtype=float))
+        per_rev = (a.shape[1] - 1) / 2.0
+        _, miss = self._lookup(a[:, :-1])
+        bad = (miss > PITCH_KEY_DEG).any(axis=1)
+        out = []
+        for b in range(a.shape[0]):
+            if per_rev != self.edges_per_revolution:
+                out.append(f'the wheel calibration was learned on a wheel of {self.edges_per_revolution} edges per '
+                           f'revolution; this cycle has {a.shape[1] - 1} edges ({per_rev:g} per revolution): '
+                           f'another wheel')
+            elif bad[b]:
+                j = int(np.argmax(miss[b]))
+                out.append(f'edge at {a[b, j]:g} deg is not in the wheel calibration (its edges sit elsewhere: '
+                           f'learned on another wheel, or with another angle offset)')
+            else:
+                out.append('')
+        return out
+
+    def true_angle_deg(self, nominal_angle_deg: NDArray) -> NDArray:
+        """Nominal angles + their learned pitch errors; EncoderError for an edge not in the table."""
+        i, miss = self._lookup(nominal_angle_deg)
         if (miss > PITCH_KEY_DEG).any():
             bad = nominal_angle_deg[np.unravel_index(int(np.argmax(miss)), miss.shape)]
             raise EncoderError(f'edge at {bad:g} deg is not in the pitch compensation table '
@@ -557,6 +672,14 @@ class PitchCompensation:
             y = y - (np.exp(1j * phi[..., None] * ORDERS) * x[:, None, :]).real.sum(-1)
         dev = -np.degrees(y - y.mean(axis=1, keepdims=True))     # e - its mean over the cycle
         keys = np.round(np.mod(a[:, :-1], 360.0) / PITCH_KEY_DEG).astype(np.int64)
+        keys = np.where(keys == round(360.0 / PITCH_KEY_DEG), 0, keys)   # 360 - a rounding = 0
         uniq, inv = np.unique(keys, return_inverse=True)
-        err = np.bincount(inv.ravel(), weights=dev.ravel()) / np.bincount(inv.ravel())
-        return cls(uniq * PITCH_KEY_DEG, err - err.mean(), n_cycles)
+        inv = inv.ravel()
+        count = np.bincount(inv)
+        err = np.bincount(inv, weights=dev.ravel()) / count
+        # each edge's samples (two per cycle) scatter by jitter and by the cycle's unknown
+        # vibration; the standard error of their mean (NaN with a single sample)
+        scatter = np.bincount(inv, weights=(dev.ravel() - err[inv]) ** 2)
+        with np.errstate(invalid='ignore', divide='ignore'):
+            std = np.sqrt(scatter / (count - 1) / count)
+        return cls(uniq * PITCH_KEY_DEG, err - err.mean(), n_cycles, std)

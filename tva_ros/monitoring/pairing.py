@@ -41,7 +41,8 @@ speed that alternates between two levels (rejected by the ``speed_jump`` rule ab
 Encoders: an encoder message belongs to the cycle of the pressure that follows it (it is
 published before that cycle's pressure, as the speed is): ``encoder`` keeps it pending, and
 the next accepted ``Cycle`` carries it in ``encoders`` (by topic). A ``Cycle`` after rejected
-pressures has ``gap`` True (the encoders' speed rate restarts there).
+pressures has ``gap`` True and ``skipped`` the cycles lost (the encoders' speed rate is
+differenced across them).
 """
 from __future__ import annotations
 
@@ -83,6 +84,7 @@ class Cycle:
     pressure_bar: NDArray     # (cylinders, N)
     encoders: dict = field(default_factory=dict)   # topic -> encoder cycle published before this pressure
     gap: bool = False         # pressure messages were rejected since the previous Cycle
+    skipped: int = 0          # of those, the cycles lost (not out of order, not duplicates): the speed rate spans them
 
 
 @dataclass
@@ -127,6 +129,7 @@ class InputPairing:
         self._encoders: dict[str, tuple[int, object]] = {}  # topic -> (stamp, decoded cycle) pending
         self._last_pressure_ns = -1                          # stamp of the last pressure handled
         self._gap = False                                   # a pressure was rejected since the last Cycle
+        self._skipped = 0                                   # cycles lost since the last Cycle
         #: encoder messages rejected while handling the last pressure (drained by the caller)
         self.encoder_rejections: list[tuple[str, Rejection]] = []
 
@@ -197,13 +200,16 @@ class InputPairing:
         if isinstance(result, Rejection):
             if result.reason != 'out_of_order':
                 self._gap = True
+                self._skipped += result.reason != 'duplicate'
                 self.encoder_rejections += [(topic, Rejection(
                     'encoder_cycle', f'the pressure of its cycle was rejected ({result.reason})')) for topic in pending]
             else:
                 self._encoders.update(pending)        # a late pressure does not take the next cycle's encoder
             return result
-        result = replace(result, encoders={topic: cyc for topic, (_, cyc) in pending.items()}, gap=self._gap)
+        result = replace(result, encoders={topic: cyc for topic, (_, cyc) in pending.items()}, gap=self._gap,
+                         skipped=self._skipped)
         self._gap = False
+        self._skipped = 0
         return result
 
     def encoder(self, topic: str, stamp_ns: int, decode: Callable[[], object]) -> Rejection | None:

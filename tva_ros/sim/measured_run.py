@@ -37,8 +37,14 @@ def measured_ramp(config: EngineConfig, truth: Mapping[str, float], start_rpm: f
                   end_rpm: float = 2550.0, rate_rpm_per_s: float = 25.0, *, station: str | None = None,
                   wheel: Wheel | None = None, seed: int = 0, load: float = 1.0, cycle_variation: float = 0.02,
                   pitch_rms_deg: float = 0.01, jitter_s: float = DEFAULT_JITTER_S,
-                  counter_hz: float | None = DEFAULT_COUNTER_HZ, n_samples: int = 720) -> MeasuredRun:
-    """A constant-rate ramp of the true engine ``apply_parameters(config, truth)``, 60-2 wheel by default."""
+                  counter_hz: float | None = DEFAULT_COUNTER_HZ, n_samples: int = 720,
+                  wheel_seed: int | None = None) -> MeasuredRun:
+    """A constant-rate ramp of the true engine ``apply_parameters(config, truth)``, 60-2 wheel by default.
+
+    ``wheel_seed``: draw the wheel's pitch errors from their own generator, so that runs of
+    other lengths and seeds (a calibration run and a run-up) see the same wheel; None: from
+    the run's generator (``seed``), after the pressures.
+    """
     from tva_ros.measurement.calibration import apply_parameters
     true_cfg = apply_parameters(config, dict(truth))
     speeds, rates = ramp_cycles(start_rpm, end_rpm, rate_rpm_per_s)
@@ -48,7 +54,8 @@ def measured_ramp(config: EngineConfig, truth: Mapping[str, float], start_rpm: f
     crank = config.engine.crankcase_pressure_bar
     pressure = crank + (base[:, None, :] - crank) * scale[:, :, None]
     x = station_phasors(Solver(true_cfg).solve(speeds, pressure), station)
-    wheel = (wheel or Wheel.toothed(60, 2)).with_pitch_errors(pitch_rms_deg, rng) if pitch_rms_deg else \
+    wheel_rng = rng if wheel_seed is None else np.random.default_rng(wheel_seed)
+    wheel = (wheel or Wheel.toothed(60, 2)).with_pitch_errors(pitch_rms_deg, wheel_rng) if pitch_rms_deg else \
         (wheel or Wheel.toothed(60, 2))
     edges = run_edges(wheel, speeds, rates, x, rng=rng, counter_hz=counter_hz, jitter_s=jitter_s)
     return MeasuredRun(speeds, rates, pressure, edges, true_cfg)

@@ -23,6 +23,7 @@ from tva_ros.measurement.channel import (
     calibration_parameters,
     parse_encoders,
 )
+from tva_ros.measurement.wheel import WheelFileError, parse_pitch_files
 from tva_ros.monitoring.pairing import Cycle, Rejection
 from tva_ros.ros import topics as T
 from tva_ros.ros.messages import MeasuredMessages, encoder_decoder
@@ -31,6 +32,9 @@ from tva_ros.ros.nodes._run import Param
 PARAMETERS = (
     Param('encoders', DEFAULT_TOPIC, "encoder topics, 'topic[=station],...' (no station: the configuration's "
           "measurement_station; '' = none), e.g. /engine/crank_encoder,/engine/flywheel_encoder=flywheel",
+          read_only=True),
+    Param('encoder_pitch_files', '', "wheel calibrations (tva calibrate-wheel), '[topic=]file,...': each applied "
+          "to its encoder's nominal angles (no topic: the topic it was learned on, or the only encoder); '' = none",
           read_only=True),
     Param('encoder_speed_tolerance_rpm', DEFAULT_SPEED_TOLERANCE_RPM,
           "an encoder cycle whose mean speed differs more from its cycle's speed message is another cycle's",
@@ -51,9 +55,11 @@ class MeasuredIO:
         p = {q.name: node.get_parameter(q.name).value for q in PARAMETERS}
         try:
             specs = parse_encoders(p['encoders'], config)
-            self.channel = MeasuredChannel(config, specs, speed_tolerance_rpm=p['encoder_speed_tolerance_rpm'])
+            pitch = parse_pitch_files(p['encoder_pitch_files'], [s.topic for s in specs])
+            self.channel = MeasuredChannel(config, specs, speed_tolerance_rpm=p['encoder_speed_tolerance_rpm'],
+                                           pitch=pitch)
             names = calibration_parameters(config, p['calibrate']) if specs else []
-        except ChannelError as exc:
+        except (ChannelError, WheelFileError) as exc:
             raise SystemExit(f'tva_solver: {exc}') from None
         self.node = node
         self.messages = MeasuredMessages([s.station for s in specs])
@@ -97,7 +103,7 @@ class MeasuredIO:
         if not self.pubs:
             return
         t0 = time.perf_counter()
-        m, rejected = self.channel.process(cycle.encoders, results, cycle.gap)
+        m, rejected = self.channel.process(cycle.encoders, results, cycle.skipped)
         for topic, why in rejected.items():
             self.node._reject(Rejection('encoder' if 'another cycle' not in why else 'encoder_cycle', f'{topic}: {why}'))
         for topic in self.channel.topics:
@@ -151,6 +157,8 @@ class MeasuredIO:
         values = {'measured_cycles': self.measured_cycles, 'encoder_ms': f'{self.encoder_ms:.3f}'}
         for spec in self.channel.specs:
             values[f'station[{spec.topic}]'] = spec.station
+            wheel = self.channel.wheel_files.get(spec.topic)
+            values[f'wheel_calibration[{spec.topic}]'] = getattr(wheel, 'source', '') or 'none'
             values[f'received[{spec.topic}]'] = self.received[spec.topic]
             values[f'edges_per_cycle[{spec.topic}]'] = self.edges.get(spec.topic, 0)
             values[f'cycles_without_encoder[{spec.topic}]'] = self.cycles_without[spec.topic]
