@@ -105,11 +105,11 @@ class WheelCalibration:
             'wheel': {'edges_per_revolution': self.edges_per_revolution, 'encoder_topic': self.encoder_topic,
                       'station': self.station},
             'learned': {'cycles': int(p.cycles), 'bags': list(self.bags),
-                        'speed_min_rpm': round(float(self.speed_min_rpm), 3),
-                        'speed_max_rpm': round(float(self.speed_max_rpm), 3), 'config': self.config,
-                        'max_model_vibration_deg': float(f'{self.max_model_vibration_deg:.6g}'),
-                        'model_sensitivity_deg': float(f'{self.model_sensitivity_deg:.6g}'),
-                        'rms_error_deg': float(f'{self.rms_error_deg:.6g}')},
+                        'speed_min_rpm': _opt(self.speed_min_rpm), 'speed_max_rpm': _opt(self.speed_max_rpm),
+                        'config': self.config,
+                        'max_model_vibration_deg': _opt(self.max_model_vibration_deg),
+                        'model_sensitivity_deg': _opt(self.model_sensitivity_deg),
+                        'rms_error_deg': _opt(self.rms_error_deg)},
             'edges': [{'angle_mod360_deg': round(float(a), 6), 'error_deg': float(f'{e:.6g}'),
                        'std_error_deg': float(f'{s:.4g}') if math.isfinite(s) else None}
                       for a, e, s in zip(p.angle_mod360_deg, p.error_deg, std)],
@@ -121,6 +121,11 @@ class WheelCalibration:
                 + yaml.safe_dump(self.to_dict(), sort_keys=False, default_flow_style=None, width=120))
         path.write_text(text)
         return path
+
+
+def _opt(value: float) -> float | None:
+    """A figure for the file: 6 significant digits, None (null) where not known."""
+    return float(f'{value:.6g}') if math.isfinite(value) else None
 
 
 def _number(value, what: str) -> float:
