@@ -148,13 +148,28 @@ def test_live_chain_calibrates_an_aged_damper(tmp_path, probe, graph):
 
 # --------------------------------------------------------------------------- 2. live == offline
 
-def test_replayed_bag_gives_the_offline_measurement(tmp_path, probe, graph):
+@pytest.mark.parametrize('wheel_file', [False, True], ids=['plain', 'wheel-file'])
+def test_replayed_bag_gives_the_offline_measurement(tmp_path, probe, graph, wheel_file):
+    """With a wheel calibration file (encoder_pitch_files live, pitch= offline) the same numbers too."""
     cfg = load_config('rubber')
-    run = measured_ramp(cfg, {'ring1.stiffness_rel': 0.8}, 1900.0, 2100.0, 100.0, seed=3)
+    run = measured_ramp(cfg, {'ring1.stiffness_rel': 0.8}, 1900.0, 2100.0, 100.0, seed=3, wheel_seed=8)
     bag = write_input_bag(tmp_path / 'bag', run)
-    offline = analyze(bag, cfg).measured
+    solver_params = {'use_sim_time': True}
+    pitch = None
+    if wheel_file:
+        from tva_ros.measurement.encoder import speed_rate_rpm_per_s
+        from tva_ros.measurement.wheel import learn_wheel, parse_pitch_files
+        cal = measured_ramp(cfg, {}, 800.0, 900.0, 25.0, seed=4, wheel_seed=8)      # the same wheel
+        path = learn_wheel(cal.edges[:, 0], cal.edges[:, 1], speed_rate_rpm_per_s(cal.edges[:, 1, -1]), None,
+                           encoder_topic=T.ENCODER.name).save(tmp_path / 'wheel.yaml')
+        solver_params['encoder_pitch_files'] = str(path)
+        pitch = parse_pitch_files([str(path)], [T.ENCODER.name])
+        plain = analyze(bag, cfg).measured.amplitude_deg
+    offline = analyze(bag, cfg, pitch=pitch).measured
+    if wheel_file:         # the file changes the integer orders (else this case would prove nothing)
+        assert np.abs(offline.amplitude_deg - plain).max() > 1e-4
     amp = probe.listen(T.MEASURED_AMPLITUDE)
-    params = write_params(tmp_path / 'p.yaml', {'config': 'rubber'}, tva_solver={'use_sim_time': True})
+    params = write_params(tmp_path / 'p.yaml', {'config': 'rubber'}, tva_solver=solver_params)
     graph.start([NodeSpec('solver', [*node_specs(params)[0].argv])])
     modes = probe.listen(T.MODES)
     graph.wait(lambda: modes, START_TIMEOUT_S, 'the solver')
@@ -252,7 +267,8 @@ def test_solver_encoder_parameters_are_checked():
     import subprocess
     import sys
     for param, words in (('encoders:=/engine/x=rear', "unknown station 'rear'"),
-                         ('calibrate:=nonsense', 'calibration parameter(s) nonsense unknown')):
+                         ('calibrate:=nonsense', 'calibration parameter(s) nonsense unknown'),
+                         ('encoder_pitch_files:=/nonexistent/wheel.yaml', 'wheel.yaml not found')):
         out = subprocess.run([sys.executable, '-m', 'tva_ros.ros.nodes.solver', '--ros-args', '-p', param],
                              env=dict(os.environ), capture_output=True, text=True, timeout=60)
         assert out.returncode == 2 and words in out.stdout + out.stderr, out.stdout + out.stderr
