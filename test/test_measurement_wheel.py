@@ -350,3 +350,41 @@ def test_analyze_refuses_a_file_of_another_wheel(tmp_path, capsys):
     code = cli.main(['analyze', str(bag), '--config', 'none', '--out', str(tmp_path / 'o'), '--no-bag', '--no-plots',
                      '--pitch-file', str(tmp_path / 'missing.yaml')])
     assert code == 2 and 'not found' in capsys.readouterr().err
+
+
+def test_fleet_and_calibrate_take_the_file(tmp_path, capsys):
+    """--pitch-file flows through tva analyze over several bags (fleet workers) and tva calibrate:
+    each run's measured.csv is the single-bag analysis with the file, not the one without."""
+    pytest.importorskip('rclpy')
+    import csv
+
+    from tva_ros.apps import cli
+    from tva_ros.apps.analyze import analyze
+    from tva_ros.ros.input_bag import write_input_bag
+    cfg = load_config('none')
+    bags = [write_input_bag(tmp_path / f'run{k}', measured_ramp(cfg, {}, 1000.0, 1080.0, 25.0, seed=20 + k,
+                                                                 wheel_seed=42)) for k in (1, 2)]
+    cal = measured_ramp(cfg, {}, 800.0, 900.0, 25.0, seed=30, wheel_seed=42)
+    from tva_ros.measurement.encoder import speed_rate_rpm_per_s
+    path = learn_wheel(cal.edges[:, 0], cal.edges[:, 1], speed_rate_rpm_per_s(cal.edges[:, 1, -1]), None,
+                       encoder_topic=TOPIC).save(tmp_path / 'wheel.yaml')
+    import contextlib
+    import io
+    with contextlib.redirect_stdout(io.StringIO()):
+        assert cli.main(['analyze', *map(str, bags), '--config', 'none', '--out', str(tmp_path / 'fleet'), '--workers',
+                         '1', '--no-plots', '--no-bag', '--pitch-file', str(path)]) == 0
+    pitch = parse_pitch_files([str(path)], [TOPIC])
+    for bag in bags:
+        rows = list(csv.DictReader(open(tmp_path / 'fleet' / bag.name / 'measured.csv')))
+        amp = np.array([float(r['amplitude_deg']) for r in rows])
+        with_file = analyze(bag, cfg, pitch=pitch).measured.amplitude_deg[:, 0].ravel()
+        without = analyze(bag, cfg).measured.amplitude_deg[:, 0].ravel()
+        assert np.allclose(amp, with_file, rtol=1e-5, atol=1e-9)
+        assert np.abs(amp - without).max() > 1e-4
+    # tva calibrate hands the file to the same channel: one of another wheel is refused there too
+    w36 = Wheel.toothed(36, 1).with_pitch_errors(0.01, np.random.default_rng(1))
+    e = spin(w36, 5, 900.0, 1)
+    other = learn_wheel(e[:, 0], e[:, 1], 0.0, None, encoder_topic=TOPIC).save(tmp_path / 'w36.yaml')
+    code = cli.main(['calibrate', str(bags[0]), '--config', 'none', '--out', str(tmp_path / 'cal'),
+                     '--pitch-file', str(other)])
+    assert code == 2 and 'does not fit the wheel' in capsys.readouterr().err
