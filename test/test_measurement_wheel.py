@@ -350,6 +350,13 @@ def test_analyze_refuses_a_file_of_another_wheel(tmp_path, capsys):
     code = cli.main(['analyze', str(bag), '--config', 'none', '--out', str(tmp_path / 'o'), '--no-bag', '--no-plots',
                      '--pitch-file', str(tmp_path / 'missing.yaml')])
     assert code == 2 and 'not found' in capsys.readouterr().err
+    # a bag without the encoder: analysed as before, and the summary says the file was not used
+    from tva_ros.apps.analyze import analyze
+    plain = write_input_bag(tmp_path / 'no_encoder', measured_ramp(cfg, {}, 1000.0, 1050.0, 25.0, seed=2),
+                            encoder=False)
+    a = analyze(plain, cfg, pitch=parse_pitch_files([str(path)], [TOPIC]))
+    assert a.measured is None and any('w36.yaml not used: the bag has no /engine/crank_encoder' in p
+                                      for p in a.inputs.problems)
 
 
 def test_fleet_and_calibrate_take_the_file(tmp_path, capsys):

@@ -342,6 +342,8 @@ def analyze(bag_path: Path, config: EngineConfig, remap: dict[str, str] | None =
     t_ns = np.asarray(inputs.time_ns, dtype=np.int64)
     time_s = (t_ns - t_ns[0]) * 1e-9
     measured = None
+    inputs.problems += [f'wheel calibration {getattr(w, "source", "") or "given"} not used: the bag has no {t}'
+                        for t, w in channel.wheel_files.items() if t not in inputs.encoder_topics]
     if inputs.encoder_topics and any(inputs.encoders):
         specs = [s for s in channel.specs if s.topic in inputs.encoder_topics]
         wheels = {t: w for t, w in channel.wheel_files.items() if t in inputs.encoder_topics}
