@@ -162,6 +162,10 @@ def test_a_file_of_another_wheel_is_refused_not_mis_keyed():
     assert not m.present.any() and '360 edges per revolution' in rejected[TOPIC]
     with pytest.raises(WheelFileError, match='does not fit the wheel of /engine/crank_encoder'):
         ch.process_batch([{TOPIC: EncoderCycle.from_array(e60[0])}], res)
+    # live, cycle after cycle (the lookup is cached per topic): only the foreign cycle is rejected
+    ch = MeasuredChannel(cfg, pitch={TOPIC: t60})
+    seen = [bool(ch.process({TOPIC: EncoderCycle.from_array(e)}, res)[1]) for e in (e60[0], e36[0], e60[1], e60[0])]
+    assert seen == [False, True, False, False]
 
 
 def SyntheticPressure_traces(cfg, speeds):

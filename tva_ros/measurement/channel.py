@@ -174,6 +174,7 @@ class MeasuredChannel:
             raise ChannelError(f'wheel calibration for {", ".join(unknown)}, which is not an encoder topic here '
                                f'({", ".join(self.index) or "no encoder"})')
         self.pitch: dict[str, PitchCompensation] = {t: getattr(w, 'pitch', w) for t, w in self.wheel_files.items()}
+        self._pitch_cache: dict[str, tuple[NDArray, NDArray, str]] = {}
 
     @property
     def topics(self) -> list[str]:
@@ -199,17 +200,17 @@ class MeasuredChannel:
                 tracker.skip()
                 continue
             i = self.index[topic]
-            pitch = self.pitch.get(topic)
-            problem = (self._speed_problem(cycle.speed_rpm, speed)
-                       or (pitch.wheel_problem(cycle.nominal_angle_deg)[0] if pitch is not None else ''))
+            angles, problem = cycle.nominal_angle_deg, self._speed_problem(cycle.speed_rpm, speed)
+            if not problem and topic in self.pitch:
+                angles, problem = self._true_angles(topic, angles)
             if problem:
                 tracker.skip()
                 rejected[topic] = problem
                 continue
             rate = tracker.rate(cycle.duration_s)
             try:
-                m = cycle.orders(rate, max_vibration_deg=self.max_vibration_deg,
-                                 max_residual_deg=self.max_residual_deg, pitch=pitch)
+                m = analyse(angles, cycle.time_s, rate, validate=False, max_vibration_deg=self.max_vibration_deg,
+                            max_residual_deg=self.max_residual_deg)
             except EncoderError as exc:
                 tracker.skip()
                 rejected[topic] = str(exc)
@@ -217,6 +218,21 @@ class MeasuredChannel:
             tracker.accept(cycle.duration_s)
             self._fill(out, 0, i, m.phasor_rad[0], results.theta[0, :, self.station_index[i]], cycle.n_edges)
         return self._measured(out, results), rejected
+
+    def _true_angles(self, topic: str, nominal_angle_deg: NDArray) -> tuple[NDArray, str]:
+        """The wheel-calibrated angles of one cycle, or why the calibration does not fit it.
+
+        A wheel's messages repeat the same nominal angles cycle after cycle: the last lookup is
+        kept (the same numbers as ``analyse(..., pitch=...)`` of the batch path, at a fraction of
+        the cost per cycle)."""
+        hit = self._pitch_cache.get(topic)
+        if hit is not None and hit[0].shape == nominal_angle_deg.shape and np.array_equal(hit[0], nominal_angle_deg):
+            return hit[1], hit[2]
+        pitch = self.pitch[topic]
+        problem = pitch.wheel_problem(nominal_angle_deg)[0]
+        true = nominal_angle_deg if problem else pitch.true_angle_deg(nominal_angle_deg)
+        self._pitch_cache[topic] = (nominal_angle_deg.copy(), true, problem)
+        return true, problem
 
     def _speed_problem(self, encoder_rpm: float, solved_rpm: float) -> str:
         if abs(encoder_rpm - solved_rpm) > self.speed_tolerance_rpm:
