@@ -26,7 +26,7 @@ from tva_ros.core.pipeline import Solver
 TOL_ABS_DEG, TOL_REL = 0.004, 0.02     # issue 11's target: 2 % + 0.004 deg of the truth
 CONFIG = 'none'
 TRUTH = {'absolute_damping_Nms_per_rad': 3.0}
-WHEEL_SEED = 42
+WHEEL_SEED = 101          # the wheel of test_measurement_encoder's 60-2 round trip (83 % without compensation there)
 
 
 @dataclass
