@@ -361,6 +361,9 @@ def test_analyze_refuses_a_file_of_another_wheel(tmp_path, capsys):
     a = analyze(plain, cfg, pitch=parse_pitch_files([str(path)], [TOPIC]))
     assert a.measured is None and any('w36.yaml not used: the bag has no /engine/crank_encoder' in p
                                       for p in a.inputs.problems)
+    code = cli.main(['calibrate-wheel', str(plain), '--config', 'none', '--out', str(tmp_path / 'x.yaml')])
+    assert code == 2 and 'no usable encoder cycle on /engine/crank_encoder' in capsys.readouterr().err
+    assert not (tmp_path / 'x.yaml').exists()
 
 
 def test_fleet_and_calibrate_take_the_file(tmp_path, capsys):
