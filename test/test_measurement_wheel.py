@@ -238,7 +238,8 @@ def test_dropped_cycles_in_a_run_up_keep_the_half_order():
     err = np.abs(phasor(batch.amplitude_deg[:, 0, 0], batch.phase_deg[:, 0, 0])
                  - phasor(true_half, batch.model_phase_deg[:, 0, 0]))               # complex: amplitude and phase
     tol = TOL_REL * true_half + TOL_ABS_DEG
-    print(f"\n0.5th order complex error after gaps {np.round(err[after], 5)} deg (tolerance {np.round(tol[after], 4)}); "
+    print(f"\n0.5th order complex error after gaps {np.round(err[after], 5)} deg "
+          f"(tolerance {np.round(tol[after], 4)}); "
           f"rate restarted at 0: {err[0]:.4f}, {err[116]:.4f} deg")
     assert (err[after] <= tol[after]).all(), err[after]
     assert err[116] > 0.05 and err[0] > 0.05                     # restarted at 0: the false half order

@@ -459,8 +459,8 @@ def build_parser() -> argparse.ArgumentParser:
                         'predicted vibration of each cycle; the model\'s error then enters the file only times the '
                         'small vibration of that run. Prints the rms pitch error, the per-edge standard error, the '
                         'largest model vibration at an integer order and a warning when the run is not a good '
-                        'calibration run. Apply the file with the pitch-file option of tva analyze or the solver parameter '
-                        'encoder_pitch_files.')
+                        'calibration run. Apply the file with the pitch-file option of tva analyze or the solver '
+                        'parameter encoder_pitch_files.')
     cw.add_argument('bags', nargs='+', help='calibration bags with the encoder topic (one wheel)')
     cw.add_argument('--config', default='rubber', help='configuration whose model vibration is subtracted')
     cw.add_argument('--out', required=True, help='wheel calibration file to write (YAML)')

@@ -132,7 +132,8 @@ def run_fleet(bags: Sequence[Path | str], out_dir: Path | str, config: str = 'ru
     out.mkdir(parents=True, exist_ok=True)
     names = run_names([Path(b) for b in bags])
     pitch = tuple(_absolute_pitch(p) for p in pitch_files)
-    args = [(str(Path(b).resolve()), str((out / n).resolve()), str(config), plots, results_bag) + ((pitch,) if pitch else ())
+    extra = (pitch,) if pitch else ()
+    args = [(str(Path(b).resolve()), str((out / n).resolve()), str(config), plots, results_bag) + extra
             for b, n in zip(bags, names)]
     if scheduler is not None:
         rows = _on_dask(scheduler, task, args)

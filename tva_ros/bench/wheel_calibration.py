@@ -95,8 +95,9 @@ def table(result: ChainResult) -> str:
     err_p = np.degrees(np.abs(result.plain_phasor_rad - result.truth_phasor_rad))
     err_c = np.degrees(np.abs(result.compensated_phasor_rad - result.truth_phasor_rad))
     for j, k in enumerate(ORDERS):
-        lines.append(f'{k:5.1f} | {true_amp[:, j].max():13.4f} | {ok_p[:, j].mean():15.1%} | {ok_c[:, j].mean():12.1%} | '
-                     f'{np.percentile(err_p[:, j], 99):15.5f} | {np.percentile(err_c[:, j], 99):12.5f}')
+        lines.append(f'{k:5.1f} | {true_amp[:, j].max():13.4f} | {ok_p[:, j].mean():15.1%} | '
+                     f'{ok_c[:, j].mean():12.1%} | {np.percentile(err_p[:, j], 99):15.5f} | '
+                     f'{np.percentile(err_c[:, j], 99):12.5f}')
     lines.append(f'  all | {"":13} | {ok_p.mean():15.2%} | {ok_c.mean():12.2%} |')
     return '\n'.join(lines)
 

@@ -82,13 +82,13 @@ class WheelCalibration:
 
     def summary(self) -> str:
         p = self.pitch
+        median_std = float(np.nanmedian(p.std_error_deg)) if math.isfinite(self.max_std_error_deg) else math.nan
         lines = [f'wheel calibration: {self.edges_per_revolution} edges per revolution'
                  + (f' ({self.encoder_topic} at the {self.station})' if self.encoder_topic else ''),
                  f'learned from {p.cycles} cycles at {self.speed_min_rpm:.0f} .. {self.speed_max_rpm:.0f} r/min'
                  + (f' ({len(self.bags)} bag(s))' if self.bags else ''),
                  f'rms pitch error {self.rms_error_deg:.5f} deg, largest {np.max(np.abs(p.error_deg)):.5f} deg',
-                 f'per-edge standard error: median {np.nanmedian(p.std_error_deg) if p.std_error_deg is not None else math.nan:.6f} '
-                 f'deg, largest {self.max_std_error_deg:.6f} deg',
+                 f'per-edge standard error: median {median_std:.6f} deg, largest {self.max_std_error_deg:.6f} deg',
                  f'model vibration subtracted ({self.config or "no model"}): largest at an integer order '
                  f'{self.max_model_vibration_deg:.5f} deg; moved {self.model_sensitivity_deg:.5f} deg by the absolute '
                  f'damping x/ 1.5']
