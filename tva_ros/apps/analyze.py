@@ -203,6 +203,7 @@ class Analysis:
     monitor: ConditionMonitor | None = None     # the condition pipeline's state at the end of the run
     measured: object = None     # measurement.channel.Measured at the encoders' stations, or None (no encoder)
     remap: dict[str, str] | None = None         # the topic remapping the bag was read with
+    measured_alarms: object = None   # monitoring.measured.MeasuredReplay: model_mismatch / damper_health per cycle
 
     @property
     def levels(self) -> NDArray:
@@ -251,7 +252,8 @@ class _Clock:
 def analyze(bag_path: Path, config: EngineConfig, remap: dict[str, str] | None = None,
             progress: bool = False, settings: MonitorSettings = MonitorSettings(),
             results_bag: Path | None = None, condition: ConditionSettings = ConditionSettings(),
-            encoders: list | None = None, keep_pressure: bool = False) -> Analysis:
+            encoders: list | None = None, keep_pressure: bool = False, measured_settings=None,
+            calibration=None) -> Analysis:
     """Read, pair and solve every cycle of a bag, and run the condition pipeline, the measured
     channel and the monitor's alarm logic over it.
 
@@ -264,10 +266,15 @@ def analyze(bag_path: Path, config: EngineConfig, remap: dict[str, str] | None =
     (each cycle's speed rate comes from its neighbours), so the encoder cycles are kept (about
     1 kB per cycle for a 60-2 wheel) and the results bag of such a run is written after it.
     ``keep_pressure``: keep every cycle's pressure in ``inputs.pressure_bar`` (memory grows with
-    the run; ``tva calibrate`` fits from them).
+    the run; ``tva calibrate`` fits from them). The measured channel's alarms (model_mismatch,
+    damper_health) are the live monitor's (``monitoring.measured``, ``measured_settings``) with the
+    solver node's live calibration replayed (``measurement.channel.CalibrationSettings``,
+    ``calibration``), in the one alarm timeline.
     """
-    from tva_ros.measurement.channel import MeasuredChannel
+    from tva_ros.measurement.channel import CalibrationSettings, MeasuredChannel, concat_measured
+    from tva_ros.monitoring.measured import MeasuredCycles
     channel = MeasuredChannel(config, encoders)
+    meas_channel, meas_parts, carry = None, [], {}
     t0 = time.perf_counter()
     clock = _Clock()
     with warnings.catch_warnings(record=True) as caught:
@@ -314,9 +321,24 @@ def analyze(bag_path: Path, config: EngineConfig, remap: dict[str, str] | None =
                     cond = concat_conditions(cond_batches)
                 r.checks.extend(cond.checks)        # the damper temperature checks, as on /tva/checks live
                 clock.lap('condition')
+                mc = None
+                if inputs.encoder_topics:           # the measured channel, part by part as the stream goes
+                    if meas_channel is None:
+                        specs = [s for s in channel.specs if s.topic in inputs.encoder_topics]
+                        meas_channel = MeasuredChannel(config, specs)
+                        replay.measure([s.station for s in specs], measured_settings,
+                                       (calibration or CalibrationSettings()).live(config, specs[0].station))
+                    n = len(b.time_ns)
+                    m_b, rejected = meas_channel.process_batch(inputs.encoders[-n:], r, inputs.gaps[-n:], carry)
+                    for j, topic, why in rejected:
+                        reason = 'encoder_cycle' if 'another cycle' in why else 'encoder'
+                        inputs.reject(Rejection(reason, why), int(t_ns[j]), topic)
+                    meas_parts.append(m_b)
+                    mc = MeasuredCycles(m_b, r.speed_rpm, b.pressure_bar)
+                    clock.lap('measured')
                 levels = replay.feed(time_s, r.speed_rpm, r.checks, b.pressure_bar,
                                      (cond.misfire_rate_per_1000, cond.imbalanced, cond.imbalance_loss),
-                                     cond.model_film_C)
+                                     cond.model_film_C, mc)
                 clock.lap('alarms')
                 if writer is not None:
                     writer.cycles(r, t_ns, levels, replay.changes, cond)
@@ -340,16 +362,12 @@ def analyze(bag_path: Path, config: EngineConfig, remap: dict[str, str] | None =
     results = parts.results()
     t_ns = np.asarray(inputs.time_ns, dtype=np.int64)
     time_s = (t_ns - t_ns[0]) * 1e-9
-    measured = None
-    if inputs.encoder_topics and any(inputs.encoders):
-        specs = [s for s in channel.specs if s.topic in inputs.encoder_topics]
-        measured, rejected = MeasuredChannel(config, specs).process_batch(inputs.encoders, results, inputs.gaps)
-        for b, topic, why in rejected:
-            reason = 'encoder_cycle' if 'another cycle' in why else 'encoder'
-            inputs.reject(Rejection(reason, why), int(t_ns[b]), topic)
-        clock.lap('measured')
+    measured = concat_measured(meas_parts) if meas_parts and any(inputs.encoders) else None
+    if measured is not None:
+        inputs.problems += replay.measured.problems
     a = Analysis(config, solver, time_s, results, replay.timeline(), inputs, time.perf_counter() - t0,
-                 Path(bag_path), clock.spent, concat_conditions(cond_parts), monitor, measured, remap)
+                 Path(bag_path), clock.spent, concat_conditions(cond_parts), monitor, measured, remap,
+                 replay.measured if measured is not None else None)
     if results_bag is not None and measuring:
         _write_results_bag(a, results_bag)
         clock.lap('results bag')
@@ -406,6 +424,8 @@ class ResultsBagWriter:
         self._changes = 0                    # alarm changes written so far
         self._next_diag = -math.inf
         self._last_levels: NDArray | None = None
+        self.measured_alarms = None        # monitoring.measured.MeasuredReplay: its statuses join /diagnostics
+        self._ma_changed: NDArray | None = None
 
     def inputs(self, raw: list[tuple[str, int, bytes]]) -> None:
         self._w.write_many(raw)
@@ -419,8 +439,12 @@ class ResultsBagWriter:
         from builtin_interfaces.msg import Time
         from diagnostic_msgs.msg import DiagnosticArray
 
-        from tva_ros.ros.diagnostics import alarm_status, check_status
+        from tva_ros.ros.diagnostics import alarm_status, check_status, diagnostic_status
         from tva_ros.ros.messages import cdr_bytes
+        ma = self.measured_alarms
+        if ma is not None and self._ma_changed is None:
+            self._ma_changed = ma.changed
+        ma_changed = self._ma_changed
         msgs = self.msgs
         records: list[tuple[str, int, bytes]] = []
         if self._cycles == 0:
@@ -437,7 +461,8 @@ class ResultsBagWriter:
             if measured is not None and self.measured_msgs is not None and measured.present[j].any():
                 records.extend((topic, t, cdr_bytes(msg)) for topic, msg in self.measured_msgs.messages(measured.cycle(j)))
             lv = levels[:, j]
-            if t >= self._next_diag or (self._last_levels is not None and np.any(lv != self._last_levels)):
+            if t >= self._next_diag or (self._last_levels is not None and np.any(lv != self._last_levels)) \
+                    or (ma_changed is not None and ma_changed[i]):
                 rc = r.cycle(j)
                 stamp = Time(sec=t // 1_000_000_000, nanosec=t % 1_000_000_000)
                 arr = DiagnosticArray()
@@ -445,6 +470,8 @@ class ResultsBagWriter:
                 arr.status = [check_status(c.name, Level(int(v)), float(c.value[0]), float(c.warn[0]),
                                            float(c.error[0]), float(rc.speed_rpm[0]))
                               for c, v in zip(rc.checks, lv)]
+                if ma is not None:          # the monitor's measured statuses, as live after the checks'
+                    arr.status += [diagnostic_status(st) for st in ma.statuses_at(i)]
                 records.append((T.DIAGNOSTICS.name, t, cdr_bytes(arr)))
                 self._next_diag = t + 1_000_000_000
             self._last_levels = lv
@@ -472,6 +499,7 @@ def write_results_bag(a: Analysis, out_dir: Path) -> Path:
 def _write_results_bag(a: Analysis, path: Path) -> Path:
     m = a.measured
     w = ResultsBagWriter(path, a.solver, a.monitor, a.inputs.encoder_topics, m.stations if m is not None else None)
+    w.measured_alarms = a.measured_alarms
     wanted = {T.PRESSURE.name: T.PRESSURE.type, T.SPEED.name: T.SPEED.type}
     wanted.update({topic: T.ENCODER.type for topic in a.inputs.encoder_topics})
     try:
@@ -518,11 +546,18 @@ def write_tables(a: Analysis, out_dir: Path) -> list[Path]:
 
 
 def write_events(a: Analysis, path: Path) -> Path:
-    """events.csv: one row per condition event (misfire, imbalance on / off), in cycle order."""
+    """events.csv: one row per condition event (misfire, imbalance on / off) and per measured alarm
+    change (model_mismatch, damper_health on / ``_cleared``, ``monitoring.measured.measured_events``),
+    in time order."""
+    from tva_ros.monitoring.measured import measured_events
+    events = list(a.condition.events)
+    if a.measured_alarms is not None:
+        events = sorted(events + measured_events(a.measured_alarms, a.time_s, a.results.speed_rpm),
+                        key=lambda e: e.time_s)          # stable: condition events first at one time
     with open(path, 'w', newline='') as f:
         w = csv.writer(f)
         w.writerow(EVENT_COLUMNS)
-        for e in a.condition.events:
+        for e in events:
             w.writerow([f'{e.time_s:.6f}', f'{e.speed_rpm:.2f}', e.kind, e.subject, f'{e.value:.6g}', e.unit,
                         e.message])
     return path
@@ -603,38 +638,40 @@ def write_plots(a: Analysis, out_dir: Path) -> list[Path]:
     if a.measured is not None and a.measured.present.any():
         out.append(plots.plot_measured_orders(a.results.speed_rpm, a.measured, out_dir / 'measured_orders.png',
                                               critical_speeds=a.solver.critical_speeds))
-    out.append(plots.plot_alarm_timeline(a.time_s, a.results.speed_rpm, a.levels, out_dir / 'alarm_timeline.png',
-                                         names=[c.name for c in a.results.checks],
-                                         alarm_levels=a.timeline.alarm_levels(len(a.time_s))))
+    levels, names = a.levels, [c.name for c in a.results.checks]
+    if a.measured_alarms is not None:           # the measured channel's strips (model_mismatch, damper_health)
+        levels, names = np.vstack([levels, a.measured_alarms.levels]), names + a.measured_alarms.names
+    out.append(plots.plot_alarm_timeline(a.time_s, a.results.speed_rpm, levels, out_dir / 'alarm_timeline.png',
+                                         names=names, alarm_levels=a.timeline.alarm_levels(len(a.time_s))))
     return out
 
 
-def mismatch_lines(a: Analysis, settings: MonitorSettings = MonitorSettings()) -> list[str]:
-    """The monitor's model_mismatch rule over the run (its default band, debounce, hysteresis): when
-    the WARN would have been raised, and for how many cycles."""
-    from tva_ros.measurement.channel import MismatchBand
-    from tva_ros.monitoring.alarms import AlarmState
-    m, band = a.measured, MismatchBand()
-    ratio = band.ratio(m.amplitude_deg, m.model_amplitude_deg)              # (B, S, 24)
-    state = AlarmState(settings.debounce_cycles, settings.hysteresis)
-    first, warn = None, 0
-    for i in range(ratio.shape[0]):
-        for s, station in enumerate(m.stations):
-            r = ratio[i, s]
-            if np.isfinite(r).any():
-                k = int(np.nanargmax(r))
-                state.update_mismatch(station, float(r[k]), float(m.orders[k]))
-        alarm = state.measured_alarm()
-        if alarm is not None:
-            warn += 1
-            if first is None:
-                first = (i, alarm)
-    if first is None:
-        return [f'model mismatch: none (band {band.abs_deg:g} deg + {band.rel:.0%}, debounce {settings.debounce_cycles})']
-    i, alarm = first
-    return [f'model mismatch: WARN in {warn} of {ratio.shape[0]} cycles (band {band.abs_deg:g} deg + {band.rel:.0%}, '
-            f'debounce {settings.debounce_cycles}); first at t={a.time_s[i]:.1f} s, '
-            f'{a.results.speed_rpm[i]:.0f} r/min: {alarm.subject}']
+def mismatch_lines(a: Analysis) -> list[str]:
+    """The summary's measured-alarm lines: when the live monitor's model_mismatch and damper_health
+    (``monitoring.measured``, replayed in the alarm timeline) were raised, and for how many cycles."""
+    ma = a.measured_alarms
+    if ma is None:
+        return []
+    band, debounce = ma.monitor.band, ma.monitor.state.debounce
+    lv, n = ma.levels, len(a.time_s)
+    lines = []
+    for j, (row, name) in enumerate(zip(lv, ma.names)):
+        on = np.flatnonzero(row >= int(Level.WARN))
+        mismatch = name.startswith('model_mismatch')
+        what = ('model mismatch' + (f'[{ma.stations[j]}]' if len(ma.stations) > 1 else '') if mismatch
+                else 'damper health')
+        detail = f' (band {band.abs_deg:g} deg + {band.rel:.0%}, debounce {debounce})' if mismatch else ''
+        if not on.size:
+            lines.append(f'{what}: none{detail}')
+            continue
+        i = int(on[0])
+        st = next(s for s in ma.statuses_at(i) if s.name == f'tva_monitor: {name}')
+        subject = f'{ma.stations[j]}/{dict(st.values)["order"]}' if mismatch else st.message
+        lines.append(f'{what}: {Level(int(row.max())).name} in {on.size} of {n} cycles{detail}; first at '
+                     f't={a.time_s[i]:.1f} s, {a.results.speed_rpm[i]:.0f} r/min: {subject}')
+    lines.append(f'live calibration replayed: {len(ma.calibrations)} refit(s)'
+                 + (f', the last at t={a.time_s[ma.calibrations[-1][0]]:.1f} s' if ma.calibrations else ''))
+    return lines
 
 
 def summary_text(a: Analysis, bag_path: Path) -> str:

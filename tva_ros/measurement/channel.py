@@ -88,7 +88,11 @@ class MismatchBand:
 
     def ratio(self, amplitude_deg: NDArray, model_amplitude_deg: NDArray) -> NDArray:
         """|measured - model| / band: above 1 outside the band (same shape; NaN where not measured)."""
-        return np.abs(amplitude_deg - model_amplitude_deg) / (self.abs_deg + self.rel * model_amplitude_deg)
+        return self.ratio_of_residual(amplitude_deg - model_amplitude_deg, model_amplitude_deg)
+
+    def ratio_of_residual(self, amplitude_residual_deg: NDArray, model_amplitude_deg: NDArray) -> NDArray:
+        """|measured - model| / band from the amplitude residual (as ``/tva/order_residual`` carries it)."""
+        return np.abs(amplitude_residual_deg) / (self.abs_deg + self.rel * model_amplitude_deg)
 
 
 @dataclass(frozen=True)
@@ -131,6 +135,15 @@ class Measured:
         worst = filled[np.arange(len(r)), k] if r.shape[1] else np.full(len(r), -np.inf)
         worst = np.where(np.isfinite(worst), worst, np.nan)
         return worst, np.stack(np.divmod(k, N_ORDERS), axis=1)
+
+
+def concat_measured(parts: Sequence[Measured]) -> Measured:
+    """Consecutive parts of one run (the same encoders) as one ``Measured``."""
+    if not parts:
+        raise ChannelError('no measured cycles to concatenate')
+    names = ('present', 'edges', 'amplitude_deg', 'phase_deg', 'model_amplitude_deg', 'model_phase_deg',
+             'residual_phasor_deg')
+    return Measured(parts[0].specs, *(np.concatenate([getattr(p, n) for p in parts]) for n in names))
 
 
 def _empty(specs: Sequence[EncoderSpec], n: int) -> dict[str, NDArray]:
@@ -227,10 +240,14 @@ class MeasuredChannel:
 
     # ------------------------------------------------------------------ offline: a run
     def process_batch(self, encoders: Sequence[Mapping[str, EncoderCycle]], results: Results,
-                      gaps: Sequence[bool] | None = None) -> tuple[Measured, list[tuple[int, str, str]]]:
+                      gaps: Sequence[bool] | None = None, carry: dict[str, float] | None = None
+                      ) -> tuple[Measured, list[tuple[int, str, str]]]:
         """B solved cycles in order, ``encoders[b]`` the encoder cycles of cycle b by topic; the same
         numbers as B calls of ``process`` (one batched analysis per encoder and wheel size).
 
+        ``carry`` (a dict, updated in place): a run fed in consecutive parts gives the numbers of the
+        whole run; it holds, per topic, the duration of the part's last cycle when that cycle was
+        measured (the next part's first cycle takes its speed rate from it).
         Returns the measurement and the rejected encoders as (cycle, topic, reason).
         """
         n = len(encoders)
@@ -248,7 +265,10 @@ class MeasuredChannel:
                 if problem:
                     ok[k] = False
                     rejected.append((b, topic, problem))
-            phasor, why = self._analyse_run(np.array(idx, dtype=int), cycles, ok, gaps)
+            before = None if carry is None else carry.pop(topic, None)
+            phasor, why = self._analyse_run(np.array(idx, dtype=int), cycles, ok, gaps, before)
+            if carry is not None and idx and idx[-1] == n - 1 and ok[-1] and not why[-1]:
+                carry[topic] = cycles[-1].duration_s
             for k, b in enumerate(idx):
                 if why[k]:
                     rejected.append((b, topic, why[k]))
@@ -257,9 +277,10 @@ class MeasuredChannel:
         rejected.sort(key=lambda r: (r[0], self.index[r[1]]))
         return self._measured(out, results), rejected
 
-    def _analyse_run(self, idx: NDArray, cycles: list[EncoderCycle], ok: NDArray, gaps: NDArray
-                     ) -> tuple[NDArray, list[str]]:
-        """Phasors (K, 24) of one encoder's cycles (solved-cycle indices ``idx``); ok False: not analysed.
+    def _analyse_run(self, idx: NDArray, cycles: list[EncoderCycle], ok: NDArray, gaps: NDArray,
+                     before: float | None = None) -> tuple[NDArray, list[str]]:
+        """Phasors (K, 24) of one encoder's cycles (solved-cycle indices ``idx``); ok False: not analysed;
+        ``before``: the duration of the measured cycle just before solved cycle 0 (a previous part).
 
         The rate of cycle k needs cycle k-1 usable, which the analysis itself decides (the
         plausibility limits): analyse all, then re-analyse those whose predecessor failed, until stable.
@@ -276,10 +297,11 @@ class MeasuredChannel:
             # consecutive: the previous solved cycle, no gap before this one, the previous one usable
             prev_ok = np.zeros(k_all, dtype=bool)
             prev_ok[1:] = (idx[1:] == idx[:-1] + 1) & usable[:-1]
+            prev_ok[0] = before is not None and idx[0] == 0
             prev_ok &= ~gaps[idx]
             rates = np.zeros(k_all)
             j = np.flatnonzero(prev_ok)
-            rates[j] = _rate(dur[j - 1], dur[j])
+            rates[j] = _rate(np.concatenate([[before or 1.0], dur[:-1]])[j], dur[j])
             todo = np.flatnonzero(ok & (rates != analysed_rate))       # not analysed yet, or rate changed
             if not todo.size:
                 break
@@ -337,6 +359,25 @@ def calibration_parameters(config: EngineConfig, text: str = AUTO) -> list[str]:
         raise ChannelError(f'calibration parameter(s) {", ".join(bad)} unknown for {config.source} '
                            f'(available: {", ".join(known)})')
     return names
+
+
+DEFAULT_CALIBRATION_PERIOD_CYCLES = 200     # measured cycles between refits of the live calibration
+DEFAULT_CALIBRATION_BIN_RPM = 10.0          # its speed bins
+
+
+@dataclass(frozen=True)
+class CalibrationSettings:
+    """The solver node's live calibration (its parameters ``calibrate``, ``calibration_period_cycles``,
+    ``calibration_bin_rpm``), which ``tva analyze`` replays."""
+    parameters: str = AUTO
+    period_cycles: int = DEFAULT_CALIBRATION_PERIOD_CYCLES
+    bin_rpm: float = DEFAULT_CALIBRATION_BIN_RPM
+
+    def live(self, config: EngineConfig, station: str) -> 'LiveCalibration | None':
+        """The ``LiveCalibration`` of the encoder at ``station``, or None (no parameter to fit)."""
+        names = calibration_parameters(config, self.parameters)
+        return LiveCalibration(config, names, station, bin_rpm=self.bin_rpm,
+                               period_cycles=self.period_cycles) if names else None
 
 
 class LiveCalibration:

@@ -427,15 +427,27 @@ class AlarmReplay:
         self._next_prediction = -np.inf
         self._last_key = None
         self.cycles = 0
+        self.measured = None     # monitoring.measured.MeasuredReplay: the measured channel's alarms
+
+    def measure(self, stations, settings=None, calibration=None):
+        """Replay the measured channel's alarms too (``monitoring.measured.MeasuredReplay`` at these
+        encoder stations, with the solver node's ``LiveCalibration`` or None); returns it."""
+        from tva_ros.monitoring.measured import MeasuredReplay, MeasuredSettings
+        self.measured = MeasuredReplay(self.state, stations, settings or MeasuredSettings(), calibration)
+        return self.measured
 
     def feed(self, time_s: NDArray, speed_rpm: NDArray, checks: list, pressure_bar=None,
-             misfire_state: tuple | None = None, model_film_C: NDArray | None = None) -> NDArray:
+             misfire_state: tuple | None = None, model_film_C: NDArray | None = None,
+             measured=None) -> NDArray:
         """The next cycles, in order: their (checks, cycles) debounced levels.
 
         ``checks``: the ``Check`` list of these cycles (arrays over cycles); ``pressure_bar``
         (cycles, cylinders, N), or None for no barred-range prediction; ``misfire_state`` and
-        ``model_film_C``: these cycles' condition state, as for ``replay_alarms``.
+        ``model_film_C``: these cycles' condition state, as for ``replay_alarms``; ``measured``:
+        these cycles' ``monitoring.measured.MeasuredCycles`` (after ``measure``; None: no encoder).
         """
+        if self.measured is not None:
+            self.measured.chunk(measured)
         names = [c.name for c in checks]
         values = np.stack([np.stack([c.value, c.warn, c.error], axis=-1) for c in checks], axis=1)
         st, settings = self.state, self.settings
@@ -476,6 +488,8 @@ class AlarmReplay:
                                              settings.prediction_step_rpm, previous=st.barred)
                 st.barred = self._barred = barred
                 self._next_prediction = t + settings.prediction_period_s
+            if self.measured is not None:
+                self.measured.cycle(i)
             alarm = st.alarm(float(n))
             key = alarm.key + (tuple((r.low_rpm, r.high_rpm) for r in self._barred),)
             if key != self._last_key:

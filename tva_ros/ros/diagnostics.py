@@ -37,6 +37,14 @@ def check_status(name: str, level: Level | None, value: float, warn: float, erro
     return st
 
 
+def diagnostic_status(status) -> DiagnosticStatus:
+    """The ``DiagnosticStatus`` of a ``monitoring.measured.Status`` (name, level, message, (key, value)s)."""
+    st = DiagnosticStatus(name=status.name, hardware_id=HARDWARE_ID, message=status.message)
+    st.level = DIAG_LEVEL[Level(int(status.level))]
+    st.values = [KeyValue(key=k, value=v) for k, v in status.values]
+    return st
+
+
 def alarm_status(alarm: Alarm, barred: Sequence[SpeedRange] = (), **values: float) -> DiagnosticStatus:
     """/tva/alarm: the alarm's level and text; values ``kind`` and ``subject`` first (what it is
     about, for programs: no consumer parses the text), then ``values``, the barred range count and

@@ -15,6 +15,8 @@ from std_msgs.msg import Float64MultiArray
 
 from tva_ros.measurement.channel import (
     AUTO,
+    DEFAULT_CALIBRATION_BIN_RPM,
+    DEFAULT_CALIBRATION_PERIOD_CYCLES,
     DEFAULT_SPEED_TOLERANCE_RPM,
     DEFAULT_TOPIC,
     ChannelError,
@@ -37,9 +39,11 @@ PARAMETERS = (
           range=(0.1, 1000.0), read_only=True),
     Param('calibrate', AUTO, "parameters fitted live to the first encoder's orders: 'auto' (no damper: the "
           "absolute damping; a damper: its condition), '' (none) or names, comma-separated", read_only=True),
-    Param('calibration_period_cycles', 200, 'measured cycles between refits of the live calibration',
+    Param('calibration_period_cycles', DEFAULT_CALIBRATION_PERIOD_CYCLES,
+          'measured cycles between refits of the live calibration',
           range=(1, 100000), read_only=True),
-    Param('calibration_bin_rpm', 10.0, 'speed bin of the live calibration (each bin counts once)',
+    Param('calibration_bin_rpm', DEFAULT_CALIBRATION_BIN_RPM,
+          'speed bin of the live calibration (each bin counts once)',
           range=(1.0, 500.0), read_only=True),
 )
 
