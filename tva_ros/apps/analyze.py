@@ -706,14 +706,15 @@ def summary_text(a: Analysis, bag_path: Path) -> str:
 
 def run_analyze(bag_path: Path, out_dir: Path, config: EngineConfig, remap: dict[str, str] | None = None,
                 plots: bool = True, results_bag: bool = True, progress: bool | None = None,
-                condition: ConditionSettings = ConditionSettings(), encoders: list | None = None) -> Analysis:
+                condition: ConditionSettings = ConditionSettings(), encoders: list | None = None,
+                measured_settings=None, calibration=None) -> Analysis:
     """The whole ``tva analyze``: analysis (with the results bag written as it streams), tables,
     plots, summary.txt; ``Analysis.timings`` has the seconds of each stage."""
     out_dir.mkdir(parents=True, exist_ok=True)
     progress = sys.stderr.isatty() if progress is None else progress
     a = analyze(bag_path, config, remap, progress=progress,
                 results_bag=out_dir / 'results_bag' if results_bag else None, condition=condition,
-                encoders=encoders)
+                encoders=encoders, measured_settings=measured_settings, calibration=calibration)
     clock = _Clock()
     write_tables(a, out_dir)
     clock.lap('tables')

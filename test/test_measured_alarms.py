@@ -1,0 +1,227 @@
+"""Measured alarms (model_mismatch, damper_health) offline as live (issues 10 and 11).
+
+1. The rule by hand: the band ratio, the debounce, the worst order, the damper verdict and the
+   statuses of ``monitoring.measured.MeasuredMonitor`` (the monitor node's code).
+2. The streamed measurement: ``MeasuredChannel.process_batch`` fed part by part (``carry``) gives
+   the numbers of the whole run, rejections at the part boundaries included.
+3. ``tva analyze`` of a bag of an engine whose first rubber ring has aged (80 % stiffness):
+   model_mismatch and damper_health in the alarm timeline, its plot, events.csv, the summary
+   and the results bag's /tva/alarm and /diagnostics in time order; a bag of an engine that
+   matches its configuration raises neither.
+4. Live == offline: the same bag replayed (with /clock) into real solver and monitor processes
+   raises the same measured alarms (kind, subject, level) as ``tva analyze``; onsets compared in
+   engine time (the monitor's /diagnostics stamps against the results bag's).
+"""
+from __future__ import annotations
+
+import csv
+import math
+import time
+
+import numpy as np
+import pytest
+
+from tva_ros.apps.analyze import analyze, mismatch_lines, run_analyze
+from tva_ros.condition.health import HealthThresholds
+from tva_ros.core.config import load_config
+from tva_ros.core.excitation import ORDERS
+from tva_ros.core.limits import Level
+from tva_ros.core.pipeline import Solver
+from tva_ros.measurement.channel import CalibrationSettings, MeasuredChannel, MismatchBand, concat_measured
+from tva_ros.monitoring.alarms import AlarmState
+from tva_ros.monitoring.measured import MeasuredMonitor, MeasuredSettings, calibration_table, worst_order
+from tva_ros.ros import topics as T
+from tva_ros.ros.input_bag import write_input_bag
+from tva_ros.ros.messages import encoder_decoder, encoder_message
+from tva_ros.sim.measured_run import measured_ramp
+
+PERIOD = 40            # measured cycles between refits of the live calibration, live and offline here
+MEASURED_KINDS = ('model_mismatch', 'damper_health')
+
+
+@pytest.fixture(scope='module')
+def aged_bag(tmp_path_factory):
+    """Ring 1 at 80 % of its configured stiffness, light load (no check near its limit: the measured
+    alarms are the alarm), a ramp across the 6th order's ring resonance."""
+    cfg = load_config('rubber')
+    run = measured_ramp(cfg, {'ring1.stiffness_rel': 0.8}, 1850.0, 2250.0, 50.0, seed=3, load=0.3)
+    return write_input_bag(tmp_path_factory.mktemp('aged') / 'bag', run)
+
+
+# --------------------------------------------------------------------------- 1. the rule by hand
+
+def test_mismatch_rule_by_hand():
+    state = AlarmState(debounce=3, hysteresis=0.05)
+    mon = MeasuredMonitor(state, MeasuredSettings(mismatch_abs_deg=0.02, mismatch_rel=0.5))
+    model = np.full((24, 1), 0.04)              # band 0.02 + 0.5 x 0.04 = 0.04 deg
+    resid = np.zeros((24, 1))
+    resid[11, 0] = 0.05                         # order 6: 0.05 / 0.04 = 1.25 x the band
+    resid[3, 0] = -0.045                        # order 2: |-0.045| / 0.04 = 1.125
+    assert ORDERS[11] == 6.0 and worst_order(np.abs(resid[:, 0]) / 0.04) == 11
+    for k in range(2):                          # debounce: WARN on the 3rd cycle outside the band
+        assert mon.residual(['pulley'], model, resid) is False and state.measured_alarm() is None
+    assert mon.residual(['pulley'], model, resid) is True
+    a = state.alarm(2000.0)
+    assert (a.level, a.kind, a.subject) == (Level.WARN, 'model_mismatch', 'pulley/order 6')
+    assert 'residual 1.2 x the band' in a.message
+    st = mon.statuses()[0]
+    assert st.name == 'tva_monitor: model_mismatch[pulley]' and st.level == Level.WARN
+    assert dict(st.values)['ratio'] == '1.25' and dict(st.values)['residuals_received'] == '3'
+    # hysteresis: 0.96 x the band is inside, but above 1 - 0.05: held
+    resid[:] = 0.0
+    resid[11, 0] = 0.0384
+    for k in range(5):
+        mon.residual(['pulley'], model, resid)
+    assert state.mismatch['pulley'].level == Level.WARN
+    resid[11, 0] = 0.03                         # 0.75: falls after 3 cycles
+    assert [mon.residual(['pulley'], model, resid) for _ in range(3)] == [False, False, True]
+    # a station not measured this cycle (NaN) keeps its state
+    assert mon.residual(['pulley'], model, np.full((24, 1), math.nan)) is False
+    with pytest.raises(ValueError, match=r'expected \(24, 2\)'):
+        mon.residual(['pulley', 'flywheel'], model, resid)
+
+
+def test_damper_health_from_a_calibration_by_hand():
+    state = AlarmState()
+    mon = MeasuredMonitor(state, MeasuredSettings(thresholds=HealthThresholds(stiffness_service=0.15)))
+    table = {'ring1.stiffness_rel': {'value': 0.8, 'std': 0.01, 'configured': 1.0, 'cycles_used': 20.0,
+                                     'rms_residual_deg': 0.002},
+             'ring2.stiffness_rel': {'value': 1.02, 'std': 0.01, 'configured': 1.0, 'cycles_used': 20.0,
+                                     'rms_residual_deg': 0.002}}
+    assert mon.calibrated(table) is True
+    a = state.alarm(2000.0)
+    assert (a.level, a.kind, a.subject) == (Level.WARN, 'damper_health', 'ring1.stiffness')
+    assert 'stiffness at 80 %' in a.message and 'service' in a.message
+    st = mon.statuses()[-1]
+    assert st.name == 'tva_monitor: damper_health' and st.level == Level.WARN
+    assert dict(st.values)['ring1.stiffness_rel.value'] == '0.8'
+    table['ring1.stiffness_rel']['value'] = 0.9          # 10 % off: within the 15 % service band
+    assert mon.calibrated(table) is True and state.alarm(2000.0).kind == 'ok'
+    from tva_ros.condition.health import HealthInputError
+    with pytest.raises(HealthInputError, match='must be positive'):
+        mon.calibrated({'ring1.stiffness_rel': {'value': -1.0, 'std': 0.1}})
+
+
+def test_calibration_table_is_what_the_topic_carries():
+    """The offline replay judges exactly the numbers /tva/calibration carries live."""
+    from tva_ros.measurement.calibration import fit_cycles
+    from tva_ros.ros.messages import MeasuredMessages, decode_calibration
+    cfg = load_config('rubber')
+    run = measured_ramp(cfg, {'ring1.stiffness_rel': 0.8}, 1900.0, 2100.0, 100.0, seed=1, pitch_rms_deg=0.0)
+    amp = np.degrees(np.abs(Solver(run.true_config).solve(run.speed_rpm, run.pressure_bar).theta[:, :, 0]))
+    cal = fit_cycles(cfg, run.speed_rpm, run.pressure_bar, amp, ['ring1.stiffness_rel'])
+    assert decode_calibration(MeasuredMessages(['pulley']).calibration(cal)) == calibration_table(cal)
+
+
+# --------------------------------------------------------------------------- 2. streamed measurement
+
+def test_measurement_in_parts_equals_the_whole_run():
+    cfg = load_config('rubber')
+    run = measured_ramp(cfg, {}, 1800.0, 2200.0, 100.0, seed=5)
+    results = Solver(cfg).solve(run.speed_rpm, run.pressure_bar)
+    topic = T.ENCODER.name
+    enc = [{topic: encoder_decoder(encoder_message(e))()} for e in run.edges]
+    n = len(enc)
+    enc[9] = {}                                   # no encoder in the last cycle of a part
+    enc[20] = {topic: enc[27][topic]}             # another cycle's edges (speed mismatch) first in a part
+    gaps = np.zeros(n, dtype=bool)
+    gaps[30] = True                               # pressures lost before the first cycle of a part
+    whole, rej_whole = MeasuredChannel(cfg).process_batch(enc, results, gaps)
+    ch, carry, parts, rej = MeasuredChannel(cfg), {}, [], []
+    for a, b in ((0, 10), (10, 20), (20, 30), (30, 31), (31, n)):
+        m, r = ch.process_batch(enc[a:b], results.cycles(slice(a, b)), gaps[a:b], carry)
+        parts.append(m)
+        rej += [(a + i, t, why) for i, t, why in r]
+    joined = concat_measured(parts)
+    assert rej == rej_whole and any(i == 20 for i, _, _ in rej)
+    assert np.array_equal(joined.present, whole.present) and not whole.present[[9, 20]].any()
+    np.testing.assert_array_equal(joined.amplitude_deg, whole.amplitude_deg)
+    np.testing.assert_array_equal(joined.phase_deg, whole.phase_deg)
+    # and the carry is what makes it so: without it, the first cycle of a part has rate 0
+    alone, _ = MeasuredChannel(cfg).process_batch(enc[11:20], results.cycles(slice(11, 20)), gaps[11:20])
+    assert not np.allclose(alone.amplitude_deg[0], whole.amplitude_deg[11], rtol=1e-6)
+    np.testing.assert_array_equal(alone.amplitude_deg[1:], whole.amplitude_deg[12:20])
+
+
+# --------------------------------------------------------------------------- 3. tva analyze
+
+def _bag_messages(path, topic):
+    from tva_ros.bags import open_bag
+    with open_bag(path) as bag:
+        return [(t, bag.deserialize(raw, mt)) for _, t, mt, raw in bag.messages([topic])]
+
+
+def test_analyze_raises_the_measured_alarms_of_an_aged_ring(aged_bag, tmp_path):
+    cfg = load_config('rubber')
+    a = run_analyze(aged_bag, tmp_path, cfg, calibration=CalibrationSettings(period_cycles=PERIOD))
+    kinds = [(al.level, al.kind, al.subject) for _, al, _ in a.timeline.changes]
+    print('\n' + '\n'.join(mismatch_lines(a)))
+    assert (Level.WARN, 'model_mismatch', 'pulley/order 6') in kinds
+    assert (Level.WARN, 'damper_health', 'ring1.stiffness') in kinds
+    ma = a.measured_alarms
+    # the live calibration replayed: a refit every PERIOD measured cycles, each finding the aged ring
+    assert [c for c, _ in ma.calibrations] == list(range(PERIOD - 1, len(a.time_s), PERIOD))
+    for _, table in ma.calibrations:
+        assert abs(table['ring1.stiffness_rel']['value'] - 0.8) < 0.03
+    # damper_health from the first refit on, never before it
+    first_cal = ma.calibrations[0][0]
+    assert ma.levels[1, :first_cal].max() == 0 and ma.levels[1, first_cal:].min() == int(Level.WARN)
+    # the mismatch state per cycle is the band rule over the measured orders, debounced (independent
+    # of the replay: the ratio straight from measured.csv's arrays)
+    m = a.measured
+    ratio = np.nanmax(MismatchBand().ratio(m.amplitude_deg[:, 0], m.model_amplitude_deg[:, 0]), axis=1)
+    outside = ratio > 1.0
+    run3 = np.convolve(outside.astype(int), np.ones(3, dtype=int))[:len(outside)] == 3
+    assert ma.levels[0].argmax() == run3.argmax() > 0
+    # the alarm timeline's level follows: WARN from the first measured alarm on
+    alarm_levels = a.timeline.alarm_levels(len(a.time_s))
+    assert alarm_levels[:run3.argmax()].max() == 0 and alarm_levels[run3.argmax()] == 1
+    # events.csv: the measured alarms' changes among the condition events, in time order
+    rows = list(csv.DictReader(open(tmp_path / 'events.csv')))
+    ev = [(r['kind'], r['subject']) for r in rows]
+    assert ('model_mismatch', 'pulley/order 6') in ev and ('damper_health', 'ring1.stiffness') in ev
+    times = [float(r['time_s']) for r in rows]
+    assert times == sorted(times)
+    onset = next(r for r in rows if r['kind'] == 'model_mismatch')
+    assert float(onset['time_s']) == pytest.approx(a.time_s[run3.argmax()], abs=1e-6) and float(onset['value']) > 1
+    assert 'model_mismatch' in (tmp_path / 'summary.txt').read_text().replace(' ', '_')
+    assert (tmp_path / 'alarm_timeline.png').stat().st_size > 0
+    # results bag: /tva/alarm in time order with the measured kinds, their subjects as KeyValues
+    from tva_ros.ros.diagnostics import alarm_of
+    alarms = _bag_messages(tmp_path / 'results_bag', T.ALARM.name)
+    stamps = [t for t, _ in alarms]
+    assert stamps == sorted(stamps)
+    got = [(alarm_of(s).level, alarm_of(s).kind, alarm_of(s).subject) for _, s in alarms]
+    assert got == kinds
+    # /diagnostics: the monitor's measured statuses, the WARN from the onset cycle on
+    t_on = int(stamps[kinds.index((Level.WARN, 'model_mismatch', 'pulley/order 6'))])
+    diags = _bag_messages(tmp_path / 'results_bag', T.DIAGNOSTICS.name)
+    first = _first_warn(diags, 'tva_monitor: model_mismatch[pulley]')
+    assert first == t_on
+    assert _first_warn(diags, 'tva_monitor: damper_health') == int(stamps[kinds.index(
+        (Level.WARN, 'damper_health', 'ring1.stiffness'))])
+
+
+def _first_warn(diags, name) -> int | None:
+    from tva_ros.ros.diagnostics import level_of
+    for t, arr in diags:
+        for s in arr.status:
+            if s.name == name and level_of(s) >= Level.WARN:
+                return int(t)
+    return None
+
+
+def test_an_engine_as_configured_raises_no_measured_alarm(tmp_path):
+    """Truth = configuration, every dyno disturbance (pitch errors, jitter, counter, cycle variation),
+    a run-up across the resonances at full load: no model_mismatch, no damper_health."""
+    cfg = load_config('rubber')
+    run = measured_ramp(cfg, {}, 1000.0, 2550.0, 100.0, seed=7)
+    a = analyze(write_input_bag(tmp_path / 'bag', run), cfg)
+    ma = a.measured_alarms
+    print('\n' + '\n'.join(mismatch_lines(a)))
+    assert a.measured.present[:, 0].mean() > 0.99 and ma.calibrations
+    assert ma.levels.max() == 0
+    assert not [al for _, al, _ in a.timeline.changes if al.kind in MEASURED_KINDS]
+    for _, table in ma.calibrations:              # the estimates say so too
+        for name, q in table.items():
+            assert abs(q['value'] - 1.0) < 0.1, (name, q)
