@@ -225,3 +225,90 @@ def test_an_engine_as_configured_raises_no_measured_alarm(tmp_path):
     for _, table in ma.calibrations:              # the estimates say so too
         for name, q in table.items():
             assert abs(q['value'] - 1.0) < 0.1, (name, q)
+
+
+# --------------------------------------------------------------------------- 4. live == offline
+
+CYCLE_TOLERANCE = 2        # cycles: a cycle lost in DDS (best-effort inputs) shifts the debounce count by
+#                            one, and the monitor stamps with the /clock of the cycle it is in (<= 1 later)
+FIT_LATENCY_S = 3.0        # live, the refit runs in the solver's worker thread (0.2 s here, 3 cycles; allowed
+#                            for a CI machine 3x slower and loaded) before /tva/calibration reaches the monitor
+
+
+def test_replayed_bag_raises_the_alarms_tva_analyze_shows(aged_bag, tmp_path):
+    pytest.importorskip('rclpy')
+    from tva_ros.apps.live import node_specs
+    from tva_ros.ros.diagnostics import alarm_of
+    from tva_ros.ros.messages import decode_calibration
+    from tva_ros.ros.replay import replay
+    from graph_support import NodeGraph, SpinningNode, write_params
+
+    cfg = load_config('rubber')
+    out = tmp_path / 'offline'
+    a = run_analyze(aged_bag, out, cfg, plots=False, calibration=CalibrationSettings(period_cycles=PERIOD))
+    off_alarms = [(t, alarm_of(s)) for t, s in _bag_messages(out / 'results_bag', T.ALARM.name)]
+    off_diags = _bag_messages(out / 'results_bag', T.DIAGNOSTICS.name)
+    cycle_ns = float(np.median(np.diff(a.inputs.time_ns)))
+
+    params = write_params(tmp_path / 'p.yaml', {'config': 'rubber'},
+                          tva_solver={'use_sim_time': True, 'calibration_period_cycles': PERIOD},
+                          tva_monitor={'use_sim_time': True})
+    probe = SpinningNode('tva_measured_alarm_probe')
+    graph = NodeGraph(stop_timeout_s=10.0)
+    got: dict[str, list] = {}
+    try:
+        for topic in (T.ALARM, T.DIAGNOSTICS, T.CALIBRATION, T.ORDER_RESIDUAL):
+            store = got.setdefault(topic.name, [])
+            profile = T.qos_profile(topic.qos, depth=None if topic.qos == 'latched' else 1000)
+            probe.node.create_subscription(T.message_class(topic.type), topic.name, store.append, profile)
+        graph.start([s for s in node_specs(params) if s.name in ('solver', 'monitor')])
+        graph.wait(lambda: got[T.ALARM.name] and got[T.DIAGNOSTICS.name], 40.0, 'the monitor')
+        counts = replay(aged_bag, rate=1.0, quiet=True, wait_s=30.0)
+        assert counts[T.PRESSURE.name] == len(a.time_s)
+        n_cal = len(a.measured_alarms.calibrations)
+        graph.wait(lambda: len(got[T.CALIBRATION.name]) >= n_cal - 1, 30.0, 'the live refits')
+        graph.wait(lambda: len(got[T.ORDER_RESIDUAL.name]) >= 0.95 * len(a.time_s), 20.0, 'the residuals')
+        time.sleep(1.0)                     # the last alarms after the last refit (not waited on: may be none)
+    finally:
+        graph.stop()
+        probe.close()
+    live_alarms = [alarm_of(s) for s in got[T.ALARM.name]]
+    print(f'\nlive: {len(got[T.ORDER_RESIDUAL.name])} of {len(a.time_s)} cycles measured, '
+          f'{len(got[T.CALIBRATION.name])} refits (offline {n_cal})')
+    for al in live_alarms:
+        print(f'  live    {al.level.name:5s} {al.kind:15s} {al.subject:18s} {al.message[:70]}')
+    for _, al in off_alarms:
+        print(f'  offline {al.level.name:5s} {al.kind:15s} {al.subject:18s} {al.message[:70]}')
+    # the same measured alarms: kind, subject, level (and the same text up to the numbers in it)
+    key = lambda al: (al.level, al.kind, al.subject)            # noqa: E731
+    live_measured = [key(al) for al in live_alarms if al.kind in MEASURED_KINDS]
+    off_measured = [key(al) for _, al in off_alarms if al.kind in MEASURED_KINDS]
+    assert off_measured and _dedup(live_measured) == _dedup(off_measured)
+    # and the others alike (none at this load); an 'ok' between two measured alarms may show live only,
+    # where the mismatch clears while the refit that raises damper_health is still running
+    others = lambda alarms: _dedup([key(al) for al in alarms if al.kind not in MEASURED_KINDS + ('ok', 'stale')])  # noqa: E731
+    assert others(live_alarms) == others([al for _, al in off_alarms])
+    for k in set(off_measured):
+        words = lambda al: al.message.split(':')[0]             # noqa: E731
+        assert {words(al) for al in live_alarms if key(al) == k} == {words(al) for _, al in off_alarms if key(al) == k}
+    # the live refits are the offline ones: same bins used, same estimate (a cycle lost in DDS moves it a little)
+    live_cal = [decode_calibration(m) for m in got[T.CALIBRATION.name]]
+    for lc, (_, oc) in zip(live_cal, a.measured_alarms.calibrations):
+        for name, q in oc.items():
+            assert abs(lc[name]['value'] - q['value']) < 0.01 and abs(lc[name]['cycles_used'] - q['cycles_used']) <= 1
+    # onsets in engine time: the monitor's /diagnostics stamps (sim time) against the results bag's
+    live_diags = [(int(arr.header.stamp.sec) * 1_000_000_000 + int(arr.header.stamp.nanosec), arr)
+                  for arr in got[T.DIAGNOSTICS.name]]
+    for name, lo, hi in (('tva_monitor: model_mismatch[pulley]', -CYCLE_TOLERANCE, CYCLE_TOLERANCE),
+                         ('tva_monitor: damper_health', -CYCLE_TOLERANCE,
+                          CYCLE_TOLERANCE + FIT_LATENCY_S * 1e9 / cycle_ns)):
+        t_off, t_live = _first_warn(off_diags, name), _first_warn(live_diags, name)
+        assert t_off is not None and t_live is not None, name
+        shift = (t_live - t_off) / cycle_ns
+        print(f'{name}: live onset {shift:+.1f} cycles from offline (allowed {lo:+.0f} .. {hi:+.0f})')
+        assert lo <= shift <= hi, name
+
+
+def _dedup(seq: list) -> list:
+    """The sequence without immediate repeats (live republishes on a change of the barred ranges too)."""
+    return [x for i, x in enumerate(seq) if i == 0 or x != seq[i - 1]]
