@@ -507,6 +507,13 @@ def test_layout_file():
     for p in paths:
         topic = re.match(r'(/[A-Za-z0-9_/]+?)(?=\.|\{|\[|$)', p).group(1)
         assert topic in known or topic in script_outputs, f'{p}: topic {topic} not in tva_ros.ros.topics.ALL'
+        # and a field path valid for the topic's message type (the rosbags typestore's definitions)
+        assert dashboard.message_path_problem(p, extra_topics=sorted(script_outputs)) == ''
+    # the measured channel's panels (issue 11): every measured topic, beside the model's
+    measured = {re.match(r'(/[A-Za-z0-9_/]+?)(?=\.|\{|\[|$)', p).group(1)
+                for k in dashboard.MEASURED_PANELS for p in referenced_paths(layout['configById'][k])}
+    assert measured == {topics.MEASURED_AMPLITUDE.name, topics.AMPLITUDE.name, topics.ORDER_RESIDUAL.name,
+                        topics.CALIBRATION.name, topics.DIAGNOSTICS.name}
     # the shipped file is the layout of the rubber configuration, as `tva dashboard --layout-out` writes it
     from tva_ros.core.config import load_config
     assert layout == dashboard.foxglove_layout(load_config('rubber'))
@@ -550,3 +557,72 @@ def test_layout_for_a_broken_configuration_is_a_clear_error(tmp_path, capsys):
     assert tva_main(argv) == 2
     err = capsys.readouterr().err
     assert err.startswith('tva dashboard: ') and 'missing.yaml' in err and not (tmp_path / 'l.json').exists()
+
+
+@pytest.mark.parametrize('path, words', [
+    ('/tva/nope.data[0]', 'topic /tva/nope is not in'),
+    ('/tva/calibration.datum[0]', "has no field 'datum'"),
+    ('/tva/speed_rpm.data[0]', 'not an array'),
+    ('/diagnostics.status[:]{nam=="x"}.level', "DiagnosticStatus has no field 'nam'"),
+    ('/tva/alarm.level.value', 'not a message'),
+    ('/tva/alarm.values[0]..key', 'cannot read'),
+])
+def test_layout_path_check_finds_bad_paths(path, words):
+    assert words in dashboard.message_path_problem(path)
+
+
+@pytest.mark.parametrize('variant', ['none', 'viscous', 'rubber'])
+def test_measured_panels_plot_the_right_numbers(variant):
+    """The measured panels' data[i] of real measured-channel messages: the measured and the model
+    amplitude of the labelled order at the encoder's station, the residual of that order, the
+    estimate of the labelled calibration parameter; the status names those the monitor publishes."""
+    import numpy as np
+
+    from builtin_interfaces.msg import Time
+    from tva_ros.core.config import load_config
+    from tva_ros.core.pipeline import Solver
+    from tva_ros.core.pressure import SyntheticPressure
+    from tva_ros.measurement.calibration import fit_cycles
+    from tva_ros.measurement.channel import MeasuredChannel, calibration_parameters
+    from tva_ros.monitoring.alarms import AlarmState
+    from tva_ros.monitoring.measured import MeasuredMonitor, calibration_table
+    from tva_ros.ros.messages import MeasuredMessages, ResultMessages, cycle_messages, encoder_decoder, encoder_message
+    from tva_ros.sim.measured_run import measured_ramp
+    cfg = load_config(variant)
+    layout = dashboard.foxglove_layout(cfg)
+    run = measured_ramp(cfg, {}, 1990.0, 2010.0, 50.0, seed=2)
+    solver = Solver(cfg)
+    r = solver.solve(run.speed_rpm, run.pressure_bar)
+    enc = [{topics.ENCODER.name: encoder_decoder(encoder_message(e))()} for e in run.edges]
+    m, _ = MeasuredChannel(cfg).process_batch(enc, r)
+    b = len(enc) - 1
+    msgs = dict(MeasuredMessages([cfg.measurement_station]).messages(m.cycle(b)))
+    msgs.update(cycle_messages(ResultMessages(solver), r.cycle(b), 0.0, Time()))
+    data = {t: np.asarray(msg.data) for t, msg in msgs.items() if hasattr(msg, "data")}
+    k_of = {f'{k:g}': i for i, k in enumerate(r.orders)}
+    for path in layout['configById']['Plot!tvameasured']['paths'] + layout['configById']['Plot!tvaresidual']['paths']:
+        topic, i = re.fullmatch(r'(/[a-z_/]+)\.data\[(\d+)\]', path['value']).groups()
+        k = k_of[re.match(r'order ([0-9.]+) ', path['label']).group(1)]
+        want = {'measured': m.amplitude_deg[b, 0, k], 'model': m.model_amplitude_deg[b, 0, k],
+                'measured - model': m.residual_amplitude_deg[b, 0, k]}[re.search(r'(measured - model|measured|model)',
+                                                                                  path['label']).group(1)]
+        assert data[topic][int(i)] == pytest.approx(want, rel=1e-12), (variant, path)
+    # calibration: data[5 p] is the value of the labelled parameter
+    names = calibration_parameters(cfg)
+    amp = np.degrees(np.abs(Solver(run.true_config).solve(run.speed_rpm, run.pressure_bar).theta[:, :, 0]))
+    cal = fit_cycles(cfg, run.speed_rpm, run.pressure_bar, amp, names) if len(names) == 1 else None
+    paths = layout['configById']['Plot!tvacalibration']['paths']
+    assert [p['label'].split(' ')[0] for p in paths] == names
+    if cal is not None:
+        msg = np.asarray(MeasuredMessages(['pulley']).calibration(cal).data)
+        for p in paths:
+            i = int(re.fullmatch(r'/tva/calibration\.data\[(\d+)\]', p['value']).group(1))
+            assert msg[i] == calibration_table(cal)[p['label'].split(' ')[0]]['value']
+    # the state panel's filters name the statuses the monitor publishes
+    mon = MeasuredMonitor(AlarmState())
+    mon.residual([cfg.measurement_station], m.model_amplitude_deg[b].T, m.residual_amplitude_deg[b].T)
+    mon.calibrated({names[0]: {'value': 1.0, 'std': 0.01}})
+    published = {st.name for st in mon.statuses()}
+    wanted = {re.search(r'name=="([^"]+)"', p['value']).group(1)
+              for p in layout['configById']['StateTransitions!tvahealth']['paths']}
+    assert wanted == published

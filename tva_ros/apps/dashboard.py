@@ -88,6 +88,7 @@ def foxglove_layout(config) -> dict:
         elif path['value'].endswith('rear_end_limit_Nm'):
             path['label'] = f'rear end limit {rear:g} Nm'
     torque['foxglovePanelTitle'] = f'Front / rear end torque [Nm], limits {front:g} / {rear:g} Nm'
+    _add_measured_panels(layout, config)
     for script in layout['userNodes'].values():
         code = script['sourceCode']
         code = re.sub(r'front_end_limit_Nm: [0-9.]+', f'front_end_limit_Nm: {front:.1f}', code)
@@ -96,6 +97,123 @@ def foxglove_layout(config) -> dict:
                       f'// Torque limits of the tva configuration ({Path(config.source).name}):', code)
         script['sourceCode'] = code
     return layout
+
+
+COLOURS = ('#1f77b4', '#ff7f0e', '#2ca02c', '#d62728', '#9467bd', '#8c564b')
+LEVEL_STATES = {'type': 'discrete', 'states': [
+    {'value': '0', 'label': 'OK', 'color': '#2e9e44'}, {'value': '1', 'label': 'WARN', 'color': '#e5a50a'},
+    {'value': '2', 'label': 'ERROR', 'color': '#d0312d'}, {'value': '3', 'label': 'STALE', 'color': '#808080'}]}
+MEASURED_PANELS = ('Plot!tvameasured', 'Plot!tvaresidual', 'Plot!tvacalibration', 'StateTransitions!tvahealth')
+
+
+def _plot(title: str, y_label: str, paths: list[dict], **extra) -> dict:
+    return {'paths': paths, 'showXAxisLabels': True, 'showYAxisLabels': True, 'showLegend': True,
+            'legendDisplay': 'floating', 'floatingLegendPosition': 'top-left', 'showPlotValuesInLegend': True,
+            'isSynced': True, 'xAxisVal': 'timestamp', 'timeWindowMode': 'sliding', 'followingViewWidth': 120,
+            'playbackBarPosition': 'right', 'yAxisLabel': y_label, 'sidebarDimension': 240,
+            'foxglovePanelTitle': title, **extra}
+
+
+def _path(value: str, label: str, colour: str, **extra) -> dict:
+    return {'value': value, 'enabled': True, 'timestampMethod': 'receiveTime', 'label': label, 'color': colour,
+            **extra}
+
+
+def _add_measured_panels(layout: dict, config) -> None:
+    """The measured channel's panels (issue 11), for the shipped encoder (``/engine/crank_encoder`` at
+    the configuration's measurement station, one station): measured beside model orders, the
+    amplitude residual, the live calibration estimate, the model_mismatch and damper_health levels.
+
+    Indices into the flattened arrays (``ros.messages.MeasuredMessages``): measured (order, station)
+    -> ``k``; residual (order, station, quantity) -> ``4 k + 2`` (amplitude residual); calibration
+    (parameter, quantity) -> ``5 p`` (value). Added once; replaced when the layout is adapted again.
+    """
+    from tva_ros.core.excitation import ORDERS
+    from tva_ros.measurement.channel import AUTO, calibration_parameters
+    from tva_ros.monitoring.measured import HEALTH_STATUS, MISMATCH_STATUS
+    station = config.measurement_station
+    n_st, j = len(config.stations), config.index(station)
+    measured, residual = [], []
+    for c, k in enumerate(LAYOUT_ORDERS):
+        i = list(ORDERS).index(k)
+        colour = COLOURS[c % len(COLOURS)]
+        measured.append(_path(f'/tva/measured_order_amplitude.data[{i}]', f'order {k:g} measured [deg]', colour))
+        measured.append(_path(f'/tva/order_amplitude.data[{i * n_st + j}]', f'order {k:g} model [deg]', colour,
+                              lineSize=1, lineStyle='dashed'))
+        residual.append(_path(f'/tva/order_residual.data[{4 * i + 2}]', f'order {k:g} measured - model [deg]', colour))
+    names = calibration_parameters(config, AUTO)
+    cal = [_path(f'/tva/calibration.data[{5 * p}]', f'{name} (estimate)', COLOURS[p % len(COLOURS)], showLine=True)
+           for p, name in enumerate(names)]
+    health = [{'value': f'/diagnostics.status[:]{{name=="{name}"}}.level', 'label': label,
+               'timestampMethod': 'receiveTime', 'customStates': LEVEL_STATES}
+              for name, label in ((MISMATCH_STATUS.format(station=station), f'model_mismatch[{station}]'),
+                                  (HEALTH_STATUS, 'damper_health'))]
+    by_id = layout['configById']
+    by_id['Plot!tvameasured'] = _plot(f'Measured (solid) and model (dashed) orders at the {station} [deg]',
+                                      f'deg ({station})', measured, minYValue=0)
+    by_id['Plot!tvaresidual'] = _plot(f'Residual measured - model at the {station} [deg] (/tva/order_residual)',
+                                      'deg', residual)
+    by_id['Plot!tvacalibration'] = _plot('Live calibration estimate (/tva/calibration, relative / Nms/rad)',
+                                         'estimate', cal)
+    by_id['StateTransitions!tvahealth'] = {'paths': health, 'isSynced': True, 'showPoints': True,
+                                           'timeWindowMode': 'sliding', 'xAxisRange': 120,
+                                           'foxglovePanelTitle': 'Model mismatch and damper health (/diagnostics)'}
+    if 'Plot!tvameasured' not in json_leaves(layout['layout']):
+        layout['layout'] = {'direction': 'column', 'first': layout['layout'], 'splitPercentage': 68, 'second': {
+            'direction': 'row', 'splitPercentage': 50,
+            'first': {'direction': 'row', 'first': 'Plot!tvameasured', 'second': 'Plot!tvaresidual',
+                      'splitPercentage': 55},
+            'second': {'direction': 'row', 'first': 'Plot!tvacalibration', 'second': 'StateTransitions!tvahealth',
+                       'splitPercentage': 50}}}
+
+
+def json_leaves(tree) -> list[str]:
+    """The panel ids of a Foxglove layout tree (nested {first, second} splits)."""
+    if isinstance(tree, str):
+        return [tree]
+    return json_leaves(tree['first']) + json_leaves(tree['second']) if isinstance(tree, dict) else []
+
+
+def message_path_problem(path: str, topics: Sequence[T.Topic] = T.ALL, extra_topics: Sequence[str] = ()) -> str:
+    """'' if ``path`` (a Foxglove message path: ``/topic.field[3]``, ``.seq[:]{name=="x"}.field``) names a
+    topic of the topic table and fields of its message type; else what is wrong. ``extra_topics``:
+    names known otherwise (user script outputs), their fields not checked."""
+    import re
+
+    from tva_ros.bags.common import typestore
+    m = re.match(r'(/[A-Za-z0-9_/]+?)(?=\.|\{|\[|$)', path)
+    if m is None:
+        return f'{path}: no topic name'
+    topic, rest = m.group(1), path[m.end():]
+    if topic in extra_topics:
+        return ''
+    types = {t.name: t.type for t in topics}
+    if topic not in types:
+        return f'{path}: topic {topic} is not in tva_ros.ros.topics'
+    store = typestore()
+    node = (2, types[topic])            # (Nodetype, detail): a message
+    pos = 0
+    token = re.compile(r'\.([A-Za-z_][A-Za-z0-9_]*)|\[(\d+|:)\]|\{([A-Za-z_][A-Za-z0-9_]*)==("[^"]*"|-?[0-9.]+)\}')
+    while pos < len(rest):
+        t = token.match(rest, pos)
+        if t is None:
+            return f'{path}: cannot read {rest[pos:]!r}'
+        pos = t.end()
+        kind, detail = int(node[0]), node[1]
+        if t.group(1) is not None or t.group(3) is not None:      # a field, or a filter on one
+            if kind != 2:
+                return f'{path}: {t.group(0)!r} on a value that is not a message'
+            fields = dict(store.fielddefs[detail][1])
+            name = t.group(1) or t.group(3)
+            if name not in fields:
+                return f'{path}: {detail} has no field {name!r} (fields: {", ".join(fields)})'
+            if t.group(1) is not None:
+                node = fields[name]
+        else:                                                    # [i] or [:]
+            if kind not in (3, 4):
+                return f'{path}: {t.group(0)!r} on a field that is not an array'
+            node = detail[0]
+    return ''
 
 
 def write_layout(config, out: Path) -> Path:
