@@ -185,6 +185,10 @@ def test_analyze_raises_the_measured_alarms_of_an_aged_ring(aged_bag, tmp_path):
     onset = next(r for r in rows if r['kind'] == 'model_mismatch')
     assert float(onset['time_s']) == pytest.approx(a.time_s[run3.argmax()], abs=1e-6) and float(onset['value']) > 1
     assert 'model_mismatch' in (tmp_path / 'summary.txt').read_text().replace(' ', '_')
+    # alarms.csv: the alarm at every change, the measured ones among them
+    table = list(csv.DictReader(open(tmp_path / 'alarms.csv')))
+    assert [(Level[r['level']], r['kind'], r['subject']) for r in table] == kinds
+    assert [float(r['time_s']) for r in table] == pytest.approx([a.time_s[i] for i, _, _ in a.timeline.changes])
     assert (tmp_path / 'alarm_timeline.png').stat().st_size > 0
     # results bag: /tva/alarm in time order with the measured kinds, their subjects as KeyValues
     from tva_ros.ros.diagnostics import alarm_of
@@ -200,6 +204,11 @@ def test_analyze_raises_the_measured_alarms_of_an_aged_ring(aged_bag, tmp_path):
     assert first == t_on
     assert _first_warn(diags, 'tva_monitor: damper_health') == int(stamps[kinds.index(
         (Level.WARN, 'damper_health', 'ring1.stiffness'))])
+    # /tva/calibration: each replayed refit at its cycle, the numbers the monitor judged
+    from tva_ros.ros.messages import decode_calibration
+    cals = _bag_messages(tmp_path / 'results_bag', T.CALIBRATION.name)
+    assert [t for t, _ in cals] == [a.inputs.time_ns[c] for c, _ in ma.calibrations]
+    assert [decode_calibration(msg) for _, msg in cals] == [table for _, table in ma.calibrations]
 
 
 def _first_warn(diags, name) -> int | None:

@@ -418,7 +418,7 @@ class ResultsBagWriter:
         self.measured_msgs = None
         if measured_stations is not None:
             self.measured_msgs = MeasuredMessages(list(measured_stations))
-            for t in T.MEASURED_OUTPUTS[:3]:           # the calibration is live only (tva calibrate offline)
+            for t in T.MEASURED_OUTPUTS:               # /tva/calibration: the live refits, replayed
                 self._w.add_topic(t.name, t.type, t.qos)
         self._cycles = 0
         self._changes = 0                    # alarm changes written so far
@@ -460,6 +460,8 @@ class ResultsBagWriter:
                 records.extend((topic, t, cdr_bytes(msg)) for topic, msg in self.cond_msgs.cycle_messages(cond, j, r))
             if measured is not None and self.measured_msgs is not None and measured.present[j].any():
                 records.extend((topic, t, cdr_bytes(msg)) for topic, msg in self.measured_msgs.messages(measured.cycle(j)))
+            if ma is not None and self.measured_msgs is not None and i in ma.fits:
+                records.append((T.CALIBRATION.name, t, cdr_bytes(self.measured_msgs.calibration(ma.fits[i]))))
             lv = levels[:, j]
             if t >= self._next_diag or (self._last_levels is not None and np.any(lv != self._last_levels)) \
                     or (ma_changed is not None and ma_changed[i]):
@@ -537,12 +539,27 @@ def write_tables(a: Analysis, out_dir: Path) -> list[Path]:
         w.writerow(['time_s', 'speed_rpm'] + [f'order_{k:g}_deg[{a.config.measurement_station}]' for k in r.orders])
         for i in range(len(a.time_s)):
             w.writerow([f'{a.time_s[i]:.6f}', f'{r.speed_rpm[i]:.2f}'] + [f'{v:.6g}' for v in amp[i]])
-    paths = [out_dir / 'cycles.csv', out_dir / 'amplitudes.csv']
+    paths = [out_dir / 'cycles.csv', out_dir / 'amplitudes.csv', write_alarms(a, out_dir / 'alarms.csv')]
     if a.condition is not None:
         paths.append(write_events(a, out_dir / 'events.csv'))
     if a.measured is not None:
         paths.append(write_measured_csv(a, out_dir / 'measured.csv'))
     return paths
+
+
+ALARM_COLUMNS = ('time_s', 'speed_rpm', 'level', 'kind', 'subject', 'message')
+
+
+def write_alarms(a: Analysis, path: Path) -> Path:
+    """alarms.csv: the monitor's alarm at every change (as /tva/alarm in the results bag: the checks,
+    the approach warning, the condition and the measured alarms composed by the one ``AlarmState``)."""
+    with open(path, 'w', newline='') as f:
+        w = csv.writer(f)
+        w.writerow(ALARM_COLUMNS)
+        for i, alarm, _ in a.timeline.changes:
+            w.writerow([f'{a.time_s[i]:.6f}', f'{a.results.speed_rpm[i]:.2f}', alarm.level.name, alarm.kind,
+                        alarm.subject, alarm.message])
+    return path
 
 
 def write_events(a: Analysis, path: Path) -> Path:

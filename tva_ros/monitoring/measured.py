@@ -152,8 +152,11 @@ class MeasuredReplay:
     ``calibration``: the solver node's ``LiveCalibration`` (the same parameters, bins and period),
     or None (the solver calibrates nothing: no damper_health). Recorded per cycle for the results
     bag and the tables: ``level`` (the mismatch level per station, and damper health), ``changed``
-    (a measured level changed: live the monitor publishes its diagnostics at once), and the
-    ``calibrations`` applied (cycle index, table).
+    (a measured level changed: live the monitor publishes its diagnostics at once), the
+    ``calibrations`` applied (cycle index, table) and their ``fits`` (cycle -> ``Calibration``).
+
+    Cost: a refit is a least-squares fit over the occupied speed bins (0.2 .. 0.6 s here), one per
+    ``period_cycles`` measured cycles, as live; ``CalibrationSettings(parameters='')`` replays none.
     """
 
     def __init__(self, state: AlarmState, stations: Sequence[str], settings: MeasuredSettings = MeasuredSettings(),
@@ -162,6 +165,7 @@ class MeasuredReplay:
         self.stations = list(stations)
         self.live_calibration = calibration
         self.calibrations: list[tuple[int, dict]] = []
+        self.fits: dict[int, object] = {}        # cycle -> the Calibration refitted there (/tva/calibration)
         self.problems: list[str] = []
         self.cycles = 0
         self._chunk: MeasuredCycles | None = None
@@ -191,6 +195,7 @@ class MeasuredReplay:
                 fit = cal.fit()
                 if fit is not None:
                     table = calibration_table(fit)
+                    self.fits[self.cycles] = fit          # published live whatever the monitor makes of it
                     try:
                         changed |= mon.calibrated(table)
                         self.calibrations.append((self.cycles, table))
