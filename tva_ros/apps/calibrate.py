@@ -56,11 +56,14 @@ def calibrate_bags(bags: Sequence[Path], config: EngineConfig, fit: Sequence[str
                    encoders: list | None = None) -> CalibrationRun:
     """One fit from the measured cycles of every bag (``fit`` None: ``calibration_parameters`` 'auto')."""
     from tva_ros.apps.analyze import analyze
+    from tva_ros.measurement.channel import CalibrationSettings
     names = list(fit) if fit else calibration_parameters(config)
     speeds, pressures, amps, sources = [], [], [], []
     station = None
     for bag in bags:
-        a = analyze(Path(bag), config, encoders=encoders, keep_pressure=True)
+        # the live calibration's progression (the alarms' refits) is not needed here: the fit is below
+        a = analyze(Path(bag), config, encoders=encoders, keep_pressure=True,
+                    calibration=CalibrationSettings(parameters=''))
         m = a.measured
         if m is None or not m.present[:, 0].any():
             raise BagError(f'{bag}: no usable encoder cycle (topic {", ".join(s.topic for s in (encoders or [])) or "/engine/crank_encoder"}): '
