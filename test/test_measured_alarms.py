@@ -321,3 +321,17 @@ def test_replayed_bag_raises_the_alarms_tva_analyze_shows(aged_bag, tmp_path):
 def _dedup(seq: list) -> list:
     """The sequence without immediate repeats (live republishes on a change of the barred ranges too)."""
     return [x for i, x in enumerate(seq) if i == 0 or x != seq[i - 1]]
+
+
+def test_refits_in_the_worker_thread_give_the_numbers_of_fitting_in_line(aged_bag, monkeypatch):
+    from tva_ros.monitoring.measured import MeasuredReplay
+    cfg = load_config('rubber')
+    settings = CalibrationSettings(period_cycles=PERIOD)
+    runs = {}
+    for threaded in (True, False):
+        monkeypatch.setattr(MeasuredReplay, 'refit_in_thread', threaded)
+        runs[threaded] = analyze(aged_bag, cfg, calibration=settings)
+    a, b = runs[True], runs[False]
+    assert a.measured_alarms.calibrations == b.measured_alarms.calibrations and a.measured_alarms.calibrations
+    np.testing.assert_array_equal(a.measured_alarms.levels, b.measured_alarms.levels)
+    assert [(i, al) for i, al, _ in a.timeline.changes] == [(i, al) for i, al, _ in b.timeline.changes]

@@ -159,6 +159,8 @@ class MeasuredReplay:
     ``period_cycles`` measured cycles, as live; ``CalibrationSettings(parameters='')`` replays none.
     """
 
+    refit_in_thread = True          # False: each refit in the calling thread (the same numbers, no overlap)
+
     def __init__(self, state: AlarmState, stations: Sequence[str], settings: MeasuredSettings = MeasuredSettings(),
                  calibration=None):
         self.monitor = MeasuredMonitor(state, settings)
@@ -169,6 +171,8 @@ class MeasuredReplay:
         self.problems: list[str] = []
         self.cycles = 0
         self._chunk: MeasuredCycles | None = None
+        self._due: dict = {}                     # chunk index -> the refit (Future) due at that cycle
+        self._pool = None
         self._offset = 0
         self._ratio: list[NDArray] = []          # (S,) worst ratio per station per cycle (NaN: none)
         self._order: list[NDArray] = []
@@ -178,8 +182,33 @@ class MeasuredReplay:
         self._n_cal: list[int] = []              # calibrations applied up to and including the cycle
 
     def chunk(self, cycles: MeasuredCycles | None) -> None:
-        """The measured inputs of the cycles ``AlarmReplay.feed`` is about to take (None: no encoder)."""
+        """The measured inputs of the cycles ``AlarmReplay.feed`` is about to take (None: no encoder).
+
+        Their cycles go into the live calibration's bins now, and each refit falling due among them
+        starts at once in a worker thread on the bins of its cycle (as the solver node does live): it
+        runs while ``AlarmReplay`` predicts the barred ranges, and ``cycle`` takes its result at the
+        cycle it fell due on (the same numbers as fitting there, earlier only).
+        """
         self._chunk, self._offset = cycles, self.cycles
+        self._due = {}
+        cal = self.live_calibration
+        if cycles is None or cal is None:
+            return
+        m = cycles.measured
+        for i in np.flatnonzero(m.present[:, 0]).tolist():
+            if cal.add(float(cycles.speed_rpm[i]), cycles.pressure_bar[i], m.amplitude_deg[i, 0]):
+                snap = cal.snapshot()
+                if snap is None:                    # not enough bins yet (``cal.problem``): no estimate
+                    continue
+                if not self.refit_in_thread:
+                    from concurrent.futures import Future
+                    self._due[i] = Future()
+                    self._due[i].set_result(cal.fit(snap))
+                    continue
+                if self._pool is None:
+                    from concurrent.futures import ThreadPoolExecutor
+                    self._pool = ThreadPoolExecutor(1, thread_name_prefix='tva_refit')
+                self._due[i] = self._pool.submit(cal.fit, snap)
 
     def cycle(self, i: int) -> None:
         """Cycle ``i`` of the current chunk: its residual (if measured) and a refit of the
@@ -189,10 +218,11 @@ class MeasuredReplay:
         if c is not None and c.measured.present[i].any():
             m = c.measured
             changed |= mon.residual(self.stations, m.model_amplitude_deg[i].T, m.residual_amplitude_deg[i].T)
-            cal = self.live_calibration
-            if cal is not None and m.present[i, 0] and cal.add(float(c.speed_rpm[i]), c.pressure_bar[i],
-                                                                m.amplitude_deg[i, 0]):
-                fit = cal.fit()
+            if i in self._due:
+                fit = self._due.pop(i).result()
+                if not self._due and self._pool is not None:    # the chunk's refits done: no idle thread
+                    self._pool.shutdown(wait=False)
+                    self._pool = None
                 if fit is not None:
                     table = calibration_table(fit)
                     self.fits[self.cycles] = fit          # published live whatever the monitor makes of it
