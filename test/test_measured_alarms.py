@@ -335,3 +335,18 @@ def test_refits_in_the_worker_thread_give_the_numbers_of_fitting_in_line(aged_ba
     assert a.measured_alarms.calibrations == b.measured_alarms.calibrations and a.measured_alarms.calibrations
     np.testing.assert_array_equal(a.measured_alarms.levels, b.measured_alarms.levels)
     assert [(i, al) for i, al, _ in a.timeline.changes] == [(i, al) for i, al, _ in b.timeline.changes]
+
+
+def test_measured_alarms_do_not_depend_on_how_the_stream_is_cut(aged_bag, monkeypatch):
+    import tva_ros.apps.analyze as analyze_mod
+    cfg = load_config('rubber')
+    settings = CalibrationSettings(period_cycles=PERIOD)
+    whole = analyze(aged_bag, cfg, calibration=settings)
+    original = analyze_mod.stream_cycles
+    monkeypatch.setattr(analyze_mod, 'stream_cycles', lambda *args, **kw: original(*args, **kw, batch=7))
+    cut = analyze(aged_bag, cfg, calibration=settings)
+    assert len(whole.time_s) > 7 * 10
+    np.testing.assert_array_equal(cut.measured.amplitude_deg, whole.measured.amplitude_deg)
+    assert cut.measured_alarms.calibrations == whole.measured_alarms.calibrations
+    np.testing.assert_array_equal(cut.measured_alarms.levels, whole.measured_alarms.levels)
+    assert [(i, al) for i, al, _ in cut.timeline.changes] == [(i, al) for i, al, _ in whole.timeline.changes]
