@@ -295,8 +295,9 @@ def test_replayed_bag_raises_the_alarms_tva_analyze_shows(aged_bag, tmp_path):
     assert off_measured and _dedup(live_measured) == _dedup(off_measured)
     # and the others alike (none at this load); an 'ok' between two measured alarms may show live only,
     # where the mismatch clears while the refit that raises damper_health is still running
-    others = lambda alarms: _dedup([key(al) for al in alarms if al.kind not in MEASURED_KINDS + ('ok', 'stale')])  # noqa: E731
-    assert others(live_alarms) == others([al for _, al in off_alarms])
+    skip = MEASURED_KINDS + ('ok', 'stale')
+    assert _dedup([key(al) for al in live_alarms if al.kind not in skip]) == \
+        _dedup([key(al) for _, al in off_alarms if al.kind not in skip])
     for k in set(off_measured):
         words = lambda al: al.message.split(':')[0]             # noqa: E731
         assert {words(al) for al in live_alarms if key(al) == k} == {words(al) for _, al in off_alarms if key(al) == k}
@@ -350,3 +351,19 @@ def test_measured_alarms_do_not_depend_on_how_the_stream_is_cut(aged_bag, monkey
     assert cut.measured_alarms.calibrations == whole.measured_alarms.calibrations
     np.testing.assert_array_equal(cut.measured_alarms.levels, whole.measured_alarms.levels)
     assert [(i, al) for i, al, _ in cut.timeline.changes] == [(i, al) for i, al, _ in whole.timeline.changes]
+
+
+def test_offline_defaults_are_the_nodes_parameters():
+    """``tva analyze`` replays the monitor and the solver with their shipped parameters."""
+    pytest.importorskip('rclpy')
+    from tva_ros.ros.nodes import measured as solver_measured
+    from tva_ros.ros.nodes import monitor_measured
+    mon = {p.name: p.default for p in monitor_measured.PARAMETERS}
+    s, t = MeasuredSettings(), MeasuredSettings().thresholds
+    assert (mon['mismatch_abs_deg'], mon['mismatch_rel']) == (s.mismatch_abs_deg, s.mismatch_rel)
+    assert (mon['viscosity_service'], mon['viscosity_overhaul'], mon['stiffness_service']) == \
+        (t.viscosity_service, t.viscosity_overhaul, t.stiffness_service)
+    sol = {p.name: p.default for p in solver_measured.PARAMETERS}
+    c = CalibrationSettings()
+    assert (sol['calibrate'], sol['calibration_period_cycles'], sol['calibration_bin_rpm']) == \
+        (c.parameters, c.period_cycles, c.bin_rpm)

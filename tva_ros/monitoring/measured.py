@@ -75,8 +75,8 @@ def worst_order(ratio: NDArray) -> int | None:
 def calibration_table(calibration) -> dict[str, dict[str, float]]:
     """A ``Calibration`` as ``/tva/calibration`` carries it (``messages.decode_calibration``'s dict):
     {parameter: {value, std, configured, cycles_used, rms_residual_deg}}."""
-    return {n: {'value': float(v), 'std': float(s), 'configured': float(i),
-                'cycles_used': float(calibration.n_cycles_used), 'rms_residual_deg': float(calibration.rms_residual_deg)}
+    used, rms = float(calibration.n_cycles_used), float(calibration.rms_residual_deg)
+    return {n: {'value': float(v), 'std': float(s), 'configured': float(i), 'cycles_used': used, 'rms_residual_deg': rms}
             for n, v, s, i in zip(calibration.names, calibration.value, calibration.std, calibration.initial)}
 
 

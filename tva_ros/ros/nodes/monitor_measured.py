@@ -8,7 +8,7 @@ and ``damper_health``).
 """
 from __future__ import annotations
 
-from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
+from diagnostic_msgs.msg import DiagnosticStatus
 from std_msgs.msg import Float64MultiArray
 
 from tva_ros.condition.health import HealthThresholds
