@@ -91,7 +91,11 @@ class MismatchBand:
 
     def ratio(self, amplitude_deg: NDArray, model_amplitude_deg: NDArray) -> NDArray:
         """|measured - model| / band: above 1 outside the band (same shape; NaN where not measured)."""
-        return np.abs(amplitude_deg - model_amplitude_deg) / (self.abs_deg + self.rel * model_amplitude_deg)
+        return self.ratio_of_residual(amplitude_deg - model_amplitude_deg, model_amplitude_deg)
+
+    def ratio_of_residual(self, amplitude_residual_deg: NDArray, model_amplitude_deg: NDArray) -> NDArray:
+        """|measured - model| / band from the amplitude residual (as ``/tva/order_residual`` carries it)."""
+        return np.abs(amplitude_residual_deg) / (self.abs_deg + self.rel * model_amplitude_deg)
 
 
 @dataclass(frozen=True)
@@ -134,6 +138,15 @@ class Measured:
         worst = filled[np.arange(len(r)), k] if r.shape[1] else np.full(len(r), -np.inf)
         worst = np.where(np.isfinite(worst), worst, np.nan)
         return worst, np.stack(np.divmod(k, N_ORDERS), axis=1)
+
+
+def concat_measured(parts: Sequence[Measured]) -> Measured:
+    """Consecutive parts of one run (the same encoders) as one ``Measured``."""
+    if not parts:
+        raise ChannelError('no measured cycles to concatenate')
+    names = ('present', 'edges', 'amplitude_deg', 'phase_deg', 'model_amplitude_deg', 'model_phase_deg',
+             'residual_phasor_deg')
+    return Measured(parts[0].specs, *(np.concatenate([getattr(p, n) for p in parts]) for n in names))
 
 
 def _empty(specs: Sequence[EncoderSpec], n: int) -> dict[str, NDArray]:
@@ -256,13 +269,17 @@ class MeasuredChannel:
 
     # ------------------------------------------------------------------ offline: a run
     def process_batch(self, encoders: Sequence[Mapping[str, EncoderCycle]], results: Results,
-                      gaps: Sequence[int] | None = None) -> tuple[Measured, list[tuple[int, str, str]]]:
+                      gaps: Sequence[int] | None = None, carry: dict[str, tuple[float, int]] | None = None
+                      ) -> tuple[Measured, list[tuple[int, str, str]]]:
         """B solved cycles in order, ``encoders[b]`` the encoder cycles of cycle b by topic; the same
         numbers as B calls of ``process`` (one batched analysis per encoder and wheel size).
 
         Returns the measurement and the rejected encoders as (cycle, topic, reason). ``gaps``: per
         cycle the pressures rejected before it (counts, or bools). An encoder none of whose cycles
         fits its wheel calibration: ``measurement.wheel.WheelFileError`` (the file is of another wheel).
+        ``carry`` (a dict, updated in place): a run fed in consecutive parts gives the numbers of the
+        whole run; per topic, the duration of the last usable cycle so far and the cycles from it to
+        the end of the part (the next part's speed rate differences across them, as live).
         """
         n = len(encoders)
         if results.speed_rpm.shape[0] != n:
@@ -282,7 +299,11 @@ class MeasuredChannel:
             pitch = self.pitch.get(topic)
             if pitch is not None and cycles:
                 self._check_wheel(topic, pitch, cycles, idx, ok, rejected)
-            phasor, why = self._analyse_run(topic, np.array(idx, dtype=int), cycles, ok, gaps)
+            before = None if carry is None else carry.pop(topic, None)
+            phasor, why = self._analyse_run(topic, np.array(idx, dtype=int), cycles, ok, gaps, before)
+            if carry is not None:
+                self._carry(topic, carry, idx, cycles, ok & ~np.array([bool(w) for w in why], dtype=bool),
+                            gaps, n, before)
             for k, b in enumerate(idx):
                 if why[k]:
                     rejected.append((b, topic, why[k]))
@@ -290,6 +311,22 @@ class MeasuredChannel:
                     self._fill(out, b, i, phasor[k], results.theta[b, :, self.station_index[i]], cycles[k].n_edges)
         rejected.sort(key=lambda r: (r[0], self.index[r[1]]))
         return self._measured(out, results), rejected
+
+    def _carry(self, topic: str, carry: dict, idx: list[int], cycles: list[EncoderCycle], usable: NDArray,
+               gaps: NDArray, n: int, before: tuple[float, int] | None) -> None:
+        """Keep the last usable cycle of this part (duration, cycles from it to the part's end) for
+        the next part, while it is within the tracker's gap; ``before``: the carry this part got."""
+        good = np.flatnonzero(usable)
+        if good.size:
+            k = int(good[-1])
+            p = idx[k]
+            d, duration = (n - 1 - p) + int(gaps[p + 1:n].sum()), cycles[k].duration_s
+        elif before is not None:
+            duration, d = before[0], before[1] + n + int(gaps[:n].sum())
+        else:
+            return
+        if d <= self.trackers[topic].max_gap_cycles:
+            carry[topic] = (float(duration), int(d))
 
     def _check_wheel(self, topic: str, pitch: PitchCompensation, cycles: list[EncoderCycle], idx: list[int],
                      ok: NDArray, rejected: list) -> None:
@@ -309,9 +346,10 @@ class MeasuredChannel:
             first = next(w for w in pitch.wheel_problem(cycles[0].nominal_angle_deg))
             raise WheelFileError(f'{source} does not fit the wheel of {topic}: {first}')
 
-    def _analyse_run(self, topic: str, idx: NDArray, cycles: list[EncoderCycle], ok: NDArray, gaps: NDArray
-                     ) -> tuple[NDArray, list[str]]:
-        """Phasors (K, 24) of one encoder's cycles (solved-cycle indices ``idx``); ok False: not analysed.
+    def _analyse_run(self, topic: str, idx: NDArray, cycles: list[EncoderCycle], ok: NDArray, gaps: NDArray,
+                     before: tuple[float, int] | None = None) -> tuple[NDArray, list[str]]:
+        """Phasors (K, 24) of one encoder's cycles (solved-cycle indices ``idx``); ok False: not analysed;
+        ``before``: (duration, cycles from it to solved cycle -1) of the last usable cycle of a previous part.
 
         The rate of cycle k needs cycle k-1 usable, which the analysis itself decides (the
         plausibility limits): analyse all, then re-analyse those whose predecessor failed, until stable.
@@ -327,7 +365,14 @@ class MeasuredChannel:
         pitch = self.pitch.get(topic)
         while True:
             # the backward difference with the last usable cycle, across a short gap (the tracker's rule)
-            rates = rates_across_gaps(idx, dur, usable, gaps, self.trackers[topic].max_gap_cycles)
+            if before is None:
+                rates = rates_across_gaps(idx, dur, usable, gaps, self.trackers[topic].max_gap_cycles)
+            else:       # the previous part's last usable cycle, placed before this part's cycles
+                d = int(before[1])
+                rates = rates_across_gaps(np.concatenate([[0], idx + 1 + d]), np.concatenate([[before[0]], dur]),
+                                          np.concatenate([[True], usable]),
+                                          np.concatenate([np.zeros(1 + d, dtype=np.int64), gaps]),
+                                          self.trackers[topic].max_gap_cycles)[1:]
             todo = np.flatnonzero(ok & (rates != analysed_rate))       # not analysed yet, or rate changed
             if not todo.size:
                 break
@@ -386,6 +431,25 @@ def calibration_parameters(config: EngineConfig, text: str = AUTO) -> list[str]:
         raise ChannelError(f'calibration parameter(s) {", ".join(bad)} unknown for {config.source} '
                            f'(available: {", ".join(known)})')
     return names
+
+
+DEFAULT_CALIBRATION_PERIOD_CYCLES = 200     # measured cycles between refits of the live calibration
+DEFAULT_CALIBRATION_BIN_RPM = 10.0          # its speed bins
+
+
+@dataclass(frozen=True)
+class CalibrationSettings:
+    """The solver node's live calibration (its parameters ``calibrate``, ``calibration_period_cycles``,
+    ``calibration_bin_rpm``), which ``tva analyze`` replays."""
+    parameters: str = AUTO
+    period_cycles: int = DEFAULT_CALIBRATION_PERIOD_CYCLES
+    bin_rpm: float = DEFAULT_CALIBRATION_BIN_RPM
+
+    def live(self, config: EngineConfig, station: str) -> 'LiveCalibration | None':
+        """The ``LiveCalibration`` of the encoder at ``station``, or None (no parameter to fit)."""
+        names = calibration_parameters(config, self.parameters)
+        return LiveCalibration(config, names, station, bin_rpm=self.bin_rpm,
+                               period_cycles=self.period_cycles) if names else None
 
 
 class LiveCalibration:
