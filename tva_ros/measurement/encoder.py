@@ -82,14 +82,8 @@ def validate_edges(nominal_angle_deg: NDArray, time_s: NDArray) -> None:
     resolved there (a 60-2 wheel has an 18 deg gap, a 36-1 wheel 20 deg).
     """
     a, t = nominal_angle_deg, time_s
-    if a.ndim == 2 and t.shape == a.shape and a.shape[1] - 1 >= MIN_EDGES:
-        # the common case in a few reductions (NaN fails every comparison, so it falls through
-        # to the checks below, which name the problem)
-        da, dt = a[:, 1:] - a[:, :-1], t[:, 1:] - t[:, :-1]
-        if (da.min() > 0 and dt.min() > 0 and da.max() <= MAX_GAP_DEG and not t[:, 0].any()
-                and np.abs(a[:, -1] - a[:, 0] - CYCLE_DEG).max() <= ANGLE_TOL_DEG
-                and 120.0 / MAX_SPEED_RPM <= t[:, -1].min() and t[:, -1].max() < math.inf):
-            return
+    if a.ndim == 2 and t.shape == a.shape and a.shape[1] - 1 >= MIN_EDGES and _plainly_valid(a, t):
+        return
     if a.ndim != 2 or t.shape != a.shape:
         raise EncoderError(f'angles and times must have the same shape (cycles, edges); got {a.shape} and {t.shape}')
     n_cycles, n_edges = a.shape
@@ -134,6 +128,25 @@ def validate_edges(nominal_angle_deg: NDArray, time_s: NDArray) -> None:
         i = int(np.flatnonzero(fast)[0])
         raise EncoderError(f'{where(i)}cycle of {t[i, -1]:g} s is {120.0 / t[i, -1]:g} r/min, above the plausible '
                            f'maximum of {MAX_SPEED_RPM:g} r/min')
+
+
+def _plainly_valid(a: NDArray, t: NDArray) -> bool:
+    """True when cycles (B, E) meet every rule of ``validate_edges``, in five array operations
+    (the common case; NaN fails every comparison, so it falls through to the checks that name
+    the problem)."""
+    da = a[:, 1:] - a[:, :-1]
+    dt = t[:, 1:] - t[:, :-1]
+    if not (_MIN(da, axis=None) > 0 and _MIN(dt, axis=None) > 0 and _MAX(da, axis=None) <= MAX_GAP_DEG):
+        return False
+    if a.shape[0] == 1:                       # one cycle: its first and last edges as scalars
+        t0, t_end, span = float(t[0, 0]), float(t[0, -1]), float(a[0, -1] - a[0, 0])
+        return (t0 == 0.0 and abs(span - CYCLE_DEG) <= ANGLE_TOL_DEG
+                and 120.0 / MAX_SPEED_RPM <= t_end < math.inf)
+    return bool(not t[:, 0].any() and np.abs(a[:, -1] - a[:, 0] - CYCLE_DEG).max() <= ANGLE_TOL_DEG
+                and 120.0 / MAX_SPEED_RPM <= t[:, -1].min() and t[:, -1].max() < math.inf)
+
+
+_MIN, _MAX = np.minimum.reduce, np.maximum.reduce
 
 
 @dataclass(frozen=True)
@@ -230,22 +243,144 @@ class SpeedRateTracker:
 
 
 # --------------------------------------------------------------------------- order fit
+#
+# The basis in half-angle harmonics: h = phi / 2, f_0 = 1, c_j = cos(j h), s_j = sin(j h) for
+# j = 1 .. 24 (order j / 2); unknowns x = [a_0, a_1 .. a_24, b_1 .. b_24], theta = a_0 +
+# sum a_j c_j + b_j s_j, so X_j = a_j - i b_j and c = a_0. The normal matrix N comes from the
+# power sums S_m = sum_k w_k z_k^m = C_m + i D_m, z = e^{i h}, m = 0 .. 48 (products of two
+# harmonics are harmonics of their sum and difference): 2 <c_i, c_j> = C_(i-j) + C_(i+j),
+# 2 <s_i, s_j> = C_(i-j) - C_(i+j), 2 <c_i, s_j> = D_(i+j) - D_(i-j) (c_0 = f_0), and the right
+# side from Y_m = sum w y z^m, m = 0 .. 24. All 49 + 25 sums of a cycle come out of ONE real
+# matrix product: with m = 7 q + r (q, r = 0 .. 6), z^m = z^(7q) z^r, so the 7 rows z^(7q) and
+# 4 rows y z^(7q) (complex, read as interleaved real and imaginary parts) against the 7 rows
+# conj(z^r) and 7 rows i conj(z^r) give the real and imaginary part of every sum: 14 rows of
+# powers per edge (repeated doubling) instead of 49, one sine and cosine per edge, the rest BLAS.
 
-CHUNK_EDGES = 8000           # edges per block (cycles x E): the (cycles, 49, E) powers stay in cache
-LEVINSON_MIN_BATCH = 12      # without scipy's compiled Levinson: from this many systems vectorise
+_SPLIT = 7                        # m = 7 q + r
+_LEFT_ROWS = _SPLIT + 4           # z^(7q), q = 0 .. 6, then y z^(7q), q = 0 .. 3 (Y_0 .. Y_27)
+_RIGHT_ROWS = 2 * _SPLIT          # conj(z^r), then i conj(z^r), r = 0 .. 6
+_PRODUCT = _LEFT_ROWS * _RIGHT_ROWS
+CHUNK_EDGES = 20000               # cycles x edges per block of a batch: its powers stay in cache
+LEVINSON_MIN_BATCH = 12           # without scipy's compiled Levinson: from this many systems vectorise
+#: the fit falls back to an orthogonal factorisation of the explicit basis (``_fit_lstsq``) when
+#: the normal matrix's condition number is above this: the normal equations lose about cond x
+#: 1e-16 of relative accuracy, 1e-9 here. LAPACK's estimate (pocon) with the matrix norm taken
+#: from above, so it errs on the safe side: issue 11's four wheels have condition numbers of 2 .. 7,
+#: estimated as 100 .. 420.
+MAX_NORMAL_CONDITION = 1e7
+
+_dposv, _dpocon = scipy.linalg.get_lapack_funcs(('posv', 'pocon'), dtype=np.float64)
 
 
-def _powers(z: NDArray) -> NDArray:
-    """z^0 .. z^48 for z (B, E): (B, 49, E), by repeated doubling (contiguous products)."""
-    p = np.empty((z.shape[0], _N_SUMS, z.shape[1]), dtype=complex)
-    p[:, 0] = 1.0
-    p[:, 1] = z
-    k = 2
-    while k < _N_SUMS:
-        m = min(k, _N_SUMS - k)
-        np.multiply(p[:, :m], (p[:, k - 1] * z)[:, None], out=p[:, k:k + m])      # z^(k..k+m-1)
-        k += m
-    return p
+def _sum_position(m: NDArray, imag: bool | NDArray, y: bool = False) -> NDArray:
+    """Position of Re S_m (Im with ``imag``; Y_m with ``y``) in the flattened (11, 14) product."""
+    q, r = np.divmod(m, _SPLIT)
+    return (q + (_SPLIT if y else 0)) * _RIGHT_ROWS + r + np.where(imag, _SPLIT, 0)
+
+
+def _normal_tables() -> tuple[NDArray, NDArray, NDArray]:
+    """Index tables I1, I2 (49, 49), IB (49,): 2 N = P[I1] + P[I2] and b = P[IB] for
+    P = [M.ravel(), -M.ravel()], M the (11, 14) product of ``_sums``."""
+    harmonic = np.concatenate([np.arange(N_ORDERS + 1), np.arange(1, N_ORDERS + 1)])
+    sine = np.arange(_N_SUMS) > N_ORDERS
+    i, j = harmonic[:, None], harmonic[None, :]
+    si, sj = sine[:, None], sine[None, :]
+    same = si == sj
+    first = np.where(same, _sum_position(np.abs(i - j), False), _sum_position(i + j, True))
+    # same kind: C_(i+j), negated for sine-sine; mixed: -D_(i-j) (cosine row) or +D_(i-j) (sine
+    # row), D_(i-j) = sign(i - j) D_|i-j| (D_0 is exactly 0: the imaginary part of w x 1)
+    negate = np.where(same, si, np.where(si, 1, -1) * np.sign(i - j) < 0)
+    second = np.where(same, _sum_position(i + j, False), _sum_position(np.abs(i - j), True))
+    second = second + np.where(negate, _PRODUCT, 0)
+    rhs = _sum_position(harmonic, sine, y=True)
+    return first, second, rhs
+
+
+_I1, _I2, _IB = _normal_tables()
+
+
+def _sums(angle_rad: NDArray, y: NDArray, w: NDArray | None) -> NDArray:
+    """The (B, 11 x 14) products of power sums (module comment above) of cycles (B, E): angles phi
+    (rad), samples y, weights w (None: all 1)."""
+    n_cyc, n_edges = y.shape
+    right = np.empty((n_cyc, _RIGHT_ROWS, n_edges), dtype=complex)
+    rv = right.view(float)                                       # (B, 14, 2E): re, im interleaved
+    g = angle_rad * -0.5                                          # conj(z) = e^{-i phi / 2}
+    right[:, 0] = 1.0
+    np.cos(g, out=rv[:, 1, 0::2])
+    np.sin(g, out=rv[:, 1, 1::2])
+    np.multiply(right[:, 1], right[:, 1], out=right[:, 2])
+    np.multiply(right[:, 1:3], right[:, 2:3], out=right[:, 3:5])
+    np.multiply(right[:, 1:3], right[:, 4:5], out=right[:, 5:7])
+    np.multiply(right[:, :_SPLIT], 1j, out=right[:, _SPLIT:])
+    left = np.empty((n_cyc, _LEFT_ROWS, n_edges), dtype=complex)
+    left[:, 0] = 1.0
+    np.multiply(right[:, 6], right[:, 1], out=left[:, 1])        # conj(z)^7
+    np.conjugate(left[:, 1], out=left[:, 1])                      # z^7
+    np.multiply(left[:, 1], left[:, 1], out=left[:, 2])
+    np.multiply(left[:, 1:3], left[:, 2:3], out=left[:, 3:5])
+    np.multiply(left[:, 1:3], left[:, 4:5], out=left[:, 5:7])
+    if w is not None:
+        left[:, :_SPLIT] *= w[:, None]
+    np.multiply(left[:, :4], y[:, None], out=left[:, _SPLIT:])
+    lv = left.view(float)
+    if n_cyc == 1:
+        return (lv[0] @ rv[0].T).reshape(1, _PRODUCT)
+    return (lv @ rv.transpose(0, 2, 1)).reshape(n_cyc, _PRODUCT)
+
+
+def _solve_normal(n2: NDArray, b: NDArray, total_w: float) -> NDArray | None:
+    """x of (N2 / 2) x = b by Cholesky (LAPACK posv); None when N2 is not positive definite or its
+    condition number, as LAPACK's pocon estimates it, is above ``MAX_NORMAL_CONDITION``."""
+    chol, x, info = _dposv(n2.T, b, overwrite_a=1)        # symmetric: its transpose is Fortran order
+    if info:
+        return None
+    # the 1-norm of N2 from above (no element exceeds 2 sum w): the estimate errs on the safe side
+    rcond, info = _dpocon(chol, 2.0 * total_w * _N_SUMS)
+    if info or not rcond * MAX_NORMAL_CONDITION >= 1.0:
+        return None
+    return 2.0 * x
+
+
+def _fit_lstsq(angle_rad: NDArray, y: NDArray, w: NDArray | None) -> NDArray:
+    """x (49,) of one cycle by numpy's lstsq on the explicit basis (SVD): the ill-conditioned fallback."""
+    h = 0.5 * angle_rad[:, None] * np.arange(1, N_ORDERS + 1)
+    basis = np.concatenate([np.ones((y.size, 1)), np.cos(h), np.sin(h)], axis=1)
+    sw = np.ones(y.size) if w is None else np.sqrt(w)
+    return np.linalg.lstsq(basis * sw[:, None], y * sw, rcond=None)[0]
+
+
+def fit_orders(angle_rad: NDArray, y: NDArray, weight: NDArray | None = None) -> tuple[NDArray, NDArray, NDArray]:
+    """Least squares of samples y (B, E) at angles phi (B, E) on c + sum_n Re(X_n e^{i k_n phi}).
+
+    Returns (X (B, 24) complex, c (B,), rms residual (B,)), all in the unit of y. ``weight``
+    (B, E) of 0 or 1 masks padded samples. The normal equations from power sums (module
+    comment above: one real matrix product per cycle), solved by Cholesky; a cycle whose normal
+    matrix is ill-conditioned (``MAX_NORMAL_CONDITION``) is fitted by ``_fit_lstsq`` instead.
+    """
+    w = None if weight is None else np.asarray(weight, dtype=float)
+    n_cyc, n_edges = y.shape
+    x = np.empty((n_cyc, _N_SUMS))
+    rss = np.empty(n_cyc)
+    total_w = np.full(n_cyc, float(n_edges)) if w is None else w.sum(axis=1)
+    chunk = max(1, CHUNK_EDGES // n_edges)
+    for i0 in range(0, n_cyc, chunk):
+        sl = slice(i0, i0 + chunk)
+        m = _sums(angle_rad[sl], y[sl], None if w is None else w[sl])
+        p = np.concatenate([m, -m], axis=1)                       # (b, 308): the sums and their negatives
+        yy = np.einsum('be,be->b', y[sl], y[sl] if w is None else y[sl] * w[sl])
+        for k in range(p.shape[0]):
+            i = i0 + k
+            n2 = p[k].take(_I1)
+            n2 += p[k].take(_I2)                                   # twice the normal matrix
+            b = p[k].take(_IB)
+            sol = _solve_normal(n2, b, total_w[i])
+            if sol is None:
+                sol = _fit_lstsq(angle_rad[i], y[i], None if w is None else w[i])
+            x[i] = sol
+            rss[i] = yy[k] - sol @ b
+    rms = np.sqrt(np.clip(rss, 0.0, None) / total_w)
+    return x[:, 1:N_ORDERS + 1] - 1j * x[:, N_ORDERS + 1:], x[:, 0], rms
 
 
 def solve_hermitian_toeplitz(row: NDArray, rhs: NDArray) -> NDArray:
@@ -254,7 +389,8 @@ def solve_hermitian_toeplitz(row: NDArray, rhs: NDArray) -> NDArray:
     Levinson recursion: O(n^2) per system instead of the O(n^3) of an LU, and no matrix is
     assembled; stable for positive definite T, which a least-squares normal matrix is.
     scipy's compiled recursion one system at a time is the fastest here; without it, the
-    recursion vectorised over the batch (``levinson_batch``).
+    recursion vectorised over the batch (``levinson_batch``). (The order fit itself now solves
+    the real normal equations by Cholesky, which also gives its condition check.)
     """
     n_sys = row.shape[0]
     if _levinson is not None or n_sys < LEVINSON_MIN_BATCH:
@@ -283,68 +419,11 @@ def levinson_batch(row: NDArray, rhs: NDArray) -> NDArray:
     return x
 
 
-def _sums_block(angle_rad: NDArray, y: NDArray, w: NDArray) -> tuple[NDArray, NDArray]:
-    """Power sums S_m = sum w z^m (m = 0 .. 48) and Y_m = sum w y z^m (m = 0 .. 24) of a block."""
-    n_cyc, n_edges = y.shape
-    powers = _powers(np.exp(0.5j * angle_rad)).view(float)               # (B, 49, 2E): re, im interleaved
-    wy = w * y
-    # real sums of the interleaved parts (a complex matmul is far slower here)
-    cols = np.zeros((n_cyc, n_edges, 2, 4))
-    cols[:, :, 0, 0], cols[:, :, 1, 1], cols[:, :, 0, 2], cols[:, :, 1, 3] = w, w, wy, wy
-    sums = powers @ cols.reshape(n_cyc, 2 * n_edges, 4)                 # (B, 49, 4)
-    return sums[..., 0] + 1j * sums[..., 1], sums[:, :N_ORDERS + 1, 2] + 1j * sums[:, :N_ORDERS + 1, 3]
-
-
 def _solve_toeplitz_one(row: NDArray, rhs: NDArray) -> NDArray:
     """T x = rhs for one Hermitian Toeplitz T[i, j] = row[j - i]: scipy's Levinson (tested equal)."""
     if _levinson is not None:
         return _levinson(np.concatenate((row[:0:-1], row.conj())), rhs)[0]
     return scipy.linalg.solve_toeplitz((row.conj(), row), rhs, check_finite=False)
-
-
-def _fit_one(angle_rad: NDArray, y: NDArray) -> tuple[NDArray, NDArray, NDArray]:
-    """``fit_orders`` of one unweighted cycle with as few array operations as possible (live path)."""
-    n_edges = y.size
-    powers = _powers(np.exp(0.5j * angle_rad)[None])[0].view(float)   # (49, 2E)
-    cols = np.zeros((n_edges, 2, 4))
-    cols[:, 0, 0] = cols[:, 1, 1] = 1.0
-    cols[:, 0, 2] = cols[:, 1, 3] = y
-    sums = powers @ cols.reshape(2 * n_edges, 4)                       # (49, 4)
-    row = sums[:, 0] + 1j * sums[:, 1]
-    ys = sums[:N_ORDERS + 1, 2] + 1j * sums[:N_ORDERS + 1, 3]
-    rhs = np.concatenate([ys[::-1], ys[1:].conj()])
-    u = _solve_toeplitz_one(row, rhs)
-    rss = float(y @ y) - float(np.vdot(u, rhs).real)
-    return (2.0 * u[None, N_ORDERS + 1:], np.array([u[N_ORDERS].real]),
-            np.array([math.sqrt(max(rss, 0.0) / n_edges)]))
-
-
-def fit_orders(angle_rad: NDArray, y: NDArray, weight: NDArray | None = None) -> tuple[NDArray, NDArray, NDArray]:
-    """Least squares of samples y (B, E) at angles phi (B, E) on c + sum_n Re(X_n e^{i k_n phi}).
-
-    Returns (X (B, 24) complex, c (B,), rms residual (B,)), all in the unit of y. ``weight``
-    (B, E) of 0 or 1 masks padded samples.
-
-    With z = e^{i phi / 2} the model is sum_{j=-24..24} U_j z^j, U_0 = c, U_n = X_n / 2,
-    U_-n = conj(U_n); its normal equations are T U = b with the Hermitian Toeplitz matrix
-    T[n, j] = S_(j-n) of the power sums S_m = sum_k z_k^m and b_n = sum_k y_k z_k^-n. The sums
-    cost O(E x 49) (module doc, step 4), the Levinson solve O(49^2).
-    """
-    if weight is None and y.shape[0] == 1:
-        return _fit_one(angle_rad[0], y[0])
-    w = np.ones_like(y) if weight is None else np.asarray(weight, dtype=float)
-    n = y.shape[0]
-    s = np.empty((n, _N_SUMS), dtype=complex)
-    ys = np.empty((n, N_ORDERS + 1), dtype=complex)
-    chunk = max(1, CHUNK_EDGES // y.shape[1])
-    for i in range(0, n, chunk):
-        sl = slice(i, i + chunk)
-        s[sl], ys[sl] = _sums_block(angle_rad[sl], y[sl], w[sl])
-    rhs = np.concatenate([ys[:, ::-1], ys[:, 1:].conj()], axis=1)        # b_n, n = -24 .. 24
-    u = solve_hermitian_toeplitz(s, rhs)
-    rss = np.einsum('be,be->b', w * y, y) - np.einsum('bk,bk->b', u.conj(), rhs).real
-    rms = np.sqrt(np.clip(rss, 0.0, None) / w.sum(axis=-1))
-    return 2.0 * u[:, N_ORDERS + 1:], u[:, N_ORDERS].real, rms
 
 
 @dataclass(frozen=True)
@@ -453,13 +532,18 @@ def _analyse_one(a: NDArray, t: NDArray, rate: float, pitch: 'PitchCompensation 
     alpha = rate * RPM_TO_RAD_S
     w0 = 4.0 * math.pi / duration - 0.5 * alpha * duration
     tt = t[:-1]                                          # the closing edge repeats edge 0
-    u = tt * (w0 + 0.5 * alpha * tt)
+    u = tt * (0.5 * alpha)
+    u += w0
+    u *= tt                                              # mean rotation since edge 0
     a_rad = (a[:-1] if pitch is None else pitch.true_angle_deg(a[:-1])) * (math.pi / 180.0)
     a0 = float(a_rad[0])
-    y = a_rad - (a0 + u)
-    x0, c, rms = _fit_one(u + a0, y)
-    phasor = x0 * np.exp(-1j * c[0] * ORDERS)
-    peak = np.array([math.degrees(float(np.abs(y - c[0]).max()))])
+    y = a_rad - u
+    y -= a0
+    u += a0                                              # the mean-rotation angle phi
+    x0, c, rms = fit_orders(u[None], y[None])
+    c0 = float(c[0])
+    phasor = x0 * np.exp(-1j * c0 * ORDERS)
+    peak = np.array([math.degrees(max(float(np.maximum.reduce(y)) - c0, c0 - float(np.minimum.reduce(y))))])
     resid = np.degrees(rms)
     _check_plausible(peak, resid, max_vibration_deg, max_residual_deg)
     return MeasuredOrders(np.array([120.0 / duration]), np.array([duration]), np.array([rate]), phasor, resid, peak)

@@ -1,0 +1,176 @@
+"""The fast order fit of ``measurement.encoder`` against a slow, obviously correct reference.
+
+The fast path builds the normal equations from power sums (one real matrix product per cycle)
+and solves them by Cholesky; the reference here is written from the method's definition alone:
+the mean rotation phi(t) = phi_0 + w0 t + alpha t^2 / 2 fixed by the cycle duration, the
+deviations y, and numpy's lstsq (SVD) on the explicit basis [1, cos(k phi), sin(k phi)] sampled on
+the mean-rotation angles, the phasors turned by the fitted constant. Realistic cycles of the four
+wheels of issue 11 (60-2, 36-1, 360 teeth, zebra tape with a butt joint), with pitch errors,
+jitter, an 80 MHz counter, teeth missed in the cycle and a strong speed rate, must agree within
+1e-9 deg, live (one cycle), batched, and in a padded batch of mixed wheels; an ill-conditioned
+cycle must leave the normal equations for the orthogonal fallback.
+"""
+from __future__ import annotations
+
+import math
+import sys
+from pathlib import Path
+
+if str(Path(__file__).resolve().parents[1]) not in sys.path:  # source checkout, not installed
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+
+from tva_ros.core.config import load_config  # noqa: E402
+from tva_ros.core.excitation import ORDERS  # noqa: E402
+from tva_ros.core.pipeline import Solver  # noqa: E402
+from tva_ros.core.pressure import SyntheticPressure  # noqa: E402
+from tva_ros.measurement import encoder  # noqa: E402
+from tva_ros.measurement.encoder import (EncoderCycle, analyse, analyse_cycles, fit_orders,  # noqa: E402
+                                         validate_edges)
+from tva_ros.sim.encoder import Wheel, run_edges, station_phasors  # noqa: E402
+
+TOL_DEG = 1e-9
+WHEELS = {
+    '60-2': lambda: Wheel.toothed(60, 2),
+    '36-1': lambda: Wheel.toothed(36, 1, offset_deg=3.0),
+    '360 teeth': lambda: Wheel.toothed(360),
+    'zebra': lambda: Wheel.zebra(90, joint_edges=2, offset_deg=-1.0),
+}
+
+
+def reference_orders(a_deg: np.ndarray, t_s: np.ndarray, rate_rpm_per_s: float) -> np.ndarray:
+    """Phasors (24,) rad of one cycle (angles and times (E,), closing edge included), from the
+    method's definition with numpy's lstsq on the explicit basis."""
+    a = np.radians(a_deg)
+    duration = t_s[-1]
+    alpha = math.radians(rate_rpm_per_s * 6.0)                  # r/min/s -> rad/s^2 (360 deg / 60 s)
+    w0 = 4.0 * math.pi / duration - 0.5 * alpha * duration      # 720 deg of mean rotation in the cycle
+    u = w0 * t_s + 0.5 * alpha * t_s ** 2
+    phi = (a[0] + u)[:-1]                                       # mean-rotation angle; closing edge out
+    y = (a - a[0] - u)[:-1]                                     # = theta(phi) + constant
+    basis = np.column_stack([np.ones(phi.size)] + [np.cos(k * phi) for k in ORDERS]
+                            + [np.sin(k * phi) for k in ORDERS])
+    coef = np.linalg.lstsq(basis, y, rcond=None)[0]
+    x = coef[1:25] - 1j * coef[25:]                             # theta = sum Re(X e^{i k phi}) + c
+    return x * np.exp(-1j * ORDERS * coef[0])                   # phi_0 = a_0 + c: phase from TDC
+
+
+def assert_same_orders(fast: np.ndarray, ref: np.ndarray) -> float:
+    """Amplitudes and phases agree within 1e-9 deg (the phase as an arc at the order's amplitude,
+    so that an order of no amplitude, whose phase means nothing, does not count)."""
+    amp_fast, amp_ref = np.degrees(np.abs(fast)), np.degrees(np.abs(ref))
+    assert np.abs(amp_fast - amp_ref).max() <= TOL_DEG
+    dphase = np.angle(fast * np.conj(ref))                      # wrapped phase difference, rad
+    assert (np.abs(dphase) * amp_ref).max() <= TOL_DEG
+    return float(np.degrees(np.abs(fast - ref)).max())
+
+
+@pytest.fixture(scope='module')
+def vibration():
+    """Realistic station phasors (B, 24): the no-damper engine at speeds through its 6th-order resonance."""
+    cfg = load_config('none')
+    speeds = np.linspace(1400.0, 2500.0, 8)
+    p = SyntheticPressure(cfg.engine).traces_bar(speeds, 1.0, 720)[:, None, :].repeat(cfg.engine.cylinders, axis=1)
+    return speeds, station_phasors(Solver(cfg).solve(speeds, p))
+
+
+def cycles_of(wheel: Wheel, speeds, phasors, rate, seed: int, missing: int = 0) -> list[np.ndarray]:
+    """Messages (2, E) with every dyno disturbance; ``missing`` teeth missed per cycle (edges dropped,
+    never the first or the closing one, nor beside a gap that would exceed 30 deg)."""
+    rng = np.random.default_rng(seed)
+    wheel = wheel.with_pitch_errors(0.01, rng)
+    msgs = run_edges(wheel, speeds, rate, phasors, rng=rng)
+    out = []
+    for m in msgs:
+        keep = np.ones(m.shape[1], dtype=bool)
+        while (~keep).sum() < missing:
+            j = int(rng.integers(1, m.shape[1] - 1))
+            trial = keep.copy()
+            trial[j] = False
+            if np.diff(m[0, trial]).max() <= encoder.MAX_GAP_DEG and trial.sum() - 1 >= encoder.MIN_EDGES:
+                keep = trial
+        out.append(m[:, keep])
+    return out
+
+
+@pytest.mark.parametrize('name', list(WHEELS))
+@pytest.mark.parametrize('rate, missing', [(25.0, 0), (400.0, 3)], ids=['run-up', 'strong-rate-missed-teeth'])
+def test_fast_fit_equals_the_lstsq_reference(vibration, name, rate, missing, monkeypatch):
+    """Live (one cycle at a time) and batched, on the normal equations (the fallback is not taken)."""
+    def no_fallback(*args):
+        raise AssertionError('a realistic cycle took the ill-conditioned fallback')
+    monkeypatch.setattr(encoder, '_fit_lstsq', no_fallback)
+    speeds, x = vibration
+    msgs = cycles_of(WHEELS[name](), speeds, x, rate, seed=len(name) + int(rate), missing=missing)
+    assert np.degrees(np.abs(x)).max() > 0.5                    # the resonance is in the run
+    worst = 0.0
+    for m in msgs:
+        validate_edges(m[0][None], m[1][None])
+        ref = reference_orders(m[0], m[1], rate)
+        worst = max(worst, assert_same_orders(analyse(m[0], m[1], rate).phasor_rad[0], ref))
+    if missing == 0:                                            # all cycles of one wheel size: one batch
+        batch = analyse(msgs[0][0], np.stack([m[1] for m in msgs]), rate).phasor_rad
+        for b, m in zip(batch, msgs):
+            assert_same_orders(b, reference_orders(m[0], m[1], rate))
+    print(f'\n{name}, rate {rate:g} r/min/s, {missing} teeth missed: fast - reference at most {worst:.2g} deg')
+
+
+def test_padded_batch_of_mixed_wheels_equals_the_reference(vibration):
+    """Cycles of different sizes in one padded, weighted batch (``analyse_cycles``)."""
+    speeds, x = vibration
+    msgs = []
+    for k, name in enumerate(WHEELS):
+        msgs += cycles_of(WHEELS[name](), speeds[:2], x[:2], 25.0, seed=50 + k, missing=k)
+    rates = np.linspace(-300.0, 300.0, len(msgs))
+    got = analyse_cycles([EncoderCycle.from_array(m) for m in msgs], rates).phasor_rad
+    for g, m, r in zip(got, msgs, rates):
+        assert_same_orders(g, reference_orders(m[0], m[1], r))
+
+
+def test_normal_matrix_tables_against_the_explicit_basis():
+    """Twice the normal matrix and the right side as the index tables assemble them from the power
+    sums, against B^T B and B^T y of the explicit (weighted) basis."""
+    rng = np.random.default_rng(4)
+    phi = np.sort(rng.uniform(0.0, 4.0 * np.pi, 130))
+    y = rng.normal(size=130) * 0.01
+    w = (rng.random(130) > 0.2).astype(float)
+    m = encoder._sums(phi[None], y[None], w[None])[0]
+    p = np.concatenate([m, -m])
+    basis = np.column_stack([np.ones(130)] + [np.cos(k * phi) for k in ORDERS] + [np.sin(k * phi) for k in ORDERS])
+    np.testing.assert_allclose(p[encoder._I1] + p[encoder._I2], 2.0 * (basis * w[:, None]).T @ basis,
+                               rtol=0, atol=1e-12 * w.sum())
+    np.testing.assert_allclose(p[encoder._IB], basis.T @ (w * y), rtol=0, atol=1e-12)
+
+
+def ill_conditioned_cycle() -> tuple[np.ndarray, np.ndarray]:
+    """A valid cycle (50 distinct edges, no gap above 30 deg) whose basis is nearly rank deficient:
+    an edge every 30 deg, the other 26 within 0.02 deg of some of them."""
+    base = np.arange(24) * 30.0
+    extra = np.concatenate([base + 0.01, base[:2] + 0.02])
+    a = np.sort(np.concatenate([base, extra, [720.0]]))
+    t = a / 720.0 * 0.06                                          # 2000 r/min, no vibration
+    return a, t
+
+
+def test_ill_conditioned_cycle_takes_the_orthogonal_fallback(monkeypatch):
+    a, t = ill_conditioned_cycle()
+    validate_edges(a[None], t[None])                              # the input rules accept it
+    phi = np.radians(a[:-1])
+    basis = np.column_stack([np.ones(phi.size)] + [np.cos(k * phi) for k in ORDERS] + [np.sin(k * phi) for k in ORDERS])
+    assert np.linalg.cond(basis) ** 2 > encoder.MAX_NORMAL_CONDITION
+    y = 0.01 * np.cos(6.0 * phi + 0.3) + 1e-4 * np.random.default_rng(5).normal(size=phi.size)
+    calls = []
+    real_fallback = encoder._fit_lstsq
+    monkeypatch.setattr(encoder, '_fit_lstsq', lambda *args: calls.append(1) or real_fallback(*args))
+    x, c, _ = fit_orders(phi[None], y[None])
+    assert calls == [1]
+    coef = np.linalg.lstsq(basis, y, rcond=None)[0]
+    np.testing.assert_allclose(x[0], coef[1:25] - 1j * coef[25:], rtol=0, atol=1e-9 * np.abs(coef).max())
+    assert c[0] == pytest.approx(coef[0], abs=1e-9 * np.abs(coef).max())
+    # without the check the normal equations answer differently from the orthogonal factorisation
+    monkeypatch.setattr(encoder, 'MAX_NORMAL_CONDITION', math.inf)
+    x_normal, _, _ = fit_orders(phi[None], y[None])
+    assert calls == [1]
+    assert np.abs(x_normal[0] - x[0]).max() > 1e-9 * np.abs(coef).max()
