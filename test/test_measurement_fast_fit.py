@@ -174,3 +174,36 @@ def test_ill_conditioned_cycle_takes_the_orthogonal_fallback(monkeypatch):
     x_normal, _, _ = fit_orders(phi[None], y[None])
     assert calls == [1]
     assert np.abs(x_normal[0] - x[0]).max() > 1e-9 * np.abs(coef).max()
+
+
+def test_condition_estimate_never_far_below_the_true_condition(monkeypatch):
+    """The estimate ``_solve_normal`` checks, on random, clustered and jittered sample sets: at least
+    1 % of the true condition number (the margin ``MAX_NORMAL_CONDITION`` is chosen with), so no set
+    with a true condition above 100 x the limit passes as well conditioned; never above the bound it
+    is built on."""
+    rng = np.random.default_rng(2)
+    seen_ill = 0
+    for trial in range(300):
+        n = int(rng.integers(50, 150))
+        if trial % 3 == 0:
+            phi = np.sort(rng.uniform(0.0, 4.0 * np.pi, n))
+        elif trial % 3 == 1:                        # clusters: few distinct places, near duplicates
+            k = int(rng.integers(24, 50))
+            base = np.sort(rng.uniform(0.0, 4.0 * np.pi, k))
+            phi = np.sort(np.concatenate([base, base[rng.integers(0, k, n - k)] + rng.uniform(-1e-3, 1e-3, n - k)]))
+        else:
+            phi = np.sort(np.linspace(0.0, 4.0 * np.pi, n, endpoint=False) + rng.normal(0.0, 0.02, n))
+        m = encoder._sums(phi[None], np.zeros((1, n)), None)[0]
+        p = np.concatenate([m, -m])
+        n2 = p[encoder._I1] + p[encoder._I2]
+        true = np.linalg.cond(n2)
+        if not true < 1e14:                         # numerically singular: posv may or may not see it
+            continue
+        seen_ill += true > 100.0 * encoder.MAX_NORMAL_CONDITION
+        monkeypatch.setattr(encoder, 'MAX_NORMAL_CONDITION', true / 100.0)   # the estimate exceeds 1 % of it
+        assert encoder._solve_normal(n2.copy(), np.ones(49), n) is None, (trial, true)
+        # ... and stays within the bound it is built on: 2 sum w x 49 x ||N2^-1||
+        monkeypatch.setattr(encoder, 'MAX_NORMAL_CONDITION', 2.0 * 49 * n * np.linalg.norm(np.linalg.inv(n2), 2))
+        assert encoder._solve_normal(n2.copy(), np.ones(49), n) is not None, (trial, true)
+        monkeypatch.undo()
+    assert seen_ill > 20                            # the sets did include badly conditioned ones
