@@ -175,7 +175,18 @@ class EncoderCycle:
         if arr.ndim != 2 or arr.shape[0] != 2:
             raise EncoderError(f'encoder cycle must be a (2, E) array (row 0 nominal angle in deg, row 1 time '
                                f'in s); got shape {arr.shape}')
-        return cls(arr[0], arr[1])
+        if arr.shape[1] - 1 >= MIN_EDGES:
+            # the common case: both rows' steps in one subtraction, every rule in three reductions
+            d = arr[:, 1:] - arr[:, :-1]
+            step_min = _MIN(d, axis=1)
+            if (step_min[0] > 0 and step_min[1] > 0 and _MAX(d[0]) <= MAX_GAP_DEG and arr[1, 0] == 0.0
+                    and abs(arr[0, -1] - arr[0, 0] - CYCLE_DEG) <= ANGLE_TOL_DEG
+                    and 120.0 / MAX_SPEED_RPM <= arr[1, -1] < math.inf):
+                cycle = object.__new__(cls)                 # valid: no second pass of validate_edges
+                object.__setattr__(cycle, 'nominal_angle_deg', arr[0])
+                object.__setattr__(cycle, 'time_s', arr[1])
+                return cycle
+        return cls(arr[0], arr[1])                         # validate_edges names the problem
 
     def as_array(self) -> NDArray:
         """The topic's (2, E) layout."""
@@ -261,7 +272,7 @@ _SPLIT = 7                        # m = 7 q + r
 _LEFT_ROWS = _SPLIT + 4           # z^(7q), q = 0 .. 6, then y z^(7q), q = 0 .. 3 (Y_0 .. Y_27)
 _RIGHT_ROWS = 2 * _SPLIT          # conj(z^r), then i conj(z^r), r = 0 .. 6
 _PRODUCT = _LEFT_ROWS * _RIGHT_ROWS
-CHUNK_EDGES = 20000               # cycles x edges per block of a batch: its powers stay in cache
+CHUNK_EDGES = 4000                # cycles x edges per block of a batch: its powers (1.6 MB) stay in cache
 LEVINSON_MIN_BATCH = 12           # without scipy's compiled Levinson: from this many systems vectorise
 #: the fit falls back to an orthogonal factorisation of the explicit basis (``_fit_lstsq``) when
 #: the normal matrix's estimated condition number is above this (``_solve_normal``): the normal
@@ -406,8 +417,8 @@ def _solve_normal(n2: NDArray, b: NDArray, total_w: float) -> NDArray | None:
     chol, z, info = _dposv(n2.T, rhs, overwrite_a=1, overwrite_b=1)   # symmetric: .T is Fortran order
     if info:
         return None
-    probe = z[:, 1:]
-    if not 2.0 * _N_SUMS * total_w * math.sqrt(_MAX(np.einsum('ij,ij->j', probe, probe))) <= MAX_NORMAL_CONDITION:
+    p1, p2 = z[:, 1], z[:, 2]
+    if not 2.0 * _N_SUMS * total_w * math.sqrt(max(p1 @ p1, p2 @ p2)) <= MAX_NORMAL_CONDITION:
         return None
     return 2.0 * z[:, 0]
 
