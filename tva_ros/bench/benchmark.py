@@ -322,7 +322,7 @@ def main(argv: list[str] | None = None) -> int:
     import platform
     p = argparse.ArgumentParser(prog='tva bench', description=__doc__)
     p.add_argument('--quick', action='store_true', help='fewer repeats and cycles (a smoke run)')
-    p.add_argument('--skip', nargs='*', default=[], choices=['core', 'analyze', 'live', 'opentorsion'])
+    p.add_argument('--skip', nargs='*', default=[], choices=['core', 'analyze', 'live', 'opentorsion', 'encoder'])
     p.add_argument('--hog', type=int, default=0, metavar='N',
                    help='run the live part again with N cores kept busy (dropped cycles under load)')
     p.add_argument('--executor', choices=['single', 'events', 'both'], default='single',
@@ -352,6 +352,10 @@ def main(argv: list[str] | None = None) -> int:
                     h.kill()
                     h.wait()
             rows += [Row(f'{r.what}, {args.hog} core(s) busy', r.values, r.unit, r.note) for r in loaded]
+    if 'encoder' not in args.skip:         # the measured channel beside the solve (tva_ros.bench.encoder)
+        from tva_ros.bench.encoder import bench_encoder, bench_measured_wiring
+        rows += bench_encoder(repeat, 200 if args.quick else 500, calibration=not args.quick)
+        rows += bench_measured_wiring(repeat, 1600.0 if args.quick else 2550.0)
     if 'opentorsion' not in args.skip:
         rows += bench_opentorsion(repeat)
     print_machine_state('after')
