@@ -22,9 +22,15 @@ Method, per cycle (all cycles of a batch in one set of array operations):
    basis does not change when phi is shifted by a constant, so the unknown phi_0 costs nothing:
    the fitted constant c gives it, and the phasors are turned by e^{-i k_n c} afterwards.
 4. The 49 x 49 normal equations come from the 49 power sums S_m = sum_k z_k^m, z_k =
-   e^{i phi_k / 2} (products of two harmonics are harmonics of order sum and difference): in
-   complex form they are one Hermitian Toeplitz system, solved by the Levinson recursion. A
-   cycle costs O(E x 49) plus O(49^2), whatever the number of teeth.
+   e^{i phi_k / 2} (products of two harmonics are harmonics of order sum and difference), and
+   the right side from 25 sums of y z^m. All of them come out of one real matrix product of 11
+   rows of powers z^(7q) (and y z^(7q)) against 14 rows conj(z^r), i conj(z^r): one sine and
+   cosine per edge, 12 rows of products, the rest BLAS (comment at ``_sums``). The real normal
+   equations are solved by Cholesky, whose call also estimates their condition number; an
+   ill-conditioned cycle (edges clustered, so that the basis nearly loses rank) is fitted by
+   an SVD of the explicit basis instead. A cycle costs O(E x 154) plus one 49 x 49 Cholesky.
+   Where the time of one cycle goes (60-2 wheel, 116 edges): the sums a third, the solve a
+   third (LAPACK's call overhead, not its arithmetic), the rest small array operations.
 
 Fixed tooth-pitch errors land on integer orders (about 2 sigma / sqrt(teeth) each, 0.0026 deg
 for 0.01 deg rms on a 60-2 wheel); ``PitchCompensation`` learns them from a calibration run and
