@@ -395,7 +395,7 @@ def _sums_one(angle_rad: NDArray, y: NDArray) -> NDArray:
     return (left.view(float) @ rv.T).reshape(_PRODUCT)
 
 
-def _fit_one(angle_rad: NDArray, y: NDArray) -> tuple[NDArray, float, float]:
+def _fit_one(angle_rad: NDArray, y: NDArray) -> tuple[NDArray, float]:
     """x (49,), rss of one unweighted cycle, angles and samples (E,): ``fit_orders``'s arithmetic in
     as few array operations as possible (the live path)."""
     m = _sums_one(angle_rad, y)
@@ -414,9 +414,10 @@ def _solve_normal(n2: NDArray, b: NDArray, total_w: float) -> NDArray | None:
     estimated condition number is above ``MAX_NORMAL_CONDITION``.
 
     The estimate comes with the solve: the same call solves N2 z = v for two fixed random unit
-    probes v (a step of inverse iteration), and ||N2|| <= 49 x 2 sum w (no element exceeds
-    2 sum w), so cond <= 98 sum w max ||z|| is estimated, never overestimating ||N2^-1|| and
-    seldom underestimating it much (see ``MAX_NORMAL_CONDITION``).
+    probes v (a step of inverse iteration), so cond(N2) is estimated as 98 sum w x max ||z||:
+    ||N2|| taken from above (no element exceeds 2 sum w) and ||N2^-1|| from below (no unit
+    probe's image is longer), seldom much below (see ``MAX_NORMAL_CONDITION``). LAPACK's own
+    estimate (pocon) is a second call that costs as much as the solve.
     """
     rhs = _PROBES.copy(order='F')
     rhs[:, 0] = b
