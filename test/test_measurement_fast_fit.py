@@ -207,3 +207,20 @@ def test_condition_estimate_never_far_below_the_true_condition(monkeypatch):
         assert encoder._solve_normal(n2.copy(), np.ones(49), n) is not None, (trial, true)
         monkeypatch.undo()
     assert seen_ill > 20                            # the sets did include badly conditioned ones
+
+
+def test_reused_rows_are_clean_after_a_weighted_fit():
+    """The power rows are reused per thread and block shape: a weighted (padded) fit must leave
+    them as an unweighted fit of the same shape needs them."""
+    rng = np.random.default_rng(6)
+    phi = np.sort(rng.uniform(0.0, 4.0 * np.pi, (1, 120)), axis=1)
+    y = 0.01 * np.cos(3.0 * phi) + 1e-4 * rng.normal(size=phi.shape)
+    before = fit_orders(phi, y)[0]
+    w = np.ones_like(y)
+    w[0, -7:] = 0.0
+    fit_orders(phi, y, w)                                         # weighted, same shape (1, 120)
+    basis = np.column_stack([np.ones(120)] + [np.cos(k * phi[0]) for k in ORDERS] + [np.sin(k * phi[0]) for k in ORDERS])
+    coef = np.linalg.lstsq(basis, y[0], rcond=None)[0]
+    np.testing.assert_allclose(fit_orders(phi, y)[0][0], coef[1:25] - 1j * coef[25:], rtol=0, atol=1e-13)
+    np.testing.assert_array_equal(fit_orders(phi, y)[0], before)
+    assert encoder._sums(phi, y, w).shape == (1, 154) and np.all(encoder._work_rows(1, 120)[1][:, 0] == 1.0)

@@ -325,57 +325,60 @@ def _sums(angle_rad: NDArray, y: NDArray, w: NDArray | None) -> NDArray:
     """The (B, 11 x 14) products of power sums (module comment above) of cycles (B, E): angles phi
     (rad), samples y, weights w (None: all 1)."""
     n_cyc, n_edges = y.shape
-    right = np.empty((n_cyc, _RIGHT_ROWS, n_edges), dtype=complex)
+    right, left = _work_rows(n_cyc, n_edges)
     rv = right.view(float)                                       # (B, 14, 2E): re, im interleaved
     g = angle_rad * -0.5                                          # conj(z) = e^{-i phi / 2}
-    right[:, 0] = 1.0
     np.cos(g, out=rv[:, 1, 0::2])
     np.sin(g, out=rv[:, 1, 1::2])
     np.multiply(right[:, 1], right[:, 1], out=right[:, 2])
     np.multiply(right[:, 1:3], right[:, 2:3], out=right[:, 3:5])
     np.multiply(right[:, 1:3], right[:, 4:5], out=right[:, 5:7])
-    np.multiply(right[:, :_SPLIT], 1j, out=right[:, _SPLIT:])
-    left = np.empty((n_cyc, _LEFT_ROWS, n_edges), dtype=complex)
-    left[:, 0] = 1.0
+    np.multiply(right[:, 1:_SPLIT], 1j, out=right[:, _SPLIT + 1:])
     np.multiply(right[:, 6], right[:, 1], out=left[:, 1])        # conj(z)^7
     np.conjugate(left[:, 1], out=left[:, 1])                      # z^7
     np.multiply(left[:, 1], left[:, 1], out=left[:, 2])
     np.multiply(left[:, 1:3], left[:, 2:3], out=left[:, 3:5])
     np.multiply(left[:, 1:3], left[:, 4:5], out=left[:, 5:7])
     if w is not None:
-        left[:, :_SPLIT] *= w[:, None]
-    np.multiply(left[:, :4], y[:, None], out=left[:, _SPLIT:])
-    lv = left.view(float)
-    if n_cyc == 1:
-        return (lv[0] @ rv[0].T).reshape(1, _PRODUCT)
-    return (lv @ rv.transpose(0, 2, 1)).reshape(n_cyc, _PRODUCT)
+        left[:, 1:_SPLIT] *= w[:, None]
+        left[:, 0] = w
+    try:
+        np.multiply(left[:, :4], y[:, None], out=left[:, _SPLIT:])
+        lv = left.view(float)
+        if n_cyc == 1:
+            return (lv[0] @ rv[0].T).reshape(1, _PRODUCT)
+        return (lv @ rv.transpose(0, 2, 1)).reshape(n_cyc, _PRODUCT)
+    finally:
+        if w is not None:
+            left[:, 0] = 1.0                                      # the reused rows' constant again
 
 
-_work = threading.local()          # per thread: the live path's power rows, by cycle size
-_WORK_SIZES = 8                    # cycle sizes kept per thread (missed teeth change the size)
+_work = threading.local()          # per thread: the power rows of the fit, by block shape
+_WORK_SHAPES = 8                   # block shapes kept per thread (missed teeth change the size)
 
 
-def _work_rows(n_edges: int) -> tuple[NDArray, NDArray]:
-    """This thread's (14, E) and (11, E) complex rows for ``_sums_one``, their constant rows set
+def _work_rows(n_cyc: int, n_edges: int) -> tuple[NDArray, NDArray]:
+    """This thread's (B, 14, E) and (B, 11, E) complex rows for ``_sums``, their constant rows set
     (z^0 = 1, i z^0 = i): reused, so that a cycle allocates (and the kernel maps) no new pages."""
     rows = getattr(_work, 'rows', None)
     if rows is None:
         rows = _work.rows = {}
-    got = rows.get(n_edges)
+    got = rows.get((n_cyc, n_edges))
     if got is None:
-        if len(rows) >= _WORK_SIZES:
+        if len(rows) >= _WORK_SHAPES:
             rows.clear()
-        right = np.empty((_RIGHT_ROWS, n_edges), dtype=complex)
-        left = np.empty((_LEFT_ROWS, n_edges), dtype=complex)
-        right[0], right[_SPLIT], left[0] = 1.0, 1j, 1.0
-        got = rows[n_edges] = (right, left)
+        right = np.empty((n_cyc, _RIGHT_ROWS, n_edges), dtype=complex)
+        left = np.empty((n_cyc, _LEFT_ROWS, n_edges), dtype=complex)
+        right[:, 0], right[:, _SPLIT], left[:, 0] = 1.0, 1j, 1.0
+        got = rows[(n_cyc, n_edges)] = (right, left)
     return got
 
 
 def _sums_one(angle_rad: NDArray, y: NDArray) -> NDArray:
     """``_sums`` of one unweighted cycle, angles and samples (E,): the live path, with as few array
     operations and views as it takes."""
-    right, left = _work_rows(y.size)
+    right, left = _work_rows(1, y.size)
+    right, left = right[0], left[0]
     rv = right.view(float)
     g = angle_rad * -0.5
     np.cos(g, out=rv[1, 0::2])
