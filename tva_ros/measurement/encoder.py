@@ -467,14 +467,14 @@ def fit_orders(angle_rad: NDArray, y: NDArray, weight: NDArray | None = None) ->
         n2 = p.take(_I1, axis=1)
         n2 += p.take(_I2, axis=1)                                  # (b, 49, 49): twice the normal matrices
         rhs = p.take(_IB, axis=1)
+        tw = total_w[sl].tolist()
         for k in range(p.shape[0]):
-            i = i0 + k
-            b = rhs[k]
-            sol = _solve_normal(n2[k], b, total_w[i])
+            sol = _solve_normal(n2[k], rhs[k], tw[k])
             if sol is None:
+                i = i0 + k
                 sol = _fit_lstsq(angle_rad[i], y[i], None if w is None else w[i])
-            x[i] = sol
-            rss[i] = yy[k] - sol @ b
+            x[i0 + k] = sol
+        rss[sl] = yy - np.einsum('bk,bk->b', x[sl], rhs)
     rms = np.sqrt(np.clip(rss, 0.0, None) / total_w)
     return x[:, 1:N_ORDERS + 1] - 1j * x[:, N_ORDERS + 1:], x[:, 0], rms
 
