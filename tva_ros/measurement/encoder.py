@@ -25,7 +25,7 @@ Method, per cycle (all cycles of a batch in one set of array operations):
    e^{i phi_k / 2} (products of two harmonics are harmonics of order sum and difference), and
    the right side from 25 sums of y z^m. All of them come out of one real matrix product of 11
    rows of powers z^(7q) (and y z^(7q)) against 14 rows conj(z^r), i conj(z^r): one sine and
-   cosine per edge, 12 rows of products, the rest BLAS (comment at ``_sums``). The real normal
+   cosine per edge, a dozen array products, the rest BLAS (comment at ``_sums``). The real normal
    equations are solved by Cholesky, whose call also estimates their condition number; an
    ill-conditioned cycle (edges clustered, so that the basis nearly loses rank) is fitted by
    an SVD of the explicit basis instead. A cycle costs O(E x 154) plus one 49 x 49 Cholesky.
