@@ -9,18 +9,21 @@ process is gone, however it died (``launcher.watch_parent``: watchdog pipe + par
 """
 from __future__ import annotations
 
+import heapq
 import os
 import signal
 import sys
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
+from contextlib import ExitStack
 from dataclasses import dataclass
 from typing import Any
 
 import rclpy
 from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException, ParameterException
-from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor, SingleThreadedExecutor
+from rclpy.executors import (ConditionReachedException, ExternalShutdownException, MultiThreadedExecutor,
+                             ShutdownException, SingleThreadedExecutor, TimeoutException)
 from rclpy.signals import SignalHandlerOptions
 
 from tva_ros.apps.launcher import watch_parent
@@ -93,23 +96,138 @@ def drain_until_quiet(executor, progress: Callable[[], int], quiet_s: float = DR
     return last - start
 
 
-#: ``TVA_EXECUTOR=events``: single-threaded nodes spin rclpy's EventsExecutor (experimental in
-#: Jazzy: events from the middleware's callbacks instead of a wait set rebuilt on every wake-up);
-#: ``tva bench`` measures both.
+#: ``TVA_EXECUTOR``: how a single-threaded node process spins. ``batched`` (the default for a node
+#: with ``input_subscriptions``, the solver): :class:`BatchedInputs`; ``single``: rclpy's
+#: SingleThreadedExecutor for everything; ``events``: rclpy's EventsExecutor (experimental in
+#: Jazzy; with rclpy 7.1.6 it fails on any subscription whose callback takes the message info,
+#: which the solver's input rule needs). ``tva bench --executor`` measures them.
 EXECUTOR_ENV = 'TVA_EXECUTOR'
+EXECUTORS = ('batched', 'single', 'events')
+SERVICE_PERIOD_S = 0.05     # BatchedInputs: the executor's turn (timers, parameters, events) at least this often
 
 
-def make_executor(threads: int = 1):
-    """The executor of a node process: multi-threaded for ``threads`` > 1, else single-threaded
-    or, with ``TVA_EXECUTOR=events``, the EventsExecutor."""
+class _ExecutorWithout(SingleThreadedExecutor):
+    """A SingleThreadedExecutor that leaves some subscriptions alone (BatchedInputs takes them)."""
+
+    def __init__(self, excluded: Sequence, **kwargs):
+        super().__init__(**kwargs)
+        self._excluded = {id(e) for e in excluded}
+
+    def can_execute(self, entity) -> bool:
+        return id(entity) not in self._excluded and super().can_execute(entity)
+
+
+class BatchedInputs:
+    """Spins a node whose input subscriptions are taken in batches, not one message per wake-up.
+
+    rclpy's executor rebuilds its wait set over every entity of the node at each wake-up and
+    takes one message per ready subscription, then wakes again for its own guard condition: at
+    two input messages per engine cycle that is most of the solver's CPU. Here one wait set holds
+    only the inputs; each wake-up takes every message waiting on them (the last input first, so
+    that a pressure's own speed, published before it, is taken in the same pass) and hands them to
+    their callbacks in publication order: a merge by source timestamp that keeps each topic's
+    arrival order, so the input rule sees what the executor would give it, one message at a time.
+    Everything else of the node (timers, parameter services, QoS events, other subscriptions)
+    stays with a SingleThreadedExecutor that gets a zero-timeout turn at least every
+    ``service_period_s`` (while input keeps coming, between two messages).
+    """
+
+    def __init__(self, inputs: Sequence, service_period_s: float = SERVICE_PERIOD_S, context=None):
+        from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
+        from rclpy.subscription import Subscription
+        if not inputs:
+            raise ValueError('BatchedInputs needs at least one input subscription')
+        self.inputs = list(inputs)
+        self.executor = _ExecutorWithout(self.inputs, context=context)
+        self._context = self.executor.context
+        self._wait_set = _rclpy.WaitSet(len(self.inputs), 0, 0, 0, 0, 0, self._context.handle)
+        self._with_info = [s._callback_type is Subscription.CallbackType.WithMessageInfo for s in self.inputs]
+        self.service_period_s = float(service_period_s)
+        self._next_service = 0.0
+        self.wake_ups = 0          # waits that returned input
+        self.taken = 0             # input messages taken
+
+    def add_node(self, node) -> bool:
+        return self.executor.add_node(node)
+
+    def spin_once(self, timeout_sec: float | None = None) -> None:
+        """Wait up to ``timeout_sec`` for input, handle all of it, and give the executor its turn if due."""
+        if time.monotonic() >= self._next_service:
+            self._service()
+        if not self._context.ok():
+            raise ExternalShutdownException()
+        wait_s = self._next_service - time.monotonic()
+        if timeout_sec is not None and timeout_sec >= 0:
+            wait_s = min(wait_s, timeout_sec)
+        ws = self._wait_set
+        with ExitStack() as handles:             # none destroyed while waited on (as rclpy's executor)
+            handles.enter_context(self._context.handle)
+            ws.clear_entities()
+            for sub in self.inputs:
+                handles.enter_context(sub.handle)
+                ws.add_subscription(sub.handle)
+            ws.wait(max(0, int(wait_s * 1e9)))
+        for rank, sub, msg, info in self._take():
+            if self._with_info[rank]:
+                sub.callback(msg, info)
+            else:
+                sub.callback(msg)
+            if time.monotonic() >= self._next_service:
+                self._service()
+
+    def _take(self):
+        """Every message waiting on the inputs, in publication order (see the class)."""
+        batches = []
+        for rank in range(len(self.inputs) - 1, -1, -1):
+            sub = self.inputs[rank]
+            got = []
+            with sub.handle:
+                while True:
+                    taken = sub.handle.take_message(sub.msg_type, sub.raw)
+                    if taken is None:
+                        break
+                    got.append((taken[1]['source_timestamp'], rank, sub, taken[0], taken[1]))
+            if got:
+                batches.append(got)
+        if not batches:
+            return ()
+        self.wake_ups += 1
+        self.taken += sum(len(b) for b in batches)
+        if len(batches) == 1:
+            return [m[1:] for m in batches[0]]
+        batches.reverse()                        # input order: on equal stamps the earlier input first
+        return [m[1:] for m in heapq.merge(*batches, key=lambda m: (m[0], m[1]))]
+
+    def _service(self, max_callbacks: int = 100) -> None:
+        """The executor's turn: what is ready now (no waiting), at most ``max_callbacks`` of it."""
+        self._next_service = time.monotonic() + self.service_period_s
+        for _ in range(max_callbacks):
+            try:
+                handler, _, _ = self.executor.wait_for_ready_callbacks(timeout_sec=0)
+            except (TimeoutException, ShutdownException, ConditionReachedException):
+                return
+            handler()
+            if handler.exception() is not None:
+                raise handler.exception()
+
+    def shutdown(self, timeout_sec: float | None = None) -> bool:
+        return self.executor.shutdown(timeout_sec)
+
+
+def make_executor(threads: int = 1, inputs: Sequence | None = None):
+    """The executor of a node process: multi-threaded for ``threads`` > 1; else, by ``TVA_EXECUTOR``,
+    :class:`BatchedInputs` over ``inputs`` (the default when there are any), rclpy's
+    SingleThreadedExecutor, or the EventsExecutor."""
     if threads > 1:
         return MultiThreadedExecutor(num_threads=threads)
-    kind = os.environ.get(EXECUTOR_ENV, 'single')
+    kind = os.environ.get(EXECUTOR_ENV, 'batched')
+    if kind not in EXECUTORS:
+        raise SystemExit(f'{EXECUTOR_ENV}={kind!r}: expected one of {", ".join(EXECUTORS)}')
     if kind == 'events':
         from rclpy.experimental.events_executor import EventsExecutor
         return EventsExecutor()
-    if kind != 'single':
-        raise SystemExit(f'{EXECUTOR_ENV}={kind!r}: expected single or events')
+    if kind == 'batched' and inputs:
+        return BatchedInputs(inputs)
     return SingleThreadedExecutor()
 
 
@@ -129,7 +247,7 @@ def run_node(node_class, args: list[str] | None = None, threads: int = 1) -> int
     node = None
     try:
         node = node_class()
-        executor = make_executor(threads)
+        executor = make_executor(threads, getattr(node, 'input_subscriptions', None))
         executor.add_node(node)
         while not stop.is_set() and rclpy.ok() and not getattr(node, 'finished', threading.Event()).is_set():
             executor.spin_once(timeout_sec=0.1)

@@ -70,11 +70,12 @@ class MeasuredIO:
         if specs:
             self.pubs = {t.name: node.create_publisher(T.message_class(t.type), t.name, T.qos_profile(t.qos))
                          for t in T.MEASURED_OUTPUTS}
-        for spec in specs:
+        self.subscriptions = [            # the encoder inputs, in topic order (the solver's input_subscriptions)
             node.create_subscription(Float64MultiArray, spec.topic,
                                      lambda msg, info, topic=spec.topic: self._on_encoder(topic, msg, info),
                                      T.qos_profile(T.ENCODER.qos, depth=queue_depth),
                                      event_callbacks=lost_events(spec.topic))
+            for spec in specs]
 
     # ------------------------------------------------------------------ inputs
     def _on_encoder(self, topic: str, msg: Float64MultiArray, info: dict) -> None:

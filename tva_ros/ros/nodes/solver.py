@@ -109,13 +109,17 @@ class SolverNode(Node):
                                     for t in T.SOLVER_OUTPUTS}
         self.pub_diag = self.create_publisher(DiagnosticArray, T.DIAGNOSTICS.name, T.qos_profile('reliable'))
         # deep reader queues: a busy moment (2 cores shared with the rest) is caught up, not dropped
-        self.create_subscription(Float64, T.SPEED.name, self._on_speed, T.qos_profile(T.SPEED.qos, depth=QUEUE_DEPTH),
-                                 event_callbacks=self._lost_events('speed'))
+        speed = self.create_subscription(Float64, T.SPEED.name, self._on_speed,
+                                         T.qos_profile(T.SPEED.qos, depth=QUEUE_DEPTH),
+                                         event_callbacks=self._lost_events('speed'))
         # the encoders between speed and pressure: taken before the pressure they belong to
         self.measured = _measured.MeasuredIO(self, self.base_config, QUEUE_DEPTH, self._lost_events)
-        self.create_subscription(Float64MultiArray, T.PRESSURE.name, self._on_pressure,
-                                 T.qos_profile(T.PRESSURE.qos, depth=QUEUE_DEPTH),
-                                 event_callbacks=self._lost_events('pressure'))
+        pressure = self.create_subscription(Float64MultiArray, T.PRESSURE.name, self._on_pressure,
+                                            T.qos_profile(T.PRESSURE.qos, depth=QUEUE_DEPTH),
+                                            event_callbacks=self._lost_events('pressure'))
+        # in the order a cycle's messages are published: run_node takes them in batches, in that
+        # order (tva_ros.ros.nodes._run.BatchedInputs), instead of one per executor wake-up
+        self.input_subscriptions = [speed, *self.measured.subscriptions, pressure]
         # diagnostics on the wall clock (they must go on when /clock stops), and a watchdog that
         # reports STALE as soon as the pressure stops
         steady = Clock(clock_type=ClockType.STEADY_TIME)
