@@ -113,6 +113,8 @@ class ConditionMonitor:
             r = self.settings.film_resolution_K
             self._film_key = round(self.feedback.film_temperature_C / r) * r
         self.fatigue = FatigueMonitor(self.config) if self.config.fatigue is not None else None
+        self._fatigue_kept: list[tuple[Results, int, int]] = []   # cycles a .. b - 1 of solved results
+        self._fatigue_cycles = 0                                   # not yet fed to the fatigue monitor
 
     # ---------------------------------------------------------------- the solver
     def solver(self, base: Solver) -> Solver:
@@ -157,17 +159,19 @@ class ConditionMonitor:
             self.temperature.power_W[name] = float(p[-1])
         reports = []
         if self.fatigue is not None:
-            # fed in pieces that end where a report is due: the report after cycle c (c + 1 a
-            # multiple of fatigue_report_cycles of the run) is the same however cycles are batched
-            every, start = self.settings.fatigue_report_cycles, self.fatigue.engine_cycles
-            ends = [k for k in range(size) if (start + k + 1) % every == 0]
+            # kept until a report is due (the report after cycle c, c + 1 a multiple of
+            # fatigue_report_cycles of the run), then fed in one batch: the same reports however
+            # cycles are batched, and one fatigue pass per report instead of one per cycle live
+            every = self.settings.fatigue_report_cycles
+            start = self.fatigue.engine_cycles + self._fatigue_cycles
+            first = (-(start + 1)) % every                  # the first k with (start + k + 1) % every == 0
             a = 0
-            for b in sorted(set(ends + [size - 1])):
-                if b + 1 > a:
-                    self.fatigue.update(slice_results(results, a, b + 1))
+            for b in list(range(first, size, every)):
+                self._keep_fatigue(results, a, b + 1)
                 a = b + 1
-                if b in ends:
-                    reports.append((b, self.fatigue.report()))
+                reports.append((b, self.fatigue_report()))
+            if a < size:
+                self._keep_fatigue(results, a, size)
         self.last_time_s = float(t[-1])
         self.events += len(events)
         if self.feedback and self._next_film_key(self.feedback.film_temperature_C):
@@ -202,8 +206,28 @@ class ConditionMonitor:
         return out
 
     # ---------------------------------------------------------------- state
+    def _keep_fatigue(self, results: Results, a: int, b: int) -> None:
+        if b > a:
+            self._fatigue_kept.append((results, a, b))
+            self._fatigue_cycles += b - a
+
+    def _feed_fatigue(self) -> None:
+        """The kept cycles into the fatigue monitor, one batch per section."""
+        kept, self._fatigue_kept, self._fatigue_cycles = self._fatigue_kept, [], 0
+        if not kept:
+            return
+        for name in self.fatigue.counters:
+            phasors = np.concatenate([r.sections[name].phasors_Nm[a:b] for r, a, b in kept])
+            mean = np.concatenate([r.sections[name].mean_Nm[a:b] for r, a, b in kept])
+            self.fatigue.add_cycles(name, phasors, mean)
+        self.fatigue.engine_cycles += sum(b - a for _, a, b in kept)
+
     def fatigue_report(self) -> FatigueReport | None:
-        return self.fatigue.report() if self.fatigue is not None else None
+        """Fatigue over every cycle so far (None without fatigue data)."""
+        if self.fatigue is None:
+            return None
+        self._feed_fatigue()
+        return self.fatigue.report()
 
     def film_temperatures_C(self) -> dict[str, float]:
         return {name: self.temperature.film_C(name) for name in self.temperature.models}
