@@ -6,6 +6,8 @@ DAMPER_TEMPERATURE, FATIGUE, ENVELOPE).
 """
 from __future__ import annotations
 
+from collections.abc import Container
+
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
 from std_msgs.msg import Float64MultiArray
@@ -52,13 +54,19 @@ class ConditionMessages:
                 for s in (report.sections[name] for name in self.sections)]
         return filled(self._fatigue, np.array(rows, dtype=float).reshape(len(self.sections), 4))
 
-    def cycle_messages(self, c: ConditionCycles, i: int, results) -> list[tuple[str, object]]:
+    def cycle_messages(self, c: ConditionCycles, i: int, results,
+                       topics: Container[str] | None = None) -> list[tuple[str, object]]:
         """The condition messages of cycle i of ``c`` ((topic, message), publishing order);
-        ``results`` the solved cycles of ``c`` (the damper power)."""
-        power = {e: float(results.damper_power_W[e][i]) for e in self.elements}
-        out = [(T.CYLINDER_IMEP.name, self.cylinder_imep(c, i)),
-               (T.DAMPER_TEMPERATURE.name, self.damper_temperature(c, i, power))]
-        out += [(T.FATIGUE.name, self.fatigue(rep)) for k, rep in c.fatigue if k == i]
+        ``results`` the solved cycles of ``c`` (the damper power). ``topics``: build only these
+        (the solver skips topics that no one subscribes to)."""
+        out = []
+        if topics is None or T.CYLINDER_IMEP.name in topics:
+            out.append((T.CYLINDER_IMEP.name, self.cylinder_imep(c, i)))
+        if topics is None or T.DAMPER_TEMPERATURE.name in topics:
+            power = {e: float(results.damper_power_W[e][i]) for e in self.elements}
+            out.append((T.DAMPER_TEMPERATURE.name, self.damper_temperature(c, i, power)))
+        if topics is None or T.FATIGUE.name in topics:
+            out += [(T.FATIGUE.name, self.fatigue(rep)) for k, rep in c.fatigue if k == i]
         return out
 
 

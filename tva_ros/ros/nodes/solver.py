@@ -32,6 +32,7 @@ from tva_ros.ros.nodes import measured as _measured
 
 QUEUE_DEPTH = 500          # reader queue of the inputs (cycles): a burst of 200 cycles is caught up
 LOG_PERIOD_S = 2.0         # each rejection reason is logged at most this often (all are counted)
+WANTED_REFRESH_S = 0.02    # subscriber counts of the outputs reused this long (far below a DDS match's own time)
 
 PARAMETERS = (
     Param('config', 'rubber', 'engine configuration: shipped variant (none, viscous, rubber) or YAML path',
@@ -107,6 +108,9 @@ class SolverNode(Node):
         self.publishers_by_topic = {t.name: self.create_publisher(T.message_class(t.type), t.name, T.qos_profile(t.qos),
                                                                   event_callbacks=quiet)
                                     for t in T.SOLVER_OUTPUTS}
+        self._wanted: set[str] = set()
+        self._wanted_until = -math.inf
+        self._cycle_stamp = None                     # the node clock when the cycle was solved
         self.pub_diag = self.create_publisher(DiagnosticArray, T.DIAGNOSTICS.name, T.qos_profile('reliable'))
         # deep reader queues: a busy moment (2 cores shared with the rest) is caught up, not dropped
         speed = self.create_subscription(Float64, T.SPEED.name, self._on_speed,
@@ -302,14 +306,16 @@ class SolverNode(Node):
         results = solver.solve(cycle.speed_rpm, cycle.pressure_bar, validated=True)
         # the condition pipeline (misfire, damper temperature, fatigue) over engine time; its
         # checks (damper temperature) join the core's on /tva/checks
-        t_s = self.get_clock().now().nanoseconds * 1e-9
+        now = self.get_clock().now()
+        self._cycle_stamp = now
+        t_s = now.nanoseconds * 1e-9
         last = self.condition.last_time_s
         cond = self.condition.update(t_s if last is None else max(t_s, last), cycle.speed_rpm,
                                      cycle.pressure_bar, results)
         results.checks.extend(cond.checks)
         self._condition_last = cond
         self.publish_results(results, (time.perf_counter() - t0) * 1e3)
-        for topic, msg in self.condition_messages.cycle_messages(cond, 0, results):
+        for topic, msg in self.condition_messages.cycle_messages(cond, 0, results, self.wanted_topics()):
             self.publishers_by_topic[topic].publish(msg)
         self.processed += 1
         self.measured.on_cycle(cycle, results)
@@ -326,11 +332,21 @@ class SolverNode(Node):
                                f'node (reported by DDS)')
 
     # ---------------------------------------------------------------- outputs
+    def wanted_topics(self) -> set[str]:
+        """The output topics someone subscribes to, as the middleware counted them at most
+        ``WANTED_REFRESH_S`` ago (17 counts per cycle were a tenth of the node's CPU at 10x nominal)."""
+        now = time.monotonic()
+        if now >= self._wanted_until:
+            self._wanted = {t for t, pub in self.publishers_by_topic.items() if pub.get_subscription_count()}
+            self._wanted_until = now + WANTED_REFRESH_S
+        return self._wanted
+
     def publish_results(self, r, solve_ms: float) -> None:
         # lazily: a per-cycle topic (volatile) that no one subscribes to is neither built nor sent
         # (a recorder subscribes to every topic, so a recording has them all)
-        wanted = {t for t, pub in self.publishers_by_topic.items() if pub.get_subscription_count()}
-        for topic, msg in cycle_messages(self.messages, r, solve_ms, self.get_clock().now().to_msg(), wanted):
+        stamp = self._cycle_stamp if self._cycle_stamp is not None else self.get_clock().now()
+        self._cycle_stamp = None
+        for topic, msg in cycle_messages(self.messages, r, solve_ms, stamp.to_msg(), self.wanted_topics()):
             self.publishers_by_topic[topic].publish(msg)
 
     def stale(self) -> bool:
