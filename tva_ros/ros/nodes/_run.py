@@ -141,7 +141,7 @@ class BatchedInputs:
         self.executor = _ExecutorWithout(self.inputs, context=context)
         self._context = self.executor.context
         self._wait_set = _rclpy.WaitSet(len(self.inputs), 0, 0, 0, 0, 0, self._context.handle)
-        self._with_info = [s._callback_type is Subscription.CallbackType.WithMessageInfo for s in self.inputs]
+        self._with_info = Subscription.CallbackType.WithMessageInfo
         self.service_period_s = float(service_period_s)
         self._next_service = 0.0
         self.wake_ups = 0          # waits that returned input
@@ -167,8 +167,8 @@ class BatchedInputs:
                 handles.enter_context(sub.handle)
                 ws.add_subscription(sub.handle)
             ws.wait(max(0, int(wait_s * 1e9)))
-        for rank, sub, msg, info in self._take():
-            if self._with_info[rank]:
+        for sub, msg, info in self._take():
+            if sub._callback_type is self._with_info:
                 sub.callback(msg, info)
             else:
                 sub.callback(msg)
@@ -194,9 +194,9 @@ class BatchedInputs:
         self.wake_ups += 1
         self.taken += sum(len(b) for b in batches)
         if len(batches) == 1:
-            return [m[1:] for m in batches[0]]
+            return [m[2:] for m in batches[0]]
         batches.reverse()                        # input order: on equal stamps the earlier input first
-        return [m[1:] for m in heapq.merge(*batches, key=lambda m: (m[0], m[1]))]
+        return [m[2:] for m in heapq.merge(*batches, key=lambda m: (m[0], m[1]))]
 
     def _service(self, max_callbacks: int = 100) -> None:
         """The executor's turn: what is ready now (no waiting), at most ``max_callbacks`` of it."""
