@@ -139,17 +139,22 @@ def _proc_peak_rss_mb(pid: int) -> float:
     return math.nan
 
 
-def bench_live(cycles_nominal: int = 120, factor: int = 10, repeat: int = 3, executor: str = 'single',
-               headroom: tuple[int, ...] = (20, 30, 40, 60, 80), headroom_s: float = 2.0) -> list[Row]:
+HEADROOM = (20, 30, 40, 60, 80, 100, 120)     # multiples of nominal tried, rising, until cycles drop
+
+
+def bench_live(cycles_nominal: int = 120, factor: int = 10, repeat: int = 3, executor: str = 'batched',
+               headroom: tuple[int, ...] = HEADROOM, headroom_s: float = 2.0, suffix: str = '') -> list[Row]:
     """Latency from publishing a cycle's pressure to receiving the solver's summary, across processes.
 
-    The solver runs as its own process (rubber configuration; ``executor`` 'single' or 'events',
-    rclpy's EventsExecutor); this process publishes speed and pressure at the cycle rate of
+    The solver runs as its own process (rubber configuration; ``executor`` 'batched', the nodes'
+    default ``BatchedInputs``, 'single', rclpy's SingleThreadedExecutor, or 'events', rclpy's
+    EventsExecutor: ``TVA_EXECUTOR``); this process publishes speed and pressure at the cycle rate of
     2550 r/min (and ``factor`` times it) and receives /tva/summary. Each cycle has a unique
     speed, which identifies its result. The solver's CPU per cycle is set beside the one-cycle
     solve of the same cycle in this process. Headroom: ``headroom_s`` of cycles at each rate of
     ``headroom`` (multiples of nominal, rising, until cycles are dropped): the highest rate
     sustained without a drop, as achieved (the publisher here may fall short of the target).
+    ``suffix`` is appended to the latency, share and memory rows (several executors in one run).
     """
     import threading
 
@@ -247,19 +252,20 @@ def bench_live(cycles_nominal: int = 120, factor: int = 10, repeat: int = 3, exe
         node.destroy_node()
         rclpy.try_shutdown(context=ctx)
     out = []
-    for label in dict.fromkeys(r[0] for r in rows):
-        rs = [r for r in rows if r[0] == label]
-        out.append(Row(f'live latency p50, {label}', [r[2] for r in rs], 'ms', 'pressure published -> summary received'))
-        out.append(Row(f'live latency p99, {label}', [r[3] for r in rs], 'ms',
+    for rate in dict.fromkeys(r[0] for r in rows):
+        rs = [r for r in rows if r[0] == rate]
+        out.append(Row(f'live latency p50, {rate}{suffix}', [r[2] for r in rs], 'ms',
+                       'pressure published -> summary received'))
+        out.append(Row(f'live latency p99, {rate}{suffix}', [r[3] for r in rs], 'ms',
                        f'dropped cycles per run: {", ".join(str(r[4]) for r in rs)}'))
-        out.append(Row(f'solver CPU share, {label}', [r[5] for r in rs], '% of one core'))
-    for label, mb in peak_mb.items():
-        out.append(Row(f'solver peak resident memory (VmHWM), after the {label} runs', [mb], 'MB'))
+        out.append(Row(f'solver CPU share, {rate}{suffix}', [r[5] for r in rs], '% of one core'))
+    for rate, mb in peak_mb.items():
+        out.append(Row(f'solver peak resident memory (VmHWM), after the {rate} runs{suffix}', [mb], 'MB'))
     if per_cycle_cpu:
         out.append(Row(f'solver CPU per cycle at {factor}x nominal ({executor} executor)',
                        [c * 1e6 for c in per_cycle_cpu], 'us',
-                       f'{statistics.median(per_cycle_cpu) / solve_s:.1f}x the one-cycle solve here '
-                       f'({solve_s * 1e6:.0f} us; goal <= 3x)'))
+                       f'{statistics.median(per_cycle_cpu) / solve_s:.1f}x the one-cycle solve of this run '
+                       f'({solve_s * 1e6:.0f} us, same cycle, this process; goal <= 3x)'))
     if headroom:
         out.append(Row(f'highest sustained rate without drops ({executor} executor)', [sustained],
                        'x nominal', f'at {NOMINAL_RPM:.0f} r/min, goal >= 30x; ' + '; '.join(tried)))
@@ -325,9 +331,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument('--skip', nargs='*', default=[], choices=['core', 'analyze', 'live', 'opentorsion'])
     p.add_argument('--hog', type=int, default=0, metavar='N',
                    help='run the live part again with N cores kept busy (dropped cycles under load)')
-    p.add_argument('--executor', choices=['single', 'events', 'both'], default='single',
-                   help="the live solver's rclpy executor (events: rclpy's experimental EventsExecutor, which "
-                        "fails in the solver with rclpy 7.1.6)")
+    p.add_argument('--executor', choices=['batched', 'single', 'events', 'compare'], default='batched',
+                   help="how the live solver spins (TVA_EXECUTOR): batched (the default: inputs taken in "
+                        "batches), single (rclpy's SingleThreadedExecutor), events (rclpy's experimental "
+                        "EventsExecutor, which fails in the solver with rclpy 7.1.6), compare (batched and "
+                        "single in the same run, with the ratio of their CPU per cycle)")
     args = p.parse_args(argv)
     repeat = 3 if args.quick else 7
     print(f'tva bench: {os.cpu_count()} cores, {platform.processor() or platform.machine()}, '
@@ -339,9 +347,16 @@ def main(argv: list[str] | None = None) -> int:
     if 'analyze' not in args.skip:
         rows += bench_analyze(1000 if args.quick else 5000, 1 if args.quick else 3)
     if 'live' not in args.skip:
-        for ex in (['single', 'events'] if args.executor == 'both' else [args.executor]):
-            rows += bench_live(40 if args.quick else 120, 10, 2 if args.quick else 3, executor=ex,
-                               headroom=(20, 40) if args.quick else (20, 30, 40, 60, 80))
+        per_cycle = {}
+        for ex in (['batched', 'single'] if args.executor == 'compare' else [args.executor]):
+            live = bench_live(40 if args.quick else 120, 10, 2 if args.quick else 3, executor=ex,
+                              headroom=(20, 40) if args.quick else HEADROOM,
+                              suffix='' if ex == 'batched' or args.executor != 'compare' else f', {ex} executor')
+            per_cycle.update({ex: statistics.median(r.values) for r in live if r.what.startswith('solver CPU per cycle')})
+            rows += live
+        if len(per_cycle) == 2:
+            rows.append(Row("solver CPU per cycle, batched over rclpy's single-threaded executor",
+                            [per_cycle['batched'] / per_cycle['single']], 'x', 'the same run, 10x nominal'))
         if args.hog:          # the same with cores busy with other work (the tests' busy machine)
             import subprocess
             hogs = [subprocess.Popen([sys.executable, '-c', 'while 1: pass']) for _ in range(args.hog)]

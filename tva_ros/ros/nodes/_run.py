@@ -103,7 +103,7 @@ def drain_until_quiet(executor, progress: Callable[[], int], quiet_s: float = DR
 #: which the solver's input rule needs). ``tva bench --executor`` measures them.
 EXECUTOR_ENV = 'TVA_EXECUTOR'
 EXECUTORS = ('batched', 'single', 'events')
-SERVICE_PERIOD_S = 0.05     # BatchedInputs: the executor's turn (timers, parameters, events) at least this often
+SERVICE_PERIOD_S = 0.1      # BatchedInputs: the executor's turn (timers, parameters, events) at least this often
 
 
 class _ExecutorWithout(SingleThreadedExecutor):
