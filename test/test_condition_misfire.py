@@ -260,3 +260,28 @@ def test_identify_misfire_bad_input():
         identify_misfire(np.zeros((1, 12)), np.ones((6, 24)))
     with pytest.raises(MisfireInputError, match='zero'):
         identify_misfire(np.ones((1, 24)), np.zeros((6, 24)))
+
+
+def test_imbalance_on_and_off_cycle_by_cycle_equals_the_batch():
+    """The one-cycle path of ``update`` (the live solver's) against the batched one: the same
+    events, rates, losses and imbalance flags, cycle for cycle, through an imbalance and its end."""
+    scale = np.ones(6)
+    scale[2] = 0.7
+    t, n, p, _ = run_source(Schedule([Ramp(1000.0, 2200.0, 100.0, 0.8)]), 400, Perturbation(**NORMAL), scale=scale)
+    healthy = run_source(Schedule([Steady(2200.0, 100.0, 0.8)]), 200, Perturbation(**NORMAL))
+    t = np.concatenate([t, healthy[0] + t[-1] + 1.0])
+    n, p = np.concatenate([n, healthy[1]]), np.concatenate([p, healthy[2]])
+    batch, single = MisfireDetector(ENGINE), MisfireDetector(ENGINE)
+    ev_batch = batch.update(t, n, p)
+    rate, loss, flags = batch.last_rate, batch.last_loss, batch.last_imbalanced
+    ev_single = []
+    for i in range(len(t)):
+        ev_single += single.update(t[i], n[i], p[i])
+        np.testing.assert_array_equal(single.last_rate[0], rate[i])
+        # the moving mean is a difference of running sums over each call's window: last-digit
+        # differences between batchings (as before the one-cycle path)
+        np.testing.assert_allclose(single.last_loss[0], loss[i], rtol=1e-9, atol=1e-15)
+        np.testing.assert_array_equal(single.last_imbalanced[0], flags[i])
+    assert [(e.time_s, e.kind, e.subject) for e in ev_single] == [(e.time_s, e.kind, e.subject) for e in ev_batch]
+    np.testing.assert_allclose([e.value for e in ev_single], [e.value for e in ev_batch], rtol=1e-9)
+    assert [e.kind for e in ev_batch] == ['imbalance', 'imbalance_cleared']

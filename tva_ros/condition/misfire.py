@@ -260,18 +260,20 @@ class MisfireDetector:
         ok = cmp.evaluated[:, None] & ~cmp.misfire
         vals = np.concatenate([self._rel, np.where(ok, rel, 0.0)])
         cnt = np.concatenate([self._rel_ok, ok]).astype(float)
-        vs = np.concatenate([np.zeros((1, n_cyl)), np.cumsum(vals, axis=0)])
-        cs = np.concatenate([np.zeros((1, n_cyl)), np.cumsum(cnt, axis=0)])
-        vsum, csn = vs[m + 1:] - vs[1:-m], cs[m + 1:] - cs[1:-m]
+        vs, cs = np.cumsum(vals, axis=0), np.cumsum(cnt, axis=0)      # (m + S, n_cyl)
+        vsum, csn = vs[m:] - vs[:-m], cs[m:] - cs[:-m]                  # the sums over the last m
         with np.errstate(divide='ignore', invalid='ignore'):
             loss = np.where(csn >= 0.5 * m, 1.0 - vsum / csn, np.nan)             # (S, n_cyl)
         on_thr = s.imbalance_fraction
         decisive_on = loss >= on_thr
         decisive = decisive_on | (loss < 0.75 * on_thr)
-        idx = np.where(decisive, np.arange(size)[:, None], -1)
-        last = np.maximum.accumulate(idx, axis=0)
-        state = np.where(last >= 0, np.take_along_axis(decisive_on, np.maximum(last, 0), axis=0),
-                         self.imbalanced[None, :])
+        if size == 1:                     # one cycle (live): the same as below, fewer operations
+            state = np.where(decisive, decisive_on, self.imbalanced[None, :])
+        else:
+            idx = np.where(decisive, np.arange(size)[:, None], -1)
+            last = np.maximum.accumulate(idx, axis=0)
+            state = np.where(last >= 0, np.take_along_axis(decisive_on, np.maximum(last, 0), axis=0),
+                             self.imbalanced[None, :])
         prev = np.concatenate([self.imbalanced[None, :], state[:-1]])
         events = self._events(t, n, cmp, rate, loss, state, prev)
         self.last_rate, self.last_loss, self.last_imbalanced = rate, loss, state.astype(bool)   # per cycle
@@ -291,6 +293,8 @@ class MisfireDetector:
 
     def _events(self, t: NDArray, n: NDArray, cmp: CylinderImep, rate: NDArray, loss: NDArray,
                 state: NDArray, prev: NDArray) -> list[Event]:
+        if not cmp.misfire.any() and np.array_equal(state, prev):
+            return []                     # the usual cycle: nothing happened
         out: list[tuple[int, int, Event]] = []
         rel = cmp.relative
         for i, q in zip(*np.nonzero(cmp.misfire)):
