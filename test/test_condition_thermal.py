@@ -158,3 +158,26 @@ def test_config_thermal_block_errors_name_the_key(tmp_path):
     assert isinstance(load_config('viscous').viscous_elements[0].thermal, DamperThermal)
     del data['connections'][0]['thermal']
     assert parse_config(data, 'x.yaml').viscous_elements[0].thermal is None      # optional
+
+
+def test_one_step_path_equals_the_batched_recursion_exactly():
+    """``simulate`` of one step (the live solver's call) against the same step inside a batch and
+    against ``step``: the same number to the last digit as the batched loop's one-step block."""
+    from tva_ros.condition.thermal import ThermalModel
+    from tva_ros.core.config import load_config
+    element = load_config('rubber').rubber_elements[0]
+    model = ThermalModel(element.thermal)
+    rng = np.random.default_rng(7)
+    dt = rng.uniform(0.02, 5.0, 50)
+    power = rng.uniform(0.0, 400.0, 50)
+    speed = rng.uniform(800.0, 2600.0, 50)
+    body = model.params.start_temperature_C
+    for k in range(50):
+        one = model.simulate(dt[k:k + 1], power[k:k + 1], speed[k:k + 1], start_C=body)
+        # the loop of the batched path, where a step is a block of its own: a second step so long
+        # that its exponent exceeds a block
+        looped = model.simulate([dt[k], 1e9], [power[k], 0.0], [speed[k], speed[k]], start_C=body)
+        assert one.shape == (1,)
+        assert one[0] == looped[0]
+        assert one[0] == pytest.approx(float(model.step(body, dt[k], power[k], speed[k])), rel=1e-12)
+        body = float(one[0])

@@ -111,7 +111,10 @@ class ThermalModel:
         u_k = e^-X_k (u_0 + sum_j<=k b_j e^X_j), X the cumulative G dt / C, in blocks that keep
         the exponentials finite.
         """
-        dt, p, n = (np.atleast_1d(v).astype(float) for v in np.broadcast_arrays(dt_s, power_W, speed_rpm))
+        if all(np.shape(v) == (1,) for v in (dt_s, power_W, speed_rpm)):
+            dt, p, n = (np.asarray(v, dtype=float) for v in (dt_s, power_W, speed_rpm))   # one step (live)
+        else:
+            dt, p, n = (np.atleast_1d(v).astype(float) for v in np.broadcast_arrays(dt_s, power_W, speed_rpm))
         if dt.ndim != 1:
             raise ThermalInputError(f'simulate takes 1-D step arrays, got shape {dt.shape}')
         if np.any(dt < 0) or not np.all(np.isfinite(dt)):
@@ -119,9 +122,11 @@ class ThermalModel:
         c, amb = self.params.heat_capacity_J_per_K, self.params.ambient_temperature_C
         x = self.conductance_W_per_K(n) * dt / c
         b = p * dt / c * _phi(x)
+        u = (self.params.start_temperature_C if start_C is None else float(start_C)) - amb
+        if dt.size == 1:                  # one step: the first block of the loop below, always one step
+            return np.array([u * math.exp(-x[0]) + b[0] + amb])
         cum = np.cumsum(x)
         out = np.empty_like(dt)
-        u = (self.params.start_temperature_C if start_C is None else float(start_C)) - amb
         i, base = 0, 0.0
         while i < dt.size:
             j = max(int(np.searchsorted(cum, base + _BLOCK, side='right')), i + 1)
