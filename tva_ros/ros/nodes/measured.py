@@ -11,6 +11,7 @@ import threading
 import time
 
 from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
+from rclpy.event_handler import PublisherEventCallbacks
 from std_msgs.msg import Float64MultiArray
 
 from tva_ros.measurement.channel import (
@@ -68,7 +69,9 @@ class MeasuredIO:
         self._lock = threading.Lock()
         self.pubs = {}
         if specs:
-            self.pubs = {t.name: node.create_publisher(T.message_class(t.type), t.name, T.qos_profile(t.qos))
+            quiet = PublisherEventCallbacks(use_default_callbacks=False)   # as the solver's outputs
+            self.pubs = {t.name: node.create_publisher(T.message_class(t.type), t.name, T.qos_profile(t.qos),
+                                                       event_callbacks=quiet)
                          for t in T.MEASURED_OUTPUTS}
         self.subscriptions = [            # the encoder inputs, in topic order (the solver's input_subscriptions)
             node.create_subscription(Float64MultiArray, spec.topic,

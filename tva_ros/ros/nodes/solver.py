@@ -111,7 +111,8 @@ class SolverNode(Node):
         self._wanted: set[str] = set()
         self._wanted_until = -math.inf
         self._cycle_stamp = None                     # the node clock when the cycle was solved
-        self.pub_diag = self.create_publisher(DiagnosticArray, T.DIAGNOSTICS.name, T.qos_profile('reliable'))
+        self.pub_diag = self.create_publisher(DiagnosticArray, T.DIAGNOSTICS.name, T.qos_profile('reliable'),
+                                              event_callbacks=quiet)
         # deep reader queues: a busy moment (2 cores shared with the rest) is caught up, not dropped
         speed = self.create_subscription(Float64, T.SPEED.name, self._on_speed,
                                          T.qos_profile(T.SPEED.qos, depth=QUEUE_DEPTH),
