@@ -174,7 +174,9 @@ def bench_live(cycles_nominal: int = 120, factor: int = 10, repeat: int = 3, exe
     sup = Supervisor([NodeSpec('solver', [sys.executable, '-m', 'tva_ros.ros.nodes.solver', '--ros-args',
                                           '-p', 'config:=rubber'], env={EXECUTOR_ENV: executor})], output=None)
     core = Solver(cfg)
-    solve_s = statistics.median(_timeit(lambda: core.solve(NOMINAL_RPM - 1.0, trace), 5, 100))
+    # the one-cycle solve, timed here before the solver starts and again after the 10x runs (the
+    # solver idle): the median of both, so that a busy moment of a shared machine weighs less
+    solve_times = _timeit(lambda: core.solve(NOMINAL_RPM - 1.0, trace), 5, 100)
     ctx = rclpy.Context()
     rclpy.init(args=[], context=ctx)
     node = Node('tva_bench', context=ctx)
@@ -237,6 +239,7 @@ def bench_live(cycles_nominal: int = 120, factor: int = 10, repeat: int = 3, exe
                 rows.append((label, rep, np.percentile(lat, 50) if lat.size else math.nan,
                              np.percentile(lat, 99) if lat.size else math.nan, dropped, share))
             peak_mb[label] = _proc_peak_rss_mb(pid)       # VmHWM: the peak since the start, so far
+        solve_times += _timeit(lambda: core.solve(NOMINAL_RPM - 1.0, trace), 5, 100)
         sustained, tried = 0.0, []
         for j, k in enumerate(headroom):
             n = max(50, int(headroom_s * k / period))
@@ -251,6 +254,7 @@ def bench_live(cycles_nominal: int = 120, factor: int = 10, repeat: int = 3, exe
         sup.stop()
         node.destroy_node()
         rclpy.try_shutdown(context=ctx)
+    solve_s = statistics.median(solve_times)
     out = []
     for rate in dict.fromkeys(r[0] for r in rows):
         rs = [r for r in rows if r[0] == rate]
