@@ -2,7 +2,8 @@
 
 1. A backlog on three input topics is handed to the callbacks in publication order, in fewer
    wake-ups than messages; rclpy's executor inside it never takes those inputs.
-2. Timers still run while input keeps coming.
+2. Timers still run while input keeps coming; with ``use_sim_time`` the node's clock, at each
+   message, is the /clock published before it (/clock is taken with the inputs).
 3. The solver node spun this way solves and rejects exactly what a node fed the same messages
    one at a time, in publication order, does (bad speed, speed glitch, duplicate, a backlog).
 """
@@ -54,7 +55,7 @@ def test_a_backlog_arrives_in_publication_order_in_few_wake_ups(rclpy_context):
     subs = [sink.create_subscription(kind, name, lambda m, info, name=name: got.append(
         (name, m.data if isinstance(m, Float64) else m.data[0])), DEEP) for name, kind in zip(topics, kinds)]
     pubs = [source.create_publisher(kind, name, DEEP) for name, kind in zip(topics, kinds)]
-    loop = BatchedInputs(subs, context=rclpy_context)
+    loop = BatchedInputs(context=rclpy_context)
     loop.add_node(sink)
     try:
         wait_matched(pubs)
@@ -85,10 +86,10 @@ def test_timers_run_while_input_keeps_coming(rclpy_context):
     sink = Node('batched_timer_sink', context=rclpy_context)
     source = Node('batched_timer_source', context=rclpy_context)
     got, fired = [], []
-    sub = sink.create_subscription(Float64, '/batched_test/flood', lambda m, info: got.append(m.data), DEEP)
+    sink.create_subscription(Float64, '/batched_test/flood', lambda m, info: got.append(m.data), DEEP)
     sink.create_timer(0.02, lambda: fired.append(time.monotonic()))
     pub = source.create_publisher(Float64, '/batched_test/flood', DEEP)
-    loop = BatchedInputs([sub], service_period_s=0.01, context=rclpy_context)
+    loop = BatchedInputs(service_period_s=0.01, context=rclpy_context)
     loop.add_node(sink)
     try:
         wait_matched([pub])
@@ -98,6 +99,34 @@ def test_timers_run_while_input_keeps_coming(rclpy_context):
             pub.publish(Float64(data=float(len(got))))
             loop.spin_once(timeout_sec=0.05)
         assert len(got) >= 3
+    finally:
+        loop.shutdown()
+        sink.destroy_node()
+        source.destroy_node()
+
+
+def test_sim_time_is_the_clock_published_before_each_message(rclpy_context):
+    from rclpy.parameter import Parameter
+    from rosgraph_msgs.msg import Clock
+    sink = Node('batched_clock_sink', context=rclpy_context,
+                parameter_overrides=[Parameter('use_sim_time', value=True)])
+    source = Node('batched_clock_source', context=rclpy_context)
+    seen = []
+    sink.create_subscription(Float64, '/batched_test/timed',
+                             lambda m, info: seen.append((m.data, sink.get_clock().now().nanoseconds)), DEEP)
+    pub_clock = source.create_publisher(Clock, '/clock', T.qos_profile(T.CLOCK.qos))
+    pub = source.create_publisher(Float64, '/batched_test/timed', DEEP)
+    loop = BatchedInputs(context=rclpy_context)
+    loop.add_node(sink)
+    try:
+        wait_matched([pub_clock, pub])
+        for i in range(1, 21):           # 0.25 s of sim time per message, far more than the wall time
+            clock = Clock()
+            clock.clock.sec, clock.clock.nanosec = divmod(i * 250_000_000, 1_000_000_000)
+            pub_clock.publish(clock)
+            pub.publish(Float64(data=float(i)))
+            spin_until(loop, lambda: len(seen) >= i, 20.0, f'message {i}')
+        assert seen == [(float(i), i * 250_000_000) for i in range(1, 21)]
     finally:
         loop.shutdown()
         sink.destroy_node()
@@ -129,7 +158,7 @@ def test_solver_spun_in_batches_solves_and_rejects_as_one_message_at_a_time(rclp
         for sub in live.input_subscriptions:
             cb = sub.callback
             sub.callback = lambda m, info, cb=cb, name=sub.topic_name: (calls.append((name, m, info)), cb(m, info))
-        loop = BatchedInputs(live.input_subscriptions, context=rclpy_context)
+        loop = BatchedInputs(context=rclpy_context)
         loop.add_node(live)
         try:
             wait_matched([pub_speed, pub_p])

@@ -24,7 +24,9 @@ import rclpy
 from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException, ParameterException
 from rclpy.executors import (ConditionReachedException, ExternalShutdownException, MultiThreadedExecutor,
                              ShutdownException, SingleThreadedExecutor, TimeoutException)
+from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.signals import SignalHandlerOptions
+from rclpy.subscription import Subscription
 
 from tva_ros.apps.launcher import watch_parent
 
@@ -106,52 +108,52 @@ EXECUTORS = ('batched', 'single', 'events')
 SERVICE_PERIOD_S = 0.1      # BatchedInputs: the executor's turn (timers, parameters, events) at least this often
 
 
-class _ExecutorWithout(SingleThreadedExecutor):
-    """A SingleThreadedExecutor that leaves some subscriptions alone (BatchedInputs takes them)."""
-
-    def __init__(self, excluded: Sequence, **kwargs):
-        super().__init__(**kwargs)
-        self._excluded = {id(e) for e in excluded}
+class _ExecutorWithoutSubscriptions(SingleThreadedExecutor):
+    """A SingleThreadedExecutor that leaves the subscriptions alone (BatchedInputs takes them)."""
 
     def can_execute(self, entity) -> bool:
-        return id(entity) not in self._excluded and super().can_execute(entity)
+        return not isinstance(entity, Subscription) and super().can_execute(entity)
 
 
 class BatchedInputs:
-    """Spins a node whose input subscriptions are taken in batches, not one message per wake-up.
+    """Spins a node whose subscriptions are taken in batches, not one message per wake-up.
 
     rclpy's executor rebuilds its wait set over every entity of the node at each wake-up and
     takes one message per ready subscription, then wakes again for its own guard condition: at
     two input messages per engine cycle that is most of the solver's CPU. Here one wait set holds
-    only the inputs; each wake-up takes every message waiting on them (the last input first, so
-    that a pressure's own speed, published before it, is taken in the same pass) and hands them to
-    their callbacks in publication order: a merge by source timestamp that keeps each topic's
-    arrival order, so the input rule sees what the executor would give it, one message at a time.
-    Everything else of the node (timers, parameter services, QoS events, other subscriptions)
-    stays with a SingleThreadedExecutor that gets a zero-timeout turn at least every
-    ``service_period_s`` (while input keeps coming, between two messages).
+    only the node's subscriptions (its inputs, and /clock with ``use_sim_time``); each wake-up
+    takes every message waiting on them (the last-created subscription first, so that a pressure's
+    own speed, published before it, is taken in the same pass) and hands them to their callbacks
+    in publication order: a merge by source timestamp that keeps each topic's arrival order (equal
+    stamps: the earlier-created subscription first), so the input rule sees what the executor
+    would give it, one message at a time, and the clock is where it was when the message came.
+    Everything else of the node (timers, parameter services, QoS events) stays with a
+    SingleThreadedExecutor that gets a zero-timeout turn at least every ``service_period_s``
+    (while input keeps coming, between two messages).
     """
 
-    def __init__(self, inputs: Sequence, service_period_s: float = SERVICE_PERIOD_S, context=None):
-        from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
-        from rclpy.subscription import Subscription
-        if not inputs:
-            raise ValueError('BatchedInputs needs at least one input subscription')
-        self.inputs = list(inputs)
-        self.executor = _ExecutorWithout(self.inputs, context=context)
+    def __init__(self, service_period_s: float = SERVICE_PERIOD_S, context=None):
+        self.executor = _ExecutorWithoutSubscriptions(context=context)
         self._context = self.executor.context
-        self._wait_set = _rclpy.WaitSet(len(self.inputs), 0, 0, 0, 0, 0, self._context.handle)
-        self._with_info = Subscription.CallbackType.WithMessageInfo
+        self._nodes: list = []
+        self._wait_set = None
+        self._wait_size = -1
         self.service_period_s = float(service_period_s)
         self._next_service = 0.0
-        self.wake_ups = 0          # waits that returned input
-        self.taken = 0             # input messages taken
+        self.wake_ups = 0          # waits that returned messages
+        self.taken = 0             # messages taken
 
     def add_node(self, node) -> bool:
+        if node not in self._nodes:
+            self._nodes.append(node)
         return self.executor.add_node(node)
 
+    def subscriptions(self) -> list:
+        """The subscriptions taken here, in creation order (a node may add one, e.g. /clock)."""
+        return [sub for node in self._nodes for sub in node.subscriptions]
+
     def spin_once(self, timeout_sec: float | None = None) -> None:
-        """Wait up to ``timeout_sec`` for input, handle all of it, and give the executor its turn if due."""
+        """Wait up to ``timeout_sec`` for messages, handle all of them, and give the executor its turn if due."""
         if time.monotonic() >= self._next_service:
             self._service()
         if not self._context.ok():
@@ -159,27 +161,34 @@ class BatchedInputs:
         wait_s = self._next_service - time.monotonic()
         if timeout_sec is not None and timeout_sec >= 0:
             wait_s = min(wait_s, timeout_sec)
+        subs = self.subscriptions()
+        if not subs:
+            time.sleep(max(0.0, wait_s))
+            return
+        if len(subs) != self._wait_size:
+            self._wait_set = _rclpy.WaitSet(len(subs), 0, 0, 0, 0, 0, self._context.handle)
+            self._wait_size = len(subs)
         ws = self._wait_set
         with ExitStack() as handles:             # none destroyed while waited on (as rclpy's executor)
             handles.enter_context(self._context.handle)
             ws.clear_entities()
-            for sub in self.inputs:
+            for sub in subs:
                 handles.enter_context(sub.handle)
                 ws.add_subscription(sub.handle)
             ws.wait(max(0, int(wait_s * 1e9)))
-        for sub, msg, info in self._take():
-            if sub._callback_type is self._with_info:
+        for sub, msg, info in self._take(subs):
+            if sub._callback_type is Subscription.CallbackType.WithMessageInfo:
                 sub.callback(msg, info)
             else:
                 sub.callback(msg)
             if time.monotonic() >= self._next_service:
                 self._service()
 
-    def _take(self):
-        """Every message waiting on the inputs, in publication order (see the class)."""
+    def _take(self, subs: list) -> list:
+        """Every message waiting on ``subs``, in publication order (see the class)."""
         batches = []
-        for rank in range(len(self.inputs) - 1, -1, -1):
-            sub = self.inputs[rank]
+        for rank in range(len(subs) - 1, -1, -1):
+            sub = subs[rank]
             got = []
             with sub.handle:
                 while True:
@@ -190,12 +199,12 @@ class BatchedInputs:
             if got:
                 batches.append(got)
         if not batches:
-            return ()
+            return []
         self.wake_ups += 1
         self.taken += sum(len(b) for b in batches)
         if len(batches) == 1:
             return [m[2:] for m in batches[0]]
-        batches.reverse()                        # input order: on equal stamps the earlier input first
+        batches.reverse()                        # creation order: on equal stamps the earlier first
         return [m[2:] for m in heapq.merge(*batches, key=lambda m: (m[0], m[1]))]
 
     def _service(self, max_callbacks: int = 100) -> None:
@@ -216,7 +225,7 @@ class BatchedInputs:
 
 def make_executor(threads: int = 1, inputs: Sequence | None = None):
     """The executor of a node process: multi-threaded for ``threads`` > 1; else, by ``TVA_EXECUTOR``,
-    :class:`BatchedInputs` over ``inputs`` (the default when there are any), rclpy's
+    :class:`BatchedInputs` (the default for a node with input subscriptions, ``inputs``), rclpy's
     SingleThreadedExecutor, or the EventsExecutor."""
     if threads > 1:
         return MultiThreadedExecutor(num_threads=threads)
@@ -227,7 +236,7 @@ def make_executor(threads: int = 1, inputs: Sequence | None = None):
         from rclpy.experimental.events_executor import EventsExecutor
         return EventsExecutor()
     if kind == 'batched' and inputs:
-        return BatchedInputs(inputs)
+        return BatchedInputs()
     return SingleThreadedExecutor()
 
 

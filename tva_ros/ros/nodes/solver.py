@@ -122,8 +122,9 @@ class SolverNode(Node):
         pressure = self.create_subscription(Float64MultiArray, T.PRESSURE.name, self._on_pressure,
                                             T.qos_profile(T.PRESSURE.qos, depth=QUEUE_DEPTH),
                                             event_callbacks=self._lost_events('pressure'))
-        # in the order a cycle's messages are published: run_node takes them in batches, in that
-        # order (tva_ros.ros.nodes._run.BatchedInputs), instead of one per executor wake-up
+        # in the order a cycle's messages are published (the order of creation): run_node takes the
+        # node's subscriptions in batches, in publication order (tva_ros.ros.nodes._run.BatchedInputs),
+        # instead of one message per executor wake-up
         self.input_subscriptions = [speed, *self.measured.subscriptions, pressure]
         # diagnostics on the wall clock (they must go on when /clock stops), and a watchdog that
         # reports STALE as soon as the pressure stops
