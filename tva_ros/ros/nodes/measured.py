@@ -11,6 +11,7 @@ import threading
 import time
 
 from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
+from rclpy.event_handler import PublisherEventCallbacks
 from std_msgs.msg import Float64MultiArray
 
 from tva_ros.measurement.channel import (
@@ -78,13 +79,16 @@ class MeasuredIO:
         self._lock = threading.Lock()
         self.pubs = {}
         if specs:
-            self.pubs = {t.name: node.create_publisher(T.message_class(t.type), t.name, T.qos_profile(t.qos))
+            quiet = PublisherEventCallbacks(use_default_callbacks=False)   # as the solver's outputs
+            self.pubs = {t.name: node.create_publisher(T.message_class(t.type), t.name, T.qos_profile(t.qos),
+                                                       event_callbacks=quiet)
                          for t in T.MEASURED_OUTPUTS}
-        for spec in specs:
+        self.subscriptions = [            # the encoder inputs, in topic order (the solver's input_subscriptions)
             node.create_subscription(Float64MultiArray, spec.topic,
                                      lambda msg, info, topic=spec.topic: self._on_encoder(topic, msg, info),
                                      T.qos_profile(T.ENCODER.qos, depth=queue_depth),
                                      event_callbacks=lost_events(spec.topic))
+            for spec in specs]
 
     # ------------------------------------------------------------------ inputs
     def _on_encoder(self, topic: str, msg: Float64MultiArray, info: dict) -> None:
