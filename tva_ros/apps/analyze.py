@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
+from tva_ros.apps.run_summary import RunSummary
 from tva_ros.bags import BagError, BagReader, BagWriter, open_bag
 from tva_ros.condition.misfire import EVENT_COLUMNS
 from tva_ros.condition.pipeline import (
@@ -60,6 +61,9 @@ class CycleInputs:
     gaps: list[bool] = field(default_factory=list)                    # per cycle: pressures rejected before it
     encoder_topics: list[str] = field(default_factory=list)           # the encoder topics read
     pressure_bar: list[NDArray] | None = None     # per cycle, only when asked for (tva calibrate fits from them)
+    keep_cycles: bool = True      # False: the per-cycle lists stay empty (memory flat), first_ns and count only
+    first_ns: int | None = None   # the first paired cycle's stamp
+    count: int = 0                # paired cycles
 
     @property
     def rejected(self) -> dict[str, int]:
@@ -125,15 +129,19 @@ def stream_cycles(bag: BagReader, solver: Solver, inputs: CycleInputs, remap: di
             if isinstance(cycle, Rejection):
                 inputs.reject(cycle, t_ns, 'pressure')
                 continue
-            inputs.time_ns.append(t_ns)
-            inputs.speed_rpm.append(cycle.speed_rpm)
+            if inputs.first_ns is None:
+                inputs.first_ns = t_ns
+            inputs.count += 1
+            if inputs.keep_cycles:
+                inputs.time_ns.append(t_ns)
+                inputs.speed_rpm.append(cycle.speed_rpm)
+                inputs.encoders.append(cycle.encoders)
+                inputs.gaps.append(cycle.gap)
             if inputs.pressure_bar is not None:
                 inputs.pressure_bar.append(cycle.pressure_bar)
             out.time_ns.append(t_ns)
             out.speed_rpm.append(cycle.speed_rpm)
             out.pressure_bar.append(cycle.pressure_bar)
-            inputs.encoders.append(cycle.encoders)
-            inputs.gaps.append(cycle.gap)
             if len(out.time_ns) >= batch:
                 yield out
                 out = Batch()
@@ -190,10 +198,13 @@ class LogTimes:
 
 @dataclass
 class Analysis:
+    """A finished analysis. ``summary`` has what the tables, plots, summary and fleet row need;
+    ``time_s``, ``results``, ``condition`` and the timeline's levels are the per-cycle arrays,
+    kept only with ``analyze(keep_cycles=True)`` (the default; ``tva analyze`` keeps none)."""
     config: EngineConfig
     solver: Solver
-    time_s: NDArray
-    results: Results
+    time_s: NDArray | None
+    results: Results | None
     timeline: AlarmTimeline     # the monitor's levels and alarms over the run (its own code)
     inputs: CycleInputs
     elapsed_s: float
@@ -203,6 +214,8 @@ class Analysis:
     monitor: ConditionMonitor | None = None     # the condition pipeline's state at the end of the run
     measured: object = None     # measurement.channel.Measured at the encoders' stations, or None (no encoder)
     remap: dict[str, str] | None = None         # the topic remapping the bag was read with
+    summary: RunSummary = field(default_factory=RunSummary)   # the run's aggregates (always)
+    events: list = field(default_factory=list)  # the condition events (misfire, imbalance), in order
 
     @property
     def levels(self) -> NDArray:
@@ -211,7 +224,7 @@ class Analysis:
 
     @property
     def cycles_per_s(self) -> float:
-        return len(self.time_s) / self.elapsed_s if self.elapsed_s > 0 else math.inf
+        return self.summary.cycles / self.elapsed_s if self.elapsed_s > 0 else math.inf
 
 
 def solve_batch(solver: Solver, speed_rpm: NDArray, pressure_bar: list[NDArray]) -> Results:
@@ -251,18 +264,22 @@ class _Clock:
 def analyze(bag_path: Path, config: EngineConfig, remap: dict[str, str] | None = None,
             progress: bool = False, settings: MonitorSettings = MonitorSettings(),
             results_bag: Path | None = None, condition: ConditionSettings = ConditionSettings(),
-            encoders: list | None = None, keep_pressure: bool = False) -> Analysis:
+            encoders: list | None = None, keep_pressure: bool = False, keep_cycles: bool = True,
+            sinks: Sequence[BatchSink] = ()) -> Analysis:
     """Read, pair and solve every cycle of a bag, and run the condition pipeline, the measured
     channel and the monitor's alarm logic over it.
 
     The bag is streamed: each batch is solved, fed to the condition pipeline and the alarm logic
-    as it is read, and, with ``results_bag`` (a directory to create), written out with the
-    recomputed outputs, so memory holds the results of the run but neither its pressures nor its
-    raw messages. ``encoders`` (``measurement.channel.EncoderSpec``; default
+    as it is read, accumulated into ``Analysis.summary`` (``RunSummary``: what the summary, the
+    plots and the fleet row need), handed to ``sinks`` (``BatchSink``: the tables of ``tva
+    analyze``) and, with ``results_bag`` (a directory to create), written out with the recomputed
+    outputs. ``keep_cycles`` (default): the per-cycle results, times, condition outputs and levels
+    are kept as well (``Analysis.results`` ...); without, memory holds none of them (flat in the
+    length of the bag). ``encoders`` (``measurement.channel.EncoderSpec``; default
     ``/engine/crank_encoder`` at the measurement station): those in the bag are measured
     (``Analysis.measured``), as the solver node does live; the measurement needs the whole run
-    (each cycle's speed rate comes from its neighbours), so the encoder cycles are kept (about
-    1 kB per cycle for a 60-2 wheel) and the results bag of such a run is written after it.
+    (each cycle's speed rate comes from its neighbours), so a bag with an encoder keeps its cycles
+    whatever ``keep_cycles`` says, and its results bag is written after the run.
     ``keep_pressure``: keep every cycle's pressure in ``inputs.pressure_bar`` (memory grows with
     the run; ``tva calibrate`` fits from them).
     """
@@ -274,12 +291,13 @@ def analyze(bag_path: Path, config: EngineConfig, remap: dict[str, str] | None =
         warnings.simplefilter('always')
         bag = open_bag(bag_path)
     solver = Solver(config)
-    inputs = CycleInputs()
     inputs = CycleInputs(pressure_bar=[] if keep_pressure else None)
-    replay = AlarmReplay(solver, settings)
     parts: ResultsBuffer | None = None
     monitor = ConditionMonitor(config, condition)
     cond_parts: list[ConditionCycles] = []
+    summary = RunSummary(near_speed_rpm=damper_critical_speed(solver))
+    events: list = []
+    alarm_carry = _AlarmLevels()
     measuring = False          # the bag has an encoder topic: the results bag is written after the run
     writer = None
     bar = None
@@ -288,10 +306,14 @@ def analyze(bag_path: Path, config: EngineConfig, remap: dict[str, str] | None =
         bar = tqdm(desc='analyze', unit='cycle')
     try:
         with bag:
-            wanted = {k for k in bag.topics if (remap or {}).get(k, k) == T.PRESSURE.name}
-            parts = ResultsBuffer(sum(bag.message_counts.get(k, 0) for k in wanted))
             renamed = {(remap or {}).get(k, k) for k in bag.topics}
             measuring = any(topic in renamed for topic in channel.topics)
+            keep = keep_cycles or measuring
+            inputs.keep_cycles = keep
+            replay = AlarmReplay(solver, settings, keep_levels=keep)
+            if keep:
+                wanted = {k for k in bag.topics if (remap or {}).get(k, k) == T.PRESSURE.name}
+                parts = ResultsBuffer(sum(bag.message_counts.get(k, 0) for k in wanted))
             if results_bag is not None and not measuring:
                 writer = ResultsBagWriter(results_bag, solver, monitor)
             clock.lap('open')
@@ -300,11 +322,12 @@ def analyze(bag_path: Path, config: EngineConfig, remap: dict[str, str] | None =
                 clock.lap('read')
                 if writer is not None:
                     writer.inputs(b.raw)
+                    clock.lap('results bag')
                 if not b.time_ns:
                     continue
                 speeds = np.asarray(b.speed_rpm)
                 t_ns = np.asarray(b.time_ns, dtype=np.int64)
-                time_s = (t_ns - inputs.time_ns[0]) * 1e-9
+                time_s = (t_ns - inputs.first_ns) * 1e-9
                 if monitor.feedback is None:
                     r = solve_batch(solver, speeds, b.pressure_bar)
                     clock.lap('solve')
@@ -314,6 +337,7 @@ def analyze(bag_path: Path, config: EngineConfig, remap: dict[str, str] | None =
                     cond = concat_conditions(cond_batches)
                 r.checks.extend(cond.checks)        # the damper temperature checks, as on /tva/checks live
                 clock.lap('condition')
+                first = replay.cycles
                 levels = replay.feed(time_s, r.speed_rpm, r.checks, b.pressure_bar,
                                      (cond.misfire_rate_per_1000, cond.imbalanced, cond.imbalance_loss),
                                      cond.model_film_C)
@@ -321,25 +345,37 @@ def analyze(bag_path: Path, config: EngineConfig, remap: dict[str, str] | None =
                 if writer is not None:
                     writer.cycles(r, t_ns, levels, replay.changes, cond)
                     clock.lap('results bag')
-                parts.add(r)
-                cond_parts.append(cond)
+                batch = SolvedBatch(first, time_s, t_ns, r, levels, alarm_carry.levels(replay.changes, first, len(t_ns)),
+                                    cond, solver.elastic_amplitude_deg(r))
+                summary.add(batch.time_s, r, levels, batch.alarm_levels, {'elastic_deg': batch.elastic_deg},
+                            cond.film_C)
+                events.extend(cond.events)
+                clock.lap('summary')
+                for sink in sinks:
+                    sink.add(batch)
+                clock.lap('tables')
+                if keep:
+                    parts.add(r)
+                    cond_parts.append(cond)
                 if bar is not None:
                     bar.update(len(b.time_ns))
             if bag.truncated:
                 inputs.problems.insert(0, f'{bag_path} is truncated (recording cut short): analysing what was '
                                        'recorded' + (f' ({caught[0].message})' if caught else ''))
-        if not inputs.time_ns:
+        if not inputs.count:
             why = inputs.problems + list(inputs.rejections.first.values())
             raise BagError(f'{bag_path}: no usable cycle: ' + ('; '.join(why) or 'no pressure messages'))
     finally:
         if bar is not None:
             bar.close()
         if writer is not None:
-            writer.close(ok=parts is not None and parts.size > 0)
+            writer.close(ok=inputs.count > 0)
             clock.lap('results bag')
-    results = parts.results()
-    t_ns = np.asarray(inputs.time_ns, dtype=np.int64)
-    time_s = (t_ns - t_ns[0]) * 1e-9
+    results = time_s = None
+    if keep:
+        results = parts.results()
+        t_ns = np.asarray(inputs.time_ns, dtype=np.int64)
+        time_s = (t_ns - t_ns[0]) * 1e-9
     measured = None
     if inputs.encoder_topics and any(inputs.encoders):
         specs = [s for s in channel.specs if s.topic in inputs.encoder_topics]
@@ -349,12 +385,65 @@ def analyze(bag_path: Path, config: EngineConfig, remap: dict[str, str] | None =
             inputs.reject(Rejection(reason, why), int(t_ns[b]), topic)
         clock.lap('measured')
     a = Analysis(config, solver, time_s, results, replay.timeline(), inputs, time.perf_counter() - t0,
-                 Path(bag_path), clock.spent, concat_conditions(cond_parts), monitor, measured, remap)
+                 Path(bag_path), clock.spent, concat_conditions(cond_parts) if keep else None, monitor, measured, remap,
+                 summary, events)
     if results_bag is not None and measuring:
         _write_results_bag(a, results_bag)
         clock.lap('results bag')
         a.elapsed_s = time.perf_counter() - t0
     return a
+
+
+@dataclass
+class SolvedBatch:
+    """One streamed batch of solved cycles, as the sinks of ``analyze`` get it."""
+    first: int                      # index of its first cycle in the run
+    time_s: NDArray                 # (S,) s from the run's first cycle
+    time_ns: NDArray                # (S,) the bag's stamps
+    results: Results                # the condition pipeline's checks included
+    levels: NDArray                 # (checks, S) debounced monitor levels
+    alarm_levels: NDArray           # (S,) the alarm's level (approach warnings included)
+    condition: ConditionCycles
+    elastic_deg: NDArray            # (S, 24) the measurement station's elastic order amplitudes
+
+
+class BatchSink:
+    """What ``analyze`` hands each solved batch to (``CycleTables``)."""
+
+    def add(self, batch: SolvedBatch) -> None:     # pragma: no cover - interface
+        raise NotImplementedError
+
+
+class _AlarmLevels:
+    """The alarm's level per cycle of consecutive batches, from the alarm changes so far
+    (``AlarmTimeline.alarm_levels`` of the whole run, batch by batch)."""
+
+    def __init__(self) -> None:
+        self.level = 0
+        self.seen = 0          # changes consumed
+
+    def levels(self, changes: list, first: int, n: int) -> NDArray:
+        out = np.empty(n, dtype=int)
+        start = 0
+        for i, alarm, _ in changes[self.seen:]:
+            k = i - first
+            out[start:k] = self.level
+            self.level, start = int(alarm.level), max(k, 0)
+        out[start:] = self.level
+        self.seen = len(changes)
+        return out
+
+
+def damper_critical_speed(solver: Solver) -> float | None:
+    """The critical speed of the lowest main order on mode I (the damper's mode) inside the
+    engine's range, or None: where the fleet compares the damper power run after run."""
+    from tva_ros.core.excitation import main_orders
+    e = solver.config.engine
+    main = main_orders(e.cylinders, e.strokes)
+    crit = [c for c in solver.critical_speeds
+            if c.mode == 1 and any(np.isclose(c.order, k) for k in main)
+            and e.speed_min_rpm <= c.speed_rpm <= e.speed_max_rpm]
+    return min(crit, key=lambda c: c.order).speed_rpm if crit else None
 
 
 def feed_conditions(monitor: ConditionMonitor, time_s: NDArray, results: Results,
@@ -494,23 +583,59 @@ def _write_results_bag(a: Analysis, path: Path) -> Path:
     return path
 
 
+class CycleTables(BatchSink):
+    """cycles.csv and amplitudes.csv, written batch by batch as ``analyze`` streams (a sink):
+    one row per solved cycle, nothing of the run kept."""
+
+    def __init__(self, out_dir: Path, config: EngineConfig):
+        self.paths = [out_dir / 'cycles.csv', out_dir / 'amplitudes.csv']
+        self.config = config
+        self._meas = config.index(config.measurement_station)
+        self._files = [open(p, 'w', newline='') for p in self.paths]
+        self._writers = [csv.writer(f) for f in self._files]
+        self._header = False
+
+    def add(self, batch: SolvedBatch) -> None:
+        r, t = batch.results, batch.time_s
+        cyc, amp_w = self._writers
+        if not self._header:
+            cyc.writerow(['time_s', 'speed_rpm'] + [c.name for c in r.checks] + [f'level[{c.name}]' for c in r.checks])
+            amp_w.writerow(['time_s', 'speed_rpm'] + [f'order_{k:g}_deg[{self.config.measurement_station}]'
+                                                      for k in r.orders])
+            self._header = True
+        names = np.array([Level(i).name for i in range(len(Level))], dtype=object)
+        stamp = [f'{x:.6f}' for x in t.tolist()]
+        speed = [f'{x:.2f}' for x in r.speed_rpm.tolist()]
+        values = [[f'{v:.6g}' for v in c.value.tolist()] for c in r.checks]
+        levels = names[np.asarray(batch.levels, dtype=int)].tolist()
+        cyc.writerows([stamp[i], speed[i]] + [v[i] for v in values] + [lv[i] for lv in levels] for i in range(len(stamp)))
+        amp = r.amplitude_deg[:, :, self._meas].tolist()
+        amp_w.writerows([stamp[i], speed[i]] + [f'{v:.6g}' for v in amp[i]] for i in range(len(stamp)))
+
+    def close(self) -> None:
+        for f in self._files:
+            f.close()
+
+
 def write_tables(a: Analysis, out_dir: Path) -> list[Path]:
-    r = a.results
-    meas = a.config.index(a.config.measurement_station)
-    amp = r.amplitude_deg[:, :, meas]
-    with open(out_dir / 'cycles.csv', 'w', newline='') as f:
-        w = csv.writer(f)
-        w.writerow(['time_s', 'speed_rpm'] + [c.name for c in r.checks] + [f'level[{c.name}]' for c in r.checks])
-        for i in range(len(a.time_s)):
-            w.writerow([f'{a.time_s[i]:.6f}', f'{r.speed_rpm[i]:.2f}'] + [f'{c.value[i]:.6g}' for c in r.checks]
-                       + [Level(int(lv)).name for lv in a.levels[:, i]])
-    with open(out_dir / 'amplitudes.csv', 'w', newline='') as f:
-        w = csv.writer(f)
-        w.writerow(['time_s', 'speed_rpm'] + [f'order_{k:g}_deg[{a.config.measurement_station}]' for k in r.orders])
-        for i in range(len(a.time_s)):
-            w.writerow([f'{a.time_s[i]:.6f}', f'{r.speed_rpm[i]:.2f}'] + [f'{v:.6g}' for v in amp[i]])
-    paths = [out_dir / 'cycles.csv', out_dir / 'amplitudes.csv']
-    if a.condition is not None:
+    """cycles.csv and amplitudes.csv of an analysis that kept its cycles (``CycleTables`` streams
+    them), events.csv and measured.csv."""
+    tables = CycleTables(out_dir, a.config)
+    try:
+        r = a.results
+        for start in range(0, len(a.time_s), BATCH):
+            sl = slice(start, start + BATCH)
+            tables.add(SolvedBatch(start, a.time_s[sl], np.zeros(0), r.cycles(sl), a.levels[:, sl], np.zeros(0),
+                                   None, np.zeros(0)))
+    finally:
+        tables.close()
+    return tables.paths + write_other_tables(a, out_dir)
+
+
+def write_other_tables(a: Analysis, out_dir: Path) -> list[Path]:
+    """events.csv (with a condition pipeline) and measured.csv (with an encoder)."""
+    paths = []
+    if a.monitor is not None:
         paths.append(write_events(a, out_dir / 'events.csv'))
     if a.measured is not None:
         paths.append(write_measured_csv(a, out_dir / 'measured.csv'))
@@ -522,7 +647,7 @@ def write_events(a: Analysis, path: Path) -> Path:
     with open(path, 'w', newline='') as f:
         w = csv.writer(f)
         w.writerow(EVENT_COLUMNS)
-        for e in a.condition.events:
+        for e in a.events:
             w.writerow([f'{e.time_s:.6f}', f'{e.speed_rpm:.2f}', e.kind, e.subject, f'{e.value:.6g}', e.unit,
                         e.message])
     return path
@@ -530,22 +655,22 @@ def write_events(a: Analysis, path: Path) -> Path:
 
 def condition_summary(a: Analysis) -> list[str]:
     """The summary's condition lines: misfires per cylinder, damper temperatures, fatigue."""
-    if a.condition is None:
+    if a.monitor is None:
         return []
-    c, m = a.condition, a.monitor
+    m = a.monitor
     d = m.misfire
     lines = ['', 'condition monitoring']
     counts = ', '.join(f'cylinder {q + 1} {int(n)}' for q, n in enumerate(d.misfires) if n)
     lines.append(f'misfire events: {int(d.misfires.sum())} in {d.cycles} cycles ({d.evaluated_cycles} evaluated)'
                  + (f': {counts}' if counts else ''))
     kinds = {}
-    for e in c.events:
+    for e in a.events:
         kinds[e.kind] = kinds.get(e.kind, 0) + 1
     if kinds.get('imbalance'):
         lines.append(f'imbalance events: {kinds["imbalance"]}')
-    for name, film in c.film_C.items():
+    for name, (first, last, top) in a.summary.film_C.items():
         p = m.temperature.models[name].params
-        lines.append(f'damper temperature [{name}]: {film[0]:.1f} -> {film[-1]:.1f} C, max {film.max():.1f} C '
+        lines.append(f'damper temperature [{name}]: {first:.1f} -> {last:.1f} C, max {top:.1f} C '
                      f'(limit {p.max_temperature_C:.0f} C)')
     rep = m.fatigue_report()
     if rep is not None:
@@ -581,15 +706,12 @@ def write_measured_csv(a: Analysis, path: Path) -> Path:
 
 
 def write_plots(a: Analysis, out_dir: Path) -> list[Path]:
-    """The five plots, of the speed-bin envelope (``apps.envelope``): fast and legible at any length,
-    and every worst value of the summary is a point of a plotted curve.
-
-    (Drawing half of them in a forked process was tried: slower here, the fork of a large heap
-    and two shared cores cost more than the 0.4 s a figure takes.)
+    """The plots, of the speed-bin envelope accumulated as the run streamed (``RunSummary``):
+    fast and legible at any length, and every worst value of the summary is a point of a
+    plotted curve.
     """
     from tva_ros.apps import plots
-    from tva_ros.apps.envelope import speed_envelope
-    env, extra = speed_envelope(a.results, {'elastic_deg': a.solver.elastic_amplitude_deg(a.results)})
+    env, extra = a.summary.envelope.envelope()
     station = a.config.measurement_station
     out = [plots.plot_order_amplitudes(env, station, path=out_dir / 'order_amplitudes.png',
                                        critical_speeds=a.solver.critical_speeds,
@@ -603,9 +725,10 @@ def write_plots(a: Analysis, out_dir: Path) -> list[Path]:
     if a.measured is not None and a.measured.present.any():
         out.append(plots.plot_measured_orders(a.results.speed_rpm, a.measured, out_dir / 'measured_orders.png',
                                               critical_speeds=a.solver.critical_speeds))
-    out.append(plots.plot_alarm_timeline(a.time_s, a.results.speed_rpm, a.levels, out_dir / 'alarm_timeline.png',
-                                         names=[c.name for c in a.results.checks],
-                                         alarm_levels=a.timeline.alarm_levels(len(a.time_s))))
+    tl = a.summary.timeline
+    edges, cells = tl.cells()
+    out.append(plots.plot_alarm_runs(tl.line(), edges, cells[1:], out_dir / 'alarm_timeline.png',
+                                     names=a.summary.check_names, alarm_levels=cells[0]))
     return out
 
 
@@ -638,9 +761,9 @@ def mismatch_lines(a: Analysis, settings: MonitorSettings = MonitorSettings()) -
 
 
 def summary_text(a: Analysis, bag_path: Path) -> str:
-    from tva_ros.apps.sweep import worst_loads
-    lines = [f'{bag_path}: {len(a.time_s)} cycles, {a.time_s[-1]:.1f} s, '
-             f'{a.results.speed_rpm.min():.0f} .. {a.results.speed_rpm.max():.0f} r/min',
+    sm = a.summary
+    lines = [f'{bag_path}: {sm.cycles} cycles, {sm.duration_s:.1f} s, '
+             f'{sm.speed_min_rpm:.0f} .. {sm.speed_max_rpm:.0f} r/min',
              f'configuration: {a.config.source} ({a.config.variant})',
              f'analysed in {a.elapsed_s:.2f} s ({a.cycles_per_s:.0f} cycles/s)']
     if a.inputs.rejected:
@@ -655,35 +778,40 @@ def summary_text(a: Analysis, bag_path: Path) -> str:
     lines += [f'first rejected [{k}]: {v}' for k, v in sorted(a.inputs.rejections.first.items())]
     lines.append('')
     lines.append(f'{"load":34s} {"worst":>10s} {"unit":4s} {"at r/min":>8s} {"limit":>9s} {"used":>6s}  verdict')
-    for row in worst_loads(a.results):
+    for row in sm.worst.table():
         verdict = 'FAIL' if row['level'] == 'ERROR' else 'pass'
         lines.append(f'{row["name"]:34s} {row["value"]:10.4g} {row["unit"]:4s} {row["speed_rpm"]:8.0f} '
                      f'{row["limit"]:9.4g} {100 * row["utilisation"]:5.0f}%  {verdict}')
     lines += condition_summary(a)
-    first_error = np.flatnonzero(a.levels.max(axis=0) == int(Level.ERROR))
-    if first_error.size:
-        i = first_error[0]
-        lines.append(f'\nfirst ERROR (debounced) at t={a.time_s[i]:.1f} s, {a.results.speed_rpm[i]:.0f} r/min')
+    if sm.first_error is not None:
+        lines.append(f'\nfirst ERROR (debounced) at t={sm.first_error.time_s:.1f} s, '
+                     f'{sm.first_error.speed_rpm:.0f} r/min')
     return '\n'.join(lines)
 
 
 def run_analyze(bag_path: Path, out_dir: Path, config: EngineConfig, remap: dict[str, str] | None = None,
                 plots: bool = True, results_bag: bool = True, progress: bool | None = None,
                 condition: ConditionSettings = ConditionSettings(), encoders: list | None = None) -> Analysis:
-    """The whole ``tva analyze``: analysis (with the results bag written as it streams), tables,
-    plots, summary.txt; ``Analysis.timings`` has the seconds of each stage."""
+    """The whole ``tva analyze``: analysis (with the tables and the results bag written as it
+    streams, no per-cycle array kept), plots, summary.txt; ``Analysis.timings`` has the seconds
+    of each stage."""
     out_dir.mkdir(parents=True, exist_ok=True)
     progress = sys.stderr.isatty() if progress is None else progress
-    a = analyze(bag_path, config, remap, progress=progress,
-                results_bag=out_dir / 'results_bag' if results_bag else None, condition=condition,
-                encoders=encoders)
+    tables = CycleTables(out_dir, config)
+    try:
+        a = analyze(bag_path, config, remap, progress=progress,
+                    results_bag=out_dir / 'results_bag' if results_bag else None, condition=condition,
+                    encoders=encoders, keep_cycles=False, sinks=[tables])
+    finally:
+        tables.close()
     clock = _Clock()
-    write_tables(a, out_dir)
+    write_other_tables(a, out_dir)
     clock.lap('tables')
     if plots:
         write_plots(a, out_dir)
         clock.lap('plots')
     (out_dir / 'summary.txt').write_text(summary_text(a, bag_path) + '\n')
     clock.lap('summary')
-    a.timings.update(clock.spent)
+    for k, v in clock.spent.items():
+        a.timings[k] = a.timings.get(k, 0.0) + v
     return a

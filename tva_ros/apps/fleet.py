@@ -35,15 +35,15 @@ FIXED_COLUMNS = ('run', 'bag', 'start_time_utc', 'duration_s', 'cycles', 'speed_
 
 
 def run_row(a, bag: Path) -> dict:
-    """The fleet.csv row of one finished analysis (``apps.analyze.Analysis``)."""
-    from tva_ros.apps.sweep import worst_loads
-    from tva_ros.core.limits import Level
-    t0_ns = a.inputs.time_ns[0]
+    """The fleet.csv row of one finished analysis (``apps.analyze.Analysis``), from its
+    ``RunSummary`` (a streamed analysis keeps no per-cycle arrays)."""
+    sm = a.summary
+    t0_ns = a.inputs.first_ns
     row = {'bag': str(bag),
            'start_time_utc': datetime.fromtimestamp(t0_ns * 1e-9, tz=timezone.utc).isoformat(timespec='milliseconds'),
-           'duration_s': float(a.time_s[-1]), 'cycles': int(len(a.time_s)),
-           'speed_min_rpm': float(a.results.speed_rpm.min()), 'speed_max_rpm': float(a.results.speed_rpm.max())}
-    for w in worst_loads(a.results):
+           'duration_s': float(sm.duration_s), 'cycles': int(sm.cycles),
+           'speed_min_rpm': float(sm.speed_min_rpm), 'speed_max_rpm': float(sm.speed_max_rpm)}
+    for w in sm.worst.table():
         row[f'worst[{w["name"]}]'] = w['value']
         row[f'unit[{w["name"]}]'] = w['unit']
         row[f'limit[{w["name"]}]'] = w['limit']
@@ -51,32 +51,20 @@ def run_row(a, bag: Path) -> dict:
         row[f'verdict[{w["name"]}]'] = 'FAIL' if w['level'] == 'ERROR' else 'pass'
     for name, power in damper_power_at_critical(a).items():
         row[f'damper_power_at_critical_W[{name}]'] = power
-    first = np.flatnonzero(a.levels.max(axis=0) == int(Level.ERROR))
-    if first.size:
-        i = int(first[0])
-        worst = [c.name for c, lv in zip(a.results.checks, a.levels[:, i]) if lv == int(Level.ERROR)]
-        row['first_error'] = f't={a.time_s[i]:.2f} s, {a.results.speed_rpm[i]:.0f} r/min: {", ".join(worst)}'
-    else:
-        row['first_error'] = ''
+    e = sm.first_error
+    row['first_error'] = '' if e is None else f't={e.time_s:.2f} s, {e.speed_rpm:.0f} r/min: {", ".join(e.checks)}'
     row['failure'] = ''
     return row
 
 
-def damper_power_at_critical(a, window: float = 0.015) -> dict[str, float]:
-    """Per damper element: its largest dissipated power within +-``window`` of the critical speed
-    of the first main order on mode I (the damper's mode) inside the engine's range; NaN when
-    the run has no cycle there. Run after run, the early sign of a failing damper."""
-    from tva_ros.core.excitation import main_orders
-    e = a.config.engine
-    main = main_orders(e.cylinders, e.strokes)
-    crit = [c for c in a.solver.critical_speeds
-            if c.mode == 1 and any(np.isclose(c.order, k) for k in main)
-            and e.speed_min_rpm <= c.speed_rpm <= e.speed_max_rpm]
-    if not crit:
+def damper_power_at_critical(a) -> dict[str, float]:
+    """Per damper element: its largest dissipated power within +-1.5 % of the critical speed
+    of the first main order on mode I (the damper's mode) inside the engine's range
+    (``apps.analyze.damper_critical_speed``); NaN when the run has no cycle there. Run after
+    run, the early sign of a failing damper."""
+    if a.summary.near_speed_rpm is None:
         return {}
-    n_c = min(crit, key=lambda c: c.order).speed_rpm
-    near = np.abs(a.results.speed_rpm - n_c) <= window * n_c
-    return {name: float(p[near].max()) if near.any() else math.nan for name, p in a.results.damper_power_W.items()}
+    return a.summary.near_power()
 
 
 def analyze_run(bag: str, out_dir: str, config: str, plots: bool = True, results_bag: bool = True) -> dict:

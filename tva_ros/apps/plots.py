@@ -15,7 +15,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Iterable, Sequence
 
 import numpy as np
-from numpy.typing import ArrayLike
+from numpy.typing import ArrayLike, NDArray
 
 import matplotlib
 
@@ -521,36 +521,67 @@ def plot_alarm_timeline(time_s: ArrayLike, speed_rpm: ArrayLike, levels: ArrayLi
         n_chk += 1
     lev = np.clip(lev.astype(int), 0, 2)
 
-    strip_h = max(1.2, 0.32 * n_chk)
-    fig, (ax1, ax2) = plt.subplots(2, 1, sharex=True, figsize=(10, 3.6 + strip_h),
-                                   gridspec_kw={'height_ratios': [3.0, strip_h]},
-                                   constrained_layout=True)
-    ax1.plot(*decimate_minmax(t, speed), color='tab:blue', lw=1.5)
-    ax1.set_ylabel('engine speed, r/min')
-    ax1.grid(True, alpha=0.4)
-    ax1.set_title(title or 'Recorded run: speed and alarm levels', fontsize=11)
-
     if t.size > 1:
         mid = 0.5 * (t[1:] + t[:-1])
         t_edges = np.concatenate([[t[0] - (mid[0] - t[0])], mid, [t[-1] + (t[-1] - mid[-1])]])
     else:
         t_edges = np.array([t[0] - 0.5, t[0] + 0.5]) if t.size else np.array([0.0, 1.0])
-    cmap = mcolors.ListedColormap(LEVEL_COLOURS)
-    norm = mcolors.BoundaryNorm([-0.5, 0.5, 1.5, 2.5], 3)
     if t.size:
         # one cell per run of samples with unchanged levels: the same picture, few cells
         change = np.flatnonzero(np.any(lev[:, 1:] != lev[:, :-1], axis=0)) + 1
         first = np.concatenate([[0], change])
-        edges = np.concatenate([t_edges[first], [t_edges[-1]]])
-        ax2.pcolormesh(edges, np.arange(n_chk + 1) - 0.5, lev[:, first], cmap=cmap, norm=norm,
-                       shading='flat')
+        edges, cells = np.concatenate([t_edges[first], [t_edges[-1]]]), lev[:, first]
+    else:
+        edges, cells = t_edges, np.zeros((n_chk, 0), dtype=int)
+    return _draw_alarm_runs(decimate_minmax(t, speed), edges, cells, names, alarm_levels is not None, path, title)
+
+
+def plot_alarm_runs(speed_line: tuple[ArrayLike, ArrayLike], edges: ArrayLike, levels: ArrayLike,
+                    path: PathLike = 'alarm_timeline.png', names: Sequence[str] | None = None,
+                    title: str | None = None, alarm_levels: ArrayLike | None = None) -> Path:
+    """``plot_alarm_timeline`` of a run already reduced to runs of unchanged levels (a streamed
+    analysis keeps no per-cycle arrays: ``apps.run_summary.TimelineRuns``): ``speed_line`` (times,
+    speeds) as drawn, ``edges`` (runs + 1,) s, ``levels`` (checks, runs), ``alarm_levels`` (runs,)."""
+    lev = np.atleast_2d(np.asarray(levels))
+    edges = np.asarray(edges, dtype=float)
+    if edges.shape != (lev.shape[1] + 1,):
+        raise ParameterError(f'{edges.size} edges for {lev.shape[1]} runs (expected one more)')
+    names = [f'check {i + 1}' for i in range(lev.shape[0])] if names is None else list(names)
+    if len(names) != lev.shape[0]:
+        raise ParameterError(f'{len(names)} names for {lev.shape[0]} checks')
+    if alarm_levels is not None:
+        alarm = np.asarray(alarm_levels)
+        if alarm.shape != (lev.shape[1],):
+            raise ParameterError(f'alarm_levels has shape {alarm.shape}, expected ({lev.shape[1]},)')
+        lev = np.vstack([alarm[None, :], lev])
+        names = ['ALARM (incl. approach WARN)'] + names
+    lev = np.clip(lev.astype(int), 0, 2)
+    t, v = (np.asarray(x, dtype=float) for x in speed_line)
+    return _draw_alarm_runs((t, v), edges, lev, names, alarm_levels is not None, path, title)
+
+
+def _draw_alarm_runs(speed_line, edges: NDArray, cells: NDArray, names: list[str], with_alarm: bool,
+                     path: PathLike, title: str | None) -> Path:
+    n_chk = cells.shape[0]
+    strip_h = max(1.2, 0.32 * n_chk)
+    fig, (ax1, ax2) = plt.subplots(2, 1, sharex=True, figsize=(10, 3.6 + strip_h),
+                                   gridspec_kw={'height_ratios': [3.0, strip_h]},
+                                   constrained_layout=True)
+    ax1.plot(*speed_line, color='tab:blue', lw=1.5)
+    ax1.set_ylabel('engine speed, r/min')
+    ax1.grid(True, alpha=0.4)
+    ax1.set_title(title or 'Recorded run: speed and alarm levels', fontsize=11)
+    cmap = mcolors.ListedColormap(LEVEL_COLOURS)
+    norm = mcolors.BoundaryNorm([-0.5, 0.5, 1.5, 2.5], 3)
+    if cells.shape[1]:
+        ax2.pcolormesh(edges, np.arange(n_chk + 1) - 0.5, cells, cmap=cmap, norm=norm, shading='flat')
     ax2.set_yticks(np.arange(n_chk))
     ax2.set_yticklabels(names, fontsize=8)
     ax2.set_ylim(n_chk - 0.5, -0.5)                   # first check on top
     for y in np.arange(n_chk - 1) + 0.5:
-        ax2.axhline(y, color='white', lw=2.0 if (alarm_levels is not None and y == 0.5) else 1.0)
+        ax2.axhline(y, color='white', lw=2.0 if (with_alarm and y == 0.5) else 1.0)
     ax2.set_xlabel('time, s')
-    ax2.set_xlim(t_edges[0], t_edges[-1])
+    ax2.set_xlim(edges[0], edges[-1])
     ax2.grid(True, axis='x', alpha=0.3, color='black')
     ax2.legend(handles=[Patch(color=c, label=n) for c, n in zip(LEVEL_COLOURS, LEVEL_NAMES)],
                loc='upper left', bbox_to_anchor=(1.0, 1.0), fontsize=8, title='level',

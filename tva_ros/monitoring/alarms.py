@@ -413,7 +413,9 @@ class AlarmReplay:
     depend on how the run is cut into chunks (the state carries over; tested).
     """
 
-    def __init__(self, solver: Solver, settings: MonitorSettings = MonitorSettings()):
+    def __init__(self, solver: Solver, settings: MonitorSettings = MonitorSettings(), keep_levels: bool = True):
+        """``keep_levels=False``: ``feed`` returns each chunk's levels but they are not kept for
+        ``timeline`` (its levels are then (checks, 0)): memory flat over a long run."""
         from tva_ros.monitoring.speed_trend import SpeedTrend
         e = solver.config.engine
         self.solver = solver
@@ -423,6 +425,7 @@ class AlarmReplay:
         self.trend = SpeedTrend()
         self.changes: list[tuple[int, Alarm, list[SpeedRange]]] = []
         self._levels: list[NDArray] = []
+        self.keep_levels = keep_levels
         self._barred: list[SpeedRange] = []
         self._next_prediction = -np.inf
         self._last_key = None
@@ -482,11 +485,12 @@ class AlarmReplay:
                 self.changes.append((self.cycles + i, alarm, self._barred))
                 self._last_key = key
         self.cycles += len(time_s)
-        self._levels.append(levels)
+        if self.keep_levels:
+            self._levels.append(levels)
         return levels
 
     def timeline(self) -> AlarmTimeline:
-        levels = np.concatenate(self._levels, axis=1) if self._levels else np.zeros((0, 0), dtype=int)
+        levels = np.concatenate(self._levels, axis=1) if self._levels else np.zeros((len(self.state.states), 0), dtype=int)
         return AlarmTimeline(levels, list(self.changes))
 
 
