@@ -112,11 +112,16 @@ def _band(limit) -> tuple[float, ...]:
     return tuple(sorted(float(x) for x in np.atleast_1d(np.asarray(limit, dtype=float))))
 
 
+#: PNG compression (zlib level): 1 writes a figure several times faster than the default 6 for
+#: files about a third larger (plots of flat colours and lines compress well at any level).
+PNG_COMPRESS_LEVEL = 1
+
+
 def _save(fig, path: PathLike) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     try:
-        fig.savefig(path, dpi=DPI)
+        fig.savefig(path, dpi=DPI, pil_kwargs={'compress_level': PNG_COMPRESS_LEVEL})
     finally:
         plt.close(fig)
     return path
@@ -129,11 +134,31 @@ def _check(results: 'Results', name: str):
     return None
 
 
+def _fixed_layout(fig, rows: int = 1, left: float = 0.9, right: float = 0.3, top: float = 0.5,
+                  bottom: float = 0.6, gap: float = 0.45, legend=None, label_width: list | None = None) -> None:
+    """Margins in inches instead of constrained layout (which measures every tick label of every
+    axis once more before the drawing: most of a figure's time). ``legend``: an outside legend
+    on the right, measured; ``label_width``: texts on the left (tick labels), measured."""
+    w, h = fig.get_size_inches()
+    if legend is not None or label_width:
+        renderer = fig.canvas.get_renderer()
+        if legend is not None:
+            right = max(right, legend.get_window_extent(renderer).width / fig.dpi + 0.3)
+        if label_width:
+            left = max(left, max(t.get_window_extent(renderer).width for t in label_width) / fig.dpi + 0.35)
+    axes_h = (h - top - bottom - (rows - 1) * gap) / rows
+    fig.subplots_adjust(left=left / w, right=1 - right / w, top=1 - top / h, bottom=bottom / h,
+                        hspace=gap / axes_h if rows > 1 else 0.0)
+
+
+def _title_height(text: str, fontsize: float) -> float:
+    """Inches that a title of these lines needs above an axes (or a figure)."""
+    return 0.2 + (text.count('\n') + 1) * fontsize * 1.35 / 72
+
+
 def _speed_axis(ax, speed) -> None:
     ax.set_xlim(float(np.min(speed)), float(np.max(speed)))
-    ax.grid(True, which='major', alpha=0.4)
-    ax.minorticks_on()
-    ax.grid(True, which='minor', alpha=0.12)
+    ax.grid(True, which='major', alpha=0.4)     # no minor grid: hundreds of tick artists per axis
 
 
 # --------------------------------------------------------------------------- order amplitudes
@@ -166,7 +191,7 @@ def plot_order_amplitudes(results: 'Results', station: str | int,
     if amp.shape != absolute.shape:
         raise ParameterError(f'elastic_deg has shape {amp.shape}, expected {absolute.shape} (speeds, orders)')
 
-    fig, ax = plt.subplots(figsize=(10, 6), constrained_layout=True)
+    fig, ax = plt.subplots(figsize=(10, 6))
     colour = {}
     for i, k in enumerate(orders):
         c = PALETTE[i % len(PALETTE)]
@@ -214,12 +239,14 @@ def plot_order_amplitudes(results: 'Results', station: str | int,
     ax.set_xlabel('engine speed, r/min')
     what = 'elastic angle' if elastic_deg is not None else 'order amplitude'
     ax.set_ylabel(f'{what} at {sname}, deg (zero-to-peak per order)')
-    ax.set_title(f'Torsional vibration order amplitudes at {sname}'
-                 + ('\nelastic angle (relative to the rigid-body rotation): the checked quantity'
-                    if elastic_deg is not None else '')
-                 + f'\n{config_title(cfg)}', fontsize=10)
-    ax.legend(loc='upper left', bbox_to_anchor=(1.01, 1.0), fontsize=9, frameon=True,
-              title='orders / limits', title_fontsize=9)
+    title = (f'Torsional vibration order amplitudes at {sname}'
+             + ('\nelastic angle (relative to the rigid-body rotation): the checked quantity'
+                if elastic_deg is not None else '')
+             + f'\n{config_title(cfg)}')
+    ax.set_title(title, fontsize=10, y=1.0)
+    leg = ax.legend(loc='upper left', bbox_to_anchor=(1.01, 1.0), fontsize=9, frameon=True,
+                    title='orders / limits', title_fontsize=9)
+    _fixed_layout(fig, top=_title_height(title, 10), legend=leg)
     return _save(fig, path)
 
 
@@ -245,7 +272,9 @@ def plot_order_map(results: 'Results', station: str | int,
 
     vmax = float(np.max(amp)) if np.max(amp) > 0 else 1.0
     vmin = max(vmax * 1e-3, 1e-6)
-    fig, ax = plt.subplots(figsize=(10, 6), constrained_layout=True)
+    fig, ax = plt.subplots(figsize=(10, 6))
+    title = f'Order map at {sname}' + (' with resonance lines' if modes else '') + f'\n{config_title(cfg)}'
+    _fixed_layout(fig, top=_title_height(title, 11), right=0.1)      # before the colorbar takes its part
     mesh = ax.pcolormesh(edges(speed), edges(orders), np.clip(amp, vmin, None), shading='flat',
                          cmap='viridis', norm=mcolors.LogNorm(vmin=vmin, vmax=vmax))
     cb = fig.colorbar(mesh, ax=ax, pad=0.02)
@@ -288,8 +317,7 @@ def plot_order_map(results: 'Results', station: str | int,
     ax.set_yticks(orders, minor=True)
     ax.set_xlabel('engine speed, r/min')
     ax.set_ylabel('order (per crankshaft revolution)')
-    ax.set_title(f'Order map at {sname}' + (' with resonance lines' if modes else '')
-                 + f'\n{config_title(cfg)}', fontsize=11)
+    ax.set_title(title, fontsize=11, y=1.0)
     return _save(fig, path)
 
 
@@ -302,8 +330,7 @@ def plot_end_torques(results: 'Results', path: PathLike = 'end_torques.png') -> 
     parts = [('front_end', 'front_end_torque', 'Front end (pulley - gear train)'),
              ('rear_end', 'rear_end_torque', 'Rear end (crank 6 - flywheel)')]
     parts = [p for p in parts if p[0] in results.sections]
-    fig, axes = plt.subplots(len(parts), 1, figsize=(10, 3.6 * len(parts) + 0.8), sharex=True,
-                             constrained_layout=True, squeeze=False)
+    fig, axes = plt.subplots(len(parts), 1, figsize=(10, 3.6 * len(parts) + 0.8), sharex=True, squeeze=False)
     for ax, (sec, chk_name, title) in zip(axes[:, 0], parts):
         value = results.sections[sec].peak_Nm
         ax.plot(speed, value, color='tab:blue', lw=2, label='peak torque')
@@ -323,12 +350,13 @@ def plot_end_torques(results: 'Results', path: PathLike = 'end_torques.png') -> 
             top = max(top, float(np.max(err)))
         ax.set_ylim(0, 1.12 * top)
         ax.set_ylabel('torque, Nm')
-        ax.set_title(title, fontsize=10, loc='left')
+        ax.set_title(title, fontsize=10, loc='left', y=1.0)
         _speed_axis(ax, speed)
         ax.legend(loc='upper left', fontsize=9)
     axes[-1, 0].set_xlabel('engine speed, r/min')
-    fig.suptitle(f'End torques (mean + vibratory peak over the cycle)\n{config_title(cfg)}',
-                 fontsize=11)
+    suptitle = f'End torques (mean + vibratory peak over the cycle)\n{config_title(cfg)}'
+    fig.suptitle(suptitle, fontsize=11)
+    _fixed_layout(fig, rows=len(parts), top=_title_height(suptitle, 11) + _title_height('', 10), gap=0.45)
     return _save(fig, path)
 
 
@@ -341,8 +369,7 @@ def plot_damper(results: 'Results', path: PathLike = 'damper.png') -> Path | Non
     speed = results.speed_rpm
     has_shear = bool(results.shear_stress_Pa)
     n_ax = 2 if has_shear else 1
-    fig, axes = plt.subplots(n_ax, 1, figsize=(10, 3.8 * n_ax + 0.8), sharex=True,
-                             constrained_layout=True, squeeze=False)
+    fig, axes = plt.subplots(n_ax, 1, figsize=(10, 3.8 * n_ax + 0.8), sharex=True, squeeze=False)
     ax = axes[0, 0]
     top = 0.0
     names = list(results.damper_power_W)
@@ -375,7 +402,7 @@ def plot_damper(results: 'Results', path: PathLike = 'damper.png') -> Path | Non
             top = max(top, float(np.max(perm)))
     ax.set_ylim(0, 1.12 * top if top > 0 else 1.0)
     ax.set_ylabel('power, W')
-    ax.set_title('Dissipated power (cycle average, all orders)', fontsize=10, loc='left')
+    ax.set_title('Dissipated power (cycle average, all orders)', fontsize=10, loc='left', y=1.0)
     _speed_axis(ax, speed)
     ax.legend(loc='upper left', fontsize=9)
 
@@ -398,12 +425,14 @@ def plot_damper(results: 'Results', path: PathLike = 'damper.png') -> Path | Non
             top = max(top, band[1])
         ax.set_ylim(0, 1.12 * top if top > 0 else 1.0)
         ax.set_ylabel('shear stress, MPa')
-        ax.set_title('Rubber shear stress (maximum over the cycle)', fontsize=10, loc='left')
+        ax.set_title('Rubber shear stress (maximum over the cycle)', fontsize=10, loc='left', y=1.0)
         _speed_axis(ax, speed)
         ax.legend(loc='upper left', fontsize=9)
 
     axes[-1, 0].set_xlabel('engine speed, r/min')
-    fig.suptitle(f'Damper loads\n{config_title(cfg)}', fontsize=11)
+    suptitle = f'Damper loads\n{config_title(cfg)}'
+    fig.suptitle(suptitle, fontsize=11)
+    _fixed_layout(fig, rows=n_ax, top=_title_height(suptitle, 11) + _title_height('', 10), gap=0.45)
     return _save(fig, path)
 
 
@@ -470,7 +499,7 @@ def plot_campbell(modes: Sequence['Mode'], critical_speeds: Iterable['CriticalSp
     title = 'Campbell diagram'
     if config is not None:
         title += f'\n{config_title(config)}'
-    ax.set_title(title, fontsize=11)
+    ax.set_title(title, fontsize=11, y=1.0)
     handles = [Line2D([], [], color='black', lw=1.8, label='main order (f = k n / 60)'),
                Line2D([], [], color='grey', lw=0.6, label='other orders, k = 0.5 ... 12'),
                Line2D([], [], color='tab:blue', ls='--', lw=1.1, label='natural frequency'),
@@ -565,12 +594,11 @@ def _draw_alarm_runs(speed_line, edges: NDArray, cells: NDArray, names: list[str
     n_chk = cells.shape[0]
     strip_h = max(1.2, 0.32 * n_chk)
     fig, (ax1, ax2) = plt.subplots(2, 1, sharex=True, figsize=(10, 3.6 + strip_h),
-                                   gridspec_kw={'height_ratios': [3.0, strip_h]},
-                                   constrained_layout=True)
+                                   gridspec_kw={'height_ratios': [3.0, strip_h]})
     ax1.plot(*speed_line, color='tab:blue', lw=1.5)
     ax1.set_ylabel('engine speed, r/min')
     ax1.grid(True, alpha=0.4)
-    ax1.set_title(title or 'Recorded run: speed and alarm levels', fontsize=11)
+    ax1.set_title(title or 'Recorded run: speed and alarm levels', fontsize=11, y=1.0)
     cmap = mcolors.ListedColormap(LEVEL_COLOURS)
     norm = mcolors.BoundaryNorm([-0.5, 0.5, 1.5, 2.5], 3)
     if cells.shape[1]:
@@ -583,9 +611,10 @@ def _draw_alarm_runs(speed_line, edges: NDArray, cells: NDArray, names: list[str
     ax2.set_xlabel('time, s')
     ax2.set_xlim(edges[0], edges[-1])
     ax2.grid(True, axis='x', alpha=0.3, color='black')
-    ax2.legend(handles=[Patch(color=c, label=n) for c, n in zip(LEVEL_COLOURS, LEVEL_NAMES)],
-               loc='upper left', bbox_to_anchor=(1.0, 1.0), fontsize=8, title='level',
-               title_fontsize=8)
+    leg = ax2.legend(handles=[Patch(color=c, label=n) for c, n in zip(LEVEL_COLOURS, LEVEL_NAMES)],
+                     loc='upper left', bbox_to_anchor=(1.0, 1.0), fontsize=8, title='level',
+                     title_fontsize=8)
+    _fixed_layout(fig, rows=2, top=_title_height('', 11), gap=0.2, legend=leg, label_width=ax2.get_yticklabels())
     return _save(fig, path)
 
 
