@@ -29,6 +29,18 @@ _tva_env() (
     # --no-compile: byte-compiling all of scipy/matplotlib costs ~30 s; imports compile lazily.
     "${pip[@]}" --no-compile -r "$root/requirements.txt" 2> >(grep -Ev "$noise" >&2)
     "${pip[@]}" -e "$root" 2> >(grep -Ev "$noise" >&2)
+    # ... but only the packages a command imports, byte-compiled once here (about 8 s): with
+    # PYTHONDONTWRITEBYTECODE set on these machines nothing is ever cached, and every `tva`
+    # command would compile matplotlib, numpy, rosbags ... again (about 2.5 s of each `tva analyze`).
+    site="$("$venv/bin/python" -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])')"
+
+    compiled=("$site"/scipy/*.py)
+    for pkg in matplotlib mpl_toolkits numpy scipy/_lib scipy/linalg rosbags PIL mcap mcap_ros2 \
+               fatpack contourpy cycler dateutil kiwisolver pyparsing packaging yaml backports tqdm lark fontTools \
+               lz4 ament_index_python rpyutils rosidl_pycommon typing_extensions.py; do
+        if [[ -e "$site/$pkg" ]]; then compiled+=("$site/$pkg"); fi
+    done
+    "$venv/bin/python" -m compileall -q -j 0 "${compiled[@]}" "$root/tva_ros" >/dev/null || true
     # setup.cfg puts the console scripts in lib/tva_ros (where ament/colcon and `ros2 run` want
     # them); link them into the venv's bin so that .venv/bin/tva works as well
     rm -f "$venv"/bin/{source,solver,monitor,recorder}   # generic names of older installs
