@@ -77,20 +77,29 @@ class Envelope:
 
 def _passes(res: Results, level: Level) -> tuple[NDArray, NDArray]:
     """(every check passes (K,), index of the worst check (K,)) of solved cycles."""
-    values = np.array([c.value for c in res.checks])
-    limit = np.array([c.error if level == Level.ERROR else c.warn for c in res.checks])
+    return _passes_checks(res.checks, level)
+
+
+def _passes_checks(checks: list, level: Level) -> tuple[NDArray, NDArray]:
+    """``_passes`` of checks with arrays of any (same) shape."""
+    values = np.array([c.value for c in checks])
+    limit = np.array([np.broadcast_to(c.error if level == Level.ERROR else c.warn, np.shape(c.value)) for c in checks])
     ok = (values < limit).all(axis=0)
     return ok, np.argmax(values / limit, axis=0)
 
 
 def _search(evaluate: Callable[[NDArray, NDArray], tuple[NDArray, NDArray, list[str]]], speeds: NDArray,
-            max_load: float, grid_step: float, tolerance: float, basis: str) -> Envelope:
+            max_load: float, grid_step: float, tolerance: float, basis: str,
+            evaluate_grid: Callable[[NDArray, NDArray], tuple[NDArray, NDArray, list[str]]] | None = None) -> Envelope:
+    """``evaluate(speeds, loads)`` of pairs; ``evaluate_grid(speeds, grid)``, if given, the same for
+    every speed x every grid load (speed-major), faster."""
     if not (max_load > 0 and grid_step > 0 and tolerance > 0):
         raise EnvelopeInputError(f'max_load, grid_step and tolerance must be positive, got '
                                  f'{max_load}, {grid_step}, {tolerance}')
     grid = np.linspace(0.0, max_load, int(math.ceil(max_load / grid_step - 1e-9)) + 1)
     s, g = speeds.size, grid.size
-    ok, worst, names = evaluate(np.repeat(speeds, g), np.tile(grid, s))
+    ok, worst, names = (evaluate(np.repeat(speeds, g), np.tile(grid, s)) if evaluate_grid is None
+                        else evaluate_grid(speeds, grid))
     ok, worst = ok.reshape(s, g), worst.reshape(s, g)
     first_fail = np.where(ok.all(axis=1), g, np.argmin(ok, axis=1))
     lo = np.where(first_fail > 0, grid[np.maximum(first_fail - 1, 0)], 0.0)
@@ -160,4 +169,17 @@ def envelope_from_pressure(solver: Solver, pressure_bar: ArrayLike, speeds_rpm: 
             worst.append(w)
             names = [c.name for c in res.checks]
         return np.concatenate(ok), np.concatenate(worst), names
-    return _search(evaluate, speeds, max_load, grid_step, tolerance, 'pressure')
+
+    def evaluate_grid(n: NDArray, grid: NDArray):
+        # one held pressure per grid load at every speed: Solver.check_sweep, the same checks as
+        # solve (bit-equal, tested) at a third of the cost (one FFT per load, no station synthesis)
+        ok, worst, names = [], [], []
+        rows = max(1, CHUNK_CYCLES * 4 // max(n.size, 1))             # grid loads per sweep
+        for k in range(0, grid.size, rows):
+            checks = solver.check_sweep(p0 + grid[k:k + rows, None, None] * above, n)     # (loads, S)
+            o, w = _passes_checks(checks, level)
+            ok.append(o)
+            worst.append(w)
+            names = [c.name for c in checks]
+        return np.concatenate(ok, axis=0).T.ravel(), np.concatenate(worst, axis=0).T.ravel(), names
+    return _search(evaluate, speeds, max_load, grid_step, tolerance, 'pressure', evaluate_grid)
