@@ -163,7 +163,7 @@ def envelope_from_pressure(solver: Solver, pressure_bar: ArrayLike, speeds_rpm: 
         ok, worst, names = [], [], []
         for k in range(0, n.size, CHUNK_CYCLES):
             sc = scale[k:k + CHUNK_CYCLES]
-            res = solver.solve(n[k:k + CHUNK_CYCLES], p0 + sc[:, None, None] * above)
+            res = solver.solve(n[k:k + CHUNK_CYCLES], p0 + sc[:, None, None] * above, stations=False)
             o, w = _passes(res, level)
             ok.append(o)
             worst.append(w)

@@ -195,10 +195,13 @@ class Solver:
         self.validate(np.array([float(speed_rpm)]), np.asarray(pressure_bar, dtype=float)[None])
 
     # ---------------------------------------------------------------- solve
-    def solve(self, speed_rpm: ArrayLike, pressure_bar: ArrayLike, validated: bool = False) -> Results:
+    def solve(self, speed_rpm: ArrayLike, pressure_bar: ArrayLike, validated: bool = False,
+              stations: bool = True) -> Results:
         """Solve cycles: speed (S,) or scalar, pressure (S, n_cyl, N) or (n_cyl, N), bar abs.
 
         ``validated``: the input already passed ``validate`` / ``validate_cycle`` (not checked again).
+        ``stations=False``: the station angles are not synthesised over the cycle (``overall_deg``
+        NaN), for callers that read only the checks (the safe envelope's search): same checks.
         """
         speed = np.atleast_1d(np.asarray(speed_rpm, dtype=float))
         p = np.asarray(pressure_bar, dtype=float)
@@ -206,9 +209,9 @@ class Solver:
             p = p[None] if speed.shape[0] == 1 else np.broadcast_to(p, (speed.shape[0],) + p.shape)
         if not validated:
             self.validate(speed, p)
-        return self._solve(speed, p)
+        return self._solve(speed, p, stations)
 
-    def _solve(self, speed: NDArray, p: NDArray) -> Results:
+    def _solve(self, speed: NDArray, p: NDArray, stations: bool = True) -> Results:
         """Validated speeds (S,) and pressures (S, n_cyl or 1, N)."""
         omega = rpm_to_rad_s(speed)
         film = None
@@ -224,7 +227,7 @@ class Solver:
             theta = solve_orders(self.model, omega, exc)
         if mean.shape[-1] != self.config.engine.cylinders:      # one trace for all cylinders
             mean = np.broadcast_to(mean, (speed.shape[0], self.config.engine.cylinders))
-        return self._loads(speed, omega, theta, mean, film)
+        return self._loads(speed, omega, theta, mean, film, stations)
 
     def sweep(self, speeds_rpm: ArrayLike, pressure: PressureModel, load: float = 1.0,
               n_samples: int = 720) -> Results:
