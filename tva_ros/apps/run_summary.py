@@ -24,7 +24,7 @@ from numpy.typing import NDArray
 
 from tva_ros.core.errors import ParameterError
 from tva_ros.core.limits import Check, Level
-from tva_ros.core.pipeline import Results, SectionLoad
+from tva_ros.core.pipeline import Results, SectionLoad, _map_arrays
 
 FINE_BIN_RPM = 1.0      # accumulation bins: a worst value is drawn within this of its cycle's speed
 MAX_BINS = 400          # bins drawn (as ``apps.envelope.MAX_BINS``)
@@ -97,7 +97,7 @@ class SpeedBinEnvelope:
         if speed.size == 0:
             return
         if self.template is None:
-            self.template = r.cycles(slice(0, 1))
+            self.template = _map_arrays(r.cycles(slice(0, 1)), np.array)     # copies: no view keeps the batch
             self.extra_names = list(extra)
         fields = _fields(r, extra)
         idx = np.floor(speed / self.fine_rpm).astype(np.int64)
@@ -194,8 +194,8 @@ class TimelineRuns:
     bucket doubles when there are more than ``max_points`` points), so every extreme stays on it.
     """
 
-    def __init__(self, max_points: int = MAX_LINE_POINTS):
-        self.max_points = max(int(max_points), 4)
+    def __init__(self, max_points: int | None = None):
+        self.max_points = max(int(MAX_LINE_POINTS if max_points is None else max_points), 4)
         self.edges: list[float | None] = []      # left edge of each run (None: the first cycle's)
         self.run_levels: list[NDArray] = []      # (rows,) levels of each run
         self.head: list[float] = []              # the first two cycle times

@@ -101,9 +101,10 @@ def make_recording(path: Path, cycles: int, *, variant: str = 'rubber', n_sample
 def bench_analyze(cycles: int = 5000, repeat: int = 3) -> list[Row]:
     """``tva analyze`` of a foreign recording (rosbags-written, 6 x 720 pressure per cycle) as a
     user waits for it: the whole command (results bag, tables, plots, summary) beside the
-    analysis alone (``--no-plots --no-bag``), each in a fresh interpreter, imports excluded,
-    with the peak resident memory (``tva_ros.bench.end_to_end``)."""
-    from tva_ros.bench.end_to_end import measure, write_foreign_recording
+    analysis alone (``--no-plots --no-bag``), each in a fresh interpreter, net of the interpreter
+    start-up (printed too), with the peak resident memory (``tva_ros.bench.end_to_end``)."""
+    from tva_ros.bench.end_to_end import measure, startup_s, write_foreign_recording
+    start = startup_s()
     with tempfile.TemporaryDirectory() as tmp:
         bag = write_foreign_recording(Path(tmp) / 'foreign', cycles)
         whole, alone = [], []
@@ -111,18 +112,22 @@ def bench_analyze(cycles: int = 5000, repeat: int = 3) -> list[Row]:
             whole.append(measure(bag, Path(tmp) / f'whole{i}'))
             alone.append(measure(bag, Path(tmp) / f'alone{i}', plots=False, results_bag=False))
     real_time = 1.0 / cycle_period_s(NOMINAL_RPM)          # cycles per second
-    rate_w = [m['cycles'] / m['wall_s'] for m in whole]
-    rate_a = [m['cycles'] / m['wall_s'] for m in alone]
-    ratio = statistics.median(m['wall_s'] for m in whole) / statistics.median(m['wall_s'] for m in alone)
+    net_w = [m['total_s'] - start for m in whole]
+    net_a = [m['total_s'] - start for m in alone]
+    rate_w = [m['cycles'] / t for m, t in zip(whole, net_w)]
+    rate_a = [m['cycles'] / t for m, t in zip(alone, net_a)]
+    ratio = statistics.median(net_w) / statistics.median(net_a)
     stages = ', '.join(f'{k} {statistics.median(m["stages_s"].get(k, 0.0) for m in whole):.2f}'
                        for k in whole[0]['stages_s'])
+    total = statistics.median(m['total_s'] for m in whole)
     return [Row(f'tva analyze {cycles} cycles, whole command (results bag, tables, plots)', rate_w, 'cycles/s',
-                f'end to end, what a user waits for; {ratio:.2f}x the analysis alone; stages (s): {stages}'),
+                f'end to end, what a user waits for: {total:.2f} s with the interpreter start-up ({start:.2f} s), '
+                f'the rate net of it; {ratio:.2f}x the analysis alone; stages (s): {stages}'),
             Row(f'tva analyze {cycles} cycles, analysis alone (--no-plots --no-bag)', rate_a, 'cycles/s',
-                f'read, pair, solve, monitor levels and predictions, tables; '
+                f'read, pair, solve, condition, monitor levels and predictions, tables, net of start-up; '
                 f'{statistics.median(rate_a) / real_time:.0f}x real time at {NOMINAL_RPM:.0f} r/min'),
             Row(f'tva analyze {cycles} cycles, peak resident memory, whole command', [m['peak_rss_mb'] for m in whole],
-                'MB', 'the bag is streamed'),
+                'MB', 'the bag is streamed; no per-cycle array is kept'),
             Row(f'tva analyze {cycles} cycles, peak resident memory, analysis alone', [m['peak_rss_mb'] for m in alone],
                 'MB')]
 

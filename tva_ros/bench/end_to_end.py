@@ -1,9 +1,12 @@
 """End-to-end ``tva analyze`` as a user waits for it: time per stage and peak memory.
 
 A foreign recording (written with rosbags, not by tva_ros: speed then a 6 x 720 pressure per
-cycle, as a test bed's logger would) is analysed in a fresh interpreter per measurement, so
-that the peak resident memory (``ru_maxrss``) is that of one analysis and the interpreter
-start-up is measured apart (it is not the command's work). Prints, never asserts.
+cycle, as a test bed's logger would) is analysed in a fresh interpreter per measurement, as
+``tva analyze`` runs: the process's wall time with the interpreter start-up (what a user waits
+for) and net of it (the start-up of a bare ``python -c pass`` measured apart: it is the same for
+every command), its CPU time and peak resident memory (``os.wait4``: that process alone), and the
+time per stage. The whole command beside the analysis alone (``--no-plots --no-bag``) on the
+same bag. Prints, never asserts; a shared machine's load shows in the figures (printed).
 
     .venv/bin/python -m tva_ros.bench.end_to_end --cycles 2000 20000
 """
@@ -11,6 +14,7 @@ from __future__ import annotations
 
 import json
 import os
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -57,26 +61,53 @@ def write_foreign_recording(path: Path, cycles: int, rpm: tuple[float, float] = 
     return path
 
 
-def _child(bag: str, out: str, plots: bool, results_bag: bool) -> None:
-    """In a fresh interpreter: import, then one ``run_analyze``; prints JSON on the last line."""
-    import resource
+def _child(bag: str, out: str, plots: bool, results_bag: bool, result: str) -> None:
+    """In a fresh interpreter: import, then what ``tva analyze`` does (``run_analyze``, the summary
+    printed); writes its figures as JSON to ``result``."""
     t0 = time.perf_counter()
-    from tva_ros.apps.analyze import run_analyze
+    from tva_ros.apps.analyze import run_analyze, summary_text
     t_import = time.perf_counter() - t0
     t1 = time.perf_counter()
-    a = run_analyze(Path(bag), Path(out), load_config('rubber'), plots=plots, results_bag=results_bag)
+    a = run_analyze(Path(bag), Path(out), load_config('rubber'), plots=plots, results_bag=results_bag, progress=False)
+    summary_text(a, Path(bag))
     wall = time.perf_counter() - t1
-    peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
-    print(json.dumps({'cycles': len(a.time_s), 'wall_s': wall, 'import_s': t_import,
-                      'stages_s': a.timings, 'peak_rss_mb': peak_mb}))
+    Path(result).write_text(json.dumps({'cycles': a.summary.cycles, 'wall_s': wall, 'import_s': t_import,
+                                        'stages_s': a.timings}))
+
+
+def _run(argv: list[str], log: Path) -> tuple[float, dict]:
+    """Run a command to completion: (wall s, its own rusage: cpu_s, peak_rss_mb)."""
+    with open(log, 'w') as f:
+        t0 = time.perf_counter()
+        proc = subprocess.Popen(argv, stdout=f, stderr=subprocess.STDOUT)
+        _, status, ru = os.wait4(proc.pid, 0)          # this child's own rusage (RUSAGE_CHILDREN is a max over all)
+        wall = time.perf_counter() - t0
+        proc.returncode = os.waitstatus_to_exitcode(status)
+    if proc.returncode:
+        raise RuntimeError(f'{" ".join(argv[:3])} ... failed ({proc.returncode}): {log.read_text()[-2000:]}')
+    return wall, {'cpu_s': ru.ru_utime + ru.ru_stime, 'peak_rss_mb': ru.ru_maxrss / 1024.0}
+
+
+def startup_s(repeat: int = 3) -> float:
+    """Interpreter start-up of this environment (``python -c pass``: the ROS wheels' .pth re-executes
+    it), the median of ``repeat``: what the end-to-end figure is net of."""
+    with tempfile.TemporaryDirectory() as tmp:
+        return statistics.median(_run([sys.executable, '-c', 'pass'], Path(tmp) / 'log')[0] for _ in range(repeat))
 
 
 def measure(bag: Path, out: Path, plots: bool = True, results_bag: bool = True) -> dict:
-    """One ``run_analyze`` in a fresh interpreter: wall time (imports excluded), stages, peak RSS."""
-    code = ('import sys; from tva_ros.bench.end_to_end import _child; '
-            f'_child({str(bag)!r}, {str(out)!r}, {plots}, {results_bag})')
-    res = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True, check=True)
-    return json.loads(res.stdout.strip().splitlines()[-1])
+    """One ``tva analyze`` in a fresh interpreter: ``total_s`` (the process, start-up included),
+    ``wall_s`` (the command's work: imports and analysis, start-up excluded), ``import_s`` of
+    tva_ros' analyze module, stages, cpu and peak RSS of that process."""
+    out.mkdir(parents=True, exist_ok=True)
+    result = out / 'bench.json'
+    code = ('from tva_ros.bench.end_to_end import _child; '
+            f'_child({str(bag)!r}, {str(out)!r}, {plots}, {results_bag}, {str(result)!r})')
+    total, usage = _run([sys.executable, '-c', code], out / 'bench.log')
+    m = json.loads(result.read_text())
+    m['wall_s'] += m['import_s']                 # the imports are the command's (matplotlib among them)
+    m.update(usage, total_s=total)
+    return m
 
 
 def end_to_end(cycles: int, tmp: Path) -> tuple[dict, dict]:
@@ -87,16 +118,18 @@ def end_to_end(cycles: int, tmp: Path) -> tuple[dict, dict]:
     return whole, alone
 
 
-def print_report(cycles: int, whole: dict, alone: dict) -> None:
+def print_report(cycles: int, whole: dict, alone: dict, startup: float) -> None:
     load = ', '.join(f'{x:.2f}' for x in os.getloadavg())
     n = whole['cycles']
-    print(f'\n{cycles} cycles (load average {load}):')
-    print(f'  whole tva analyze : {whole["wall_s"]:6.2f} s = {n / whole["wall_s"]:6.0f} cycles/s, '
-          f'peak RSS {whole["peak_rss_mb"]:.0f} MB (imports {whole["import_s"]:.2f} s, not counted)')
-    print(f'  analysis alone    : {alone["wall_s"]:6.2f} s = {n / alone["wall_s"]:6.0f} cycles/s, '
-          f'peak RSS {alone["peak_rss_mb"]:.0f} MB   (--no-plots --no-bag)')
-    print(f'  ratio whole / analysis alone: {whole["wall_s"] / alone["wall_s"]:.2f}')
-    print('  stages (s): ' + ', '.join(f'{k} {v:.2f}' for k, v in whole['stages_s'].items()))
+    print(f'\n{cycles} cycles (load average {load}; interpreter start-up {startup:.2f} s):')
+    for name, m in (('whole tva analyze', whole), ('analysis alone', alone)):
+        net = m['total_s'] - startup
+        print(f'  {name:18s}: {m["total_s"]:6.2f} s with start-up, {net:6.2f} s net = {n / net:6.0f} cycles/s '
+              f'(cpu {m["cpu_s"]:.2f} s), peak RSS {m["peak_rss_mb"]:.0f} MB'
+              + ('   (--no-plots --no-bag)' if m is alone else ''))
+    print(f'  ratio whole / analysis alone (net): {(whole["total_s"] - startup) / (alone["total_s"] - startup):.2f}')
+    print('  stages of the whole command (s): ' + ', '.join(f'{k} {v:.2f}' for k, v in whole['stages_s'].items())
+          + f'; imports {whole["import_s"]:.2f}')
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -105,10 +138,11 @@ def main(argv: list[str] | None = None) -> int:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument('--cycles', type=int, nargs='+', default=[5000])
     args = p.parse_args(argv)
+    startup = startup_s()
     with tempfile.TemporaryDirectory() as tmp:
         for cycles in args.cycles:
             whole, alone = end_to_end(cycles, Path(tmp))
-            print_report(cycles, whole, alone)
+            print_report(cycles, whole, alone, startup)
     return 0
 
 

@@ -142,6 +142,35 @@ class SNCurve:
 
 # --------------------------------------------------------------------------- streaming counter
 
+def continue_rainflow(base: NDArray, points: NDArray) -> tuple[NDArray, NDArray]:
+    """``fatpack.find_rainflow_cycles(concatenate([base, points]))`` for a ``base`` from which no
+    four-point cycle can be extracted (a residue, or a part of one that starts with it): its
+    points are only reached when the cycles closed by the new ones reach back into it, so the
+    cost is that of the new points, not of the residue. (closed cycles (N, 2), residue)."""
+    cut = base.size                    # base[:cut] is untouched, the rest is on the stack
+    stack: list[float] = []
+    closed: list[list[float]] = []
+    for p in points.tolist():
+        stack.append(p)
+        while True:
+            if len(stack) < 4 and cut:
+                take = min(cut, 64)
+                stack[:0] = base[cut - take:cut].tolist()
+                cut -= take
+            if len(stack) < 4:
+                break
+            s0, s1, s2, s3 = stack[-4:]
+            d2 = abs(s2 - s1)
+            if d2 <= abs(s1 - s0) and d2 <= abs(s3 - s2):     # fatpack's four-point rule
+                closed.append([s1, s2])
+                del stack[-3:-1]
+            else:
+                break
+    residue = np.concatenate([base[:cut], np.array(stack, dtype=float)])
+    return np.array(closed, dtype=float).reshape(-1, 2), residue
+
+
+
 @dataclass
 class RainflowCounter:
     """Streaming rainflow count and Miner damage of one stress history (bounded memory)."""
@@ -157,11 +186,18 @@ class RainflowCounter:
 
     def add(self, stress_Pa: ArrayLike) -> None:
         """Append a piece of the history (its samples or its extrema, in time order)."""
-        seq = reversals(np.concatenate([self.residue, np.asarray(stress_Pa, dtype=float).ravel()]))
-        if seq.size < 4:
-            self.residue = seq
-            return
-        closed, self.residue = fatpack.find_rainflow_cycles(seq)
+        new = np.asarray(stress_Pa, dtype=float).ravel()
+        if self.residue.size < 3:
+            seq = reversals(np.concatenate([self.residue, new]))
+            if seq.size < 4:
+                self.residue = seq
+                return
+            closed, self.residue = fatpack.find_rainflow_cycles(seq)
+        else:
+            # the count continues from the residue instead of passing it again (a run-up's residue
+            # grows to thousands of reversals): the same cycles and residue (``continue_rainflow``)
+            tail = reversals(np.concatenate([self.residue[-2:], new]))
+            closed, self.residue = continue_rainflow(self.residue[:-2], tail)
         if len(closed):
             self._count(np.abs(closed[:, 1] - closed[:, 0]), 0.5 * (closed[:, 0] + closed[:, 1]), 1.0)
         if self.residue.size > self.max_residue:
