@@ -148,22 +148,27 @@ def continue_rainflow(base: NDArray, points: NDArray) -> tuple[NDArray, NDArray]
     points are only reached when the cycles closed by the new ones reach back into it, so the
     cost is that of the new points, not of the residue. (closed cycles (N, 2), residue)."""
     cut = base.size                    # base[:cut] is untouched, the rest is on the stack
-    stack: list[float] = []
+    take = min(cut, 64)
+    stack: list[float] = base[cut - take:].tolist()
+    cut -= take
+    n = len(stack)
     closed: list[list[float]] = []
+    append, close = stack.append, closed.append
     for p in points.tolist():
-        stack.append(p)
-        while True:
-            if len(stack) < 4 and cut:
-                take = min(cut, 64)
-                stack[:0] = base[cut - take:cut].tolist()
-                cut -= take
-            if len(stack) < 4:
-                break
-            s0, s1, s2, s3 = stack[-4:]
+        append(p)
+        n += 1
+        while n >= 4:
+            s1, s2 = stack[-3], stack[-2]
             d2 = abs(s2 - s1)
-            if d2 <= abs(s1 - s0) and d2 <= abs(s3 - s2):     # fatpack's four-point rule
-                closed.append([s1, s2])
+            if d2 <= abs(s1 - stack[-4]) and d2 <= abs(p - s2):     # fatpack's four-point rule
+                close([s1, s2])
                 del stack[-3:-1]
+                n -= 2
+                if n < 4 and cut:                     # reaching back into the base
+                    take = min(cut, 64)
+                    stack[:0] = base[cut - take:cut].tolist()
+                    cut -= take
+                    n += take
             else:
                 break
     residue = np.concatenate([base[:cut], np.array(stack, dtype=float)])
