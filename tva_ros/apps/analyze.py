@@ -209,13 +209,14 @@ class Analysis:
     inputs: CycleInputs
     elapsed_s: float
     bag_path: Path | None = None
-    timings: dict[str, float] = field(default_factory=dict)   # seconds per stage
+    timings: dict[str, float] = field(default_factory=dict)   # seconds per stage (wall)
     condition: ConditionCycles | None = None    # per-cycle condition outputs (misfire, temperature, fatigue)
     monitor: ConditionMonitor | None = None     # the condition pipeline's state at the end of the run
     measured: object = None     # measurement.channel.Measured at the encoders' stations, or None (no encoder)
     remap: dict[str, str] | None = None         # the topic remapping the bag was read with
     summary: RunSummary = field(default_factory=RunSummary)   # the run's aggregates (always)
     events: list = field(default_factory=list)  # the condition events (misfire, imbalance), in order
+    cpu_timings: dict[str, float] = field(default_factory=dict)   # CPU seconds of this process per stage
 
     @property
     def levels(self) -> NDArray:
@@ -249,16 +250,20 @@ def _take(r: Results, idx: NDArray) -> Results:
 
 
 class _Clock:
-    """Seconds spent per stage, summed over the batches."""
+    """Seconds spent per stage, summed over the batches: wall time (``spent``) and this process's
+    CPU time (``cpu``: on a loaded machine the wall time shows the load, the CPU time the work)."""
 
     def __init__(self) -> None:
         self.spent: dict[str, float] = {}
+        self.cpu: dict[str, float] = {}
         self._t = time.perf_counter()
+        self._c = time.process_time()
 
     def lap(self, stage: str) -> None:
-        now = time.perf_counter()
+        now, cpu = time.perf_counter(), time.process_time()
         self.spent[stage] = self.spent.get(stage, 0.0) + now - self._t
-        self._t = now
+        self.cpu[stage] = self.cpu.get(stage, 0.0) + cpu - self._c
+        self._t, self._c = now, cpu
 
 
 def analyze(bag_path: Path, config: EngineConfig, remap: dict[str, str] | None = None,
@@ -386,7 +391,7 @@ def analyze(bag_path: Path, config: EngineConfig, remap: dict[str, str] | None =
         clock.lap('measured')
     a = Analysis(config, solver, time_s, results, replay.timeline(), inputs, time.perf_counter() - t0,
                  Path(bag_path), clock.spent, concat_conditions(cond_parts) if keep else None, monitor, measured, remap,
-                 summary, events)
+                 summary, events, clock.cpu)
     if results_bag is not None and measuring:
         _write_results_bag(a, results_bag)
         clock.lap('results bag')
@@ -814,4 +819,5 @@ def run_analyze(bag_path: Path, out_dir: Path, config: EngineConfig, remap: dict
     clock.lap('summary')
     for k, v in clock.spent.items():
         a.timings[k] = a.timings.get(k, 0.0) + v
+        a.cpu_timings[k] = a.cpu_timings.get(k, 0.0) + clock.cpu[k]
     return a
