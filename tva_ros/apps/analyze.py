@@ -12,6 +12,7 @@ import sys
 import time
 import warnings
 from collections.abc import Iterator, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -306,6 +307,8 @@ def analyze(bag_path: Path, config: EngineConfig, remap: dict[str, str] | None =
     measuring = False          # the bag has an encoder topic: the results bag is written after the run
     writer = None
     bar = None
+    pending = None             # the solved batch waiting for its predictions
+    predictor = ThreadPoolExecutor(1, thread_name_prefix='tva-predict')
     if progress:
         from tqdm import tqdm
         bar = tqdm(desc='analyze', unit='cycle')
@@ -321,6 +324,31 @@ def analyze(bag_path: Path, config: EngineConfig, remap: dict[str, str] | None =
                 parts = ResultsBuffer(sum(bag.message_counts.get(k, 0) for k in wanted))
             if results_bag is not None and not measuring:
                 writer = ResultsBagWriter(results_bag, solver, monitor)
+
+            def finish(b: Batch, t_ns: NDArray, time_s: NDArray, r: Results, cond: ConditionCycles, future) -> None:
+                """A solved batch through the alarm logic into the results bag, summary and sinks."""
+                first = replay.cycles
+                predicted = future.result()
+                clock.lap('alarms')
+                levels = replay.feed(time_s, r.speed_rpm, r.checks, b.pressure_bar,
+                                     (cond.misfire_rate_per_1000, cond.imbalanced, cond.imbalance_loss),
+                                     cond.model_film_C, predicted=predicted)
+                clock.lap('alarms')
+                if writer is not None:
+                    writer.cycles(r, t_ns, levels, replay.changes, cond)
+                    clock.lap('results bag')
+                batch = SolvedBatch(first, time_s, t_ns, r, levels, alarm_carry.levels(replay.changes, first, len(t_ns)),
+                                    cond, solver.elastic_amplitude_deg(r))
+                summary.add(batch.time_s, r, levels, batch.alarm_levels, {'elastic_deg': batch.elastic_deg},
+                            cond.film_C)
+                events.extend(cond.events)
+                clock.lap('summary')
+                for sink in sinks:
+                    sink.add(batch)
+                clock.lap('tables')
+                if keep:
+                    parts.add(r)
+                    cond_parts.append(cond)
             clock.lap('open')
             for b in stream_cycles(bag, solver, inputs, remap, keep_raw=writer is not None,
                                    encoder_topics=channel.topics):
@@ -342,28 +370,18 @@ def analyze(bag_path: Path, config: EngineConfig, remap: dict[str, str] | None =
                     cond = concat_conditions(cond_batches)
                 r.checks.extend(cond.checks)        # the damper temperature checks, as on /tva/checks live
                 clock.lap('condition')
-                first = replay.cycles
-                levels = replay.feed(time_s, r.speed_rpm, r.checks, b.pressure_bar,
-                                     (cond.misfire_rate_per_1000, cond.imbalanced, cond.imbalance_loss),
-                                     cond.model_film_C)
-                clock.lap('alarms')
-                if writer is not None:
-                    writer.cycles(r, t_ns, levels, replay.changes, cond)
-                    clock.lap('results bag')
-                batch = SolvedBatch(first, time_s, t_ns, r, levels, alarm_carry.levels(replay.changes, first, len(t_ns)),
-                                    cond, solver.elastic_amplitude_deg(r))
-                summary.add(batch.time_s, r, levels, batch.alarm_levels, {'elastic_deg': batch.elastic_deg},
-                            cond.film_C)
-                events.extend(cond.events)
-                clock.lap('summary')
-                for sink in sinks:
-                    sink.add(batch)
-                clock.lap('tables')
-                if keep:
-                    parts.add(r)
-                    cond_parts.append(cond)
+                # the barred-range predictions of this batch (numpy, GIL released) in the helper
+                # thread while this one finishes the previous batch and reads and solves the next
+                due = replay.schedule(time_s)
+                future = predictor.submit(replay.predictions, due, b.pressure_bar, cond.model_film_C)
+                if pending is not None:
+                    finish(*pending)
+                pending = (b, t_ns, time_s, r, cond, future)
                 if bar is not None:
                     bar.update(len(b.time_ns))
+            if pending is not None:
+                finish(*pending)
+                pending = None
             if bag.truncated:
                 inputs.problems.insert(0, f'{bag_path} is truncated (recording cut short): analysing what was '
                                        'recorded' + (f' ({caught[0].message})' if caught else ''))
@@ -371,6 +389,7 @@ def analyze(bag_path: Path, config: EngineConfig, remap: dict[str, str] | None =
             why = inputs.problems + list(inputs.rejections.first.values())
             raise BagError(f'{bag_path}: no usable cycle: ' + ('; '.join(why) or 'no pressure messages'))
     finally:
+        predictor.shutdown(wait=True, cancel_futures=True)
         if bar is not None:
             bar.close()
         if writer is not None:

@@ -431,38 +431,55 @@ class AlarmReplay:
         self._last_key = None
         self.cycles = 0
 
+    def schedule(self, time_s: NDArray) -> list[int]:
+        """The cycles of the next chunk (times in order) that predict: engine time alone decides,
+        once every ``prediction_period_s`` (the schedule moves on: call once per chunk, in order)."""
+        due, nxt = [], self._next_prediction
+        for i, t in enumerate(np.asarray(time_s, dtype=float).tolist()):
+            if t >= nxt:
+                due.append(i)
+                nxt = t + self.settings.prediction_period_s
+        self._next_prediction = nxt
+        return due
+
+    def predictions(self, due: list[int], pressure_bar, model_film_C: NDArray | None = None
+                    ) -> dict[int, tuple[Solver, list[SpeedRange]]]:
+        """The barred ranges predicted at the ``due`` cycles of a chunk (``schedule``), one batched
+        solve per prediction model (the film temperature the cycle was solved with). Pure: may run
+        in another thread while the caller goes on (``tva analyze`` does)."""
+        predicted: dict[int, tuple[Solver, list[SpeedRange]]] = {}
+        by_model: dict[int, tuple[Solver, list[int]]] = {}
+        for i in due:
+            film = math.nan if model_film_C is None else float(model_film_C[i])
+            predictor = self.solver if math.isnan(film) else prediction_solver(self.solver, film)
+            by_model.setdefault(id(predictor), (predictor, []))[1].append(i)
+        for predictor, idx in by_model.values():
+            for start in range(0, len(idx), PREDICTIONS_PER_SOLVE):
+                part = idx[start:start + PREDICTIONS_PER_SOLVE]
+                pressures = np.stack([pressure_bar[i] for i in part])
+                for i, ranges in zip(part, predict_barred_ranges_many(predictor, pressures, self.grid)):
+                    predicted[i] = (predictor, ranges)
+        return predicted
+
     def feed(self, time_s: NDArray, speed_rpm: NDArray, checks: list, pressure_bar=None,
-             misfire_state: tuple | None = None, model_film_C: NDArray | None = None) -> NDArray:
+             misfire_state: tuple | None = None, model_film_C: NDArray | None = None,
+             predicted: dict | None = None) -> NDArray:
         """The next cycles, in order: their (checks, cycles) debounced levels.
 
         ``checks``: the ``Check`` list of these cycles (arrays over cycles); ``pressure_bar``
         (cycles, cylinders, N), or None for no barred-range prediction; ``misfire_state`` and
         ``model_film_C``: these cycles' condition state, as for ``replay_alarms``.
+        ``predicted``: ``predictions(schedule(time_s), pressure_bar, model_film_C)`` of these
+        cycles computed beforehand (the caller scheduled them); None: computed here.
         """
         names = [c.name for c in checks]
         values = np.stack([np.stack([c.value, c.warn, c.error], axis=-1) for c in checks], axis=1)
         st, settings = self.state, self.settings
         levels = np.zeros((len(names), len(time_s)), dtype=int)
-        predicted: dict[int, tuple[Solver, list[SpeedRange]]] = {}
-        if pressure_bar is not None:
-            # which cycles predict depends on engine time alone: find them, then one batched solve
-            # per prediction model (the film temperature the cycle was solved with)
-            due, nxt = [], self._next_prediction
-            for i, t in enumerate(np.asarray(time_s, dtype=float).tolist()):
-                if t >= nxt:
-                    due.append(i)
-                    nxt = t + settings.prediction_period_s
-            by_model: dict[int, tuple[Solver, list[int]]] = {}
-            for i in due:
-                film = math.nan if model_film_C is None else float(model_film_C[i])
-                predictor = self.solver if math.isnan(film) else prediction_solver(self.solver, film)
-                by_model.setdefault(id(predictor), (predictor, []))[1].append(i)
-            for predictor, idx in by_model.values():
-                for start in range(0, len(idx), PREDICTIONS_PER_SOLVE):
-                    part = idx[start:start + PREDICTIONS_PER_SOLVE]
-                    pressures = np.stack([pressure_bar[i] for i in part])
-                    for i, ranges in zip(part, predict_barred_ranges_many(predictor, pressures, self.grid)):
-                        predicted[i] = (predictor, ranges)
+        if pressure_bar is None:
+            predicted = {}
+        elif predicted is None:
+            predicted = self.predictions(self.schedule(time_s), pressure_bar, model_film_C)
         for i, (t, n) in enumerate(zip(time_s, speed_rpm)):
             self.trend.add(float(t), float(n))
             st.update(names, values[i])
@@ -478,7 +495,6 @@ class AlarmReplay:
                 barred, st.approach = advise(predictor, pressure_bar[i], barred, float(n), approach,
                                              settings.prediction_step_rpm, previous=st.barred)
                 st.barred = self._barred = barred
-                self._next_prediction = t + settings.prediction_period_s
             alarm = st.alarm(float(n))
             key = alarm.key + (tuple((r.low_rpm, r.high_rpm) for r in self._barred),)
             if key != self._last_key:
