@@ -503,8 +503,9 @@ class ResultsBagWriter:
         self.msgs = ResultMessages(solver)
         self.encoder = BatchEncoder(self.msgs)
         self.cond_msgs = ConditionMessages(monitor) if monitor is not None else None
-        self._w = BagWriter(path)
-        self._w.__enter__()
+        self._bag = BagWriter(path)
+        self._bag.__enter__()
+        self._w = self._bag
         for t in T.INPUTS + T.SOLVER_OUTPUTS + (T.DIAGNOSTICS, T.ALARM):   # SOLVER_OUTPUTS: with the condition topics
             self._w.add_topic(t.name, t.type, t.qos)
         for topic in encoder_topics:                   # an encoder on another topic (a flywheel one)
@@ -519,6 +520,7 @@ class ResultsBagWriter:
         self._changes = 0                    # alarm changes written so far
         self._next_diag = -math.inf
         self._last_levels: NDArray | None = None
+        self._w = _BackgroundWrites(self._bag)    # the topics are added: the records go to its thread
 
     def inputs(self, raw: list[tuple[str, int, bytes]]) -> None:
         self._w.write_many(raw)
@@ -570,10 +572,55 @@ class ResultsBagWriter:
 
     def close(self, ok: bool = True) -> None:
         """Finish the bag; ``ok=False`` (nothing analysed): remove it."""
-        self._w.__exit__(None, None, None)
+        try:
+            self._w.join()
+        finally:
+            self._bag.__exit__(None, None, None)
         if not ok:
             import shutil
             shutil.rmtree(self.path, ignore_errors=True)
+
+
+class _BackgroundWrites:
+    """``BagWriter.write_many`` in a thread of its own, in order: chunk compression and file
+    writes release the GIL, so they go on while the analysis encodes the next batch. A bounded
+    queue (a few batches) keeps memory flat; a failure is raised by the next call."""
+
+    def __init__(self, bag: BagWriter, depth: int = 4):
+        import queue
+        import threading
+        self._bag = bag
+        self._queue: 'queue.Queue' = queue.Queue(maxsize=depth)
+        self._error: BaseException | None = None
+        self._thread = threading.Thread(target=self._drain, name='tva-results-bag', daemon=True)
+        self._thread.start()
+
+    def _drain(self) -> None:
+        while True:
+            records = self._queue.get()
+            if records is None:
+                return
+            if self._error is None:
+                try:
+                    self._bag.write_many(records)
+                except BaseException as exc:       # kept for the caller's thread
+                    self._error = exc
+
+    def _raise(self) -> None:
+        if self._error is not None:
+            error, self._error = self._error, None
+            raise error
+
+    def write_many(self, records: list[tuple[str, int, bytes]]) -> None:
+        self._raise()
+        self._queue.put(records)
+
+    def join(self) -> None:
+        """Wait until every record is written (then the bag can be closed)."""
+        if self._thread.is_alive():
+            self._queue.put(None)
+            self._thread.join()
+        self._raise()
 
 
 def write_results_bag(a: Analysis, out_dir: Path) -> Path:
