@@ -244,3 +244,19 @@ def test_incremental_rainflow_equals_fatpack_over_the_whole_residue():
         assert np.array_equal(new.histogram, old.histogram)
         closed_total += len(new.counted)
     assert closed_total > 10_000
+
+
+def test_plots_drawn_by_two_processes_are_the_same_files(bags, tmp_path):
+    """``write_plots(workers=2)`` (half of the figures in a forked process) writes the same set of
+    figures as one process, each a PNG of the same size in pixels."""
+    from PIL import Image
+
+    from tva_ros.apps.analyze import run_analyze, write_plots
+    a = run_analyze(bags[600], tmp_path / 'one', load_config('rubber'), plots=True, results_bag=False)
+    one = sorted(p.name for p in (tmp_path / 'one').glob('*.png'))
+    (tmp_path / 'two').mkdir()
+    written = write_plots(a, tmp_path / 'two', workers=2)
+    two = sorted(p.name for p in (tmp_path / 'two').glob('*.png'))
+    assert one == two == sorted(p.name for p in written) and len(one) == 5
+    for name in one:
+        assert Image.open(tmp_path / 'one' / name).size == Image.open(tmp_path / 'two' / name).size

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import csv
 import math
+import os
 import sys
 import time
 import warnings
@@ -776,31 +777,56 @@ def write_measured_csv(a: Analysis, path: Path) -> Path:
     return path
 
 
-def write_plots(a: Analysis, out_dir: Path) -> list[Path]:
+def write_plots(a: Analysis, out_dir: Path, workers: int = 1) -> list[Path]:
     """The plots, of the speed-bin envelope accumulated as the run streamed (``RunSummary``):
     fast and legible at any length, and every worst value of the summary is a point of a
     plotted curve.
+
+    ``workers=2``: about half of the figures are drawn by a forked copy of this process at the
+    same time (matplotlib draws with the GIL held; the heap of a streamed analysis is small, so
+    the fork is cheap). Not the default: on this shared 2-core machine under a load of 2.5 it
+    took 2.2 s against 1.6 s in one process (median of 6; the other core was busy anyway).
     """
     from tva_ros.apps import plots
     env, extra = a.summary.envelope.envelope()
     station = a.config.measurement_station
-    out = [plots.plot_order_amplitudes(env, station, path=out_dir / 'order_amplitudes.png',
-                                       critical_speeds=a.solver.critical_speeds,
-                                       limit_deg=a.config.limits.order_amplitude_deg,
-                                       elastic_deg=extra['elastic_deg']),
-           plots.plot_order_map(env, station, out_dir / 'order_map.png', modes=a.solver.modes),
-           plots.plot_end_torques(env, out_dir / 'end_torques.png')]
-    damper = plots.plot_damper(env, out_dir / 'damper.png')
-    if damper is not None:
-        out.append(damper)
-    if a.measured is not None and a.measured.present.any():
-        out.append(plots.plot_measured_orders(a.results.speed_rpm, a.measured, out_dir / 'measured_orders.png',
-                                              critical_speeds=a.solver.critical_speeds))
     tl = a.summary.timeline
     edges, cells = tl.cells()
-    out.append(plots.plot_alarm_runs(tl.line(), edges, cells[1:], out_dir / 'alarm_timeline.png',
-                                     names=a.summary.check_names, alarm_levels=cells[0]))
-    return out
+    jobs = [('order_amplitudes.png', lambda p: plots.plot_order_amplitudes(
+                env, station, path=p, critical_speeds=a.solver.critical_speeds,
+                limit_deg=a.config.limits.order_amplitude_deg, elastic_deg=extra['elastic_deg'])),
+            ('order_map.png', lambda p: plots.plot_order_map(env, station, p, modes=a.solver.modes)),
+            ('end_torques.png', lambda p: plots.plot_end_torques(env, p)),
+            ('damper.png', lambda p: plots.plot_damper(env, p)),
+            ('alarm_timeline.png', lambda p: plots.plot_alarm_runs(tl.line(), edges, cells[1:], p,
+                                                                   names=a.summary.check_names,
+                                                                   alarm_levels=cells[0]))]
+    if a.measured is not None and a.measured.present.any():
+        jobs.append(('measured_orders.png', lambda p: plots.plot_measured_orders(
+            a.results.speed_rpm, a.measured, p, critical_speeds=a.solver.critical_speeds)))
+    forked = jobs[1::2] if workers >= 2 and hasattr(os, 'fork') else []      # order map, damper (and measured): the child's
+    mine = [j for j in jobs if j not in forked]
+    pid = os.fork() if forked else 0
+    if forked and pid == 0:                          # the child: draw, and leave without cleanup
+        code = 0
+        try:
+            for name, draw in forked:
+                draw(out_dir / name)
+        except BaseException:                        # noqa: BLE001 - reported through the exit code
+            import traceback
+            traceback.print_exc()
+            code = 1
+        finally:
+            os._exit(code)
+    try:
+        for name, draw in mine:
+            draw(out_dir / name)
+    finally:
+        if forked:
+            _, status = os.waitpid(pid, 0)
+    if forked and os.waitstatus_to_exitcode(status) != 0:
+        raise RuntimeError(f'drawing {", ".join(n for n, _ in forked)} failed (see the error above)')
+    return [out_dir / name for name, _ in jobs if name != 'damper.png' or env.damper_power_W]
 
 
 def mismatch_lines(a: Analysis, settings: MonitorSettings = MonitorSettings()) -> list[str]:
