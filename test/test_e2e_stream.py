@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import csv
 import gc
-import sys
+import math
 from pathlib import Path
 
 import numpy as np
@@ -239,6 +239,13 @@ def test_incremental_rainflow_equals_fatpack_over_the_whole_residue():
         for piece in np.split(x, np.sort(rng.integers(0, n, size=int(rng.integers(1, 40))))):
             new.add(piece)
             previous_add(old, piece)
+            # the report's figures, from the whole residue as before (bit-equal: same terms, same sum)
+            r = old.residue
+            rr, mm = np.abs(np.diff(r)), 0.5 * (r[1:] + r[:-1])
+            assert new.total_damage == old.damage + curve.damage(0.5 * rr, mm, np.full(rr.size, 0.5))
+            top = max([old.max_equivalent_Pa] + ([float(curve.equivalent_amplitude(0.5 * rr, mm).max())]
+                                                 if rr.size else []))
+            assert new.safety_factor == (math.inf if top == 0.0 else curve.endurance_Pa / top)
         assert np.array_equal(new.residue, old.residue)
         assert new.counted == old.counted and new.damage == old.damage and new.cycles == old.cycles
         assert np.array_equal(new.histogram, old.histogram)

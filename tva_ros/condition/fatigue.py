@@ -147,6 +147,12 @@ def continue_rainflow(base: NDArray, points: NDArray) -> tuple[NDArray, NDArray]
     four-point cycle can be extracted (a residue, or a part of one that starts with it): its
     points are only reached when the cycles closed by the new ones reach back into it, so the
     cost is that of the new points, not of the residue. (closed cycles (N, 2), residue)."""
+    closed, residue, _ = _continue_rainflow(base, points)
+    return closed, residue
+
+
+def _continue_rainflow(base: NDArray, points: NDArray) -> tuple[NDArray, NDArray, int]:
+    """``continue_rainflow``, and how many leading points of ``base`` the residue still starts with."""
     cut = base.size                    # base[:cut] is untouched, the rest is on the stack
     take = min(cut, 64)
     stack: list[float] = base[cut - take:].tolist()
@@ -172,7 +178,7 @@ def continue_rainflow(base: NDArray, points: NDArray) -> tuple[NDArray, NDArray]
             else:
                 break
     residue = np.concatenate([base[:cut], np.array(stack, dtype=float)])
-    return np.array(closed, dtype=float).reshape(-1, 2), residue
+    return np.array(closed, dtype=float).reshape(-1, 2), residue, cut
 
 
 
@@ -201,15 +207,21 @@ class RainflowCounter:
         else:
             # the count continues from the residue instead of passing it again (a run-up's residue
             # grows to thousands of reversals): the same cycles and residue (``continue_rainflow``)
+            d_old, eq_old = self._residue_terms()
             tail = reversals(np.concatenate([self.residue[-2:], new]))
-            closed, self.residue = continue_rainflow(self.residue[:-2], tail)
+            closed, self.residue, kept = _continue_rainflow(self.residue[:-2], tail)
+            k = max(kept - 1, 0)                   # half cycles of the residue that did not change
+            d_new, eq_new = self._half_terms(self.residue[k:])
+            self._terms = (self.residue, np.concatenate([d_old[:k], d_new]), np.concatenate([eq_old[:k], eq_new]))
         if len(closed):
             self._count(np.abs(closed[:, 1] - closed[:, 0]), 0.5 * (closed[:, 0] + closed[:, 1]), 1.0)
         if self.residue.size > self.max_residue:
             cut = self.residue.size - self.max_residue // 2
             old = self.residue[:cut + 1]
             self._count(np.abs(np.diff(old)), 0.5 * (old[1:] + old[:-1]), 0.5)
+            d, eq = self._residue_terms()
             self.residue = self.residue[cut:]
+            self._terms = (self.residue, d[cut:], eq[cut:])
 
     def _count(self, rng: NDArray, mean: NDArray, count: float) -> None:
         amp = 0.5 * rng
@@ -229,11 +241,29 @@ class RainflowCounter:
         r = self.residue
         return np.abs(np.diff(r)), 0.5 * (r[1:] + r[:-1])
 
+    def _half_terms(self, r: NDArray) -> tuple[NDArray, NDArray]:
+        """(damage, equivalent amplitude) of each half cycle of the reversals ``r`` (as
+        ``SNCurve.damage`` computes them, element by element)."""
+        rng, mean = np.abs(np.diff(r)), 0.5 * (r[1:] + r[:-1])
+        eq = self.curve.equivalent_amplitude(0.5 * rng, mean)
+        n = self.curve.cycles_to_failure(eq)
+        with np.errstate(divide='ignore', invalid='ignore'):
+            d = np.where(np.isinf(n), 0.0, np.full(rng.size, 0.5) / n)
+        return d, eq
+
+    def _residue_terms(self) -> tuple[NDArray, NDArray]:
+        """``_half_terms`` of the residue, kept up to date by ``add`` (a report every few cycles
+        would otherwise evaluate the S-N curve over the whole residue each time)."""
+        terms = getattr(self, '_terms', None)
+        if terms is None or terms[0] is not self.residue:
+            terms = self._terms = (self.residue, *self._half_terms(self.residue))
+        return terms[1], terms[2]
+
     @property
     def total_damage(self) -> float:
         """Damage so far with the open residue counted as half cycles (the run closed now)."""
-        rng, mean = self.residue_half_cycles()
-        return self.damage + self.curve.damage(0.5 * rng, mean, np.full(rng.size, 0.5))
+        d, _ = self._residue_terms()
+        return self.damage + float(d.sum())
 
     def close(self) -> None:
         """End of the run: count the residue as half cycles and start afresh."""
@@ -244,10 +274,10 @@ class RainflowCounter:
     @property
     def safety_factor(self) -> float:
         """Endurance limit over the largest equivalent amplitude (closed and residue cycles)."""
-        rng, mean = self.residue_half_cycles()
+        _, eq = self._residue_terms()
         top = self.max_equivalent_Pa
-        if rng.size:
-            top = max(top, float(self.curve.equivalent_amplitude(0.5 * rng, mean).max()))
+        if eq.size:
+            top = max(top, float(eq.max()))
         return math.inf if top == 0.0 else self.curve.endurance_Pa / top
 
 
