@@ -587,7 +587,7 @@ class _BackgroundWrites:
     writes release the GIL, so they go on while the analysis encodes the next batch. A bounded
     queue (a few batches) keeps memory flat; a failure is raised by the next call."""
 
-    def __init__(self, bag: BagWriter, depth: int = 4):
+    def __init__(self, bag: BagWriter, depth: int = 2):
         import queue
         import threading
         self._bag = bag

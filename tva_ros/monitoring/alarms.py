@@ -402,7 +402,8 @@ class AlarmTimeline:
         return out
 
 
-PREDICTIONS_PER_SOLVE = 16      # barred-range predictions batched into one check sweep
+PREDICTIONS_PER_SOLVE = 8       # barred-range predictions batched into one check sweep (16: +45 MB of
+                                # temporaries at the peak of tva analyze, for no speed)
 
 
 class AlarmReplay:
