@@ -164,9 +164,11 @@ def _continue_rainflow(base: NDArray, points: NDArray) -> tuple[NDArray, NDArray
         append(p)
         n += 1
         while n >= 4:
-            s1, s2 = stack[-3], stack[-2]
-            d2 = abs(s2 - s1)
-            if d2 <= abs(s1 - stack[-4]) and d2 <= abs(p - s2):     # fatpack's four-point rule
+            s0, s1, s2 = stack[-4], stack[-3], stack[-2]
+            d2 = s2 - s1 if s2 >= s1 else s1 - s2           # |.| without a call: the loop's cost
+            d1 = s1 - s0 if s1 >= s0 else s0 - s1
+            d3 = p - s2 if p >= s2 else s2 - p
+            if d2 <= d1 and d2 <= d3:                       # fatpack's four-point rule
                 close([s1, s2])
                 del stack[-3:-1]
                 n -= 2
