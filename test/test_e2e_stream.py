@@ -267,3 +267,37 @@ def test_plots_drawn_by_two_processes_are_the_same_files(bags, tmp_path):
     assert one == two == sorted(p.name for p in written) and len(one) == 5
     for name in one:
         assert Image.open(tmp_path / 'one' / name).size == Image.open(tmp_path / 'two' / name).size
+
+
+@pytest.mark.parametrize('variant', ['rubber', 'viscous', 'none'])
+def test_condition_bytes_equal_the_message_path(bags, variant):
+    """The results bag's condition messages encoded per batch (``condition_bytes``) are the bytes
+    of ``cdr_bytes(ConditionMessages.cycle_messages(...))``, cycle by cycle, fatigue reports included."""
+    from tva_ros.apps.analyze import condition_bytes, feed_conditions
+    from tva_ros.bags import open_bag
+    from tva_ros.condition.pipeline import ConditionMonitor
+    from tva_ros.core.pipeline import Solver
+    from tva_ros.ros import topics as T
+    from tva_ros.ros.condition_messages import ConditionMessages
+    from tva_ros.ros.messages import cdr_bytes
+    cfg = load_config(variant)
+    s = Solver(cfg)
+    speeds, pressures = [], []
+    with open_bag(bags[600]) as bag:
+        for topic, _, mt, raw in bag.messages([T.PRESSURE.name], types={T.PRESSURE.name: T.PRESSURE.type}):
+            msg = bag.deserialize(raw, mt)
+            pressures.append(np.asarray(msg.data, dtype=float).reshape(cfg.engine.cylinders, -1))
+            if len(pressures) == 90:
+                break
+    speeds = np.linspace(1300.0, 1400.0, len(pressures))
+    r = s.solve(speeds, np.stack(pressures))
+    monitor = ConditionMonitor(cfg)
+    cond = feed_conditions(monitor, np.arange(len(speeds)) * 0.1, r, pressures)
+    cm = ConditionMessages(monitor)
+    got = condition_bytes(cm, cond, r)
+    fatigue = 0
+    for j in range(len(speeds)):
+        want = [(topic, cdr_bytes(msg)) for topic, msg in cm.cycle_messages(cond, j, r)]
+        assert got[j] == want
+        fatigue += sum(topic == T.FATIGUE.name for topic, _ in want)
+    assert fatigue == (4 if cfg.fatigue is not None else 0)

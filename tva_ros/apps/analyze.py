@@ -545,11 +545,14 @@ class ResultsBagWriter:
         alarms = {i: (alarm, barred) for i, alarm, barred in changes[self._changes:]}
         self._changes = len(changes)
         encoded = self.encoder.encode(r, t_ns)        # cycle_messages' bytes, the whole batch at once
+        cond_bytes = None
+        if cond is not None and self.cond_msgs is not None:
+            cond_bytes = condition_bytes(self.cond_msgs, cond, r)
         for j, t in enumerate(t_ns.tolist()):
             i = self._cycles + j
             records.extend((topic, t, data) for topic, data in encoded[j])
-            if cond is not None and self.cond_msgs is not None:
-                records.extend((topic, t, cdr_bytes(msg)) for topic, msg in self.cond_msgs.cycle_messages(cond, j, r))
+            if cond_bytes is not None:
+                records.extend((topic, t, data) for topic, data in cond_bytes[j])
             if measured is not None and self.measured_msgs is not None and measured.present[j].any():
                 records.extend((topic, t, cdr_bytes(msg)) for topic, msg in self.measured_msgs.messages(measured.cycle(j)))
             lv = levels[:, j]
@@ -580,6 +583,37 @@ class ResultsBagWriter:
         if not ok:
             import shutil
             shutil.rmtree(self.path, ignore_errors=True)
+
+
+def condition_bytes(cm, c: ConditionCycles, r: Results) -> list[list[tuple[str, bytes]]]:
+    """For every cycle of ``c``: the CDR bytes of ``ConditionMessages.cycle_messages`` (``cm``),
+    in its order, the whole batch at once: the per-cycle arrays are one numpy payload per topic
+    after the bytes of the first cycle's message before its data (byte-equal, tested)."""
+    from tva_ros.ros.messages import cdr_bytes
+    size = c.model_film_C.shape[0]
+    imep = np.stack([c.net_imep_bar, c.gross_imep_bar, c.relative_imep, c.misfire.astype(float),
+                     c.misfire_rate_per_1000, c.imbalance_loss, c.imbalanced.astype(float)], axis=-1)
+    temp = np.stack([np.stack([c.film_C[e], c.body_C[e], np.asarray(r.damper_power_W[e], dtype=float),
+                               np.full(size, m), c.model_film_C], axis=-1)
+                     for e, m in zip(cm.elements, cm._max_C)], axis=1) if cm.elements else None
+    first = cm.cycle_messages(c, 0, r)
+    heads = {}
+    for topic, msg in first[:2]:
+        raw = cdr_bytes(msg)
+        heads[topic] = raw[:len(raw) - 8 * len(msg.data)]
+    imep_rows = np.ascontiguousarray(imep, dtype=np.float64).reshape(size, -1)
+    temp_rows = None if temp is None else np.ascontiguousarray(temp, dtype=np.float64).reshape(size, -1)
+    (imep_topic, _), (temp_topic, _) = first[0], first[1]
+    reports: dict[int, list] = {}
+    for k, rep in c.fatigue:
+        reports.setdefault(k, []).append(rep)
+    out = []
+    for j in range(size):
+        rows = [(imep_topic, heads[imep_topic] + imep_rows[j].tobytes())]
+        rows.append((temp_topic, heads[temp_topic] + (temp_rows[j].tobytes() if temp_rows is not None else b'')))
+        rows += [(T.FATIGUE.name, cdr_bytes(cm.fatigue(rep))) for rep in reports.get(j, ())]
+        out.append(rows)
+    return out
 
 
 class _BackgroundWrites:
