@@ -132,6 +132,22 @@ def bench_analyze(cycles: int = 5000, repeat: int = 3) -> list[Row]:
                 'MB')]
 
 
+def bench_analyze_memory(lengths: tuple[int, ...] = (2000, 20_000)) -> list[Row]:
+    """Peak resident memory of the whole ``tva analyze`` for bags of these lengths (issue 13:
+    flat in the length of the bag; the 20 000-cycle bag is 0.7 GB and takes about a minute)."""
+    from tva_ros.bench.end_to_end import measure, write_foreign_recording
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for n in lengths:
+            bag = write_foreign_recording(Path(tmp) / f'foreign{n}', n)
+            m = measure(bag, Path(tmp) / f'whole{n}')
+            rows.append(Row(f'tva analyze {n} cycles, peak resident memory, whole command', [m['peak_rss_mb']], 'MB',
+                            f'{m["cycles"] / (m["total_s"]):.0f} cycles/s with start-up'))
+            import shutil
+            shutil.rmtree(bag, ignore_errors=True)
+    return rows
+
+
 def _proc_cpu_s(pid: int) -> float:
     fields = Path(f'/proc/{pid}/stat').read_text().rsplit(')', 1)[1].split()
     return (int(fields[11]) + int(fields[12])) / os.sysconf('SC_CLK_TCK')
@@ -343,6 +359,8 @@ def main(argv: list[str] | None = None) -> int:
         rows += bench_core(repeat)
     if 'analyze' not in args.skip:
         rows += bench_analyze(1000 if args.quick else 5000, 1 if args.quick else 3)
+        if not args.quick:
+            rows += bench_analyze_memory()
     if 'live' not in args.skip:
         for ex in (['single', 'events'] if args.executor == 'both' else [args.executor]):
             rows += bench_live(40 if args.quick else 120, 10, 2 if args.quick else 3, executor=ex,
