@@ -8,6 +8,8 @@ the per-cycle implementation, and nothing per cycle is kept.
 * ``TimelineRuns`` against the cells and the extremes of the whole arrays;
 * memory: a streamed analysis of a short and of a four times longer bag holds the same numpy
   bytes (no per-cycle array anywhere in it);
+* the predictions computed in a helper thread against ``replay_alarms`` of the whole run;
+* the condition messages encoded per batch against ``cdr_bytes`` of the message path;
 * the incremental rainflow count against ``fatpack`` over the whole residue each time (the
   previous streaming count), on random histories with plateaus and a capped residue.
 """
@@ -301,3 +303,24 @@ def test_condition_bytes_equal_the_message_path(bags, variant):
         assert got[j] == want
         fatigue += sum(topic == T.FATIGUE.name for topic, _ in want)
     assert fatigue == (4 if cfg.fatigue is not None else 0)
+
+
+def test_prefetched_predictions_give_the_one_feed_timeline(bags):
+    """``analyze`` schedules each batch's predictions and computes them in a helper thread
+    (``AlarmReplay.schedule`` / ``predictions`` / ``feed(predicted=)``): the levels and alarm
+    changes are those of ``replay_alarms`` fed the whole run at once (the plain path)."""
+    from tva_ros.apps.analyze import analyze
+    from tva_ros.monitoring.alarms import replay_alarms
+    cfg = load_config('rubber')
+    a = analyze(bags[600], cfg, keep_pressure=True)
+    c = a.condition
+    whole = replay_alarms(a.solver, a.time_s, a.results.speed_rpm, a.results.checks, np.stack(a.inputs.pressure_bar),
+                          misfire_state=(c.misfire_rate_per_1000, c.imbalanced, c.imbalance_loss),
+                          model_film_C=c.model_film_C)
+    assert np.array_equal(a.timeline.levels, whole.levels)
+
+    def key(changes):
+        return [(i, al.key, al.message, [r.describe() + r.advice for r in br]) for i, al, br in changes]
+    assert key(a.timeline.changes) == key(whole.changes)
+    assert len(whole.changes) > 3 and any(al.kind == 'approach' for _, al, _ in whole.changes), \
+        'the case must have predicted ranges and an approach warning'
