@@ -33,7 +33,6 @@ _tva_env() (
     # PYTHONDONTWRITEBYTECODE set on these machines nothing is ever cached, and every `tva`
     # command would compile matplotlib, numpy, rosbags ... again (about 2.5 s of each `tva analyze`).
     site="$("$venv/bin/python" -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])')"
-
     compiled=("$site"/scipy/*.py)
     for pkg in matplotlib mpl_toolkits numpy scipy/_lib scipy/linalg rosbags PIL mcap mcap_ros2 \
                fatpack contourpy cycler dateutil kiwisolver pyparsing packaging yaml backports tqdm lark fontTools \

@@ -3,6 +3,13 @@
 No DDS in the loop: the bag is read with ``tva_ros.bags`` (rosbags), the cycles are solved in
 batches by the same core as the live solver, and the results are written as the same messages
 (``messages.cycle_messages``) into a results bag, with CSV tables, plots and a summary.
+
+Streamed (issue 13): batch by batch (``BATCH`` cycles) read -> pair -> solve -> condition
+pipeline -> alarm logic -> results bag, tables (``CycleTables``) and the run's aggregates
+(``apps.run_summary.RunSummary``: what the summary, the plots and the fleet row need), so
+``tva analyze`` keeps no per-cycle array. Two helper threads: the barred-range predictions of
+a batch are computed while the previous batch is finished and the next one read and solved,
+and the results bag's records are written (compressed) while the next batch is encoded.
 """
 from __future__ import annotations
 
@@ -338,8 +345,8 @@ def analyze(bag_path: Path, config: EngineConfig, remap: dict[str, str] | None =
                 if writer is not None:
                     writer.cycles(r, t_ns, levels, replay.changes, cond)
                     clock.lap('results bag')
-                batch = SolvedBatch(first, time_s, t_ns, r, levels, alarm_carry.levels(replay.changes, first, len(t_ns)),
-                                    cond, solver.elastic_amplitude_deg(r))
+                alarm_levels = alarm_carry.levels(replay.changes, first, len(t_ns))
+                batch = SolvedBatch(first, time_s, t_ns, r, levels, alarm_levels, cond, solver.elastic_amplitude_deg(r))
                 summary.add(batch.time_s, r, levels, batch.alarm_levels, {'elastic_deg': batch.elastic_deg},
                             cond.film_C)
                 events.extend(cond.events)
@@ -714,7 +721,8 @@ class CycleTables(BatchSink):
         speed = [f'{x:.2f}' for x in r.speed_rpm.tolist()]
         values = [[f'{v:.6g}' for v in c.value.tolist()] for c in r.checks]
         levels = names[np.asarray(batch.levels, dtype=int)].tolist()
-        cyc.writerows([stamp[i], speed[i]] + [v[i] for v in values] + [lv[i] for lv in levels] for i in range(len(stamp)))
+        cyc.writerows([stamp[i], speed[i]] + [v[i] for v in values] + [lv[i] for lv in levels]
+                      for i in range(len(stamp)))
         amp = r.amplitude_deg[:, :, self._meas].tolist()
         amp_w.writerows([stamp[i], speed[i]] + [f'{v:.6g}' for v in amp[i]] for i in range(len(stamp)))
 

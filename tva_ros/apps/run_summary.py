@@ -153,7 +153,8 @@ class SpeedBinEnvelope:
         checks = [Check(c.name, c.unit, out[f'check.{i}.value'], out[f'check.{i}.warn'], out[f'check.{i}.error'])
                   for i, c in enumerate(t.checks)]
         env = Results(t.config, out['speed'], out['theta'].astype(complex), out['cyl_mean'], sections,
-                      {k: out[f'power.{k}'] for k in t.damper_power_W}, {k: out[f'perm.{k}'] for k in t.permissible_power_W},
+                      {k: out[f'power.{k}'] for k in t.damper_power_W},
+                      {k: out[f'perm.{k}'] for k in t.permissible_power_W},
                       {k: out[f'shear.{k}'] for k in t.shear_stress_Pa},
                       {k: out[f'deform.{k}'] for k in t.deformation_pct}, out['overall'], checks)
         return env, {k: out[f'extra.{k}'] for k in self.extra_names}
