@@ -88,6 +88,13 @@ def test_streamed_outputs_equal_the_kept_cycles_ones(bags, tmp_path, variant):
     for name, film in kept.condition.film_C.items():
         assert sm.film_C[name] == [film[0], film[-1], film.max()]
     assert sm.check_names == [c.name for c in kept.results.checks]
+    # the timeline's cells: the alarm's level (from the alarm changes, batch by batch) over the
+    # check levels, as runs of unchanged columns of the whole arrays
+    lev = np.vstack([kept.timeline.alarm_levels(len(kept.time_s))[None, :], kept.levels])
+    first_col = np.concatenate([[0], np.flatnonzero(np.any(lev[:, 1:] != lev[:, :-1], axis=0)) + 1])
+    edges, cells = sm.timeline.cells()
+    np.testing.assert_array_equal(cells, lev[:, first_col])
+    assert cells.shape[1] > 2 and len(edges) == cells.shape[1] + 1
 
 
 def test_envelope_accumulated_equals_speed_envelope_of_the_run():
