@@ -3,21 +3,31 @@
 No DDS in the loop: the bag is read with ``tva_ros.bags`` (rosbags), the cycles are solved in
 batches by the same core as the live solver, and the results are written as the same messages
 (``messages.cycle_messages``) into a results bag, with CSV tables, plots and a summary.
+
+Streamed (issue 13): batch by batch (``BATCH`` cycles) read -> pair -> solve -> condition
+pipeline -> alarm logic -> results bag, tables (``CycleTables``) and the run's aggregates
+(``apps.run_summary.RunSummary``: what the summary, the plots and the fleet row need), so
+``tva analyze`` keeps no per-cycle array. Two helper threads: the barred-range predictions of
+a batch are computed while the previous batch is finished and the next one read and solved,
+and the results bag's records are written (compressed) while the next batch is encoded.
 """
 from __future__ import annotations
 
 import csv
 import math
+import os
 import sys
 import time
 import warnings
 from collections.abc import Iterator, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 from numpy.typing import NDArray
 
+from tva_ros.apps.run_summary import RunSummary
 from tva_ros.bags import BagError, BagReader, BagWriter, open_bag
 from tva_ros.condition.misfire import EVENT_COLUMNS
 from tva_ros.condition.pipeline import (
@@ -60,6 +70,9 @@ class CycleInputs:
     gaps: list[int] = field(default_factory=list)                     # per cycle: pressures rejected before it
     encoder_topics: list[str] = field(default_factory=list)           # the encoder topics read
     pressure_bar: list[NDArray] | None = None     # per cycle, only when asked for (tva calibrate fits from them)
+    keep_cycles: bool = True      # False: the per-cycle lists stay empty (memory flat), first_ns and count only
+    first_ns: int | None = None   # the first paired cycle's stamp
+    count: int = 0                # paired cycles
 
     @property
     def rejected(self) -> dict[str, int]:
@@ -125,15 +138,19 @@ def stream_cycles(bag: BagReader, solver: Solver, inputs: CycleInputs, remap: di
             if isinstance(cycle, Rejection):
                 inputs.reject(cycle, t_ns, 'pressure')
                 continue
-            inputs.time_ns.append(t_ns)
-            inputs.speed_rpm.append(cycle.speed_rpm)
+            if inputs.first_ns is None:
+                inputs.first_ns = t_ns
+            inputs.count += 1
+            if inputs.keep_cycles:
+                inputs.time_ns.append(t_ns)
+                inputs.speed_rpm.append(cycle.speed_rpm)
+                inputs.encoders.append(cycle.encoders)
+                inputs.gaps.append(getattr(cycle, 'skipped', int(cycle.gap)))
             if inputs.pressure_bar is not None:
                 inputs.pressure_bar.append(cycle.pressure_bar)
             out.time_ns.append(t_ns)
             out.speed_rpm.append(cycle.speed_rpm)
             out.pressure_bar.append(cycle.pressure_bar)
-            inputs.encoders.append(cycle.encoders)
-            inputs.gaps.append(getattr(cycle, 'skipped', int(cycle.gap)))
             if len(out.time_ns) >= batch:
                 yield out
                 out = Batch()
@@ -190,20 +207,27 @@ class LogTimes:
 
 @dataclass
 class Analysis:
+    """A finished analysis. ``summary`` has what the tables, plots, summary and fleet row need;
+    ``time_s``, ``results``, ``condition`` and the timeline's levels are the per-cycle arrays,
+    kept only with ``analyze(keep_cycles=True)`` (the default; ``tva analyze`` keeps none)."""
     config: EngineConfig
     solver: Solver
-    time_s: NDArray
-    results: Results
+    time_s: NDArray | None
+    results: Results | None
     timeline: AlarmTimeline     # the monitor's levels and alarms over the run (its own code)
     inputs: CycleInputs
     elapsed_s: float
     bag_path: Path | None = None
-    timings: dict[str, float] = field(default_factory=dict)   # seconds per stage
+    timings: dict[str, float] = field(default_factory=dict)   # seconds per stage (wall)
     condition: ConditionCycles | None = None    # per-cycle condition outputs (misfire, temperature, fatigue)
     monitor: ConditionMonitor | None = None     # the condition pipeline's state at the end of the run
     measured: object = None     # measurement.channel.Measured at the encoders' stations, or None (no encoder)
     remap: dict[str, str] | None = None         # the topic remapping the bag was read with
+    summary: RunSummary = field(default_factory=RunSummary)   # the run's aggregates (always)
+    events: list = field(default_factory=list)  # the condition events (misfire, imbalance), in order
+    cpu_timings: dict[str, float] = field(default_factory=dict)   # CPU seconds of this process per stage
     measured_alarms: object = None   # monitoring.measured.MeasuredReplay: model_mismatch / damper_health per cycle
+    alarm_rows: list = field(default_factory=list)   # (time_s, speed_rpm, Alarm) at every alarm change (alarms.csv)
 
     @property
     def levels(self) -> NDArray:
@@ -212,7 +236,7 @@ class Analysis:
 
     @property
     def cycles_per_s(self) -> float:
-        return len(self.time_s) / self.elapsed_s if self.elapsed_s > 0 else math.inf
+        return self.summary.cycles / self.elapsed_s if self.elapsed_s > 0 else math.inf
 
 
 def solve_batch(solver: Solver, speed_rpm: NDArray, pressure_bar: list[NDArray]) -> Results:
@@ -237,38 +261,47 @@ def _take(r: Results, idx: NDArray) -> Results:
 
 
 class _Clock:
-    """Seconds spent per stage, summed over the batches."""
+    """Seconds spent per stage, summed over the batches: wall time (``spent``) and this process's
+    CPU time (``cpu``: on a loaded machine the wall time shows the load, the CPU time the work)."""
 
     def __init__(self) -> None:
         self.spent: dict[str, float] = {}
+        self.cpu: dict[str, float] = {}
         self._t = time.perf_counter()
+        self._c = time.process_time()
 
     def lap(self, stage: str) -> None:
-        now = time.perf_counter()
+        now, cpu = time.perf_counter(), time.process_time()
         self.spent[stage] = self.spent.get(stage, 0.0) + now - self._t
-        self._t = now
+        self.cpu[stage] = self.cpu.get(stage, 0.0) + cpu - self._c
+        self._t, self._c = now, cpu
 
 
 def analyze(bag_path: Path, config: EngineConfig, remap: dict[str, str] | None = None,
             progress: bool = False, settings: MonitorSettings = MonitorSettings(),
             results_bag: Path | None = None, condition: ConditionSettings = ConditionSettings(),
-            encoders: list | None = None, keep_pressure: bool = False, pitch: dict | None = None,
-            measured_settings=None, calibration=None) -> Analysis:
+            encoders: list | None = None, keep_pressure: bool = False, keep_cycles: bool = True,
+            sinks: Sequence[BatchSink] = (), pitch: dict | None = None, measured_settings=None,
+            calibration=None) -> Analysis:
     """Read, pair and solve every cycle of a bag, and run the condition pipeline, the measured
     channel and the monitor's alarm logic over it.
 
     The bag is streamed: each batch is solved, fed to the condition pipeline and the alarm logic
-    as it is read, and, with ``results_bag`` (a directory to create), written out with the
-    recomputed outputs, so memory holds the results of the run but neither its pressures nor its
-    raw messages. ``encoders`` (``measurement.channel.EncoderSpec``; default
+    as it is read, accumulated into ``Analysis.summary`` (``RunSummary``: what the summary, the
+    plots and the fleet row need), handed to ``sinks`` (``BatchSink``: the tables of ``tva
+    analyze``) and, with ``results_bag`` (a directory to create), written out with the recomputed
+    outputs. ``keep_cycles`` (default): the per-cycle results, times, condition outputs and levels
+    are kept as well (``Analysis.results`` ...); without, memory holds none of them (flat in the
+    length of the bag). ``encoders`` (``measurement.channel.EncoderSpec``; default
     ``/engine/crank_encoder`` at the measurement station): those in the bag are measured
-    (``Analysis.measured``), as the solver node does live; the measurement needs the whole run
-    (each cycle's speed rate comes from its neighbours), so the encoder cycles are kept (about
-    1 kB per cycle for a 60-2 wheel) and the results bag of such a run is written after it.
+    (``Analysis.measured``), as the solver node does live; a bag with an encoder keeps its cycles
+    whatever ``keep_cycles`` says (measured.csv, the measured alarms' statuses), and its results
+    bag is written after the run.
     ``keep_pressure``: keep every cycle's pressure in ``inputs.pressure_bar`` (memory grows with
     the run; ``tva calibrate`` fits from them). ``pitch``: encoder topic -> wheel calibration
     (``measurement.wheel``, ``--pitch-file``), applied by ``MeasuredChannel`` as live. The measured
-    channel's alarms (model_mismatch, damper_health) are the live monitor's (``monitoring.measured``,
+    channel is processed part by part as the bag streams (the speed rate carried across the parts);
+    its alarms (model_mismatch, damper_health) are the live monitor's (``monitoring.measured``,
     ``measured_settings``) with the solver node's live calibration replayed
     (``measurement.channel.CalibrationSettings``, ``calibration``), in the one alarm timeline.
     """
@@ -276,43 +309,84 @@ def analyze(bag_path: Path, config: EngineConfig, remap: dict[str, str] | None =
     from tva_ros.monitoring.measured import MeasuredCycles
     channel = MeasuredChannel(config, encoders, pitch=pitch)
     meas_channel, meas_parts, carry = None, [], {}
+    alarm_rows: list = []
     t0 = time.perf_counter()
     clock = _Clock()
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter('always')
         bag = open_bag(bag_path)
     solver = Solver(config)
-    inputs = CycleInputs()
     inputs = CycleInputs(pressure_bar=[] if keep_pressure else None)
-    replay = AlarmReplay(solver, settings)
     parts: ResultsBuffer | None = None
     monitor = ConditionMonitor(config, condition)
     cond_parts: list[ConditionCycles] = []
+    summary = RunSummary(near_speed_rpm=damper_critical_speed(solver))
+    events: list = []
+    alarm_carry = _AlarmLevels()
     measuring = False          # the bag has an encoder topic: the results bag is written after the run
     writer = None
     bar = None
+    pending = None             # the solved batch waiting for its predictions
+    predictor = ThreadPoolExecutor(1, thread_name_prefix='tva-predict')
     if progress:
         from tqdm import tqdm
         bar = tqdm(desc='analyze', unit='cycle')
     try:
         with bag:
-            wanted = {k for k in bag.topics if (remap or {}).get(k, k) == T.PRESSURE.name}
-            parts = ResultsBuffer(sum(bag.message_counts.get(k, 0) for k in wanted))
             renamed = {(remap or {}).get(k, k) for k in bag.topics}
             measuring = any(topic in renamed for topic in channel.topics)
+            keep = keep_cycles or measuring
+            inputs.keep_cycles = keep
+            replay = AlarmReplay(solver, settings, keep_levels=keep)
+            if keep:
+                wanted = {k for k in bag.topics if (remap or {}).get(k, k) == T.PRESSURE.name}
+                parts = ResultsBuffer(sum(bag.message_counts.get(k, 0) for k in wanted))
             if results_bag is not None and not measuring:
                 writer = ResultsBagWriter(results_bag, solver, monitor)
+
+            def finish(b: Batch, t_ns: NDArray, time_s: NDArray, r: Results, cond: ConditionCycles, future,
+                       mc) -> None:
+                """A solved batch through the alarm logic into the results bag, summary and sinks."""
+                first = replay.cycles
+                seen = len(replay.changes)
+                predicted = future.result()
+                clock.lap('alarms')
+                levels = replay.feed(time_s, r.speed_rpm, r.checks, b.pressure_bar,
+                                     (cond.misfire_rate_per_1000, cond.imbalanced, cond.imbalance_loss),
+                                     cond.model_film_C, mc, predicted=predicted)
+                alarm_rows.extend((float(time_s[i - first]), float(r.speed_rpm[i - first]), alarm)
+                                  for i, alarm, _ in replay.changes[seen:])
+                strips = None
+                if replay.measured is not None:       # the measured channel's strips of the timeline
+                    strips = (replay.measured.names, replay.measured.levels[:, first:first + len(t_ns)])
+                clock.lap('alarms')
+                if writer is not None:
+                    writer.cycles(r, t_ns, levels, replay.changes, cond)
+                    clock.lap('results bag')
+                alarm_levels = alarm_carry.levels(replay.changes, first, len(t_ns))
+                batch = SolvedBatch(first, time_s, t_ns, r, levels, alarm_levels, cond, solver.elastic_amplitude_deg(r))
+                summary.add(batch.time_s, r, levels, batch.alarm_levels, {'elastic_deg': batch.elastic_deg},
+                            cond.film_C, strips=strips)
+                events.extend(cond.events)
+                clock.lap('summary')
+                for sink in sinks:
+                    sink.add(batch)
+                clock.lap('tables')
+                if keep:
+                    parts.add(r)
+                    cond_parts.append(cond)
             clock.lap('open')
             for b in stream_cycles(bag, solver, inputs, remap, keep_raw=writer is not None,
                                    encoder_topics=channel.topics):
                 clock.lap('read')
                 if writer is not None:
                     writer.inputs(b.raw)
+                    clock.lap('results bag')
                 if not b.time_ns:
                     continue
                 speeds = np.asarray(b.speed_rpm)
                 t_ns = np.asarray(b.time_ns, dtype=np.int64)
-                time_s = (t_ns - inputs.time_ns[0]) * 1e-9
+                time_s = (t_ns - inputs.first_ns) * 1e-9
                 if monitor.feedback is None:
                     r = solve_batch(solver, speeds, b.pressure_bar)
                     clock.lap('solve')
@@ -338,45 +412,101 @@ def analyze(bag_path: Path, config: EngineConfig, remap: dict[str, str] | None =
                     meas_parts.append(m_b)
                     mc = MeasuredCycles(m_b, r.speed_rpm, b.pressure_bar)
                     clock.lap('measured')
-                levels = replay.feed(time_s, r.speed_rpm, r.checks, b.pressure_bar,
-                                     (cond.misfire_rate_per_1000, cond.imbalanced, cond.imbalance_loss),
-                                     cond.model_film_C, mc)
-                clock.lap('alarms')
-                if writer is not None:
-                    writer.cycles(r, t_ns, levels, replay.changes, cond)
-                    clock.lap('results bag')
-                parts.add(r)
-                cond_parts.append(cond)
+                # the barred-range predictions of this batch (numpy, GIL released) in the helper
+                # thread while this one finishes the previous batch and reads and solves the next
+                due = replay.schedule(time_s)
+                future = predictor.submit(replay.predictions, due, b.pressure_bar, cond.model_film_C)
+                if pending is not None:
+                    finish(*pending)
+                pending = (b, t_ns, time_s, r, cond, future, mc)
                 if bar is not None:
                     bar.update(len(b.time_ns))
+            if pending is not None:
+                finish(*pending)
+                pending = None
             if bag.truncated:
                 inputs.problems.insert(0, f'{bag_path} is truncated (recording cut short): analysing what was '
                                        'recorded' + (f' ({caught[0].message})' if caught else ''))
-        if not inputs.time_ns:
+        if not inputs.count:
             why = inputs.problems + list(inputs.rejections.first.values())
             raise BagError(f'{bag_path}: no usable cycle: ' + ('; '.join(why) or 'no pressure messages'))
     finally:
+        predictor.shutdown(wait=True, cancel_futures=True)
         if bar is not None:
             bar.close()
         if writer is not None:
-            writer.close(ok=parts is not None and parts.size > 0)
+            writer.close(ok=inputs.count > 0)
             clock.lap('results bag')
-    results = parts.results()
-    t_ns = np.asarray(inputs.time_ns, dtype=np.int64)
-    time_s = (t_ns - t_ns[0]) * 1e-9
+    results = time_s = None
+    if keep:
+        results = parts.results()
+        t_ns = np.asarray(inputs.time_ns, dtype=np.int64)
+        time_s = (t_ns - t_ns[0]) * 1e-9
     inputs.problems += [f'wheel calibration {getattr(w, "source", "") or "given"} not used: the bag has no {t}'
                         for t, w in channel.wheel_files.items() if t not in inputs.encoder_topics]
     measured = concat_measured(meas_parts) if meas_parts and any(inputs.encoders) else None
     if measured is not None:
         inputs.problems += replay.measured.problems
     a = Analysis(config, solver, time_s, results, replay.timeline(), inputs, time.perf_counter() - t0,
-                 Path(bag_path), clock.spent, concat_conditions(cond_parts), monitor, measured, remap,
-                 replay.measured if measured is not None else None)
+                 Path(bag_path), clock.spent, concat_conditions(cond_parts) if keep else None, monitor, measured, remap,
+                 summary, events, clock.cpu, replay.measured if measured is not None else None, alarm_rows)
     if results_bag is not None and measuring:
         _write_results_bag(a, results_bag)
         clock.lap('results bag')
         a.elapsed_s = time.perf_counter() - t0
     return a
+
+
+@dataclass
+class SolvedBatch:
+    """One streamed batch of solved cycles, as the sinks of ``analyze`` get it."""
+    first: int                      # index of its first cycle in the run
+    time_s: NDArray                 # (S,) s from the run's first cycle
+    time_ns: NDArray                # (S,) the bag's stamps
+    results: Results                # the condition pipeline's checks included
+    levels: NDArray                 # (checks, S) debounced monitor levels
+    alarm_levels: NDArray           # (S,) the alarm's level (approach warnings included)
+    condition: ConditionCycles
+    elastic_deg: NDArray            # (S, 24) the measurement station's elastic order amplitudes
+
+
+class BatchSink:
+    """What ``analyze`` hands each solved batch to (``CycleTables``)."""
+
+    def add(self, batch: SolvedBatch) -> None:     # pragma: no cover - interface
+        raise NotImplementedError
+
+
+class _AlarmLevels:
+    """The alarm's level per cycle of consecutive batches, from the alarm changes so far
+    (``AlarmTimeline.alarm_levels`` of the whole run, batch by batch)."""
+
+    def __init__(self) -> None:
+        self.level = 0
+        self.seen = 0          # changes consumed
+
+    def levels(self, changes: list, first: int, n: int) -> NDArray:
+        out = np.empty(n, dtype=int)
+        start = 0
+        for i, alarm, _ in changes[self.seen:]:
+            k = i - first
+            out[start:k] = self.level
+            self.level, start = int(alarm.level), max(k, 0)
+        out[start:] = self.level
+        self.seen = len(changes)
+        return out
+
+
+def damper_critical_speed(solver: Solver) -> float | None:
+    """The critical speed of the lowest main order on mode I (the damper's mode) inside the
+    engine's range, or None: where the fleet compares the damper power run after run."""
+    from tva_ros.core.excitation import main_orders
+    e = solver.config.engine
+    main = main_orders(e.cylinders, e.strokes)
+    crit = [c for c in solver.critical_speeds
+            if c.mode == 1 and any(np.isclose(c.order, k) for k in main)
+            and e.speed_min_rpm <= c.speed_rpm <= e.speed_max_rpm]
+    return min(crit, key=lambda c: c.order).speed_rpm if crit else None
 
 
 def feed_conditions(monitor: ConditionMonitor, time_s: NDArray, results: Results,
@@ -412,8 +542,9 @@ class ResultsBagWriter:
         self.msgs = ResultMessages(solver)
         self.encoder = BatchEncoder(self.msgs)
         self.cond_msgs = ConditionMessages(monitor) if monitor is not None else None
-        self._w = BagWriter(path)
-        self._w.__enter__()
+        self._bag = BagWriter(path)
+        self._bag.__enter__()
+        self._w = self._bag
         for t in T.INPUTS + T.SOLVER_OUTPUTS + (T.DIAGNOSTICS, T.ALARM):   # SOLVER_OUTPUTS: with the condition topics
             self._w.add_topic(t.name, t.type, t.qos)
         for topic in encoder_topics:                   # an encoder on another topic (a flywheel one)
@@ -430,6 +561,7 @@ class ResultsBagWriter:
         self._last_levels: NDArray | None = None
         self.measured_alarms = None        # monitoring.measured.MeasuredReplay: its statuses join /diagnostics
         self._ma_changed: NDArray | None = None
+        self._w = _BackgroundWrites(self._bag)    # the topics are added: the records go to its thread
 
     def inputs(self, raw: list[tuple[str, int, bytes]]) -> None:
         self._w.write_many(raw)
@@ -457,11 +589,14 @@ class ResultsBagWriter:
         alarms = {i: (alarm, barred) for i, alarm, barred in changes[self._changes:]}
         self._changes = len(changes)
         encoded = self.encoder.encode(r, t_ns)        # cycle_messages' bytes, the whole batch at once
+        cond_bytes = None
+        if cond is not None and self.cond_msgs is not None:
+            cond_bytes = condition_bytes(self.cond_msgs, cond, r)
         for j, t in enumerate(t_ns.tolist()):
             i = self._cycles + j
             records.extend((topic, t, data) for topic, data in encoded[j])
-            if cond is not None and self.cond_msgs is not None:
-                records.extend((topic, t, cdr_bytes(msg)) for topic, msg in self.cond_msgs.cycle_messages(cond, j, r))
+            if cond_bytes is not None:
+                records.extend((topic, t, data) for topic, data in cond_bytes[j])
             if measured is not None and self.measured_msgs is not None and measured.present[j].any():
                 records.extend((topic, t, cdr_bytes(msg)) for topic, msg in self.measured_msgs.messages(measured.cycle(j)))
             if ma is not None and self.measured_msgs is not None and i in ma.fits:
@@ -490,10 +625,86 @@ class ResultsBagWriter:
 
     def close(self, ok: bool = True) -> None:
         """Finish the bag; ``ok=False`` (nothing analysed): remove it."""
-        self._w.__exit__(None, None, None)
+        try:
+            self._w.join()
+        finally:
+            self._bag.__exit__(None, None, None)
         if not ok:
             import shutil
             shutil.rmtree(self.path, ignore_errors=True)
+
+
+def condition_bytes(cm, c: ConditionCycles, r: Results) -> list[list[tuple[str, bytes]]]:
+    """For every cycle of ``c``: the CDR bytes of ``ConditionMessages.cycle_messages`` (``cm``),
+    in its order, the whole batch at once: the per-cycle arrays are one numpy payload per topic
+    after the bytes of the first cycle's message before its data (byte-equal, tested)."""
+    from tva_ros.ros.messages import cdr_bytes
+    size = c.model_film_C.shape[0]
+    imep = np.stack([c.net_imep_bar, c.gross_imep_bar, c.relative_imep, c.misfire.astype(float),
+                     c.misfire_rate_per_1000, c.imbalance_loss, c.imbalanced.astype(float)], axis=-1)
+    temp = np.stack([np.stack([c.film_C[e], c.body_C[e], np.asarray(r.damper_power_W[e], dtype=float),
+                               np.full(size, m), c.model_film_C], axis=-1)
+                     for e, m in zip(cm.elements, cm._max_C)], axis=1) if cm.elements else None
+    first = cm.cycle_messages(c, 0, r)
+    heads = {}
+    for topic, msg in first[:2]:
+        raw = cdr_bytes(msg)
+        heads[topic] = raw[:len(raw) - 8 * len(msg.data)]
+    imep_rows = np.ascontiguousarray(imep, dtype=np.float64).reshape(size, -1)
+    temp_rows = None if temp is None else np.ascontiguousarray(temp, dtype=np.float64).reshape(size, -1)
+    (imep_topic, _), (temp_topic, _) = first[0], first[1]
+    reports: dict[int, list] = {}
+    for k, rep in c.fatigue:
+        reports.setdefault(k, []).append(rep)
+    out = []
+    for j in range(size):
+        rows = [(imep_topic, heads[imep_topic] + imep_rows[j].tobytes())]
+        rows.append((temp_topic, heads[temp_topic] + (temp_rows[j].tobytes() if temp_rows is not None else b'')))
+        rows += [(T.FATIGUE.name, cdr_bytes(cm.fatigue(rep))) for rep in reports.get(j, ())]
+        out.append(rows)
+    return out
+
+
+class _BackgroundWrites:
+    """``BagWriter.write_many`` in a thread of its own, in order: chunk compression and file
+    writes release the GIL, so they go on while the analysis encodes the next batch. A bounded
+    queue (a few batches) keeps memory flat; a failure is raised by the next call."""
+
+    def __init__(self, bag: BagWriter, depth: int = 2):
+        import queue
+        import threading
+        self._bag = bag
+        self._queue: 'queue.Queue' = queue.Queue(maxsize=depth)
+        self._error: BaseException | None = None
+        self._thread = threading.Thread(target=self._drain, name='tva-results-bag', daemon=True)
+        self._thread.start()
+
+    def _drain(self) -> None:
+        while True:
+            records = self._queue.get()
+            if records is None:
+                return
+            if self._error is None:
+                try:
+                    self._bag.write_many(records)
+                except BaseException as exc:       # kept for the caller's thread
+                    self._error = exc
+
+    def _raise(self) -> None:
+        if self._error is not None:
+            error, self._error = self._error, None
+            raise error
+
+    def write_many(self, records: list[tuple[str, int, bytes]]) -> None:
+        self._raise()
+        self._queue.put(records)
+
+    def join(self) -> None:
+        """Wait until every record is written (then the bag can be closed)."""
+        if self._thread.is_alive():
+            self._queue.put(None)
+            self._thread.join()
+        self._raise()
 
 
 def write_results_bag(a: Analysis, out_dir: Path) -> Path:
@@ -528,23 +739,60 @@ def _write_results_bag(a: Analysis, path: Path) -> Path:
     return path
 
 
+class CycleTables(BatchSink):
+    """cycles.csv and amplitudes.csv, written batch by batch as ``analyze`` streams (a sink):
+    one row per solved cycle, nothing of the run kept."""
+
+    def __init__(self, out_dir: Path, config: EngineConfig):
+        self.paths = [out_dir / 'cycles.csv', out_dir / 'amplitudes.csv']
+        self.config = config
+        self._meas = config.index(config.measurement_station)
+        self._files = [open(p, 'w', newline='') for p in self.paths]
+        self._writers = [csv.writer(f) for f in self._files]
+        self._header = False
+
+    def add(self, batch: SolvedBatch) -> None:
+        r, t = batch.results, batch.time_s
+        cyc, amp_w = self._writers
+        if not self._header:
+            cyc.writerow(['time_s', 'speed_rpm'] + [c.name for c in r.checks] + [f'level[{c.name}]' for c in r.checks])
+            amp_w.writerow(['time_s', 'speed_rpm'] + [f'order_{k:g}_deg[{self.config.measurement_station}]'
+                                                      for k in r.orders])
+            self._header = True
+        names = np.array([Level(i).name for i in range(len(Level))], dtype=object)
+        stamp = [f'{x:.6f}' for x in t.tolist()]
+        speed = [f'{x:.2f}' for x in r.speed_rpm.tolist()]
+        values = [[f'{v:.6g}' for v in c.value.tolist()] for c in r.checks]
+        levels = names[np.asarray(batch.levels, dtype=int)].tolist()
+        cyc.writerows([stamp[i], speed[i]] + [v[i] for v in values] + [lv[i] for lv in levels]
+                      for i in range(len(stamp)))
+        amp = r.amplitude_deg[:, :, self._meas].tolist()
+        amp_w.writerows([stamp[i], speed[i]] + [f'{v:.6g}' for v in amp[i]] for i in range(len(stamp)))
+
+    def close(self) -> None:
+        for f in self._files:
+            f.close()
+
+
 def write_tables(a: Analysis, out_dir: Path) -> list[Path]:
-    r = a.results
-    meas = a.config.index(a.config.measurement_station)
-    amp = r.amplitude_deg[:, :, meas]
-    with open(out_dir / 'cycles.csv', 'w', newline='') as f:
-        w = csv.writer(f)
-        w.writerow(['time_s', 'speed_rpm'] + [c.name for c in r.checks] + [f'level[{c.name}]' for c in r.checks])
-        for i in range(len(a.time_s)):
-            w.writerow([f'{a.time_s[i]:.6f}', f'{r.speed_rpm[i]:.2f}'] + [f'{c.value[i]:.6g}' for c in r.checks]
-                       + [Level(int(lv)).name for lv in a.levels[:, i]])
-    with open(out_dir / 'amplitudes.csv', 'w', newline='') as f:
-        w = csv.writer(f)
-        w.writerow(['time_s', 'speed_rpm'] + [f'order_{k:g}_deg[{a.config.measurement_station}]' for k in r.orders])
-        for i in range(len(a.time_s)):
-            w.writerow([f'{a.time_s[i]:.6f}', f'{r.speed_rpm[i]:.2f}'] + [f'{v:.6g}' for v in amp[i]])
-    paths = [out_dir / 'cycles.csv', out_dir / 'amplitudes.csv', write_alarms(a, out_dir / 'alarms.csv')]
-    if a.condition is not None:
+    """cycles.csv and amplitudes.csv of an analysis that kept its cycles (``CycleTables`` streams
+    them), events.csv and measured.csv."""
+    tables = CycleTables(out_dir, a.config)
+    try:
+        r = a.results
+        for start in range(0, len(a.time_s), BATCH):
+            sl = slice(start, start + BATCH)
+            tables.add(SolvedBatch(start, a.time_s[sl], np.zeros(0), r.cycles(sl), a.levels[:, sl], np.zeros(0),
+                                   None, np.zeros(0)))
+    finally:
+        tables.close()
+    return tables.paths + write_other_tables(a, out_dir)
+
+
+def write_other_tables(a: Analysis, out_dir: Path) -> list[Path]:
+    """alarms.csv, events.csv (with a condition pipeline) and measured.csv (with an encoder)."""
+    paths = [write_alarms(a, out_dir / 'alarms.csv')]
+    if a.monitor is not None:
         paths.append(write_events(a, out_dir / 'events.csv'))
     if a.measured is not None:
         paths.append(write_measured_csv(a, out_dir / 'measured.csv'))
@@ -560,9 +808,8 @@ def write_alarms(a: Analysis, path: Path) -> Path:
     with open(path, 'w', newline='') as f:
         w = csv.writer(f)
         w.writerow(ALARM_COLUMNS)
-        for i, alarm, _ in a.timeline.changes:
-            w.writerow([f'{a.time_s[i]:.6f}', f'{a.results.speed_rpm[i]:.2f}', alarm.level.name, alarm.kind,
-                        alarm.subject, alarm.message])
+        for t, speed, alarm in a.alarm_rows:
+            w.writerow([f'{t:.6f}', f'{speed:.2f}', alarm.level.name, alarm.kind, alarm.subject, alarm.message])
     return path
 
 
@@ -571,7 +818,7 @@ def write_events(a: Analysis, path: Path) -> Path:
     change (model_mismatch, damper_health on / ``_cleared``, ``monitoring.measured.measured_events``),
     in time order."""
     from tva_ros.monitoring.measured import measured_events
-    events = list(a.condition.events)
+    events = list(a.events)
     if a.measured_alarms is not None:
         events = sorted(events + measured_events(a.measured_alarms, a.time_s, a.results.speed_rpm),
                         key=lambda e: e.time_s)          # stable: condition events first at one time
@@ -586,22 +833,22 @@ def write_events(a: Analysis, path: Path) -> Path:
 
 def condition_summary(a: Analysis) -> list[str]:
     """The summary's condition lines: misfires per cylinder, damper temperatures, fatigue."""
-    if a.condition is None:
+    if a.monitor is None:
         return []
-    c, m = a.condition, a.monitor
+    m = a.monitor
     d = m.misfire
     lines = ['', 'condition monitoring']
     counts = ', '.join(f'cylinder {q + 1} {int(n)}' for q, n in enumerate(d.misfires) if n)
     lines.append(f'misfire events: {int(d.misfires.sum())} in {d.cycles} cycles ({d.evaluated_cycles} evaluated)'
                  + (f': {counts}' if counts else ''))
     kinds = {}
-    for e in c.events:
+    for e in a.events:
         kinds[e.kind] = kinds.get(e.kind, 0) + 1
     if kinds.get('imbalance'):
         lines.append(f'imbalance events: {kinds["imbalance"]}')
-    for name, film in c.film_C.items():
+    for name, (first, last, top) in a.summary.film_C.items():
         p = m.temperature.models[name].params
-        lines.append(f'damper temperature [{name}]: {film[0]:.1f} -> {film[-1]:.1f} C, max {film.max():.1f} C '
+        lines.append(f'damper temperature [{name}]: {first:.1f} -> {last:.1f} C, max {top:.1f} C '
                      f'(limit {p.max_temperature_C:.0f} C)')
     rep = m.fatigue_report()
     if rep is not None:
@@ -636,35 +883,56 @@ def write_measured_csv(a: Analysis, path: Path) -> Path:
     return path
 
 
-def write_plots(a: Analysis, out_dir: Path) -> list[Path]:
-    """The five plots, of the speed-bin envelope (``apps.envelope``): fast and legible at any length,
-    and every worst value of the summary is a point of a plotted curve.
+def write_plots(a: Analysis, out_dir: Path, workers: int = 1) -> list[Path]:
+    """The plots, of the speed-bin envelope accumulated as the run streamed (``RunSummary``):
+    fast and legible at any length, and every worst value of the summary is a point of a
+    plotted curve.
 
-    (Drawing half of them in a forked process was tried: slower here, the fork of a large heap
-    and two shared cores cost more than the 0.4 s a figure takes.)
+    ``workers=2``: about half of the figures are drawn by a forked copy of this process at the
+    same time (matplotlib draws with the GIL held; the heap of a streamed analysis is small, so
+    the fork is cheap). Not the default: on this shared 2-core machine under a load of 2.5 it
+    took 2.2 s against 1.6 s in one process (median of 6; the other core was busy anyway).
     """
     from tva_ros.apps import plots
-    from tva_ros.apps.envelope import speed_envelope
-    env, extra = speed_envelope(a.results, {'elastic_deg': a.solver.elastic_amplitude_deg(a.results)})
+    env, extra = a.summary.envelope.envelope()
     station = a.config.measurement_station
-    out = [plots.plot_order_amplitudes(env, station, path=out_dir / 'order_amplitudes.png',
-                                       critical_speeds=a.solver.critical_speeds,
-                                       limit_deg=a.config.limits.order_amplitude_deg,
-                                       elastic_deg=extra['elastic_deg']),
-           plots.plot_order_map(env, station, out_dir / 'order_map.png', modes=a.solver.modes),
-           plots.plot_end_torques(env, out_dir / 'end_torques.png')]
-    damper = plots.plot_damper(env, out_dir / 'damper.png')
-    if damper is not None:
-        out.append(damper)
+    tl = a.summary.timeline
+    edges, cells = tl.cells()
+    jobs = [('order_amplitudes.png', lambda p: plots.plot_order_amplitudes(
+                env, station, path=p, critical_speeds=a.solver.critical_speeds,
+                limit_deg=a.config.limits.order_amplitude_deg, elastic_deg=extra['elastic_deg'])),
+            ('order_map.png', lambda p: plots.plot_order_map(env, station, p, modes=a.solver.modes)),
+            ('end_torques.png', lambda p: plots.plot_end_torques(env, p)),
+            ('damper.png', lambda p: plots.plot_damper(env, p)),
+            ('alarm_timeline.png', lambda p: plots.plot_alarm_runs(tl.line(), edges, cells[1:], p,
+                                                                   names=a.summary.check_names + a.summary.strip_names,
+                                                                   alarm_levels=cells[0]))]
     if a.measured is not None and a.measured.present.any():
-        out.append(plots.plot_measured_orders(a.results.speed_rpm, a.measured, out_dir / 'measured_orders.png',
-                                              critical_speeds=a.solver.critical_speeds))
-    levels, names = a.levels, [c.name for c in a.results.checks]
-    if a.measured_alarms is not None:           # the measured channel's strips (model_mismatch, damper_health)
-        levels, names = np.vstack([levels, a.measured_alarms.levels]), names + a.measured_alarms.names
-    out.append(plots.plot_alarm_timeline(a.time_s, a.results.speed_rpm, levels, out_dir / 'alarm_timeline.png',
-                                         names=names, alarm_levels=a.timeline.alarm_levels(len(a.time_s))))
-    return out
+        jobs.append(('measured_orders.png', lambda p: plots.plot_measured_orders(
+            a.results.speed_rpm, a.measured, p, critical_speeds=a.solver.critical_speeds)))
+    forked = jobs[1::2] if workers >= 2 and hasattr(os, 'fork') else []      # order map, damper (and measured): the child's
+    mine = [j for j in jobs if j not in forked]
+    pid = os.fork() if forked else 0
+    if forked and pid == 0:                          # the child: draw, and leave without cleanup
+        code = 0
+        try:
+            for name, draw in forked:
+                draw(out_dir / name)
+        except BaseException:                        # noqa: BLE001 - reported through the exit code
+            import traceback
+            traceback.print_exc()
+            code = 1
+        finally:
+            os._exit(code)
+    try:
+        for name, draw in mine:
+            draw(out_dir / name)
+    finally:
+        if forked:
+            _, status = os.waitpid(pid, 0)
+    if forked and os.waitstatus_to_exitcode(status) != 0:
+        raise RuntimeError(f'drawing {", ".join(n for n, _ in forked)} failed (see the error above)')
+    return [out_dir / name for name, _ in jobs if name != 'damper.png' or env.damper_power_W]
 
 
 def mismatch_lines(a: Analysis) -> list[str]:
@@ -696,9 +964,9 @@ def mismatch_lines(a: Analysis) -> list[str]:
 
 
 def summary_text(a: Analysis, bag_path: Path) -> str:
-    from tva_ros.apps.sweep import worst_loads
-    lines = [f'{bag_path}: {len(a.time_s)} cycles, {a.time_s[-1]:.1f} s, '
-             f'{a.results.speed_rpm.min():.0f} .. {a.results.speed_rpm.max():.0f} r/min',
+    sm = a.summary
+    lines = [f'{bag_path}: {sm.cycles} cycles, {sm.duration_s:.1f} s, '
+             f'{sm.speed_min_rpm:.0f} .. {sm.speed_max_rpm:.0f} r/min',
              f'configuration: {a.config.source} ({a.config.variant})',
              f'analysed in {a.elapsed_s:.2f} s ({a.cycles_per_s:.0f} cycles/s)']
     if a.inputs.rejected:
@@ -713,15 +981,14 @@ def summary_text(a: Analysis, bag_path: Path) -> str:
     lines += [f'first rejected [{k}]: {v}' for k, v in sorted(a.inputs.rejections.first.items())]
     lines.append('')
     lines.append(f'{"load":34s} {"worst":>10s} {"unit":4s} {"at r/min":>8s} {"limit":>9s} {"used":>6s}  verdict')
-    for row in worst_loads(a.results):
+    for row in sm.worst.table():
         verdict = 'FAIL' if row['level'] == 'ERROR' else 'pass'
         lines.append(f'{row["name"]:34s} {row["value"]:10.4g} {row["unit"]:4s} {row["speed_rpm"]:8.0f} '
                      f'{row["limit"]:9.4g} {100 * row["utilisation"]:5.0f}%  {verdict}')
     lines += condition_summary(a)
-    first_error = np.flatnonzero(a.levels.max(axis=0) == int(Level.ERROR))
-    if first_error.size:
-        i = first_error[0]
-        lines.append(f'\nfirst ERROR (debounced) at t={a.time_s[i]:.1f} s, {a.results.speed_rpm[i]:.0f} r/min')
+    if sm.first_error is not None:
+        lines.append(f'\nfirst ERROR (debounced) at t={sm.first_error.time_s:.1f} s, '
+                     f'{sm.first_error.speed_rpm:.0f} r/min')
     return '\n'.join(lines)
 
 
@@ -729,20 +996,28 @@ def run_analyze(bag_path: Path, out_dir: Path, config: EngineConfig, remap: dict
                 plots: bool = True, results_bag: bool = True, progress: bool | None = None,
                 condition: ConditionSettings = ConditionSettings(), encoders: list | None = None,
                 pitch: dict | None = None, measured_settings=None, calibration=None) -> Analysis:
-    """The whole ``tva analyze``: analysis (with the results bag written as it streams), tables,
-    plots, summary.txt; ``Analysis.timings`` has the seconds of each stage."""
+    """The whole ``tva analyze``: analysis (with the tables and the results bag written as it
+    streams, no per-cycle array kept), plots, summary.txt; ``Analysis.timings`` has the seconds
+    of each stage."""
     out_dir.mkdir(parents=True, exist_ok=True)
     progress = sys.stderr.isatty() if progress is None else progress
-    a = analyze(bag_path, config, remap, progress=progress,
-                results_bag=out_dir / 'results_bag' if results_bag else None, condition=condition,
-                encoders=encoders, pitch=pitch, measured_settings=measured_settings, calibration=calibration)
+    tables = CycleTables(out_dir, config)
+    try:
+        a = analyze(bag_path, config, remap, progress=progress,
+                    results_bag=out_dir / 'results_bag' if results_bag else None, condition=condition,
+                    encoders=encoders, keep_cycles=False, sinks=[tables], pitch=pitch,
+                    measured_settings=measured_settings, calibration=calibration)
+    finally:
+        tables.close()
     clock = _Clock()
-    write_tables(a, out_dir)
+    write_other_tables(a, out_dir)
     clock.lap('tables')
     if plots:
         write_plots(a, out_dir)
         clock.lap('plots')
     (out_dir / 'summary.txt').write_text(summary_text(a, bag_path) + '\n')
     clock.lap('summary')
-    a.timings.update(clock.spent)
+    for k, v in clock.spent.items():
+        a.timings[k] = a.timings.get(k, 0.0) + v
+        a.cpu_timings[k] = a.cpu_timings.get(k, 0.0) + clock.cpu[k]
     return a

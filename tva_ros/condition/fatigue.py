@@ -142,6 +142,48 @@ class SNCurve:
 
 # --------------------------------------------------------------------------- streaming counter
 
+def continue_rainflow(base: NDArray, points: NDArray) -> tuple[NDArray, NDArray]:
+    """``fatpack.find_rainflow_cycles(concatenate([base, points]))`` for a ``base`` from which no
+    four-point cycle can be extracted (a residue, or a part of one that starts with it): its
+    points are only reached when the cycles closed by the new ones reach back into it, so the
+    cost is that of the new points, not of the residue. (closed cycles (N, 2), residue)."""
+    closed, residue, _ = _continue_rainflow(base, points)
+    return closed, residue
+
+
+def _continue_rainflow(base: NDArray, points: NDArray) -> tuple[NDArray, NDArray, int]:
+    """``continue_rainflow``, and how many leading points of ``base`` the residue still starts with."""
+    cut = base.size                    # base[:cut] is untouched, the rest is on the stack
+    take = min(cut, 64)
+    stack: list[float] = base[cut - take:].tolist()
+    cut -= take
+    n = len(stack)
+    closed: list[list[float]] = []
+    append, close = stack.append, closed.append
+    for p in points.tolist():
+        append(p)
+        n += 1
+        while n >= 4:
+            s0, s1, s2 = stack[-4], stack[-3], stack[-2]
+            d2 = s2 - s1 if s2 >= s1 else s1 - s2           # |.| without a call: the loop's cost
+            d1 = s1 - s0 if s1 >= s0 else s0 - s1
+            d3 = p - s2 if p >= s2 else s2 - p
+            if d2 <= d1 and d2 <= d3:                       # fatpack's four-point rule
+                close([s1, s2])
+                del stack[-3:-1]
+                n -= 2
+                if n < 4 and cut:                     # reaching back into the base
+                    take = min(cut, 64)
+                    stack[:0] = base[cut - take:cut].tolist()
+                    cut -= take
+                    n += take
+            else:
+                break
+    residue = np.concatenate([base[:cut], np.array(stack, dtype=float)])
+    return np.array(closed, dtype=float).reshape(-1, 2), residue, cut
+
+
+
 @dataclass
 class RainflowCounter:
     """Streaming rainflow count and Miner damage of one stress history (bounded memory)."""
@@ -157,18 +199,31 @@ class RainflowCounter:
 
     def add(self, stress_Pa: ArrayLike) -> None:
         """Append a piece of the history (its samples or its extrema, in time order)."""
-        seq = reversals(np.concatenate([self.residue, np.asarray(stress_Pa, dtype=float).ravel()]))
-        if seq.size < 4:
-            self.residue = seq
-            return
-        closed, self.residue = fatpack.find_rainflow_cycles(seq)
+        new = np.asarray(stress_Pa, dtype=float).ravel()
+        if self.residue.size < 3:
+            seq = reversals(np.concatenate([self.residue, new]))
+            if seq.size < 4:
+                self.residue = seq
+                return
+            closed, self.residue = fatpack.find_rainflow_cycles(seq)
+        else:
+            # the count continues from the residue instead of passing it again (a run-up's residue
+            # grows to thousands of reversals): the same cycles and residue (``continue_rainflow``)
+            d_old, eq_old = self._residue_terms()
+            tail = reversals(np.concatenate([self.residue[-2:], new]))
+            closed, self.residue, kept = _continue_rainflow(self.residue[:-2], tail)
+            k = max(kept - 1, 0)                   # half cycles of the residue that did not change
+            d_new, eq_new = self._half_terms(self.residue[k:])
+            self._terms = (self.residue, np.concatenate([d_old[:k], d_new]), np.concatenate([eq_old[:k], eq_new]))
         if len(closed):
             self._count(np.abs(closed[:, 1] - closed[:, 0]), 0.5 * (closed[:, 0] + closed[:, 1]), 1.0)
         if self.residue.size > self.max_residue:
             cut = self.residue.size - self.max_residue // 2
             old = self.residue[:cut + 1]
             self._count(np.abs(np.diff(old)), 0.5 * (old[1:] + old[:-1]), 0.5)
+            d, eq = self._residue_terms()
             self.residue = self.residue[cut:]
+            self._terms = (self.residue, d[cut:], eq[cut:])
 
     def _count(self, rng: NDArray, mean: NDArray, count: float) -> None:
         amp = 0.5 * rng
@@ -188,11 +243,29 @@ class RainflowCounter:
         r = self.residue
         return np.abs(np.diff(r)), 0.5 * (r[1:] + r[:-1])
 
+    def _half_terms(self, r: NDArray) -> tuple[NDArray, NDArray]:
+        """(damage, equivalent amplitude) of each half cycle of the reversals ``r`` (as
+        ``SNCurve.damage`` computes them, element by element)."""
+        rng, mean = np.abs(np.diff(r)), 0.5 * (r[1:] + r[:-1])
+        eq = self.curve.equivalent_amplitude(0.5 * rng, mean)
+        n = self.curve.cycles_to_failure(eq)
+        with np.errstate(divide='ignore', invalid='ignore'):
+            d = np.where(np.isinf(n), 0.0, np.full(rng.size, 0.5) / n)
+        return d, eq
+
+    def _residue_terms(self) -> tuple[NDArray, NDArray]:
+        """``_half_terms`` of the residue, kept up to date by ``add`` (a report every few cycles
+        would otherwise evaluate the S-N curve over the whole residue each time)."""
+        terms = getattr(self, '_terms', None)
+        if terms is None or terms[0] is not self.residue:
+            terms = self._terms = (self.residue, *self._half_terms(self.residue))
+        return terms[1], terms[2]
+
     @property
     def total_damage(self) -> float:
         """Damage so far with the open residue counted as half cycles (the run closed now)."""
-        rng, mean = self.residue_half_cycles()
-        return self.damage + self.curve.damage(0.5 * rng, mean, np.full(rng.size, 0.5))
+        d, _ = self._residue_terms()
+        return self.damage + float(d.sum())
 
     def close(self) -> None:
         """End of the run: count the residue as half cycles and start afresh."""
@@ -203,10 +276,10 @@ class RainflowCounter:
     @property
     def safety_factor(self) -> float:
         """Endurance limit over the largest equivalent amplitude (closed and residue cycles)."""
-        rng, mean = self.residue_half_cycles()
+        _, eq = self._residue_terms()
         top = self.max_equivalent_Pa
-        if rng.size:
-            top = max(top, float(self.curve.equivalent_amplitude(0.5 * rng, mean).max()))
+        if eq.size:
+            top = max(top, float(eq.max()))
         return math.inf if top == 0.0 else self.curve.endurance_Pa / top
 
 

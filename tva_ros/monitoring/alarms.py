@@ -402,7 +402,8 @@ class AlarmTimeline:
         return out
 
 
-PREDICTIONS_PER_SOLVE = 16      # barred-range predictions batched into one check sweep
+PREDICTIONS_PER_SOLVE = 8       # barred-range predictions batched into one check sweep (16: +45 MB of
+                                # temporaries at the peak of tva analyze, for no speed)
 
 
 class AlarmReplay:
@@ -413,7 +414,9 @@ class AlarmReplay:
     depend on how the run is cut into chunks (the state carries over; tested).
     """
 
-    def __init__(self, solver: Solver, settings: MonitorSettings = MonitorSettings()):
+    def __init__(self, solver: Solver, settings: MonitorSettings = MonitorSettings(), keep_levels: bool = True):
+        """``keep_levels=False``: ``feed`` returns each chunk's levels but they are not kept for
+        ``timeline`` (its levels are then (checks, 0)): memory flat over a long run."""
         from tva_ros.monitoring.speed_trend import SpeedTrend
         e = solver.config.engine
         self.solver = solver
@@ -423,6 +426,7 @@ class AlarmReplay:
         self.trend = SpeedTrend()
         self.changes: list[tuple[int, Alarm, list[SpeedRange]]] = []
         self._levels: list[NDArray] = []
+        self.keep_levels = keep_levels
         self._barred: list[SpeedRange] = []
         self._next_prediction = -np.inf
         self._last_key = None
@@ -436,15 +440,47 @@ class AlarmReplay:
         self.measured = MeasuredReplay(self.state, stations, settings or MeasuredSettings(), calibration)
         return self.measured
 
+    def schedule(self, time_s: NDArray) -> list[int]:
+        """The cycles of the next chunk (times in order) that predict: engine time alone decides,
+        once every ``prediction_period_s`` (the schedule moves on: call once per chunk, in order)."""
+        due, nxt = [], self._next_prediction
+        for i, t in enumerate(np.asarray(time_s, dtype=float).tolist()):
+            if t >= nxt:
+                due.append(i)
+                nxt = t + self.settings.prediction_period_s
+        self._next_prediction = nxt
+        return due
+
+    def predictions(self, due: list[int], pressure_bar, model_film_C: NDArray | None = None
+                    ) -> dict[int, tuple[Solver, list[SpeedRange]]]:
+        """The barred ranges predicted at the ``due`` cycles of a chunk (``schedule``), one batched
+        solve per prediction model (the film temperature the cycle was solved with). Pure: may run
+        in another thread while the caller goes on (``tva analyze`` does)."""
+        predicted: dict[int, tuple[Solver, list[SpeedRange]]] = {}
+        by_model: dict[int, tuple[Solver, list[int]]] = {}
+        for i in due:
+            film = math.nan if model_film_C is None else float(model_film_C[i])
+            predictor = self.solver if math.isnan(film) else prediction_solver(self.solver, film)
+            by_model.setdefault(id(predictor), (predictor, []))[1].append(i)
+        for predictor, idx in by_model.values():
+            for start in range(0, len(idx), PREDICTIONS_PER_SOLVE):
+                part = idx[start:start + PREDICTIONS_PER_SOLVE]
+                pressures = np.stack([pressure_bar[i] for i in part])
+                for i, ranges in zip(part, predict_barred_ranges_many(predictor, pressures, self.grid)):
+                    predicted[i] = (predictor, ranges)
+        return predicted
+
     def feed(self, time_s: NDArray, speed_rpm: NDArray, checks: list, pressure_bar=None,
              misfire_state: tuple | None = None, model_film_C: NDArray | None = None,
-             measured=None) -> NDArray:
+             measured=None, predicted: dict | None = None) -> NDArray:
         """The next cycles, in order: their (checks, cycles) debounced levels.
 
         ``checks``: the ``Check`` list of these cycles (arrays over cycles); ``pressure_bar``
         (cycles, cylinders, N), or None for no barred-range prediction; ``misfire_state`` and
         ``model_film_C``: these cycles' condition state, as for ``replay_alarms``; ``measured``:
         these cycles' ``monitoring.measured.MeasuredCycles`` (after ``measure``; None: no encoder).
+        ``predicted``: ``predictions(schedule(time_s), pressure_bar, model_film_C)`` of these
+        cycles computed beforehand (the caller scheduled them); None: computed here.
         """
         if self.measured is not None:
             self.measured.chunk(measured)
@@ -452,26 +488,10 @@ class AlarmReplay:
         values = np.stack([np.stack([c.value, c.warn, c.error], axis=-1) for c in checks], axis=1)
         st, settings = self.state, self.settings
         levels = np.zeros((len(names), len(time_s)), dtype=int)
-        predicted: dict[int, tuple[Solver, list[SpeedRange]]] = {}
-        if pressure_bar is not None:
-            # which cycles predict depends on engine time alone: find them, then one batched solve
-            # per prediction model (the film temperature the cycle was solved with)
-            due, nxt = [], self._next_prediction
-            for i, t in enumerate(np.asarray(time_s, dtype=float).tolist()):
-                if t >= nxt:
-                    due.append(i)
-                    nxt = t + settings.prediction_period_s
-            by_model: dict[int, tuple[Solver, list[int]]] = {}
-            for i in due:
-                film = math.nan if model_film_C is None else float(model_film_C[i])
-                predictor = self.solver if math.isnan(film) else prediction_solver(self.solver, film)
-                by_model.setdefault(id(predictor), (predictor, []))[1].append(i)
-            for predictor, idx in by_model.values():
-                for start in range(0, len(idx), PREDICTIONS_PER_SOLVE):
-                    part = idx[start:start + PREDICTIONS_PER_SOLVE]
-                    pressures = np.stack([pressure_bar[i] for i in part])
-                    for i, ranges in zip(part, predict_barred_ranges_many(predictor, pressures, self.grid)):
-                        predicted[i] = (predictor, ranges)
+        if pressure_bar is None:
+            predicted = {}
+        elif predicted is None:
+            predicted = self.predictions(self.schedule(time_s), pressure_bar, model_film_C)
         for i, (t, n) in enumerate(zip(time_s, speed_rpm)):
             self.trend.add(float(t), float(n))
             st.update(names, values[i])
@@ -487,7 +507,6 @@ class AlarmReplay:
                 barred, st.approach = advise(predictor, pressure_bar[i], barred, float(n), approach,
                                              settings.prediction_step_rpm, previous=st.barred)
                 st.barred = self._barred = barred
-                self._next_prediction = t + settings.prediction_period_s
             if self.measured is not None:
                 self.measured.cycle(i)
             alarm = st.alarm(float(n))
@@ -496,11 +515,12 @@ class AlarmReplay:
                 self.changes.append((self.cycles + i, alarm, self._barred))
                 self._last_key = key
         self.cycles += len(time_s)
-        self._levels.append(levels)
+        if self.keep_levels:
+            self._levels.append(levels)
         return levels
 
     def timeline(self) -> AlarmTimeline:
-        levels = np.concatenate(self._levels, axis=1) if self._levels else np.zeros((0, 0), dtype=int)
+        levels = np.concatenate(self._levels, axis=1) if self._levels else np.zeros((len(self.state.states), 0), dtype=int)
         return AlarmTimeline(levels, list(self.changes))
 
 
