@@ -138,7 +138,9 @@ def test_normal_matrix_tables_against_the_explicit_basis():
     w = (rng.random(130) > 0.2).astype(float)
     m = encoder._sums(phi[None], y[None], w[None])[0]
     p = np.concatenate([m, -m])
-    basis = np.column_stack([np.ones(130)] + [np.cos(k * phi) for k in ORDERS] + [np.sin(k * phi) for k in ORDERS])
+    # the fit's unknowns: [a_1, b_1 .. a_24, b_24, c] on [cos(k phi), -sin(k phi) .. 1], so that
+    # their first 48 read as complex are X = a - i (-b)
+    basis = np.column_stack([f for k in ORDERS for f in (np.cos(k * phi), -np.sin(k * phi))] + [np.ones(130)])
     np.testing.assert_allclose(p[encoder._I1] + p[encoder._I2], 2.0 * (basis * w[:, None]).T @ basis,
                                rtol=0, atol=1e-12 * w.sum())
     np.testing.assert_allclose(p[encoder._IB], basis.T @ (w * y), rtol=0, atol=1e-12)

@@ -30,8 +30,11 @@ from tva_ros.measurement.encoder import (
     PitchCompensation,
     SpeedRateTracker,
     analyse,
+    cycle_orders_deg,
     rates_across_gaps,
 )
+
+_RAD_TO_DEG = 180.0 / math.pi
 
 DEFAULT_TOPIC = '/engine/crank_encoder'
 #: the encoder's mean speed may differ this much from the cycle's speed message (else: another cycle)
@@ -202,35 +205,55 @@ class MeasuredChannel:
         ``gap``: pressures rejected since the previous call (a count; True = 1): the speed rate is
         differenced across them.
         """
-        out = _empty(self.specs, 1)
+        n_st = len(self.specs)
+        # per station: measured phasor, model phasor, their difference, in deg (NaN: not measured)
+        z = np.empty((3, n_st, N_ORDERS), dtype=complex)
+        theta = results.theta[0]                                          # (24, stations) rad
+        present, edges = [False] * n_st, [0] * n_st
         rejected: dict[str, str] = {}
         speed = float(results.speed_rpm[0])
         for topic, tracker in self.trackers.items():
+            i = self.index[topic]
+            np.multiply(theta[:, self.station_index[i]], _RAD_TO_DEG, out=z[1, i])
             cycle = encoders.get(topic)
             if gap:
                 tracker.skip(int(gap))              # pressures rejected since the last cycle
-            if cycle is None:
-                tracker.skip()
-                continue
-            i = self.index[topic]
-            angles, problem = cycle.nominal_angle_deg, self._speed_problem(cycle.speed_rpm, speed)
-            if not problem and topic in self.pitch:
-                angles, problem = self._true_angles(topic, angles)
-            if problem:
-                tracker.skip()
-                rejected[topic] = problem
-                continue
-            rate = tracker.rate(cycle.duration_s)
-            try:
-                m = analyse(angles, cycle.time_s, rate, validate=False, max_vibration_deg=self.max_vibration_deg,
-                            max_residual_deg=self.max_residual_deg)
-            except EncoderError as exc:
-                tracker.skip()
-                rejected[topic] = str(exc)
-                continue
-            tracker.accept(cycle.duration_s)
-            self._fill(out, 0, i, m.phasor_rad[0], results.theta[0, :, self.station_index[i]], cycle.n_edges)
-        return self._measured(out, results), rejected
+            if cycle is not None:
+                why = self._measure_one(topic, tracker, cycle, speed, z[0, i])
+                if not why:
+                    present[i], edges[i] = True, cycle.n_edges
+                    continue
+                rejected[topic] = why
+            tracker.skip()
+            z[0, i] = np.nan
+        np.subtract(z[0], z[1], out=z[2])
+        amp = np.abs(z)
+        zr = z[:2].view(float)                                            # re, im interleaved
+        phase = np.arctan2(zr[..., 1::2], zr[..., 0::2])
+        phase *= _RAD_TO_DEG
+        m = object.__new__(Measured)                                      # frozen: its fields set once here
+        m.__dict__.update(specs=self.specs, present=np.array([present]), edges=np.array([edges]),
+                          amplitude_deg=amp[0:1], phase_deg=phase[0:1], model_amplitude_deg=amp[1:2],
+                          model_phase_deg=phase[1:2], residual_phasor_deg=amp[2:3])
+        return m, rejected
+
+    def _measure_one(self, topic: str, tracker: SpeedRateTracker, cycle: EncoderCycle, solved_rpm: float,
+                     out: NDArray) -> str:
+        """One encoder cycle's phasors (deg) into ``out`` (24,), the tracker told of a good cycle;
+        or why it is rejected (the tracker not yet told)."""
+        angles, problem = cycle.nominal_angle_deg, self._speed_problem(cycle.speed_rpm, solved_rpm)
+        if not problem and topic in self.pitch:
+            angles, problem = self._true_angles(topic, angles)
+        if problem:
+            return problem
+        duration = cycle.duration_s
+        try:
+            out[:], _, _ = cycle_orders_deg(angles, cycle.time_s, tracker.rate(duration), self.max_vibration_deg,
+                                            self.max_residual_deg)
+        except EncoderError as exc:
+            return str(exc)
+        tracker.accept(duration)
+        return ''
 
     def _true_angles(self, topic: str, nominal_angle_deg: NDArray) -> tuple[NDArray, str]:
         """The wheel-calibrated angles of one cycle, or why the calibration does not fit it.

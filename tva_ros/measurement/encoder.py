@@ -291,7 +291,8 @@ class SpeedRateTracker:
             raise EncoderError(f'cycle duration must be positive and finite, got {duration_s}')
         if self._last is None:
             return 0.0
-        return float(rate_across(self._last, duration_s, self._skipped + 1))
+        last = self._last                   # ``rate_across`` in float arithmetic: the same numbers
+        return (120.0 / duration_s - 120.0 / last) / (0.5 * float(self._skipped + 1) * (duration_s + last))
 
     def accept(self, duration_s: float) -> None:
         self._last = float(duration_s)
@@ -340,22 +341,26 @@ def rates_across_gaps(position: ArrayLike, duration_s: ArrayLike, usable: ArrayL
 
 # --------------------------------------------------------------------------- order fit
 #
-# The basis in half-angle harmonics: h = phi / 2, f_0 = 1, c_j = cos(j h), s_j = sin(j h) for
-# j = 1 .. 24 (order j / 2); unknowns x = [a_0, a_1 .. a_24, b_1 .. b_24], theta = a_0 +
-# sum a_j c_j + b_j s_j, so X_j = a_j - i b_j and c = a_0. The normal matrix N comes from the
-# power sums S_m = sum_k w_k z_k^m = C_m + i D_m, z = e^{i h}, m = 0 .. 48 (products of two
-# harmonics are harmonics of their sum and difference): 2 <c_i, c_j> = C_(i-j) + C_(i+j),
-# 2 <s_i, s_j> = C_(i-j) - C_(i+j), 2 <c_i, s_j> = D_(i+j) - D_(i-j) (c_0 = f_0), and the right
-# side from Y_m = sum w y z^m, m = 0 .. 24. All 49 + 25 sums of a cycle come out of ONE real
-# matrix product: with m = 7 q + r (q, r = 0 .. 6), z^m = z^(7q) z^r, so the 7 rows z^(7q) and
-# 4 rows y z^(7q) (complex, read as interleaved real and imaginary parts) against the 7 rows
-# conj(z^r) and 7 rows i conj(z^r) give the real and imaginary part of every sum: 14 rows of
-# powers per edge (repeated doubling) instead of 49, one sine and cosine per edge, the rest BLAS.
+# The basis in half-angle harmonics: h = phi / 2, c_j = cos(j h), s_j = -sin(j h) for j = 1 .. 24
+# (order j / 2), then f_0 = 1; unknowns x = [a_1, b_1, a_2, b_2 .. a_24, b_24, a_0], theta =
+# sum a_j c_j + b_j s_j + a_0, so that X_j = a_j - i (-b_j) read as complex is x[:48] viewed as
+# complex (no reordering after the solve) and c = a_0. The normal matrix N comes from the power
+# sums S_m = sum_k w_k z_k^m = C_m + i D_m, z = e^{i h}, m = 0 .. 48 (products of two harmonics
+# are harmonics of their sum and difference): 2 <c_i, c_j> = C_(i-j) + C_(i+j), 2 <s_i, s_j> =
+# C_(i-j) - C_(i+j), 2 <c_i, s_j> = D_(i-j) - D_(i+j) (c_0 = f_0, D_(-m) = -D_m), and the right
+# side from Y_m = sum w y z^m, m = 0 .. 24: <c_j, y> = Re Y_j, <s_j, y> = -Im Y_j. All 49 + 25
+# sums of a cycle come out of ONE real matrix product: with m = 7 q + r (q, r = 0 .. 6), z^m =
+# z^(7q) z^r, so the 7 rows z^(7q) and 4 rows y z^(7q) (complex, read as interleaved real and
+# imaginary parts) against the 7 rows conj(z^r) and 7 rows i conj(z^r) give the real and
+# imaginary part of every sum: 14 rows of powers per edge (repeated doubling) instead of 49, one
+# sine and cosine per edge, the rest BLAS (OpenBLAS's real product of the interleaved parts takes
+# half the time of its complex product of the same sums, zgemm, measured at 116 and 720 edges).
 
 _SPLIT = 7                        # m = 7 q + r
 _LEFT_ROWS = _SPLIT + 4           # z^(7q), q = 0 .. 6, then y z^(7q), q = 0 .. 3 (Y_0 .. Y_27)
 _RIGHT_ROWS = 2 * _SPLIT          # conj(z^r), then i conj(z^r), r = 0 .. 6
 _PRODUCT = _LEFT_ROWS * _RIGHT_ROWS
+_CONST = _N_SUMS - 1              # the constant's place among the unknowns (last)
 CHUNK_EDGES = 4000                # cycles x edges per block of a batch: its powers (1.6 MB) stay in cache
 LEVINSON_MIN_BATCH = 12           # without scipy's compiled Levinson: from this many systems vectorise
 #: the fit falls back to an orthogonal factorisation of the explicit basis (``_fit_lstsq``) when
@@ -370,6 +375,8 @@ _PROBES = np.zeros((_N_SUMS, 3), order='F')
 _PROBES[:, 1:] = np.random.default_rng(20261216).normal(size=(_N_SUMS, 2))
 _PROBES[:, 1:] /= np.linalg.norm(_PROBES[:, 1:], axis=0)
 _dposv = scipy.linalg.get_lapack_funcs('posv', dtype=np.float64)
+_RAD_TO_DEG = 180.0 / math.pi
+_MINUS_HALF_DEG_TO_RAD = -math.pi / 360.0    # deg of crank angle -> rad of minus the half angle h
 
 
 def _sum_position(m: NDArray, imag: bool | NDArray, y: bool = False) -> NDArray:
@@ -380,19 +387,18 @@ def _sum_position(m: NDArray, imag: bool | NDArray, y: bool = False) -> NDArray:
 
 def _normal_tables() -> tuple[NDArray, NDArray, NDArray]:
     """Index tables I1, I2 (49, 49), IB (49,): 2 N = P[I1] + P[I2] and b = P[IB] for
-    P = [M.ravel(), -M.ravel()], M the (11, 14) product of ``_sums``."""
-    harmonic = np.concatenate([np.arange(N_ORDERS + 1), np.arange(1, N_ORDERS + 1)])
-    sine = np.arange(_N_SUMS) > N_ORDERS
+    P = [M.ravel(), -M.ravel()], M the (11, 14) product of ``_sums`` (module comment above)."""
+    harmonic = np.append(np.repeat(np.arange(1, N_ORDERS + 1), 2), 0)      # c_1 s_1 .. c_24 s_24 f_0
+    sine = np.append(np.tile([False, True], N_ORDERS), False)
     i, j = harmonic[:, None], harmonic[None, :]
     si, sj = sine[:, None], sine[None, :]
-    same = si == sj
-    first = np.where(same, _sum_position(np.abs(i - j), False), _sum_position(i + j, True))
-    # same kind: C_(i+j), negated for sine-sine; mixed: -D_(i-j) (cosine row) or +D_(i-j) (sine
-    # row), D_(i-j) = sign(i - j) D_|i-j| (D_0 is exactly 0: the imaginary part of w x 1)
-    negate = np.where(same, si, np.where(si, 1, -1) * np.sign(i - j) < 0)
-    second = np.where(same, _sum_position(i + j, False), _sum_position(np.abs(i - j), True))
-    second = second + np.where(negate, _PRODUCT, 0)
-    rhs = _sum_position(harmonic, sine, y=True)
+    mixed = si != sj
+    # first term: C_|i-j| (same kind) or D_(i-j) on a cosine row, D_(j-i) on a sine row, D_(-m) =
+    # -D_m (D_0 is exactly 0: the imaginary part of w x 1); second: +C_(i+j) (cosines),
+    # -C_(i+j) (sines), -D_(i+j) (mixed)
+    first = _sum_position(np.abs(i - j), mixed) + np.where(mixed & (np.where(si, j - i, i - j) < 0), _PRODUCT, 0)
+    second = _sum_position(i + j, mixed) + np.where(mixed | si, _PRODUCT, 0)
+    rhs = _sum_position(harmonic, sine, y=True) + np.where(sine, _PRODUCT, 0)
     return first, second, rhs
 
 
@@ -452,15 +458,23 @@ def _work_rows(n_cyc: int, n_edges: int) -> tuple[NDArray, NDArray]:
     return got
 
 
-def _sums_one(angle_rad: NDArray, y: NDArray) -> NDArray:
-    """``_sums`` of one unweighted cycle, angles and samples (E,): the live path, with as few array
-    operations and views as it takes."""
+def _probe_rhs() -> NDArray:
+    """This thread's (49, 3) Fortran-order right sides for ``_solve_normal``: column 0 is written
+    per solve, columns 1, 2 hold the probes (LAPACK is called without overwriting them)."""
+    rhs = getattr(_work, 'rhs', None)
+    if rhs is None:
+        rhs = _work.rhs = _PROBES.copy(order='F')
+    return rhs
+
+
+def _sums_one(minus_half_angle_rad: NDArray, y: NDArray) -> NDArray:
+    """``_sums`` of one unweighted cycle from its angles as -phi / 2 (rad; conj(z) = e^{-i phi / 2})
+    and samples (E,): the live path, with as few array operations and views as it takes."""
     right, left = _work_rows(1, y.size)
     right, left = right[0], left[0]
     rv = right.view(float)
-    g = angle_rad * -0.5
-    np.cos(g, out=rv[1, 0::2])
-    np.sin(g, out=rv[1, 1::2])
+    np.cos(minus_half_angle_rad, out=rv[1, 0::2])
+    np.sin(minus_half_angle_rad, out=rv[1, 1::2])
     r1 = right[1]
     np.multiply(r1, r1, out=right[2])
     np.multiply(right[1:3], right[2], out=right[3:5])
@@ -476,23 +490,26 @@ def _sums_one(angle_rad: NDArray, y: NDArray) -> NDArray:
     return (left.view(float) @ rv.T).reshape(_PRODUCT)
 
 
-def _fit_one(angle_rad: NDArray, y: NDArray) -> tuple[NDArray, float]:
-    """x (49,), rss of one unweighted cycle, angles and samples (E,): ``fit_orders``'s arithmetic in
-    as few array operations as possible (the live path)."""
-    m = _sums_one(angle_rad, y)
+def _fit_one(minus_half_angle_rad: NDArray, y: NDArray) -> tuple[NDArray, float]:
+    """x (49,), rss of one unweighted cycle from its angles as -phi / 2 (rad) and samples (E,):
+    ``fit_orders``'s arithmetic in as few array operations as possible (the live path)."""
+    m = _sums_one(minus_half_angle_rad, y)
     p = np.concatenate((m, -m))
-    n2 = p.take(_I1)
-    n2 += p.take(_I2)
-    b = p.take(_IB)
-    x = _solve_normal(n2, b, float(y.size))
+    n2 = p.take(_I1, mode='wrap')                        # 'wrap': every index is in range, and it is
+    n2 += p.take(_I2, mode='wrap')                       # the quickest of take's index checks
+    rhs = _probe_rhs()
+    b = rhs[:, 0]
+    p.take(_IB, out=b, mode='wrap')
+    x = _solve_normal(n2, rhs, float(y.size), probes_set=True)
     if x is None:
-        x = _fit_lstsq(angle_rad, y, None)
+        x = _fit_lstsq(-2.0 * minus_half_angle_rad, y, None)
     return x, float(y @ y - x @ b)
 
 
-def _solve_normal(n2: NDArray, b: NDArray, total_w: float) -> NDArray | None:
+def _solve_normal(n2: NDArray, b: NDArray, total_w: float, probes_set: bool = False) -> NDArray | None:
     """x of (N2 / 2) x = b by Cholesky (LAPACK posv); None when N2 is not positive definite or its
-    estimated condition number is above ``MAX_NORMAL_CONDITION``.
+    estimated condition number is above ``MAX_NORMAL_CONDITION``. ``probes_set``: ``b`` is already
+    the (49, 3) right sides of ``_probe_rhs`` (its column 0 the right side).
 
     The estimate comes with the solve: the same call solves N2 z = v for two fixed random unit
     probes v (a step of inverse iteration), so cond(N2) is estimated as 98 sum w x max ||z||:
@@ -500,13 +517,16 @@ def _solve_normal(n2: NDArray, b: NDArray, total_w: float) -> NDArray | None:
     probe's image is longer), seldom much below (see ``MAX_NORMAL_CONDITION``). LAPACK's own
     estimate (pocon) is a second call that costs as much as the solve.
     """
-    rhs = _PROBES.copy(order='F')
-    rhs[:, 0] = b
-    chol, z, info = _dposv(n2.T, rhs, overwrite_a=1, overwrite_b=1)   # symmetric: .T is Fortran order
+    if probes_set:
+        rhs = b
+    else:
+        rhs = _PROBES.copy(order='F')
+        rhs[:, 0] = b
+    chol, z, info = _dposv(n2.T, rhs, overwrite_a=1, overwrite_b=0)   # symmetric: .T is Fortran order
     if info:
         return None
-    p1, p2 = z[:, 1], z[:, 2]
-    if not 2.0 * _N_SUMS * total_w * math.sqrt(max(p1 @ p1, p2 @ p2)) <= MAX_NORMAL_CONDITION:
+    zp = z.T[1:]                                                       # the probes' images (2, 49)
+    if not 2.0 * _N_SUMS * total_w * math.sqrt(max(zp[0] @ zp[0], zp[1] @ zp[1])) <= MAX_NORMAL_CONDITION:
         return None
     return 2.0 * z[:, 0]
 
@@ -516,7 +536,15 @@ def _fit_lstsq(angle_rad: NDArray, y: NDArray, w: NDArray | None) -> NDArray:
     h = 0.5 * angle_rad[:, None] * np.arange(1, N_ORDERS + 1)
     basis = np.concatenate([np.ones((y.size, 1)), np.cos(h), np.sin(h)], axis=1)
     sw = np.ones(y.size) if w is None else np.sqrt(w)
-    return np.linalg.lstsq(basis * sw[:, None], y * sw, rcond=None)[0]
+    coef = np.linalg.lstsq(basis * sw[:, None], y * sw, rcond=None)[0]     # [c, a_1 .. a_24, b_1 .. b_24]
+    x = np.empty(_N_SUMS)
+    x[0:_CONST:2], x[1:_CONST:2], x[_CONST] = coef[1:N_ORDERS + 1], -coef[N_ORDERS + 1:], coef[0]
+    return x                                                            # in the order of the unknowns
+
+
+def _phasors(x: NDArray) -> NDArray:
+    """X (B, 24) complex of solutions x (B, 49): their first 48 reals read as complex."""
+    return np.ascontiguousarray(x[:, :_CONST]).view(complex)
 
 
 def fit_orders(angle_rad: NDArray, y: NDArray, weight: NDArray | None = None) -> tuple[NDArray, NDArray, NDArray]:
@@ -528,9 +556,8 @@ def fit_orders(angle_rad: NDArray, y: NDArray, weight: NDArray | None = None) ->
     matrix is ill-conditioned (``MAX_NORMAL_CONDITION``) is fitted by ``_fit_lstsq`` instead.
     """
     if weight is None and y.shape[0] == 1:
-        x1, rss1 = _fit_one(angle_rad[0], y[0])
-        return ((x1[1:N_ORDERS + 1] - 1j * x1[N_ORDERS + 1:])[None], x1[:1],
-                np.array([math.sqrt(max(rss1, 0.0) / y.shape[1])]))
+        x1, rss1 = _fit_one(-0.5 * angle_rad[0], y[0])
+        return (_phasors(x1[None]), x1[_CONST:], np.array([math.sqrt(max(rss1, 0.0) / y.shape[1])]))
     w = None if weight is None else np.asarray(weight, dtype=float)
     n_cyc, n_edges = y.shape
     x = np.empty((n_cyc, _N_SUMS))
@@ -554,7 +581,7 @@ def fit_orders(angle_rad: NDArray, y: NDArray, weight: NDArray | None = None) ->
             x[i0 + k] = sol
         rss[sl] = yy - np.einsum('bk,bk->b', x[sl], rhs)
     rms = np.sqrt(np.clip(rss, 0.0, None) / total_w)
-    return x[:, 1:N_ORDERS + 1] - 1j * x[:, N_ORDERS + 1:], x[:, 0], rms
+    return _phasors(x), x[:, _CONST], rms
 
 
 def solve_hermitian_toeplitz(row: NDArray, rhs: NDArray) -> NDArray:
@@ -700,32 +727,53 @@ def _check_plausible(peak: NDArray, resid: NDArray, max_vibration_deg: float | N
 
 def _analyse_one(a: NDArray, t: NDArray, rate: float, pitch: 'PitchCompensation | None',
                  max_vibration_deg: float | None, max_residual_deg: float | None) -> MeasuredOrders:
-    """``analyse`` of one validated cycle, (E,) angles and times, in scalar arithmetic where it can."""
+    """``analyse`` of one validated cycle, (E,) angles and times: ``cycle_orders_deg`` wrapped."""
+    if pitch is not None:
+        a = np.concatenate((pitch.true_angle_deg(a[:-1]), a[-1:]))     # the closing edge is not fitted
+    phasor_deg, peak, resid = cycle_orders_deg(a, t, rate, max_vibration_deg, max_residual_deg)
+    duration = float(t[-1])
+    return MeasuredOrders(np.array([120.0 / duration]), np.array([duration]), np.array([rate]),
+                          (phasor_deg * (math.pi / 180.0))[None], np.array([resid]), np.array([peak]))
+
+
+def cycle_orders_deg(nominal_angle_deg: NDArray, time_s: NDArray, speed_rate_rpm_per_s: float = 0.0,
+                     max_vibration_deg: float | None = DEFAULT_MAX_VIBRATION_DEG,
+                     max_residual_deg: float | None = DEFAULT_MAX_RESIDUAL_DEG) -> tuple[NDArray, float, float]:
+    """One validated cycle, angles (deg, the wheel's true ones) and times (E,) -> (phasors (24,)
+    complex in deg, peak deviation deg, residual rms deg): ``analyse``'s numbers for one cycle,
+    worked in degrees with as few array operations as it takes (the live path, ``MeasuredChannel``).
+
+    Two constants are left out of the arithmetic because they cost nothing to the fit: the
+    samples are y' = a - u (u the mean rotation since edge 0, in deg), not a - a_0 - u, and the
+    basis is sampled on u, not on a_0 + u. Shifting the angles by a constant turns each
+    harmonic's cosine and sine into each other, so the span, the fitted values and the
+    residuals are unchanged, and the fitted constant c' = c + a_0 absorbs the other: the phasor
+    at cylinder 1's TDC is X(u) e^{-i k c'} exactly as ``analyse`` turns X(a_0 + u) by e^{-i k c}.
+    """
+    rate = speed_rate_rpm_per_s
     if not math.isfinite(rate):
         raise EncoderError('speed rate is not finite (NaN or inf)')
-    duration = float(t[-1])
+    duration = float(time_s[-1])
     alpha = rate * RPM_TO_RAD_S
     w0 = 4.0 * math.pi / duration - 0.5 * alpha * duration
-    tt = t[:-1]                                          # the closing edge repeats edge 0
-    u = tt * (0.5 * alpha)
-    u += w0
-    u *= tt                                              # mean rotation since edge 0
-    a_rad = (a[:-1] if pitch is None else pitch.true_angle_deg(a[:-1])) * (math.pi / 180.0)
-    a0 = float(a_rad[0])
-    y = a_rad - u
-    y -= a0
-    u += a0                                              # the mean-rotation angle phi
+    tt = time_s[:-1]                                     # the closing edge repeats edge 0
+    u = tt * (0.5 * alpha * _RAD_TO_DEG)
+    u += w0 * _RAD_TO_DEG
+    u *= tt                                              # mean rotation since edge 0, deg
+    y = nominal_angle_deg[:-1] - u                       # theta + a constant, deg
+    u *= _MINUS_HALF_DEG_TO_RAD                          # -h, h = phi / 2 the basis's half angle, rad
     x, rss = _fit_one(u, y)
-    c0 = float(x[0])
-    phasor = x[1:N_ORDERS + 1] - 1j * x[N_ORDERS + 1:]
-    phasor *= np.exp(ORDERS * (-1j * c0))
-    peak = math.degrees(max(float(_MAX(y)) - c0, c0 - float(_MIN(y))))
-    resid = math.degrees(math.sqrt(max(rss, 0.0) / y.size))
+    c = float(x[_CONST])
+    phasor = x[:_CONST].view(complex) * np.exp(_MINUS_I_ORDERS_RAD_PER_DEG * c)
+    peak = max(float(_MAX(y)) - c, c - float(_MIN(y)))
+    resid = math.sqrt(max(rss, 0.0) / y.size)
     if not ((max_vibration_deg is None or peak <= max_vibration_deg)
             and (max_residual_deg is None or resid <= max_residual_deg)):
         _check_plausible(np.array([peak]), np.array([resid]), max_vibration_deg, max_residual_deg)
-    return MeasuredOrders(np.array([120.0 / duration]), np.array([duration]), np.array([rate]), phasor[None],
-                          np.array([resid]), np.array([peak]))
+    return phasor, peak, resid
+
+
+_MINUS_I_ORDERS_RAD_PER_DEG = ORDERS * (-1j * math.pi / 180.0)     # e^{-i k c}, c in deg
 
 
 def analyse_cycles(cycles: Sequence[EncoderCycle], speed_rate_rpm_per_s: ArrayLike | None = None,
