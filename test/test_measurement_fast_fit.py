@@ -68,12 +68,18 @@ def assert_same_orders(fast: np.ndarray, ref: np.ndarray) -> float:
 
 
 @pytest.fixture(scope='module')
-def vibration():
-    """Realistic station phasors (B, 24): the no-damper engine at speeds through its 6th-order resonance."""
+def solved():
+    """The no-damper engine solved at speeds through its 6th-order resonance: ``Results`` (8 cycles)."""
     cfg = load_config('none')
     speeds = np.linspace(1400.0, 2500.0, 8)
     p = SyntheticPressure(cfg.engine).traces_bar(speeds, 1.0, 720)[:, None, :].repeat(cfg.engine.cylinders, axis=1)
-    return speeds, station_phasors(Solver(cfg).solve(speeds, p))
+    return Solver(cfg).solve(speeds, p)
+
+
+@pytest.fixture(scope='module')
+def vibration(solved):
+    """Realistic station phasors (B, 24) of ``solved``, with its speeds."""
+    return solved.speed_rpm, station_phasors(solved)
 
 
 def cycles_of(wheel: Wheel, speeds, phasors, rate, seed: int, missing: int = 0) -> list[np.ndarray]:
@@ -226,3 +232,32 @@ def test_reused_rows_are_clean_after_a_weighted_fit():
     np.testing.assert_allclose(fit_orders(phi, y)[0][0], coef[1:25] - 1j * coef[25:], rtol=0, atol=1e-13)
     np.testing.assert_array_equal(fit_orders(phi, y)[0], before)
     assert encoder._sums(phi, y, w).shape == (1, 154) and np.all(encoder._work_rows(1, 120)[1][:, 0] == 1.0)
+
+
+@pytest.mark.parametrize('name', list(WHEELS))
+def test_live_channel_equals_the_reference(solved, name, monkeypatch):
+    """``MeasuredChannel.process``, the solver node's path (the fit in degrees, the phasor read from the
+    solution, measured, model and residual in one array): two consecutive cycles at each of two
+    speeds (the second analysed with the tracker's rate from the first), amplitude and phase
+    against the lstsq reference, the model's amplitude and phase and |measured - model| against
+    the solver's phasors, within 1e-9 deg."""
+    from tva_ros.measurement.channel import MeasuredChannel
+    from tva_ros.measurement.encoder import rate_across
+    monkeypatch.setattr(encoder, '_fit_lstsq', lambda *args: pytest.fail('a realistic cycle took the fallback'))
+    x = station_phasors(solved)
+    j = solved.config.index(solved.config.measurement_station)
+    for b in (0, 5):                                             # 5: at the resonance, 1.2 deg of order 6
+        res = solved.cycles(slice(b, b + 1))
+        channel = MeasuredChannel(solved.config)
+        msgs = cycles_of(WHEELS[name](), res.speed_rpm.repeat(2), x[[b, b]], 25.0, seed=70 + b)
+        rates = [0.0, float(rate_across(msgs[0][1][-1], msgs[1][1][-1]))]
+        assert rates[1] != 0.0
+        model = res.theta[0, :, j]
+        for m, rate in zip(msgs, rates):
+            got, rejected = channel.process({channel.topics[0]: EncoderCycle.from_array(m)}, res)
+            assert rejected == {} and got.present.tolist() == [[True]] and got.edges.tolist() == [[m.shape[1] - 1]]
+            ref = reference_orders(m[0], m[1], rate)
+            assert_same_orders(np.radians(got.amplitude_deg[0, 0]) * np.exp(1j * np.radians(got.phase_deg[0, 0])), ref)
+            assert np.abs(got.residual_phasor_deg[0, 0] - np.degrees(np.abs(ref - model))).max() <= TOL_DEG
+            assert np.abs(got.model_amplitude_deg[0, 0] - np.degrees(np.abs(model))).max() <= 1e-12
+            assert np.abs(got.model_phase_deg[0, 0] - np.degrees(np.angle(model))).max() <= 1e-9
