@@ -439,6 +439,6 @@ def test_bench_encoder_reports_each_wheel():
     assert names[0].startswith('one-cycle solve')
     for wheel in ('60-2', '36-1', '360 teeth', 'zebra 90'):
         mine = [r for r in rows if wheel in r.what]
-        assert len(mine) == 2                                       # live per cycle, and per cycle in a batch
+        assert len(mine) == 3                                       # live per cycle, its fit alone, in a batch
         assert all('x the solve' in r.note for r in mine)           # each with its ratio to the solve beside it
     assert all(v > 0 for r in rows for v in r.values)

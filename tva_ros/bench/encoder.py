@@ -2,9 +2,10 @@
 
 ``bench_encoder()`` times, in one run, the one-cycle solve (the reference) and per wheel the
 encoder work of one cycle as the solver node does it (the message decoded and validated, the
-orders, the model beside, the residual: ``MeasuredChannel.process``), the same per cycle when
-a run is analysed in one batch, and the ratio of each to the solve measured beside it (each
-repeat times the solve and the encoder work back to back, so that a busy machine shifts both).
+orders, the model beside, the residual: ``MeasuredChannel.process``), its order fit alone
+(``cycle_orders_deg``), the same per cycle when a run is analysed in one batch, and the ratio
+of each to the solve measured beside it (each repeat times the solve and the encoder work back
+to back, so that a busy machine shifts both).
 ``bench_measured_wiring()`` adds the throughput of ``tva analyze`` on a run-up bag with and
 without the encoder topic. ``tva bench`` prints both (``--skip encoder`` leaves them out).
 Nothing is asserted: the numbers are for the reader. Run alone: ``python -m tva_ros.bench.encoder``
@@ -22,7 +23,7 @@ from tva_ros.core.config import load_config
 from tva_ros.core.pipeline import Solver
 from tva_ros.core.pressure import SyntheticPressure
 from tva_ros.measurement.calibration import fit_cycles
-from tva_ros.measurement.encoder import analyse, speed_rate_rpm_per_s
+from tva_ros.measurement.encoder import analyse, cycle_orders_deg, speed_rate_rpm_per_s
 from tva_ros.sim.encoder import Wheel, cycle_edges, ramp_cycles, run_edges, station_phasors
 
 SPEED_RPM = 2000.0
@@ -73,6 +74,13 @@ def bench_encoder(repeat: int = 7, batch: int = 500, calibration: bool = True) -
         rows.append(Row(f'encoder per cycle in the solver node, {wheel.name}', [t * 1e6 for t in enc], 'us',
                         f'{n_edges} edges: message decoded and validated, orders, model beside, residual; '
                         f'{statistics.median(ratio):.2f}x the solve beside it ({min(ratio):.2f} .. {max(ratio):.2f})'))
+        cycle = decode_encoder(msg)
+        ref, fit = _paired(solve, lambda: cycle_orders_deg(cycle.nominal_angle_deg, cycle.time_s, RATE_RPM_PER_S),
+                           repeat, 200)
+        ratio = [e / r for e, r in zip(fit, ref)]
+        rows.append(Row(f'  of which the order fit, {wheel.name}', [t * 1e6 for t in fit], 'us',
+                        f'cycle_orders_deg alone (sums, normal equations, Cholesky, phasors); '
+                        f'{statistics.median(ratio):.2f}x the solve beside it'))
         msgs = run_edges(wheel, np.full(batch, SPEED_RPM), RATE_RPM_PER_S, np.tile(x, (batch, 1)), rng=rng)
         number = max(1, 2000 // batch)
         ref, enc = _paired(solve, lambda: analyse(msgs[0, 0], msgs[:, 1], RATE_RPM_PER_S), max(3, repeat // 2), number)

@@ -29,8 +29,16 @@ Method, per cycle (all cycles of a batch in one set of array operations):
    equations are solved by Cholesky, whose call also estimates their condition number; an
    ill-conditioned cycle (edges clustered, so that the basis nearly loses rank) is fitted by
    an SVD of the explicit basis instead. A cycle costs O(E x 154) plus one 49 x 49 Cholesky.
-   Where the time of one cycle goes (60-2 wheel, 116 edges): the sums a third, the solve a
-   third (LAPACK's call overhead, not its arithmetic), the rest small array operations.
+   The live path (``cycle_orders_deg``: one cycle, as ``MeasuredChannel.process`` calls it)
+   works in degrees and leaves out two constants the fit does not need (see there), about 30
+   array operations in all. Where its time goes (60-2 wheel, 116 edges, about 50 us): the sums
+   a third (a dozen small array operations, one product), the Cholesky a quarter (LAPACK's
+   arithmetic at n = 49, 8 us of it the factorisation alone), the rest the table gathers and
+   small array operations. Solving instead against a cached factor of the wheel's nominal,
+   uniformly rotating geometry does not pay: at a resonance (1.2 deg of 6th order) the two
+   normal matrices differ by 6 .. 15 % (||I - N_nom^-1 N||, measured on the four wheels), so
+   iterative refinement needs about ten steps of two 49 x 49 products for 1e-10, more than
+   the Cholesky.
 
 Fixed tooth-pitch errors land on integer orders (about 2 sigma / sqrt(teeth) each, 0.0026 deg
 for 0.01 deg rms on a 60-2 wheel); ``PitchCompensation`` learns them from a calibration run and
