@@ -79,3 +79,22 @@ def test_second_recorder_node_exits_2(tmp_path):
                 p.send_signal(2)
                 p.wait(timeout=30)
     assert [p.returncode for p in procs].count(0) == 1
+
+
+@pytest.mark.parametrize('other', ['a bag file', 'a claim'])
+def test_directory_filled_after_the_node_checked_it_is_refused(rclpy_context, tmp_path, monkeypatch, other):
+    """The race CI hit: the second recorder checks record_dir while it does not exist yet, the first
+    one then creates it and writes; the second must exit as for an existing directory, not record
+    nothing and run on with an ERROR."""
+    pytest.importorskip('rclpy')
+    from rclpy.parameter import Parameter
+    from tva_ros.ros.nodes import recorder
+    out = tmp_path / 'rec'
+    checked = recorder.check_record_dir(str(out))         # the check passes: it does not exist yet
+    out.mkdir()                                            # ... then the first recorder starts writing
+    (out / ('rec_0.mcap' if other == 'a bag file' else CLAIM_FILE)).write_bytes(b'x')
+    monkeypatch.setattr(recorder, 'check_record_dir', lambda text: checked)
+    with pytest.raises(SystemExit) as exc:
+        recorder.RecorderNode(context=rclpy_context, parameter_overrides=[Parameter('record_dir', value=str(out))])
+    assert str(exc.value) == f'tva_recorder: record_dir {out} exists already: give a new directory'
+    assert sorted(p.name for p in out.iterdir()) == [('rec_0.mcap' if other == 'a bag file' else CLAIM_FILE)]

@@ -14,7 +14,7 @@ from tva_ros.bags.common import (
 )
 from tva_ros.bags.reader import BagReader, open_bag
 from tva_ros.bags.recover import recover_bag
-from tva_ros.bags.writer import BagClaimError, BagWriter
+from tva_ros.bags.writer import BagClaimError, BagExistsError, BagWriter
 
-__all__ = ['BagClaimError', 'BagError', 'BagReader', 'BagWriter', 'FLUSH_PERIOD_S', 'QOS_KINDS', 'open_bag', 'qos_profiles',
+__all__ = ['BagClaimError', 'BagError', 'BagExistsError', 'BagReader', 'BagWriter', 'FLUSH_PERIOD_S', 'QOS_KINDS', 'open_bag', 'qos_profiles',
            'qos_yaml', 'recover_bag']

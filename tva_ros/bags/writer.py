@@ -43,6 +43,10 @@ class BagClaimError(BagError):
     """Another writer has claimed the bag directory (two recorders on one new directory)."""
 
 
+class BagExistsError(BagError):
+    """The bag directory exists already and is not empty (a bag is never written over another)."""
+
+
 @dataclass
 class _Topic:
     name: str
@@ -115,7 +119,7 @@ class BagWriter:
         self.out_dir = Path(out_dir)
         self.fsync = fsync
         if self.out_dir.exists() and (not self.out_dir.is_dir() or any(self.out_dir.iterdir())):
-            raise BagError(f'{self.out_dir}: exists already and is not an empty directory')
+            raise BagExistsError(f'{self.out_dir}: exists already and is not an empty directory')
         if max_bag_size_bytes is not None and max_bag_size_bytes <= 0:
             raise BagError(f'{self.out_dir}: max_bag_size_bytes must be > 0')
         if max_bag_duration_s is not None and max_bag_duration_s <= 0:

@@ -23,7 +23,7 @@ from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from rclpy.qos import QoSProfile
 
-from tva_ros.bags import FLUSH_PERIOD_S, BagClaimError, BagWriter
+from tva_ros.bags import FLUSH_PERIOD_S, BagClaimError, BagExistsError, BagWriter
 from tva_ros.ros.topics import qos_profile
 
 __all__ = ['TopicRecorder', 'subscription_qos', 'msgtype_name']
@@ -75,7 +75,7 @@ class TopicRecorder:
             for topic, (msg_class, kind) in topics.items():
                 self.writer.add_topic(topic, msgtype_name(msg_class), kind)
             self.writer.flush()  # schemas and channels on disk: a bag killed now still opens
-        except BagClaimError:
+        except (BagClaimError, BagExistsError):
             raise                 # another recorder has this directory: the caller fails loudly
         except Exception as exc:  # noqa: BLE001 - reported, not raised
             self._fail(str(exc) if 'cannot create bag' in str(exc) else f'cannot create bag {self.out_dir}: {exc}')

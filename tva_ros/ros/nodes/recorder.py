@@ -22,7 +22,7 @@ from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 
 from tva_ros.ros import topics as T
-from tva_ros.bags import FLUSH_PERIOD_S, BagClaimError
+from tva_ros.bags import FLUSH_PERIOD_S, BagClaimError, BagExistsError
 from tva_ros.ros.diagnostics import HARDWARE_ID, key_values
 from tva_ros.ros.recording import TopicRecorder
 from tva_ros.ros.nodes._run import run_node
@@ -88,6 +88,8 @@ class RecorderNode(Node):
                                           max_bag_duration_s=duration if duration > 0 else None)
         except BagClaimError as exc:       # two recorders on one new directory: the second one fails
             raise SystemExit(f'tva_recorder: {exc}') from None
+        except BagExistsError:             # created since check_record_dir (another recorder): the same refusal
+            raise SystemExit(f'tva_recorder: record_dir {out} exists already: give a new directory') from None
         # restarted by the launcher after a crash: this bag continues that one (the gap between
         # the two is the time between the last message there and the first one here)
         self.continues = self.get_parameter('continues').value
