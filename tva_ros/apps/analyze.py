@@ -358,7 +358,7 @@ def analyze(bag_path: Path, config: EngineConfig, remap: dict[str, str] | None =
                                   for i, alarm, _ in replay.changes[seen:])
                 strips = None
                 if replay.measured is not None:       # the measured channel's strips of the timeline
-                    strips = (replay.measured.names, replay.measured.levels[:, first:first + len(t_ns)])
+                    strips = (replay.measured.names, replay.measured.levels_of(first, first + len(t_ns)))
                 clock.lap('alarms')
                 if writer is not None:
                     writer.cycles(r, t_ns, levels, replay.changes, cond)

@@ -257,7 +257,12 @@ class MeasuredReplay:
     @property
     def levels(self) -> NDArray:
         """(S + 1, cycles) levels per cycle: model_mismatch per station, damper health."""
-        return np.array(self._level, dtype=int).T.reshape(len(self.stations) + 1, -1)
+        return self.levels_of(0, self.cycles)
+
+    def levels_of(self, start: int, stop: int) -> NDArray:
+        """(S + 1, stop - start) levels of cycles ``start`` ... ``stop - 1`` (one batch, without
+        building the whole run's array)."""
+        return np.array(self._level[start:stop], dtype=int).T.reshape(len(self.stations) + 1, -1)
 
     @property
     def changed(self) -> NDArray:
