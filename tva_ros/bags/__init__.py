@@ -2,6 +2,7 @@
 
 - ``writer``: ``BagWriter``, rosbag2-compatible MCAP bags of raw CDR messages, crash-safe;
 - ``reader``: ``open_bag`` / ``BagReader``, MCAP or sqlite3 bags, truncated MCAP streamed;
+- ``order``: ``PublicationOrder``, messages of several topics back in publication order (bounded);
 - ``recover``: ``recover_bag``, a complete bag rebuilt from a file cut short;
 - ``common``: QoS kinds, ``BagError``, the typestore.
 """
@@ -12,9 +13,11 @@ from tva_ros.bags.common import (
            qos_profiles,
            qos_yaml,
 )
+from tva_ros.bags.order import REORDER_WINDOW_S, PublicationOrder
 from tva_ros.bags.reader import BagReader, open_bag
 from tva_ros.bags.recover import recover_bag
 from tva_ros.bags.writer import BagClaimError, BagExistsError, BagWriter
 
-__all__ = ['BagClaimError', 'BagError', 'BagExistsError', 'BagReader', 'BagWriter', 'FLUSH_PERIOD_S', 'QOS_KINDS', 'open_bag', 'qos_profiles',
+__all__ = ['BagClaimError', 'BagError', 'BagExistsError', 'BagReader', 'BagWriter', 'FLUSH_PERIOD_S', 'PublicationOrder', 'QOS_KINDS',
+           'REORDER_WINDOW_S', 'open_bag', 'qos_profiles',
            'qos_yaml', 'recover_bag']

@@ -16,6 +16,29 @@ from tva_ros.bags.common import _STREAM_WARNING, BagError, _register_msgdef, typ
 
 # --------------------------------------------------------------------------- reading
 
+#: (topic, log time ns, publish time ns or None, msgtype, CDR bytes): a message as ``BagReader.stamped_messages`` gives it.
+Stamped = tuple[str, int, int | None, str, bytes]
+
+
+def _publish_time(log_ns: int, publish_ns: int) -> int | None:
+    """A record's publish time, None where the bag has none: 0 (not recorded) or equal to the
+    log time (rosbags and other writers that stamp both with the receive time)."""
+    return None if publish_ns in (0, log_ns) else publish_ns
+
+
+def _has_publish_times(path: Path) -> bool:
+    """True if the first message of an intact MCAP file has a publish time of its own.
+
+    A writer records publish times for all messages or for none (rosbag2 and ``BagWriter``
+    with publish times: every one; rosbags: none), so the first message tells.
+    """
+    from mcap.reader import make_reader
+    with path.open('rb') as bio:
+        for _, _, rec in make_reader(bio).iter_messages(log_time_order=False):
+            return _publish_time(rec.log_time, rec.publish_time) is not None
+    return False
+
+
 
 @dataclass
 class _StreamChannel:
@@ -102,9 +125,13 @@ class _StreamPart:
         return {c.msgtype: c.msgdef for c in self.channels.values() if c.schema_encoding == 'ros2msg'}
 
     def messages(self, topics: set[str]) -> Iterator[tuple[str, int, str, bytes]]:
+        for topic, log_ns, _, msgtype, data in self.stamped(topics):
+            yield topic, log_ns, msgtype, data
+
+    def stamped(self, topics: set[str]) -> Iterator[Stamped]:
         for kind, rec in _stream_mcap(self.path):
             if kind == 'message' and (ch := self.channels.get(rec.channel_id)) and ch.topic in topics:
-                yield ch.topic, rec.log_time, ch.msgtype, bytes(rec.data)
+                yield ch.topic, rec.log_time, _publish_time(rec.log_time, rec.publish_time), ch.msgtype, bytes(rec.data)
 
     def close(self) -> None:
         pass
@@ -146,6 +173,43 @@ class _RosbagsPart:
                     f'{self.path}: corrupt bag data: {conn.topic} should have '
                     f'{conn.msgcount} messages, {counts[conn.id]} could be read'
                 )
+
+    def stamped(self, topics: set[str]) -> Iterator[Stamped]:
+        """``messages`` with each one's publish time: MCAP files that have publish times are read
+        with the mcap library (rosbags does not return them), in log-time order as rosbags reads;
+        other files (sqlite3, MCAP written with publish time = log time) by rosbags, None."""
+        files = self._mcap_files()
+        if not files or not any(_has_publish_times(f) for f in files):
+            for topic, log_ns, msgtype, data in self.messages(topics):
+                yield topic, log_ns, None, msgtype, data
+            return
+        from mcap.reader import make_reader
+        types = {c.topic: c.msgtype for c in self.reader.connections}
+        wanted = [t for t in topics if t in types]
+        if not wanted:
+            return
+        counts = dict.fromkeys(wanted, 0)
+        for file in files:
+            with file.open('rb') as bio:
+                for _, channel, rec in make_reader(bio).iter_messages(topics=wanted, log_time_order=True):
+                    counts[channel.topic] += 1
+                    yield (channel.topic, rec.log_time, _publish_time(rec.log_time, rec.publish_time),
+                           types[channel.topic], bytes(rec.data))
+        expected = self.counts
+        for topic in wanted:          # as in ``messages``: a count mismatch is the sign of damage
+            if counts[topic] != expected.get(topic, 0):
+                raise BagError(f'{self.path}: corrupt bag data: {topic} should have {expected.get(topic, 0)} '
+                               f'messages, {counts[topic]} could be read')
+
+    def _mcap_files(self) -> list[Path] | None:
+        """The MCAP files rosbags reads here, in its order; None for sqlite3 (or unknown internals)."""
+        from rosbags.rosbag2.storage_mcap import McapReader
+        storage = self.reader.storage
+        storages = getattr(storage, 'storages', [storage])
+        if not storages or not all(isinstance(st, McapReader) and isinstance(getattr(st, 'path', None), Path)
+                                   for st in storages):
+            return None
+        return [st.path for st in storages]
 
     def close(self) -> None:
         if self.reader.is_open:
@@ -207,7 +271,28 @@ class BagReader:
         BagError before iteration starts.
         """
         remap = dict(remap or {})
-        inverse = {new: old for old, new in remap.items()}
+        return self._iterate(self._wanted(topics, remap, types), remap, stamped=False)
+
+    def stamped_messages(
+        self,
+        topics: Iterable[str] | None = None,
+        remap: Mapping[str, str] | None = None,
+        *,
+        types: Mapping[str, str] | None = None,
+    ) -> Iterator[Stamped]:
+        """``messages`` with each message's publish time: (topic_after_remap, log_time_ns,
+        publish_time_ns, msgtype, rawdata), in the same (log-time) order.
+
+        The publish time is the publisher's source timestamp (MCAP ``publish_time``, recorded by
+        ``tva_recorder`` and rosbag2), None where the bag has none (sqlite3; 0 or equal to the
+        log time). ``tva_ros.bags.order.PublicationOrder`` turns this into publication order.
+        """
+        return self._iterate(self._wanted(topics, remap, types), dict(remap or {}), stamped=True)
+
+    def _wanted(self, topics: Iterable[str] | None, remap: Mapping[str, str] | None,
+                types: Mapping[str, str] | None) -> set[str]:
+        """The bag's names of ``topics``, checked (``require``) before iteration starts."""
+        inverse = {new: old for old, new in (remap or {}).items()}
         if topics is None:
             wanted = set(self.topics)
         else:
@@ -216,11 +301,15 @@ class BagReader:
         for topic, msgtype in (types or {}).items():
             expected[topic if topic in self.topics else inverse.get(topic, topic)] = msgtype
         self.require(expected)
-        return self._iterate(wanted, remap)
+        return wanted
 
-    def _iterate(self, wanted: set[str], remap: dict[str, str]) -> Iterator[tuple[str, int, str, bytes]]:
+    def _iterate(self, wanted: set[str], remap: dict[str, str], stamped: bool) -> Iterator:
         for part in self._parts:
             try:
+                if stamped:
+                    for topic, log_ns, publish_ns, msgtype, rawdata in part.stamped(wanted):
+                        yield remap.get(topic, topic), log_ns, publish_ns, msgtype, rawdata
+                    continue
                 for topic, timestamp, msgtype, rawdata in part.messages(wanted):
                     yield remap.get(topic, topic), timestamp, msgtype, rawdata
             except BagError:

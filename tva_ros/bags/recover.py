@@ -58,5 +58,5 @@ def recover_bag(path: Path | str, out_dir: Path | str | None = None) -> Path:
                     )
                     channels[rec.id] = rec.topic
                 elif kind == 'message' and rec.channel_id in channels:
-                    writer.write(channels[rec.channel_id], rec.log_time, bytes(rec.data))
+                    writer.write(channels[rec.channel_id], rec.log_time, bytes(rec.data), rec.publish_time)
     return out_dir

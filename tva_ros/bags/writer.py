@@ -90,6 +90,22 @@ def _chunk_api(storage: Any) -> bool:
     )
 
 
+#: An MCAP Message record's head: opcode, record length, channel id, sequence, log time, publish time.
+_MESSAGE_HEAD = struct.Struct('<BQHIQQ').pack
+
+
+def _fast_record_api(writer: Any) -> bool:
+    """True if message records can be appended to rosbags' pending chunk directly (``write_many``,
+    ``write`` with a publish time): the chunk internals of ``_chunk_api`` plus the counters
+    ``McapWriter.write`` and ``Writer.write`` keep, and no per-message compression."""
+    storage = getattr(writer, 'storage', None)
+    return (storage is not None and _chunk_api(storage)
+            and isinstance(getattr(storage, 'channel_stats', None), Mapping)
+            and isinstance(getattr(writer, 'counts', None), Mapping)
+            and hasattr(storage, 'message_start_time') and hasattr(writer, 'min_timestamp')
+            and 'MESSAGE' not in str(getattr(writer, 'compression_mode', '')))
+
+
 class BagWriter:
     """Write a rosbag2 (Jazzy, MCAP, zstd) bag directory, split by size and/or duration.
 
@@ -128,6 +144,7 @@ class BagWriter:
             raise BagError(f'{self.out_dir}: flush_period_s must be >= 0 (0 or None: no timed flush)')
         self.flush_period_s = flush_period_s or None
         self.flush_mode = 'chunk'
+        self._publish_warned = False               # warned once: publish times cannot be written
         self.failed: str | None = None
         self._pending_since: float | None = None   # monotonic time of the oldest unflushed record
         self.max_bag_size_bytes = max_bag_size_bytes
@@ -195,8 +212,15 @@ class BagWriter:
         if self._pending_since is None:  # the channel record waits in the pending chunk too
             self._pending_since = time.monotonic()
 
-    def write(self, topic: str, timestamp_ns: int, rawdata: bytes | memoryview) -> None:
-        """Write one message's serialized CDR bytes as received, stamped ``timestamp_ns``."""
+    def write(self, topic: str, timestamp_ns: int, rawdata: bytes | memoryview,
+              publish_time_ns: int | None = None) -> None:
+        """Write one message's serialized CDR bytes as received, stamped ``timestamp_ns``.
+
+        ``timestamp_ns`` is the log time (when the message was received, MCAP ``log_time``);
+        ``publish_time_ns`` the time it was published (the DDS source timestamp, MCAP
+        ``publish_time``, as rosbag2 records it; default: the log time). Analysis pairs the
+        inputs in publication order (``tva_ros.bags.order``).
+        """
         self._check_open()
         if topic not in self._topics:
             raise BagError(
@@ -209,7 +233,10 @@ class BagWriter:
             if split.count and self._split_due(split, timestamp_ns):
                 self._close_split()
                 split = self._split = self._open_split()
-            split.writer.write(split.connections[topic], timestamp_ns, rawdata)
+            if publish_time_ns is None or publish_time_ns == timestamp_ns:
+                split.writer.write(split.connections[topic], timestamp_ns, rawdata)
+            else:
+                self._write_published(split, topic, timestamp_ns, int(publish_time_ns), rawdata)
         except Exception as exc:
             raise self._fail('write', exc) from exc
         split.count += 1
@@ -230,8 +257,42 @@ class BagWriter:
         elif self.flush_period_s is not None and time.monotonic() - self._pending_since >= self.flush_period_s:
             self.flush()
 
-    def write_many(self, records: Iterable[tuple[str, int, bytes]]) -> None:
-        """``write`` for many (topic, timestamp_ns, CDR bytes) records: the same bag, faster.
+    def _write_published(self, split: _Split, topic: str, log_ns: int, publish_ns: int,
+                         rawdata: bytes | memoryview) -> None:
+        """One message record with its own publish time: rosbags' ``McapWriter.write`` (which
+        writes the log time twice) done here, the same record layout (see ``write_many``).
+
+        Without rosbags' chunk internals (``flush_mode`` 'split') the publish time cannot be
+        written: the message is written by rosbags with publish time = log time, once warned.
+        """
+        writer = split.writer
+        storage = writer.storage
+        if self.flush_mode != 'chunk' or not _fast_record_api(writer):
+            if not self._publish_warned:
+                self._publish_warned = True
+                warnings.warn(f'{self.out_dir}: rosbags {type(storage).__name__} internals are not the expected '
+                              'ones: publish times are not recorded (publish time = log time)', stacklevel=4)
+            writer.write(split.connections[topic], log_ns, rawdata)
+            return
+        cid = split.connections[topic].id
+        chunk = storage.chunk
+        chunk.msgs[cid].append((log_ns, chunk.bio.tell()))
+        chunk.message_start_time = min(log_ns, chunk.message_start_time)
+        chunk.message_end_time = max(log_ns, chunk.message_end_time)
+        chunk.bio.write(_MESSAGE_HEAD(0x05, 22 + len(rawdata), cid, 0, log_ns, publish_ns))
+        chunk.bio.write(rawdata)
+        storage.channel_stats[cid] += 1
+        storage.message_start_time = min(log_ns, storage.message_start_time)
+        storage.message_end_time = max(log_ns, storage.message_end_time)
+        writer.counts[cid] += 1
+        writer.min_timestamp = min(log_ns, writer.min_timestamp)
+        writer.max_timestamp = max(log_ns, writer.max_timestamp)
+        if chunk.bio.tell() > 2 ** 20:
+            storage.close_chunk()
+
+    def write_many(self, records: Iterable[tuple[str, int, bytes] | tuple[str, int, bytes, int | None]]) -> None:
+        """``write`` for many (topic, timestamp_ns, CDR bytes[, publish_time_ns]) records: the same
+        bag, faster (a record without a publish time, or with None, is published at its log time).
 
         rosbags' MCAP writer spends some 40 us of Python per message; a results bag has 14 per
         cycle. Without size or duration splitting and with rosbags' chunk internals as
@@ -240,16 +301,11 @@ class BagWriter:
         same file bytes); otherwise this is a loop over ``write``.
         """
         split = self._split
-        storage = getattr(getattr(split, 'writer', None), 'storage', None)
         fast = (split is not None and not self.failed and self.max_bag_size_bytes is None
-                and self.max_duration_ns is None and storage is not None and _chunk_api(storage)
-                and isinstance(getattr(storage, 'channel_stats', None), Mapping)
-                and isinstance(getattr(split.writer, 'counts', None), Mapping)
-                and hasattr(storage, 'message_start_time') and hasattr(split.writer, 'min_timestamp')
-                and 'MESSAGE' not in str(getattr(split.writer, 'compression_mode', '')))
+                and self.max_duration_ns is None and _fast_record_api(split.writer))
         if not fast:
-            for topic, t_ns, data in records:
-                self.write(topic, t_ns, data)
+            for record in records:
+                self.write(*record)
             return
         self._check_open()
         records = list(records)
@@ -259,16 +315,19 @@ class BagWriter:
         if unknown:
             raise BagError(f'{self.out_dir}: topic {sorted(unknown)[0]} was not added (added: {sorted(self._topics)})')
         writer = split.writer
+        storage = writer.storage
         ids = {topic: conn.id for topic, conn in split.connections.items()}
-        head = struct.Struct('<BQHIQQ').pack        # opcode, record length, channel, sequence, log/publish time
+        head = _MESSAGE_HEAD
         try:
             chunk = storage.chunk
-            for topic, t_ns, data in records:
+            for record in records:
+                topic, t_ns, data = record[:3]
+                pub_ns = record[3] if len(record) > 3 and record[3] is not None else t_ns
                 cid = ids[topic]
                 chunk.msgs[cid].append((t_ns, chunk.bio.tell()))
                 chunk.message_start_time = min(t_ns, chunk.message_start_time)
                 chunk.message_end_time = max(t_ns, chunk.message_end_time)
-                chunk.bio.write(head(0x05, 22 + len(data), cid, 0, t_ns, t_ns))
+                chunk.bio.write(head(0x05, 22 + len(data), cid, 0, t_ns, pub_ns))
                 chunk.bio.write(data)
                 storage.channel_stats[cid] += 1
                 writer.counts[cid] += 1

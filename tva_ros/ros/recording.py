@@ -1,7 +1,11 @@
 """Record topics of a running node into a bag (rclpy side of ``tva_ros.bags``).
 
 Subscriptions are raw (``raw=True``): the serialized CDR bytes go to the bag
-unchanged, stamped with the node clock (sim time during replay).  Write
+unchanged, stamped with the node clock when they arrive (MCAP log time; sim time during
+replay) and with the publisher's DDS source timestamp (MCAP publish time, as rosbag2 records
+it: the wall clock of the publishing process). Each topic has its own DDS reader, so across
+topics the arrival order is not the publication order; ``tva analyze`` and ``tva replay``
+restore the latter from the publish times (``tva_ros.bags.order``).  Write
 failures never escape a callback; they are kept in ``error``/``write_errors``
 so the owning node can report them in its diagnostics.
 
@@ -112,8 +116,9 @@ class TopicRecorder:
                 self._fail(f'bag flush to {self.out_dir} failed: {exc}')
 
     def _callback(self, topic: str):  # noqa: ANN202 - rclpy callback
-        def on_message(rawdata: bytes) -> None:
+        def on_message(rawdata: bytes, info: Mapping[str, Any]) -> None:
             stamp = self.node.get_clock().now().nanoseconds
+            published = info.get('source_timestamp') or None    # 0: the middleware gave none
             with self._lock:
                 if self._closed:
                     return
@@ -121,7 +126,7 @@ class TopicRecorder:
                     self.write_errors += 1
                     return
                 try:
-                    self.writer.write(topic, stamp, rawdata)
+                    self.writer.write(topic, stamp, rawdata, published)
                 except Exception as exc:  # noqa: BLE001 - disk full etc.: keep the node alive
                     self.write_errors += 1
                     self._fail(f'bag write to {self.out_dir} failed on {topic}: {exc}')

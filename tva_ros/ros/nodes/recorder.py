@@ -1,7 +1,9 @@
 """tva_recorder: record the tva topics, raw CDR as received, to a rosbag2 MCAP bag.
 
 A process of its own (started by ``tva launch --record DIR``), so that recording never waits
-for the solver or the monitor. Stamps follow the node clock (sim time during replay). On Ctrl-C
+for the solver or the monitor. Each message is stamped with the node clock when it arrives (log
+time; sim time during replay) and with its publisher's source timestamp (publish time, as
+rosbag2 does): ``tva analyze`` pairs and ``tva replay`` publishes in publication order. On Ctrl-C
 or SIGTERM it drains what DDS still holds, then closes the bag (index, summary, metadata.yaml).
 It reports its state on /diagnostics as "tva_recorder: bag": ERROR when writing fails (full
 disk, unwritable path) while the rest of the graph goes on (the node stays up, its
