@@ -28,7 +28,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from tva_ros.apps.run_summary import RunSummary
-from tva_ros.bags import BagError, BagReader, BagWriter, open_bag
+from tva_ros.bags import BagError, BagReader, BagWriter, PublicationOrder, open_bag
 from tva_ros.condition.misfire import EVENT_COLUMNS
 from tva_ros.condition.pipeline import (
     ConditionCycles,
@@ -73,13 +73,16 @@ class CycleInputs:
     keep_cycles: bool = True      # False: the per-cycle lists stay empty (memory flat), first_ns and count only
     first_ns: int | None = None   # the first paired cycle's stamp
     count: int = 0                # paired cycles
+    reordered: int = 0            # messages that arrived after one published later: paired in publication order
 
     @property
     def rejected(self) -> dict[str, int]:
         return dict(self.rejections.counts)
 
     def reject(self, rejection: Rejection, t_ns: int, what: str) -> None:
-        self.rejections.add(rejection, f'{what} at t={t_ns * 1e-9:.3f} s: {rejection.detail}')
+        """Count a rejection; ``t_ns`` is the message's log time (its time differences in the
+        detail are in the pairing's clock: publish times where the bag has them)."""
+        self.rejections.add(rejection, f'{what} at t={t_ns * 1e-9:.3f} s (log time): {rejection.detail}')
 
 
 @dataclass
@@ -88,7 +91,7 @@ class Batch:
     time_ns: list[int] = field(default_factory=list)
     speed_rpm: list[float] = field(default_factory=list)
     pressure_bar: list[NDArray] = field(default_factory=list)
-    raw: list[tuple[str, int, bytes]] = field(default_factory=list)   # for the results bag
+    raw: list[tuple[str, int, bytes, int | None]] = field(default_factory=list)   # for the results bag (publish time last)
 
 
 def stream_cycles(bag: BagReader, solver: Solver, inputs: CycleInputs, remap: dict[str, str] | None = None,
@@ -100,8 +103,15 @@ def stream_cycles(bag: BagReader, solver: Solver, inputs: CycleInputs, remap: di
     so do the encoder cycles of ``encoder_topics`` (issue 11) that the bag has, paired with their
     cycles by the same rule (``inputs.encoders``: the measured channel needs the whole run).
 
-    The stamps are the bag's log times (the recorder takes speed before pressure, so in a bag the
-    pair keeps its order); the speed bound is the configuration's maximum x (1 + speed_margin).
+    Pairing order and stamps are the live solver's: the publishers' source timestamps, which the
+    recorder keeps as each message's publish time. Across topics the bag's log (arrival) order
+    is not the publication order (the encoder of cycle n+1 can arrive before the pressure of
+    cycle n), so the messages are read back in publish-time order (``PublicationOrder``, a
+    bounded reorder) and paired on their publish times; a bag without publish times (rosbags,
+    sqlite3) is paired in log-time order on its log times, as before. The cycles are stamped
+    with their pressure's log time (the node clock, as the live results), and the rejection
+    texts say "log time" for that stamp. The speed bound is the configuration's maximum x
+    (1 + speed_margin).
     """
     cfg = solver.config
     pairing = InputPairing(cfg.engine.speed_max_rpm * (1 + speed_margin), speed_timeout_s)
@@ -112,8 +122,10 @@ def stream_cycles(bag: BagReader, solver: Solver, inputs: CycleInputs, remap: di
     present = [t for t in (encoder_topics or []) if t in bag.topics or inverse.get(t) in bag.topics]
     inputs.encoder_topics = present
     wanted.update({t: T.ENCODER.type for t in present})
+    order = PublicationOrder()
     try:
-        for topic, t_ns, msgtype, raw in bag.messages(list(wanted), remap, types=wanted):
+        for topic, t_ns, pub_ns, msgtype, raw in order(bag.stamped_messages(list(wanted), remap, types=wanted)):
+            stamp = t_ns if pub_ns is None else pub_ns     # the pairing's clock: the publishers', as live
             clock.add(topic, t_ns)
             try:                  # a damaged message costs that message only: counted, the rest goes on
                 msg = bag.deserialize(raw, msgtype)
@@ -121,18 +133,18 @@ def stream_cycles(bag: BagReader, solver: Solver, inputs: CycleInputs, remap: di
                 inputs.reject(Rejection('undecodable', str(exc).split(': ', 1)[-1]), t_ns, topic)
                 continue
             if keep_raw:
-                out.raw.append((topic, t_ns, raw))
+                out.raw.append((topic, t_ns, raw, pub_ns))
             if topic == T.SPEED.name:
-                rejection = pairing.speed(t_ns, msg.data)
+                rejection = pairing.speed(stamp, msg.data)
                 if rejection is not None:
                     inputs.reject(rejection, t_ns, 'speed')
                 continue
             if topic != T.PRESSURE.name:              # an encoder
-                rejection = pairing.encoder(topic, t_ns, encoder_decoder(msg))
+                rejection = pairing.encoder(topic, stamp, encoder_decoder(msg))
                 if rejection is not None:
                     inputs.reject(rejection, t_ns, topic)
                 continue
-            cycle = pairing.pressure(t_ns, pressure_decoder(msg, cfg.engine.cylinders), solver.validate_cycle)
+            cycle = pairing.pressure(stamp, pressure_decoder(msg, cfg.engine.cylinders), solver.validate_cycle)
             for enc_topic, rejection in pairing.encoder_rejections:
                 inputs.reject(rejection, t_ns, enc_topic)
             if isinstance(cycle, Rejection):
@@ -159,7 +171,8 @@ def stream_cycles(bag: BagReader, solver: Solver, inputs: CycleInputs, remap: di
     if inputs.rejections.counts['undecodable']:
         inputs.problems.append(f'{inputs.rejections.counts["undecodable"]} message(s) could not be decoded (damaged '
                                f'bag): left out, the worst loads may be missing from those cycles')
-    inputs.problems += clock.problems()
+    inputs.problems += clock.problems() + order.problems()
+    inputs.reordered = order.inverted
     if out.time_ns or out.raw:
         yield out
 
@@ -563,7 +576,7 @@ class ResultsBagWriter:
         self._ma_changed: NDArray | None = None
         self._w = _BackgroundWrites(self._bag)    # the topics are added: the records go to its thread
 
-    def inputs(self, raw: list[tuple[str, int, bytes]]) -> None:
+    def inputs(self, raw: list[tuple[str, int, bytes, int | None]]) -> None:
         self._w.write_many(raw)
 
     def cycles(self, r: Results, t_ns: NDArray, levels: NDArray,
@@ -721,9 +734,9 @@ def _write_results_bag(a: Analysis, path: Path) -> Path:
     wanted.update({topic: T.ENCODER.type for topic in a.inputs.encoder_topics})
     try:
         with open_bag(a.bag_path) as bag:
-            chunk: list[tuple[str, int, bytes]] = []
-            for topic, t_ns, _, raw in bag.messages(list(wanted), a.remap, types=wanted):
-                chunk.append((topic, t_ns, raw))
+            chunk: list[tuple[str, int, bytes, int | None]] = []
+            for topic, t_ns, pub_ns, _, raw in bag.stamped_messages(list(wanted), a.remap, types=wanted):
+                chunk.append((topic, t_ns, raw, pub_ns))        # the inputs as recorded, publish times kept
                 if len(chunk) >= 4 * BATCH:
                     w.inputs(chunk)
                     chunk = []

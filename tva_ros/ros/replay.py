@@ -4,6 +4,12 @@ Messages are published as the raw CDR bytes from the bag (no re-encoding), each 
 QoS of the tva topic contract (reliable for topics it does not know). /clock carries the bag
 time, so nodes started with ``use_sim_time`` compute exactly what they computed live. In a
 terminal, the space bar pauses and resumes.
+
+Order and timing: the messages go out in the order they were published (the bag's publish
+times, ``tva_ros.bags.order``; log-time order for a bag without them), paced by their log times
+(the recording's node clock, which /clock replays), never set back. The bag's log order is the
+arrival order at the recorder, which across topics is not the publication order: replayed as
+it is, the live solver would see the inversion (an encoder before the previous pressure).
 """
 from __future__ import annotations
 
@@ -17,7 +23,7 @@ import tty
 from contextlib import contextmanager
 from pathlib import Path
 
-from tva_ros.bags import BagError, BagReader, open_bag
+from tva_ros.bags import BagError, BagReader, PublicationOrder, open_bag
 from tva_ros.core.errors import ParameterError
 from tva_ros.ros import topics as T
 
@@ -178,13 +184,17 @@ def _play_once(bag, selected, remap, pubs, clock_pub, rate, start_s, pause, stop
     from rosgraph_msgs.msg import Clock
     t_first = None
     wall0 = time.monotonic()
-    for topic, t_ns, _, raw in bag.messages(selected, remap):
+    played = None                 # the bag time played so far: never set back
+    for topic, t_ns, _, _, raw in PublicationOrder()(bag.stamped_messages(selected, remap)):
         if stop.is_set():
             return
         if t_first is None:
             t_first = t_ns + int(start_s * 1e9)
         if t_ns < t_first:
             continue
+        # in publication order a message can have been logged a little before the last one
+        # played: it goes out now, and /clock does not step back
+        t_ns = played = t_ns if played is None else max(played, t_ns)
         if pause.paused:
             paused_at = time.monotonic()
             while pause.paused and not stop.is_set():
