@@ -1,8 +1,9 @@
 """The one input rule: which speed a pressure cycle is solved with, and what is rejected why.
 
 Used by the live solver node (stamps = the publishers' source timestamps) and by ``tva analyze``
-(stamps = the bag's log times), so live and offline accept and reject the same cycles for the
-same reasons. Pure Python, no ROS.
+(stamps = the bag's publish times, the same source timestamps as the recorder keeps them, read
+in publication order by ``tva_ros.bags.order``; the log times for a bag without them), so live
+and offline accept and reject the same cycles for the same reasons. Pure Python, no ROS.
 
 Every input message is either accepted or rejected with one of these reasons:
 
