@@ -135,6 +135,37 @@ def test_write_many_with_publish_times_equals_write(tmp_path):
     assert [(log, pub) for _, log, pub in mcap_times(paths[0])] == [(t, t if p is None else p) for _, t, _, p in records]
 
 
+def test_stamped_messages_read_in_rosbags_order(tmp_path):
+    """The publish-time read (``_mcap_stamped``: the MCAP records parsed for the wanted topics) gives
+    rosbags' own order, log-time ties (7 messages per stamp) and several chunks included, and the same bytes."""
+    rng = np.random.default_rng(5)
+    topics = [t.name for t in T.INPUTS]
+    with BagWriter(tmp_path / 'bag', flush_period_s=None) as w:
+        for t in T.INPUTS:
+            w.add_topic(t.name, t.type, t.qos)
+        for i in range(4000):
+            w.write(topics[int(rng.integers(0, len(topics)))], T0_NS + (i // 7) * 1000 + int(rng.integers(0, 3)),
+                    bytes(rng.integers(0, 255, int(rng.integers(10, 2000)), dtype=np.uint8)), T0_NS - 10**6 + i)
+    with open_bag(tmp_path / 'bag') as bag:
+        assert len(list((tmp_path / 'bag').glob('*.mcap'))) == 1
+        for wanted in (topics, topics[:1]):
+            plain = [(topic, t, bytes(raw)) for topic, t, _, raw in bag.messages(wanted)]
+            stamped = [(topic, t, bytes(raw)) for topic, t, _, _, raw in bag.stamped_messages(wanted)]
+            assert stamped == plain
+        assert len(plain) > 1000
+    chunks = sum(1 for kind, _ in _chunks(next((tmp_path / 'bag').glob('*.mcap'))))
+    assert chunks >= 3
+
+
+def _chunks(path: Path):
+    from mcap.records import Chunk
+    from mcap.stream_reader import StreamReader
+    with path.open('rb') as bio:
+        for rec in StreamReader(bio, emit_chunks=True).records:
+            if isinstance(rec, Chunk):
+                yield 'chunk', rec
+
+
 def test_recover_keeps_publish_times(tmp_path):
     from tva_ros.bags import recover_bag
     records, _ = interleaved()

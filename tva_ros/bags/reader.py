@@ -1,6 +1,7 @@
 """Reading bags: MCAP or sqlite3, a directory or a lone file, truncated MCAP streamed (see tva_ros.bags)."""
 from __future__ import annotations
 
+import struct
 import warnings
 from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass
@@ -27,16 +28,69 @@ def _publish_time(log_ns: int, publish_ns: int) -> int | None:
 
 
 def _has_publish_times(path: Path) -> bool:
-    """True if the first message of an intact MCAP file has a publish time of its own.
+    """True if the first message of an MCAP file has a publish time of its own.
 
     A writer records publish times for all messages or for none (rosbag2 and ``BagWriter``
-    with publish times: every one; rosbags: none), so the first message tells.
+    with publish times: every one; rosbags: none), so the first message tells (read from the
+    start of the file: its first chunk only).
     """
-    from mcap.reader import make_reader
-    with path.open('rb') as bio:
-        for _, _, rec in make_reader(bio).iter_messages(log_time_order=False):
+    for kind, rec in _stream_mcap(path):
+        if kind == 'message':
             return _publish_time(rec.log_time, rec.publish_time) is not None
     return False
+
+
+_RECORD_HEAD = struct.Struct('<BQ')      # MCAP record: opcode, content length
+_MESSAGE_HEAD = struct.Struct('<HIQQ')   # Message record: channel id, sequence, log time, publish time
+
+
+def _mcap_stamped(path: Path, topics: set[str]) -> Iterator[tuple[str, int, int, bytes]]:
+    """(topic, log time, publish time, data) of the messages of ``topics`` in an intact MCAP file.
+
+    The summary, chunk index and chunks are read with the mcap library; the message records of
+    a chunk are parsed here (MCAP spec: opcode 0x05, channel id, sequence, log time, publish
+    time, data), the other topics' records skipped unparsed: the library's own iteration makes a
+    record object of every message of every topic, 3 to 4 times slower on a recording of all
+    the tva topics. The order is rosbags': each chunk's messages sorted by log time (stable),
+    the chunks merged by (log time, chunk offset); a chunk is read when the merge reaches it.
+    """
+    import heapq
+
+    from mcap.data_stream import ReadDataStream
+    from mcap.reader import make_reader
+    from mcap.records import Chunk
+    from mcap.stream_reader import get_chunk_data_stream
+
+    with path.open('rb') as bio:
+        summary = make_reader(bio).get_summary()
+        if summary is None:
+            raise BagError(f'{path}: MCAP file without a summary')
+        channels = {cid: ch.topic for cid, ch in summary.channels.items() if ch.topic in topics}
+        if not channels:
+            return
+
+        def chunk_messages(index) -> Iterator[tuple]:
+            yield index.message_start_time, index.chunk_start_offset, -1, 0, '', b''   # starts the merge, no read
+            bio.seek(index.chunk_start_offset + _RECORD_HEAD.size)
+            stream, size = get_chunk_data_stream(Chunk.read(ReadDataStream(bio)))
+            data = bytes(stream.read(size))
+            found, pos = [], 0
+            while pos < size:
+                opcode, length = _RECORD_HEAD.unpack_from(data, pos)
+                pos += _RECORD_HEAD.size
+                if opcode == 0x05:
+                    cid, _, log_ns, publish_ns = _MESSAGE_HEAD.unpack_from(data, pos)
+                    if cid in channels:
+                        found.append((log_ns, index.chunk_start_offset, len(found), publish_ns, channels[cid],
+                                      data[pos + _MESSAGE_HEAD.size:pos + length]))
+                pos += length
+            found.sort(key=lambda m: m[0])
+            yield from found
+
+        chunks = sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset)
+        for log_ns, _, i, publish_ns, topic, payload in heapq.merge(*map(chunk_messages, chunks)):
+            if i >= 0:
+                yield topic, log_ns, publish_ns, payload
 
 
 
@@ -176,25 +230,23 @@ class _RosbagsPart:
 
     def stamped(self, topics: set[str]) -> Iterator[Stamped]:
         """``messages`` with each one's publish time: MCAP files that have publish times are read
-        with the mcap library (rosbags does not return them), in log-time order as rosbags reads;
-        other files (sqlite3, MCAP written with publish time = log time) by rosbags, None."""
+        through the mcap library (``_mcap_stamped``: rosbags does not return them), in rosbags'
+        log-time order; other files (sqlite3, MCAP written with publish time = log time) by
+        rosbags, with None."""
         files = self._mcap_files()
         if not files or not any(_has_publish_times(f) for f in files):
             for topic, log_ns, msgtype, data in self.messages(topics):
                 yield topic, log_ns, None, msgtype, data
             return
-        from mcap.reader import make_reader
         types = {c.topic: c.msgtype for c in self.reader.connections}
         wanted = [t for t in topics if t in types]
         if not wanted:
             return
         counts = dict.fromkeys(wanted, 0)
         for file in files:
-            with file.open('rb') as bio:
-                for _, channel, rec in make_reader(bio).iter_messages(topics=wanted, log_time_order=True):
-                    counts[channel.topic] += 1
-                    yield (channel.topic, rec.log_time, _publish_time(rec.log_time, rec.publish_time),
-                           types[channel.topic], bytes(rec.data))
+            for topic, log_ns, publish_ns, data in _mcap_stamped(file, set(wanted)):
+                counts[topic] += 1
+                yield topic, log_ns, _publish_time(log_ns, publish_ns), types[topic], data
         expected = self.counts
         for topic in wanted:          # as in ``messages``: a count mismatch is the sign of damage
             if counts[topic] != expected.get(topic, 0):
