@@ -183,7 +183,8 @@ LOG_TIME_JUMP_S = 5.0            # a gap in one topic's log times longer than th
 class LogTimes:
     """Log times per topic that go backwards or jump (a clock reset, a recorder restart, a gap).
 
-    Seen in the order the messages are read: an intact bag is read in log-time order (rosbags),
+    Seen in the order the messages are paired (one topic's log times keep their order in the
+    publication order ``stream_cycles`` restores): an intact bag is read in log-time order (rosbags),
     where a clock set back cannot show (the two stretches interleave, and the pairing rejects
     what does not fit as out_of_order or speed_jump); a bag cut short is streamed as written.
     """
