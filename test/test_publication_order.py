@@ -66,7 +66,8 @@ def interleaved(late_cycle: int | None = None, late_s: float = 0.0) -> tuple[lis
             inverted += 1
         if k == late_cycle:
             pressure_lat = int(late_s * 1e9)
-        records += [(T.SPEED.name, p_ns - 20 * US + 200 * US, p_ns - 20 * US, cdr_bytes(Float64(data=float(r.speed_rpm[k])))),
+        speed = cdr_bytes(Float64(data=float(r.speed_rpm[k])))
+        records += [(T.SPEED.name, p_ns - 20 * US + 200 * US, p_ns - 20 * US, speed),
                     (T.ENCODER.name, p_ns - 10 * US + 200 * US, p_ns - 10 * US, cdr_bytes(encoder_message(r.edges[k]))),
                     (T.PRESSURE.name, p_ns + pressure_lat, p_ns, cdr_bytes(pressure_message(r.pressure_bar[k])))]
     records.sort(key=lambda rec: rec[1])                 # a recorder writes in arrival order
@@ -87,7 +88,8 @@ def mcap_times(path: Path) -> list[tuple[str, int, int]]:
     out = []
     for f in sorted(path.glob('*.mcap')):
         with f.open('rb') as bio:
-            out += [(ch.topic, m.log_time, m.publish_time) for _, ch, m in make_reader(bio).iter_messages(log_time_order=False)]
+            messages = make_reader(bio).iter_messages(log_time_order=False)
+            out += [(ch.topic, m.log_time, m.publish_time) for _, ch, m in messages]
     return out
 
 
@@ -132,7 +134,8 @@ def test_write_many_with_publish_times_equals_write(tmp_path):
         paths.append(path)
     files = [sorted(p.glob('*.mcap')) for p in paths]
     assert files[0][0].read_bytes() == files[1][0].read_bytes(), 'the MCAP files differ'
-    assert [(log, pub) for _, log, pub in mcap_times(paths[0])] == [(t, t if p is None else p) for _, t, _, p in records]
+    written = [(t, t if p is None else p) for _, t, _, p in records]
+    assert [(log, pub) for _, log, pub in mcap_times(paths[0])] == written
 
 
 def test_stamped_messages_read_in_rosbags_order(tmp_path):
@@ -215,7 +218,8 @@ def test_a_message_later_than_the_window_is_paired_as_read(tmp_path):
     assert a.inputs.rejected.get('encoder_cycle') == 1, a.inputs.rejected
     assert a.inputs.count == len(run().speed_rpm) - 1
     notes = [p for p in a.inputs.problems if 'paired in the order read' in p]
-    assert len(notes) == 1 and notes[0].startswith('1 message(s) arrived more than 1 s') and T.PRESSURE.name in notes[0], \
+    assert len(notes) == 1, a.inputs.problems
+    assert notes[0].startswith('1 message(s) arrived more than 1 s') and T.PRESSURE.name in notes[0], \
         a.inputs.problems
 
 

@@ -91,7 +91,7 @@ class Batch:
     time_ns: list[int] = field(default_factory=list)
     speed_rpm: list[float] = field(default_factory=list)
     pressure_bar: list[NDArray] = field(default_factory=list)
-    raw: list[tuple[str, int, bytes, int | None]] = field(default_factory=list)   # for the results bag (publish time last)
+    raw: list[tuple[str, int, bytes, int | None]] = field(default_factory=list)   # results bag: publish time last
 
 
 def stream_cycles(bag: BagReader, solver: Solver, inputs: CycleInputs, remap: dict[str, str] | None = None,

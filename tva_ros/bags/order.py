@@ -112,8 +112,9 @@ class PublicationOrder:
         """Notes for an analysis summary: what could not be put in publication order."""
         out = []
         if self.late:
-            out.append(f'{self.late} message(s) arrived more than {self.window_ns * 1e-9:g} s (log time) after messages '
-                       f'published later: paired in the order read, not in publication order (first: {self.first_late})')
+            out.append(f'{self.late} message(s) arrived more than {self.window_ns * 1e-9:g} s (log time) after '
+                       f'messages published later: paired in the order read, not in publication order '
+                       f'(first: {self.first_late})')
         if self.forced:
             out.append(f'{self.forced} message(s) passed on before their {self.window_ns * 1e-9:g} s reorder window '
                        f'(more than {self.max_pending_bytes / 2 ** 20:g} MiB held: the log time did not advance)')

@@ -17,7 +17,8 @@ from tva_ros.bags.common import _STREAM_WARNING, BagError, _register_msgdef, typ
 
 # --------------------------------------------------------------------------- reading
 
-#: (topic, log time ns, publish time ns or None, msgtype, CDR bytes): a message as ``BagReader.stamped_messages`` gives it.
+#: (topic, log time ns, publish time ns or None, msgtype, CDR bytes): a message of
+#: ``BagReader.stamped_messages``.
 Stamped = tuple[str, int, int | None, str, bytes]
 
 
