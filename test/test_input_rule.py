@@ -103,6 +103,38 @@ def test_live_and_offline_accept_and_reject_the_same(solver_node, tmp_path: Path
         assert first.split(': ', 1)[1] == solver_node.rejections.first[reason], reason
 
 
+def test_live_and_offline_agree_when_the_recorder_got_them_out_of_order(solver_node, tmp_path: Path) -> None:
+    """A recorder's arrival order is not the publication order (one DDS reader per topic): here
+    every pressure is logged 55 ms after its publication, after the next cycle's speed. The bag
+    keeps the publish times (the stamps the live solver pairs on), and ``tva analyze`` pairs as
+    live; the same records without publish times are paired in arrival order (and differ)."""
+    seq = sequence()
+    for topic, stamp, msg in seq:
+        callback = solver_node._on_speed if topic == 'speed' else solver_node._on_pressure
+        callback(msg, {'source_timestamp': stamp})
+    live_rejected = dict(solver_node.rejected)
+    arrivals = sorted(((T.SPEED.name if topic == 'speed' else T.PRESSURE.name,
+                        1_000_000_000 + stamp + (55 if topic == 'pressure' else 0) * MS, 1_000_000_000 + stamp, msg)
+                       for topic, stamp, msg in seq), key=lambda r: r[1])
+    assert [r[2] for r in arrivals] != sorted(r[2] for r in arrivals)     # the arrival order inverts
+    analyses = {}
+    for publish_times in (True, False):
+        bag = tmp_path / f'rule_bag_{publish_times}'
+        with BagWriter(bag) as w:
+            w.add_topic(T.SPEED.name, T.SPEED.type, T.SPEED.qos)
+            w.add_topic(T.PRESSURE.name, T.PRESSURE.type, T.PRESSURE.qos)
+            for name, log_ns, pub_ns, msg in arrivals:
+                w.write(name, log_ns, cdr_bytes(msg), pub_ns if publish_times else None)
+        analyses[publish_times] = analyze(bag, load_config(CONFIG))
+    a = analyses[True]
+    assert a.inputs.rejected == live_rejected, (a.inputs.rejected, live_rejected)
+    np.testing.assert_array_equal(a.results.speed_rpm, solver_node.solved)
+    for reason, first in a.inputs.rejections.first.items():
+        assert first.split(': ', 1)[1] == solver_node.rejections.first[reason], reason
+    b = analyses[False]
+    assert b.inputs.rejected != live_rejected or list(b.results.speed_rpm) != solver_node.solved
+
+
 def test_live_monitor_and_offline_timeline_give_the_same_alarms(rclpy_context) -> None:
     """The monitor node and ``tva analyze`` (replay_alarms) run one alarm state machine: the same
     checks, cycle by cycle, give the same levels, kinds, subjects and texts."""

@@ -28,16 +28,20 @@ def _publish_time(log_ns: int, publish_ns: int) -> int | None:
     return None if publish_ns in (0, log_ns) else publish_ns
 
 
-def _has_publish_times(path: Path) -> bool:
-    """True if the first message of an MCAP file has a publish time of its own.
+def _has_publish_times(path: Path, probe: int = 100) -> bool:
+    """True if one of the first ``probe`` messages of an MCAP file has a publish time of its own.
 
     A writer records publish times for all messages or for none (rosbag2 and ``BagWriter``
-    with publish times: every one; rosbags: none), so the first message tells (read from the
-    start of the file: its first chunk only).
+    with publish times: every one, though one may equal its log time to the ns; rosbags: none),
+    so the first messages tell (read from the start of the file: its first chunk or so).
     """
     for kind, rec in _stream_mcap(path):
         if kind == 'message':
-            return _publish_time(rec.log_time, rec.publish_time) is not None
+            if _publish_time(rec.log_time, rec.publish_time) is not None:
+                return True
+            probe -= 1
+            if probe <= 0:
+                break
     return False
 
 
