@@ -74,9 +74,9 @@ def interleaved(late_cycle: int | None = None, late_s: float = 0.0) -> tuple[lis
     return records, inverted
 
 
-def write_bag(path: Path, records, publish_times: bool = True) -> Path:
+def write_bag(path: Path, records, publish_times: bool = True, topics=(T.SPEED, T.ENCODER, T.PRESSURE)) -> Path:
     with BagWriter(path, flush_period_s=None) as w:
-        for t in (T.SPEED, T.ENCODER, T.PRESSURE):
+        for t in topics:
             w.add_topic(t.name, t.type, t.qos)
         for topic, log_ns, pub_ns, raw in records:
             w.write(topic, log_ns, raw, pub_ns if publish_times else None)
@@ -187,8 +187,11 @@ def test_interleaved_bag_pairs_in_publication_order(tmp_path):
     cycles = len(r.speed_rpm)
     assert inverted >= 8
     cfg = load_config('rubber')
-    a = analyze(write_bag(tmp_path / 'published', records), cfg)
+    a = analyze(write_bag(tmp_path / 'published', records), cfg, results_bag=tmp_path / 'results')
     assert a.inputs.rejected == {}, a.inputs.rejections.first
+    inputs = {t.name for t in (T.SPEED, T.ENCODER, T.PRESSURE)}
+    kept = sorted(m for m in mcap_times(tmp_path / 'results') if m[0] in inputs)     # the results bag's inputs
+    assert kept == sorted((topic, log_ns, pub_ns) for topic, log_ns, pub_ns, _ in records)
     assert a.inputs.count == cycles
     assert a.inputs.speed_rpm == r.speed_rpm.tolist()            # each pressure with its own cycle's speed
     assert all(T.ENCODER.name in enc for enc in a.inputs.encoders)
@@ -204,6 +207,16 @@ def test_interleaved_bag_pairs_in_publication_order(tmp_path):
     assert mispaired >= inverted                   # pressure k paired with speed k+1
     assert 'two encoder messages before one pressure' in b.inputs.rejections.first['encoder_cycle']
     assert '(log time)' in b.inputs.rejections.first['encoder_cycle']
+
+
+def test_results_bag_without_encoder_keeps_the_publish_times(tmp_path):
+    """Speed and pressure only: the streamed results bag (``write_many`` of the inputs read) too."""
+    records = [r for r in interleaved()[0] if r[0] != T.ENCODER.name]
+    bag = write_bag(tmp_path / 'bag', records, topics=(T.SPEED, T.PRESSURE))
+    a = analyze(bag, load_config('rubber'), results_bag=tmp_path / 'results')
+    assert a.measured is None and a.inputs.rejected == {} and a.inputs.count == len(run().speed_rpm)
+    kept = sorted(m for m in mcap_times(tmp_path / 'results') if m[0] in (T.SPEED.name, T.PRESSURE.name))
+    assert kept == sorted((topic, log_ns, pub_ns) for topic, log_ns, pub_ns, _ in records)
 
 
 def test_a_message_later_than_the_window_is_paired_as_read(tmp_path):
