@@ -67,17 +67,22 @@ def _mcap_stamped(path: Path, topics: set[str]) -> Iterator[tuple[str, int, int,
     from mcap.stream_reader import get_chunk_data_stream
 
     with path.open('rb') as bio:
-        summary = make_reader(bio).get_summary()
+        reader = make_reader(bio)
+        summary = reader.get_summary()
         if summary is None:
             raise BagError(f'{path}: MCAP file without a summary')
         channels = {cid: ch.topic for cid, ch in summary.channels.items() if ch.topic in topics}
         if not channels:
             return
+        if not summary.chunk_indexes:        # messages outside chunks (another writer): the library reads them
+            for _, channel, rec in reader.iter_messages(topics=sorted(set(channels.values())), log_time_order=True):
+                yield channel.topic, rec.log_time, rec.publish_time, bytes(rec.data)
+            return
 
         def chunk_messages(index) -> Iterator[tuple]:
             yield index.message_start_time, index.chunk_start_offset, -1, 0, '', b''   # starts the merge, no read
             bio.seek(index.chunk_start_offset + _RECORD_HEAD.size)
-            stream, size = get_chunk_data_stream(Chunk.read(ReadDataStream(bio)))
+            stream, size = get_chunk_data_stream(Chunk.read(ReadDataStream(bio)), validate_crc=True)
             data = bytes(stream.read(size))
             found, pos = [], 0
             while pos < size:
@@ -96,7 +101,6 @@ def _mcap_stamped(path: Path, topics: set[str]) -> Iterator[tuple[str, int, int,
         for log_ns, _, i, publish_ns, topic, payload in heapq.merge(*map(chunk_messages, chunks)):
             if i >= 0:
                 yield topic, log_ns, publish_ns, payload
-
 
 
 @dataclass
