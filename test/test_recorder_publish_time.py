@@ -117,16 +117,15 @@ def test_recorder_writes_the_publishers_source_timestamps(tmp_path):
         wait_until(lambda: proc.poll() is not None or all(p.get_subscription_count() >= 2 for p in pubs.values()),
                    START_TIMEOUT_S, 'the recorder and the probe to match the publishers')
         assert proc.poll() is None, 'the recorder exited'
-        time.sleep(0.3)                       # the readers matched the writers as well (settling)
+        time.sleep(T.DISCOVERY_SETTLE_S)      # the readers matched the writers as well (as tva replay does)
         for k in range(ROUNDS):
             for topic in INPUTS:
                 pubs[topic.name].publish(message(topic, float(k)))
             time.sleep(0.005)
         wait_quiet(probe.got, ROUNDS * len(INPUTS))
-        time.sleep(0.5)                       # the recorder, a process of its own, drains too
     finally:
         if proc.poll() is None:
-            proc.send_signal(signal.SIGINT)   # drains what DDS holds, closes the bag
+            proc.send_signal(signal.SIGINT)   # drains what DDS holds (until quiet), closes the bag
             try:
                 proc.wait(STOP_TIMEOUT_S)
             except subprocess.TimeoutExpired:
