@@ -5,7 +5,9 @@ Package overview (see ``tva_ros.bags``):
 Bags are rosbag2-compatible directories (metadata.yaml version 9, as in Jazzy)
 holding MCAP files with zstd chunk compression, named like rosbag2 names its
 splits: ``<dir>/<dir-name>_0.mcap``, ``<dir-name>_1.mcap``, ...  Messages are
-stored as the serialized CDR bytes received from DDS, never re-encoded.
+stored as the serialized CDR bytes received from DDS, never re-encoded, each with its log
+time (arrival) and publish time (the publisher's source timestamp, as rosbag2 records it);
+``order.PublicationOrder`` reads them back in publication order.
 
 Reading accepts a bag directory or a lone ``.mcap`` / ``.db3`` file.  An MCAP
 file cut short (recorder killed: no summary, no index, no metadata.yaml) is
