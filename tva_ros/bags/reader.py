@@ -1,6 +1,7 @@
 """Reading bags: MCAP or sqlite3, a directory or a lone file, truncated MCAP streamed (see tva_ros.bags)."""
 from __future__ import annotations
 
+import struct
 import warnings
 from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass
@@ -15,6 +16,91 @@ from tva_ros.bags.common import _STREAM_WARNING, BagError, _register_msgdef, typ
 
 
 # --------------------------------------------------------------------------- reading
+
+#: (topic, log time ns, publish time ns or None, msgtype, CDR bytes): a message of
+#: ``BagReader.stamped_messages``.
+Stamped = tuple[str, int, int | None, str, bytes]
+
+
+def _publish_time(log_ns: int, publish_ns: int) -> int | None:
+    """A record's publish time, None where the bag has none: 0 (not recorded) or equal to the
+    log time (rosbags and other writers that stamp both with the receive time)."""
+    return None if publish_ns in (0, log_ns) else publish_ns
+
+
+def _has_publish_times(path: Path, probe: int = 100) -> bool:
+    """True if one of the first ``probe`` messages of an MCAP file has a publish time of its own.
+
+    A writer records publish times for all messages or for none (rosbag2 and ``BagWriter``
+    with publish times: every one, though one may equal its log time to the ns; rosbags: none),
+    so the first messages tell (read from the start of the file: its first chunk or so).
+    """
+    for kind, rec in _stream_mcap(path):
+        if kind == 'message':
+            if _publish_time(rec.log_time, rec.publish_time) is not None:
+                return True
+            probe -= 1
+            if probe <= 0:
+                break
+    return False
+
+
+_RECORD_HEAD = struct.Struct('<BQ')      # MCAP record: opcode, content length
+_MESSAGE_HEAD = struct.Struct('<HIQQ')   # Message record: channel id, sequence, log time, publish time
+
+
+def _mcap_stamped(path: Path, topics: set[str]) -> Iterator[tuple[str, int, int, bytes]]:
+    """(topic, log time, publish time, data) of the messages of ``topics`` in an intact MCAP file.
+
+    The summary, chunk index and chunks are read with the mcap library; the message records of
+    a chunk are parsed here (MCAP spec: opcode 0x05, channel id, sequence, log time, publish
+    time, data), the other topics' records skipped unparsed: the library's own iteration makes a
+    record object of every message of every topic, 3 to 4 times slower on a recording of all
+    the tva topics. The order is rosbags': each chunk's messages sorted by log time (stable),
+    the chunks merged by (log time, chunk offset); a chunk is read when the merge reaches it.
+    """
+    import heapq
+
+    from mcap.data_stream import ReadDataStream
+    from mcap.reader import make_reader
+    from mcap.records import Chunk
+    from mcap.stream_reader import get_chunk_data_stream
+
+    with path.open('rb') as bio:
+        reader = make_reader(bio)
+        summary = reader.get_summary()
+        if summary is None:
+            raise BagError(f'{path}: MCAP file without a summary')
+        channels = {cid: ch.topic for cid, ch in summary.channels.items() if ch.topic in topics}
+        if not channels:
+            return
+        if not summary.chunk_indexes:        # messages outside chunks (another writer): the library reads them
+            for _, channel, rec in reader.iter_messages(topics=sorted(set(channels.values())), log_time_order=True):
+                yield channel.topic, rec.log_time, rec.publish_time, bytes(rec.data)
+            return
+
+        def chunk_messages(index) -> Iterator[tuple]:
+            yield index.message_start_time, index.chunk_start_offset, -1, 0, '', b''   # starts the merge, no read
+            bio.seek(index.chunk_start_offset + _RECORD_HEAD.size)
+            stream, size = get_chunk_data_stream(Chunk.read(ReadDataStream(bio)), validate_crc=True)
+            data = bytes(stream.read(size))
+            found, pos = [], 0
+            while pos < size:
+                opcode, length = _RECORD_HEAD.unpack_from(data, pos)
+                pos += _RECORD_HEAD.size
+                if opcode == 0x05:
+                    cid, _, log_ns, publish_ns = _MESSAGE_HEAD.unpack_from(data, pos)
+                    if cid in channels:
+                        found.append((log_ns, index.chunk_start_offset, len(found), publish_ns, channels[cid],
+                                      data[pos + _MESSAGE_HEAD.size:pos + length]))
+                pos += length
+            found.sort(key=lambda m: m[0])
+            yield from found
+
+        chunks = sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset)
+        for log_ns, _, i, publish_ns, topic, payload in heapq.merge(*map(chunk_messages, chunks)):
+            if i >= 0:
+                yield topic, log_ns, publish_ns, payload
 
 
 @dataclass
@@ -102,9 +188,13 @@ class _StreamPart:
         return {c.msgtype: c.msgdef for c in self.channels.values() if c.schema_encoding == 'ros2msg'}
 
     def messages(self, topics: set[str]) -> Iterator[tuple[str, int, str, bytes]]:
+        for topic, log_ns, _, msgtype, data in self.stamped(topics):
+            yield topic, log_ns, msgtype, data
+
+    def stamped(self, topics: set[str]) -> Iterator[Stamped]:
         for kind, rec in _stream_mcap(self.path):
             if kind == 'message' and (ch := self.channels.get(rec.channel_id)) and ch.topic in topics:
-                yield ch.topic, rec.log_time, ch.msgtype, bytes(rec.data)
+                yield ch.topic, rec.log_time, _publish_time(rec.log_time, rec.publish_time), ch.msgtype, bytes(rec.data)
 
     def close(self) -> None:
         pass
@@ -146,6 +236,41 @@ class _RosbagsPart:
                     f'{self.path}: corrupt bag data: {conn.topic} should have '
                     f'{conn.msgcount} messages, {counts[conn.id]} could be read'
                 )
+
+    def stamped(self, topics: set[str]) -> Iterator[Stamped]:
+        """``messages`` with each one's publish time: MCAP files that have publish times are read
+        through the mcap library (``_mcap_stamped``: rosbags does not return them), in rosbags'
+        log-time order; other files (sqlite3, MCAP written with publish time = log time) by
+        rosbags, with None."""
+        files = self._mcap_files()
+        if not files or not any(_has_publish_times(f) for f in files):
+            for topic, log_ns, msgtype, data in self.messages(topics):
+                yield topic, log_ns, None, msgtype, data
+            return
+        types = {c.topic: c.msgtype for c in self.reader.connections}
+        wanted = [t for t in topics if t in types]
+        if not wanted:
+            return
+        counts = dict.fromkeys(wanted, 0)
+        for file in files:
+            for topic, log_ns, publish_ns, data in _mcap_stamped(file, set(wanted)):
+                counts[topic] += 1
+                yield topic, log_ns, _publish_time(log_ns, publish_ns), types[topic], data
+        expected = self.counts
+        for topic in wanted:          # as in ``messages``: a count mismatch is the sign of damage
+            if counts[topic] != expected.get(topic, 0):
+                raise BagError(f'{self.path}: corrupt bag data: {topic} should have {expected.get(topic, 0)} '
+                               f'messages, {counts[topic]} could be read')
+
+    def _mcap_files(self) -> list[Path] | None:
+        """The MCAP files rosbags reads here, in its order; None for sqlite3 (or unknown internals)."""
+        from rosbags.rosbag2.storage_mcap import McapReader
+        storage = self.reader.storage
+        storages = getattr(storage, 'storages', [storage])
+        if not storages or not all(isinstance(st, McapReader) and isinstance(getattr(st, 'path', None), Path)
+                                   for st in storages):
+            return None
+        return [st.path for st in storages]
 
     def close(self) -> None:
         if self.reader.is_open:
@@ -207,7 +332,28 @@ class BagReader:
         BagError before iteration starts.
         """
         remap = dict(remap or {})
-        inverse = {new: old for old, new in remap.items()}
+        return self._iterate(self._wanted(topics, remap, types), remap, stamped=False)
+
+    def stamped_messages(
+        self,
+        topics: Iterable[str] | None = None,
+        remap: Mapping[str, str] | None = None,
+        *,
+        types: Mapping[str, str] | None = None,
+    ) -> Iterator[Stamped]:
+        """``messages`` with each message's publish time: (topic_after_remap, log_time_ns,
+        publish_time_ns, msgtype, rawdata), in the same (log-time) order.
+
+        The publish time is the publisher's source timestamp (MCAP ``publish_time``, recorded by
+        ``tva_recorder`` and rosbag2), None where the bag has none (sqlite3; 0 or equal to the
+        log time). ``tva_ros.bags.order.PublicationOrder`` turns this into publication order.
+        """
+        return self._iterate(self._wanted(topics, remap, types), dict(remap or {}), stamped=True)
+
+    def _wanted(self, topics: Iterable[str] | None, remap: Mapping[str, str] | None,
+                types: Mapping[str, str] | None) -> set[str]:
+        """The bag's names of ``topics``, checked (``require``) before iteration starts."""
+        inverse = {new: old for old, new in (remap or {}).items()}
         if topics is None:
             wanted = set(self.topics)
         else:
@@ -216,11 +362,15 @@ class BagReader:
         for topic, msgtype in (types or {}).items():
             expected[topic if topic in self.topics else inverse.get(topic, topic)] = msgtype
         self.require(expected)
-        return self._iterate(wanted, remap)
+        return wanted
 
-    def _iterate(self, wanted: set[str], remap: dict[str, str]) -> Iterator[tuple[str, int, str, bytes]]:
+    def _iterate(self, wanted: set[str], remap: dict[str, str], stamped: bool) -> Iterator:
         for part in self._parts:
             try:
+                if stamped:
+                    for topic, log_ns, publish_ns, msgtype, rawdata in part.stamped(wanted):
+                        yield remap.get(topic, topic), log_ns, publish_ns, msgtype, rawdata
+                    continue
                 for topic, timestamp, msgtype, rawdata in part.messages(wanted):
                     yield remap.get(topic, topic), timestamp, msgtype, rawdata
             except BagError:
