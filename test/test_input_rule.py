@@ -4,8 +4,10 @@ The same sequence of good and bad speed and pressure messages, at the same stamp
 (1) to the solver node in-process, through its subscription callbacks with the stamps as the
 publisher's timestamps, and (2) written into a bag (the stamps as log times) that ``tva analyze``
 reads. Both must accept the same cycles, solved with the same speeds, and reject the same
-messages for the same reasons. (Out-of-order messages cannot occur in a bag, which is read in
-log-time order; test_bad_input.py covers them live.)
+messages for the same reasons. A bag is paired in publication order (its publish times, the
+publishers' source timestamps, when the recorder wrote them; else its log times): messages the
+recorder received out of order are put back in that order, as the live solver merges them (one
+test below); messages published out of order are covered live in test_bad_input.py.
 """
 from __future__ import annotations
 

@@ -983,6 +983,9 @@ def summary_text(a: Analysis, bag_path: Path) -> str:
              f'{sm.speed_min_rpm:.0f} .. {sm.speed_max_rpm:.0f} r/min',
              f'configuration: {a.config.source} ({a.config.variant})',
              f'analysed in {a.elapsed_s:.2f} s ({a.cycles_per_s:.0f} cycles/s)']
+    if a.inputs.reordered:
+        lines.append(f'paired in publication order: {a.inputs.reordered} message(s) the recorder received after '
+                     f'one published later (publish times)')
     if a.inputs.rejected:
         lines.append('rejected: ' + ', '.join(f'{k} {v}' for k, v in sorted(a.inputs.rejected.items())))
     if a.measured is not None:
