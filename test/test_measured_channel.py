@@ -97,19 +97,50 @@ def test_encoder_belongs_to_the_pressure_that_follows_it():
     assert p.speed(60 * MS, 2010.0) is None
     c = p.pressure(62 * MS, lambda: (np.ones((6, 360)) * 2.5, ('layout',)))
     assert isinstance(c, Cycle) and c.encoders == {}
-    # two encoder messages before one pressure: the earlier is another cycle's
+    # two encoder messages before one pressure: the earlier is another cycle's (rejected when the
+    # pressure shows it: the later one is taken)
     p.speed(120 * MS, 2010.0)
     assert p.encoder(TOPIC, 121 * MS, _decode_ok(e1)) is None
-    r = p.encoder(TOPIC, 122 * MS, _decode_ok(e2))
-    assert r.reason == 'encoder_cycle' and 'two encoder messages' in r.detail
+    assert p.encoder(TOPIC, 122 * MS, _decode_ok(e2)) is None
     c = p.pressure(123 * MS, lambda: (np.ones((6, 360)) * 3.0, ('layout',)))
     assert np.array_equal(c.encoders[TOPIC].as_array(), e2)
+    [(topic, r)] = p.encoder_rejections
+    assert topic == TOPIC and r.reason == 'encoder_cycle' and 'two encoder messages' in r.detail
     # an encoder published before a pressure already handled: another cycle's
     r = p.encoder(TOPIC, 122_500_000 + 1, _decode_ok(e1))
     assert r.reason == 'encoder_cycle' and 'another cycle' in r.detail
     # a bad encoder message: reason 'encoder', the cycle is solved without it
     r = p.encoder(TOPIC, 180 * MS, lambda: EncoderCycle.from_array(np.zeros((3, 5))))
     assert r.reason == 'encoder' and '(2, E)' in r.detail
+
+
+def test_next_cycles_encoder_received_before_this_cycles_pressure_waits_for_its_own():
+    """Received out of publication order (separate DDS readers; a bag recorded without publish
+    times): encoder k, encoder k+1, pressure k, pressure k+1 by arrival, stamped in the order the
+    source published them. Each pressure takes the encoder published before it, nothing rejected."""
+    p = _pairing()
+    e1, e2 = edges(2000.0), edges(2010.0)
+    assert p.speed(0, 2000.0) is None
+    assert p.encoder(TOPIC, 1 * MS, _decode_ok(e1)) is None
+    assert p.speed(60 * MS, 2010.0) is None
+    assert p.encoder(TOPIC, 61 * MS, _decode_ok(e2)) is None       # cycle 2's, before cycle 1's pressure
+    c1 = p.pressure(2 * MS, _pressure())
+    assert isinstance(c1, Cycle) and np.array_equal(c1.encoders[TOPIC].as_array(), e1)
+    assert c1.speed_rpm == 2000.0 and p.encoder_rejections == []
+    c2 = p.pressure(62 * MS, lambda: (np.ones((6, 360)) * 2.5, ('layout',)))
+    assert isinstance(c2, Cycle) and np.array_equal(c2.encoders[TOPIC].as_array(), e2)
+    assert c2.speed_rpm == 2010.0 and p.encoder_rejections == [] and not c2.gap
+
+
+def test_encoders_without_pressures_are_bounded():
+    """Pressures stop, encoders go on: at most MAX_PENDING_ENCODERS wait, the oldest is dropped."""
+    from tva_ros.monitoring.pairing import MAX_PENDING_ENCODERS
+    p = _pairing()
+    p.speed(0, 2000.0)
+    results = [p.encoder(TOPIC, (1 + 60 * k) * MS, _decode_ok(edges())) for k in range(MAX_PENDING_ENCODERS + 2)]
+    assert results[:MAX_PENDING_ENCODERS] == [None] * MAX_PENDING_ENCODERS
+    assert [r.reason for r in results[MAX_PENDING_ENCODERS:]] == ['encoder_cycle'] * 2
+    assert 'two encoder messages before one pressure' in results[-1].detail
 
 
 def test_a_rejected_pressure_drops_its_encoder_and_marks_a_gap():

@@ -41,7 +41,10 @@ speed that alternates between two levels (rejected by the ``speed_jump`` rule ab
 
 Encoders: an encoder message belongs to the cycle of the pressure that follows it (it is
 published before that cycle's pressure, as the speed is): ``encoder`` keeps it pending, and
-the next accepted ``Cycle`` carries it in ``encoders`` (by topic). A ``Cycle`` after rejected
+the next accepted ``Cycle`` carries it in ``encoders`` (by topic): the latest encoder stamped
+before the pressure, as a pressure takes the latest speed stamped before it, so that the next
+cycle's encoder received before this cycle's pressure waits for its own (live: separate DDS
+readers; offline: a bag recorded without publish times). A ``Cycle`` after rejected
 pressures has ``gap`` True and ``skipped`` the cycles lost (the encoders' speed rate is
 differenced across them).
 """
@@ -57,6 +60,11 @@ from numpy.typing import NDArray
 
 from tva_ros.core.errors import ParameterError
 from tva_ros.core.pipeline import InputError
+
+#: encoder messages of one topic kept waiting for their pressure: the next cycle's encoder may be
+#: received before this cycle's pressure (separate DDS readers, a recorder without publish times),
+#: so two are normal; more means pressures stopped coming, and the oldest is dropped
+MAX_PENDING_ENCODERS = 3
 
 MAX_SPEED_STEP_RPM = 500.0   # largest credible change between two consecutive speed messages
 SPEED_HISTORY = 200          # speeds kept for pairing (a backlog of this many is still paired right)
@@ -127,7 +135,8 @@ class InputPairing:
         self._newest = {'speed': -1, 'pressure': -1}        # newest stamp handled per input
         self._last_cycle: tuple[int, Hashable, NDArray] | None = None   # (speed stamp, layout, data)
         self.confirmed_step: tuple[float, float] | None = None  # set when the last speed confirmed a step
-        self._encoders: dict[str, tuple[int, object]] = {}  # topic -> (stamp, decoded cycle) pending
+        #: topic -> pending (stamp, decoded cycle), oldest first (at most ``MAX_PENDING_ENCODERS``)
+        self._encoders: dict[str, list[tuple[int, object]]] = {}
         self._last_pressure_ns = -1                          # stamp of the last pressure handled
         self._gap = False                                   # a pressure was rejected since the last Cycle
         self._skipped = 0                                   # cycles lost since the last Cycle
@@ -195,17 +204,14 @@ class InputPairing:
         """
         self.encoder_rejections = []
         result = self._pressure(stamp_ns, decode, validate)
-        pending = {k: v for k, v in self._encoders.items() if v[0] <= stamp_ns}
-        for topic in pending:
-            del self._encoders[topic]
+        if isinstance(result, Rejection) and result.reason == 'out_of_order':
+            return result                           # a late pressure does not take the next cycle's encoder
+        pending = self._take_encoders(stamp_ns)
         if isinstance(result, Rejection):
-            if result.reason != 'out_of_order':
-                self._gap = True
-                self._skipped += result.reason != 'duplicate'
-                self.encoder_rejections += [(topic, Rejection(
-                    'encoder_cycle', f'the pressure of its cycle was rejected ({result.reason})')) for topic in pending]
-            else:
-                self._encoders.update(pending)        # a late pressure does not take the next cycle's encoder
+            self._gap = True
+            self._skipped += result.reason != 'duplicate'
+            self.encoder_rejections += [(topic, Rejection(
+                'encoder_cycle', f'the pressure of its cycle was rejected ({result.reason})')) for topic in pending]
             return result
         result = replace(result, encoders={topic: cyc for topic, (_, cyc) in pending.items()}, gap=self._gap,
                          skipped=self._skipped)
@@ -217,8 +223,10 @@ class InputPairing:
         """Take one encoder message of ``topic``: decoded (``decode()`` returns the cycle or raises
         an ``InputError`` / ``ValueError`` naming the problem) and kept for the next pressure.
 
-        Returns the rejection of this message, or of the pending one it supersedes (both
-        ``encoder_cycle``), or None.
+        Returns the rejection of this message, or of the oldest pending one when more than
+        ``MAX_PENDING_ENCODERS`` wait (both ``encoder_cycle``), or None. A pending encoder that a
+        later one before the same pressure supersedes is rejected by ``pressure`` (into
+        ``encoder_rejections``).
         """
         late = self._in_order(topic, stamp_ns)
         if late is not None:
@@ -230,13 +238,33 @@ class InputPairing:
             cycle = decode()
         except ValueError as exc:            # InputError, EncoderError: the decoder's message
             return Rejection('encoder', str(exc))
-        previous = self._encoders.get(topic)
-        self._encoders[topic] = (stamp_ns, cycle)
-        if previous is not None:
-            return Rejection('encoder_cycle', f'{topic}: two encoder messages before one pressure; the earlier one '
-                                              f'({(stamp_ns - previous[0]) * 1e-6:.1f} ms before) belongs to a cycle '
-                                              f'without pressure: dropped')
+        queue = self._encoders.setdefault(topic, [])
+        queue.append((stamp_ns, cycle))
+        if len(queue) > MAX_PENDING_ENCODERS:
+            dropped = queue.pop(0)
+            return self._superseded(topic, dropped[0], queue[0][0])
         return None
+
+    def _take_encoders(self, stamp_ns: int) -> dict[str, tuple[int, object]]:
+        """Per topic the pending encoder of the pressure stamped ``stamp_ns``: the latest published
+        before it. Earlier ones (their cycle's pressure never came) are rejected into
+        ``encoder_rejections``; later ones (the next cycle's, received first) stay pending."""
+        taken = {}
+        for topic, queue in self._encoders.items():
+            before = [item for item in queue if item[0] <= stamp_ns]
+            if not before:
+                continue
+            queue[:] = [item for item in queue if item[0] > stamp_ns]
+            for dropped in before[:-1]:
+                self.encoder_rejections.append((topic, self._superseded(topic, dropped[0], before[-1][0])))
+            taken[topic] = before[-1]
+        return taken
+
+    @staticmethod
+    def _superseded(topic: str, stamp_ns: int, later_ns: int) -> Rejection:
+        return Rejection('encoder_cycle', f'{topic}: two encoder messages before one pressure; the earlier one '
+                                          f'({(later_ns - stamp_ns) * 1e-6:.1f} ms before) belongs to a cycle '
+                                          f'without pressure: dropped')
 
     def _pressure(self, stamp_ns: int, decode: Callable[[], tuple[NDArray, Hashable]],
                   validate: Callable[[float, NDArray], None] | None) -> Cycle | Rejection:
