@@ -8,7 +8,9 @@ the mean-rotation angles, the phasors turned by the fitted constant. Realistic c
 wheels of issue 11 (60-2, 36-1, 360 teeth, zebra tape with a butt joint), with pitch errors,
 jitter, an 80 MHz counter, teeth missed in the cycle and a strong speed rate, must agree within
 1e-9 deg, live (one cycle), batched, and in a padded batch of mixed wheels; an ill-conditioned
-cycle must leave the normal equations for the orthogonal fallback.
+cycle must leave the normal equations for the orthogonal fallback. The 360-tooth wheel takes the
+fixed-geometry estimator by default (a different estimator: test_measurement_g_estimator); here
+it is switched off (``exact_path``), so that the least squares is checked on all four wheels.
 """
 from __future__ import annotations
 
@@ -67,6 +69,12 @@ def assert_same_orders(fast: np.ndarray, ref: np.ndarray) -> float:
     return float(np.degrees(np.abs(fast - ref)).max())
 
 
+@pytest.fixture
+def exact_path(monkeypatch):
+    """Every cycle on the exact least squares (the fixed-geometry estimator of evenly spaced wheels off)."""
+    monkeypatch.setattr(encoder, '_g_geometry', lambda *args: None)
+
+
 @pytest.fixture(scope='module')
 def solved():
     """The no-damper engine solved at speeds through its 6th-order resonance: ``Results`` (8 cycles)."""
@@ -103,7 +111,7 @@ def cycles_of(wheel: Wheel, speeds, phasors, rate, seed: int, missing: int = 0) 
 
 @pytest.mark.parametrize('name', list(WHEELS))
 @pytest.mark.parametrize('rate, missing', [(25.0, 0), (400.0, 3)], ids=['run-up', 'strong-rate-missed-teeth'])
-def test_fast_fit_equals_the_lstsq_reference(vibration, name, rate, missing, monkeypatch):
+def test_fast_fit_equals_the_lstsq_reference(vibration, name, rate, missing, monkeypatch, exact_path):
     """Live (one cycle at a time) and batched, on the normal equations (the fallback is not taken)."""
     def no_fallback(*args):
         raise AssertionError('a realistic cycle took the ill-conditioned fallback')
@@ -123,7 +131,7 @@ def test_fast_fit_equals_the_lstsq_reference(vibration, name, rate, missing, mon
     print(f'\n{name}, rate {rate:g} r/min/s, {missing} teeth missed: fast - reference at most {worst:.2g} deg')
 
 
-def test_padded_batch_of_mixed_wheels_equals_the_reference(vibration):
+def test_padded_batch_of_mixed_wheels_equals_the_reference(vibration, exact_path):
     """Cycles of different sizes in one padded, weighted batch (``analyse_cycles``)."""
     speeds, x = vibration
     msgs = []
@@ -235,7 +243,7 @@ def test_reused_rows_are_clean_after_a_weighted_fit():
 
 
 @pytest.mark.parametrize('name', list(WHEELS))
-def test_live_channel_equals_the_reference(solved, name, monkeypatch):
+def test_live_channel_equals_the_reference(solved, name, monkeypatch, exact_path):
     """``MeasuredChannel.process``, the solver node's path (the fit in degrees, the phasor read from the
     solution, measured, model and residual in one array): two consecutive cycles at each of two
     speeds (the second analysed with the tracker's rate from the first), amplitude and phase

@@ -592,6 +592,175 @@ def fit_orders(angle_rad: NDArray, y: NDArray, weight: NDArray | None = None) ->
     return _phasors(x), x[:, _CONST], rms
 
 
+# --------------------------------------------------------------------------- fixed-geometry estimator
+#
+# Where a wheel's edges are (nearly) evenly spaced (a 360-tooth wheel, a gapless zebra tape), the
+# orders come from a projection fixed for the wheel instead of a least squares whose normal
+# matrix changes every cycle. The samples y'_k = a_k - u_k are a function of the edge's true angle
+# a_k: y' = G(a), periodic over 720 deg, and G is fitted on M = ``G_HARMONICS`` (48) half-order
+# harmonics by a pseudo-inverse P of the wheel's basis (cached by the angles' bytes): one
+# matrix-vector product per cycle, one matrix product for a batch of one wheel. The vibration
+# theta is G seen from the mean rotation instead of the edge angle: with the fitted constant c
+# (the mean of G, which is exactly the mean of y' over the mean rotation) and G~ = G - c on a
+# grid b of absolute crank angle, theta(b) = G~(b + theta(b)), inverted by the Lagrange-Buermann
+# series theta = sum_(n >= 1) 1/n! d^(n-1)/db^(n-1) [G~(b)^n] (``G_TERMS`` terms on a grid of
+# ``G_GRID`` points: G~ from one product with a fixed synthesis matrix, its powers by repeated
+# multiplication, and the orders 0.5 .. 12 of the whole sum from ONE product of the stacked
+# powers with a fixed matrix holding the DFT and the series' weights (i k)^(n-1) / n!). The
+# phasors come out at cylinder 1's TDC directly (b is the absolute angle), no turning.
+#
+# Where it is used (``_g_geometry``): the M-harmonic basis on the cycle's fitted edges must be
+# nearly orthogonal, condition number (constant column scaled by 1 / sqrt 2, so that evenly
+# spaced edges give 1) at most ``G_MAX_CONDITION``. Elsewhere the exact least squares
+# (``fit_orders``) is kept, measured on the bench wheels with every disturbance of issue 11 at
+# 1.2 deg of 6th order (``tva_ros.bench.encoder_estimators``): on a wheel with a gap the
+# 97-parameter fit amplifies jitter and pitch errors (60-2: condition 14, up to 4e-3 deg from
+# the least squares and a p99 error against the truth of 8.5e-3 against its 6.0e-3; zebra 90 with
+# its butt joint: condition 3.7, 1e-3 deg), and a 36-1 wheel has too few edges for M >= 36
+# (a clean cycle already 4e-3 deg off: G's content above order 17 is lost); on the 360-tooth
+# wheel the two differ by at most about 2e-4 deg (the orders >12 G carries, weighted at the
+# nominal instead of the mean-rotation angles) with the same error against the truth. A cycle
+# whose series has not converged (its last term above ``G_SERIES_TOL_DEG``: a vibration far
+# above a resonance's) is fitted by the least squares as well.
+
+G_HARMONICS = 48                  # M: half-order harmonics of G, orders 0.5 .. 24
+G_GRID = 128                      # N: grid points of the inversion over 720 deg (aliasing of G~^n: 3e-8 deg)
+G_TERMS = 8                       # terms of the Lagrange-Buermann series
+G_MAX_CONDITION = 1.25            # the fixed-geometry estimator where its basis is this well conditioned
+G_SERIES_TOL_DEG = 1e-6           # the series' last term above this: the cycle by the least squares
+G_CACHE_SIZE = 8                  # wheel geometries kept (pitch-compensated and plain, two encoders)
+_G_UNKNOWNS = 2 * G_HARMONICS + 1
+
+
+def _g_series_matrices() -> tuple[NDArray, NDArray, NDArray]:
+    """Fixed matrices of the inversion: synthesis S (2M, N) (G~ on the grid = q[:2M] @ S, q the
+    interleaved real and imaginary parts of G's phasors), analysis K (T N, 48) (the interleaved
+    phasors (deg) of orders 0.5 .. 12 of the series = stacked powers (T, N) raveled @ K) and the
+    last term's rows of K (N, 48)."""
+    m = np.arange(1, G_HARMONICS + 1)[:, None]
+    h = 2.0 * math.pi * np.arange(G_GRID)[None, :] / G_GRID          # half angle of grid point j
+    synth = np.empty((2 * G_HARMONICS, G_GRID))
+    synth[0::2], synth[1::2] = np.cos(m * h), -np.sin(m * h)         # Re(Gamma e^{i m h})
+    n = np.arange(1, G_TERMS + 1)[:, None]
+    k = ORDERS[None, :] * (math.pi / 180.0)                           # d/db per deg of order k
+    weights = (1j * k) ** (n - 1) / np.array([math.factorial(i) for i in range(1, G_TERMS + 1)])[:, None]
+    dft = np.exp(-1j * (2.0 * ORDERS[:, None]) * h) * (2.0 / G_GRID)   # (24, N): phasor of order k
+    kc = weights[:, None, :] * dft.T[None, :, :]                      # (T, N, 24)
+    kr = np.empty((G_TERMS, G_GRID, 2 * N_ORDERS))
+    kr[..., 0::2], kr[..., 1::2] = kc.real, kc.imag
+    return synth, kr.reshape(G_TERMS * G_GRID, 2 * N_ORDERS), np.ascontiguousarray(kr[-1])
+
+
+_G_SYNTH, _G_ANALYSIS, _G_LAST = _g_series_matrices()
+
+
+@dataclass(frozen=True)
+class _GGeometry:
+    """A wheel's fixed projection: ``proj`` (2M + 1, E): q = proj @ y' holds G's phasors (interleaved
+    real and imaginary parts, harmonics of a / 2) then its constant; ``rnorm`` (2M + 1, 2M + 1):
+    ||basis @ coefficients||^2 = ||rnorm @ q||^2 (the fitted part of y'^2, for the residual)."""
+    proj: NDArray
+    rnorm: NDArray
+    condition: float
+
+
+_g_cache: dict[bytes, _GGeometry | None] = {}
+_g_lock = threading.Lock()
+
+
+def _g_geometry(angle_deg: NDArray) -> _GGeometry | None:
+    """The fixed projection of the fitted edges' true angles (E,) deg, or None where the estimator
+    is not used (basis condition above ``G_MAX_CONDITION``, too few edges); cached by the angles'
+    bytes, least recently used out."""
+    key = angle_deg.tobytes()
+    with _g_lock:
+        if key in _g_cache:
+            geo = _g_cache.pop(key)
+            _g_cache[key] = geo                                         # most recent last
+            return geo
+    geo = _g_build(angle_deg, G_MAX_CONDITION)
+    with _g_lock:
+        _g_cache[key] = geo
+        while len(_g_cache) > G_CACHE_SIZE:
+            del _g_cache[next(iter(_g_cache))]
+    return geo
+
+
+def _g_build(angle_deg: NDArray, max_condition: float) -> _GGeometry | None:
+    """The fixed projection of edges at ``angle_deg`` (E,), None with too few edges or a basis
+    condition above ``max_condition`` (``tva_ros.bench.encoder_estimators`` passes inf)."""
+    if angle_deg.size <= _G_UNKNOWNS:
+        return None
+    h = angle_deg * (math.pi / 360.0)
+    hm = np.outer(h, np.arange(1, G_HARMONICS + 1))
+    scale = np.concatenate([[math.sqrt(0.5)], np.ones(2 * G_HARMONICS)])
+    basis = np.concatenate([np.ones((h.size, 1)), np.cos(hm), np.sin(hm)], axis=1) * scale
+    u, s, vt = np.linalg.svd(basis, full_matrices=False)
+    condition = float(s[0] / s[-1])
+    if not condition <= max_condition:
+        return None
+    pinv = (vt.T / s) @ u.T * scale[:, None]             # coefficients [c, a_1 .. a_M, b_1 .. b_M]
+    # G = c + sum a_m cos(m h) + b_m sin(m h) = c + Re(Gamma_m e^{i m h}), Gamma_m = a_m - i b_m
+    layout = np.concatenate([np.stack([np.arange(1, G_HARMONICS + 1), np.arange(G_HARMONICS + 1, _G_UNKNOWNS)],
+                                      axis=1).ravel(), [0]])
+    sign = np.concatenate([np.tile([1.0, -1.0], G_HARMONICS), [1.0]])
+    proj = np.ascontiguousarray(pinv[layout] * sign[:, None])
+    rnorm = (s[:, None] * vt / scale)[:, layout] * sign            # ||B coef|| with coef from q
+    return _GGeometry(proj, np.ascontiguousarray(rnorm), condition)
+
+
+def _g_fit_one(geo: _GGeometry, y: NDArray) -> tuple[NDArray, float, float] | None:
+    """One cycle's samples y' (E,) deg on a fixed geometry -> (phasors (24,) complex deg at cylinder
+    1's TDC, the constant c, rss); None where the series has not converged."""
+    q = geo.proj @ y
+    pw = _g_powers(1)[0]
+    np.dot(q[:-1], _G_SYNTH, out=pw[0])
+    _raise_powers(pw)
+    if not _last_term_small(pw[-1] @ _G_LAST):
+        return None
+    x = pw.reshape(-1) @ _G_ANALYSIS
+    r = geo.rnorm @ q
+    return x.view(complex), float(q[-1]), float(y @ y - r @ r)
+
+
+def _g_fit(geo: _GGeometry, y: NDArray) -> tuple[NDArray, NDArray, NDArray, NDArray]:
+    """Cycles (B, E) of one fixed geometry, y' in deg -> phasors (B, 24) complex deg, constants (B,),
+    rss (B,), and which cycles' series converged (B,) bool (the others: least squares)."""
+    q = y @ geo.proj.T                                                # (B, 2M + 1)
+    pw = np.empty((y.shape[0], G_TERMS, G_GRID))
+    np.matmul(q[:, :-1], _G_SYNTH, out=pw[:, 0])
+    _raise_powers(pw, axis=1)
+    last = pw[:, -1] @ _G_LAST
+    ok = np.abs(last).max(axis=1) <= G_SERIES_TOL_DEG
+    x = pw.reshape(y.shape[0], -1) @ _G_ANALYSIS
+    r = q @ geo.rnorm.T
+    rss = np.einsum('be,be->b', y, y) - np.einsum('bk,bk->b', r, r)
+    return x.view(complex), q[:, -1].copy(), rss, ok
+
+
+def _raise_powers(pw: NDArray, axis: int = 0) -> None:
+    """Rows 1 .. T-1 of ``pw`` (along ``axis``) = row 0 to the powers 2 .. T, by repeated multiplication."""
+    p = pw if axis == 0 else np.moveaxis(pw, axis, 0)
+    np.multiply(p[0], p[0], out=p[1])
+    done = 2
+    while done < G_TERMS:                                   # p[done : 2 done] = p[0 : done] x p[done - 1]
+        step = min(done, G_TERMS - done)
+        np.multiply(p[0:step], p[done - 1], out=p[done:done + step])
+        done += step
+
+
+def _last_term_small(last: NDArray) -> bool:
+    return bool(_MAX(np.abs(last)) <= G_SERIES_TOL_DEG)
+
+
+def _g_powers(n_cyc: int) -> NDArray:
+    """This thread's (1, T, N) rows of the series' powers (reused: a cycle allocates nothing)."""
+    pw = getattr(_work, 'g_powers', None)
+    if pw is None:
+        pw = _work.g_powers = np.empty((1, G_TERMS, G_GRID))
+    return pw
+
+
 def solve_hermitian_toeplitz(row: NDArray, rhs: NDArray) -> NDArray:
     """x (B, n) of T x = rhs for B Hermitian Toeplitz matrices T[i, j] = row[j - i] (conj below).
 
@@ -704,22 +873,74 @@ def analyse(nominal_angle_deg: ArrayLike, time_s: ArrayLike, speed_rate_rpm_per_
     alpha = rate * RPM_TO_RAD_S                                              # rad/s^2
     w0 = 4.0 * math.pi / duration - 0.5 * alpha * duration                   # rad/s at the first edge
     u = t * (w0[:, None] + 0.5 * alpha[:, None] * t)                          # mean rotation since edge 0
-    a_rad = np.radians(a if pitch is None else pitch.true_angle_deg(a))
+    a_true = a if pitch is None else pitch.true_angle_deg(a)
+    a_rad = np.radians(a_true)
     phi = a_rad[:, :1] + u
     y = (a_rad - a_rad[:, :1]) - u
     # the closing edge repeats edge 0 (one period later): leave it out of the fit
     if weight is None:
-        phi, y, fit_w = phi[:, :last], y[:, :last], None
+        phi, y, fit_w, n_fit = phi[:, :last], y[:, :last], None, np.full(n_cycles, last)
     else:
         fit_w = weight.astype(float).copy()
         fit_w[np.arange(n_cycles), last_idx] = 0.0
-    x0, c, rms = fit_orders(phi, y, fit_w)
-    phasor = x0 * np.exp(-1j * np.outer(c, ORDERS))
+        n_fit = last_idx
+    phasor, c, rms = _orders_of_rows(a_true, phi, y, fit_w, n_fit)
     dev = np.abs(y - c[:, None]) if fit_w is None else np.abs(y - c[:, None]) * fit_w
     peak = np.degrees(dev.max(axis=1))
     resid = np.degrees(rms)
     _check_plausible(peak, resid, max_vibration_deg, max_residual_deg)
     return MeasuredOrders(120.0 / duration, duration, rate.copy(), phasor, resid, peak)
+
+
+def _orders_of_rows(angle_deg: NDArray, phi: NDArray, y: NDArray, fit_w: NDArray | None, n_fit: NDArray
+                    ) -> tuple[NDArray, NDArray, NDArray]:
+    """Phasors (B, 24) rad at cylinder 1's TDC, constants c (B,) and rms residuals (B,) rad of
+    ``analyse``'s cycles: the fixed-geometry estimator for the cycles of an evenly spaced wheel
+    (one matrix product per geometry), the least squares (``fit_orders``) for the others; the
+    same choice and numbers as ``cycle_orders_deg`` cycle by cycle. ``n_fit`` (B,): each cycle's
+    fitted edges (the first n_fit of its row, the closing and padded edges not)."""
+    n_cyc = y.shape[0]
+    phasor = np.empty((n_cyc, N_ORDERS), dtype=complex)
+    c, rms = np.empty(n_cyc), np.empty(n_cyc)
+    todo = np.ones(n_cyc, dtype=bool)
+    for geo, rows, n in _geometry_groups(angle_deg, n_fit):
+        x, cg, rss, ok = _g_fit(geo, y[rows, :n] * _RAD_TO_DEG)
+        r = rows[ok]
+        phasor[r] = x[ok] * _DEG_TO_RAD
+        c[r] = cg[ok] * _DEG_TO_RAD
+        rms[r] = np.sqrt(np.clip(rss[ok], 0.0, None) / n) * _DEG_TO_RAD
+        todo[r] = False
+    if todo.all():
+        x0, c0, rms0 = fit_orders(phi, y, fit_w)
+        return x0 * np.exp(-1j * np.outer(c0, ORDERS)), c0, rms0
+    if todo.any():
+        i = np.flatnonzero(todo)
+        x0, c0, rms0 = fit_orders(phi[i], y[i], None if fit_w is None else fit_w[i])
+        phasor[i], c[i], rms[i] = x0 * np.exp(-1j * np.outer(c0, ORDERS)), c0, rms0
+    return phasor, c, rms
+
+
+def _geometry_groups(angle_deg: NDArray, n_fit: NDArray) -> list[tuple[_GGeometry, NDArray, int]]:
+    """(fixed geometry, rows, fitted edges) of the cycles whose wheel takes the fixed-geometry
+    estimator (``_g_geometry``), rows of one geometry together."""
+    n_cyc = angle_deg.shape[0]
+    n0 = int(n_fit[0])
+    if n_cyc == 1 or (np.all(n_fit == n0) and (angle_deg[1:, :n0] == angle_deg[:1, :n0]).all()):
+        geo = _g_geometry(np.ascontiguousarray(angle_deg[0, :n0]))       # one wheel: the usual batch
+        return [] if geo is None else [(geo, np.arange(n_cyc), n0)]
+    groups: dict[bytes, list[int]] = {}
+    for b in range(n_cyc):
+        groups.setdefault(np.ascontiguousarray(angle_deg[b, :int(n_fit[b])]).tobytes(), []).append(b)
+    out = []
+    for rows in groups.values():
+        n = int(n_fit[rows[0]])
+        geo = _g_geometry(np.ascontiguousarray(angle_deg[rows[0], :n]))
+        if geo is not None:
+            out.append((geo, np.array(rows), n))
+    return out
+
+
+_DEG_TO_RAD = math.pi / 180.0
 
 
 def _check_plausible(peak: NDArray, resid: NDArray, max_vibration_deg: float | None,
@@ -769,10 +990,15 @@ def cycle_orders_deg(nominal_angle_deg: NDArray, time_s: NDArray, speed_rate_rpm
     u += w0 * _RAD_TO_DEG
     u *= tt                                              # mean rotation since edge 0, deg
     y = nominal_angle_deg[:-1] - u                       # theta + a constant, deg
-    u *= _MINUS_HALF_DEG_TO_RAD                          # -h, h = phi / 2 the basis's half angle, rad
-    x, rss = _fit_one(u, y)
-    c = float(x[_CONST])
-    phasor = x[:_CONST].view(complex) * np.exp(_MINUS_I_ORDERS_RAD_PER_DEG * c)
+    geo = _g_geometry(nominal_angle_deg[:-1])            # an evenly spaced wheel: the fixed projection
+    got = None if geo is None else _g_fit_one(geo, y)
+    if got is not None:
+        phasor, c, rss = got
+    else:
+        u *= _MINUS_HALF_DEG_TO_RAD                      # -h, h = phi / 2 the basis's half angle, rad
+        x, rss = _fit_one(u, y)
+        c = float(x[_CONST])
+        phasor = x[:_CONST].view(complex) * np.exp(_MINUS_I_ORDERS_RAD_PER_DEG * c)
     peak = max(float(_MAX(y)) - c, c - float(_MIN(y)))
     resid = math.sqrt(max(rss, 0.0) / y.size)
     if not ((max_vibration_deg is None or peak <= max_vibration_deg)
