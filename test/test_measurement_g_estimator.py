@@ -33,11 +33,11 @@ from tva_ros.sim.encoder import Wheel, run_edges  # noqa: E402
 R2D = 180.0 / math.pi
 I6 = list(ORDERS).index(6.0)
 #: largest |estimator - exact least squares| per order, measured on the cases below with every
-#: disturbance: 1.2e-4 .. 1.8e-4 deg (seeds of this file and of tva_ros.bench.encoder_estimators);
+#: disturbance: 1.2e-4 .. 2.6e-4 deg (seeds of this file and of tva_ros.bench.encoder_estimators);
 #: the bound is twice the largest seen. It is the orders above 12 that G carries (1.2 deg of 6th
 #: order puts about 0.08 deg into its 12th and 0.008 deg into its 18th) with noise weighted at the
 #: nominal instead of the mean-rotation angles, a first-order effect of about k A x the noise.
-DIFF_BOUND_DEG = 3.6e-4
+DIFF_BOUND_DEG = 5.2e-4
 #: the clean round trip's error, measured 2.7e-7 deg (G's content above order 24 left out): bound
 INVERSE_BOUND_DEG = 1e-6
 EVEN = {

@@ -23,7 +23,7 @@ from tva_ros.core.config import load_config
 from tva_ros.core.pipeline import Solver
 from tva_ros.core.pressure import SyntheticPressure
 from tva_ros.measurement.calibration import fit_cycles
-from tva_ros.measurement.encoder import analyse, cycle_orders_deg, speed_rate_rpm_per_s
+from tva_ros.measurement.encoder import _g_geometry, analyse, cycle_orders_deg, speed_rate_rpm_per_s
 from tva_ros.sim.encoder import Wheel, cycle_edges, ramp_cycles, run_edges, station_phasors
 
 SPEED_RPM = 2000.0
@@ -78,9 +78,11 @@ def bench_encoder(repeat: int = 7, batch: int = 500, calibration: bool = True) -
         ref, fit = _paired(solve, lambda: cycle_orders_deg(cycle.nominal_angle_deg, cycle.time_s, RATE_RPM_PER_S),
                            repeat, 200)
         ratio = [e / r for e, r in zip(fit, ref)]
+        how = ('fixed-geometry estimator: one projection, the series inverted on a grid'
+               if _g_geometry(cycle.nominal_angle_deg[:-1]) is not None else
+               'least squares: sums, normal equations, Cholesky, phasors')
         rows.append(Row(f'  of which the order fit, {wheel.name}', [t * 1e6 for t in fit], 'us',
-                        f'cycle_orders_deg alone (sums, normal equations, Cholesky, phasors); '
-                        f'{statistics.median(ratio):.2f}x the solve beside it'))
+                        f'cycle_orders_deg alone ({how}); {statistics.median(ratio):.2f}x the solve beside it'))
         msgs = run_edges(wheel, np.full(batch, SPEED_RPM), RATE_RPM_PER_S, np.tile(x, (batch, 1)), rng=rng)
         number = max(1, 2000 // batch)
         ref, enc = _paired(solve, lambda: analyse(msgs[0, 0], msgs[:, 1], RATE_RPM_PER_S), max(3, repeat // 2), number)

@@ -40,6 +40,16 @@ Method, per cycle (all cycles of a batch in one set of array operations):
    iterative refinement needs about ten steps of two 49 x 49 products for 1e-10, more than
    the Cholesky.
 
+On an evenly spaced wheel (the 360-tooth wheel; a gapless zebra tape) steps 3 and 4 are replaced
+by a fixed-geometry estimator (module comment at ``G_HARMONICS``): y' is fitted as a function G
+of the edge angle by the wheel's cached pseudo-inverse (one matrix-vector product per cycle,
+one matrix product per batch) and G is inverted to the mean rotation by the Lagrange-Buermann
+series on a grid (a few fixed matrix products): 35 us instead of 77 for 720 edges, within
+1.3e-4 deg of the least squares at 1.2 deg of 6th order with every disturbance. On wheels with a
+gap or few edges the least squares stays (there the fixed fit amplifies jitter and pitch errors);
+it is also the fallback of a cycle whose series does not converge. ``cycle_orders_deg`` (live)
+and ``analyse`` (batch) make the same choice, so the live and offline numbers are the same.
+
 Fixed tooth-pitch errors land on integer orders (about 2 sigma / sqrt(teeth) each, 0.0026 deg
 for 0.01 deg rms on a 60-2 wheel); ``PitchCompensation`` learns them from a calibration run and
 removes that floor. ``SpeedRateTracker`` gives the live path its speed rate.
@@ -614,12 +624,13 @@ def fit_orders(angle_rad: NDArray, y: NDArray, weight: NDArray | None = None) ->
 # spaced edges give 1) at most ``G_MAX_CONDITION``. Elsewhere the exact least squares
 # (``fit_orders``) is kept, measured on the bench wheels with every disturbance of issue 11 at
 # 1.2 deg of 6th order (``tva_ros.bench.encoder_estimators``): on a wheel with a gap the
-# 97-parameter fit amplifies jitter and pitch errors (60-2: condition 14, up to 4e-3 deg from
-# the least squares and a p99 error against the truth of 8.5e-3 against its 6.0e-3; zebra 90 with
-# its butt joint: condition 3.7, 1e-3 deg), and a 36-1 wheel has too few edges for M >= 36
-# (a clean cycle already 4e-3 deg off: G's content above order 17 is lost); on the 360-tooth
-# wheel the two differ by at most about 2e-4 deg (the orders >12 G carries, weighted at the
-# nominal instead of the mean-rotation angles) with the same error against the truth. A cycle
+# 97-parameter fit amplifies jitter and pitch errors (60-2: condition 10, up to 3.8e-3 deg from
+# the least squares, and a p99 error against the truth of 8.5e-3 deg against its 6.0e-3; zebra 90
+# with its butt joint: condition 2.7, 6e-4 deg), and a 36-1 wheel has fewer edges (70) than the
+# 97 unknowns (a prototype with M = 32 was 4e-3 deg off on a clean cycle: G's content above
+# order 16 lost); on the 360- and 120-tooth wheels the two differ by at most 1.3e-4 and 2.6e-4
+# deg (the orders above 12 that G carries, with the noise weighted at the nominal instead of the
+# mean-rotation angles), with the same p99 error against the truth (3.2e-3, 3.7e-3 deg). A cycle
 # whose series has not converged (its last term above ``G_SERIES_TOL_DEG``: a vibration far
 # above a resonance's) is fitted by the least squares as well.
 
@@ -672,6 +683,8 @@ def _g_geometry(angle_deg: NDArray) -> _GGeometry | None:
     """The fixed projection of the fitted edges' true angles (E,) deg, or None where the estimator
     is not used (basis condition above ``G_MAX_CONDITION``, too few edges); cached by the angles'
     bytes, least recently used out."""
+    if angle_deg.size <= _G_UNKNOWNS:
+        return None
     key = angle_deg.tobytes()
     with _g_lock:
         if key in _g_cache:

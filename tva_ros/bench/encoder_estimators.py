@@ -1,0 +1,100 @@
+"""Why the fixed-geometry order estimator is used on evenly spaced wheels only: the numbers.
+
+For each wheel of issue 11 (``bench_wheels()``) and a gapless 120-tooth wheel, cycles at
+2000 r/min with 1.2 deg of 6th order (a resonance: the intermodulation G carries is largest)
+plus smaller orders, clean and with each disturbance of the issue alone and all together (80 MHz
+counter, 0.2 us jitter, 0.01 deg rms pitch errors; always a 25 r/min/s run-up): the largest
+difference per order between the fixed-geometry estimator (``measurement.encoder``, forced on
+every wheel whose edges allow its 97 unknowns, whatever its basis condition) and the exact least
+squares, and the 99th percentile of each one's largest per-order error against the truth.
+Nothing is asserted (test_measurement_g_estimator checks the wheels that use it). Run:
+``python -m tva_ros.bench.encoder_estimators [--cycles N]``.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from tva_ros.bench.encoder import bench_wheels
+from tva_ros.core.excitation import ORDERS
+from tva_ros.measurement import encoder
+from tva_ros.sim.encoder import Wheel, run_edges
+
+R2D = 180.0 / math.pi
+RATE_RPM_PER_S = 25.0
+CASES = {'clean': dict(counter_hz=None, jitter_s=0.0, pitch=0.0),
+         '80 MHz counter': dict(jitter_s=0.0, pitch=0.0),
+         '0.2 us jitter': dict(counter_hz=None, pitch=0.0),
+         '0.01 deg pitch': dict(counter_hz=None, jitter_s=0.0, pitch=0.01),
+         'all': dict(pitch=0.01)}
+
+
+def resonance() -> np.ndarray:
+    """(24,) rad: 1.2 deg of 6th order, 0.15 deg of 3rd, 0.05 deg of 0.5th, 0.03 deg of 12th."""
+    x = np.zeros(len(ORDERS), dtype=complex)
+    for order, amp_deg, phase in ((6.0, 1.2, 0.7), (3.0, 0.15, -1.2), (0.5, 0.05, 0.0), (12.0, 0.03, 2.0)):
+        x[list(ORDERS).index(order)] = math.radians(amp_deg) * np.exp(1j * phase)
+    return x
+
+
+def forced_fixed_geometry(a_deg: np.ndarray, t_s: np.ndarray, rate: float) -> np.ndarray | None:
+    """Phasors (B, 24) rad of the fixed-geometry estimator on any wheel (None: fewer edges than its
+    unknowns), with the mean rotation of ``analyse``."""
+    geo = encoder._g_build(a_deg[:-1], math.inf)
+    if geo is None:
+        return None
+    alpha = rate * encoder.RPM_TO_RAD_S
+    dur = t_s[:, -1:]
+    u = t_s * ((4.0 * math.pi / dur - 0.5 * alpha * dur) + 0.5 * alpha * t_s) * R2D
+    x, _, _, _ = encoder._g_fit(geo, (a_deg[None, :] - u)[:, :-1])
+    return x / R2D
+
+
+def exact(a_deg: np.ndarray, t_s: np.ndarray, rate: float) -> np.ndarray:
+    real = encoder._g_geometry
+    encoder._g_geometry = lambda *_: None
+    try:
+        return encoder.analyse(a_deg, t_s, rate, max_vibration_deg=None, max_residual_deg=None).phasor_rad
+    finally:
+        encoder._g_geometry = real
+
+
+def compare(cycles: int = 100, seed: int = 1) -> list[str]:
+    rng = np.random.default_rng(seed)
+    x = resonance()
+    lines = []
+    for wheel in bench_wheels() + [Wheel.toothed(120)]:
+        a = wheel.cycle_edges()[0][:-1]
+        built = encoder._g_build(a, math.inf)
+        head = (f'{wheel.name}: {a.size} edges, basis condition '
+                + (f'{built.condition:.3g}' if built else f'- (fewer edges than {encoder._G_UNKNOWNS} unknowns)')
+                + f'; used: {"fixed geometry" if encoder._g_geometry(a) is not None else "least squares"}')
+        lines.append(head)
+        if built is None:
+            continue
+        for name, kw in CASES.items():
+            kw = dict(kw)
+            pitch = kw.pop('pitch')
+            w = wheel.with_pitch_errors(pitch, rng) if pitch else wheel
+            msgs = run_edges(w, np.full(cycles, 2000.0), RATE_RPM_PER_S, np.tile(x, (cycles, 1)), rng=rng, **kw)
+            ref = exact(msgs[0, 0], msgs[:, 1], RATE_RPM_PER_S)
+            got = forced_fixed_geometry(msgs[0, 0], msgs[:, 1], RATE_RPM_PER_S)
+            diff = np.abs(got - ref).max(axis=0) * R2D
+            err_g = np.percentile(np.abs(got - x).max(axis=1), 99) * R2D
+            err_ls = np.percentile(np.abs(ref - x).max(axis=1), 99) * R2D
+            lines.append(f'  {name:15s} |fixed - LS| max {diff.max():.2g} deg (order {ORDERS[np.argmax(diff)]:g}); '
+                         f'p99 of the largest error against the truth: fixed {err_g:.2g}, LS {err_ls:.2g} deg')
+    return lines
+
+
+def main(argv: list[str] | None = None) -> int:
+    import sys
+    argv = sys.argv[1:] if argv is None else argv
+    cycles = int(argv[argv.index('--cycles') + 1]) if '--cycles' in argv else 100
+    print('\n'.join(compare(cycles)))
+    return 0
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())
