@@ -155,8 +155,10 @@ def test_live_equals_batch_with_pitch_compensation():
 
 
 def test_a_vibration_beyond_the_series_takes_the_least_squares(monkeypatch):
-    """4 deg of 6th order: the series' last term is above its tolerance, so the cycle is fitted by
-    the exact least squares (equal to it to rounding), live and batched; 1.2 deg is not."""
+    """4 deg of 6th order: the series' truncation bound is above its tolerance (sum |Gamma| above
+    ``G_SERIES_LIMIT_DEG``), so the cycle is fitted by the exact least squares (equal to it to
+    rounding), live and batched; 1.2 deg is not. Below the limit the bound holds: the series with
+    one term fewer moves the orders by less than its own bound for that many terms."""
     x = np.zeros((2, 24), dtype=complex)
     x[0, I6], x[1, I6] = math.radians(4.0), math.radians(1.2)
     msgs = run_edges(Wheel.toothed(360), np.full(2, 2000.0), 0.0, x, rng=np.random.default_rng(2))
@@ -170,6 +172,20 @@ def test_a_vibration_beyond_the_series_takes_the_least_squares(monkeypatch):
     assert np.abs(got.phasor_rad[1] - ref.phasor_rad[1]).max() * R2D > 1e-9     # the other: the estimator
     live = cycle_orders_deg(msgs[0, 0], msgs[0, 1], 0.0)[0]
     assert np.abs(live - ref.phasor_rad[0] * R2D).max() < 1e-9
+    # the bound, on the 1.2 deg cycle: term T (the difference of T and T - 1 terms) within the
+    # bound of everything after T - 1 terms
+    a, t = msgs[0, 0], msgs[1:, 1]
+    geo = encoder._g_geometry(a[:-1])
+    y = (a[None, :] - t * (720.0 / t[:, -1:]))[:, :-1]
+    s_deg = np.abs((geo.proj @ y[0])[:-1].view(complex)).sum()
+    full = encoder._g_fit(geo, y)[0]
+    terms = encoder.G_TERMS
+    monkeypatch.setattr(encoder, 'G_TERMS', terms - 1)
+    monkeypatch.setattr(encoder, '_G_ANALYSIS', encoder._g_series_matrices()[1])
+    fewer = encoder._g_fit(geo, y)[0]
+    kappa = 12.0 * math.pi / 180.0
+    bound = 2.0 / kappa * (math.exp(kappa * s_deg) - sum((kappa * s_deg) ** n / math.factorial(n) for n in range(terms)))
+    assert 0.0 < np.abs(full - fewer).max() <= bound
 
 
 def test_times_that_do_not_follow_the_angles_on_an_even_wheel():

@@ -171,7 +171,7 @@ def _plainly_valid(a: NDArray, t: NDArray) -> bool:
                 and 120.0 / MAX_SPEED_RPM <= t[:, -1].min() and t[:, -1].max() < math.inf)
 
 
-_MIN, _MAX = np.minimum.reduce, np.maximum.reduce
+_MIN, _MAX, _ADD = np.minimum.reduce, np.maximum.reduce, np.add.reduce
 
 
 @dataclass(frozen=True)
@@ -632,22 +632,26 @@ def fit_orders(angle_rad: NDArray, y: NDArray, weight: NDArray | None = None) ->
 # deg (the orders above 12 that G carries, with the noise weighted at the nominal instead of the
 # mean-rotation angles), with the same p99 error against the truth (3.2e-3, 3.7e-3 deg). A cycle
 # whose series has not converged (its last term above ``G_SERIES_TOL_DEG``: a vibration far
-# above a resonance's) is fitted by the least squares as well.
+# above a resonance's) is fitted by the least squares as well: term n of the series has phasors
+# of at most 2 kappa^(n-1) S^n / n! (kappa = 12 pi / 180, the largest order's derivative per deg,
+# S = sum |Gamma_m| >= max |G~|), so the terms left out sum to at most
+# (2 / kappa) (e^(kappa S) - sum_(n <= T) (kappa S)^n / n!); a cycle with S above
+# ``G_SERIES_LIMIT_DEG`` (about 3.3 deg), where that bound exceeds ``G_SERIES_TOL_DEG``, is not
+# inverted by the series.
 
 G_HARMONICS = 48                  # M: half-order harmonics of G, orders 0.5 .. 24
 G_GRID = 128                      # N: grid points of the inversion over 720 deg (aliasing of G~^n: 3e-8 deg)
 G_TERMS = 8                       # terms of the Lagrange-Buermann series
 G_MAX_CONDITION = 1.25            # the fixed-geometry estimator where its basis is this well conditioned
-G_SERIES_TOL_DEG = 1e-6           # the series' last term above this: the cycle by the least squares
+G_SERIES_TOL_DEG = 1e-6           # the series' truncation bound above this: the cycle by the least squares
 G_CACHE_SIZE = 8                  # wheel geometries kept (pitch-compensated and plain, two encoders)
 _G_UNKNOWNS = 2 * G_HARMONICS + 1
 
 
-def _g_series_matrices() -> tuple[NDArray, NDArray, NDArray]:
+def _g_series_matrices() -> tuple[NDArray, NDArray]:
     """Fixed matrices of the inversion: synthesis S (2M, N) (G~ on the grid = q[:2M] @ S, q the
-    interleaved real and imaginary parts of G's phasors), analysis K (T N, 48) (the interleaved
-    phasors (deg) of orders 0.5 .. 12 of the series = stacked powers (T, N) raveled @ K) and the
-    last term's rows of K (N, 48)."""
+    interleaved real and imaginary parts of G's phasors) and analysis K (T N, 48) (the interleaved
+    phasors (deg) of orders 0.5 .. 12 of the series = stacked powers (T, N) raveled @ K)."""
     m = np.arange(1, G_HARMONICS + 1)[:, None]
     h = 2.0 * math.pi * np.arange(G_GRID)[None, :] / G_GRID          # half angle of grid point j
     synth = np.empty((2 * G_HARMONICS, G_GRID))
@@ -659,10 +663,26 @@ def _g_series_matrices() -> tuple[NDArray, NDArray, NDArray]:
     kc = weights[:, None, :] * dft.T[None, :, :]                      # (T, N, 24)
     kr = np.empty((G_TERMS, G_GRID, 2 * N_ORDERS))
     kr[..., 0::2], kr[..., 1::2] = kc.real, kc.imag
-    return synth, kr.reshape(G_TERMS * G_GRID, 2 * N_ORDERS), np.ascontiguousarray(kr[-1])
+    return synth, kr.reshape(G_TERMS * G_GRID, 2 * N_ORDERS)
 
 
-_G_SYNTH, _G_ANALYSIS, _G_LAST = _g_series_matrices()
+def _g_series_limit() -> float:
+    """The largest S = sum |Gamma_m| (deg) whose truncation bound (comment above) is within
+    ``G_SERIES_TOL_DEG``, by bisection."""
+    kappa = float(ORDERS[-1]) * math.pi / 180.0
+
+    def tail(s: float) -> float:
+        x = kappa * s
+        return 2.0 / kappa * (math.exp(x) - sum(x ** n / math.factorial(n) for n in range(G_TERMS + 1)))
+    lo, hi = 0.0, 100.0
+    for _ in range(100):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if tail(mid) <= G_SERIES_TOL_DEG else (lo, mid)
+    return lo
+
+
+_G_SYNTH, _G_ANALYSIS = _g_series_matrices()
+G_SERIES_LIMIT_DEG = _g_series_limit()
 
 
 @dataclass(frozen=True)
@@ -726,11 +746,11 @@ def _g_fit_one(geo: _GGeometry, y: NDArray) -> tuple[NDArray, float, float] | No
     """One cycle's samples y' (E,) deg on a fixed geometry -> (phasors (24,) complex deg at cylinder
     1's TDC, the constant c, rss); None where the series has not converged."""
     q = geo.proj @ y
+    if not _ADD(np.abs(q[:-1].view(complex))) <= G_SERIES_LIMIT_DEG:
+        return None                                   # the series' truncation bound too large
     pw = _g_powers(1)[0]
     np.dot(q[:-1], _G_SYNTH, out=pw[0])
     _raise_powers(pw)
-    if not _last_term_small(pw[-1] @ _G_LAST):
-        return None
     x = pw.reshape(-1) @ _G_ANALYSIS
     r = geo.rnorm @ q
     return x.view(complex), float(q[-1]), float(y @ y - r @ r)
@@ -743,8 +763,7 @@ def _g_fit(geo: _GGeometry, y: NDArray) -> tuple[NDArray, NDArray, NDArray, NDAr
     pw = np.empty((y.shape[0], G_TERMS, G_GRID))
     np.matmul(q[:, :-1], _G_SYNTH, out=pw[:, 0])
     _raise_powers(pw, axis=1)
-    last = pw[:, -1] @ _G_LAST
-    ok = np.abs(last).max(axis=1) <= G_SERIES_TOL_DEG
+    ok = np.abs(q[:, :-1].view(complex)).sum(axis=1) <= G_SERIES_LIMIT_DEG
     x = pw.reshape(y.shape[0], -1) @ _G_ANALYSIS
     r = q @ geo.rnorm.T
     rss = np.einsum('be,be->b', y, y) - np.einsum('bk,bk->b', r, r)
@@ -760,10 +779,6 @@ def _raise_powers(pw: NDArray, axis: int = 0) -> None:
         step = min(done, G_TERMS - done)
         np.multiply(p[0:step], p[done - 1], out=p[done:done + step])
         done += step
-
-
-def _last_term_small(last: NDArray) -> bool:
-    return bool(_MAX(np.abs(last)) <= G_SERIES_TOL_DEG)
 
 
 def _g_powers(n_cyc: int) -> NDArray:
