@@ -7,8 +7,13 @@ counter, 0.2 us jitter, 0.01 deg rms pitch errors; always a 25 r/min/s run-up): 
 difference per order between the fixed-geometry estimator (``measurement.encoder``, forced on
 every wheel whose edges allow its 97 unknowns, whatever its basis condition) and the exact least
 squares, and the 99th percentile of each one's largest per-order error against the truth.
-Nothing is asserted (test_measurement_g_estimator checks the wheels that use it). Run:
-``python -m tva_ros.bench.encoder_estimators [--cycles N]``.
+``speed()`` (``--speed``): per wheel, in one run, the solver node's encoder work per cycle
+(``MeasuredChannel.process`` with the message decoded), the order fit alone
+(``cycle_orders_deg``) and the batched analysis per cycle (``analyse`` of 200 cycles), each as
+its ratio to the one-cycle solve timed beside it, with the estimator each wheel takes and with
+the least squares forced (the code before the fixed-geometry estimator), alternated so that a
+busy machine shifts both. Nothing is asserted (test_measurement_g_estimator checks the wheels
+that use it). Run: ``python -m tva_ros.bench.encoder_estimators [--cycles N] [--speed]``.
 """
 from __future__ import annotations
 
@@ -88,9 +93,64 @@ def compare(cycles: int = 100, seed: int = 1) -> list[str]:
     return lines
 
 
+def speed(repeat: int = 7) -> list[str]:
+    import os
+    import statistics
+    import timeit
+
+    from tva_ros.core.config import load_config
+    from tva_ros.core.pipeline import Solver
+    from tva_ros.core.pressure import SyntheticPressure
+    from tva_ros.measurement.channel import MeasuredChannel
+    from tva_ros.ros.messages import decode_encoder, encoder_message
+    from tva_ros.sim.encoder import cycle_edges, station_phasors
+    cfg = load_config('rubber')
+    solver = Solver(cfg)
+    p = np.tile(SyntheticPressure(cfg.engine).traces_bar(2000.0, 1.0, 720), (cfg.engine.cylinders, 1))
+    res = solver.solve(2000.0, p)
+    x = station_phasors(res)[0]
+    channel = MeasuredChannel(cfg)
+    rng = np.random.default_rng(0)
+    real = encoder._g_geometry
+    lines = [f'load average before: {", ".join(f"{v:.2f}" for v in os.getloadavg())}']
+
+    def per_call(f, n):
+        return timeit.timeit(f, number=n) / n
+
+    def solve():
+        solver.solve(2000.0, p, validated=True)
+    for wheel in bench_wheels():
+        wheel = wheel.with_pitch_errors(0.01, rng)
+        msg = encoder_message(cycle_edges(wheel, 2000.0, RATE_RPM_PER_S, x, rng=rng))
+        cycle = decode_encoder(msg)
+        msgs = run_edges(wheel, np.full(200, 2000.0), RATE_RPM_PER_S, np.tile(x, (200, 1)), rng=rng)
+        work = {'live': (lambda: channel.process({channel.topics[0]: decode_encoder(msg)}, res), 300, 1),
+                'fit': (lambda: encoder.cycle_orders_deg(cycle.nominal_angle_deg, cycle.time_s, RATE_RPM_PER_S), 300, 1),
+                'batch': (lambda: encoder.analyse(msgs[0, 0], msgs[:, 1], RATE_RPM_PER_S), 3, 200)}
+        ratios: dict[str, list[float]] = {}
+        for _ in range(repeat):
+            for name, (f, n, per) in work.items():
+                for forced in (False, True):
+                    encoder._g_geometry = (lambda *_: None) if forced else real
+                    try:
+                        ref = per_call(solve, 200)
+                        ratios.setdefault(name + (' (least squares)' if forced else ''), []).append(
+                            per_call(f, n) / per / ref)
+                    finally:
+                        encoder._g_geometry = real
+        used = 'fixed geometry' if real(cycle.nominal_angle_deg[:-1]) is not None else 'least squares'
+        lines.append(f'{wheel.name} ({used}): ' + ', '.join(f'{k} {statistics.median(v):.2f}x'
+                                                            for k, v in ratios.items()))
+    lines.append(f'load average after: {", ".join(f"{v:.2f}" for v in os.getloadavg())}')
+    return lines
+
+
 def main(argv: list[str] | None = None) -> int:
     import sys
     argv = sys.argv[1:] if argv is None else argv
+    if '--speed' in argv:
+        print('\n'.join(speed()))
+        return 0
     cycles = int(argv[argv.index('--cycles') + 1]) if '--cycles' in argv else 100
     print('\n'.join(compare(cycles)))
     return 0
