@@ -226,3 +226,42 @@ def test_padded_batch_of_mixed_wheels_equals_cycle_by_cycle():
         assert abs(got.peak_deviation_deg[i] - one.peak_deviation_deg[0]) <= 1e-9
     uses_g = [encoder._g_geometry(c.nominal_angle_deg[:-1]) is not None for c in cycles]
     assert uses_g == [True, True, False, False, True, True, True, True]
+
+
+def test_channel_live_equals_batch_on_the_360_tooth_wheel():
+    """``MeasuredChannel.process`` cycle by cycle (the solver node) and ``process_batch`` (``tva
+    analyze``) on a 360-tooth wheel with its pitch calibration, a run-up through the resonance
+    with a rejected cycle in it: the same estimator, the same numbers (1e-9 deg)."""
+    from tva_ros.core.config import load_config
+    from tva_ros.core.pipeline import Solver
+    from tva_ros.core.pressure import SyntheticPressure
+    from tva_ros.measurement.channel import MeasuredChannel
+    from tva_ros.measurement.encoder import EncoderCycle
+    from tva_ros.sim.encoder import station_phasors
+    cfg = load_config('none')
+    speeds = np.linspace(1900.0, 2300.0, 16)
+    p = SyntheticPressure(cfg.engine).traces_bar(speeds, 1.0, 720)[:, None, :].repeat(cfg.engine.cylinders, axis=1)
+    res = Solver(cfg).solve(speeds, p)
+    rng = np.random.default_rng(21)
+    wheel = Wheel.toothed(360).with_pitch_errors(0.01, rng)
+    spin = run_edges(wheel, np.full(20, 800.0), 0.0, np.zeros((20, 24)), rng=rng)
+    pitch = PitchCompensation.learn(spin[0, 0], spin[:, 1])
+    edges = run_edges(wheel, speeds, 25.0, station_phasors(res), rng=rng)
+    assert np.degrees(np.abs(station_phasors(res))).max() > 0.5            # the resonance is in the run
+    encs = [{'/engine/crank_encoder': EncoderCycle.from_array(e)} for e in edges]
+    bad = edges[7].copy()
+    bad[1, 100:400] = 0.5 * (bad[1, 100:400] + bad[1, 101:401])            # half a pitch late: wrong times
+    encs[7] = {'/engine/crank_encoder': EncoderCycle.from_array(bad)}
+    channel = MeasuredChannel(cfg, pitch={'/engine/crank_encoder': pitch}, max_residual_deg=0.02)
+    batch, rejected = channel.process_batch(encs, res)
+    assert [b for b, _, _ in rejected] == [7]
+    live = MeasuredChannel(cfg, pitch={'/engine/crank_encoder': pitch}, max_residual_deg=0.02)
+    for i, e in enumerate(encs):
+        m, rej = live.process(e, res.cycle(i))
+        assert bool(rej) == (i == 7)
+        if i != 7:
+            z_live = m.amplitude_deg[0, 0] * np.exp(1j * np.radians(m.phase_deg[0, 0]))
+            z_batch = batch.amplitude_deg[i, 0] * np.exp(1j * np.radians(batch.phase_deg[i, 0]))
+            assert np.abs(z_live - z_batch).max() <= 1e-9
+    true = pitch.true_angle_deg(edges[0, 0])
+    assert encoder._g_geometry(true[:-1]) is not None                     # the cycles took the estimator
