@@ -75,12 +75,15 @@ def test_the_rule_selects_evenly_spaced_wheels():
         assert encoder._g_geometry(a) is None
         geo = encoder._g_build(a, math.inf)
         assert geo is None or geo.condition > encoder.G_MAX_CONDITION     # None: fewer edges than unknowns
-    # three teeth missed: fine on 720 edges, not on 240 (the least squares there)
-    rng = np.random.default_rng(0)
-    for teeth, expect in ((360, True), (120, False)):
+    # a dropped edge, anywhere (also the first: the step across 720 deg), is a gap: least squares,
+    # decided before any SVD and not cached (a wheel dropping random edges would fill the cache)
+    for teeth in (360, 120):
         a = Wheel.toothed(teeth).cycle_edges()[0][:-1]
-        a = np.delete(a, [5, 67, 233])
-        assert (encoder._g_geometry(a) is not None) == expect
+        for drop in ([5, 67, 233], [0], [a.size - 1]):
+            n_cached = len(encoder._g_cache)
+            assert encoder._g_geometry(np.delete(a, drop)) is None and len(encoder._g_cache) == n_cached
+        # its basis would still be nearly orthogonal on 720 edges: the step rule decides there
+        assert encoder._g_build(np.delete(a, [5, 67, 233]), math.inf).condition < (1.1 if teeth == 360 else 1.4)
     # pitch-compensated true angles of an evenly spaced wheel stay well conditioned
     w = Wheel.toothed(360).with_pitch_errors(0.01, np.random.default_rng(1))
     a, pos = w.cycle_edges()
@@ -112,23 +115,18 @@ def test_inverse_clean_cycles_recovered(name):
     assert np.abs(exact(msgs[0, 0], msgs[:, 1], 25.0).phasor_rad - x).max() * R2D < 1e-9
 
 
-@pytest.mark.parametrize('name, rate, missing', [('360 teeth', 25.0, 0), ('120 teeth, offset', 25.0, 0),
-                                                 ('360 teeth', 400.0, 3)],
-                         ids=['360-run-up', '120-run-up', '360-strong-rate-missed-teeth'])
-def test_against_the_exact_least_squares_with_every_disturbance(name, rate, missing):
-    rng = np.random.default_rng(17 + missing)
+@pytest.mark.parametrize('name, rate', [('360 teeth', 25.0), ('120 teeth, offset', 25.0), ('360 teeth', 400.0)],
+                         ids=['360-run-up', '120-run-up', '360-strong-rate'])
+def test_against_the_exact_least_squares_with_every_disturbance(name, rate):
+    rng = np.random.default_rng(17 + int(rate))
     wheel = EVEN[name]().with_pitch_errors(0.01, rng)
     n = 40
     msgs = run_edges(wheel, np.linspace(1800.0, 2400.0, n), rate, resonance_phasors(n, rng), rng=rng)
     a, t = msgs[0, 0], msgs[:, 1]
-    if missing:                                   # the same teeth missed in every cycle: one geometry
-        keep = np.ones(a.size, dtype=bool)
-        keep[rng.choice(np.arange(1, a.size - 1), missing, replace=False)] = False
-        a, t = a[keep], t[:, keep]
     assert encoder._g_geometry(a[:-1]) is not None
     got, ref = analyse(a, t, rate), exact(a, t, rate)
     diff = np.abs(got.phasor_rad - ref.phasor_rad).max(axis=0) * R2D
-    print(f'\n{name}, rate {rate:g}, {missing} missed: |estimator - least squares| largest {diff.max():.2g} deg '
+    print(f'\n{name}, rate {rate:g}: |estimator - least squares| largest {diff.max():.2g} deg '
           f'(order {ORDERS[np.argmax(diff)]:g}); bound {DIFF_BOUND_DEG:g}')
     assert diff.max() <= DIFF_BOUND_DEG
     # the plausibility numbers keep their meaning: the same peak (about the fitted constant, which
@@ -214,7 +212,7 @@ def test_padded_batch_of_mixed_wheels_equals_cycle_by_cycle():
     for k, wheel in enumerate([Wheel.toothed(360), Wheel.toothed(60, 2), Wheel.toothed(360), Wheel.toothed(120)]):
         msgs = run_edges(wheel.with_pitch_errors(0.01, rng), np.full(2, 2000.0 + 50 * k), 25.0,
                          resonance_phasors(2, rng), rng=rng)
-        if k == 2:                                           # 360 teeth, one missed: another geometry
+        if k == 2:                                           # 360 teeth, one dropped: least squares
             msgs = np.delete(msgs, 100, axis=2)
         cycles += [EncoderCycle.from_array(m) for m in msgs]
         rates += [25.0 - 10 * k, 25.0 + 10 * k]
@@ -225,7 +223,7 @@ def test_padded_batch_of_mixed_wheels_equals_cycle_by_cycle():
         assert abs(got.residual_rms_deg[i] - one.residual_rms_deg[0]) <= 1e-9
         assert abs(got.peak_deviation_deg[i] - one.peak_deviation_deg[0]) <= 1e-9
     uses_g = [encoder._g_geometry(c.nominal_angle_deg[:-1]) is not None for c in cycles]
-    assert uses_g == [True, True, False, False, True, True, True, True]
+    assert uses_g == [True, True, False, False, False, False, True, True]
 
 
 def test_channel_live_equals_batch_on_the_360_tooth_wheel():

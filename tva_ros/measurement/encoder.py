@@ -604,7 +604,7 @@ def fit_orders(angle_rad: NDArray, y: NDArray, weight: NDArray | None = None) ->
 
 # --------------------------------------------------------------------------- fixed-geometry estimator
 #
-# Where a wheel's edges are (nearly) evenly spaced (a 360-tooth wheel, a gapless zebra tape), the
+# Where a wheel's edges are evenly spaced (a 360-tooth wheel, a gapless zebra tape), the
 # orders come from a projection fixed for the wheel instead of a least squares whose normal
 # matrix changes every cycle. The samples y'_k = a_k - u_k are a function of the edge's true angle
 # a_k: y' = G(a), periodic over 720 deg, and G is fitted on M = ``G_HARMONICS`` (48) half-order
@@ -619,9 +619,13 @@ def fit_orders(angle_rad: NDArray, y: NDArray, weight: NDArray | None = None) ->
 # powers with a fixed matrix holding the DFT and the series' weights (i k)^(n-1) / n!). The
 # phasors come out at cylinder 1's TDC directly (b is the absolute angle), no turning.
 #
-# Where it is used (``_g_geometry``): the M-harmonic basis on the cycle's fitted edges must be
-# nearly orthogonal, condition number (constant column scaled by 1 / sqrt 2, so that evenly
-# spaced edges give 1) at most ``G_MAX_CONDITION``. Elsewhere the exact least squares
+# Where it is used (``_g_geometry``): the cycle's edges must be evenly spaced (no step between
+# consecutive edges, the one across 720 deg included, above ``G_MAX_STEP_RATIO`` x the smallest:
+# a complete wheel or tape, pitch errors allowed, no gap, no dropped edge; checked first, as a
+# geometry costs an SVD of 10 .. 20 ms the first time, which a wheel dropping random edges must
+# not pay every cycle) and the M-harmonic basis on them nearly orthogonal, condition number
+# (constant column scaled by 1 / sqrt 2, so that evenly spaced edges give 1) at most
+# ``G_MAX_CONDITION``. Elsewhere the exact least squares
 # (``fit_orders``) is kept, measured on the bench wheels with every disturbance of issue 11 at
 # 1.2 deg of 6th order (``tva_ros.bench.encoder_estimators``): on a wheel with a gap the
 # 97-parameter fit amplifies jitter and pitch errors (60-2: condition 10, up to 3.8e-3 deg from
@@ -642,7 +646,8 @@ def fit_orders(angle_rad: NDArray, y: NDArray, weight: NDArray | None = None) ->
 G_HARMONICS = 48                  # M: half-order harmonics of G, orders 0.5 .. 24
 G_GRID = 128                      # N: grid points of the inversion over 720 deg (aliasing of G~^n: 3e-8 deg)
 G_TERMS = 8                       # terms of the Lagrange-Buermann series
-G_MAX_CONDITION = 1.25            # the fixed-geometry estimator where its basis is this well conditioned
+G_MAX_STEP_RATIO = 1.5            # evenly spaced: the largest step between edges at most this x the smallest
+G_MAX_CONDITION = 1.25            # ... and the basis this well conditioned: the fixed-geometry estimator
 G_SERIES_TOL_DEG = 1e-6           # the series' truncation bound above this: the cycle by the least squares
 G_CACHE_SIZE = 8                  # wheel geometries kept (pitch-compensated and plain, two encoders)
 _G_UNKNOWNS = 2 * G_HARMONICS + 1
@@ -701,8 +706,8 @@ _g_lock = threading.Lock()
 
 def _g_geometry(angle_deg: NDArray) -> _GGeometry | None:
     """The fixed projection of the fitted edges' true angles (E,) deg, or None where the estimator
-    is not used (basis condition above ``G_MAX_CONDITION``, too few edges); cached by the angles'
-    bytes, least recently used out."""
+    is not used (too few edges, not evenly spaced, basis condition above ``G_MAX_CONDITION``);
+    cached by the angles' bytes, least recently used out (uneven ones not: seen again cheaply)."""
     if angle_deg.size <= _G_UNKNOWNS:
         return None
     key = angle_deg.tobytes()
@@ -711,6 +716,10 @@ def _g_geometry(angle_deg: NDArray) -> _GGeometry | None:
             geo = _g_cache.pop(key)
             _g_cache[key] = geo                                         # most recent last
             return geo
+    steps = angle_deg[1:] - angle_deg[:-1]
+    wrap = float(angle_deg[0]) + CYCLE_DEG - float(angle_deg[-1])
+    if not max(float(_MAX(steps)), wrap) <= G_MAX_STEP_RATIO * min(float(_MIN(steps)), wrap):
+        return None
     geo = _g_build(angle_deg, G_MAX_CONDITION)
     with _g_lock:
         _g_cache[key] = geo
@@ -748,7 +757,7 @@ def _g_fit_one(geo: _GGeometry, y: NDArray) -> tuple[NDArray, float, float] | No
     q = geo.proj @ y
     if not _ADD(np.abs(q[:-1].view(complex))) <= G_SERIES_LIMIT_DEG:
         return None                                   # the series' truncation bound too large
-    pw = _g_powers(1)[0]
+    pw = _g_powers()[0]
     np.dot(q[:-1], _G_SYNTH, out=pw[0])
     _raise_powers(pw)
     x = pw.reshape(-1) @ _G_ANALYSIS
@@ -781,7 +790,7 @@ def _raise_powers(pw: NDArray, axis: int = 0) -> None:
         done += step
 
 
-def _g_powers(n_cyc: int) -> NDArray:
+def _g_powers() -> NDArray:
     """This thread's (1, T, N) rows of the series' powers (reused: a cycle allocates nothing)."""
     pw = getattr(_work, 'g_powers', None)
     if pw is None:
