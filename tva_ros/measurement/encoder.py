@@ -779,15 +779,26 @@ def _g_fit(geo: _GGeometry, y: NDArray) -> tuple[NDArray, NDArray, NDArray, NDAr
     return x.view(complex), q[:, -1].copy(), rss, ok
 
 
-def _raise_powers(pw: NDArray, axis: int = 0) -> None:
-    """Rows 1 .. T-1 of ``pw`` (along ``axis``) = row 0 to the powers 2 .. T, by repeated multiplication."""
-    p = pw if axis == 0 else np.moveaxis(pw, axis, 0)
-    np.multiply(p[0], p[0], out=p[1])
-    done = 2
-    while done < G_TERMS:                                   # p[done : 2 done] = p[0 : done] x p[done - 1]
-        step = min(done, G_TERMS - done)
-        np.multiply(p[0:step], p[done - 1], out=p[done:done + step])
+def _power_plan(terms: int) -> list[tuple[int, int]]:
+    """(done, step) of ``_raise_powers``: rows done .. done + step = rows 0 .. step x row done - 1."""
+    plan, done = [], 1
+    while done < terms:
+        step = min(done, terms - done)
+        plan.append((done, step))
         done += step
+    return plan
+
+
+def _raise_powers(pw: NDArray, axis: int = 0) -> None:
+    """Rows 1 .. T-1 of ``pw`` (along ``axis``) = row 0 to the powers 2 .. T, by repeated
+    multiplication: log2(T) array operations (g^2; g^3, g^4; g^5 .. g^8)."""
+    p = pw if axis == 0 else np.moveaxis(pw, axis, 0)
+    for done, step in (_POWER_PLAN if p.shape[0] == _POWER_TERMS else _power_plan(p.shape[0])):
+        np.multiply(p[0:step], p[done - 1], out=p[done:done + step])
+
+
+_POWER_PLAN = _power_plan(G_TERMS)
+_POWER_TERMS = G_TERMS                # the terms the plan was made for
 
 
 def _g_powers() -> NDArray:
