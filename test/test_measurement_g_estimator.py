@@ -76,12 +76,14 @@ def test_the_rule_selects_evenly_spaced_wheels():
         geo = encoder._g_build(a, math.inf)
         assert geo is None or geo.condition > encoder.G_MAX_CONDITION     # None: fewer edges than unknowns
     # a dropped edge, anywhere (also the first: the step across 720 deg), is a gap: least squares,
-    # decided before any SVD and not cached (a wheel dropping random edges would fill the cache)
+    # decided before any SVD and kept apart from the geometries (a wheel dropping random edges
+    # must not evict its own geometry)
     for teeth in (360, 120):
         a = Wheel.toothed(teeth).cycle_edges()[0][:-1]
         for drop in ([5, 67, 233], [0], [a.size - 1]):
             n_cached = len(encoder._g_cache)
             assert encoder._g_geometry(np.delete(a, drop)) is None and len(encoder._g_cache) == n_cached
+            assert np.delete(a, drop).tobytes() in encoder._g_uneven
         # its basis would still be nearly orthogonal on 720 edges: the step rule decides there
         assert encoder._g_build(np.delete(a, [5, 67, 233]), math.inf).condition < (1.1 if teeth == 360 else 1.4)
     # pitch-compensated true angles of an evenly spaced wheel stay well conditioned

@@ -650,6 +650,11 @@ G_MAX_STEP_RATIO = 1.5            # evenly spaced: the largest step between edge
 G_MAX_CONDITION = 1.25            # ... and the basis this well conditioned: the fixed-geometry estimator
 G_SERIES_TOL_DEG = 1e-6           # the series' truncation bound above this: the cycle by the least squares
 G_CACHE_SIZE = 8                  # wheel geometries kept (pitch-compensated and plain, two encoders)
+#: cycles x edges per block of a batch: 8 cycles of 720 edges. The products stay small enough for
+#: OpenBLAS to run them on one thread: a whole batch in one product (200 x 720 x 97) went to two
+#: threads and, on this 2-core machine busy with other processes, took 12 .. 130 us per cycle
+#: instead of 11
+G_CHUNK_EDGES = 6000
 _G_UNKNOWNS = 2 * G_HARMONICS + 1
 
 
@@ -701,17 +706,21 @@ class _GGeometry:
 
 
 _g_cache: dict[bytes, _GGeometry | None] = {}
+_g_uneven: set[bytes] = set()      # geometries with a gap seen (a 60-2 wheel: every cycle the same)
+G_UNEVEN_KEPT = 64
 _g_lock = threading.Lock()
 
 
 def _g_geometry(angle_deg: NDArray) -> _GGeometry | None:
     """The fixed projection of the fitted edges' true angles (E,) deg, or None where the estimator
     is not used (too few edges, not evenly spaced, basis condition above ``G_MAX_CONDITION``);
-    cached by the angles' bytes, least recently used out (uneven ones not: seen again cheaply)."""
+    cached by the angles' bytes, least recently used out; the uneven ones in a set of their own."""
     if angle_deg.size <= _G_UNKNOWNS:
         return None
     key = angle_deg.tobytes()
     with _g_lock:
+        if key in _g_uneven:
+            return None
         if key in _g_cache:
             geo = _g_cache.pop(key)
             _g_cache[key] = geo                                         # most recent last
@@ -719,6 +728,10 @@ def _g_geometry(angle_deg: NDArray) -> _GGeometry | None:
     steps = angle_deg[1:] - angle_deg[:-1]
     wrap = float(angle_deg[0]) + CYCLE_DEG - float(angle_deg[-1])
     if not max(float(_MAX(steps)), wrap) <= G_MAX_STEP_RATIO * min(float(_MIN(steps)), wrap):
+        with _g_lock:                   # a set of its own: dropped edges never evict a wheel's geometry
+            if len(_g_uneven) >= G_UNEVEN_KEPT:
+                _g_uneven.clear()
+            _g_uneven.add(key)
         return None
     geo = _g_build(angle_deg, G_MAX_CONDITION)
     with _g_lock:
@@ -952,12 +965,15 @@ def _orders_of_rows(angle_deg: NDArray, phi: NDArray, y: NDArray, fit_w: NDArray
     c, rms = np.empty(n_cyc), np.empty(n_cyc)
     todo = np.ones(n_cyc, dtype=bool)
     for geo, rows, n in _geometry_groups(angle_deg, n_fit):
-        x, cg, rss, ok = _g_fit(geo, y[rows, :n] * _RAD_TO_DEG)
-        r = rows[ok]
-        phasor[r] = x[ok] * _DEG_TO_RAD
-        c[r] = cg[ok] * _DEG_TO_RAD
-        rms[r] = np.sqrt(np.clip(rss[ok], 0.0, None) / n) * _DEG_TO_RAD
-        todo[r] = False
+        chunk = max(1, G_CHUNK_EDGES // n)
+        for i0 in range(0, rows.size, chunk):
+            part = rows[i0:i0 + chunk]
+            x, cg, rss, ok = _g_fit(geo, y[part, :n] * _RAD_TO_DEG)
+            r = part[ok]
+            phasor[r] = x[ok] * _DEG_TO_RAD
+            c[r] = cg[ok] * _DEG_TO_RAD
+            rms[r] = np.sqrt(np.clip(rss[ok], 0.0, None) / n) * _DEG_TO_RAD
+            todo[r] = False
     if todo.all():
         x0, c0, rms0 = fit_orders(phi, y, fit_w)
         return x0 * np.exp(-1j * np.outer(c0, ORDERS)), c0, rms0
