@@ -4,7 +4,7 @@ independent references.
 * the exact least squares on the mean-rotation angles (``fit_orders``, itself checked against
   numpy's lstsq in test_measurement_fast_fit), on generated evenly spaced wheels, clean and with
   every disturbance of issue 11 (80 MHz counter, 0.2 us jitter, 0.01 deg pitch errors, a
-  25 r/min/s run-up and a strong rate with missed teeth) at resonance-size amplitudes (1.2 deg of
+  25 r/min/s run-up and a 400 r/min/s rate) at resonance-size amplitudes (1.2 deg of
   6th order, which makes the intermodulation the estimator inverts): the two are different
   estimators of the same orders, and differ by at most the measured amount (``DIFF_BOUND_DEG``);
 * the inverse: a synthetic angle signal with known orders turned into edge times (the
