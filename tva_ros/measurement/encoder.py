@@ -40,6 +40,16 @@ Method, per cycle (all cycles of a batch in one set of array operations):
    iterative refinement needs about ten steps of two 49 x 49 products for 1e-10, more than
    the Cholesky.
 
+On an evenly spaced wheel (the 360-tooth wheel; a gapless zebra tape) steps 3 and 4 are replaced
+by a fixed-geometry estimator (module comment at ``G_HARMONICS``): y' is fitted as a function G
+of the edge angle by the wheel's cached pseudo-inverse (one matrix-vector product per cycle,
+one matrix product per batch) and G is inverted to the mean rotation by the Lagrange-Buermann
+series on a grid (a few fixed matrix products): 35 us instead of 77 for 720 edges, within
+1.3e-4 deg of the least squares at 1.2 deg of 6th order with every disturbance. On wheels with a
+gap or few edges the least squares stays (there the fixed fit amplifies jitter and pitch errors);
+it is also the fallback of a cycle whose series does not converge. ``cycle_orders_deg`` (live)
+and ``analyse`` (batch) make the same choice, so the live and offline numbers are the same.
+
 Fixed tooth-pitch errors land on integer orders (about 2 sigma / sqrt(teeth) each, 0.0026 deg
 for 0.01 deg rms on a 60-2 wheel); ``PitchCompensation`` learns them from a calibration run and
 removes that floor. ``SpeedRateTracker`` gives the live path its speed rate.
@@ -161,7 +171,7 @@ def _plainly_valid(a: NDArray, t: NDArray) -> bool:
                 and 120.0 / MAX_SPEED_RPM <= t[:, -1].min() and t[:, -1].max() < math.inf)
 
 
-_MIN, _MAX = np.minimum.reduce, np.maximum.reduce
+_MIN, _MAX, _ADD = np.minimum.reduce, np.maximum.reduce, np.add.reduce
 
 
 @dataclass(frozen=True)
@@ -592,6 +602,226 @@ def fit_orders(angle_rad: NDArray, y: NDArray, weight: NDArray | None = None) ->
     return _phasors(x), x[:, _CONST], rms
 
 
+# --------------------------------------------------------------------------- fixed-geometry estimator
+#
+# Where a wheel's edges are evenly spaced (a 360-tooth wheel, a gapless zebra tape), the
+# orders come from a projection fixed for the wheel instead of a least squares whose normal
+# matrix changes every cycle. The samples y'_k = a_k - u_k are a function of the edge's true angle
+# a_k: y' = G(a), periodic over 720 deg, and G is fitted on M = ``G_HARMONICS`` (48) half-order
+# harmonics by a pseudo-inverse P of the wheel's basis (cached by the angles' bytes): one
+# matrix-vector product per cycle, one matrix product for a batch of one wheel. The vibration
+# theta is G seen from the mean rotation instead of the edge angle: with the fitted constant c
+# (the mean of G, which is exactly the mean of y' over the mean rotation) and G~ = G - c on a
+# grid b of absolute crank angle, theta(b) = G~(b + theta(b)), inverted by the Lagrange-Buermann
+# series theta = sum_(n >= 1) 1/n! d^(n-1)/db^(n-1) [G~(b)^n] (``G_TERMS`` terms on a grid of
+# ``G_GRID`` points: G~ from one product with a fixed synthesis matrix, its powers by repeated
+# multiplication, and the orders 0.5 .. 12 of the whole sum from ONE product of the stacked
+# powers with a fixed matrix holding the DFT and the series' weights (i k)^(n-1) / n!). The
+# phasors come out at cylinder 1's TDC directly (b is the absolute angle), no turning.
+#
+# Where it is used (``_g_geometry``): the cycle's edges must be evenly spaced (no step between
+# consecutive edges, the one across 720 deg included, above ``G_MAX_STEP_RATIO`` x the smallest:
+# a complete wheel or tape, pitch errors allowed, no gap, no dropped edge; checked first, as a
+# geometry costs an SVD of 10 .. 20 ms the first time, which a wheel dropping random edges must
+# not pay every cycle) and the M-harmonic basis on them nearly orthogonal, condition number
+# (constant column scaled by 1 / sqrt 2, so that evenly spaced edges give 1) at most
+# ``G_MAX_CONDITION``. Elsewhere the exact least squares
+# (``fit_orders``) is kept, measured on the bench wheels with every disturbance of issue 11 at
+# 1.2 deg of 6th order (``tva_ros.bench.encoder_estimators``): on a wheel with a gap the
+# 97-parameter fit amplifies jitter and pitch errors (60-2: condition 10, up to 3.8e-3 deg from
+# the least squares, and a p99 error against the truth of 8.5e-3 deg against its 6.0e-3; zebra 90
+# with its butt joint: condition 2.7, 6e-4 deg), and a 36-1 wheel has fewer edges (70) than the
+# 97 unknowns (a prototype with M = 32 was 4e-3 deg off on a clean cycle: G's content above
+# order 16 lost); on the 360- and 120-tooth wheels the two differ by at most 1.3e-4 and 2.6e-4
+# deg (the orders above 12 that G carries, with the noise weighted at the nominal instead of the
+# mean-rotation angles), with the same p99 error against the truth (3.2e-3, 3.7e-3 deg). A cycle
+# whose series has not converged (its last term above ``G_SERIES_TOL_DEG``: a vibration far
+# above a resonance's) is fitted by the least squares as well: term n of the series has phasors
+# of at most 2 kappa^(n-1) S^n / n! (kappa = 12 pi / 180, the largest order's derivative per deg,
+# S = sum |Gamma_m| >= max |G~|), so the terms left out sum to at most
+# (2 / kappa) (e^(kappa S) - sum_(n <= T) (kappa S)^n / n!); a cycle with S above
+# ``G_SERIES_LIMIT_DEG`` (about 3.3 deg), where that bound exceeds ``G_SERIES_TOL_DEG``, is not
+# inverted by the series.
+
+G_HARMONICS = 48                  # M: half-order harmonics of G, orders 0.5 .. 24
+G_GRID = 128                      # N: grid points of the inversion over 720 deg (aliasing of G~^n: 3e-8 deg)
+G_TERMS = 8                       # terms of the Lagrange-Buermann series
+G_MAX_STEP_RATIO = 1.5            # evenly spaced: the largest step between edges at most this x the smallest
+G_MAX_CONDITION = 1.25            # ... and the basis this well conditioned: the fixed-geometry estimator
+G_SERIES_TOL_DEG = 1e-6           # the series' truncation bound above this: the cycle by the least squares
+G_CACHE_SIZE = 8                  # wheel geometries kept (pitch-compensated and plain, two encoders)
+#: cycles x edges per block of a batch: 8 cycles of 720 edges. The products stay small enough for
+#: OpenBLAS to run them on one thread: a whole batch in one product (200 x 720 x 97) went to two
+#: threads and, on this 2-core machine busy with other processes, took 12 .. 130 us per cycle
+#: instead of 11
+G_CHUNK_EDGES = 6000
+_G_UNKNOWNS = 2 * G_HARMONICS + 1
+
+
+def _g_series_matrices() -> tuple[NDArray, NDArray]:
+    """Fixed matrices of the inversion: synthesis S (2M, N) (G~ on the grid = q[:2M] @ S, q the
+    interleaved real and imaginary parts of G's phasors) and analysis K (T N, 48) (the interleaved
+    phasors (deg) of orders 0.5 .. 12 of the series = stacked powers (T, N) raveled @ K)."""
+    m = np.arange(1, G_HARMONICS + 1)[:, None]
+    h = 2.0 * math.pi * np.arange(G_GRID)[None, :] / G_GRID          # half angle of grid point j
+    synth = np.empty((2 * G_HARMONICS, G_GRID))
+    synth[0::2], synth[1::2] = np.cos(m * h), -np.sin(m * h)         # Re(Gamma e^{i m h})
+    n = np.arange(1, G_TERMS + 1)[:, None]
+    k = ORDERS[None, :] * (math.pi / 180.0)                           # d/db per deg of order k
+    weights = (1j * k) ** (n - 1) / np.array([math.factorial(i) for i in range(1, G_TERMS + 1)])[:, None]
+    dft = np.exp(-1j * (2.0 * ORDERS[:, None]) * h) * (2.0 / G_GRID)   # (24, N): phasor of order k
+    kc = weights[:, None, :] * dft.T[None, :, :]                      # (T, N, 24)
+    kr = np.empty((G_TERMS, G_GRID, 2 * N_ORDERS))
+    kr[..., 0::2], kr[..., 1::2] = kc.real, kc.imag
+    return synth, kr.reshape(G_TERMS * G_GRID, 2 * N_ORDERS)
+
+
+def _g_series_limit() -> float:
+    """The largest S = sum |Gamma_m| (deg) whose truncation bound (comment above) is within
+    ``G_SERIES_TOL_DEG``, by bisection."""
+    kappa = float(ORDERS[-1]) * math.pi / 180.0
+
+    def tail(s: float) -> float:
+        x = kappa * s
+        return 2.0 / kappa * (math.exp(x) - sum(x ** n / math.factorial(n) for n in range(G_TERMS + 1)))
+    lo, hi = 0.0, 100.0
+    for _ in range(100):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if tail(mid) <= G_SERIES_TOL_DEG else (lo, mid)
+    return lo
+
+
+_G_SYNTH, _G_ANALYSIS = _g_series_matrices()
+G_SERIES_LIMIT_DEG = _g_series_limit()
+
+
+@dataclass(frozen=True)
+class _GGeometry:
+    """A wheel's fixed projection: ``proj`` (2M + 1, E): q = proj @ y' holds G's phasors (interleaved
+    real and imaginary parts, harmonics of a / 2) then its constant; ``rnorm`` (2M + 1, 2M + 1):
+    ||basis @ coefficients||^2 = ||rnorm @ q||^2 (the fitted part of y'^2, for the residual)."""
+    proj: NDArray
+    rnorm: NDArray
+    condition: float
+
+
+_g_cache: dict[bytes, _GGeometry | None] = {}
+_g_uneven: set[bytes] = set()      # geometries with a gap seen (a 60-2 wheel: every cycle the same)
+G_UNEVEN_KEPT = 64
+_g_lock = threading.Lock()
+
+
+def _g_geometry(angle_deg: NDArray) -> _GGeometry | None:
+    """The fixed projection of the fitted edges' true angles (E,) deg, or None where the estimator
+    is not used (too few edges, not evenly spaced, basis condition above ``G_MAX_CONDITION``);
+    cached by the angles' bytes, least recently used out; the uneven ones in a set of their own."""
+    if angle_deg.size <= _G_UNKNOWNS:
+        return None
+    key = angle_deg.tobytes()
+    with _g_lock:
+        if key in _g_uneven:
+            return None
+        if key in _g_cache:
+            geo = _g_cache.pop(key)
+            _g_cache[key] = geo                                         # most recent last
+            return geo
+    steps = angle_deg[1:] - angle_deg[:-1]
+    wrap = float(angle_deg[0]) + CYCLE_DEG - float(angle_deg[-1])
+    if not max(float(_MAX(steps)), wrap) <= G_MAX_STEP_RATIO * min(float(_MIN(steps)), wrap):
+        with _g_lock:                   # a set of its own: dropped edges never evict a wheel's geometry
+            if len(_g_uneven) >= G_UNEVEN_KEPT:
+                _g_uneven.clear()
+            _g_uneven.add(key)
+        return None
+    geo = _g_build(angle_deg, G_MAX_CONDITION)
+    with _g_lock:
+        _g_cache[key] = geo
+        while len(_g_cache) > G_CACHE_SIZE:
+            del _g_cache[next(iter(_g_cache))]
+    return geo
+
+
+def _g_build(angle_deg: NDArray, max_condition: float) -> _GGeometry | None:
+    """The fixed projection of edges at ``angle_deg`` (E,), None with too few edges or a basis
+    condition above ``max_condition`` (``tva_ros.bench.encoder_estimators`` passes inf)."""
+    if angle_deg.size <= _G_UNKNOWNS:
+        return None
+    h = angle_deg * (math.pi / 360.0)
+    hm = np.outer(h, np.arange(1, G_HARMONICS + 1))
+    scale = np.concatenate([[math.sqrt(0.5)], np.ones(2 * G_HARMONICS)])
+    basis = np.concatenate([np.ones((h.size, 1)), np.cos(hm), np.sin(hm)], axis=1) * scale
+    u, s, vt = np.linalg.svd(basis, full_matrices=False)
+    condition = float(s[0] / s[-1])
+    if not condition <= max_condition:
+        return None
+    pinv = (vt.T / s) @ u.T * scale[:, None]             # coefficients [c, a_1 .. a_M, b_1 .. b_M]
+    # G = c + sum a_m cos(m h) + b_m sin(m h) = c + Re(Gamma_m e^{i m h}), Gamma_m = a_m - i b_m
+    layout = np.concatenate([np.stack([np.arange(1, G_HARMONICS + 1), np.arange(G_HARMONICS + 1, _G_UNKNOWNS)],
+                                      axis=1).ravel(), [0]])
+    sign = np.concatenate([np.tile([1.0, -1.0], G_HARMONICS), [1.0]])
+    proj = np.ascontiguousarray(pinv[layout] * sign[:, None])
+    rnorm = (s[:, None] * vt / scale)[:, layout] * sign            # ||B coef|| with coef from q
+    return _GGeometry(proj, np.ascontiguousarray(rnorm), condition)
+
+
+def _g_fit_one(geo: _GGeometry, y: NDArray) -> tuple[NDArray, float, float] | None:
+    """One cycle's samples y' (E,) deg on a fixed geometry -> (phasors (24,) complex deg at cylinder
+    1's TDC, the constant c, rss); None where the series has not converged."""
+    q = geo.proj @ y
+    if not _ADD(np.abs(q[:-1].view(complex))) <= G_SERIES_LIMIT_DEG:
+        return None                                   # the series' truncation bound too large
+    pw = _g_powers()[0]
+    np.dot(q[:-1], _G_SYNTH, out=pw[0])
+    _raise_powers(pw)
+    x = pw.reshape(-1) @ _G_ANALYSIS
+    r = geo.rnorm @ q
+    return x.view(complex), float(q[-1]), float(y @ y - r @ r)
+
+
+def _g_fit(geo: _GGeometry, y: NDArray) -> tuple[NDArray, NDArray, NDArray, NDArray]:
+    """Cycles (B, E) of one fixed geometry, y' in deg -> phasors (B, 24) complex deg, constants (B,),
+    rss (B,), and which cycles' series converged (B,) bool (the others: least squares)."""
+    q = y @ geo.proj.T                                                # (B, 2M + 1)
+    pw = np.empty((y.shape[0], G_TERMS, G_GRID))
+    np.matmul(q[:, :-1], _G_SYNTH, out=pw[:, 0])
+    _raise_powers(pw, axis=1)
+    ok = np.abs(q[:, :-1].view(complex)).sum(axis=1) <= G_SERIES_LIMIT_DEG
+    x = pw.reshape(y.shape[0], -1) @ _G_ANALYSIS
+    r = q @ geo.rnorm.T
+    rss = np.einsum('be,be->b', y, y) - np.einsum('bk,bk->b', r, r)
+    return x.view(complex), q[:, -1].copy(), rss, ok
+
+
+def _power_plan(terms: int) -> list[tuple[int, int]]:
+    """(done, step) of ``_raise_powers``: rows done .. done + step = rows 0 .. step x row done - 1."""
+    plan, done = [], 1
+    while done < terms:
+        step = min(done, terms - done)
+        plan.append((done, step))
+        done += step
+    return plan
+
+
+def _raise_powers(pw: NDArray, axis: int = 0) -> None:
+    """Rows 1 .. T-1 of ``pw`` (along ``axis``) = row 0 to the powers 2 .. T, by repeated
+    multiplication: log2(T) array operations (g^2; g^3, g^4; g^5 .. g^8)."""
+    p = pw if axis == 0 else np.moveaxis(pw, axis, 0)
+    for done, step in (_POWER_PLAN if p.shape[0] == _POWER_TERMS else _power_plan(p.shape[0])):
+        np.multiply(p[0:step], p[done - 1], out=p[done:done + step])
+
+
+_POWER_PLAN = _power_plan(G_TERMS)
+_POWER_TERMS = G_TERMS                # the terms the plan was made for
+
+
+def _g_powers() -> NDArray:
+    """This thread's (1, T, N) rows of the series' powers (reused: a cycle allocates nothing)."""
+    pw = getattr(_work, 'g_powers', None)
+    if pw is None:
+        pw = _work.g_powers = np.empty((1, G_TERMS, G_GRID))
+    return pw
+
+
 def solve_hermitian_toeplitz(row: NDArray, rhs: NDArray) -> NDArray:
     """x (B, n) of T x = rhs for B Hermitian Toeplitz matrices T[i, j] = row[j - i] (conj below).
 
@@ -704,22 +934,77 @@ def analyse(nominal_angle_deg: ArrayLike, time_s: ArrayLike, speed_rate_rpm_per_
     alpha = rate * RPM_TO_RAD_S                                              # rad/s^2
     w0 = 4.0 * math.pi / duration - 0.5 * alpha * duration                   # rad/s at the first edge
     u = t * (w0[:, None] + 0.5 * alpha[:, None] * t)                          # mean rotation since edge 0
-    a_rad = np.radians(a if pitch is None else pitch.true_angle_deg(a))
+    a_true = a if pitch is None else pitch.true_angle_deg(a)
+    a_rad = np.radians(a_true)
     phi = a_rad[:, :1] + u
     y = (a_rad - a_rad[:, :1]) - u
     # the closing edge repeats edge 0 (one period later): leave it out of the fit
     if weight is None:
-        phi, y, fit_w = phi[:, :last], y[:, :last], None
+        phi, y, fit_w, n_fit = phi[:, :last], y[:, :last], None, np.full(n_cycles, last)
     else:
         fit_w = weight.astype(float).copy()
         fit_w[np.arange(n_cycles), last_idx] = 0.0
-    x0, c, rms = fit_orders(phi, y, fit_w)
-    phasor = x0 * np.exp(-1j * np.outer(c, ORDERS))
+        n_fit = last_idx
+    phasor, c, rms = _orders_of_rows(a_true, phi, y, fit_w, n_fit)
     dev = np.abs(y - c[:, None]) if fit_w is None else np.abs(y - c[:, None]) * fit_w
     peak = np.degrees(dev.max(axis=1))
     resid = np.degrees(rms)
     _check_plausible(peak, resid, max_vibration_deg, max_residual_deg)
     return MeasuredOrders(120.0 / duration, duration, rate.copy(), phasor, resid, peak)
+
+
+def _orders_of_rows(angle_deg: NDArray, phi: NDArray, y: NDArray, fit_w: NDArray | None, n_fit: NDArray
+                    ) -> tuple[NDArray, NDArray, NDArray]:
+    """Phasors (B, 24) rad at cylinder 1's TDC, constants c (B,) and rms residuals (B,) rad of
+    ``analyse``'s cycles: the fixed-geometry estimator for the cycles of an evenly spaced wheel
+    (one matrix product per geometry), the least squares (``fit_orders``) for the others; the
+    same choice and numbers as ``cycle_orders_deg`` cycle by cycle. ``n_fit`` (B,): each cycle's
+    fitted edges (the first n_fit of its row, the closing and padded edges not)."""
+    n_cyc = y.shape[0]
+    phasor = np.empty((n_cyc, N_ORDERS), dtype=complex)
+    c, rms = np.empty(n_cyc), np.empty(n_cyc)
+    todo = np.ones(n_cyc, dtype=bool)
+    for geo, rows, n in _geometry_groups(angle_deg, n_fit):
+        chunk = max(1, G_CHUNK_EDGES // n)
+        for i0 in range(0, rows.size, chunk):
+            part = rows[i0:i0 + chunk]
+            x, cg, rss, ok = _g_fit(geo, y[part, :n] * _RAD_TO_DEG)
+            r = part[ok]
+            phasor[r] = x[ok] * _DEG_TO_RAD
+            c[r] = cg[ok] * _DEG_TO_RAD
+            rms[r] = np.sqrt(np.clip(rss[ok], 0.0, None) / n) * _DEG_TO_RAD
+            todo[r] = False
+    if todo.all():
+        x0, c0, rms0 = fit_orders(phi, y, fit_w)
+        return x0 * np.exp(-1j * np.outer(c0, ORDERS)), c0, rms0
+    if todo.any():
+        i = np.flatnonzero(todo)
+        x0, c0, rms0 = fit_orders(phi[i], y[i], None if fit_w is None else fit_w[i])
+        phasor[i], c[i], rms[i] = x0 * np.exp(-1j * np.outer(c0, ORDERS)), c0, rms0
+    return phasor, c, rms
+
+
+def _geometry_groups(angle_deg: NDArray, n_fit: NDArray) -> list[tuple[_GGeometry, NDArray, int]]:
+    """(fixed geometry, rows, fitted edges) of the cycles whose wheel takes the fixed-geometry
+    estimator (``_g_geometry``), rows of one geometry together."""
+    n_cyc = angle_deg.shape[0]
+    n0 = int(n_fit[0])
+    if n_cyc == 1 or (np.all(n_fit == n0) and (angle_deg[1:, :n0] == angle_deg[:1, :n0]).all()):
+        geo = _g_geometry(np.ascontiguousarray(angle_deg[0, :n0]))       # one wheel: the usual batch
+        return [] if geo is None else [(geo, np.arange(n_cyc), n0)]
+    groups: dict[bytes, list[int]] = {}
+    for b in range(n_cyc):
+        groups.setdefault(np.ascontiguousarray(angle_deg[b, :int(n_fit[b])]).tobytes(), []).append(b)
+    out = []
+    for rows in groups.values():
+        n = int(n_fit[rows[0]])
+        geo = _g_geometry(np.ascontiguousarray(angle_deg[rows[0], :n]))
+        if geo is not None:
+            out.append((geo, np.array(rows), n))
+    return out
+
+
+_DEG_TO_RAD = math.pi / 180.0
 
 
 def _check_plausible(peak: NDArray, resid: NDArray, max_vibration_deg: float | None,
@@ -769,10 +1054,15 @@ def cycle_orders_deg(nominal_angle_deg: NDArray, time_s: NDArray, speed_rate_rpm
     u += w0 * _RAD_TO_DEG
     u *= tt                                              # mean rotation since edge 0, deg
     y = nominal_angle_deg[:-1] - u                       # theta + a constant, deg
-    u *= _MINUS_HALF_DEG_TO_RAD                          # -h, h = phi / 2 the basis's half angle, rad
-    x, rss = _fit_one(u, y)
-    c = float(x[_CONST])
-    phasor = x[:_CONST].view(complex) * np.exp(_MINUS_I_ORDERS_RAD_PER_DEG * c)
+    geo = _g_geometry(nominal_angle_deg[:-1])            # an evenly spaced wheel: the fixed projection
+    got = None if geo is None else _g_fit_one(geo, y)
+    if got is not None:
+        phasor, c, rss = got
+    else:
+        u *= _MINUS_HALF_DEG_TO_RAD                      # -h, h = phi / 2 the basis's half angle, rad
+        x, rss = _fit_one(u, y)
+        c = float(x[_CONST])
+        phasor = x[:_CONST].view(complex) * np.exp(_MINUS_I_ORDERS_RAD_PER_DEG * c)
     peak = max(float(_MAX(y)) - c, c - float(_MIN(y)))
     resid = math.sqrt(max(rss, 0.0) / y.size)
     if not ((max_vibration_deg is None or peak <= max_vibration_deg)
