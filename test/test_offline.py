@@ -120,12 +120,30 @@ def assert_same_outputs(result_bag: Path, recorded_bag: Path, config: str = 'rub
     return n
 
 
+def publication_ordered(bag_path: Path, topics: list[str]) -> list[tuple[str, int, str, bytes]]:
+    """(topic, log time, msgtype, raw) of an MCAP bag's messages in publication order, read with
+    the mcap library (independent of tva_ros.bags): sorted by publish time (the recorder writes
+    the publishers' source timestamps), ties and bags without publish times by log time."""
+    from mcap.reader import make_reader
+    rows = []
+    paths = sorted(Path(bag_path).glob('*.mcap')) if Path(bag_path).is_dir() else [Path(bag_path)]
+    assert paths, f'{bag_path}: no MCAP file'
+    for path in paths:
+        with open(path, 'rb') as f:
+            for schema, channel, message in make_reader(f).iter_messages(topics=topics):
+                rows.append((message.publish_time or message.log_time, message.log_time, channel.topic,
+                             schema.name, bytes(message.data)))
+    rows.sort(key=lambda r: (r[0], r[1]))
+    return [(topic, log, mt, raw) for _, log, topic, mt, raw in rows]
+
+
 def bag_inputs(bag_path: Path, n_cyl: int = 6) -> tuple[list[int], np.ndarray, list[np.ndarray]]:
-    """(pressure timestamps, paired speeds, pressures) of a well-formed bag, in bag order: each
-    pressure with the speed just before it (the sample bag has two cycles with one timestamp)."""
+    """(pressure log times, paired speeds, pressures) of a well-formed bag, in publication order:
+    each pressure with the speed published just before it (the sample bag was recorded on sim
+    time: cycles share log times, and a speed can be logged before the previous pressure)."""
     stamps, speeds, pressures, last = [], [], [], None
     with open_bag(bag_path) as bag:
-        for topic, t, mt, raw in bag.messages([SPEED, PRESSURE]):
+        for topic, t, mt, raw in publication_ordered(bag_path, [SPEED, PRESSURE]):
             msg = bag.deserialize(raw, mt)
             if topic == SPEED:
                 last = msg.data
