@@ -276,7 +276,7 @@ def test_replay_publishes_every_message(sample_bag, recorded, probe, discovery):
     clock = probe.listen(T.CLOCK, depth=1000, raw=True)
     time.sleep(0.2)
     counts = replay(sample_bag, rate=8.0, quiet=True)
-    expected = {t: n for t, n in recorded['counts'].items() if t != T.CLOCK.name}
+    expected = {t: n for t, n in recorded['counts'].items() if t != T.CLOCK.name and n}   # topics with messages
     assert counts == expected
     assert sum(counts.values()) == sum(expected.values()) > 3000
     # reliable keep-last-10 topics: every message arrives; latched ones are keep last 1 (a newer
