@@ -19,6 +19,7 @@ import os
 import sys
 import time
 import warnings
+from collections import deque
 from collections.abc import Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -54,6 +55,11 @@ from tva_ros.ros import topics as T
 from tva_ros.ros.messages import encoder_decoder, pressure_decoder
 
 BATCH = 256                      # cycles per batched solve
+#: A batch goes through the alarm logic once the next LAG - 1 are solved: its predictions had
+#: that long in the helper process or thread. The results bag's records keep their order: a
+#: batch's input messages are written after the outputs of the batch two before (as with a lag
+#: of one, the input messages of a batch before the outputs of the previous one).
+LAG = 2
 
 
 @dataclass
@@ -282,7 +288,7 @@ def analyze(bag_path: Path, config: EngineConfig, remap: dict[str, str] | None =
             results_bag: Path | None = None, condition: ConditionSettings = ConditionSettings(),
             encoders: list | None = None, keep_pressure: bool = False, keep_cycles: bool = True,
             sinks: Sequence[BatchSink] = (), pitch: dict | None = None, measured_settings=None,
-            calibration=None) -> Analysis:
+            calibration=None, helper=None) -> Analysis:
     """Read, pair and solve every cycle of a bag, and run the condition pipeline, the measured
     channel and the monitor's alarm logic over it.
 
@@ -304,6 +310,9 @@ def analyze(bag_path: Path, config: EngineConfig, remap: dict[str, str] | None =
     its alarms (model_mismatch, damper_health) are the live monitor's (``monitoring.measured``,
     ``measured_settings``) with the solver node's live calibration replayed
     (``measurement.channel.CalibrationSettings``, ``calibration``), in the one alarm timeline.
+    ``helper`` (``apps.analyze_helper.Helper``, not started): the barred-range predictions and
+    the results bag are done by that second process, started here (its outputs finished at
+    the end, the process left to the caller's ``Helper.close``); None: in threads of this one.
     """
     from tva_ros.measurement.channel import CalibrationSettings, MeasuredChannel, concat_measured
     from tva_ros.monitoring.measured import MeasuredCycles
@@ -326,8 +335,13 @@ def analyze(bag_path: Path, config: EngineConfig, remap: dict[str, str] | None =
     measuring = False          # the bag has an encoder topic: the results bag is written after the run
     writer = None
     bar = None
-    pending = None             # the solved batch waiting for its predictions
+    pending: deque = deque()   # (batch number, the solved batch waiting for its predictions), at most LAG
+    read = 0                   # batches read
+    if helper is not None:     # forked before any thread of this process exists
+        helper.start(solver, monitor, settings)
     predictor = ThreadPoolExecutor(1, thread_name_prefix='tva-predict')
+    advisor = None
+    bag_changes = 0            # alarm changes sent to the helper's results bag so far
     if progress:
         from tqdm import tqdm
         bar = tqdm(desc='analyze', unit='cycle')
@@ -341,19 +355,26 @@ def analyze(bag_path: Path, config: EngineConfig, remap: dict[str, str] | None =
             if keep:
                 wanted = {k for k in bag.topics if (remap or {}).get(k, k) == T.PRESSURE.name}
                 parts = ResultsBuffer(sum(bag.message_counts.get(k, 0) for k in wanted))
-            if results_bag is not None and not measuring:
+            from tva_ros.apps.analyze_helper import HELPER_OUTPUTS
+            to_helper = helper is not None and results_bag is not None and not measuring \
+                and HELPER_OUTPUTS['results bag']
+            if to_helper:
+                helper.results_bag(results_bag)
+            elif results_bag is not None and not measuring:
                 writer = ResultsBagWriter(results_bag, solver, monitor)
+            advisor = replay.advisor() if helper is None else None
 
             def finish(b: Batch, t_ns: NDArray, time_s: NDArray, r: Results, cond: ConditionCycles, future,
                        mc) -> None:
                 """A solved batch through the alarm logic into the results bag, summary and sinks."""
+                nonlocal bag_changes
                 first = replay.cycles
                 seen = len(replay.changes)
-                predicted = future.result()
+                advised = future.result() if helper is None else helper.advised()
                 clock.lap('alarms')
                 levels = replay.feed(time_s, r.speed_rpm, r.checks, b.pressure_bar,
                                      (cond.misfire_rate_per_1000, cond.imbalanced, cond.imbalance_loss),
-                                     cond.model_film_C, mc, predicted=predicted)
+                                     cond.model_film_C, mc, advised=advised)
                 alarm_rows.extend((float(time_s[i - first]), float(r.speed_rpm[i - first]), alarm)
                                   for i, alarm, _ in replay.changes[seen:])
                 strips = None
@@ -365,6 +386,10 @@ def analyze(bag_path: Path, config: EngineConfig, remap: dict[str, str] | None =
                     clock.lap('results bag')
                 alarm_levels = alarm_carry.levels(replay.changes, first, len(t_ns))
                 batch = SolvedBatch(first, time_s, t_ns, r, levels, alarm_levels, cond, solver.elastic_amplitude_deg(r))
+                if helper is not None and (to_helper or helper.has_tables):    # its results bag, tables
+                    helper.cycles(batch, replay.changes[bag_changes:])
+                    bag_changes = len(replay.changes)
+                    clock.lap('results bag')
                 summary.add(batch.time_s, r, levels, batch.alarm_levels, {'elastic_deg': batch.elastic_deg},
                             cond.film_C, strips=strips)
                 events.extend(cond.events)
@@ -376,13 +401,23 @@ def analyze(bag_path: Path, config: EngineConfig, remap: dict[str, str] | None =
                     parts.add(r)
                     cond_parts.append(cond)
             clock.lap('open')
-            for b in stream_cycles(bag, solver, inputs, remap, keep_raw=writer is not None,
+            for b in stream_cycles(bag, solver, inputs, remap, keep_raw=writer is not None or to_helper,
                                    encoder_topics=channel.topics):
                 clock.lap('read')
-                if writer is not None:
-                    writer.inputs(b.raw)
-                    clock.lap('results bag')
+                number, read = read, read + 1
+
+                def write_inputs(b: Batch = b, number: int = number) -> None:
+                    """The batch's input messages, after the outputs of the batch two before."""
+                    while pending and pending[0][0] <= number - 2:
+                        finish(*pending.popleft()[1])
+                    if writer is not None:
+                        writer.inputs(b.raw)
+                        clock.lap('results bag')
+                    elif to_helper:
+                        helper.inputs(b.raw)
+                        clock.lap('results bag')
                 if not b.time_ns:
+                    write_inputs()
                     continue
                 speeds = np.asarray(b.speed_rpm)
                 t_ns = np.asarray(b.time_ns, dtype=np.int64)
@@ -412,18 +447,24 @@ def analyze(bag_path: Path, config: EngineConfig, remap: dict[str, str] | None =
                     meas_parts.append(m_b)
                     mc = MeasuredCycles(m_b, r.speed_rpm, b.pressure_bar)
                     clock.lap('measured')
-                # the barred-range predictions of this batch (numpy, GIL released) in the helper
-                # thread while this one finishes the previous batch and reads and solves the next
+                # the barred-range predictions of this batch (with the envelope's advice) in the
+                # helper process or thread while this one finishes the previous batch and reads
+                # and solves the next
                 due = replay.schedule(time_s)
-                future = predictor.submit(replay.predictions, due, b.pressure_bar, cond.model_film_C)
-                if pending is not None:
-                    finish(*pending)
-                pending = (b, t_ns, time_s, r, cond, future, mc)
+                if helper is None:
+                    future = predictor.submit(advisor.chunk, time_s, r.speed_rpm, due, b.pressure_bar,
+                                              cond.model_film_C)
+                else:
+                    helper.predict(time_s, r.speed_rpm, due, b.pressure_bar, cond.model_film_C)
+                    future = None
+                pending.append((number, (b, t_ns, time_s, r, cond, future, mc)))
+                while len(pending) > LAG:
+                    finish(*pending.popleft()[1])
+                write_inputs()
                 if bar is not None:
                     bar.update(len(b.time_ns))
-            if pending is not None:
-                finish(*pending)
-                pending = None
+            while pending:
+                finish(*pending.popleft()[1])
             if bag.truncated:
                 inputs.problems.insert(0, f'{bag_path} is truncated (recording cut short): analysing what was '
                                        'recorded' + (f' ({caught[0].message})' if caught else ''))
@@ -437,6 +478,8 @@ def analyze(bag_path: Path, config: EngineConfig, remap: dict[str, str] | None =
         if writer is not None:
             writer.close(ok=inputs.count > 0)
             clock.lap('results bag')
+        if helper is not None:
+            helper.finish_outputs(ok=inputs.count > 0)
     results = time_s = None
     if keep:
         results = parts.results()
@@ -883,41 +926,65 @@ def write_measured_csv(a: Analysis, path: Path) -> Path:
     return path
 
 
-def write_plots(a: Analysis, out_dir: Path, workers: int = 1) -> list[Path]:
-    """The plots, of the speed-bin envelope accumulated as the run streamed (``RunSummary``):
-    fast and legible at any length, and every worst value of the summary is a point of a
-    plotted curve.
+def plot_jobs(a: Analysis) -> list[tuple[str, str, tuple, dict]]:
+    """The plots of an analysis as (file name, function of ``apps.plots``, arguments, keywords),
+    all of them picklable (the helper process draws some): the speed-bin envelope accumulated as
+    the run streamed (``RunSummary``), so fast and legible at any length, and every worst value
+    of the summary is a point of a plotted curve."""
+    env, extra = a.summary.envelope.envelope()
+    station = a.config.measurement_station
+    tl = a.summary.timeline
+    edges, cells = tl.cells()
+    jobs = [('order_amplitudes.png', 'plot_order_amplitudes', (env, station),
+             dict(critical_speeds=list(a.solver.critical_speeds), limit_deg=a.config.limits.order_amplitude_deg,
+                  elastic_deg=extra['elastic_deg'])),
+            ('order_map.png', 'plot_order_map', (env, station), dict(modes=list(a.solver.modes))),
+            ('end_torques.png', 'plot_end_torques', (env,), {}),
+            ('damper.png', 'plot_damper', (env,), {}),
+            ('alarm_timeline.png', 'plot_alarm_runs', (tl.line(), edges, cells[1:]),
+             dict(names=a.summary.check_names + a.summary.strip_names, alarm_levels=cells[0]))]
+    if a.measured is not None and a.measured.present.any():
+        jobs.append(('measured_orders.png', 'plot_measured_orders', (a.results.speed_rpm, a.measured),
+                     dict(critical_speeds=list(a.solver.critical_speeds))))
+    return jobs
 
+
+def draw_plot(job: tuple[str, str, tuple, dict], out_dir: Path) -> None:
+    """Draw one of ``plot_jobs`` into ``out_dir``."""
+    from tva_ros.apps import plots
+    name, func, args, kwargs = job
+    getattr(plots, func)(*args, path=out_dir / name, **kwargs)
+
+
+def write_plots(a: Analysis, out_dir: Path, workers: int = 1, helper=None) -> list[Path]:
+    """The plots (``plot_jobs``).
+
+    ``helper`` (``apps.analyze_helper.Helper``, running): it draws ``HELPER_PLOTS`` while this
+    process draws the others (measured below, ``tva analyze`` does so with two usable cores).
     ``workers=2``: about half of the figures are drawn by a forked copy of this process at the
     same time (matplotlib draws with the GIL held; the heap of a streamed analysis is small, so
     the fork is cheap). Not the default: on this shared 2-core machine under a load of 2.5 it
     took 2.2 s against 1.6 s in one process (median of 6; the other core was busy anyway).
     """
-    from tva_ros.apps import plots
-    env, extra = a.summary.envelope.envelope()
-    station = a.config.measurement_station
-    tl = a.summary.timeline
-    edges, cells = tl.cells()
-    jobs = [('order_amplitudes.png', lambda p: plots.plot_order_amplitudes(
-                env, station, path=p, critical_speeds=a.solver.critical_speeds,
-                limit_deg=a.config.limits.order_amplitude_deg, elastic_deg=extra['elastic_deg'])),
-            ('order_map.png', lambda p: plots.plot_order_map(env, station, p, modes=a.solver.modes)),
-            ('end_torques.png', lambda p: plots.plot_end_torques(env, p)),
-            ('damper.png', lambda p: plots.plot_damper(env, p)),
-            ('alarm_timeline.png', lambda p: plots.plot_alarm_runs(tl.line(), edges, cells[1:], p,
-                                                                   names=a.summary.check_names + a.summary.strip_names,
-                                                                   alarm_levels=cells[0]))]
-    if a.measured is not None and a.measured.present.any():
-        jobs.append(('measured_orders.png', lambda p: plots.plot_measured_orders(
-            a.results.speed_rpm, a.measured, p, critical_speeds=a.solver.critical_speeds)))
+    from tva_ros.apps.analyze_helper import HELPER_PLOTS
+    jobs = plot_jobs(a)
+    env_damper = bool(a.summary.envelope.envelope()[0].damper_power_W)
+    if helper is not None:
+        theirs = [j for j in jobs if j[0] in HELPER_PLOTS]
+        helper.draw(theirs, out_dir)
+        for job in jobs:
+            if job not in theirs:
+                draw_plot(job, out_dir)
+        helper.drawn()
+        return [out_dir / job[0] for job in jobs if job[0] != 'damper.png' or env_damper]
     forked = jobs[1::2] if workers >= 2 and hasattr(os, 'fork') else []      # order map, damper (and measured): the child's
     mine = [j for j in jobs if j not in forked]
     pid = os.fork() if forked else 0
     if forked and pid == 0:                          # the child: draw, and leave without cleanup
         code = 0
         try:
-            for name, draw in forked:
-                draw(out_dir / name)
+            for job in forked:
+                draw_plot(job, out_dir)
         except BaseException:                        # noqa: BLE001 - reported through the exit code
             import traceback
             traceback.print_exc()
@@ -925,14 +992,14 @@ def write_plots(a: Analysis, out_dir: Path, workers: int = 1) -> list[Path]:
         finally:
             os._exit(code)
     try:
-        for name, draw in mine:
-            draw(out_dir / name)
+        for job in mine:
+            draw_plot(job, out_dir)
     finally:
         if forked:
             _, status = os.waitpid(pid, 0)
     if forked and os.waitstatus_to_exitcode(status) != 0:
-        raise RuntimeError(f'drawing {", ".join(n for n, _ in forked)} failed (see the error above)')
-    return [out_dir / name for name, _ in jobs if name != 'damper.png' or env.damper_power_W]
+        raise RuntimeError(f'drawing {", ".join(j[0] for j in forked)} failed (see the error above)')
+    return [out_dir / job[0] for job in jobs if job[0] != 'damper.png' or env_damper]
 
 
 def mismatch_lines(a: Analysis) -> list[str]:
@@ -995,29 +1062,52 @@ def summary_text(a: Analysis, bag_path: Path) -> str:
 def run_analyze(bag_path: Path, out_dir: Path, config: EngineConfig, remap: dict[str, str] | None = None,
                 plots: bool = True, results_bag: bool = True, progress: bool | None = None,
                 condition: ConditionSettings = ConditionSettings(), encoders: list | None = None,
-                pitch: dict | None = None, measured_settings=None, calibration=None) -> Analysis:
+                pitch: dict | None = None, measured_settings=None, calibration=None,
+                processes: int | None = None) -> Analysis:
     """The whole ``tva analyze``: analysis (with the tables and the results bag written as it
     streams, no per-cycle array kept), plots, summary.txt; ``Analysis.timings`` has the seconds
-    of each stage."""
+    of each stage (wall, this process; the helper's CPU seconds as ``helper: <stage>``).
+
+    ``processes`` (default ``analyze_helper.analyze_processes``: 2 with two usable cores,
+    ``TVA_ANALYZE_PROCESSES``): with 2, the predictions, the results bag, the tables and some
+    plots are done by a helper process (``apps.analyze_helper``); the outputs are the same bytes."""
+    from tva_ros.apps.analyze_helper import Helper, analyze_processes
     out_dir.mkdir(parents=True, exist_ok=True)
     progress = sys.stderr.isatty() if progress is None else progress
-    tables = CycleTables(out_dir, config)
+    from tva_ros.apps.analyze_helper import HELPER_OUTPUTS
+    helper = Helper(plots=plots) if analyze_processes(processes) >= 2 else None
+    tables = None
     try:
-        a = analyze(bag_path, config, remap, progress=progress,
-                    results_bag=out_dir / 'results_bag' if results_bag else None, condition=condition,
-                    encoders=encoders, keep_cycles=False, sinks=[tables], pitch=pitch,
-                    measured_settings=measured_settings, calibration=calibration)
-    finally:
-        tables.close()
-    clock = _Clock()
-    write_other_tables(a, out_dir)
-    clock.lap('tables')
-    if plots:
-        write_plots(a, out_dir)
-        clock.lap('plots')
-    (out_dir / 'summary.txt').write_text(summary_text(a, bag_path) + '\n')
-    clock.lap('summary')
+        if helper is not None and HELPER_OUTPUTS['tables']:
+            helper.tables(out_dir, config)
+        else:
+            tables = CycleTables(out_dir, config)
+        try:
+            a = analyze(bag_path, config, remap, progress=progress,
+                        results_bag=out_dir / 'results_bag' if results_bag else None, condition=condition,
+                        encoders=encoders, keep_cycles=False, sinks=[tables] if tables is not None else [],
+                        pitch=pitch, measured_settings=measured_settings, calibration=calibration, helper=helper)
+        finally:
+            if tables is not None:
+                tables.close()
+        clock = _Clock()
+        write_other_tables(a, out_dir)
+        clock.lap('tables')
+        if plots:
+            write_plots(a, out_dir, helper=helper)
+            clock.lap('plots')
+        (out_dir / 'summary.txt').write_text(summary_text(a, bag_path) + '\n')
+        clock.lap('summary')
+        if helper is not None:
+            helper.close()
+            clock.lap('helper (wait)')
+    except BaseException:
+        if helper is not None:          # the results bag closed as it stands; the first error is ours
+            helper.close(raise_errors=False)
+        raise
     for k, v in clock.spent.items():
         a.timings[k] = a.timings.get(k, 0.0) + v
         a.cpu_timings[k] = a.cpu_timings.get(k, 0.0) + clock.cpu[k]
+    if helper is not None:
+        a.cpu_timings.update({f'helper: {k}': v for k, v in helper.timings.items()})
     return a

@@ -80,8 +80,9 @@ def analyze_run(bag: str, out_dir: str, config: str, plots: bool = True, results
             from tva_ros.measurement.channel import DEFAULT_TOPIC
             from tva_ros.measurement.wheel import parse_pitch_files
             pitch = parse_pitch_files(list(pitch_files), [DEFAULT_TOPIC])
+        # one process per run: the fleet's workers use the cores already (no helper process)
         a = run_analyze(Path(bag), Path(out_dir), load_config(config), plots=plots, results_bag=results_bag,
-                        progress=False, pitch=pitch)
+                        progress=False, pitch=pitch, processes=1)
     except (TvaError, OSError) as exc:          # a bad run is a row, not the end of the fleet
         return {'bag': str(bag), 'failure': f'{type(exc).__name__}: {exc}'}
     return run_row(a, Path(bag))

@@ -454,25 +454,17 @@ class AlarmReplay:
     def predictions(self, due: list[int], pressure_bar, model_film_C: NDArray | None = None
                     ) -> dict[int, tuple[Solver, list[SpeedRange]]]:
         """The barred ranges predicted at the ``due`` cycles of a chunk (``schedule``), one batched
-        solve per prediction model (the film temperature the cycle was solved with). Pure: may run
-        in another thread while the caller goes on (``tva analyze`` does)."""
-        predicted: dict[int, tuple[Solver, list[SpeedRange]]] = {}
-        by_model: dict[int, tuple[Solver, list[int]]] = {}
-        for i in due:
-            film = math.nan if model_film_C is None else float(model_film_C[i])
-            predictor = self.solver if math.isnan(film) else prediction_solver(self.solver, film)
-            by_model.setdefault(id(predictor), (predictor, []))[1].append(i)
-        for predictor, idx in by_model.values():
-            for start in range(0, len(idx), PREDICTIONS_PER_SOLVE):
-                part = idx[start:start + PREDICTIONS_PER_SOLVE]
-                pressures = np.stack([pressure_bar[i] for i in part])
-                for i, ranges in zip(part, predict_barred_ranges_many(predictor, pressures, self.grid)):
-                    predicted[i] = (predictor, ranges)
-        return predicted
+        solve per prediction model (the film temperature the cycle was solved with). Pure."""
+        return predict_due(self.solver, self.grid, due, pressure_bar, model_film_C)
+
+    def advisor(self) -> 'BarredPrediction':
+        """A ``BarredPrediction`` of this replay's solver and settings: fed every chunk in order,
+        it gives what ``feed(advised=)`` takes (it may run in another thread or process)."""
+        return BarredPrediction(self.solver, self.settings)
 
     def feed(self, time_s: NDArray, speed_rpm: NDArray, checks: list, pressure_bar=None,
              misfire_state: tuple | None = None, model_film_C: NDArray | None = None,
-             measured=None, predicted: dict | None = None) -> NDArray:
+             measured=None, predicted: dict | None = None, advised: dict | None = None) -> NDArray:
         """The next cycles, in order: their (checks, cycles) debounced levels.
 
         ``checks``: the ``Check`` list of these cycles (arrays over cycles); ``pressure_bar``
@@ -480,7 +472,9 @@ class AlarmReplay:
         ``model_film_C``: these cycles' condition state, as for ``replay_alarms``; ``measured``:
         these cycles' ``monitoring.measured.MeasuredCycles`` (after ``measure``; None: no encoder).
         ``predicted``: ``predictions(schedule(time_s), pressure_bar, model_film_C)`` of these
-        cycles computed beforehand (the caller scheduled them); None: computed here.
+        cycles computed beforehand (the caller scheduled them); None: computed here. ``advised``
+        instead: ``BarredPrediction.chunk`` of these cycles (ranges with the envelope's advice and
+        the approach warning, computed beforehand, possibly in another process).
         """
         if self.measured is not None:
             self.measured.chunk(measured)
@@ -488,10 +482,14 @@ class AlarmReplay:
         values = np.stack([np.stack([c.value, c.warn, c.error], axis=-1) for c in checks], axis=1)
         st, settings = self.state, self.settings
         levels = np.zeros((len(names), len(time_s)), dtype=int)
-        if pressure_bar is None:
+        if advised is not None:
             predicted = {}
+        elif pressure_bar is None:
+            predicted, advised = {}, {}
         elif predicted is None:
             predicted = self.predictions(self.schedule(time_s), pressure_bar, model_film_C)
+        if advised is None:
+            advised = {}
         for i, (t, n) in enumerate(zip(time_s, speed_rpm)):
             self.trend.add(float(t), float(n))
             st.update(names, values[i])
@@ -507,6 +505,9 @@ class AlarmReplay:
                 barred, st.approach = advise(predictor, pressure_bar[i], barred, float(n), approach,
                                              settings.prediction_step_rpm, previous=st.barred)
                 st.barred = self._barred = barred
+            elif i in advised:
+                st.barred, st.approach = advised[i]
+                self._barred = st.barred
             if self.measured is not None:
                 self.measured.cycle(i)
             alarm = st.alarm(float(n))
@@ -522,6 +523,66 @@ class AlarmReplay:
     def timeline(self) -> AlarmTimeline:
         levels = np.concatenate(self._levels, axis=1) if self._levels else np.zeros((len(self.state.states), 0), dtype=int)
         return AlarmTimeline(levels, list(self.changes))
+
+
+def predict_due(solver: Solver, grid: NDArray, due: list[int], pressure_bar, model_film_C: NDArray | None = None
+                ) -> dict[int, tuple[Solver, list[SpeedRange]]]:
+    """The barred ranges predicted at the ``due`` cycles of a chunk, one batched solve per
+    prediction model (the film temperature the cycle was solved with): cycle -> (model, ranges).
+    ``pressure_bar[i]`` and ``model_film_C[i]`` are read for the due cycles only."""
+    predicted: dict[int, tuple[Solver, list[SpeedRange]]] = {}
+    by_model: dict[int, tuple[Solver, list[int]]] = {}
+    for i in due:
+        film = math.nan if model_film_C is None else float(model_film_C[i])
+        predictor = solver if math.isnan(film) else prediction_solver(solver, film)
+        by_model.setdefault(id(predictor), (predictor, []))[1].append(i)
+    for predictor, idx in by_model.values():
+        for start in range(0, len(idx), PREDICTIONS_PER_SOLVE):
+            part = idx[start:start + PREDICTIONS_PER_SOLVE]
+            pressures = np.stack([pressure_bar[i] for i in part])
+            for i, ranges in zip(part, predict_barred_ranges_many(predictor, pressures, grid)):
+                predicted[i] = (predictor, ranges)
+    return predicted
+
+
+class BarredPrediction:
+    """The monitor's barred-range prediction with the envelope's advice, chunk by chunk: what
+    ``AlarmReplay.feed`` does at a predicting cycle, apart from the alarm state, so that it can
+    run ahead in another thread or process (``tva analyze``).
+
+    It depends on the cycles' time and speed (the speed trend of the approach warning, its own
+    ``SpeedTrend`` fed the same cycles), the due cycles' pressure and film temperature, and the
+    previous prediction's ranges (their advice is kept): not on the alarm state. Fed every chunk
+    in order, it gives the ranges and approach warning ``feed`` would compute (tested)."""
+
+    def __init__(self, solver: Solver, settings: MonitorSettings = MonitorSettings()):
+        from tva_ros.monitoring.speed_trend import SpeedTrend
+        e = solver.config.engine
+        self.solver = solver
+        self.settings = settings
+        self.grid = np.arange(e.speed_min_rpm, e.speed_max_rpm + 1e-9, settings.prediction_step_rpm)
+        self.trend = SpeedTrend()
+        self.barred: list[SpeedRange] = []
+
+    def chunk(self, time_s: NDArray, speed_rpm: NDArray, due: list[int], pressure_bar,
+              model_film_C: NDArray | None = None) -> dict[int, tuple[list[SpeedRange], SpeedRange | None]]:
+        """The next chunk's cycles (all of them, in order; ``due``: those that predict, from
+        ``AlarmReplay.schedule``; ``pressure_bar`` / ``model_film_C`` indexable by chunk cycle,
+        read at the due cycles only): due cycle -> (barred ranges with advice, approach or None)."""
+        predicted = predict_due(self.solver, self.grid, due, pressure_bar, model_film_C)
+        st = self.settings
+        out: dict[int, tuple[list[SpeedRange], SpeedRange | None]] = {}
+        for i, (t, n) in enumerate(zip(np.asarray(time_s, dtype=float).tolist(),
+                                       np.asarray(speed_rpm, dtype=float).tolist())):
+            self.trend.add(t, n)
+            if i in predicted:
+                predictor, barred = predicted[i]
+                approach = approach_warning(barred, n, self.trend.rate_rpm_per_s(), st.lookahead_s,
+                                            st.approach_margin_rpm)
+                self.barred, approach = advise(predictor, pressure_bar[i], barred, n, approach,
+                                               st.prediction_step_rpm, previous=self.barred)
+                out[i] = (self.barred, approach)
+        return out
 
 
 def replay_alarms(solver: Solver, time_s: NDArray, speed_rpm: NDArray, checks: list, pressure_bar=None,

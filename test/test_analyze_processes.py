@@ -1,0 +1,235 @@
+"""Issue 13: ``tva analyze`` over two processes (``apps.analyze_helper``) writes what one process
+writes, never leaves its helper behind, and reports a helper's failure naming the stage.
+
+* one process against two on the same bag: the tables and alarms.csv byte for byte, the summary
+  but for its timing line, the results bag message by message (topic, log time, order and the
+  decoded message: the CDR padding bytes of rclpy's serializer are not initialised, so the
+  raw bytes differ even between two runs of one process), the same valid PNGs;
+* a SIGKILL of the parent: the helper process is gone (waited for, no fixed sleep);
+* an analysis interrupted in the main process: the helper is gone, the results bag readable;
+* a failure in the helper: ``HelperError`` naming the stage, no helper left.
+"""
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from tva_ros.core.config import load_config
+
+DEADLINE_S = 120.0          # generous: a loaded CI machine; every wait ends on its condition
+
+
+@pytest.fixture(scope='module')
+def bag(tmp_path_factory):
+    from tva_ros.bench.end_to_end import write_foreign_recording
+    return write_foreign_recording(tmp_path_factory.mktemp('proc_bags') / 'run', 900, rpm=(1200.0, 2500.0), seed=3)
+
+
+def _gone(pid: int) -> bool:
+    """The process has exited (no such process, or a zombie waiting for its reaper)."""
+    try:
+        with open(f'/proc/{pid}/stat') as f:
+            return f.read().rsplit(')', 1)[1].split()[0] in ('Z', 'X')
+    except FileNotFoundError:
+        return True
+
+
+def _wait(condition, what: str, deadline_s: float = DEADLINE_S) -> None:
+    end = time.monotonic() + deadline_s
+    while not condition():
+        if time.monotonic() > end:
+            raise AssertionError(f'timed out waiting for {what}')
+        time.sleep(0.05)
+
+
+def _children(pid: int) -> list[int]:
+    out = []
+    for entry in os.listdir('/proc'):
+        if entry.isdigit():
+            try:
+                with open(f'/proc/{entry}/stat') as f:
+                    fields = f.read().rsplit(')', 1)[1].split()
+            except OSError:
+                continue
+            if int(fields[1]) == pid:
+                out.append(int(entry))
+    return out
+
+
+def _canon(value):
+    """A decoded message as nested tuples in which every float is its 8 bytes (NaN equals NaN)."""
+    import array
+    import struct
+    import numpy as np
+    if hasattr(value, 'get_fields_and_field_types'):
+        return tuple((name, _canon(getattr(value, name))) for name in value.get_fields_and_field_types())
+    if isinstance(value, (array.array, np.ndarray)):
+        return bytes(memoryview(value).cast('B'))
+    if isinstance(value, (list, tuple)):
+        return tuple(_canon(v) for v in value)
+    if isinstance(value, float):
+        return struct.pack('<d', value)
+    return value
+
+
+def _messages(bag_dir: Path) -> list[tuple]:
+    """(topic, log time, decoded message as ``_canon``) of every record in file order."""
+    from mcap.reader import make_reader
+    from rclpy.serialization import deserialize_message
+
+    def get_message(name: str):
+        import importlib
+        pkg, kind, cls = name.split('/')
+        return getattr(importlib.import_module(f'{pkg}.{kind}'), cls)
+    files = sorted(bag_dir.glob('*.mcap'))
+    assert files, f'no MCAP file in {bag_dir}'
+    out, types = [], {}
+    for path in files:
+        with open(path, 'rb') as f:
+            for schema, channel, m in make_reader(f).iter_messages(log_time_order=False):
+                cls = types.setdefault(schema.name, get_message(schema.name))
+                out.append((channel.topic, m.log_time, _canon(deserialize_message(bytes(m.data), cls))))
+    return out
+
+
+def test_two_processes_write_what_one_writes(bag, tmp_path):
+    from PIL import Image
+
+    from tva_ros.apps.analyze import run_analyze
+    cfg = load_config('rubber')
+    one = run_analyze(bag, tmp_path / 'one', cfg, progress=False, processes=1)
+    two = run_analyze(bag, tmp_path / 'two', cfg, progress=False, processes=2)
+    assert not any(k.startswith('helper: ') for k in one.cpu_timings)
+    assert any(k.startswith('helper: ') for k in two.cpu_timings), 'the helper process did not run'
+    for name in ('cycles.csv', 'amplitudes.csv', 'alarms.csv', 'events.csv'):
+        a, b = (tmp_path / 'one' / name).read_bytes(), (tmp_path / 'two' / name).read_bytes()
+        assert a == b, name
+        assert a.count(b'\n') > 1 or name == 'events.csv', f'{name} is empty'
+    alarms = (tmp_path / 'one' / 'alarms.csv').read_text()
+    assert 'approach' in alarms, 'the case must have predictions with an approach warning'
+
+    def summary(d):
+        return [ln for ln in (tmp_path / d / 'summary.txt').read_text().splitlines() if not ln.startswith('analysed in')]
+    assert summary('one') == summary('two') and len(summary('one')) > 5
+    m1, m2 = _messages(tmp_path / 'one' / 'results_bag'), _messages(tmp_path / 'two' / 'results_bag')
+    assert len(m1) == len(m2) > 900 * 10
+    assert [m[:2] for m in m1] == [m[:2] for m in m2]
+    assert all(a[2] == b[2] for a, b in zip(m1, m2))
+    assert (tmp_path / 'one' / 'results_bag' / 'metadata.yaml').read_bytes() == \
+        (tmp_path / 'two' / 'results_bag' / 'metadata.yaml').read_bytes()
+    p1, p2 = sorted(p.name for p in (tmp_path / 'one').glob('*.png')), sorted(p.name for p in (tmp_path / 'two').glob('*.png'))
+    assert p1 == p2 and len(p1) == 5
+    for name in p1:
+        for d in ('one', 'two'):
+            with Image.open(tmp_path / d / name) as im:
+                im.verify()
+        with Image.open(tmp_path / 'one' / name) as a, Image.open(tmp_path / 'two' / name) as b:
+            assert a.format == b.format == 'PNG' and a.size == b.size
+
+
+CHILD = '''
+import sys
+from pathlib import Path
+from tva_ros.apps import analyze as A
+from tva_ros.core.config import load_config
+add = A.CycleTables.add
+def slow_add(self, batch):                 # report progress; slow enough to be killed mid-run
+    add(self, batch)
+    print('batch', batch.first, flush=True)
+    import time; time.sleep(0.2)
+A.CycleTables.add = slow_add
+A.run_analyze(Path(sys.argv[1]), Path(sys.argv[2]), load_config('rubber'), progress=False, processes=2)
+print('done', flush=True)
+'''
+
+
+def test_sigkill_of_the_parent_leaves_no_helper(bag, tmp_path):
+    proc = subprocess.Popen([sys.executable, '-c', CHILD, str(bag), str(tmp_path / 'out')], stdout=subprocess.PIPE,
+                            text=True)
+    try:
+        line = proc.stdout.readline()        # the first batch went through: the helper runs
+        assert line.startswith('batch'), line
+        helpers = _children(proc.pid)
+        assert len(helpers) == 1, f'expected one helper process, found {helpers}'
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait()
+        _wait(lambda: _gone(helpers[0]), f'helper {helpers[0]} to exit after its parent was killed')
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+
+
+def test_interrupted_analysis_closes_the_bag_and_the_helper(bag, tmp_path, monkeypatch):
+    from tva_ros.apps import analyze as A
+    from tva_ros.apps.analyze_helper import Helper
+    started: list[Helper] = []
+    start = Helper.start
+
+    def remember(self, *args):
+        started.append(self)
+        start(self, *args)
+    monkeypatch.setattr(Helper, 'start', remember)
+    add = A.CycleTables.add
+    calls = []
+
+    def interrupt(self, batch):
+        calls.append(batch.first)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        add(self, batch)
+    monkeypatch.setattr(A.CycleTables, 'add', interrupt)
+    with pytest.raises(KeyboardInterrupt):
+        A.run_analyze(bag, tmp_path / 'out', load_config('rubber'), progress=False, processes=2)
+    assert len(started) == 1
+    _wait(lambda: _gone(started[0].pid), 'the helper to exit')
+    got = _messages(tmp_path / 'out' / 'results_bag')
+    assert any(topic == '/tva/order_amplitude' for topic, _, _ in got), 'the bag kept nothing of the run'
+
+
+def test_a_failure_in_the_helper_names_the_stage(bag, tmp_path, monkeypatch):
+    from tva_ros.apps.analyze import run_analyze
+    from tva_ros.apps.analyze_helper import Helper, HelperError
+    from tva_ros.monitoring.alarms import BarredPrediction
+    started: list[Helper] = []
+    start = Helper.start
+
+    def remember(self, *args):
+        started.append(self)
+        start(self, *args)
+    monkeypatch.setattr(Helper, 'start', remember)
+    chunk = BarredPrediction.chunk
+    calls = []
+
+    def fail(self, *args):                   # runs in the (forked) helper
+        calls.append(1)
+        if len(calls) == 2:
+            raise ValueError('broken on purpose')
+        return chunk(self, *args)
+    monkeypatch.setattr(BarredPrediction, 'chunk', fail)
+    with pytest.raises(HelperError, match='barred-range prediction failed in the helper process: '
+                                          'ValueError: broken on purpose'):
+        run_analyze(bag, tmp_path / 'out', load_config('rubber'), progress=False, plots=False, processes=2)
+    _wait(lambda: _gone(started[0].pid), 'the helper to exit')
+
+
+def test_process_count(monkeypatch):
+    from tva_ros.apps.analyze_helper import PROCESSES_ENV, analyze_processes
+    from tva_ros.core.errors import TvaError
+    monkeypatch.setenv(PROCESSES_ENV, '1')
+    assert analyze_processes() == 1
+    monkeypatch.setenv(PROCESSES_ENV, '4')
+    assert analyze_processes() == 2
+    monkeypatch.setenv(PROCESSES_ENV, 'two')
+    with pytest.raises(TvaError, match=PROCESSES_ENV):
+        analyze_processes()
+    monkeypatch.delenv(PROCESSES_ENV)
+    assert analyze_processes() == (2 if len(os.sched_getaffinity(0)) >= 2 else 1)
+    with pytest.raises(TvaError, match='at least 1'):
+        analyze_processes(0)

@@ -1,0 +1,423 @@
+"""The second process of ``tva analyze``: the work that does not depend on the sequential state.
+
+The analysis itself (read, pair, solve, condition pipeline, alarm state) is one sequence; three
+parts of the command hang off it and need only what they are sent, so they run in a forked
+helper process on the spare core (issue 13):
+
+- the barred-range predictions with the envelope's advice (``BarredPrediction``: inputs the
+  chunk's times and speeds and the due cycles' pressures, outputs the ranges, small);
+- the results bag (``ResultsBagWriter``: the messages' encoding, compression and writes) and
+  ``cycles.csv`` / ``amplitudes.csv`` (``CycleTables``), fed per batch with the solved arrays;
+- some of the plots at the end, while the main process draws the others.
+
+The same classes do the same work in one process (``TVA_ANALYZE_PROCESSES=1``, one usable core,
+a fleet worker): the outputs are byte-identical either way (tested).
+
+Two pipes: predictions (request, reply, in order) and outputs (one way, but for the reply to
+``close`` and an error report). The helper serves a prediction first when both wait. It never
+outlives the command: the parent's death closes the pipes (end-of-file: the helper closes the
+results bag, readable, and exits) and, as in ``apps.launcher``, the kernel sends it SIGTERM
+(``prctl(PR_SET_PDEATHSIG)``), after which it has ``ORPHAN_GRACE_S`` to close the bag. Ctrl-C
+reaches the whole process group: the helper ignores SIGINT and is stopped by its parent, which
+closes the bag as in one process. An error in the helper is raised by the parent as
+``HelperError`` naming the stage.
+"""
+from __future__ import annotations
+
+import os
+import signal
+import sys
+import threading
+import time
+import traceback
+from pathlib import Path
+
+from tva_ros.core.errors import TvaError
+
+#: Environment variable: the processes ``tva analyze`` may use (1: everything in one process).
+PROCESSES_ENV = 'TVA_ANALYZE_PROCESSES'
+#: After the parent is gone, the helper has this long to close the results bag, then exits hard.
+ORPHAN_GRACE_S = 15.0
+#: The plots the helper draws (the others are drawn by the main process at the same time).
+HELPER_PLOTS = ('order_map.png', 'end_torques.png', 'damper.png')
+#: The streamed outputs the helper writes besides the predictions (the others stay in the main
+#: process, the results bag's compression in a thread of its own): the split that balances the
+#: two cores on this machine (measured, README "tva analyze, end to end").
+HELPER_OUTPUTS = {'results bag': os.environ.get('TVA_HELPER_BAG', '0') == '1',
+                  'tables': os.environ.get('TVA_HELPER_TABLES', '0') == '1'}
+
+
+class HelperError(TvaError, RuntimeError):
+    """A stage of ``tva analyze`` failed in the helper process (its traceback went to stderr)."""
+
+
+def analyze_processes(processes: int | None = None) -> int:
+    """How many processes ``tva analyze`` uses: ``processes`` if given, else
+    ``TVA_ANALYZE_PROCESSES``, else 2 when this process may run on two cores or more
+    (``os.sched_getaffinity``), else 1. More than 2 is 2: the work splits into two streams."""
+    if processes is None:
+        text = os.environ.get(PROCESSES_ENV, '').strip()
+        if text:
+            try:
+                processes = int(text)
+            except ValueError:
+                raise TvaError(f'{PROCESSES_ENV}={text!r}: not a whole number of processes') from None
+        else:
+            cores = len(os.sched_getaffinity(0)) if hasattr(os, 'sched_getaffinity') else (os.cpu_count() or 1)
+            processes = 2 if cores >= 2 else 1
+    if processes < 1:
+        raise TvaError(f'analysis processes must be at least 1, got {processes}')
+    if not hasattr(os, 'fork'):
+        return 1
+    return min(int(processes), 2)
+
+
+class Helper:
+    """The parent's side of the helper process (started by ``start``, ended by ``close``).
+
+    Requests are sent by a thread per pipe (``_Sender``): a batch's raw messages are megabytes,
+    and the analysis must not wait while the helper is busy with the previous batch."""
+
+    def __init__(self, plots: bool = False):
+        self.plots = plots
+        self.pid: int | None = None
+        self.timings: dict[str, float] = {}        # the helper's CPU seconds per stage (after close)
+        self._proc = None
+        self._pred = self._out = None
+        self._pred_tx = self._out_tx = None
+        self._pending = 0                          # prediction requests not yet answered
+        self._error: tuple | None = None           # the first failure reported
+        self._setup: list = []                     # requests made before start
+        self._finishing = self._finished = self._closed = False
+        self.has_tables = False
+
+    # -- life cycle
+    def start(self, solver, monitor, settings) -> None:
+        """Fork the helper with the analysis' solver, condition monitor (static parts: the message
+        layouts) and monitor settings: copies of the same objects, so the same outputs."""
+        import multiprocessing
+        ctx = multiprocessing.get_context('fork')
+        self._pred, child_pred = ctx.Pipe()
+        self._out, child_out = ctx.Pipe()
+        self._proc = ctx.Process(target=_serve, name='tva-analyze-helper', daemon=True,
+                                 args=(child_pred, child_out, (self._pred, self._out), os.getpid(), solver,
+                                       monitor, settings, self.plots))
+        self._proc.start()                       # before any thread of ours: a clean fork
+        child_pred.close()
+        child_out.close()
+        self.pid = self._proc.pid
+        self._pred_tx, self._out_tx = _Sender(self._pred), _Sender(self._out)
+        for msg in self._setup:
+            self._send(msg)
+        self._setup = []
+
+    def finish_outputs(self, ok: bool = True) -> None:
+        """The analysis is over: the helper closes the results bag (``ok=False``: nothing
+        analysed, removed) and the tables once it has written what it was sent (no wait here)."""
+        if self._proc is None or self._finishing:
+            return
+        self._finishing = True
+        try:
+            self._out_tx.put(('close', ok))
+        except (BrokenPipeError, OSError):
+            pass                                   # close() reports the helper's end
+
+    def close(self, raise_errors: bool = True) -> None:
+        """Wait until the helper's outputs are finished and end the process; raises
+        ``HelperError`` if a stage failed there (not yet raised, and ``raise_errors``)."""
+        if self._proc is None or self._closed:
+            return
+        self._closed = True
+        raised = self._error is not None
+        try:
+            while self._pending:                   # answers nobody will read (an interrupted run)
+                self._pending -= 1
+                self._recv(self._pred, 'barred-range prediction')
+            self.finish_outputs(ok=True)
+            while not self._finished:
+                self._reply('results bag')
+            self._out_tx.put(('exit',))
+            self._out_tx.join()
+            self._pred_tx.join()
+        except HelperError as exc:
+            self._error = self._error or ('error', 'results bag', str(exc).split(': ', 1)[-1])
+        finally:
+            for conn in (self._pred, self._out):
+                conn.close()
+            self._proc.join(timeout=ORPHAN_GRACE_S)
+            if self._proc.is_alive():
+                self._proc.kill()
+                self._proc.join()
+        if self._error is not None and not raised and raise_errors:
+            raise HelperError(f'{self._error[1]} failed in the helper process: {self._error[2]}')
+
+    def _reply(self, stage: str) -> tuple:
+        """The next reply on the outputs pipe, filed: 'closed' (the helper's CPU per stage),
+        'plotted', or an error (kept: the first one is raised)."""
+        reply = self._recv(self._out, stage)
+        if reply[0] == 'closed':
+            self._finished = True
+            self.timings = reply[1]
+        elif reply[0] == 'error':
+            self._error = self._error or reply
+        return reply
+
+    def _recv(self, conn, stage: str):
+        try:
+            return conn.recv()
+        except (EOFError, OSError):
+            self._proc.join(timeout=1.0)
+            raise HelperError(f'{stage} failed in the helper process: it ended unexpectedly '
+                              f'(exit code {self._proc.exitcode})') from None
+
+    def _raise(self, reply) -> None:
+        self._error = self._error or reply
+        raise HelperError(f'{reply[1]} failed in the helper process: {reply[2]}')
+
+    def _send(self, msg) -> None:
+        if self._proc is None:                     # before start: sent by start
+            self._setup.append(msg)
+            return
+        while self._out.poll():                    # a failure the helper reported meanwhile
+            if self._reply(msg[0])[0] == 'error':
+                self._raise(self._error)
+        try:
+            self._out_tx.put(msg)
+        except (BrokenPipeError, OSError):
+            self._raise(('error', msg[0], 'it ended unexpectedly'))
+
+    # -- predictions
+    def predict(self, time_s, speed_rpm, due: list[int], pressure_bar, model_film_C) -> None:
+        """Ask for the next chunk's ``BarredPrediction.chunk`` (answered by ``advised``, in order)."""
+        films = None if model_film_C is None else {i: float(model_film_C[i]) for i in due}
+        try:
+            self._pred_tx.put(('predict', time_s, speed_rpm, due, {i: pressure_bar[i] for i in due}, films))
+        except (BrokenPipeError, OSError):
+            self._raise(('error', 'barred-range prediction', 'it ended unexpectedly'))
+        self._pending += 1
+
+    def advised(self) -> dict:
+        """The answer to the oldest ``predict`` not yet read."""
+        self._pending -= 1
+        reply = self._recv(self._pred, 'barred-range prediction')
+        if reply[0] == 'error':
+            self._raise(reply)
+        return reply[1]
+
+    # -- outputs
+    def results_bag(self, path: Path) -> None:
+        self._send(('results_bag', Path(path)))
+
+    def tables(self, out_dir: Path, config) -> None:
+        """Write cycles.csv and amplitudes.csv (``CycleTables``) of the batches sent (``cycles``)."""
+        self.has_tables = True
+        self._send(('tables', Path(out_dir), config))
+
+    def inputs(self, raw: list) -> None:
+        self._send(('inputs', raw))
+
+    def cycles(self, batch, new_changes: list) -> None:
+        """One solved batch (``analyze.SolvedBatch``: results, stamps, levels, condition) and the
+        alarm changes made since the previous one."""
+        self._send(('cycles', batch.first, batch.time_s, batch.time_ns, batch.results, batch.levels,
+                    batch.condition, new_changes))
+
+    def draw(self, jobs: list, out_dir: Path) -> None:
+        """Draw these plot jobs (``analyze.plot_jobs``) in the helper; ``drawn`` waits for them."""
+        self._send(('plots', jobs, Path(out_dir)))
+
+    def drawn(self) -> None:
+        while True:
+            reply = self._reply('plots')
+            if reply[0] == 'error':
+                self._raise(reply)
+            if reply[0] == 'plotted':
+                return
+
+
+class _Sender:
+    """``Connection.send`` in a thread of its own, in order, from a bounded queue (memory flat:
+    a few batches); a failure is raised by the next ``put``."""
+
+    def __init__(self, conn, depth: int = 3):
+        import queue
+        self._conn = conn
+        self._queue: 'queue.Queue' = queue.Queue(maxsize=depth)
+        self._error: BaseException | None = None
+        self._thread = threading.Thread(target=self._drain, name='tva-helper-send', daemon=True)
+        self._thread.start()
+
+    def _drain(self) -> None:
+        while True:
+            msg = self._queue.get()
+            if msg is None:
+                return
+            if self._error is None:
+                try:
+                    self._conn.send(msg)
+                except BaseException as exc:      # noqa: BLE001 - kept for the caller's thread
+                    self._error = exc
+
+    def put(self, msg) -> None:
+        if self._error is not None:
+            raise self._error
+        self._queue.put(msg)
+
+    def join(self) -> None:
+        if self._thread.is_alive():
+            self._queue.put(None)
+            self._thread.join()
+
+
+def _die_with_parent(parent: int, on_gone) -> None:
+    """SIGTERM from the kernel when the parent dies (Linux), handled as the pipes' end-of-file:
+    ``on_gone`` in a thread, then a hard exit after ``ORPHAN_GRACE_S``."""
+    def gone(*_):
+        def hard_exit():
+            time.sleep(ORPHAN_GRACE_S)
+            os._exit(1)
+        threading.Thread(target=hard_exit, daemon=True).start()
+        threading.Thread(target=on_gone, daemon=True).start()
+    signal.signal(signal.SIGTERM, gone)
+    if sys.platform.startswith('linux'):
+        try:
+            import ctypes
+            libc = ctypes.CDLL(None, use_errno=True)
+            libc.prctl(1, int(signal.SIGTERM), 0, 0, 0)          # PR_SET_PDEATHSIG
+        except (OSError, AttributeError):
+            pass
+    if os.getppid() != parent:                                   # the parent died before the prctl
+        os.kill(os.getpid(), signal.SIGTERM)
+
+
+def _serve(pred, out, parent_ends, parent: int, solver, monitor, settings, plots: bool) -> None:
+    """The helper's loop: serve predictions first, then the outputs, until ``close`` or the
+    parent's end-of-file (then the results bag is closed as it stands)."""
+    from multiprocessing.connection import wait
+
+    from tva_ros.monitoring.alarms import BarredPrediction
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    for conn in parent_ends:                     # only the parent holds its ends: its death is our EOF
+        conn.close()
+    state = _Outputs(solver, monitor)
+    lock = threading.Lock()
+
+    def orphaned():
+        with lock:
+            state.finish(ok=True)
+        os._exit(0)
+    _die_with_parent(parent, orphaned)
+    advisor = BarredPrediction(solver, settings)
+    if plots:
+        import tva_ros.apps.plots  # noqa: F401 - imported while the parent reads and solves
+    cpu = {}
+    while True:
+        try:
+            ready = wait([pred, out])
+            conn = pred if pred in ready else out
+            msg = conn.recv()
+        except (EOFError, OSError):              # the parent is gone (or closed without 'close')
+            orphaned()
+        kind = msg[0]
+        c0 = time.process_time()
+        if kind == 'predict':
+            try:
+                _, time_s, speed_rpm, due, pressures, films = msg
+                reply = ('ok', advisor.chunk(time_s, speed_rpm, due, pressures, films))
+            except Exception as exc:             # noqa: BLE001 - reported to the parent
+                traceback.print_exc()
+                reply = ('error', 'barred-range prediction', f'{type(exc).__name__}: {exc}')
+            _reply(pred, reply, orphaned)
+            stage = 'alarms (predictions)'
+        elif kind == 'close':
+            with lock:
+                error = state.finish(ok=msg[1])
+            if error is not None:
+                _reply(out, error, orphaned)
+            stage = 'results bag'
+            cpu[stage] = cpu.get(stage, 0.0) + time.process_time() - c0
+            _reply(out, ('closed', dict(cpu)), orphaned)
+            continue
+        elif kind == 'exit':
+            return
+        else:
+            with lock:
+                stage, error = state.handle(msg)
+            if error is not None:
+                _reply(out, error, orphaned)
+        cpu[stage] = cpu.get(stage, 0.0) + time.process_time() - c0
+
+
+def _reply(conn, msg, orphaned) -> None:
+    try:
+        conn.send(msg)
+    except (BrokenPipeError, OSError):
+        orphaned()
+
+
+class _Outputs:
+    """The helper's results bag, tables and plots; after a failure, the rest of that stage is
+    dropped (the parent raises the error) and the bag is still closed."""
+
+    def __init__(self, solver, monitor):
+        self.solver, self.monitor = solver, monitor
+        self.writer = None
+        self.tables = None
+        self.changes: list = []
+        self.failed: set[str] = set()
+        self.reported = None                      # an error not yet sent (finish sends it)
+        self.done = False
+
+    def handle(self, msg) -> tuple[str, tuple | None]:
+        kind = msg[0]
+        stage = {'results_bag': 'results bag', 'inputs': 'results bag', 'cycles': 'results bag',
+                 'tables': 'tables', 'plots': 'plots'}.get(kind, kind)
+        if stage in self.failed:
+            return stage, None
+        try:
+            if kind == 'results_bag':
+                from tva_ros.apps.analyze import ResultsBagWriter
+                self.writer = ResultsBagWriter(msg[1], self.solver, self.monitor)
+            elif kind == 'tables':
+                from tva_ros.apps.analyze import CycleTables
+                self.tables = CycleTables(msg[1], msg[2])
+            elif kind == 'inputs':
+                if self.writer is not None:
+                    self.writer.inputs(msg[1])
+            elif kind == 'cycles':
+                from tva_ros.apps.analyze import SolvedBatch
+                _, first, time_s, t_ns, r, levels, cond, new_changes = msg
+                self.changes.extend(new_changes)
+                if self.writer is not None:
+                    self.writer.cycles(r, t_ns, levels, self.changes, cond)
+                if self.tables is not None:
+                    stage = 'tables'
+                    self.tables.add(SolvedBatch(first, time_s, t_ns, r, levels, None, cond, None))
+            elif kind == 'plots':
+                from tva_ros.apps.analyze import draw_plot
+                for job in msg[1]:
+                    draw_plot(job, msg[2])
+                return stage, ('plotted',)
+            else:
+                raise ValueError(f'unknown request {kind!r}')
+        except Exception as exc:                  # noqa: BLE001 - reported to the parent
+            traceback.print_exc()
+            self.failed.add(stage)
+            return stage, ('error', stage, f'{type(exc).__name__}: {exc}')
+        return stage, None
+
+    def finish(self, ok: bool) -> tuple | None:
+        """Close the tables and the results bag (once); the first error, if any."""
+        if self.done:
+            return None
+        self.done = True
+        error = None
+        for stage, part in (('tables', self.tables), ('results bag', self.writer)):
+            if part is None:
+                continue
+            try:
+                part.close(ok=ok) if stage == 'results bag' else part.close()
+            except Exception as exc:              # noqa: BLE001 - reported to the parent
+                traceback.print_exc()
+                error = error or ('error', stage, f'{type(exc).__name__}: {exc}')
+        return error
