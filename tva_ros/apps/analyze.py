@@ -234,6 +234,7 @@ class Analysis:
     cpu_timings: dict[str, float] = field(default_factory=dict)   # CPU seconds of this process per stage
     measured_alarms: object = None   # monitoring.measured.MeasuredReplay: model_mismatch / damper_health per cycle
     alarm_rows: list = field(default_factory=list)   # (time_s, speed_rpm, Alarm) at every alarm change (alarms.csv)
+    helper_peak_rss_mb: float | None = None   # run_analyze's helper process (apps.analyze_helper), if one ran
 
     @property
     def levels(self) -> NDArray:
@@ -1110,4 +1111,5 @@ def run_analyze(bag_path: Path, out_dir: Path, config: EngineConfig, remap: dict
         a.cpu_timings[k] = a.cpu_timings.get(k, 0.0) + clock.cpu[k]
     if helper is not None:
         a.cpu_timings.update({f'helper: {k}': v for k, v in helper.timings.items()})
+        a.helper_peak_rss_mb = helper.peak_rss_mb
     return a

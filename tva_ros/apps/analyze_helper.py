@@ -82,6 +82,7 @@ class Helper:
         self.plots = plots
         self.pid: int | None = None
         self.timings: dict[str, float] = {}        # the helper's CPU seconds per stage (after close)
+        self.peak_rss_mb: float | None = None      # the helper's peak resident memory (after close)
         self._proc = None
         self._pred = self._out = None
         self._pred_tx = self._out_tx = None
@@ -157,7 +158,7 @@ class Helper:
         reply = self._recv(self._out, stage)
         if reply[0] == 'closed':
             self._finished = True
-            self.timings = reply[1]
+            self.timings, self.peak_rss_mb = reply[1], reply[2]
         elif reply[0] == 'error':
             self._error = self._error or reply
         return reply
@@ -336,7 +337,9 @@ def _serve(pred, out, parent_ends, parent: int, solver, monitor, settings, plots
                 _reply(out, error, orphaned)
             stage = 'results bag'
             cpu[stage] = cpu.get(stage, 0.0) + time.process_time() - c0
-            _reply(out, ('closed', dict(cpu)), orphaned)
+            import resource
+            rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+            _reply(out, ('closed', dict(cpu), rss_mb), orphaned)
             continue
         elif kind == 'exit':
             return

@@ -71,15 +71,19 @@ def _child(bag: str, out: str, plots: bool, results_bag: bool, result: str) -> N
     a = run_analyze(Path(bag), Path(out), load_config('rubber'), plots=plots, results_bag=results_bag, progress=False)
     summary_text(a, Path(bag))
     wall = time.perf_counter() - t1
+    helper_cpu = {k.removeprefix('helper: '): v for k, v in a.cpu_timings.items() if k.startswith('helper: ')}
     Path(result).write_text(json.dumps({'cycles': a.summary.cycles, 'wall_s': wall, 'import_s': t_import,
-                                        'stages_s': a.timings}))
+                                        'stages_s': a.timings, 'helper_cpu_s': helper_cpu,
+                                        'helper_peak_rss_mb': a.helper_peak_rss_mb}))
 
 
-def _run(argv: list[str], log: Path) -> tuple[float, dict]:
-    """Run a command to completion: (wall s, its own rusage: cpu_s, peak_rss_mb)."""
+def _run(argv: list[str], log: Path, env: dict | None = None) -> tuple[float, dict]:
+    """Run a command to completion: (wall s, its own rusage: cpu_s, peak_rss_mb; the CPU of
+    the children it waited for, its helper process, is included, not their memory)."""
     with open(log, 'w') as f:
         t0 = time.perf_counter()
-        proc = subprocess.Popen(argv, stdout=f, stderr=subprocess.STDOUT)
+        proc = subprocess.Popen(argv, stdout=f, stderr=subprocess.STDOUT,
+                                env=None if env is None else {**os.environ, **env})
         _, status, ru = os.wait4(proc.pid, 0)          # this child's own rusage (RUSAGE_CHILDREN is a max over all)
         wall = time.perf_counter() - t0
         proc.returncode = os.waitstatus_to_exitcode(status)
@@ -95,7 +99,7 @@ def startup_s(repeat: int = 3) -> float:
         return statistics.median(_run([sys.executable, '-c', 'pass'], Path(tmp) / 'log')[0] for _ in range(repeat))
 
 
-def measure(bag: Path, out: Path, plots: bool = True, results_bag: bool = True) -> dict:
+def measure(bag: Path, out: Path, plots: bool = True, results_bag: bool = True, processes: int | None = None) -> dict:
     """One ``tva analyze`` in a fresh interpreter: ``total_s`` (the process, start-up included),
     ``wall_s`` (the command's work: imports and analysis, start-up excluded), ``import_s`` of
     tva_ros' analyze module, stages, cpu and peak RSS of that process."""
@@ -103,26 +107,32 @@ def measure(bag: Path, out: Path, plots: bool = True, results_bag: bool = True) 
     result = out / 'bench.json'
     code = ('from tva_ros.bench.end_to_end import _child; '
             f'_child({str(bag)!r}, {str(out)!r}, {plots}, {results_bag}, {str(result)!r})')
-    total, usage = _run([sys.executable, '-c', code], out / 'bench.log')
+    env = None if processes is None else {'TVA_ANALYZE_PROCESSES': str(processes)}
+    total, usage = _run([sys.executable, '-c', code], out / 'bench.log', env)
     m = json.loads(result.read_text())
     m['wall_s'] += m['import_s']                 # the imports are the command's (matplotlib among them)
     m.update(usage, total_s=total)
     return m
 
 
-def end_to_end(cycles: int, tmp: Path) -> tuple[dict, dict]:
-    """(the whole command, the analysis alone with --no-plots --no-bag) on one recording."""
+def end_to_end(cycles: int, tmp: Path, one_process: bool = False) -> tuple[dict, dict, dict | None]:
+    """(the whole command, the analysis alone with --no-plots --no-bag, and with ``one_process``
+    the whole command in one process: ``TVA_ANALYZE_PROCESSES=1``) on one recording."""
     bag = write_foreign_recording(tmp / f'foreign_{cycles}', cycles)
     whole = measure(bag, tmp / f'out_{cycles}')
     alone = measure(bag, tmp / f'out_{cycles}_bare', plots=False, results_bag=False)
-    return whole, alone
+    single = measure(bag, tmp / f'out_{cycles}_one', processes=1) if one_process else None
+    import shutil
+    shutil.rmtree(bag, ignore_errors=True)          # a 20 000-cycle bag is 0.7 GB
+    return whole, alone, single
 
 
-def print_report(cycles: int, whole: dict, alone: dict, startup: float) -> None:
+def print_report(cycles: int, whole: dict, alone: dict, startup: float, single: dict | None = None) -> None:
     load = ', '.join(f'{x:.2f}' for x in os.getloadavg())
     n = whole['cycles']
     print(f'\n{cycles} cycles (load average {load}; interpreter start-up {startup:.2f} s):')
-    for name, m in (('whole tva analyze', whole), ('analysis alone', alone)):
+    rows = [('whole tva analyze', whole), ('analysis alone', alone)] + ([('whole, one process', single)] if single else [])
+    for name, m in rows:
         net = m['total_s'] - startup
         print(f'  {name:18s}: {m["total_s"]:6.2f} s with start-up, {net:6.2f} s net = {n / net:6.0f} cycles/s '
               f'(cpu {m["cpu_s"]:.2f} s), peak RSS {m["peak_rss_mb"]:.0f} MB'
@@ -130,6 +140,9 @@ def print_report(cycles: int, whole: dict, alone: dict, startup: float) -> None:
     print(f'  ratio whole / analysis alone (net): {(whole["total_s"] - startup) / (alone["total_s"] - startup):.2f}')
     print('  stages of the whole command (s): ' + ', '.join(f'{k} {v:.2f}' for k, v in whole['stages_s'].items())
           + f'; imports {whole["import_s"]:.2f}')
+    if whole.get('helper_cpu_s'):
+        print('  its helper process (CPU s): ' + ', '.join(f'{k} {v:.2f}' for k, v in whole['helper_cpu_s'].items())
+              + f'; peak RSS {whole["helper_peak_rss_mb"]:.0f} MB')
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -137,12 +150,14 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog='python -m tva_ros.bench.end_to_end', description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument('--cycles', type=int, nargs='+', default=[5000])
+    p.add_argument('--one-process', action='store_true',
+                   help='also the whole command in one process (TVA_ANALYZE_PROCESSES=1)')
     args = p.parse_args(argv)
     startup = startup_s()
     with tempfile.TemporaryDirectory() as tmp:
         for cycles in args.cycles:
-            whole, alone = end_to_end(cycles, Path(tmp))
-            print_report(cycles, whole, alone, startup)
+            whole, alone, single = end_to_end(cycles, Path(tmp), args.one_process)
+            print_report(cycles, whole, alone, startup, single)
     return 0
 
 
