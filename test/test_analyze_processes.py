@@ -230,6 +230,18 @@ def test_process_count(monkeypatch):
     with pytest.raises(TvaError, match=PROCESSES_ENV):
         analyze_processes()
     monkeypatch.delenv(PROCESSES_ENV)
-    assert analyze_processes() == (2 if len(os.sched_getaffinity(0)) >= 2 else 1)
+    import threading
+    if threading.active_count() == 1:
+        assert analyze_processes() == (2 if len(os.sched_getaffinity(0)) >= 2 else 1)
+    stop = threading.Event()
+    other = threading.Thread(target=stop.wait)
+    other.start()
+    try:                                   # another thread: no fork by default
+        assert analyze_processes() == 1
+        monkeypatch.setenv(PROCESSES_ENV, '2')
+        assert analyze_processes() == 2    # unless asked for
+    finally:
+        stop.set()
+        other.join()
     with pytest.raises(TvaError, match='at least 1'):
         analyze_processes(0)

@@ -54,7 +54,11 @@ class HelperError(TvaError, RuntimeError):
 def analyze_processes(processes: int | None = None) -> int:
     """How many processes ``tva analyze`` uses: ``processes`` if given, else
     ``TVA_ANALYZE_PROCESSES``, else 2 when this process may run on two cores or more
-    (``os.sched_getaffinity``), else 1. More than 2 is 2: the work splits into two streams."""
+    (``os.sched_getaffinity``) and has no other thread yet (the helper is forked: a thread's
+    lock taken at the fork would stay taken in the child), else 1. More than 2 is 2: the work
+    splits into two streams."""
+    if processes is None and threading.active_count() > 1 and not os.environ.get(PROCESSES_ENV, '').strip():
+        return 1
     if processes is None:
         text = os.environ.get(PROCESSES_ENV, '').strip()
         if text:
