@@ -39,7 +39,7 @@ PROCESSES_ENV = 'TVA_ANALYZE_PROCESSES'
 #: After the parent is gone, the helper has this long to close the results bag, then exits hard.
 ORPHAN_GRACE_S = 15.0
 #: The plots the helper draws (the others are drawn by the main process at the same time).
-HELPER_PLOTS = ('order_map.png', 'end_torques.png', 'damper.png')
+HELPER_PLOTS = ('order_map.png', 'damper.png')
 #: The streamed outputs the helper writes besides the predictions (the others stay in the main
 #: process, the results bag's compression in a thread of its own): the split that balances the
 #: two cores on this machine (measured, README "tva analyze, end to end").
@@ -112,6 +112,8 @@ class Helper:
         child_out.close()
         self.pid = self._proc.pid
         self._pred_tx, self._out_tx = _Sender(self._pred), _Sender(self._out)
+        if self.plots:             # matplotlib imported while this process waits for predictions
+            threading.Thread(target=_import_plots, name='tva-import-plots', daemon=True).start()
         for msg in self._setup:
             self._send(msg)
         self._setup = []
@@ -238,6 +240,14 @@ class Helper:
                 self._raise(reply)
             if reply[0] == 'plotted':
                 return
+
+
+def _import_plots() -> None:
+    """Import ``apps.plots`` (matplotlib); a failure shows when the plots are drawn."""
+    try:
+        import tva_ros.apps.plots  # noqa: F401
+    except Exception:              # noqa: BLE001 - raised again by the import of write_plots
+        pass
 
 
 class _Sender:
