@@ -311,9 +311,10 @@ def analyze(bag_path: Path, config: EngineConfig, remap: dict[str, str] | None =
     its alarms (model_mismatch, damper_health) are the live monitor's (``monitoring.measured``,
     ``measured_settings``) with the solver node's live calibration replayed
     (``measurement.channel.CalibrationSettings``, ``calibration``), in the one alarm timeline.
-    ``helper`` (``apps.analyze_helper.Helper``, not started): the barred-range predictions and
-    the results bag are done by that second process, started here (its outputs finished at
-    the end, the process left to the caller's ``Helper.close``); None: in threads of this one.
+    ``helper`` (``apps.analyze_helper.Helper``, not started): the barred-range predictions with
+    the envelope's advice (and the outputs of ``HELPER_OUTPUTS``) are done by that second
+    process, started here (its outputs finished at the end, the process left to the caller's
+    ``Helper.close``: it draws plots too); None: in threads of this one.
     """
     from tva_ros.measurement.channel import CalibrationSettings, MeasuredChannel, concat_measured
     from tva_ros.monitoring.measured import MeasuredCycles
@@ -969,17 +970,17 @@ def write_plots(a: Analysis, out_dir: Path, workers: int = 1, helper=None) -> li
     """
     from tva_ros.apps.analyze_helper import HELPER_PLOTS
     jobs = plot_jobs(a)
-    env_damper = bool(a.summary.envelope.envelope()[0].damper_power_W)
+    env_damper = bool(jobs[0][2][0].damper_power_W)           # the envelope: no damper, no damper plot
+    written = [out_dir / job[0] for job in jobs if job[0] != 'damper.png' or env_damper]
     if helper is not None:
-        theirs = [j for j in jobs if j[0] in HELPER_PLOTS]
-        helper.draw(theirs, out_dir)
+        helper.draw([j for j in jobs if j[0] in HELPER_PLOTS], out_dir)
         for job in jobs:
-            if job not in theirs:
+            if job[0] not in HELPER_PLOTS:
                 draw_plot(job, out_dir)
         helper.drawn()
-        return [out_dir / job[0] for job in jobs if job[0] != 'damper.png' or env_damper]
+        return written
     forked = jobs[1::2] if workers >= 2 and hasattr(os, 'fork') else []      # order map, damper (and measured): the child's
-    mine = [j for j in jobs if j not in forked]
+    mine = [j for j in jobs if j[0] not in {f[0] for f in forked}]
     pid = os.fork() if forked else 0
     if forked and pid == 0:                          # the child: draw, and leave without cleanup
         code = 0
@@ -1000,7 +1001,7 @@ def write_plots(a: Analysis, out_dir: Path, workers: int = 1, helper=None) -> li
             _, status = os.waitpid(pid, 0)
     if forked and os.waitstatus_to_exitcode(status) != 0:
         raise RuntimeError(f'drawing {", ".join(j[0] for j in forked)} failed (see the error above)')
-    return [out_dir / job[0] for job in jobs if job[0] != 'damper.png' or env_damper]
+    return written
 
 
 def mismatch_lines(a: Analysis) -> list[str]:
