@@ -245,3 +245,25 @@ def test_process_count(monkeypatch):
         other.join()
     with pytest.raises(TvaError, match='at least 1'):
         analyze_processes(0)
+
+
+def test_a_helper_killed_mid_run_is_a_clear_error(bag, tmp_path, monkeypatch):
+    """The helper dies (SIGKILL, as the OOM killer would): ``tva analyze`` stops with an error
+    naming the stage and the exit code, and its own results bag is closed readable."""
+    from tva_ros.apps.analyze import run_analyze
+    from tva_ros.apps.analyze_helper import HelperError
+    from tva_ros.monitoring.alarms import BarredPrediction
+    chunk = BarredPrediction.chunk
+    calls = []
+
+    def die(self, *args):                    # runs in the (forked) helper
+        calls.append(1)
+        if len(calls) == 2:
+            os.kill(os.getpid(), signal.SIGKILL)
+        return chunk(self, *args)
+    monkeypatch.setattr(BarredPrediction, 'chunk', die)
+    with pytest.raises(HelperError, match=r'barred-range prediction failed in the helper process: it ended '
+                                          r'unexpectedly \(exit code -9\)'):
+        run_analyze(bag, tmp_path / 'out', load_config('rubber'), progress=False, processes=2)
+    got = _messages(tmp_path / 'out' / 'results_bag')
+    assert any(topic == '/tva/order_amplitude' for topic, _, _ in got)

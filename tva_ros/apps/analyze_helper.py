@@ -173,9 +173,14 @@ class Helper:
         try:
             return conn.recv()
         except (EOFError, OSError):
-            self._proc.join(timeout=1.0)
-            raise HelperError(f'{stage} failed in the helper process: it ended unexpectedly '
-                              f'(exit code {self._proc.exitcode})') from None
+            self._gone(stage)
+
+    def _gone(self, stage: str) -> None:
+        """Raise: the helper process ended while ``stage`` needed it (its exit code, once known)."""
+        self._proc.join(timeout=5.0)
+        error = ('error', stage, f'it ended unexpectedly (exit code {self._proc.exitcode})')
+        self._error = self._error or error
+        raise HelperError(f'{stage} failed in the helper process: {error[2]}') from None
 
     def _raise(self, reply) -> None:
         self._error = self._error or reply
@@ -191,7 +196,7 @@ class Helper:
         try:
             self._out_tx.put(msg)
         except (BrokenPipeError, OSError):
-            self._raise(('error', msg[0], 'it ended unexpectedly'))
+            self._gone({'inputs': 'results bag', 'cycles': 'results bag'}.get(msg[0], msg[0]))
 
     # -- predictions
     def predict(self, time_s, speed_rpm, due: list[int], pressure_bar, model_film_C) -> None:
@@ -200,7 +205,7 @@ class Helper:
         try:
             self._pred_tx.put(('predict', time_s, speed_rpm, due, {i: pressure_bar[i] for i in due}, films))
         except (BrokenPipeError, OSError):
-            self._raise(('error', 'barred-range prediction', 'it ended unexpectedly'))
+            self._gone('barred-range prediction')
         self._pending += 1
 
     def advised(self) -> dict:
