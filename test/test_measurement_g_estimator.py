@@ -1,5 +1,5 @@
-"""The fixed-geometry order estimator of ``measurement.encoder`` (evenly spaced wheels) against
-independent references.
+"""The fixed-geometry order estimator of ``measurement.encoder`` (evenly spaced wheels, a zebra
+tape with its butt joint) against independent references.
 
 * the exact least squares on the mean-rotation angles (``fit_orders``, itself checked against
   numpy's lstsq in test_measurement_fast_fit), on generated evenly spaced wheels, clean and with
@@ -10,7 +10,10 @@ independent references.
 * the inverse: a synthetic angle signal with known orders turned into edge times (the
   simulator's Newton on the mean angle) and recovered, clean: the inversion's own error
   (M = 48 harmonics, the series, the grid), at most ``INVERSE_BOUND_DEG``;
-* closed form: on evenly spaced edges the scaled basis is orthogonal (condition 1).
+* closed form: on evenly spaced edges the scaled basis is orthogonal (condition 1, noise gain 1);
+* a wheel with a gap that takes the estimator (zebra 90 with its butt joint): against the exact
+  least squares (``GAP_DIFF_BOUND_DEG``) and the truth (p99 within ``GAP_P99_MARGIN`` of the least
+  squares', the issue's 2 % + 0.004 deg criterion), pitch errors learned from a spin.
 """
 from __future__ import annotations
 
@@ -40,10 +43,18 @@ I6 = list(ORDERS).index(6.0)
 DIFF_BOUND_DEG = 5.2e-4
 #: the clean round trip's error, measured 2.7e-7 deg (G's content above order 24 left out): bound
 INVERSE_BOUND_DEG = 1e-6
+#: zebra 90 with its butt joint (noise gain 1.052), every disturbance, pitch learned: |estimator -
+#: least squares| measured 3.3e-4 deg here and 2.2e-4 .. 5.0e-4 deg in the bench study (resonances
+#: of order 4.5, 6 and 7.5; tva_ros.bench.encoder_estimators): the bound is twice the largest seen
+GAP_DIFF_BOUND_DEG = 1.0e-3
+#: p99 error against the truth measured equal to the least squares' (2.68e-3 deg both here; within
+#: 1 % in the bench study): the adoption rule's margin (module comment at ``G_HARMONICS``)
+GAP_P99_MARGIN = 0.05
 EVEN = {
     '360 teeth': lambda: Wheel.toothed(360),
     '120 teeth, offset': lambda: Wheel.toothed(120, offset_deg=1.25),
 }
+GAPPED = {'zebra 90, butt joint': lambda: Wheel.zebra(90, joint_edges=2, offset_deg=-1.0)}
 
 
 def resonance_phasors(n: int, rng: np.random.Generator) -> np.ndarray:
@@ -64,32 +75,41 @@ def exact(a_deg, t, rate, **kw):
         encoder._g_geometry = real
 
 
-def test_the_rule_selects_evenly_spaced_wheels():
+def test_the_rule_selects_evenly_spaced_wheels_and_zebra_with_a_butt_joint():
     for make in EVEN.values():
         a = make().cycle_edges()[0][:-1]
         geo = encoder._g_build(a, math.inf)
         assert geo.condition == pytest.approx(1.0, abs=1e-12)         # orthogonal: the DFT on even edges
+        assert geo.noise_gain == pytest.approx(1.0, abs=1e-9)
         assert encoder._g_geometry(a) is not None
-    for wheel in (Wheel.toothed(60, 2), Wheel.zebra(90, joint_edges=2), Wheel.toothed(36, 1)):
-        a = wheel.cycle_edges()[0][:-1]
-        assert encoder._g_geometry(a) is None
-        geo = encoder._g_build(a, math.inf)
-        assert geo is None or geo.condition > encoder.G_MAX_CONDITION     # None: fewer edges than unknowns
-    # a dropped edge, anywhere (also the first: the step across 720 deg), is a gap: least squares,
-    # decided before any SVD and kept apart from the geometries (a wheel dropping random edges
-    # must not evict its own geometry)
+    # a wheel's own gaps (both revolutions alike): the noise gain decides; the zebra tape's butt
+    # joint costs 5 % (taken), the 60-2 wheel's gap doubles the noise (refused, remembered with the
+    # refused), a 36-1 wheel has fewer edges (70) than the 97 unknowns
+    zebra = GAPPED['zebra 90, butt joint']().cycle_edges()[0][:-1]
+    assert encoder._wheel_like(zebra) and encoder._g_geometry(zebra) is not None
+    assert 1.0 < encoder._g_build(zebra, math.inf).noise_gain <= encoder.G_MAX_NOISE_GAIN
+    a = Wheel.toothed(60, 2).cycle_edges()[0][:-1]
+    assert encoder._wheel_like(a) and encoder._g_geometry(a) is None and a.tobytes() in encoder._g_uneven
+    assert encoder._g_build(a, math.inf).noise_gain > 1.5
+    a = Wheel.toothed(36, 1).cycle_edges()[0][:-1]
+    assert encoder._g_geometry(a) is None and encoder._g_build(a, math.inf) is None
+    # a dropped edge, anywhere (also the first: the step across 720 deg), is neither evenly spaced
+    # nor a wheel's gap: least squares, decided before any SVD and kept apart from the geometries
+    # (a wheel dropping random edges must not evict its own geometry)
     for teeth in (360, 120):
         a = Wheel.toothed(teeth).cycle_edges()[0][:-1]
         for drop in ([5, 67, 233], [0], [a.size - 1]):
             n_cached = len(encoder._g_cache)
+            assert not encoder._wheel_like(np.delete(a, drop))
             assert encoder._g_geometry(np.delete(a, drop)) is None and len(encoder._g_cache) == n_cached
             assert np.delete(a, drop).tobytes() in encoder._g_uneven
         # its basis would still be nearly orthogonal on 720 edges: the step rule decides there
         assert encoder._g_build(np.delete(a, [5, 67, 233]), math.inf).condition < (1.1 if teeth == 360 else 1.4)
-    # pitch-compensated true angles of an evenly spaced wheel stay well conditioned
-    w = Wheel.toothed(360).with_pitch_errors(0.01, np.random.default_rng(1))
-    a, pos = w.cycle_edges()
-    assert encoder._g_geometry(a[:-1] + w.pitch_error_deg[pos[:-1]]) is not None
+    # pitch-compensated true angles of an evenly spaced wheel, and of the zebra tape, keep their rule
+    for make in (lambda: Wheel.toothed(360), GAPPED['zebra 90, butt joint']):
+        w = make().with_pitch_errors(0.01, np.random.default_rng(1))
+        a, pos = w.cycle_edges()
+        assert encoder._g_geometry(a[:-1] + w.pitch_error_deg[pos[:-1]]) is not None
 
 
 def test_geometry_cache_is_a_small_lru():
@@ -265,3 +285,41 @@ def test_channel_live_equals_batch_on_the_360_tooth_wheel():
             assert np.abs(z_live - z_batch).max() <= 1e-9
     true = pitch.true_angle_deg(edges[0, 0])
     assert encoder._g_geometry(true[:-1]) is not None                     # the cycles took the estimator
+
+
+def _within(phasor, truth):
+    err = np.abs(phasor - truth) * R2D
+    return np.mean(err <= 0.02 * np.abs(truth) * R2D + 0.004)
+
+
+@pytest.mark.parametrize('name', list(GAPPED))
+def test_gapped_wheel_against_the_least_squares_and_the_truth(name):
+    """A wheel with a gap that takes the estimator (noise gain within ``G_MAX_NOISE_GAIN``): every
+    disturbance of issue 11 and the pitch errors learned from a calibration spin, at 1.2 deg of 6th
+    order, 200 cycles of a run-up. Against the exact least squares: at most ``GAP_DIFF_BOUND_DEG``
+    per order; against the truth: the p99 of each cycle's largest error no more than
+    ``GAP_P99_MARGIN`` above the least squares', and the issue's criterion (>= 99 % of (cycle, order)
+    within 2 % + 0.004 deg)."""
+    rng = np.random.default_rng(31)
+    wheel = GAPPED[name]().with_pitch_errors(0.01, rng)
+    spin = run_edges(wheel, np.full(60, 800.0), 0.0, np.zeros((60, 24)), rng=rng)
+    pitch = PitchCompensation.learn(spin[0, 0], spin[:, 1])
+    n = 200
+    x = resonance_phasors(n, rng)
+    msgs = run_edges(wheel, np.linspace(1800.0, 2400.0, n), 25.0, x, rng=rng)
+    a, t = msgs[0, 0], msgs[:, 1]
+    assert encoder._g_geometry(pitch.true_angle_deg(a)[:-1]) is not None
+    got, ref = analyse(a, t, 25.0, pitch=pitch), exact(a, t, 25.0, pitch=pitch)
+    diff = np.abs(got.phasor_rad - ref.phasor_rad).max(axis=0) * R2D
+    p99_g = np.percentile(np.abs(got.phasor_rad - x).max(axis=1), 99) * R2D
+    p99_ls = np.percentile(np.abs(ref.phasor_rad - x).max(axis=1), 99) * R2D
+    print(f'\n{name}: |estimator - least squares| largest {diff.max():.2g} deg (order {ORDERS[np.argmax(diff)]:g}); '
+          f'p99 against the truth {p99_g:.3g} (least squares {p99_ls:.3g}); within 2 % + 0.004 deg '
+          f'{_within(got.phasor_rad, x):.2%} (least squares {_within(ref.phasor_rad, x):.2%})')
+    assert diff.max() <= GAP_DIFF_BOUND_DEG
+    assert p99_g <= (1.0 + GAP_P99_MARGIN) * p99_ls
+    assert _within(got.phasor_rad, x) >= 0.99
+    # the same choice live, cycle by cycle
+    for b in (0, n // 2, n - 1):
+        live = analyse(a, t[b], 25.0, pitch=pitch).phasor_rad[0]
+        assert np.abs(live - got.phasor_rad[b]).max() * R2D <= 1e-9

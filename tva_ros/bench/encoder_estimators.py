@@ -1,4 +1,5 @@
-"""Why the fixed-geometry order estimator is used on evenly spaced wheels only: the numbers.
+"""Which wheels the fixed-geometry order estimator is used on (evenly spaced ones, a zebra tape
+with its butt joint; not 60-2 or 36-1): the numbers.
 
 For each wheel of issue 11 (``bench_wheels()``) and a gapless 120-tooth wheel, cycles at
 2000 r/min with 1.2 deg of 6th order (a resonance: the intermodulation G carries is largest)
@@ -73,7 +74,8 @@ def compare(cycles: int = 100, seed: int = 1) -> list[str]:
         a = wheel.cycle_edges()[0][:-1]
         built = encoder._g_build(a, math.inf)
         head = (f'{wheel.name}: {a.size} edges, basis condition '
-                + (f'{built.condition:.3g}' if built else f'- (fewer edges than {encoder._G_UNKNOWNS} unknowns)')
+                + (f'{built.condition:.3g}, noise gain {built.noise_gain:.3g}' if built
+                   else f'- (fewer edges than {encoder._G_UNKNOWNS} unknowns)')
                 + f'; used: {"fixed geometry" if encoder._g_geometry(a) is not None else "least squares"}')
         lines.append(head)
         if built is None:

@@ -40,13 +40,16 @@ Method, per cycle (all cycles of a batch in one set of array operations):
    iterative refinement needs about ten steps of two 49 x 49 products for 1e-10, more than
    the Cholesky.
 
-On an evenly spaced wheel (the 360-tooth wheel; a gapless zebra tape) steps 3 and 4 are replaced
-by a fixed-geometry estimator (module comment at ``G_HARMONICS``): y' is fitted as a function G
+On an evenly spaced wheel (the 360-tooth wheel; a gapless zebra tape) and on a wheel whose gap
+costs the fixed fit at most 6 % more noise (a zebra tape with its butt joint) steps 3 and 4 are
+replaced by a fixed-geometry estimator (module comment at ``G_HARMONICS``): y' is fitted as a function G
 of the edge angle by the wheel's cached pseudo-inverse (one matrix-vector product per cycle,
 one matrix product per batch) and G is inverted to the mean rotation by the Lagrange-Buermann
 series on a grid (a few fixed matrix products): 35 us instead of 77 for 720 edges, within
-1.3e-4 deg of the least squares at 1.2 deg of 6th order with every disturbance. On wheels with a
-gap or few edges the least squares stays (there the fixed fit amplifies jitter and pitch errors);
+1.3e-4 deg of the least squares at 1.2 deg of 6th order with every disturbance (zebra 90: 5e-4
+deg, the same p99 error against the truth). On 60-2 and 36-1 the least squares stays (there the
+fixed fit doubles the noise, or has fewer edges than unknowns; a per-wheel number of harmonics
+does not pay: table at ``G_HARMONICS``);
 it is also the fallback of a cycle whose series does not converge. ``cycle_orders_deg`` (live)
 and ``analyse`` (batch) make the same choice, so the live and offline numbers are the same.
 
@@ -621,20 +624,39 @@ def fit_orders(angle_rad: NDArray, y: NDArray, weight: NDArray | None = None) ->
 #
 # Where it is used (``_g_geometry``): the cycle's edges must be evenly spaced (no step between
 # consecutive edges, the one across 720 deg included, above ``G_MAX_STEP_RATIO`` x the smallest:
-# a complete wheel or tape, pitch errors allowed, no gap, no dropped edge; checked first, as a
-# geometry costs an SVD of 10 .. 20 ms the first time, which a wheel dropping random edges must
-# not pay every cycle) and the M-harmonic basis on them nearly orthogonal, condition number
-# (constant column scaled by 1 / sqrt 2, so that evenly spaced edges give 1) at most
-# ``G_MAX_CONDITION``. Elsewhere the exact least squares
-# (``fit_orders``) is kept, measured on the bench wheels with every disturbance of issue 11 at
-# 1.2 deg of 6th order (``tva_ros.bench.encoder_estimators``): on a wheel with a gap the
-# 97-parameter fit amplifies jitter and pitch errors (60-2: condition 10, up to 3.8e-3 deg from
-# the least squares, and a p99 error against the truth of 8.5e-3 deg against its 6.0e-3; zebra 90
-# with its butt joint: condition 2.7, 6e-4 deg), and a 36-1 wheel has fewer edges (70) than the
-# 97 unknowns (a prototype with M = 32 was 4e-3 deg off on a clean cycle: G's content above
-# order 16 lost); on the 360- and 120-tooth wheels the two differ by at most 1.3e-4 and 2.6e-4
-# deg (the orders above 12 that G carries, with the noise weighted at the nominal instead of the
-# mean-rotation angles), with the same p99 error against the truth (3.2e-3, 3.7e-3 deg). A cycle
+# a complete wheel or tape, pitch errors allowed) or have a wheel's own gaps (the second
+# revolution's edges the first's + 360 deg: 60-2, 36-1, a zebra tape's butt joint; a dropped edge
+# breaks it), checked first, as a geometry costs an SVD of 10 .. 20 ms the first time, which a
+# wheel dropping random edges must not pay every cycle. Then the noise gain decides
+# (``_noise_gains``: per order 0.5 .. 12, the white-noise gain of G's M = 48-harmonic fit over
+# the 24-harmonic fit's on the same edges, which is the least squares' noise to first order; 1
+# on evenly spaced edges): at most ``G_MAX_NOISE_GAIN``. Refused geometries go to a set of their
+# own, so a wheel is judged once. Measured (``tva_ros.bench.encoder_estimators``, 300 cycles at
+# 2000 r/min, 25 r/min/s, 1.2 deg of a resonance order, every disturbance of issue 11, pitch
+# errors known; p99 of each cycle's largest error against the truth, estimator / least squares):
+#
+#   wheel (edges)        noise gain  used by the rule     p99 (deg), resonance 6 / 4.5 / 7.5      |G - LS| max
+#   360 teeth (720)      1.000       yes                  3.2e-3 = LS                             1.3e-4
+#   zebra 90 joint (176) 1.052      yes                   2.8/2.8/2.8e-3, LS 2.8/2.8/2.8e-3       5.0e-4
+#   60-2 (116), M = 48   1.97        no                   3.1/3.1/3.4e-3, LS 2.5/2.5/2.5e-3       3.6e-3
+#   60-2, M = 40         -           (per-wheel M)        2.5/2.5/2.7e-3                          1.3e-3
+#   36-1 (70)            -           no: 70 edges < 97    M = 32 (65 unknowns): 4e-3 off clean
+#
+# The question was whether a per-wheel M makes the estimator accurate on 60-2 and 36-1. It does
+# not pay: G's content above order 12 depends on the
+# vibration (the intermodulation of a 6th order lies at 12, 18, 24; of a 7.5th at 15, 22.5, 30),
+# so a truncated G leaves a clean-cycle bias that moves with the resonance (60-2: M = 36 4e-5 deg
+# at the 6th, 1.1e-3 at the 7.5th; M = 40 5e-5 and 7.5e-4), the same order as the noise it saves,
+# while M = 48 doubles the noise on 60-2 (gain 1.97: p99 +25 .. 35 %); on 36-1 every M that 70
+# edges carry loses 1e-3 .. 4e-3 deg. (A ridge on the harmonics above order 12 was not measured:
+# it shrinks exactly the content whose loss is that bias.) The zebra tape's butt joint costs 5 % noise on the
+# 97-parameter fit and its p99 error equals the least squares' (within 1 %), the criterion of the
+# issue (>= 99 % of (cycle, order) within 2 % + 0.004 deg) holds for both: it takes the
+# estimator. Rule: adopt where the p99 error is no worse than the least squares' by more than 5 %
+# and the criterion holds; the noise gain is the geometry's own measure of that (1.052 taken,
+# 1.97 refused). Elsewhere the exact least squares (``fit_orders``) is kept. On the 360- and
+# 120-tooth wheels the two differ by at most 1.3e-4 and 2.6e-4 deg (the orders above 12 that G
+# carries, with the noise weighted at the nominal instead of the mean-rotation angles). A cycle
 # whose series has not converged (its last term above ``G_SERIES_TOL_DEG``: a vibration far
 # above a resonance's) is fitted by the least squares as well: term n of the series has phasors
 # of at most 2 kappa^(n-1) S^n / n! (kappa = 12 pi / 180, the largest order's derivative per deg,
@@ -647,7 +669,8 @@ G_HARMONICS = 48                  # M: half-order harmonics of G, orders 0.5 .. 
 G_GRID = 128                      # N: grid points of the inversion over 720 deg (aliasing of G~^n: 3e-8 deg)
 G_TERMS = 8                       # terms of the Lagrange-Buermann series
 G_MAX_STEP_RATIO = 1.5            # evenly spaced: the largest step between edges at most this x the smallest
-G_MAX_CONDITION = 1.25            # ... and the basis this well conditioned: the fixed-geometry estimator
+G_PERIODIC_TOL_DEG = 1e-9         # ... or a wheel's gaps: revolution 2 = revolution 1 + 360 deg within this
+G_MAX_NOISE_GAIN = 1.06           # ... and the fit's noise on orders 0.5 .. 12 at most this x the 24-harmonic fit's
 G_SERIES_TOL_DEG = 1e-6           # the series' truncation bound above this: the cycle by the least squares
 G_CACHE_SIZE = 8                  # wheel geometries kept (pitch-compensated and plain, two encoders)
 #: cycles x edges per block of a batch: 8 cycles of 720 edges. The products stay small enough for
@@ -702,7 +725,8 @@ class _GGeometry:
     ||basis @ coefficients||^2 = ||rnorm @ q||^2 (the fitted part of y'^2, for the residual)."""
     proj: NDArray
     rnorm: NDArray
-    condition: float
+    condition: float                 # of the scaled basis (constant column / sqrt 2): 1 on evenly spaced edges
+    noise_gain: float                # ``_noise_gains``' largest: 1 on evenly spaced edges
 
 
 _g_cache: dict[bytes, _GGeometry | None] = {}
@@ -713,8 +737,9 @@ _g_lock = threading.Lock()
 
 def _g_geometry(angle_deg: NDArray) -> _GGeometry | None:
     """The fixed projection of the fitted edges' true angles (E,) deg, or None where the estimator
-    is not used (too few edges, not evenly spaced, basis condition above ``G_MAX_CONDITION``);
-    cached by the angles' bytes, least recently used out; the uneven ones in a set of their own."""
+    is not used (too few edges, neither evenly spaced nor the same gaps in both revolutions, noise
+    gain above ``G_MAX_NOISE_GAIN``); cached by the angles' bytes, least recently used out; the
+    refused ones in a set of their own."""
     if angle_deg.size <= _G_UNKNOWNS:
         return None
     key = angle_deg.tobytes()
@@ -725,25 +750,49 @@ def _g_geometry(angle_deg: NDArray) -> _GGeometry | None:
             geo = _g_cache.pop(key)
             _g_cache[key] = geo                                         # most recent last
             return geo
-    steps = angle_deg[1:] - angle_deg[:-1]
-    wrap = float(angle_deg[0]) + CYCLE_DEG - float(angle_deg[-1])
-    if not max(float(_MAX(steps)), wrap) <= G_MAX_STEP_RATIO * min(float(_MIN(steps)), wrap):
-        with _g_lock:                   # a set of its own: dropped edges never evict a wheel's geometry
+    geo = _g_build(angle_deg, G_MAX_NOISE_GAIN) if _wheel_like(angle_deg) else None
+    with _g_lock:
+        if geo is None:                 # a set of its own: dropped edges never evict a wheel's geometry
             if len(_g_uneven) >= G_UNEVEN_KEPT:
                 _g_uneven.clear()
             _g_uneven.add(key)
-        return None
-    geo = _g_build(angle_deg, G_MAX_CONDITION)
-    with _g_lock:
+            return None
         _g_cache[key] = geo
         while len(_g_cache) > G_CACHE_SIZE:
             del _g_cache[next(iter(_g_cache))]
     return geo
 
 
-def _g_build(angle_deg: NDArray, max_condition: float) -> _GGeometry | None:
-    """The fixed projection of edges at ``angle_deg`` (E,), None with too few edges or a basis
-    condition above ``max_condition`` (``tva_ros.bench.encoder_estimators`` passes inf)."""
+def _wheel_like(angle_deg: NDArray) -> bool:
+    """Edges (E,) deg evenly spaced (no step, the one across 720 deg included, above
+    ``G_MAX_STEP_RATIO`` x the smallest) or a wheel's own gaps: the second revolution's edges are
+    the first's + 360 deg (``G_PERIODIC_TOL_DEG``). Random dropped edges are neither, and never
+    cost the SVD of ``_g_build``."""
+    steps = angle_deg[1:] - angle_deg[:-1]
+    wrap = float(angle_deg[0]) + CYCLE_DEG - float(angle_deg[-1])
+    if max(float(_MAX(steps)), wrap) <= G_MAX_STEP_RATIO * min(float(_MIN(steps)), wrap):
+        return True
+    half = angle_deg.size // 2
+    return (angle_deg.size % 2 == 0
+            and bool(np.all(np.abs(angle_deg[half:] - angle_deg[:half] - 0.5 * CYCLE_DEG) <= G_PERIODIC_TOL_DEG)))
+
+
+def _noise_gains(basis: NDArray, pinv: NDArray) -> NDArray:
+    """Per order 0.5 .. 12 (24,): the white-noise gain of G's harmonic (row norms of ``pinv``, the
+    M-harmonic fit) over the 24-harmonic fit's on the same edges (basis columns [c, cos, sin])."""
+    m = N_ORDERS
+    sub = np.concatenate([basis[:, :m + 1], basis[:, G_HARMONICS + 1:G_HARMONICS + 1 + m]], axis=1)
+    p24 = np.linalg.pinv(sub)
+    n24 = np.hypot(np.linalg.norm(p24[1:m + 1], axis=1), np.linalg.norm(p24[m + 1:], axis=1))
+    n48 = np.hypot(np.linalg.norm(pinv[1:m + 1], axis=1), np.linalg.norm(pinv[G_HARMONICS + 1:G_HARMONICS + 1 + m],
+                                                                               axis=1))
+    return n48 / n24
+
+
+def _g_build(angle_deg: NDArray, max_noise_gain: float) -> _GGeometry | None:
+    """The fixed projection of edges at ``angle_deg`` (E,), None with too few edges or a noise gain
+    (``_noise_gains``, largest over the orders) above ``max_noise_gain``
+    (``tva_ros.bench.encoder_estimators`` passes inf)."""
     if angle_deg.size <= _G_UNKNOWNS:
         return None
     h = angle_deg * (math.pi / 360.0)
@@ -752,16 +801,17 @@ def _g_build(angle_deg: NDArray, max_condition: float) -> _GGeometry | None:
     basis = np.concatenate([np.ones((h.size, 1)), np.cos(hm), np.sin(hm)], axis=1) * scale
     u, s, vt = np.linalg.svd(basis, full_matrices=False)
     condition = float(s[0] / s[-1])
-    if not condition <= max_condition:
-        return None
     pinv = (vt.T / s) @ u.T * scale[:, None]             # coefficients [c, a_1 .. a_M, b_1 .. b_M]
+    gain = float(_noise_gains(basis / scale, pinv).max())
+    if not gain <= max_noise_gain:
+        return None
     # G = c + sum a_m cos(m h) + b_m sin(m h) = c + Re(Gamma_m e^{i m h}), Gamma_m = a_m - i b_m
     layout = np.concatenate([np.stack([np.arange(1, G_HARMONICS + 1), np.arange(G_HARMONICS + 1, _G_UNKNOWNS)],
                                       axis=1).ravel(), [0]])
     sign = np.concatenate([np.tile([1.0, -1.0], G_HARMONICS), [1.0]])
     proj = np.ascontiguousarray(pinv[layout] * sign[:, None])
     rnorm = (s[:, None] * vt / scale)[:, layout] * sign            # ||B coef|| with coef from q
-    return _GGeometry(proj, np.ascontiguousarray(rnorm), condition)
+    return _GGeometry(proj, np.ascontiguousarray(rnorm), condition, gain)
 
 
 def _g_fit_one(geo: _GGeometry, y: NDArray) -> tuple[NDArray, float, float] | None:
