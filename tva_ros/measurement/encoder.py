@@ -637,10 +637,13 @@ def fit_orders(angle_rad: NDArray, y: NDArray, weight: NDArray | None = None) ->
 #
 #   wheel (edges)        noise gain  used by the rule     p99 (deg), resonance 6 / 4.5 / 7.5      |G - LS| max
 #   360 teeth (720)      1.000       yes                  3.2e-3 = LS                             1.3e-4
-#   zebra 90 joint (176) 1.052      yes                   2.8/2.8/2.8e-3, LS 2.8/2.8/2.8e-3       5.0e-4
+#   zebra 90, 2 out (176) 1.052      yes                  2.8/2.8/2.8e-3, LS 2.8/2.8/2.8e-3       5.0e-4
 #   60-2 (116), M = 48   1.97        no                   3.1/3.1/3.4e-3, LS 2.5/2.5/2.5e-3       3.6e-3
 #   60-2, M = 40         -           (per-wheel M)        2.5/2.5/2.7e-3                          1.3e-3
 #   36-1 (70)            -           no: 70 edges < 97    M = 32 (65 unknowns): 4e-3 off clean
+#   60-1 (118)           1.030       yes                  2.9/-/2.9e-3, LS 2.9/-/2.9e-3           4.5e-4
+#   zebra 90, 1 out (178) 1.004      yes                  2.8/-/2.8e-3, LS 2.8/-/2.8e-3           1.8e-4
+#   120-2 (236)          1.015       yes                  3.0/-/3.0e-3, LS 3.0/-/3.0e-3           2.5e-4
 #
 # The question was whether a per-wheel M makes the estimator accurate on 60-2 and 36-1. It does
 # not pay: G's content above order 12 depends on the
