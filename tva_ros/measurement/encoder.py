@@ -645,6 +645,11 @@ def fit_orders(angle_rad: NDArray, y: NDArray, weight: NDArray | None = None) ->
 #   zebra 90, 1 out (178) 1.004      yes                  2.8/-/2.8e-3, LS 2.8/-/2.8e-3           1.8e-4
 #   120-2 (236)          1.015       yes                  3.0/-/3.0e-3, LS 3.0/-/3.0e-3           2.5e-4
 #
+# and on the shipped configurations' run-ups (``sim.measured_run.measured_ramp``, 1000 .. 2550
+# r/min at 25 r/min/s, 918 cycles, every disturbance, pitch errors learned from a spin): 'none'
+# (1.23 deg peak) and 'rubber', zebra 90 with its butt joint p99 3.0e-3 deg (least squares the
+# same to 1e-5), 5.1e-4 deg apart at most, 100 % within 2 % + 0.004 deg for both; 60-1 the same.
+#
 # The question was whether a per-wheel M makes the estimator accurate on 60-2 and 36-1. It does
 # not pay: G's content above order 12 depends on the
 # vibration (the intermodulation of a 6th order lies at 12, 18, 24; of a 7.5th at 15, 22.5, 30),
