@@ -656,8 +656,11 @@ def fit_orders(angle_rad: NDArray, y: NDArray, weight: NDArray | None = None) ->
 # so a truncated G leaves a clean-cycle bias that moves with the resonance (60-2: M = 36 4e-5 deg
 # at the 6th, 1.1e-3 at the 7.5th; M = 40 5e-5 and 7.5e-4), the same order as the noise it saves,
 # while M = 48 doubles the noise on 60-2 (gain 1.97: p99 +25 .. 35 %); on 36-1 every M that 70
-# edges carry loses 1e-3 .. 4e-3 deg. (A ridge on the harmonics above order 12 was not measured:
-# it shrinks exactly the content whose loss is that bias.) The zebra tape's butt joint costs 5 % noise on the
+# edges carry loses 1e-3 .. 4e-3 deg. A ridge on G's harmonics above order 12 (weight r E / 2,
+# M = 48 on 60-2) does not either: at the 6th-order resonance r = 0.1 .. 0.3 brings the p99 back
+# to the least squares' 2.5e-3 deg with a clean bias of 6e-4, but a 7.5th-order resonance puts
+# its double order (15th, about 0.08 deg) above 12 and r = 0.01 already biases it 3.3e-3 deg (the
+# criterion fails from r = 0.03). The zebra tape's butt joint costs 5 % noise on the
 # 97-parameter fit and its p99 error equals the least squares' (within 1 %), the criterion of the
 # issue (>= 99 % of (cycle, order) within 2 % + 0.004 deg) holds for both: it takes the
 # estimator. Rule: adopt where the p99 error is no worse than the least squares' by more than 5 %
