@@ -13,8 +13,11 @@ squares, and the 99th percentile of each one's largest per-order error against t
 (``cycle_orders_deg``) and the batched analysis per cycle (``analyse`` of 200 cycles), each as
 its ratio to the one-cycle solve timed beside it, with the estimator each wheel takes and with
 the least squares forced (the code before the fixed-geometry estimator), alternated so that a
-busy machine shifts both. Nothing is asserted (test_measurement_g_estimator checks the wheels
-that use it). Run: ``python -m tva_ros.bench.encoder_estimators [--cycles N] [--speed]``.
+busy machine shifts both. ``harmonics()`` (``--harmonics``): the table of the module comment at
+``encoder.G_HARMONICS``, the estimator with M harmonics and a ridge on those above order 12, on
+60-2, 36-1, zebra 90 and other gapped wheels, at a resonance of order 6, 4.5 or 7.5, pitch errors
+known. Nothing is asserted (test_measurement_g_estimator checks the wheels that use it). Run:
+``python -m tva_ros.bench.encoder_estimators [--cycles N] [--speed] [--harmonics [--order K]]``.
 """
 from __future__ import annotations
 
@@ -147,11 +150,79 @@ def speed(repeat: int = 7) -> list[str]:
     return lines
 
 
+def _fixed_fit(a_deg: np.ndarray, harmonics: int, ridge: float) -> tuple[np.ndarray, np.ndarray]:
+    """Projection (2M + 1, E) (interleaved G phasors, then the constant) of an M-harmonic fit with
+    a ridge ``ridge`` x E / 2 on the harmonics above order 12, and its synthesis on the grid (2M, N)."""
+    h = a_deg * math.pi / 360.0
+    m = np.arange(1, harmonics + 1)
+    basis = np.concatenate([np.cos(np.outer(h, m)), np.sin(np.outer(h, m)), np.ones((h.size, 1))], axis=1)
+    high = np.concatenate([m > 24, m > 24, [False]])
+    proj = np.linalg.solve(basis.T @ basis + np.diag(high * (ridge * h.size / 2.0)), basis.T)
+    q = np.empty_like(proj)
+    q[0:-1:2], q[1:-1:2], q[-1] = proj[:harmonics], -proj[harmonics:-1], proj[-1]
+    g = 2.0 * math.pi * np.arange(encoder.G_GRID) / encoder.G_GRID
+    synth = np.empty((2 * harmonics, g.size))
+    synth[0::2], synth[1::2] = np.cos(np.outer(m, g)), -np.sin(np.outer(m, g))
+    return q, synth
+
+
+def _fixed_orders(a_deg: np.ndarray, t_s: np.ndarray, rate: float, fit: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+    """Phasors (B, 24) rad of the fixed-geometry estimator with the projection ``fit``."""
+    alpha = rate * encoder.RPM_TO_RAD_S
+    dur = t_s[:, -1:]
+    u = t_s * ((4.0 * math.pi / dur - 0.5 * alpha * dur) + 0.5 * alpha * t_s) * R2D
+    g = ((a_deg[None, :] - u)[:, :-1] @ fit[0].T)[:, :-1] @ fit[1]
+    pw = np.stack([g ** (n + 1) for n in range(encoder.G_TERMS)], axis=1)
+    return (pw.reshape(g.shape[0], -1) @ encoder._G_ANALYSIS).view(complex) / R2D
+
+
+def harmonics(cycles: int = 300, order: float = 6.0, ms: tuple[int, ...] = (24, 32, 36, 40, 48),
+              ridges: tuple[float, ...] = (0.0, 0.01, 0.1)) -> list[str]:
+    """Per wheel with a gap and M, ridge: |estimator - least squares| largest, p99 of each cycle's
+    largest error against the truth and the fraction within 2 % + 0.004 deg, every disturbance
+    with the pitch errors known (as learned), at 1.2 deg of ``order`` (0.15 deg of 3rd, 0.05 of
+    0.5th, 0.03 of 12th)."""
+    x = np.zeros(len(ORDERS), dtype=complex)
+    for k, amp_deg, phase in ((order, 1.2, 0.7), (3.0, 0.15, -1.2), (0.5, 0.05, 0.0), (12.0, 0.03, 2.0)):
+        x[list(ORDERS).index(k)] += math.radians(amp_deg) * np.exp(1j * phase)
+
+    def scores(z: np.ndarray) -> tuple[float, float]:
+        err = np.abs(z - x) * R2D
+        return float(np.percentile(err.max(axis=1), 99)), float(np.mean(err <= 0.02 * np.abs(x) * R2D + 0.004))
+    lines = [f'1.2 deg of order {order:g}, {cycles} cycles at 2000 r/min, every disturbance, pitch errors known']
+    for wheel in [Wheel.toothed(60, 2), Wheel.toothed(36, 1), Wheel.zebra(90, joint_edges=2), Wheel.toothed(60, 1),
+                  Wheel.zebra(90, joint_edges=1), Wheel.toothed(120, 2)]:
+        rng = np.random.default_rng(1)
+        w = wheel.with_pitch_errors(0.01, rng)
+        msgs = run_edges(w, np.full(cycles, 2000.0), RATE_RPM_PER_S, np.tile(x, (cycles, 1)), rng=rng)
+        msgs[:, 0] += w.pitch_error_deg[w.cycle_edges()[1]][None]          # the true angles
+        a = msgs[0, 0]
+        ref = exact(a, msgs[:, 1], RATE_RPM_PER_S)
+        built = encoder._g_build(a[:-1], math.inf)
+        p99, within = scores(ref)
+        lines.append(f'{wheel.name}: {a.size - 1} edges, noise gain (M = 48) '
+                     f'{"-" if built is None else f"{built.noise_gain:.3f}"}; least squares p99 {p99:.2e} deg, '
+                     f'within {within:.1%}')
+        for m in ms:
+            if 2 * m + 1 >= a.size - 1:
+                continue
+            for r in ridges:
+                got = _fixed_orders(a, msgs[:, 1], RATE_RPM_PER_S, _fixed_fit(a[:-1], m, r))
+                p99, within = scores(got)
+                lines.append(f'  M = {m}, ridge {r:g}: |G - LS| max {np.abs(got - ref).max() * R2D:.2e} deg, '
+                             f'p99 {p99:.2e} deg, within {within:.1%}')
+    return lines
+
+
 def main(argv: list[str] | None = None) -> int:
     import sys
     argv = sys.argv[1:] if argv is None else argv
     if '--speed' in argv:
         print('\n'.join(speed()))
+        return 0
+    if '--harmonics' in argv:
+        order = float(argv[argv.index('--order') + 1]) if '--order' in argv else 6.0
+        print('\n'.join(harmonics(int(argv[argv.index('--cycles') + 1]) if '--cycles' in argv else 300, order)))
         return 0
     cycles = int(argv[argv.index('--cycles') + 1]) if '--cycles' in argv else 100
     print('\n'.join(compare(cycles)))

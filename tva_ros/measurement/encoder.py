@@ -631,7 +631,8 @@ def fit_orders(angle_rad: NDArray, y: NDArray, weight: NDArray | None = None) ->
 # (``_noise_gains``: per order 0.5 .. 12, the white-noise gain of G's M = 48-harmonic fit over
 # the 24-harmonic fit's on the same edges, which is the least squares' noise to first order; 1
 # on evenly spaced edges): at most ``G_MAX_NOISE_GAIN``. Refused geometries go to a set of their
-# own, so a wheel is judged once. Measured (``tva_ros.bench.encoder_estimators``, 300 cycles at
+# own, so a wheel is judged once. Measured (``python -m tva_ros.bench.encoder_estimators
+# --harmonics [--order K]`` reproduces it to the spread of its seeds; 300 cycles at
 # 2000 r/min, 25 r/min/s, 1.2 deg of a resonance order, every disturbance of issue 11, pitch
 # errors known; p99 of each cycle's largest error against the truth, estimator / least squares):
 #
