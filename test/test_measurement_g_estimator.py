@@ -226,12 +226,15 @@ def test_times_that_do_not_follow_the_angles_on_an_even_wheel():
 
 
 def test_padded_batch_of_mixed_wheels_equals_cycle_by_cycle():
-    """``analyse_cycles`` pads cycles of different wheels into one weighted batch: the evenly spaced
-    ones (grouped by geometry) and the others (least squares) give each cycle's own numbers."""
+    """``analyse_cycles`` pads cycles of different wheels into one weighted batch: the ones that take
+    the estimator (grouped by geometry: evenly spaced, the zebra tape's butt joint) and the others
+    (least squares) give each cycle's own numbers."""
     from tva_ros.measurement.encoder import EncoderCycle, analyse_cycles
     rng = np.random.default_rng(12)
     cycles, rates = [], []
-    for k, wheel in enumerate([Wheel.toothed(360), Wheel.toothed(60, 2), Wheel.toothed(360), Wheel.toothed(120)]):
+    wheels = [Wheel.toothed(360), Wheel.toothed(60, 2), Wheel.toothed(360), Wheel.toothed(120),
+              GAPPED['zebra 90, butt joint']()]
+    for k, wheel in enumerate(wheels):
         msgs = run_edges(wheel.with_pitch_errors(0.01, rng), np.full(2, 2000.0 + 50 * k), 25.0,
                          resonance_phasors(2, rng), rng=rng)
         if k == 2:                                           # 360 teeth, one dropped: least squares
@@ -245,7 +248,7 @@ def test_padded_batch_of_mixed_wheels_equals_cycle_by_cycle():
         assert abs(got.residual_rms_deg[i] - one.residual_rms_deg[0]) <= 1e-9
         assert abs(got.peak_deviation_deg[i] - one.peak_deviation_deg[0]) <= 1e-9
     uses_g = [encoder._g_geometry(c.nominal_angle_deg[:-1]) is not None for c in cycles]
-    assert uses_g == [True, True, False, False, False, False, True, True]
+    assert uses_g == [True, True, False, False, False, False, True, True, True, True]
 
 
 def test_channel_live_equals_batch_on_the_360_tooth_wheel():

@@ -1018,7 +1018,7 @@ def analyse(nominal_angle_deg: ArrayLike, time_s: ArrayLike, speed_rate_rpm_per_
 def _orders_of_rows(angle_deg: NDArray, phi: NDArray, y: NDArray, fit_w: NDArray | None, n_fit: NDArray
                     ) -> tuple[NDArray, NDArray, NDArray]:
     """Phasors (B, 24) rad at cylinder 1's TDC, constants c (B,) and rms residuals (B,) rad of
-    ``analyse``'s cycles: the fixed-geometry estimator for the cycles of an evenly spaced wheel
+    ``analyse``'s cycles: the fixed-geometry estimator for the cycles of a wheel that takes it
     (one matrix product per geometry), the least squares (``fit_orders``) for the others; the
     same choice and numbers as ``cycle_orders_deg`` cycle by cycle. ``n_fit`` (B,): each cycle's
     fitted edges (the first n_fit of its row, the closing and padded edges not)."""
@@ -1116,7 +1116,7 @@ def cycle_orders_deg(nominal_angle_deg: NDArray, time_s: NDArray, speed_rate_rpm
     u += w0 * _RAD_TO_DEG
     u *= tt                                              # mean rotation since edge 0, deg
     y = nominal_angle_deg[:-1] - u                       # theta + a constant, deg
-    geo = _g_geometry(nominal_angle_deg[:-1])            # an evenly spaced wheel: the fixed projection
+    geo = _g_geometry(nominal_angle_deg[:-1])            # a wheel that takes it: the fixed projection
     got = None if geo is None else _g_fit_one(geo, y)
     if got is not None:
         phasor, c, rss = got
