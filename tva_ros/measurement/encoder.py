@@ -690,6 +690,9 @@ G_CACHE_SIZE = 8                  # wheel geometries kept (pitch-compensated and
 #: threads and, on this 2-core machine busy with other processes, took 12 .. 130 us per cycle
 #: instead of 11
 G_CHUNK_EDGES = 6000
+#: ... and at most this many cycles: the series' product (cycles x 1024 x 48) of a block of 34 zebra
+#: 90 cycles went to two threads as well (13 us per cycle, on the busy machine up to 360 us)
+G_CHUNK_CYCLES = 8
 _G_UNKNOWNS = 2 * G_HARMONICS + 1
 
 
@@ -1027,7 +1030,7 @@ def _orders_of_rows(angle_deg: NDArray, phi: NDArray, y: NDArray, fit_w: NDArray
     c, rms = np.empty(n_cyc), np.empty(n_cyc)
     todo = np.ones(n_cyc, dtype=bool)
     for geo, rows, n in _geometry_groups(angle_deg, n_fit):
-        chunk = max(1, G_CHUNK_EDGES // n)
+        chunk = max(1, min(G_CHUNK_EDGES // n, G_CHUNK_CYCLES))
         for i0 in range(0, rows.size, chunk):
             part = rows[i0:i0 + chunk]
             x, cg, rss, ok = _g_fit(geo, y[part, :n] * _RAD_TO_DEG)
