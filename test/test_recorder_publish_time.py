@@ -172,12 +172,28 @@ def inverted_records(cycles: int = 30, period_ms: int = 20) -> list[tuple[str, f
     return out
 
 
-def write_inverted(path: Path, records, publish_times: bool) -> Path:
+#: replay's lead-in before the records under test: messages (negative values, in order) that a
+#: probe may lose while it matches the replay's new writers (the writer counts a reader as matched
+#: before the reader has matched it: on a loaded machine that took longer than the whole run)
+LEAD_IN_S = 3.0
+LEAD_IN_STEP_MS = 250
+
+
+def lead_in(records) -> list[tuple[str, float, int, int]]:
+    """Warm-up messages on every input over LEAD_IN_S before the first record."""
+    t_first = min(r[2] for r in records)
+    steps = int(LEAD_IN_S * 1000 / LEAD_IN_STEP_MS)
+    return [(t.name, -1.0 - i, t_first - (steps - i) * LEAD_IN_STEP_MS * MS + j * MS,
+             t_first - (steps - i) * LEAD_IN_STEP_MS * MS + j * MS)
+            for i in range(steps) for j, t in enumerate(INPUTS)]
+
+
+def write_inverted(path: Path, records, publish_times: bool, warm_up: bool = False) -> Path:
     topics = {t.name: t for t in INPUTS}
     with BagWriter(path, flush_period_s=None) as w:
         for t in INPUTS:
             w.add_topic(t.name, t.type, t.qos)
-        for topic, value, log_ns, pub_ns in records:
+        for topic, value, log_ns, pub_ns in (lead_in(records) if warm_up else []) + records:
             w.write(topic, log_ns, cdr_bytes(message(topics[topic], value)), pub_ns if publish_times else None)
     return path
 
@@ -191,13 +207,13 @@ def test_replay_publishes_in_publication_order(tmp_path):
     sent_order = {}
     try:
         for publish_times in (True, False):
-            bag = write_inverted(tmp_path / f'bag_{publish_times}', records, publish_times)
+            bag = write_inverted(tmp_path / f'bag_{publish_times}', records, publish_times, warm_up=True)
             probe.got.clear()
             counts = replay(bag, rate=1.0, clock=False, quiet=True, wait_s=START_TIMEOUT_S)
-            assert counts == {t.name: 30 for t in INPUTS}
-            wait_quiet(probe.got, len(records))
+            assert counts == {t.name: 30 + len(lead_in(records)) // len(INPUTS) for t in INPUTS}
+            wait_quiet(probe.got, len(records) + len(lead_in(records)))
             got = sorted(probe.got, key=lambda g: g[2])          # the replay's source timestamps
-            sent_order[publish_times] = [(topic, value) for topic, value, _ in got]
+            sent_order[publish_times] = [(topic, value) for topic, value, _ in got if value >= 0]
     finally:
         probe.close()
     for publish_times, order in sent_order.items():
