@@ -133,9 +133,14 @@ def test_write_many_with_publish_times_equals_write(tmp_path):
                 w.write_many(records[1000:])
         paths.append(path)
     files = [sorted(p.glob('*.mcap')) for p in paths]
+    assert len(files[0]) == len(files[1]) == 1
     assert files[0][0].read_bytes() == files[1][0].read_bytes(), 'the MCAP files differ'
+    assert (paths[0] / 'metadata.yaml').read_text() == (paths[1] / 'metadata.yaml').read_text()
     written = [(t, t if p is None else p) for _, t, _, p in records]
     assert [(log, pub) for _, log, pub in mcap_times(paths[0])] == written
+    with open_bag(paths[1]) as bag:
+        back = [(topic, t, bytes(raw)) for topic, t, _, raw in bag.messages([T.SPEED.name, T.PRESSURE.name])]
+    assert sorted(back, key=lambda r: r[1]) == [r[:3] for r in records]
 
 
 def test_stamped_messages_read_in_rosbags_order(tmp_path):

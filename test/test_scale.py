@@ -154,34 +154,6 @@ def test_batch_encoder_bytes_equal_cdr_bytes():
                 assert g == w, f'{variant} cycle {j} {topic}: bytes differ'
 
 
-def test_write_many_equals_write(tmp_path):
-    from tva_ros.bags import BagWriter, open_bag
-    from tva_ros.ros import topics as T
-    rng = np.random.default_rng(1)
-    records = [(T.SPEED.name if i % 3 else T.PRESSURE.name, 1000 * i + 7,
-                bytes(rng.integers(0, 255, 20 + 997 * (i % 3 == 0), dtype=np.uint8))) for i in range(3000)]
-    paths = []
-    for how in ('write', 'write_many'):
-        path = tmp_path / how / 'bag'            # the same name: the file name is in the metadata
-        with BagWriter(path, flush_period_s=None) as w:
-            for t in T.INPUTS:
-                w.add_topic(t.name, t.type, t.qos)
-            if how == 'write':
-                for rec in records:
-                    w.write(*rec)
-            else:
-                w.write_many(records[:1000])
-                w.write_many(records[1000:])
-        paths.append(path)
-    files = [sorted(p.glob('*.mcap')) for p in paths]
-    assert len(files[0]) == len(files[1]) == 1
-    assert files[0][0].read_bytes() == files[1][0].read_bytes(), 'the MCAP files differ'
-    assert (paths[0] / 'metadata.yaml').read_text() == (paths[1] / 'metadata.yaml').read_text()
-    with open_bag(paths[1]) as bag:
-        back = [(topic, t, bytes(raw)) for topic, t, _, raw in bag.messages([T.SPEED.name, T.PRESSURE.name])]
-    assert sorted(back, key=lambda r: r[1]) == records
-
-
 # ----------------------------------------------------------------------------- plots
 
 def test_speed_envelope_against_loop_over_bins():
