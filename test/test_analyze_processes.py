@@ -166,16 +166,22 @@ def test_sigkill_of_the_parent_leaves_no_helper(bag, tmp_path):
             proc.wait()
 
 
-def test_interrupted_analysis_closes_the_bag_and_the_helper(bag, tmp_path, monkeypatch):
-    from tva_ros.apps import analyze as A
+@pytest.fixture
+def started(monkeypatch) -> list:
+    """The helpers ``Helper.start`` started during the test, in order."""
     from tva_ros.apps.analyze_helper import Helper
-    started: list[Helper] = []
+    got: list[Helper] = []
     start = Helper.start
 
     def remember(self, *args):
-        started.append(self)
+        got.append(self)
         start(self, *args)
     monkeypatch.setattr(Helper, 'start', remember)
+    return got
+
+
+def test_interrupted_analysis_closes_the_bag_and_the_helper(bag, tmp_path, monkeypatch, started):
+    from tva_ros.apps import analyze as A
     add = A.CycleTables.add
     calls = []
 
@@ -193,17 +199,10 @@ def test_interrupted_analysis_closes_the_bag_and_the_helper(bag, tmp_path, monke
     assert any(topic == '/tva/order_amplitude' for topic, _, _ in got), 'the bag kept nothing of the run'
 
 
-def test_a_failure_in_the_helper_names_the_stage(bag, tmp_path, monkeypatch):
+def test_a_failure_in_the_helper_names_the_stage(bag, tmp_path, monkeypatch, started):
     from tva_ros.apps.analyze import run_analyze
-    from tva_ros.apps.analyze_helper import Helper, HelperError
+    from tva_ros.apps.analyze_helper import HelperError
     from tva_ros.monitoring.alarms import BarredPrediction
-    started: list[Helper] = []
-    start = Helper.start
-
-    def remember(self, *args):
-        started.append(self)
-        start(self, *args)
-    monkeypatch.setattr(Helper, 'start', remember)
     chunk = BarredPrediction.chunk
     calls = []
 
