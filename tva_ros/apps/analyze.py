@@ -260,8 +260,20 @@ class Analysis:
         return self.summary.cycles / self.elapsed_s if self.elapsed_s > 0 else math.inf
 
 
-def solve_batch(solver: Solver, speed_rpm: NDArray, pressure_bar: list[NDArray]) -> Results:
-    """Batched solve of paired (already validated) cycles, in cycle order (one solve per grid size)."""
+def stack_pressures(pressure_bar: list[NDArray]) -> NDArray | list[NDArray]:
+    """The batch's pressures as one (S, n_cyl, N) array when they share a grid size (stacked once
+    for the solve and the condition pipeline), else the list as it is."""
+    shape = pressure_bar[0].shape if pressure_bar else None
+    if shape is not None and all(p.shape == shape for p in pressure_bar):
+        return np.stack(pressure_bar)
+    return pressure_bar
+
+
+def solve_batch(solver: Solver, speed_rpm: NDArray, pressure_bar: list[NDArray] | NDArray) -> Results:
+    """Batched solve of paired (already validated) cycles, in cycle order (one solve per grid size);
+    ``pressure_bar`` a list of (n_cyl, N) or one stacked (S, n_cyl, N) array."""
+    if isinstance(pressure_bar, np.ndarray):
+        return solver.solve(speed_rpm, pressure_bar, validated=True)
     by_size: dict[int, list[int]] = {}
     for i, p in enumerate(pressure_bar):                 # a batch needs one grid size
         by_size.setdefault(p.shape[1], []).append(i)
@@ -439,9 +451,11 @@ def analyze(bag_path: Path, config: EngineConfig, remap: dict[str, str] | None =
                 t_ns = np.asarray(b.time_ns, dtype=np.int64)
                 time_s = (t_ns - inputs.first_ns) * 1e-9
                 if monitor.feedback is None:
-                    r = solve_batch(solver, speeds, b.pressure_bar)
+                    stacked = stack_pressures(b.pressure_bar)
+                    r = solve_batch(solver, speeds, stacked)
                     clock.lap('solve')
-                    cond = feed_conditions(monitor, time_s, r, b.pressure_bar)
+                    cond = feed_conditions(monitor, time_s, r, stacked)
+                    stacked = None
                 else:    # each cycle solved with the film at its modelled temperature, as the live node
                     r, cond_batches = solve_run(monitor, solver, time_s, speeds, b.pressure_bar, BATCH)
                     cond = concat_conditions(cond_batches)
@@ -569,14 +583,17 @@ def damper_critical_speed(solver: Solver) -> float | None:
 
 
 def feed_conditions(monitor: ConditionMonitor, time_s: NDArray, results: Results,
-                    pressures: list[NDArray]) -> ConditionCycles:
-    """Feed solved cycles to the condition pipeline in batches of one grid size, in cycle order."""
+                    pressures: list[NDArray] | NDArray) -> ConditionCycles:
+    """Feed solved cycles to the condition pipeline in batches of one grid size, in cycle order;
+    ``pressures`` a list of (n_cyl, N) or one stacked (S, n_cyl, N) array (its slices passed on)."""
+    stacked = isinstance(pressures, np.ndarray)
     parts, i = [], 0
     while i < len(time_s):
         j = i + 1
-        while j < len(time_s) and j - i < BATCH and pressures[j].shape == pressures[i].shape:
+        while j < len(time_s) and j - i < BATCH and (stacked or pressures[j].shape == pressures[i].shape):
             j += 1
-        parts.append(monitor.update(time_s[i:j], results.speed_rpm[i:j], np.stack(pressures[i:j]),
+        parts.append(monitor.update(time_s[i:j], results.speed_rpm[i:j],
+                                    pressures[i:j] if stacked else np.stack(pressures[i:j]),
                                     slice_results(results, i, j)))
         i = j
     return concat_conditions(parts)
@@ -631,10 +648,8 @@ class ResultsBagWriter:
         """The next cycles' outputs: results ``r``, stamps (ns), (checks, n) levels; ``changes``:
         the alarm changes so far (cycle index over the run, alarm, barred ranges); ``cond``: these
         cycles' condition outputs (their topics); ``measured``: their ``Measured`` (issue 11)."""
-        from builtin_interfaces.msg import Time
-        from diagnostic_msgs.msg import DiagnosticArray
-
-        from tva_ros.ros.diagnostics import alarm_status, check_status, diagnostic_status
+        from tva_ros.ros.diagnostics import (alarm_fields, check_fields, diagnostic_array_cdr, measured_fields,
+                                             status_cdr)
         from tva_ros.ros.messages import cdr_bytes
         ma = self.measured_alarms
         if ma is not None and self._ma_changed is None:
@@ -651,6 +666,9 @@ class ResultsBagWriter:
         cond_bytes = None
         if cond is not None and self.cond_msgs is not None:
             cond_bytes = condition_bytes(self.cond_msgs, cond, r)
+        # the checks' columns and speeds as Python floats, for /diagnostics (float() of each element)
+        checks = [(c.name, c.value.tolist(), c.warn.tolist(), c.error.tolist()) for c in r.checks]
+        speeds = r.speed_rpm.tolist()
         for j, t in enumerate(t_ns.tolist()):
             i = self._cycles + j
             records.extend((topic, t, data) for topic, data in encoded[j])
@@ -663,22 +681,18 @@ class ResultsBagWriter:
             lv = levels[:, j]
             if t >= self._next_diag or (self._last_levels is not None and np.any(lv != self._last_levels)) \
                     or (ma_changed is not None and ma_changed[i]):
-                rc = r.cycle(j)
-                stamp = Time(sec=t // 1_000_000_000, nanosec=t % 1_000_000_000)
-                arr = DiagnosticArray()
-                arr.header.stamp = stamp
-                arr.status = [check_status(c.name, Level(int(v)), float(c.value[0]), float(c.warn[0]),
-                                           float(c.error[0]), float(rc.speed_rpm[0]))
-                              for c, v in zip(rc.checks, lv)]
+                # the DiagnosticArray of check_status (and diagnostic_status) messages, encoded
+                # from their fields (byte-equal but for rclpy's uninitialised padding, tested)
+                statuses = [check_fields(name, Level(int(v)), value[j], warn[j], error[j], speeds[j])
+                            for (name, value, warn, error), v in zip(checks, lv.tolist())]
                 if ma is not None:          # the monitor's measured statuses, as live after the checks'
-                    arr.status += [diagnostic_status(st) for st in ma.statuses_at(i)]
-                records.append((T.DIAGNOSTICS.name, t, cdr_bytes(arr)))
+                    statuses += [measured_fields(st) for st in ma.statuses_at(i)]
+                records.append((T.DIAGNOSTICS.name, t, diagnostic_array_cdr(t, statuses)))
                 self._next_diag = t + 1_000_000_000
             self._last_levels = lv
             if i in alarms:
                 alarm, barred = alarms[i]
-                records.append((T.ALARM.name, t, cdr_bytes(alarm_status(alarm, barred,
-                                                                        speed_rpm=float(r.speed_rpm[j])))))
+                records.append((T.ALARM.name, t, status_cdr(alarm_fields(alarm, barred, speed_rpm=speeds[j]))))
         self._w.write_many(records)
         self._cycles += len(t_ns)
 
