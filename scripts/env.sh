@@ -36,7 +36,7 @@ _tva_env() (
     compiled=("$site"/scipy/*.py)
     for pkg in matplotlib mpl_toolkits numpy scipy/_lib scipy/linalg rosbags PIL mcap mcap_ros2 \
                fatpack contourpy cycler dateutil kiwisolver pyparsing packaging yaml backports tqdm lark fontTools \
-               lz4 ament_index_python rpyutils rosidl_pycommon typing_extensions.py; do
+               lz4 ament_index_python rpyutils rosidl_pycommon typing_extensions.py ruamel; do
         if [[ -e "$site/$pkg" ]]; then compiled+=("$site/$pkg"); fi
     done
     "$venv/bin/python" -m compileall -q -j 0 "${compiled[@]}" "$root/tva_ros" >/dev/null || true

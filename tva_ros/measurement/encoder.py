@@ -69,7 +69,6 @@ from dataclasses import dataclass
 from typing import Sequence
 
 import numpy as np
-import scipy.linalg
 from numpy.typing import ArrayLike, NDArray
 
 from tva_ros.core.errors import TvaError
@@ -83,10 +82,24 @@ ANGLE_TOL_DEG = 1e-6               # last edge = first + 720 within this
 DEFAULT_MAX_VIBRATION_DEG = 5.0    # |theta| beyond this: the times do not follow the angles
 DEFAULT_MAX_RESIDUAL_DEG = 0.1     # rms of the edges about orders 0.5 .. 12 beyond this: the same
 
-try:        # scipy's compiled Levinson without its argument checks: a third of a cycle's time
-    from scipy.linalg._solve_toeplitz import levinson as _levinson
-except ImportError:         # pragma: no cover - a scipy that moved it: the public function
-    _levinson = None
+_SCIPY: tuple | None = None        # (LAPACK dposv, scipy's compiled Levinson or None): ``load_scipy``
+
+
+def load_scipy() -> tuple:
+    """scipy's LAPACK ``dposv`` and its compiled Levinson without the argument checks (a third of
+    a cycle's time; None if scipy moved it), imported at the first use: ``tva analyze`` of a bag
+    without an encoder does not pay the import of scipy.linalg (0.2 .. 0.4 s). The live node
+    loads them at its start."""
+    global _SCIPY
+    if _SCIPY is None:
+        import scipy.linalg
+        try:
+            from scipy.linalg._solve_toeplitz import levinson
+        except ImportError:         # pragma: no cover - a scipy that moved it: the public function
+            levinson = None
+        _SCIPY = (scipy.linalg.get_lapack_funcs('posv', dtype=np.float64), levinson)
+    return _SCIPY
+
 
 _N_SUMS = 2 * N_ORDERS + 1         # power sums S_0 .. S_48 (49 unknowns: a constant, cos and sin of 24 orders)
 RPM_TO_RAD_S = 2.0 * math.pi / 60.0
@@ -395,7 +408,6 @@ MAX_NORMAL_CONDITION = 1e5
 _PROBES = np.zeros((_N_SUMS, 3), order='F')
 _PROBES[:, 1:] = np.random.default_rng(20261216).normal(size=(_N_SUMS, 2))
 _PROBES[:, 1:] /= np.linalg.norm(_PROBES[:, 1:], axis=0)
-_dposv = scipy.linalg.get_lapack_funcs('posv', dtype=np.float64)
 _RAD_TO_DEG = 180.0 / math.pi
 _MINUS_HALF_DEG_TO_RAD = -math.pi / 360.0    # deg of crank angle -> rad of minus the half angle h
 
@@ -543,7 +555,8 @@ def _solve_normal(n2: NDArray, b: NDArray, total_w: float, probes_set: bool = Fa
     else:
         rhs = _PROBES.copy(order='F')
         rhs[:, 0] = b
-    chol, z, info = _dposv(n2.T, rhs, overwrite_a=1, overwrite_b=0)   # symmetric: .T is Fortran order
+    posv = (_SCIPY or load_scipy())[0]
+    chol, z, info = posv(n2.T, rhs, overwrite_a=1, overwrite_b=0)   # symmetric: .T is Fortran order
     if info:
         return None
     zp = z.T[1:]                                                       # the probes' images (2, 49)
@@ -897,7 +910,7 @@ def solve_hermitian_toeplitz(row: NDArray, rhs: NDArray) -> NDArray:
     the real normal equations by Cholesky, which also gives its condition check.)
     """
     n_sys = row.shape[0]
-    if _levinson is not None or n_sys < LEVINSON_MIN_BATCH:
+    if load_scipy()[1] is not None or n_sys < LEVINSON_MIN_BATCH:
         return np.stack([_solve_toeplitz_one(row[i], rhs[i]) for i in range(n_sys)])
     return levinson_batch(row, rhs)
 
@@ -925,8 +938,10 @@ def levinson_batch(row: NDArray, rhs: NDArray) -> NDArray:
 
 def _solve_toeplitz_one(row: NDArray, rhs: NDArray) -> NDArray:
     """T x = rhs for one Hermitian Toeplitz T[i, j] = row[j - i]: scipy's Levinson (tested equal)."""
-    if _levinson is not None:
-        return _levinson(np.concatenate((row[:0:-1], row.conj())), rhs)[0]
+    levinson = load_scipy()[1]
+    if levinson is not None:
+        return levinson(np.concatenate((row[:0:-1], row.conj())), rhs)[0]
+    import scipy.linalg
     return scipy.linalg.solve_toeplitz((row.conj(), row), rhs, check_finite=False)
 
 

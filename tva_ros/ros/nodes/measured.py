@@ -66,6 +66,9 @@ class MeasuredIO:
             names = calibration_parameters(config, p['calibrate']) if specs else []
         except (ChannelError, WheelFileError) as exc:
             raise SystemExit(f'tva_solver: {exc}') from None
+        if specs:                      # scipy's LAPACK now, not at the first encoder cycle
+            from tva_ros.measurement.encoder import load_scipy
+            load_scipy()
         self.node = node
         self.messages = MeasuredMessages([s.station for s in specs])
         self.calibration = (LiveCalibration(config, names, specs[0].station, bin_rpm=p['calibration_bin_rpm'],
