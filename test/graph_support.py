@@ -135,6 +135,19 @@ class NodeGraph:
         return {c.spec.name: (None if c.proc is None else c.proc.returncode) for s in self.sups for c in s._children}
 
 
+def wait_quiet(items: list, expected: int, quiet_s: float, timeout_s: float) -> None:
+    """Until ``expected`` items arrived, or none arrived for ``quiet_s`` (best effort may lose
+    some: the caller checks what came), or ``timeout_s`` passed."""
+    deadline = time.monotonic() + timeout_s
+    last, t_last = len(items), time.monotonic()
+    while len(items) < expected and time.monotonic() < deadline:
+        time.sleep(0.05)
+        if len(items) != last:
+            last, t_last = len(items), time.monotonic()
+        elif time.monotonic() - t_last > quiet_s:
+            return
+
+
 def by_name(specs: list[NodeSpec], *names: str) -> list[NodeSpec]:
     return [s for s in specs if s.name in names]
 

@@ -30,6 +30,7 @@ from mcap.reader import make_reader  # noqa: E402
 from mcap_ros2.decoder import DecoderFactory  # noqa: E402
 from std_msgs.msg import Float64, Float64MultiArray  # noqa: E402
 
+import graph_support  # noqa: E402
 from graph_support import SpinningNode  # noqa: E402
 from tva_ros.bags import BagWriter, open_bag  # noqa: E402
 from tva_ros.ros import topics as T  # noqa: E402
@@ -81,14 +82,7 @@ def wait_until(cond, timeout_s: float, what: str) -> None:
 
 def wait_quiet(items: list, expected: int, timeout_s: float = 30.0) -> None:
     """Until ``expected`` items arrived, or none for QUIET_S (best effort may lose one)."""
-    deadline = time.monotonic() + timeout_s
-    last, t_last = len(items), time.monotonic()
-    while len(items) < expected and time.monotonic() < deadline:
-        time.sleep(0.05)
-        if len(items) != last:
-            last, t_last = len(items), time.monotonic()
-        elif time.monotonic() - t_last > QUIET_S:
-            return
+    graph_support.wait_quiet(items, expected, QUIET_S, timeout_s)
 
 
 def mcap_messages(bag: Path) -> list[tuple[str, float, int, int]]:

@@ -33,6 +33,7 @@ from tva_ros.ros import topics as T  # noqa: E402
 from tva_ros.bags import open_bag  # noqa: E402
 from tva_ros.ros.replay import replay  # noqa: E402
 
+import graph_support  # noqa: E402
 from graph_support import SpinningNode  # noqa: E402
 
 START_TIMEOUT_S = 30.0
@@ -170,14 +171,7 @@ def rel_close(actual, expected, what: str, rtol: float = RTOL) -> None:
 
 def wait_quiet(received: list, expected: int, timeout_s: float = 60.0) -> None:
     """Until ``expected`` messages arrived, or none arrived for OUTPUT_QUIET_S (or timeout_s)."""
-    deadline = time.monotonic() + timeout_s
-    last, t_last = len(received), time.monotonic()
-    while len(received) < expected and time.monotonic() < deadline:
-        time.sleep(0.05)
-        if len(received) != last:
-            last, t_last = len(received), time.monotonic()
-        elif time.monotonic() - t_last > OUTPUT_QUIET_S:
-            return
+    graph_support.wait_quiet(received, expected, OUTPUT_QUIET_S, timeout_s)
 
 
 def stamp_ns(t) -> int:
