@@ -637,10 +637,12 @@ class ResultsBagWriter:
         self._last_levels: NDArray | None = None
         self.measured_alarms = None        # monitoring.measured.MeasuredReplay: its statuses join /diagnostics
         self._ma_changed: NDArray | None = None
-        self._w = _BackgroundWrites(self._bag)    # the topics are added: the records go to its thread
+        from tva_ros.apps.analyze_helper import OrderedWorker
+        # the topics are added: the records go to a thread of their own (compression, writes)
+        self._w = OrderedWorker(self._bag.write_many, 'tva-results-bag', 2)
 
     def inputs(self, raw: list[tuple[str, int, bytes, int | None]]) -> None:
-        self._w.write_many(raw)
+        self._w.put(raw)
 
     def cycles(self, r: Results, t_ns: NDArray, levels: NDArray,
                changes: list[tuple[int, object, list]], cond: ConditionCycles | None = None,
@@ -693,7 +695,7 @@ class ResultsBagWriter:
             if i in alarms:
                 alarm, barred = alarms[i]
                 records.append((T.ALARM.name, t, status_cdr(alarm_fields(alarm, barred, speed_rpm=speeds[j]))))
-        self._w.write_many(records)
+        self._w.put(records)
         self._cycles += len(t_ns)
 
     def close(self, ok: bool = True) -> None:
@@ -736,48 +738,6 @@ def condition_bytes(cm, c: ConditionCycles, r: Results) -> list[list[tuple[str, 
         rows += [(T.FATIGUE.name, cdr_bytes(cm.fatigue(rep))) for rep in reports.get(j, ())]
         out.append(rows)
     return out
-
-
-class _BackgroundWrites:
-    """``BagWriter.write_many`` in a thread of its own, in order: chunk compression and file
-    writes release the GIL, so they go on while the analysis encodes the next batch. A bounded
-    queue (a few batches) keeps memory flat; a failure is raised by the next call."""
-
-    def __init__(self, bag: BagWriter, depth: int = 2):
-        import queue
-        import threading
-        self._bag = bag
-        self._queue: 'queue.Queue' = queue.Queue(maxsize=depth)
-        self._error: BaseException | None = None
-        self._thread = threading.Thread(target=self._drain, name='tva-results-bag', daemon=True)
-        self._thread.start()
-
-    def _drain(self) -> None:
-        while True:
-            records = self._queue.get()
-            if records is None:
-                return
-            if self._error is None:
-                try:
-                    self._bag.write_many(records)
-                except BaseException as exc:       # kept for the caller's thread
-                    self._error = exc
-
-    def _raise(self) -> None:
-        if self._error is not None:
-            error, self._error = self._error, None
-            raise error
-
-    def write_many(self, records: list[tuple[str, int, bytes]]) -> None:
-        self._raise()
-        self._queue.put(records)
-
-    def join(self) -> None:
-        """Wait until every record is written (then the bag can be closed)."""
-        if self._thread.is_alive():
-            self._queue.put(None)
-            self._thread.join()
-        self._raise()
 
 
 def write_results_bag(a: Analysis, out_dir: Path) -> Path:

@@ -79,7 +79,7 @@ def analyze_processes(processes: int | None = None) -> int:
 class Helper:
     """The parent's side of the helper process (started by ``start``, ended by ``close``).
 
-    Requests are sent by a thread per pipe (``_Sender``): a batch's raw messages are megabytes,
+    Requests are sent by a thread per pipe (``OrderedWorker``): a batch's raw messages are megabytes,
     and the analysis must not wait while the helper is busy with the previous batch."""
 
     def __init__(self, plots: bool = False):
@@ -111,7 +111,7 @@ class Helper:
         child_pred.close()
         child_out.close()
         self.pid = self._proc.pid
-        self._pred_tx, self._out_tx = _Sender(self._pred), _Sender(self._out)
+        self._pred_tx, self._out_tx = (OrderedWorker(c.send, 'tva-helper-send', 3) for c in (self._pred, self._out))
         if self.plots:             # matplotlib imported while this process waits for predictions
             threading.Thread(target=_import_plots, name='tva-import-plots', daemon=True).start()
         for msg in self._setup:
@@ -144,8 +144,8 @@ class Helper:
             while not self._finished:
                 self._reply('results bag')
             self._out_tx.put(('exit',))
-            self._out_tx.join()
-            self._pred_tx.join()
+            self._out_tx.join(raise_error=False)
+            self._pred_tx.join(raise_error=False)
         except HelperError as exc:
             self._error = self._error or ('error', 'results bag', str(exc).split(': ', 1)[-1])
         finally:
@@ -255,38 +255,47 @@ def _import_plots() -> None:
         pass
 
 
-class _Sender:
-    """``Connection.send`` in a thread of its own, in order, from a bounded queue (memory flat:
-    a few batches); a failure is raised by the next ``put``."""
+class OrderedWorker:
+    """``call(item)`` for each ``put`` item, in order, in a thread of its own, from a bounded
+    queue (memory flat: a few items); a failure there is raised by the next ``put`` (once) and,
+    with ``raise_error``, by ``join``. The results bag's writes (``BagWriter.write_many``: chunk
+    compression and file writes release the GIL) and the helper's pipe sends use it."""
 
-    def __init__(self, conn, depth: int = 3):
+    def __init__(self, call, name: str, depth: int):
         import queue
-        self._conn = conn
+        self._call = call
         self._queue: 'queue.Queue' = queue.Queue(maxsize=depth)
         self._error: BaseException | None = None
-        self._thread = threading.Thread(target=self._drain, name='tva-helper-send', daemon=True)
+        self._thread = threading.Thread(target=self._drain, name=name, daemon=True)
         self._thread.start()
 
     def _drain(self) -> None:
         while True:
-            msg = self._queue.get()
-            if msg is None:
+            item = self._queue.get()
+            if item is None:
                 return
             if self._error is None:
                 try:
-                    self._conn.send(msg)
+                    self._call(item)
                 except BaseException as exc:      # noqa: BLE001 - kept for the caller's thread
                     self._error = exc
 
-    def put(self, msg) -> None:
+    def _raise(self) -> None:
         if self._error is not None:
-            raise self._error
-        self._queue.put(msg)
+            error, self._error = self._error, None
+            raise error
 
-    def join(self) -> None:
+    def put(self, item) -> None:
+        self._raise()
+        self._queue.put(item)
+
+    def join(self, raise_error: bool = True) -> None:
+        """Wait until every item is handled (then what it writes to can be closed)."""
         if self._thread.is_alive():
             self._queue.put(None)
             self._thread.join()
+        if raise_error:
+            self._raise()
 
 
 def _die_with_parent(parent: int, on_gone) -> None:
