@@ -94,6 +94,20 @@ def _chunk_api(storage: Any) -> bool:
 _MESSAGE_HEAD = struct.Struct('<BQHIQQ').pack
 
 
+def _append_record(storage: Any, writer: Any, chunk: Any, cid: int, log_ns: int, publish_ns: int,
+                   data: bytes | memoryview) -> None:
+    """One MCAP message record appended to rosbags' pending chunk with the counters
+    ``McapWriter.write`` and ``Writer.write`` keep, laid out as they do (``_fast_record_api``):
+    ``write_many``'s records and ``write``'s with a publish time of their own."""
+    chunk.msgs[cid].append((log_ns, chunk.bio.tell()))
+    chunk.message_start_time = min(log_ns, chunk.message_start_time)
+    chunk.message_end_time = max(log_ns, chunk.message_end_time)
+    chunk.bio.write(_MESSAGE_HEAD(0x05, 22 + len(data), cid, 0, log_ns, publish_ns))
+    chunk.bio.write(data)
+    storage.channel_stats[cid] += 1
+    writer.counts[cid] += 1
+
+
 def _fast_record_api(writer: Any) -> bool:
     """True if message records can be appended to rosbags' pending chunk directly (``write_many``,
     ``write`` with a publish time): the chunk internals of ``_chunk_api`` plus the counters
@@ -274,17 +288,10 @@ class BagWriter:
                               'ones: publish times are not recorded (publish time = log time)', stacklevel=4)
             writer.write(split.connections[topic], log_ns, rawdata)
             return
-        cid = split.connections[topic].id
         chunk = storage.chunk
-        chunk.msgs[cid].append((log_ns, chunk.bio.tell()))
-        chunk.message_start_time = min(log_ns, chunk.message_start_time)
-        chunk.message_end_time = max(log_ns, chunk.message_end_time)
-        chunk.bio.write(_MESSAGE_HEAD(0x05, 22 + len(rawdata), cid, 0, log_ns, publish_ns))
-        chunk.bio.write(rawdata)
-        storage.channel_stats[cid] += 1
+        _append_record(storage, writer, chunk, split.connections[topic].id, log_ns, publish_ns, rawdata)
         storage.message_start_time = min(log_ns, storage.message_start_time)
         storage.message_end_time = max(log_ns, storage.message_end_time)
-        writer.counts[cid] += 1
         writer.min_timestamp = min(log_ns, writer.min_timestamp)
         writer.max_timestamp = max(log_ns, writer.max_timestamp)
         if chunk.bio.tell() > 2 ** 20:
@@ -317,20 +324,13 @@ class BagWriter:
         writer = split.writer
         storage = writer.storage
         ids = {topic: conn.id for topic, conn in split.connections.items()}
-        head = _MESSAGE_HEAD
+        append = _append_record
         try:
             chunk = storage.chunk
             for record in records:
                 topic, t_ns, data = record[:3]
                 pub_ns = record[3] if len(record) > 3 and record[3] is not None else t_ns
-                cid = ids[topic]
-                chunk.msgs[cid].append((t_ns, chunk.bio.tell()))
-                chunk.message_start_time = min(t_ns, chunk.message_start_time)
-                chunk.message_end_time = max(t_ns, chunk.message_end_time)
-                chunk.bio.write(head(0x05, 22 + len(data), cid, 0, t_ns, pub_ns))
-                chunk.bio.write(data)
-                storage.channel_stats[cid] += 1
-                writer.counts[cid] += 1
+                append(storage, writer, chunk, ids[topic], t_ns, pub_ns, data)
                 split.topic_counts[topic] += 1
                 self.message_counts[topic] += 1
                 split.approx_bytes += len(data) + 31
