@@ -184,6 +184,9 @@ class MeasuredChannel:
         self.max_residual_deg = max_residual_deg
         self.speed_tolerance_rpm = speed_tolerance_rpm
         self.trackers = {s.topic: SpeedRateTracker() for s in self.specs}
+        # ``process``'s loop: (topic, its index, its station's column in the model, its tracker)
+        self._live_rows = [(s.topic, i, int(self.station_index[i]), self.trackers[s.topic])
+                           for i, s in enumerate(self.specs)]
         self.wheel_files: dict[str, object] = dict(pitch or {})
         unknown = [t for t in self.wheel_files if t not in self.index]
         if unknown:
@@ -211,10 +214,9 @@ class MeasuredChannel:
         theta = results.theta[0]                                          # (24, stations) rad
         present, edges = [False] * n_st, [0] * n_st
         rejected: dict[str, str] = {}
-        speed = float(results.speed_rpm[0])
-        for topic, tracker in self.trackers.items():
-            i = self.index[topic]
-            np.multiply(theta[:, self.station_index[i]], _RAD_TO_DEG, out=z[1, i])
+        speed = results.speed_rpm.item(0)
+        for topic, i, j, tracker in self._live_rows:
+            np.multiply(theta[:, j], _RAD_TO_DEG, z[1, i])
             cycle = encoders.get(topic)
             if gap:
                 tracker.skip(int(gap))              # pressures rejected since the last cycle

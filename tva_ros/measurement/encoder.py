@@ -216,12 +216,12 @@ class EncoderCycle:
             raise EncoderError(f'encoder cycle must be a (2, E) array (row 0 nominal angle in deg, row 1 time '
                                f'in s); got shape {arr.shape}')
         if arr.shape[1] - 1 >= MIN_EDGES:
-            # the common case: both rows' steps in one subtraction, every rule in three reductions
+            # the common case: both rows' steps in one subtraction, every rule in two reductions
+            # and four Python floats
             d = arr[:, 1:] - arr[:, :-1]
-            step_min = _MIN(d, axis=1)
-            if (step_min[0] > 0 and step_min[1] > 0 and _MAX(d[0]) <= MAX_GAP_DEG and arr[1, 0] == 0.0
-                    and abs(arr[0, -1] - arr[0, 0] - CYCLE_DEG) <= ANGLE_TOL_DEG
-                    and 120.0 / MAX_SPEED_RPM <= arr[1, -1] < math.inf):
+            if (_MIN(d, None) > 0.0 and _MAX(d[0], None) <= MAX_GAP_DEG and arr.item(1, 0) == 0.0
+                    and abs(arr.item(0, -1) - arr.item(0, 0) - CYCLE_DEG) <= ANGLE_TOL_DEG
+                    and 120.0 / MAX_SPEED_RPM <= arr.item(1, -1) < math.inf):
                 cycle = object.__new__(cls)                 # valid: no second pass of validate_edges
                 object.__setattr__(cycle, 'nominal_angle_deg', arr[0])
                 object.__setattr__(cycle, 'time_s', arr[1])
@@ -491,78 +491,114 @@ def _work_rows(n_cyc: int, n_edges: int) -> tuple[NDArray, NDArray]:
     return got
 
 
-def _probe_rhs() -> NDArray:
-    """This thread's (49, 3) Fortran-order right sides for ``_solve_normal``: column 0 is written
-    per solve, columns 1, 2 hold the probes (LAPACK is called without overwriting them)."""
-    rhs = getattr(_work, 'rhs', None)
-    if rhs is None:
-        rhs = _work.rhs = _PROBES.copy(order='F')
-    return rhs
+class _OneCycle:
+    """One thread's buffers and prepared views for the fit of one unweighted cycle of E edges
+    (the live path, ``cycle_orders_deg``; ``fit_orders`` of a single cycle): the power rows of
+    ``_sums``, the product and its negation, the normal matrix, the right sides with the probes,
+    and the cycle's mean rotation and samples. Every array operation of a cycle writes into
+    them (positional ``out``, views prepared once), so that a cycle allocates almost nothing
+    and pays no slicing: the same arithmetic as ``_sums`` and ``fit_orders``, in about 25 array
+    operations and one LAPACK call."""
+
+    def __init__(self, n_edges: int) -> None:
+        right = np.empty((_RIGHT_ROWS, n_edges), dtype=complex)
+        left = np.empty((_LEFT_ROWS, n_edges), dtype=complex)
+        right[0], right[_SPLIT], left[0] = 1.0, 1j, 1.0
+        rv = right.view(float)
+        self.cos_out, self.sin_out = rv[1, 0::2], rv[1, 1::2]
+        self.r1, self.r2, self.r4, self.r6 = right[1], right[2], right[4], right[6]
+        self.r12, self.r34, self.r56 = right[1:3], right[3:5], right[5:7]
+        self.r16, self.ir16 = right[1:_SPLIT], right[_SPLIT + 1:]
+        self.l1, self.l2, self.l4 = left[1], left[2], left[4]
+        self.l12, self.l34, self.l56 = left[1:3], left[3:5], left[5:7]
+        self.l03, self.ly = left[:4], left[_SPLIT:]
+        self.lv, self.rv_t = left.view(float), rv.T
+        self.p = np.empty(2 * _PRODUCT)                 # the product's sums, then their negatives
+        self.m = self.p[:_PRODUCT].reshape(_LEFT_ROWS, _RIGHT_ROWS)
+        self.p_lo, self.p_hi = self.p[:_PRODUCT], self.p[_PRODUCT:]
+        self.n2, self.n2b = np.empty((_N_SUMS, _N_SUMS)), np.empty((_N_SUMS, _N_SUMS))
+        self.n2_t = self.n2.T                           # symmetric: its transpose is LAPACK's order
+        self.rhs = _PROBES.copy(order='F')              # column 0 the right side, 1 and 2 the probes
+        self.b = self.rhs[:, 0]
+        self.u, self.y = np.empty(n_edges), np.empty(n_edges)
+        self.total_w = float(n_edges)
+
+    def fit(self, minus_half_angle_rad: NDArray, y: NDArray) -> tuple[NDArray, float]:
+        """x (49,), rss of the cycle from its angles as -phi / 2 (rad) and samples (E,)."""
+        np.cos(minus_half_angle_rad, self.cos_out)
+        np.sin(minus_half_angle_rad, self.sin_out)
+        r1, l1 = self.r1, self.l1
+        np.multiply(r1, r1, self.r2)
+        np.multiply(self.r12, self.r2, self.r34)
+        np.multiply(self.r12, self.r4, self.r56)
+        np.multiply(self.r16, 1j, self.ir16)
+        np.multiply(self.r6, r1, l1)                    # conj(z)^7
+        np.conjugate(l1, l1)                            # z^7
+        np.multiply(l1, l1, self.l2)
+        np.multiply(self.l12, self.l2, self.l34)
+        np.multiply(self.l12, self.l4, self.l56)
+        np.multiply(self.l03, y, self.ly)
+        np.matmul(self.lv, self.rv_t, self.m)
+        p, n2, n2b = self.p, self.n2, self.n2b
+        np.negative(self.p_lo, self.p_hi)
+        p.take(_I1, None, n2, 'wrap')                   # 'wrap': every index is in range, and it is
+        p.take(_I2, None, n2b, 'wrap')                  # the quickest of take's index checks
+        np.add(n2, n2b, n2)
+        b = self.b
+        p.take(_IB, None, b, 'wrap')
+        posv = (_SCIPY or load_scipy())[0]
+        _, z, info = posv(self.n2_t, self.rhs, overwrite_a=1, overwrite_b=0)
+        if not info and _well_conditioned(z, self.total_w):
+            x = z[:, 0] * 2.0
+        else:
+            x = _fit_lstsq(-2.0 * minus_half_angle_rad, y, None)
+        return x, float(y @ y - x @ b)
 
 
-def _sums_one(minus_half_angle_rad: NDArray, y: NDArray) -> NDArray:
-    """``_sums`` of one unweighted cycle from its angles as -phi / 2 (rad; conj(z) = e^{-i phi / 2})
-    and samples (E,): the live path, with as few array operations and views as it takes."""
-    right, left = _work_rows(1, y.size)
-    right, left = right[0], left[0]
-    rv = right.view(float)
-    np.cos(minus_half_angle_rad, out=rv[1, 0::2])
-    np.sin(minus_half_angle_rad, out=rv[1, 1::2])
-    r1 = right[1]
-    np.multiply(r1, r1, out=right[2])
-    np.multiply(right[1:3], right[2], out=right[3:5])
-    np.multiply(right[1:3], right[4], out=right[5:7])
-    np.multiply(right[1:_SPLIT], 1j, out=right[_SPLIT + 1:])
-    l1 = left[1]
-    np.multiply(right[6], r1, out=l1)
-    np.conjugate(l1, out=l1)
-    np.multiply(l1, l1, out=left[2])
-    np.multiply(left[1:3], left[2], out=left[3:5])
-    np.multiply(left[1:3], left[4], out=left[5:7])
-    np.multiply(left[:4], y, out=left[_SPLIT:])
-    return (left.view(float) @ rv.T).reshape(_PRODUCT)
+def _one_cycle(n_edges: int) -> _OneCycle:
+    """This thread's ``_OneCycle`` of ``n_edges`` edges (a few sizes kept: missed teeth change it)."""
+    ones = getattr(_work, 'one', None)
+    if ones is None:
+        ones = _work.one = {}
+    got = ones.get(n_edges)
+    if got is None:
+        if len(ones) >= _WORK_SHAPES:
+            ones.clear()
+        got = ones[n_edges] = _OneCycle(n_edges)
+    return got
 
 
 def _fit_one(minus_half_angle_rad: NDArray, y: NDArray) -> tuple[NDArray, float]:
     """x (49,), rss of one unweighted cycle from its angles as -phi / 2 (rad) and samples (E,):
-    ``fit_orders``'s arithmetic in as few array operations as possible (the live path)."""
-    m = _sums_one(minus_half_angle_rad, y)
-    p = np.concatenate((m, -m))
-    n2 = p.take(_I1, mode='wrap')                        # 'wrap': every index is in range, and it is
-    n2 += p.take(_I2, mode='wrap')                       # the quickest of take's index checks
-    rhs = _probe_rhs()
-    b = rhs[:, 0]
-    p.take(_IB, out=b, mode='wrap')
-    x = _solve_normal(n2, rhs, float(y.size), probes_set=True)
-    if x is None:
-        x = _fit_lstsq(-2.0 * minus_half_angle_rad, y, None)
-    return x, float(y @ y - x @ b)
+    ``fit_orders``'s arithmetic in as few array operations as possible (``_OneCycle``)."""
+    return _one_cycle(y.size).fit(minus_half_angle_rad, y)
 
 
-def _solve_normal(n2: NDArray, b: NDArray, total_w: float, probes_set: bool = False) -> NDArray | None:
+def _solve_normal(n2: NDArray, b: NDArray, total_w: float) -> NDArray | None:
     """x of (N2 / 2) x = b by Cholesky (LAPACK posv); None when N2 is not positive definite or its
-    estimated condition number is above ``MAX_NORMAL_CONDITION``. ``probes_set``: ``b`` is already
-    the (49, 3) right sides of ``_probe_rhs`` (its column 0 the right side).
-
-    The estimate comes with the solve: the same call solves N2 z = v for two fixed random unit
-    probes v (a step of inverse iteration), so cond(N2) is estimated as 98 sum w x max ||z||:
-    ||N2|| taken from above (no element exceeds 2 sum w) and ||N2^-1|| from below (no unit
-    probe's image is longer), seldom much below (see ``MAX_NORMAL_CONDITION``). LAPACK's own
-    estimate (pocon) is a second call that costs as much as the solve.
-    """
-    if probes_set:
-        rhs = b
-    else:
-        rhs = _PROBES.copy(order='F')
-        rhs[:, 0] = b
+    estimated condition number is above ``MAX_NORMAL_CONDITION`` (``_well_conditioned``)."""
+    rhs = _PROBES.copy(order='F')
+    rhs[:, 0] = b
     posv = (_SCIPY or load_scipy())[0]
     chol, z, info = posv(n2.T, rhs, overwrite_a=1, overwrite_b=0)   # symmetric: .T is Fortran order
-    if info:
-        return None
-    zp = z.T[1:]                                                       # the probes' images (2, 49)
-    if not 2.0 * _N_SUMS * total_w * math.sqrt(max(zp[0] @ zp[0], zp[1] @ zp[1])) <= MAX_NORMAL_CONDITION:
+    if info or not _well_conditioned(z, total_w):
         return None
     return 2.0 * z[:, 0]
+
+
+def _well_conditioned(z: NDArray, total_w: float) -> bool:
+    """Whether the normal matrix N2 whose solve gave ``z`` (49, 3) (its columns 1, 2 the images
+    N2^-1 v of the two fixed random unit probes ``_PROBES``) has an estimated condition number
+    within ``MAX_NORMAL_CONDITION``.
+
+    The estimate comes with the solve: the same call solves N2 z = v for the probes (a step of
+    inverse iteration), so cond(N2) is estimated as 98 sum w x max ||z||: ||N2|| taken from
+    above (no element exceeds 2 sum w) and ||N2^-1|| from below (no unit probe's image is
+    longer), seldom much below (see ``MAX_NORMAL_CONDITION``). LAPACK's own estimate (pocon) is
+    a second call that costs as much as the solve.
+    """
+    z1, z2 = z[:, 1], z[:, 2]
+    return 2.0 * _N_SUMS * total_w * math.sqrt(max(z1 @ z1, z2 @ z2)) <= MAX_NORMAL_CONDITION
 
 
 def _fit_lstsq(angle_rad: NDArray, y: NDArray, w: NDArray | None) -> NDArray:
@@ -1130,17 +1166,20 @@ def cycle_orders_deg(nominal_angle_deg: NDArray, time_s: NDArray, speed_rate_rpm
     alpha = rate * RPM_TO_RAD_S
     w0 = 4.0 * math.pi / duration - 0.5 * alpha * duration
     tt = time_s[:-1]                                     # the closing edge repeats edge 0
-    u = tt * (0.5 * alpha * _RAD_TO_DEG)
+    angle = nominal_angle_deg[:-1]
+    one = _one_cycle(tt.size)                            # this thread's buffers: the cycle writes into them
+    u, y = one.u, one.y
+    np.multiply(tt, 0.5 * alpha * _RAD_TO_DEG, u)
     u += w0 * _RAD_TO_DEG
     u *= tt                                              # mean rotation since edge 0, deg
-    y = nominal_angle_deg[:-1] - u                       # theta + a constant, deg
-    geo = _g_geometry(nominal_angle_deg[:-1])            # a wheel that takes it: the fixed projection
+    np.subtract(angle, u, y)                             # theta + a constant, deg
+    geo = _g_geometry(angle)                             # a wheel that takes it: the fixed projection
     got = None if geo is None else _g_fit_one(geo, y)
     if got is not None:
         phasor, c, rss = got
     else:
         u *= _MINUS_HALF_DEG_TO_RAD                      # -h, h = phi / 2 the basis's half angle, rad
-        x, rss = _fit_one(u, y)
+        x, rss = one.fit(u, y)
         c = float(x[_CONST])
         phasor = x[:_CONST].view(complex) * np.exp(_MINUS_I_ORDERS_RAD_PER_DEG * c)
     peak = max(float(_MAX(y)) - c, c - float(_MIN(y)))
