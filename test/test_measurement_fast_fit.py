@@ -269,3 +269,61 @@ def test_live_channel_equals_the_reference(solved, name, monkeypatch, exact_path
             assert np.abs(got.residual_phasor_deg[0, 0] - np.degrees(np.abs(ref - model))).max() <= TOL_DEG
             assert np.abs(got.model_amplitude_deg[0, 0] - np.degrees(np.abs(model))).max() <= 1e-12
             assert np.abs(got.model_phase_deg[0, 0] - np.degrees(np.angle(model))).max() <= 1e-9
+
+
+def test_live_buffers_are_not_shared_between_cycles_or_threads(vibration, exact_path):
+    """The live fit writes into per-thread buffers (``encoder._OneCycle``, one per edge count):
+    what a cycle returns must not change when later cycles are fitted (no result is a view of
+    the buffers), cycles of other sizes (a tooth missed) must not disturb each other, and two
+    threads fitting at once must get exactly the numbers of one thread alone; each within
+    1e-9 deg of the lstsq reference."""
+    import threading
+    speeds, x = vibration
+    msgs = (cycles_of(WHEELS['60-2'](), speeds[4:7], x[4:7], 25.0, seed=91)
+            + cycles_of(WHEELS['36-1'](), speeds[4:6], x[4:6], 25.0, seed=92)
+            + cycles_of(WHEELS['60-2'](), speeds[5:7], x[5:7], 25.0, seed=93, missing=1))
+    assert len({m.shape[1] for m in msgs}) == 3                 # three buffer sizes in turn
+    kept = [encoder.cycle_orders_deg(m[0], m[1], 25.0) for m in msgs]
+    for (phasor, peak, resid), m in zip(kept, msgs):
+        assert_same_orders(phasor * (math.pi / 180.0), reference_orders(m[0], m[1], 25.0))
+        again = encoder.cycle_orders_deg(m[0], m[1], 25.0)
+        np.testing.assert_array_equal(again[0], phasor)
+        assert (again[1], again[2]) == (peak, resid)
+    results: dict[int, list] = {}
+    start = threading.Barrier(2)
+
+    def work(k: int) -> None:
+        start.wait()
+        out = []
+        for _ in range(20):
+            out.append([encoder.cycle_orders_deg(m[0], m[1], 25.0) for m in msgs[k::2] + msgs])
+        results[k] = out
+    threads = [threading.Thread(target=work, args=(k,)) for k in (0, 1)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    for k in (0, 1):
+        order = msgs[k::2] + msgs
+        expected = [kept[next(i for i, q in enumerate(msgs) if q is m)] for m in order]
+        for rep in results[k]:
+            for (phasor, peak, resid), (p0, k0, r0) in zip(rep, expected):
+                np.testing.assert_array_equal(phasor, p0)
+                assert (peak, resid) == (k0, r0)
+
+
+def test_live_fit_of_an_ill_conditioned_cycle_takes_the_orthogonal_fallback(monkeypatch):
+    """``cycle_orders_deg`` (the live path, its buffers) leaves the normal equations for the SVD of
+    the explicit basis on a nearly rank-deficient cycle, as ``fit_orders`` does: the fallback is
+    called once and the phasors equal the lstsq reference's."""
+    a, t = ill_conditioned_cycle()
+    phi = np.radians(a)
+    t = t + 0.01 * np.cos(6.0 * phi + 0.3) / np.degrees(4.0 * np.pi / t[-1])   # 0.01 deg of 6th order
+    t -= t[0]
+    calls = []
+    real_fallback = encoder._fit_lstsq
+    monkeypatch.setattr(encoder, '_fit_lstsq', lambda *args: calls.append(1) or real_fallback(*args))
+    phasor, _, _ = encoder.cycle_orders_deg(a, t, 0.0, None, None)
+    assert calls == [1]
+    ref = reference_orders(a, t, 0.0)
+    assert np.abs(phasor - np.degrees(1.0) * ref).max() <= 1e-9 * max(1.0, np.degrees(np.abs(ref)).max())
