@@ -17,7 +17,8 @@ busy machine shifts both. ``harmonics()`` (``--harmonics``): the table of the mo
 ``encoder.G_HARMONICS``, the estimator with M harmonics and a ridge on those above order 12, on
 60-2, 36-1, zebra 90 and other gapped wheels, at a resonance of order 6, 4.5 or 7.5, pitch errors
 known. Nothing is asserted (test_measurement_g_estimator checks the wheels that use it). Run:
-``python -m tva_ros.bench.encoder_estimators [--cycles N] [--speed] [--harmonics [--order K]]``.
+``python -m tva_ros.bench.encoder_estimators [--cycles N] [--speed [--cpu]] [--harmonics [--order K]]``
+(``--cpu``: timed by the thread's CPU time, for a machine busy with other processes).
 """
 from __future__ import annotations
 
@@ -98,9 +99,13 @@ def compare(cycles: int = 100, seed: int = 1) -> list[str]:
     return lines
 
 
-def speed(repeat: int = 7) -> list[str]:
+def speed(repeat: int = 7, cpu: bool = False) -> list[str]:
+    """Per wheel the median same-run ratios to the solve (module docstring). ``cpu``: each timed
+    by the CPU time of this thread (``time.thread_time``) instead of the wall clock, so that
+    other processes on a busy machine shift neither (their cache traffic still does)."""
     import os
     import statistics
+    import time
     import timeit
 
     from tva_ros.core.config import load_config
@@ -119,8 +124,11 @@ def speed(repeat: int = 7) -> list[str]:
     real = encoder._g_geometry
     lines = [f'load average before: {", ".join(f"{v:.2f}" for v in os.getloadavg())}']
 
+    clock = time.thread_time if cpu else time.perf_counter
+    lines[0] += '; ' + ('CPU time of the thread' if cpu else 'wall clock')
+
     def per_call(f, n):
-        return timeit.timeit(f, number=n) / n
+        return timeit.Timer(f, timer=clock).timeit(n) / n
 
     def solve():
         solver.solve(2000.0, p, validated=True)
@@ -218,7 +226,7 @@ def main(argv: list[str] | None = None) -> int:
     import sys
     argv = sys.argv[1:] if argv is None else argv
     if '--speed' in argv:
-        print('\n'.join(speed()))
+        print('\n'.join(speed(cpu='--cpu' in argv)))
         return 0
     if '--harmonics' in argv:
         order = float(argv[argv.index('--order') + 1]) if '--order' in argv else 6.0

@@ -30,15 +30,24 @@ Method, per cycle (all cycles of a batch in one set of array operations):
    ill-conditioned cycle (edges clustered, so that the basis nearly loses rank) is fitted by
    an SVD of the explicit basis instead. A cycle costs O(E x 154) plus one 49 x 49 Cholesky.
    The live path (``cycle_orders_deg``: one cycle, as ``MeasuredChannel.process`` calls it)
-   works in degrees and leaves out two constants the fit does not need (see there), about 30
-   array operations in all. Where its time goes (60-2 wheel, 116 edges, about 50 us): the sums
-   a third (a dozen small array operations, one product), the Cholesky a quarter (LAPACK's
-   arithmetic at n = 49, 8 us of it the factorisation alone), the rest the table gathers and
-   small array operations. Solving instead against a cached factor of the wheel's nominal,
-   uniformly rotating geometry does not pay: at a resonance (1.2 deg of 6th order) the two
-   normal matrices differ by 6 .. 15 % (||I - N_nom^-1 N||, measured on the four wheels), so
-   iterative refinement needs about ten steps of two 49 x 49 products for 1e-10, more than
-   the Cholesky.
+   works in degrees and leaves out two constants the fit does not need (see there), and writes
+   every array operation into this thread's buffers for the cycle's edge count, their views
+   prepared once (``_OneCycle``): about 25 array operations and one LAPACK call. Where its time
+   goes (60-2 wheel, 116 edges, 43 us of CPU on a busy machine, 50 before the buffers): the
+   Cholesky with its two probes 12 .. 15 us (LAPACK's arithmetic at n = 49: the factorisation
+   alone 9), the sines, powers and product 10, the table gathers 4, the rest small array
+   operations at 0.3 .. 1 us each. Not faster at n = 49 (measured): LAPACK's packed, band,
+   LU and LDL^T solvers (11 .. 49 us), scipy's Levinson on the Hermitian Toeplitz form of the
+   same equations (11 us and more), the powers by ``ufunc.accumulate`` (22 us) or by a sine of
+   each (7 ns per value), the sums by a complex product (6 us against 2.5). Solving instead
+   against a cached factor does not pay either. Of the wheel's nominal, uniformly rotating
+   geometry: at a resonance (1.2 deg of 6th order) the two normal matrices differ by 6 .. 15 %
+   (||I - N_nom^-1 N||, measured on the four wheels), so iterative refinement needs about ten
+   steps of two 49 x 49 products for 1e-10, more than the Cholesky. Of the previous cycle's
+   (the same wheel, the vibration of a moment ago): on the 'none' run-up (60-2, 918 cycles, 2 %
+   cycle-to-cycle scatter of the cylinder pressures) consecutive cycles' matrices differ by
+   median 1.7e-2, p99 0.11, at most 0.15, still 3 .. 6 steps for 1e-7 deg (about 3 us a step:
+   two products and their small vector operations), as much as the Cholesky.
 
 On an evenly spaced wheel (the 360-tooth wheel; a gapless zebra tape) and on a wheel whose gap
 costs the fixed fit at most 6 % more noise (a zebra tape with its butt joint) steps 3 and 4 are
