@@ -193,10 +193,10 @@ def test_ill_conditioned_cycle_takes_the_orthogonal_fallback(monkeypatch):
 
 
 def test_condition_estimate_never_far_below_the_true_condition(monkeypatch):
-    """The estimate ``_solve_normal`` checks, on random, clustered and jittered sample sets: at least
-    1 % of the true condition number (the margin ``MAX_NORMAL_CONDITION`` is chosen with), so no set
-    with a true condition above 100 x the limit passes as well conditioned; never above the bound it
-    is built on."""
+    """The estimate ``_solve_normal`` checks (the Cholesky pivots', then the probes'), on random,
+    clustered and jittered sample sets: at least 1 % of the true condition number (the margin
+    ``MAX_NORMAL_CONDITION`` is chosen with), so no set with a true condition above 100 x the
+    limit passes as well conditioned; never above the bound it is built on."""
     rng = np.random.default_rng(2)
     seen_ill = 0
     for trial in range(300):
@@ -216,6 +216,12 @@ def test_condition_estimate_never_far_below_the_true_condition(monkeypatch):
         if not true < 1e14:                         # numerically singular: posv may or may not see it
             continue
         seen_ill += true > 100.0 * encoder.MAX_NORMAL_CONDITION
+        # the pivots' estimate, which alone accepts a set within 1 % of the limit: within the
+        # bound it is built on, and above 1e-4 of the truth, so that it never accepts a true
+        # condition above 100 x the limit either
+        if true < 1e12:
+            pivot_estimate = 2.0 * 49 * n / np.diag(np.linalg.cholesky(n2)).min() ** 2
+            assert 1e-4 * true <= pivot_estimate <= 2.0 * 49 * n * np.linalg.norm(np.linalg.inv(n2), 2) * (1 + 1e-9)
         monkeypatch.setattr(encoder, 'MAX_NORMAL_CONDITION', true / 100.0)   # the estimate exceeds 1 % of it
         assert encoder._solve_normal(n2.copy(), np.ones(49), n) is None, (trial, true)
         # ... and stays within the bound it is built on: 2 sum w x 49 x ||N2^-1||
@@ -327,3 +333,18 @@ def test_live_fit_of_an_ill_conditioned_cycle_takes_the_orthogonal_fallback(monk
     assert calls == [1]
     ref = reference_orders(a, t, 0.0)
     assert np.abs(phasor - np.degrees(1.0) * ref).max() <= 1e-9 * max(1.0, np.degrees(np.abs(ref)).max())
+
+
+def test_realistic_cycles_pass_the_condition_check_on_the_pivots(vibration, monkeypatch, exact_path):
+    """The four wheels' cycles at a resonance, with every disturbance and missed teeth, live and
+    batched: the Cholesky pivots alone show them well conditioned (the probes' second LAPACK call,
+    ``_condition_ok``, is never made), and the fit is still the lstsq reference's."""
+    encoder.load_scipy()
+    posv, levinson, _ = encoder._SCIPY
+    monkeypatch.setattr(encoder, '_SCIPY', (posv, levinson, lambda *a: pytest.fail('probes solved')))
+    speeds, x = vibration
+    for k, name in enumerate(WHEELS):
+        for m in cycles_of(WHEELS[name](), speeds[4:7], x[4:7], 25.0, seed=110 + k, missing=k):
+            ref = reference_orders(m[0], m[1], 25.0)
+            assert_same_orders(encoder.cycle_orders_deg(m[0], m[1], 25.0)[0] * (math.pi / 180.0), ref)
+            assert_same_orders(analyse(m[0], m[1][None].repeat(2, axis=0), 25.0).phasor_rad[1], ref)

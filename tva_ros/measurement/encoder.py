@@ -95,8 +95,8 @@ _SCIPY: tuple | None = None        # (LAPACK dposv, scipy's compiled Levinson or
 
 
 def load_scipy() -> tuple:
-    """scipy's LAPACK ``dposv`` and its compiled Levinson without the argument checks (a third of
-    a cycle's time; None if scipy moved it), imported at the first use: ``tva analyze`` of a bag
+    """scipy's LAPACK ``dposv``, its compiled Levinson without the argument checks (a third of
+    a cycle's time; None if scipy moved it) and LAPACK's ``dpotrs``, imported at the first use: ``tva analyze`` of a bag
     without an encoder does not pay the import of scipy.linalg (0.2 .. 0.4 s). The live node
     loads them at its start."""
     global _SCIPY
@@ -106,7 +106,8 @@ def load_scipy() -> tuple:
             from scipy.linalg._solve_toeplitz import levinson
         except ImportError:         # pragma: no cover - a scipy that moved it: the public function
             levinson = None
-        _SCIPY = (scipy.linalg.get_lapack_funcs('posv', dtype=np.float64), levinson)
+        posv, potrs = scipy.linalg.get_lapack_funcs(('posv', 'potrs'), dtype=np.float64)
+        _SCIPY = (posv, levinson, potrs)
     return _SCIPY
 
 
@@ -407,16 +408,21 @@ _CONST = _N_SUMS - 1              # the constant's place among the unknowns (las
 CHUNK_EDGES = 4000                # cycles x edges per block of a batch: its powers (1.6 MB) stay in cache
 LEVINSON_MIN_BATCH = 12           # without scipy's compiled Levinson: from this many systems vectorise
 #: the fit falls back to an orthogonal factorisation of the explicit basis (``_fit_lstsq``) when
-#: the normal matrix's estimated condition number is above this (``_solve_normal``): the normal
+#: the normal matrix's estimated condition number is above this (``_condition_ok``): the normal
 #: equations lose about cond x 1e-16 of relative accuracy. On 3000 random, clustered and
-#: jittered sample sets the estimate was at least 1 % of the true condition number (median
-#: 65 %), so this limit keeps the true one below about 1e7 (accuracy 1e-9); issue 11's four
-#: wheels have 2 .. 7 (estimated about 100, the norm taken from above).
+#: jittered sample sets the probes' estimate was at least 1 % of the true condition number
+#: (median 65 %; 6.5 % at least on 2459 others), so this limit keeps the true one below about
+#: 1e7 (accuracy 1e-9); issue 11's four wheels have 2 .. 7 (estimated about 100, the norm taken
+#: from above).
 MAX_NORMAL_CONDITION = 1e5
-#: the estimate's probes: column 0 is the right side's place, 1 and 2 two fixed random unit vectors
-_PROBES = np.zeros((_N_SUMS, 3), order='F')
-_PROBES[:, 1:] = np.random.default_rng(20261216).normal(size=(_N_SUMS, 2))
-_PROBES[:, 1:] /= np.linalg.norm(_PROBES[:, 1:], axis=0)
+#: ... a cycle whose Cholesky pivots alone estimate it within this share of that limit is
+#: accepted without the probes: that estimate was at least 0.059 % of the true condition
+#: number on 2459 such sets (median 240 %), so what it accepts is below about 1.7e6
+#: (``_condition_ok``)
+PIVOT_SHARE = 0.01
+#: the estimate's probes: two fixed random unit vectors
+_PROBES = np.random.default_rng(20261216).normal(size=(_N_SUMS, 2))
+_PROBES = np.asfortranarray(_PROBES / np.linalg.norm(_PROBES, axis=0))
 _RAD_TO_DEG = 180.0 / math.pi
 _MINUS_HALF_DEG_TO_RAD = -math.pi / 360.0    # deg of crank angle -> rad of minus the half angle h
 
@@ -527,8 +533,7 @@ class _OneCycle:
         self.p_lo, self.p_hi = self.p[:_PRODUCT], self.p[_PRODUCT:]
         self.n2, self.n2b = np.empty((_N_SUMS, _N_SUMS)), np.empty((_N_SUMS, _N_SUMS))
         self.n2_t = self.n2.T                           # symmetric: its transpose is LAPACK's order
-        self.rhs = _PROBES.copy(order='F')              # column 0 the right side, 1 and 2 the probes
-        self.b = self.rhs[:, 0]
+        self.b = np.empty(_N_SUMS)                      # the right side
         self.u, self.y = np.empty(n_edges), np.empty(n_edges)
         self.total_w = float(n_edges)
 
@@ -556,9 +561,9 @@ class _OneCycle:
         b = self.b
         p.take(_IB, None, b, 'wrap')
         posv = (_SCIPY or load_scipy())[0]
-        _, z, info = posv(self.n2_t, self.rhs, overwrite_a=1, overwrite_b=0)
-        if not info and _well_conditioned(z, self.total_w):
-            x = z[:, 0] * 2.0
+        chol, z, info = posv(self.n2_t, b, overwrite_a=1, overwrite_b=0)
+        if not info and _condition_ok(chol, self.total_w):
+            x = z * 2.0
         else:
             x = _fit_lstsq(-2.0 * minus_half_angle_rad, y, None)
         return x, float(y @ y - x @ b)
@@ -585,29 +590,34 @@ def _fit_one(minus_half_angle_rad: NDArray, y: NDArray) -> tuple[NDArray, float]
 
 def _solve_normal(n2: NDArray, b: NDArray, total_w: float) -> NDArray | None:
     """x of (N2 / 2) x = b by Cholesky (LAPACK posv); None when N2 is not positive definite or its
-    estimated condition number is above ``MAX_NORMAL_CONDITION`` (``_well_conditioned``)."""
-    rhs = _PROBES.copy(order='F')
-    rhs[:, 0] = b
+    estimated condition number is above ``MAX_NORMAL_CONDITION`` (``_condition_ok``)."""
     posv = (_SCIPY or load_scipy())[0]
-    chol, z, info = posv(n2.T, rhs, overwrite_a=1, overwrite_b=0)   # symmetric: .T is Fortran order
-    if info or not _well_conditioned(z, total_w):
+    chol, z, info = posv(n2.T, b, overwrite_a=1, overwrite_b=0)     # symmetric: .T is Fortran order
+    if info or not _condition_ok(chol, total_w):
         return None
-    return 2.0 * z[:, 0]
+    return 2.0 * z
 
 
-def _well_conditioned(z: NDArray, total_w: float) -> bool:
-    """Whether the normal matrix N2 whose solve gave ``z`` (49, 3) (its columns 1, 2 the images
-    N2^-1 v of the two fixed random unit probes ``_PROBES``) has an estimated condition number
-    within ``MAX_NORMAL_CONDITION``.
+def _condition_ok(chol: NDArray, total_w: float) -> bool:
+    """Whether the normal matrix N2 whose Cholesky factor (posv's) is ``chol`` has an estimated
+    condition number within ``MAX_NORMAL_CONDITION``; ``total_w`` the sum of its weights.
 
-    The estimate comes with the solve: the same call solves N2 z = v for the probes (a step of
-    inverse iteration), so cond(N2) is estimated as 98 sum w x max ||z||: ||N2|| taken from
-    above (no element exceeds 2 sum w) and ||N2^-1|| from below (no unit probe's image is
-    longer), seldom much below (see ``MAX_NORMAL_CONDITION``). LAPACK's own estimate (pocon) is
-    a second call that costs as much as the solve.
+    ||N2|| is taken from above (no element exceeds 2 sum w: 98 sum w) and ||N2^-1|| from below,
+    first by the pivots (1 / min r_ii^2, which is at most ||N2^-1||: each pivot's square is
+    the reciprocal of a diagonal element of the inverse of a leading block), a cycle within
+    ``PIVOT_SHARE`` of the limit accepted at no cost; else by two fixed random unit probes v solved on
+    the factor (a step of inverse iteration, ||N2^-1 v|| <= ||N2^-1||), seldom much below the
+    truth (see ``MAX_NORMAL_CONDITION``). LAPACK's own estimate (pocon) costs as much as the solve.
     """
-    z1, z2 = z[:, 1], z[:, 2]
-    return 2.0 * _N_SUMS * total_w * math.sqrt(max(z1 @ z1, z2 @ z2)) <= MAX_NORMAL_CONDITION
+    bound = 2.0 * _N_SUMS * total_w
+    pivot = float(_MIN(chol.diagonal()))
+    if bound <= PIVOT_SHARE * MAX_NORMAL_CONDITION * pivot * pivot:
+        return True
+    z, info = (_SCIPY or load_scipy())[2](chol, _PROBES)
+    if info:
+        return False
+    z1, z2 = z[:, 0], z[:, 1]
+    return bound * math.sqrt(max(z1 @ z1, z2 @ z2)) <= MAX_NORMAL_CONDITION
 
 
 def _fit_lstsq(angle_rad: NDArray, y: NDArray, w: NDArray | None) -> NDArray:
