@@ -26,17 +26,17 @@ Method, per cycle (all cycles of a batch in one set of array operations):
    the right side from 25 sums of y z^m. All of them come out of one real matrix product of 11
    rows of powers z^(7q) (and y z^(7q)) against 14 rows conj(z^r), i conj(z^r): one sine and
    cosine per edge, a dozen array products, the rest BLAS (comment at ``_sums``). The real normal
-   equations are solved by Cholesky, whose call also estimates their condition number; an
+   equations are solved by Cholesky, whose pivots also estimate their condition number; an
    ill-conditioned cycle (edges clustered, so that the basis nearly loses rank) is fitted by
    an SVD of the explicit basis instead. A cycle costs O(E x 154) plus one 49 x 49 Cholesky.
    The live path (``cycle_orders_deg``: one cycle, as ``MeasuredChannel.process`` calls it)
    works in degrees and leaves out two constants the fit does not need (see there), and writes
    every array operation into this thread's buffers for the cycle's edge count, their views
    prepared once (``_OneCycle``): about 25 array operations and one LAPACK call. Where its time
-   goes (60-2 wheel, 116 edges, 43 us of CPU on a busy machine, 50 before the buffers): the
-   Cholesky with its two probes 12 .. 15 us (LAPACK's arithmetic at n = 49: the factorisation
-   alone 9), the sines, powers and product 10, the table gathers 4, the rest small array
-   operations at 0.3 .. 1 us each. Not faster at n = 49 (measured): LAPACK's packed, band,
+   goes (60-2 wheel, 116 edges, 41 us of CPU on a busy machine, 52 before the buffers and the
+   pivots' condition check): the Cholesky 11 us (LAPACK's arithmetic at n = 49: the
+   factorisation alone 9), the sines, powers and product 10, the table gathers 4, the rest
+   small array operations at 0.3 .. 1 us each. Not faster at n = 49 (measured): LAPACK's packed, band,
    LU and LDL^T solvers (11 .. 49 us), scipy's Levinson on the Hermitian Toeplitz form of the
    same equations (11 us and more), the powers by ``ufunc.accumulate`` (22 us) or by a sine of
    each (7 ns per value), the sums by a complex product (6 us against 2.5). Solving instead
@@ -91,14 +91,14 @@ ANGLE_TOL_DEG = 1e-6               # last edge = first + 720 within this
 DEFAULT_MAX_VIBRATION_DEG = 5.0    # |theta| beyond this: the times do not follow the angles
 DEFAULT_MAX_RESIDUAL_DEG = 0.1     # rms of the edges about orders 0.5 .. 12 beyond this: the same
 
-_SCIPY: tuple | None = None        # (LAPACK dposv, scipy's compiled Levinson or None): ``load_scipy``
+_SCIPY: tuple | None = None        # (LAPACK dposv, scipy's compiled Levinson or None, dpotrs): ``load_scipy``
 
 
 def load_scipy() -> tuple:
     """scipy's LAPACK ``dposv``, its compiled Levinson without the argument checks (a third of
-    a cycle's time; None if scipy moved it) and LAPACK's ``dpotrs``, imported at the first use: ``tva analyze`` of a bag
-    without an encoder does not pay the import of scipy.linalg (0.2 .. 0.4 s). The live node
-    loads them at its start."""
+    a cycle's time; None if scipy moved it) and LAPACK's ``dpotrs``, imported at the first use:
+    ``tva analyze`` of a bag without an encoder does not pay the import of scipy.linalg (0.2 ..
+    0.4 s). The live node loads them at its start."""
     global _SCIPY
     if _SCIPY is None:
         import scipy.linalg
@@ -509,8 +509,8 @@ def _work_rows(n_cyc: int, n_edges: int) -> tuple[NDArray, NDArray]:
 class _OneCycle:
     """One thread's buffers and prepared views for the fit of one unweighted cycle of E edges
     (the live path, ``cycle_orders_deg``; ``fit_orders`` of a single cycle): the power rows of
-    ``_sums``, the product and its negation, the normal matrix, the right sides with the probes,
-    and the cycle's mean rotation and samples. Every array operation of a cycle writes into
+    ``_sums``, the product and its negation, the normal matrix, the right side, and the cycle's
+    mean rotation and samples. Every array operation of a cycle writes into
     them (positional ``out``, views prepared once), so that a cycle allocates almost nothing
     and pays no slicing: the same arithmetic as ``_sums`` and ``fit_orders``, in about 25 array
     operations and one LAPACK call."""
@@ -605,9 +605,10 @@ def _condition_ok(chol: NDArray, total_w: float) -> bool:
     ||N2|| is taken from above (no element exceeds 2 sum w: 98 sum w) and ||N2^-1|| from below,
     first by the pivots (1 / min r_ii^2, which is at most ||N2^-1||: each pivot's square is
     the reciprocal of a diagonal element of the inverse of a leading block), a cycle within
-    ``PIVOT_SHARE`` of the limit accepted at no cost; else by two fixed random unit probes v solved on
-    the factor (a step of inverse iteration, ||N2^-1 v|| <= ||N2^-1||), seldom much below the
-    truth (see ``MAX_NORMAL_CONDITION``). LAPACK's own estimate (pocon) costs as much as the solve.
+    ``PIVOT_SHARE`` of the limit accepted at no cost; else by two fixed random unit probes v
+    solved on the factor (a step of inverse iteration, ||N2^-1 v|| <= ||N2^-1||), seldom much
+    below the truth (see ``MAX_NORMAL_CONDITION``). LAPACK's own estimate (pocon) costs as much
+    as the solve.
     """
     bound = 2.0 * _N_SUMS * total_w
     pivot = float(_MIN(chol.diagonal()))
