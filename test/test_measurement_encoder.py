@@ -407,6 +407,19 @@ def test_bad_input_is_named(case):
     assert issubclass(EncoderError, ValueError)
 
 
+@pytest.mark.parametrize('case', list(BAD))
+def test_bad_input_is_named_after_a_valid_cycle_of_the_same_wheel(case):
+    """A valid message's angle row is remembered, its checks skipped the next time it comes: a
+    broken message after it is still refused with its reason, whether its angle row is that one
+    (the time rules) or another (the angle rules)."""
+    from tva_ros.measurement import encoder
+    EncoderCycle.from_array(good_message())
+    assert good_message()[0].tobytes() in encoder._VALID_ANGLE_ROWS
+    make, pattern = BAD[case]
+    with pytest.raises(EncoderError, match=pattern):
+        EncoderCycle.from_array(make())
+
+
 def test_times_that_do_not_follow_the_angles():
     """A tooth the pickup missed but row 0 still lists: every later time pairs with the wrong angle."""
     m = good_message()

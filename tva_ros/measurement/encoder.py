@@ -200,6 +200,12 @@ def _plainly_valid(a: NDArray, t: NDArray) -> bool:
 _MIN, _MAX, _ADD = np.minimum.reduce, np.maximum.reduce, np.add.reduce
 
 
+#: angle rows (their bytes) of messages found valid by ``EncoderCycle.from_array``: increasing, no
+#: step above ``MAX_GAP_DEG``, spanning 720 deg (a wheel's nominal angles repeat every cycle)
+_VALID_ANGLE_ROWS: set[bytes] = set()
+VALID_ANGLE_ROWS_KEPT = 64
+
+
 @dataclass(frozen=True)
 class EncoderCycle:
     """One engine cycle of encoder edges, validated: nominal angles (deg) and times (s), (E,) each."""
@@ -226,12 +232,22 @@ class EncoderCycle:
             raise EncoderError(f'encoder cycle must be a (2, E) array (row 0 nominal angle in deg, row 1 time '
                                f'in s); got shape {arr.shape}')
         if arr.shape[1] - 1 >= MIN_EDGES:
-            # the common case: both rows' steps in one subtraction, every rule in two reductions
-            # and four Python floats
-            d = arr[:, 1:] - arr[:, :-1]
-            if (_MIN(d, None) > 0.0 and _MAX(d[0], None) <= MAX_GAP_DEG and arr.item(1, 0) == 0.0
-                    and abs(arr.item(0, -1) - arr.item(0, 0) - CYCLE_DEG) <= ANGLE_TOL_DEG
-                    and 120.0 / MAX_SPEED_RPM <= arr.item(1, -1) < math.inf):
+            # the common case: a wheel's angle row repeats cycle after cycle, so a row seen valid
+            # (``_VALID_ANGLE_ROWS``, by its bytes) leaves the time row's rules alone, in one
+            # subtraction and one reduction; else both rows' steps in one subtraction, every rule
+            # in two reductions and four Python floats
+            key = arr[0].tobytes()
+            if key in _VALID_ANGLE_ROWS:
+                t = arr[1]
+                angles_ok = _MIN(t[1:] - t[:-1], None) > 0.0
+            else:
+                d = arr[:, 1:] - arr[:, :-1]
+                angles_ok = (_MIN(d, None) > 0.0 and _MAX(d[0], None) <= MAX_GAP_DEG
+                             and abs(arr.item(0, -1) - arr.item(0, 0) - CYCLE_DEG) <= ANGLE_TOL_DEG)
+            if angles_ok and arr.item(1, 0) == 0.0 and 120.0 / MAX_SPEED_RPM <= arr.item(1, -1) < math.inf:
+                if len(_VALID_ANGLE_ROWS) >= VALID_ANGLE_ROWS_KEPT:
+                    _VALID_ANGLE_ROWS.clear()
+                _VALID_ANGLE_ROWS.add(key)
                 cycle = object.__new__(cls)                 # valid: no second pass of validate_edges
                 object.__setattr__(cycle, 'nominal_angle_deg', arr[0])
                 object.__setattr__(cycle, 'time_s', arr[1])
