@@ -193,10 +193,10 @@ def test_ill_conditioned_cycle_takes_the_orthogonal_fallback(monkeypatch):
 
 
 def test_condition_estimate_never_far_below_the_true_condition(monkeypatch):
-    """The estimate ``_solve_normal`` checks, on random, clustered and jittered sample sets: at least
-    1 % of the true condition number (the margin ``MAX_NORMAL_CONDITION`` is chosen with), so no set
-    with a true condition above 100 x the limit passes as well conditioned; never above the bound it
-    is built on."""
+    """The estimate ``_solve_normal`` checks (the Cholesky pivots', then the probes'), on random,
+    clustered and jittered sample sets: at least 1 % of the true condition number (the margin
+    ``MAX_NORMAL_CONDITION`` is chosen with), so no set with a true condition above 100 x the
+    limit passes as well conditioned; never above the bound it is built on."""
     rng = np.random.default_rng(2)
     seen_ill = 0
     for trial in range(300):
@@ -216,6 +216,12 @@ def test_condition_estimate_never_far_below_the_true_condition(monkeypatch):
         if not true < 1e14:                         # numerically singular: posv may or may not see it
             continue
         seen_ill += true > 100.0 * encoder.MAX_NORMAL_CONDITION
+        # the pivots' estimate, which alone accepts a set within 1 % of the limit: within the
+        # bound it is built on, and above 1e-4 of the truth, so that it never accepts a true
+        # condition above 100 x the limit either
+        if true < 1e12:
+            pivot_estimate = 2.0 * 49 * n / np.diag(np.linalg.cholesky(n2)).min() ** 2
+            assert 1e-4 * true <= pivot_estimate <= 2.0 * 49 * n * np.linalg.norm(np.linalg.inv(n2), 2) * (1 + 1e-9)
         monkeypatch.setattr(encoder, 'MAX_NORMAL_CONDITION', true / 100.0)   # the estimate exceeds 1 % of it
         assert encoder._solve_normal(n2.copy(), np.ones(49), n) is None, (trial, true)
         # ... and stays within the bound it is built on: 2 sum w x 49 x ||N2^-1||
@@ -269,3 +275,76 @@ def test_live_channel_equals_the_reference(solved, name, monkeypatch, exact_path
             assert np.abs(got.residual_phasor_deg[0, 0] - np.degrees(np.abs(ref - model))).max() <= TOL_DEG
             assert np.abs(got.model_amplitude_deg[0, 0] - np.degrees(np.abs(model))).max() <= 1e-12
             assert np.abs(got.model_phase_deg[0, 0] - np.degrees(np.angle(model))).max() <= 1e-9
+
+
+def test_live_buffers_are_not_shared_between_cycles_or_threads(vibration, exact_path):
+    """The live fit writes into per-thread buffers (``encoder._OneCycle``, one per edge count):
+    what a cycle returns must not change when later cycles are fitted (no result is a view of
+    the buffers), cycles of other sizes (a tooth missed) must not disturb each other, and two
+    threads fitting at once must get exactly the numbers of one thread alone; each within
+    1e-9 deg of the lstsq reference."""
+    import threading
+    speeds, x = vibration
+    msgs = (cycles_of(WHEELS['60-2'](), speeds[4:7], x[4:7], 25.0, seed=91)
+            + cycles_of(WHEELS['36-1'](), speeds[4:6], x[4:6], 25.0, seed=92)
+            + cycles_of(WHEELS['60-2'](), speeds[5:7], x[5:7], 25.0, seed=93, missing=1))
+    assert len({m.shape[1] for m in msgs}) == 3                 # three buffer sizes in turn
+    kept = [encoder.cycle_orders_deg(m[0], m[1], 25.0) for m in msgs]
+    for (phasor, peak, resid), m in zip(kept, msgs):
+        assert_same_orders(phasor * (math.pi / 180.0), reference_orders(m[0], m[1], 25.0))
+        again = encoder.cycle_orders_deg(m[0], m[1], 25.0)
+        np.testing.assert_array_equal(again[0], phasor)
+        assert (again[1], again[2]) == (peak, resid)
+    results: dict[int, list] = {}
+    start = threading.Barrier(2)
+
+    def work(k: int) -> None:
+        start.wait()
+        out = []
+        for _ in range(20):
+            out.append([encoder.cycle_orders_deg(m[0], m[1], 25.0) for m in msgs[k::2] + msgs])
+        results[k] = out
+    threads = [threading.Thread(target=work, args=(k,)) for k in (0, 1)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    for k in (0, 1):
+        order = msgs[k::2] + msgs
+        expected = [kept[next(i for i, q in enumerate(msgs) if q is m)] for m in order]
+        for rep in results[k]:
+            for (phasor, peak, resid), (p0, k0, r0) in zip(rep, expected):
+                np.testing.assert_array_equal(phasor, p0)
+                assert (peak, resid) == (k0, r0)
+
+
+def test_live_fit_of_an_ill_conditioned_cycle_takes_the_orthogonal_fallback(monkeypatch):
+    """``cycle_orders_deg`` (the live path, its buffers) leaves the normal equations for the SVD of
+    the explicit basis on a nearly rank-deficient cycle, as ``fit_orders`` does: the fallback is
+    called once and the phasors equal the lstsq reference's."""
+    a, t = ill_conditioned_cycle()
+    phi = np.radians(a)
+    t = t + 0.01 * np.cos(6.0 * phi + 0.3) / np.degrees(4.0 * np.pi / t[-1])   # 0.01 deg of 6th order
+    t -= t[0]
+    calls = []
+    real_fallback = encoder._fit_lstsq
+    monkeypatch.setattr(encoder, '_fit_lstsq', lambda *args: calls.append(1) or real_fallback(*args))
+    phasor, _, _ = encoder.cycle_orders_deg(a, t, 0.0, None, None)
+    assert calls == [1]
+    ref = reference_orders(a, t, 0.0)
+    assert np.abs(phasor - np.degrees(1.0) * ref).max() <= 1e-9 * max(1.0, np.degrees(np.abs(ref)).max())
+
+
+def test_realistic_cycles_pass_the_condition_check_on_the_pivots(vibration, monkeypatch, exact_path):
+    """The four wheels' cycles at a resonance, with every disturbance and missed teeth, live and
+    batched: the Cholesky pivots alone show them well conditioned (the probes' second LAPACK call,
+    ``_condition_ok``, is never made), and the fit is still the lstsq reference's."""
+    encoder.load_scipy()
+    posv, levinson, _ = encoder._SCIPY
+    monkeypatch.setattr(encoder, '_SCIPY', (posv, levinson, lambda *a: pytest.fail('probes solved')))
+    speeds, x = vibration
+    for k, name in enumerate(WHEELS):
+        for m in cycles_of(WHEELS[name](), speeds[4:7], x[4:7], 25.0, seed=110 + k, missing=k):
+            ref = reference_orders(m[0], m[1], 25.0)
+            assert_same_orders(encoder.cycle_orders_deg(m[0], m[1], 25.0)[0] * (math.pi / 180.0), ref)
+            assert_same_orders(analyse(m[0], m[1][None].repeat(2, axis=0), 25.0).phasor_rad[1], ref)

@@ -26,19 +26,28 @@ Method, per cycle (all cycles of a batch in one set of array operations):
    the right side from 25 sums of y z^m. All of them come out of one real matrix product of 11
    rows of powers z^(7q) (and y z^(7q)) against 14 rows conj(z^r), i conj(z^r): one sine and
    cosine per edge, a dozen array products, the rest BLAS (comment at ``_sums``). The real normal
-   equations are solved by Cholesky, whose call also estimates their condition number; an
+   equations are solved by Cholesky, whose pivots also estimate their condition number; an
    ill-conditioned cycle (edges clustered, so that the basis nearly loses rank) is fitted by
    an SVD of the explicit basis instead. A cycle costs O(E x 154) plus one 49 x 49 Cholesky.
    The live path (``cycle_orders_deg``: one cycle, as ``MeasuredChannel.process`` calls it)
-   works in degrees and leaves out two constants the fit does not need (see there), about 30
-   array operations in all. Where its time goes (60-2 wheel, 116 edges, about 50 us): the sums
-   a third (a dozen small array operations, one product), the Cholesky a quarter (LAPACK's
-   arithmetic at n = 49, 8 us of it the factorisation alone), the rest the table gathers and
-   small array operations. Solving instead against a cached factor of the wheel's nominal,
-   uniformly rotating geometry does not pay: at a resonance (1.2 deg of 6th order) the two
-   normal matrices differ by 6 .. 15 % (||I - N_nom^-1 N||, measured on the four wheels), so
-   iterative refinement needs about ten steps of two 49 x 49 products for 1e-10, more than
-   the Cholesky.
+   works in degrees and leaves out two constants the fit does not need (see there), and writes
+   every array operation into this thread's buffers for the cycle's edge count, their views
+   prepared once (``_OneCycle``): about 25 array operations and one LAPACK call. Where its time
+   goes (60-2 wheel, 116 edges, 41 us of CPU on a busy machine, 52 before the buffers and the
+   pivots' condition check): the Cholesky 11 us (LAPACK's arithmetic at n = 49: the
+   factorisation alone 9), the sines, powers and product 10, the table gathers 4, the rest
+   small array operations at 0.3 .. 1 us each. Not faster at n = 49 (measured): LAPACK's packed, band,
+   LU and LDL^T solvers (11 .. 49 us), scipy's Levinson on the Hermitian Toeplitz form of the
+   same equations (11 us and more), the powers by ``ufunc.accumulate`` (22 us) or by a sine of
+   each (7 ns per value), the sums by a complex product (6 us against 2.5). Solving instead
+   against a cached factor does not pay either. Of the wheel's nominal, uniformly rotating
+   geometry: at a resonance (1.2 deg of 6th order) the two normal matrices differ by 6 .. 15 %
+   (||I - N_nom^-1 N||, measured on the four wheels), so iterative refinement needs about ten
+   steps of two 49 x 49 products for 1e-10, more than the Cholesky. Of the previous cycle's
+   (the same wheel, the vibration of a moment ago): on the 'none' run-up (60-2, 918 cycles, 2 %
+   cycle-to-cycle scatter of the cylinder pressures) consecutive cycles' matrices differ by
+   median 1.7e-2, p99 0.11, at most 0.15, still 3 .. 6 steps for 1e-7 deg (about 3 us a step:
+   two products and their small vector operations), as much as the Cholesky.
 
 On an evenly spaced wheel (the 360-tooth wheel; a gapless zebra tape) and on a wheel whose gap
 costs the fixed fit at most 6 % more noise (a zebra tape with its butt joint) steps 3 and 4 are
@@ -82,14 +91,14 @@ ANGLE_TOL_DEG = 1e-6               # last edge = first + 720 within this
 DEFAULT_MAX_VIBRATION_DEG = 5.0    # |theta| beyond this: the times do not follow the angles
 DEFAULT_MAX_RESIDUAL_DEG = 0.1     # rms of the edges about orders 0.5 .. 12 beyond this: the same
 
-_SCIPY: tuple | None = None        # (LAPACK dposv, scipy's compiled Levinson or None): ``load_scipy``
+_SCIPY: tuple | None = None        # (LAPACK dposv, scipy's compiled Levinson or None, dpotrs): ``load_scipy``
 
 
 def load_scipy() -> tuple:
-    """scipy's LAPACK ``dposv`` and its compiled Levinson without the argument checks (a third of
-    a cycle's time; None if scipy moved it), imported at the first use: ``tva analyze`` of a bag
-    without an encoder does not pay the import of scipy.linalg (0.2 .. 0.4 s). The live node
-    loads them at its start."""
+    """scipy's LAPACK ``dposv``, its compiled Levinson without the argument checks (a third of
+    a cycle's time; None if scipy moved it) and LAPACK's ``dpotrs``, imported at the first use:
+    ``tva analyze`` of a bag without an encoder does not pay the import of scipy.linalg (0.2 ..
+    0.4 s). The live node loads them at its start."""
     global _SCIPY
     if _SCIPY is None:
         import scipy.linalg
@@ -97,7 +106,8 @@ def load_scipy() -> tuple:
             from scipy.linalg._solve_toeplitz import levinson
         except ImportError:         # pragma: no cover - a scipy that moved it: the public function
             levinson = None
-        _SCIPY = (scipy.linalg.get_lapack_funcs('posv', dtype=np.float64), levinson)
+        posv, potrs = scipy.linalg.get_lapack_funcs(('posv', 'potrs'), dtype=np.float64)
+        _SCIPY = (posv, levinson, potrs)
     return _SCIPY
 
 
@@ -190,6 +200,12 @@ def _plainly_valid(a: NDArray, t: NDArray) -> bool:
 _MIN, _MAX, _ADD = np.minimum.reduce, np.maximum.reduce, np.add.reduce
 
 
+#: angle rows (their bytes) of messages found valid by ``EncoderCycle.from_array``: increasing, no
+#: step above ``MAX_GAP_DEG``, spanning 720 deg (a wheel's nominal angles repeat every cycle)
+_VALID_ANGLE_ROWS: set[bytes] = set()
+VALID_ANGLE_ROWS_KEPT = 64
+
+
 @dataclass(frozen=True)
 class EncoderCycle:
     """One engine cycle of encoder edges, validated: nominal angles (deg) and times (s), (E,) each."""
@@ -216,12 +232,22 @@ class EncoderCycle:
             raise EncoderError(f'encoder cycle must be a (2, E) array (row 0 nominal angle in deg, row 1 time '
                                f'in s); got shape {arr.shape}')
         if arr.shape[1] - 1 >= MIN_EDGES:
-            # the common case: both rows' steps in one subtraction, every rule in three reductions
-            d = arr[:, 1:] - arr[:, :-1]
-            step_min = _MIN(d, axis=1)
-            if (step_min[0] > 0 and step_min[1] > 0 and _MAX(d[0]) <= MAX_GAP_DEG and arr[1, 0] == 0.0
-                    and abs(arr[0, -1] - arr[0, 0] - CYCLE_DEG) <= ANGLE_TOL_DEG
-                    and 120.0 / MAX_SPEED_RPM <= arr[1, -1] < math.inf):
+            # the common case: a wheel's angle row repeats cycle after cycle, so a row seen valid
+            # (``_VALID_ANGLE_ROWS``, by its bytes) leaves the time row's rules alone, in one
+            # subtraction and one reduction; else both rows' steps in one subtraction, every rule
+            # in two reductions and four Python floats
+            key = arr[0].tobytes()
+            if key in _VALID_ANGLE_ROWS:
+                t = arr[1]
+                angles_ok = _MIN(t[1:] - t[:-1], None) > 0.0
+            else:
+                d = arr[:, 1:] - arr[:, :-1]
+                angles_ok = (_MIN(d, None) > 0.0 and _MAX(d[0], None) <= MAX_GAP_DEG
+                             and abs(arr.item(0, -1) - arr.item(0, 0) - CYCLE_DEG) <= ANGLE_TOL_DEG)
+            if angles_ok and arr.item(1, 0) == 0.0 and 120.0 / MAX_SPEED_RPM <= arr.item(1, -1) < math.inf:
+                if len(_VALID_ANGLE_ROWS) >= VALID_ANGLE_ROWS_KEPT:
+                    _VALID_ANGLE_ROWS.clear()
+                _VALID_ANGLE_ROWS.add(key)
                 cycle = object.__new__(cls)                 # valid: no second pass of validate_edges
                 object.__setattr__(cycle, 'nominal_angle_deg', arr[0])
                 object.__setattr__(cycle, 'time_s', arr[1])
@@ -398,16 +424,21 @@ _CONST = _N_SUMS - 1              # the constant's place among the unknowns (las
 CHUNK_EDGES = 4000                # cycles x edges per block of a batch: its powers (1.6 MB) stay in cache
 LEVINSON_MIN_BATCH = 12           # without scipy's compiled Levinson: from this many systems vectorise
 #: the fit falls back to an orthogonal factorisation of the explicit basis (``_fit_lstsq``) when
-#: the normal matrix's estimated condition number is above this (``_solve_normal``): the normal
+#: the normal matrix's estimated condition number is above this (``_condition_ok``): the normal
 #: equations lose about cond x 1e-16 of relative accuracy. On 3000 random, clustered and
-#: jittered sample sets the estimate was at least 1 % of the true condition number (median
-#: 65 %), so this limit keeps the true one below about 1e7 (accuracy 1e-9); issue 11's four
-#: wheels have 2 .. 7 (estimated about 100, the norm taken from above).
+#: jittered sample sets the probes' estimate was at least 1 % of the true condition number
+#: (median 65 %; 6.5 % at least on 2459 others), so this limit keeps the true one below about
+#: 1e7 (accuracy 1e-9); issue 11's four wheels have 2 .. 7 (estimated about 100, the norm taken
+#: from above).
 MAX_NORMAL_CONDITION = 1e5
-#: the estimate's probes: column 0 is the right side's place, 1 and 2 two fixed random unit vectors
-_PROBES = np.zeros((_N_SUMS, 3), order='F')
-_PROBES[:, 1:] = np.random.default_rng(20261216).normal(size=(_N_SUMS, 2))
-_PROBES[:, 1:] /= np.linalg.norm(_PROBES[:, 1:], axis=0)
+#: ... a cycle whose Cholesky pivots alone estimate it within this share of that limit is
+#: accepted without the probes: that estimate was at least 0.059 % of the true condition
+#: number on 2459 such sets (median 240 %), so what it accepts is below about 1.7e6
+#: (``_condition_ok``)
+PIVOT_SHARE = 0.01
+#: the estimate's probes: two fixed random unit vectors
+_PROBES = np.random.default_rng(20261216).normal(size=(_N_SUMS, 2))
+_PROBES = np.asfortranarray(_PROBES / np.linalg.norm(_PROBES, axis=0))
 _RAD_TO_DEG = 180.0 / math.pi
 _MINUS_HALF_DEG_TO_RAD = -math.pi / 360.0    # deg of crank angle -> rad of minus the half angle h
 
@@ -491,78 +522,119 @@ def _work_rows(n_cyc: int, n_edges: int) -> tuple[NDArray, NDArray]:
     return got
 
 
-def _probe_rhs() -> NDArray:
-    """This thread's (49, 3) Fortran-order right sides for ``_solve_normal``: column 0 is written
-    per solve, columns 1, 2 hold the probes (LAPACK is called without overwriting them)."""
-    rhs = getattr(_work, 'rhs', None)
-    if rhs is None:
-        rhs = _work.rhs = _PROBES.copy(order='F')
-    return rhs
+class _OneCycle:
+    """One thread's buffers and prepared views for the fit of one unweighted cycle of E edges
+    (the live path, ``cycle_orders_deg``; ``fit_orders`` of a single cycle): the power rows of
+    ``_sums``, the product and its negation, the normal matrix, the right side, and the cycle's
+    mean rotation and samples. Every array operation of a cycle writes into
+    them (positional ``out``, views prepared once), so that a cycle allocates almost nothing
+    and pays no slicing: the same arithmetic as ``_sums`` and ``fit_orders``, in about 25 array
+    operations and one LAPACK call."""
+
+    def __init__(self, n_edges: int) -> None:
+        right = np.empty((_RIGHT_ROWS, n_edges), dtype=complex)
+        left = np.empty((_LEFT_ROWS, n_edges), dtype=complex)
+        right[0], right[_SPLIT], left[0] = 1.0, 1j, 1.0
+        rv = right.view(float)
+        self.cos_out, self.sin_out = rv[1, 0::2], rv[1, 1::2]
+        self.r1, self.r2, self.r4, self.r6 = right[1], right[2], right[4], right[6]
+        self.r12, self.r34, self.r56 = right[1:3], right[3:5], right[5:7]
+        self.r16, self.ir16 = right[1:_SPLIT], right[_SPLIT + 1:]
+        self.l1, self.l2, self.l4 = left[1], left[2], left[4]
+        self.l12, self.l34, self.l56 = left[1:3], left[3:5], left[5:7]
+        self.l03, self.ly = left[:4], left[_SPLIT:]
+        self.lv, self.rv_t = left.view(float), rv.T
+        self.p = np.empty(2 * _PRODUCT)                 # the product's sums, then their negatives
+        self.m = self.p[:_PRODUCT].reshape(_LEFT_ROWS, _RIGHT_ROWS)
+        self.p_lo, self.p_hi = self.p[:_PRODUCT], self.p[_PRODUCT:]
+        self.n2, self.n2b = np.empty((_N_SUMS, _N_SUMS)), np.empty((_N_SUMS, _N_SUMS))
+        self.n2_t = self.n2.T                           # symmetric: its transpose is LAPACK's order
+        self.b = np.empty(_N_SUMS)                      # the right side
+        self.u, self.y = np.empty(n_edges), np.empty(n_edges)
+        self.total_w = float(n_edges)
+
+    def fit(self, minus_half_angle_rad: NDArray, y: NDArray) -> tuple[NDArray, float]:
+        """x (49,), rss of the cycle from its angles as -phi / 2 (rad) and samples (E,)."""
+        np.cos(minus_half_angle_rad, self.cos_out)
+        np.sin(minus_half_angle_rad, self.sin_out)
+        r1, l1 = self.r1, self.l1
+        np.multiply(r1, r1, self.r2)
+        np.multiply(self.r12, self.r2, self.r34)
+        np.multiply(self.r12, self.r4, self.r56)
+        np.multiply(self.r16, 1j, self.ir16)
+        np.multiply(self.r6, r1, l1)                    # conj(z)^7
+        np.conjugate(l1, l1)                            # z^7
+        np.multiply(l1, l1, self.l2)
+        np.multiply(self.l12, self.l2, self.l34)
+        np.multiply(self.l12, self.l4, self.l56)
+        np.multiply(self.l03, y, self.ly)
+        np.matmul(self.lv, self.rv_t, self.m)
+        p, n2, n2b = self.p, self.n2, self.n2b
+        np.negative(self.p_lo, self.p_hi)
+        p.take(_I1, None, n2, 'wrap')                   # 'wrap': every index is in range, and it is
+        p.take(_I2, None, n2b, 'wrap')                  # the quickest of take's index checks
+        np.add(n2, n2b, n2)
+        b = self.b
+        p.take(_IB, None, b, 'wrap')
+        posv = (_SCIPY or load_scipy())[0]
+        chol, z, info = posv(self.n2_t, b, overwrite_a=1, overwrite_b=0)
+        if not info and _condition_ok(chol, self.total_w):
+            x = z * 2.0
+        else:
+            x = _fit_lstsq(-2.0 * minus_half_angle_rad, y, None)
+        return x, float(y @ y - x @ b)
 
 
-def _sums_one(minus_half_angle_rad: NDArray, y: NDArray) -> NDArray:
-    """``_sums`` of one unweighted cycle from its angles as -phi / 2 (rad; conj(z) = e^{-i phi / 2})
-    and samples (E,): the live path, with as few array operations and views as it takes."""
-    right, left = _work_rows(1, y.size)
-    right, left = right[0], left[0]
-    rv = right.view(float)
-    np.cos(minus_half_angle_rad, out=rv[1, 0::2])
-    np.sin(minus_half_angle_rad, out=rv[1, 1::2])
-    r1 = right[1]
-    np.multiply(r1, r1, out=right[2])
-    np.multiply(right[1:3], right[2], out=right[3:5])
-    np.multiply(right[1:3], right[4], out=right[5:7])
-    np.multiply(right[1:_SPLIT], 1j, out=right[_SPLIT + 1:])
-    l1 = left[1]
-    np.multiply(right[6], r1, out=l1)
-    np.conjugate(l1, out=l1)
-    np.multiply(l1, l1, out=left[2])
-    np.multiply(left[1:3], left[2], out=left[3:5])
-    np.multiply(left[1:3], left[4], out=left[5:7])
-    np.multiply(left[:4], y, out=left[_SPLIT:])
-    return (left.view(float) @ rv.T).reshape(_PRODUCT)
+def _one_cycle(n_edges: int) -> _OneCycle:
+    """This thread's ``_OneCycle`` of ``n_edges`` edges (a few sizes kept: missed teeth change it)."""
+    ones = getattr(_work, 'one', None)
+    if ones is None:
+        ones = _work.one = {}
+    got = ones.get(n_edges)
+    if got is None:
+        if len(ones) >= _WORK_SHAPES:
+            ones.clear()
+        got = ones[n_edges] = _OneCycle(n_edges)
+    return got
 
 
 def _fit_one(minus_half_angle_rad: NDArray, y: NDArray) -> tuple[NDArray, float]:
     """x (49,), rss of one unweighted cycle from its angles as -phi / 2 (rad) and samples (E,):
-    ``fit_orders``'s arithmetic in as few array operations as possible (the live path)."""
-    m = _sums_one(minus_half_angle_rad, y)
-    p = np.concatenate((m, -m))
-    n2 = p.take(_I1, mode='wrap')                        # 'wrap': every index is in range, and it is
-    n2 += p.take(_I2, mode='wrap')                       # the quickest of take's index checks
-    rhs = _probe_rhs()
-    b = rhs[:, 0]
-    p.take(_IB, out=b, mode='wrap')
-    x = _solve_normal(n2, rhs, float(y.size), probes_set=True)
-    if x is None:
-        x = _fit_lstsq(-2.0 * minus_half_angle_rad, y, None)
-    return x, float(y @ y - x @ b)
+    ``fit_orders``'s arithmetic in as few array operations as possible (``_OneCycle``)."""
+    return _one_cycle(y.size).fit(minus_half_angle_rad, y)
 
 
-def _solve_normal(n2: NDArray, b: NDArray, total_w: float, probes_set: bool = False) -> NDArray | None:
+def _solve_normal(n2: NDArray, b: NDArray, total_w: float) -> NDArray | None:
     """x of (N2 / 2) x = b by Cholesky (LAPACK posv); None when N2 is not positive definite or its
-    estimated condition number is above ``MAX_NORMAL_CONDITION``. ``probes_set``: ``b`` is already
-    the (49, 3) right sides of ``_probe_rhs`` (its column 0 the right side).
-
-    The estimate comes with the solve: the same call solves N2 z = v for two fixed random unit
-    probes v (a step of inverse iteration), so cond(N2) is estimated as 98 sum w x max ||z||:
-    ||N2|| taken from above (no element exceeds 2 sum w) and ||N2^-1|| from below (no unit
-    probe's image is longer), seldom much below (see ``MAX_NORMAL_CONDITION``). LAPACK's own
-    estimate (pocon) is a second call that costs as much as the solve.
-    """
-    if probes_set:
-        rhs = b
-    else:
-        rhs = _PROBES.copy(order='F')
-        rhs[:, 0] = b
+    estimated condition number is above ``MAX_NORMAL_CONDITION`` (``_condition_ok``)."""
     posv = (_SCIPY or load_scipy())[0]
-    chol, z, info = posv(n2.T, rhs, overwrite_a=1, overwrite_b=0)   # symmetric: .T is Fortran order
+    chol, z, info = posv(n2.T, b, overwrite_a=1, overwrite_b=0)     # symmetric: .T is Fortran order
+    if info or not _condition_ok(chol, total_w):
+        return None
+    return 2.0 * z
+
+
+def _condition_ok(chol: NDArray, total_w: float) -> bool:
+    """Whether the normal matrix N2 whose Cholesky factor (posv's) is ``chol`` has an estimated
+    condition number within ``MAX_NORMAL_CONDITION``; ``total_w`` the sum of its weights.
+
+    ||N2|| is taken from above (no element exceeds 2 sum w: 98 sum w) and ||N2^-1|| from below,
+    first by the pivots (1 / min r_ii^2, which is at most ||N2^-1||: each pivot's square is
+    the reciprocal of a diagonal element of the inverse of a leading block), a cycle within
+    ``PIVOT_SHARE`` of the limit accepted at no cost; else by two fixed random unit probes v
+    solved on the factor (a step of inverse iteration, ||N2^-1 v|| <= ||N2^-1||), seldom much
+    below the truth (see ``MAX_NORMAL_CONDITION``). LAPACK's own estimate (pocon) costs as much
+    as the solve.
+    """
+    bound = 2.0 * _N_SUMS * total_w
+    pivot = float(_MIN(chol.diagonal()))
+    if bound <= PIVOT_SHARE * MAX_NORMAL_CONDITION * pivot * pivot:
+        return True
+    z, info = (_SCIPY or load_scipy())[2](chol, _PROBES)
     if info:
-        return None
-    zp = z.T[1:]                                                       # the probes' images (2, 49)
-    if not 2.0 * _N_SUMS * total_w * math.sqrt(max(zp[0] @ zp[0], zp[1] @ zp[1])) <= MAX_NORMAL_CONDITION:
-        return None
-    return 2.0 * z[:, 0]
+        return False
+    z1, z2 = z[:, 0], z[:, 1]
+    return bound * math.sqrt(max(z1 @ z1, z2 @ z2)) <= MAX_NORMAL_CONDITION
 
 
 def _fit_lstsq(angle_rad: NDArray, y: NDArray, w: NDArray | None) -> NDArray:
@@ -1130,17 +1202,20 @@ def cycle_orders_deg(nominal_angle_deg: NDArray, time_s: NDArray, speed_rate_rpm
     alpha = rate * RPM_TO_RAD_S
     w0 = 4.0 * math.pi / duration - 0.5 * alpha * duration
     tt = time_s[:-1]                                     # the closing edge repeats edge 0
-    u = tt * (0.5 * alpha * _RAD_TO_DEG)
+    angle = nominal_angle_deg[:-1]
+    one = _one_cycle(tt.size)                            # this thread's buffers: the cycle writes into them
+    u, y = one.u, one.y
+    np.multiply(tt, 0.5 * alpha * _RAD_TO_DEG, u)
     u += w0 * _RAD_TO_DEG
     u *= tt                                              # mean rotation since edge 0, deg
-    y = nominal_angle_deg[:-1] - u                       # theta + a constant, deg
-    geo = _g_geometry(nominal_angle_deg[:-1])            # a wheel that takes it: the fixed projection
+    np.subtract(angle, u, y)                             # theta + a constant, deg
+    geo = _g_geometry(angle)                             # a wheel that takes it: the fixed projection
     got = None if geo is None else _g_fit_one(geo, y)
     if got is not None:
         phasor, c, rss = got
     else:
         u *= _MINUS_HALF_DEG_TO_RAD                      # -h, h = phi / 2 the basis's half angle, rad
-        x, rss = _fit_one(u, y)
+        x, rss = one.fit(u, y)
         c = float(x[_CONST])
         phasor = x[:_CONST].view(complex) * np.exp(_MINUS_I_ORDERS_RAD_PER_DEG * c)
     peak = max(float(_MAX(y)) - c, c - float(_MIN(y)))
