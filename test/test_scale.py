@@ -1,7 +1,7 @@
 """Issue 13, at scale: the fast paths give the plain paths' results, and many runs give one table.
 
 * ``Solver.check_sweep`` (one FFT per held pressure, no station synthesis) against
-  ``Solver.solve`` of the broadcast pressure: bit-equal checks, all three variants;
+  ``Solver.solve`` of the broadcast pressure: the checks to rounding, the same levels, all three variants;
 * the barred-range prediction, batched, against the plain-path reference written out here;
 * ``AlarmReplay`` fed in chunks against one feed (streaming does not change the verdicts);
 * ``BatchEncoder`` bytes against ``cdr_bytes(cycle_messages(...))``, byte for byte;
@@ -44,19 +44,26 @@ def test_check_sweep_equals_plain_solve(variant):
     cfg = load_config(variant)
     s = Solver(cfg)
     speeds = grid(cfg)
-    ps = np.stack([pressure(cfg, 1500.0), pressure(cfg, 2400.0, 1.2)])
+    ps = np.stack([pressure(cfg, 1500.0), pressure(cfg, 2400.0, 1.2), pressure(cfg, 2000.0, 2.2)])
+    assert any((c.level > 0).any() for c in s.check_sweep(ps, speeds)), 'no check above OK: levels untested'
     for p in ps:
         plain = s.solve(speeds, np.broadcast_to(p, (speeds.size,) + p.shape)).checks
         fast = s.check_sweep(p, speeds)
         assert [c.name for c in fast] == [c.name for c in plain]
         for f, q in zip(fast, plain):
-            assert np.array_equal(f.value, q.value), f'{variant} {f.name}: values differ'
+            # to rounding (the precomputed response sums in another order; the cycle synthesis
+            # is single precision): RTOL; the levels identical
+            np.testing.assert_allclose(f.value, q.value, rtol=RTOL, err_msg=f'{variant} {f.name}')
+            assert np.array_equal(f.level, q.level), f'{variant} {f.name}: levels differ'
             assert np.array_equal(f.warn, q.warn) and np.array_equal(f.error, q.error)
     both = s.check_sweep(ps, speeds)                     # (P, S): the same as one at a time
     for k, p in enumerate(ps):
         for b, one in zip(both, s.check_sweep(p, speeds)):
-            assert b.value.shape == (2, speeds.size)
+            assert b.value.shape == (len(ps), speeds.size)
             assert np.array_equal(b.value[k], one.value)
+
+
+RTOL = 1e-6      # the fast paths against the plain solve: float32 cycle synthesis, sums reordered
 
 
 def test_check_sweep_bad_input():
@@ -105,7 +112,8 @@ def test_barred_ranges_batched_equal_reference(variant):
     seen = 0
     for p, got in zip(ps, many):
         want = reference_ranges(s, p, speeds)
-        assert [(r.low_rpm, r.high_rpm, r.check, r.worst_value, r.worst_speed_rpm) for r in got] == want
+        assert [(r.low_rpm, r.high_rpm, r.check, r.worst_speed_rpm) for r in got] == [w[:3] + w[4:] for w in want]
+        np.testing.assert_allclose([r.worst_value for r in got], [w[3] for w in want], rtol=RTOL)
         assert [(r.low_rpm, r.high_rpm) for r in predict_barred_ranges(s, p, speeds)] == [w[:2] for w in want]
         seen += len(want)
     assert seen > 0, 'no barred range in the case: the comparison would be empty'

@@ -146,8 +146,17 @@ def envelope_from_model(solver: Solver, pressure: PressureModel, speeds_rpm: Arr
 
 def envelope_from_pressure(solver: Solver, pressure_bar: ArrayLike, speeds_rpm: ArrayLike,
                            max_load: float = 1.0, grid_step: float = 0.05, tolerance: float = 0.002,
-                           level: Level = Level.ERROR) -> Envelope:
-    """Safe scale of the current pressure above crankcase, (n_cyl, N) or one trace (N,), per speed."""
+                           level: Level = Level.ERROR, sweep=None) -> Envelope:
+    """Safe scale of the current pressure above crankcase, (n_cyl, N) or one trace (N,), per speed.
+
+    The scaled pressure p0 + s (p - p0) excites s times the gauge gas torque plus the
+    oscillating inertia, so every load of the search is a combination of two precomputed
+    responses (``core.sweep.CheckSweep``: no solve), the cycle synthesis only where a check can
+    reach ``level``; the same safe loads and limiting checks as solving each scaled pressure
+    (tested). ``sweep``: a ``CheckSweep`` of this solver whose grid holds these speeds (the
+    prediction's); otherwise one of these speeds is made (cached).
+    """
+    from tva_ros.core.sweep import CheckSweep
     speeds = _speeds(speeds_rpm)
     cfg = solver.config
     p = np.asarray(pressure_bar, dtype=float)
@@ -156,30 +165,19 @@ def envelope_from_pressure(solver: Solver, pressure_bar: ArrayLike, speeds_rpm: 
     if p.ndim != 2 or p.shape[0] != cfg.engine.cylinders:
         raise EnvelopeInputError(f'pressure must be ({cfg.engine.cylinders} cylinders, samples) or one trace, '
                                  f'got shape {np.shape(pressure_bar)}')
-    p0 = cfg.engine.crankcase_pressure_bar
-    above = p - p0
+    solver.validate(speeds[:1], p[None])
+    if sweep is None or sweep.solver is not solver or sweep.index(speeds) is None:
+        sweep = CheckSweep.of(solver, speeds)
+    held = sweep.held(p)
 
     def evaluate(n: NDArray, scale: NDArray):
+        idx = sweep.index(n)
         ok, worst, names = [], [], []
-        for k in range(0, n.size, CHUNK_CYCLES):
-            sc = scale[k:k + CHUNK_CYCLES]
-            res = solver.solve(n[k:k + CHUNK_CYCLES], p0 + sc[:, None, None] * above, stations=False)
-            o, w = _passes(res, level)
-            ok.append(o)
-            worst.append(w)
-            names = [c.name for c in res.checks]
-        return np.concatenate(ok), np.concatenate(worst), names
-
-    def evaluate_grid(n: NDArray, grid: NDArray):
-        # one held pressure per grid load at every speed: Solver.check_sweep, the same checks as
-        # solve (bit-equal, tested) at a third of the cost (one FFT per load, no station synthesis)
-        ok, worst, names = [], [], []
-        rows = max(1, CHUNK_CYCLES * 4 // max(n.size, 1))             # grid loads per sweep
-        for k in range(0, grid.size, rows):
-            checks = solver.check_sweep(p0 + grid[k:k + rows, None, None] * above, n)     # (loads, S)
+        for k in range(0, n.size, 4 * CHUNK_CYCLES):
+            checks = sweep.scaled_checks(held, idx[k:k + 4 * CHUNK_CYCLES], scale[k:k + 4 * CHUNK_CYCLES], level)
             o, w = _passes_checks(checks, level)
             ok.append(o)
             worst.append(w)
             names = [c.name for c in checks]
-        return np.concatenate(ok, axis=0).T.ravel(), np.concatenate(worst, axis=0).T.ravel(), names
-    return _search(evaluate, speeds, max_load, grid_step, tolerance, 'pressure', evaluate_grid)
+        return np.concatenate(ok), np.concatenate(worst), names
+    return _search(evaluate, speeds, max_load, grid_step, tolerance, 'pressure')

@@ -242,11 +242,13 @@ class Solver:
 
         The barred-range prediction of the monitor: what the checks would be at each speed with
         the current load. Pressures (P, n_cyl, N) give arrays (P, S), all in one batch. Same
-        values as ``solve(speeds, broadcast pressure).checks`` (tested), at a fraction of the
-        cost: the gas-torque harmonics do not depend on speed, so each pressure is transformed
-        once (only the oscillating-inertia part scales with omega^2), and the station angles
-        that no check reads (``overall_deg``) are not synthesised over the cycle.
+        values as ``solve(speeds, broadcast pressure).checks`` (to rounding, tested), at a
+        fraction of the cost: the checked quantities are linear in the gas torque, whose
+        harmonics do not depend on speed, so their response to each throw on this grid is
+        computed once (``core.sweep.CheckSweep``, cached) and a pressure costs one FFT and
+        one small product; the station angles that no check reads are not synthesised.
         """
+        from tva_ros.core.sweep import CheckSweep
         speeds = np.atleast_1d(np.asarray(speeds_rpm, dtype=float))
         p = np.asarray(pressure_bar, dtype=float)
         single = p.ndim == 2
@@ -259,29 +261,10 @@ class Solver:
             raise InputError(f'a check sweep needs a 1-d array of speeds, got shape {speeds.shape}')
         ends = np.array([speeds.min(), speeds.max()] * p.shape[0])     # NaN propagates into both
         self.validate(ends, np.repeat(p, 2, axis=0))
-        n_p, n_s = p.shape[0], speeds.size
-        if self.modal is None:                                    # several films: the plain path
-            tiled = np.broadcast_to(p[:, None], (n_p, n_s) + p.shape[1:]).reshape((n_p * n_s,) + p.shape[1:])
-            checks = self._solve(np.tile(speeds, n_p), tiled).checks
-        else:
-            omega1 = rpm_to_rad_s(speeds)
-            mean, harm = self.excitation.orders_held(p, omega1)        # (P, S, n_cyl), (P, S, n_cyl, 24)
-            mean = mean.reshape(n_p * n_s, -1)
-            harm = harm.reshape((n_p * n_s,) + harm.shape[2:])
-            speed, omega = np.tile(speeds, n_p), np.tile(omega1, n_p)
-            film = None
-            if isinstance(self.modal, ViscousSolver):
-                film = self.modal.film_at_orders(omega)
-                theta = self.modal.solve_at(omega, np.swapaxes(harm, 1, 2), self._crank_stations, film)
-            else:                      # the grid's denominators once for all pressures
-                theta = self.modal.solve_at(omega, np.swapaxes(harm, 1, 2), self._crank_stations,
-                                            self.modal.denominators(omega1))
-            checks = self._loads(speed, omega, theta, mean, film, stations=False).checks
+        checks = CheckSweep.of(self, speeds).checks(p)
         if single:
-            return checks
-        shape = (n_p, n_s)
-        return [Check(c.name, c.unit, c.value.reshape(shape), np.broadcast_to(c.warn, (n_p * n_s,)).reshape(shape),
-                      np.broadcast_to(c.error, (n_p * n_s,)).reshape(shape)) for c in checks]
+            return [Check(c.name, c.unit, c.value[0], c.warn[0], c.error[0]) for c in checks]
+        return checks
 
     def elastic_amplitude_deg(self, r: Results) -> NDArray:
         """Order amplitudes (S, 24) of the measurement station's elastic angle, deg zero-to-peak.

@@ -80,6 +80,12 @@ class SpeedRange:
         return self.low_rpm <= speed_rpm <= self.high_rpm
 
 
+def prediction_grid(config, step_rpm: float) -> NDArray:
+    """The speeds of the barred-range prediction: the configured speed range at ``step_rpm``."""
+    e = config.engine
+    return np.arange(e.speed_min_rpm, e.speed_max_rpm + 1e-9, step_rpm)
+
+
 def predict_barred_ranges(solver: Solver, pressure_bar: NDArray, speeds_rpm: NDArray,
                           level: Level = Level.ERROR) -> list[SpeedRange]:
     """Contiguous speed ranges where any check reaches ``level`` with this pressure at every speed."""
@@ -88,9 +94,15 @@ def predict_barred_ranges(solver: Solver, pressure_bar: NDArray, speeds_rpm: NDA
 
 def predict_barred_ranges_many(solver: Solver, pressures_bar: NDArray, speeds_rpm: NDArray,
                                level: Level = Level.ERROR) -> list[list[SpeedRange]]:
-    """``predict_barred_ranges`` for each of pressures (P, n_cyl, N), all in one batched solve."""
+    """``predict_barred_ranges`` for each of pressures (P, n_cyl, N), all in one batch.
+
+    The checks come from the solver's ``CheckSweep`` of this grid (cached: one FFT and one small
+    product per pressure), with the cycle synthesis only where a check can reach ``level``: the
+    same ranges, worst checks and values as the plain solve (tested).
+    """
+    from tva_ros.core.sweep import CheckSweep
     speeds_rpm = np.asarray(speeds_rpm, dtype=float)
-    checks = solver.check_sweep(pressures_bar, speeds_rpm)     # (P, S) arrays: one FFT per pressure
+    checks = CheckSweep.of(solver, speeds_rpm).checks(pressures_bar, level=level)     # (P, S) arrays
     util = np.array([c.utilisation for c in checks])                 # (checks, P, S)
     levels = np.array([c.level for c in checks])
     out = []
@@ -151,14 +163,18 @@ def advise(solver: Solver, pressure_bar: NDArray, ranges: list[SpeedRange], spee
     """
     known = {(r.low_rpm, r.high_rpm, r.level): r.advice for r in previous if r.advice}
     from tva_ros.condition.envelope import envelope_from_pressure
+    from tva_ros.core.sweep import CheckSweep
     out, envs = [], []
+    sweep = None
     for r in ranges:
         if (r == approach or r.contains(speed_rpm)) and (r.low_rpm, r.high_rpm, r.level) in known:
             r = r.with_advice(known[(r.low_rpm, r.high_rpm, r.level)])
         elif r == approach or r.contains(speed_rpm):
             speeds = np.arange(r.low_rpm, r.high_rpm + 1e-9, step_rpm)
+            if sweep is None:               # the prediction's (cached): its speeds hold the range's
+                sweep = CheckSweep.of(solver, prediction_grid(solver.config, step_rpm))
             env = envelope_from_pressure(solver, pressure_bar, speeds, grid_step=ADVICE_GRID_STEP,
-                                         tolerance=ADVICE_TOLERANCE, level=r.level)
+                                         tolerance=ADVICE_TOLERANCE, level=r.level, sweep=sweep)
             r = r.with_advice(env.advice(r.low_rpm, r.high_rpm))
             envs.append(env)
         if r.advice:
@@ -418,10 +434,9 @@ class AlarmReplay:
         """``keep_levels=False``: ``feed`` returns each chunk's levels but they are not kept for
         ``timeline`` (its levels are then (checks, 0)): memory flat over a long run."""
         from tva_ros.monitoring.speed_trend import SpeedTrend
-        e = solver.config.engine
         self.solver = solver
         self.settings = settings
-        self.grid = np.arange(e.speed_min_rpm, e.speed_max_rpm + 1e-9, settings.prediction_step_rpm)
+        self.grid = prediction_grid(solver.config, settings.prediction_step_rpm)
         self.state = AlarmState(settings.debounce_cycles, settings.hysteresis)
         self.trend = SpeedTrend()
         self.changes: list[tuple[int, Alarm, list[SpeedRange]]] = []
@@ -557,10 +572,9 @@ class BarredPrediction:
 
     def __init__(self, solver: Solver, settings: MonitorSettings = MonitorSettings()):
         from tva_ros.monitoring.speed_trend import SpeedTrend
-        e = solver.config.engine
         self.solver = solver
         self.settings = settings
-        self.grid = np.arange(e.speed_min_rpm, e.speed_max_rpm + 1e-9, settings.prediction_step_rpm)
+        self.grid = prediction_grid(solver.config, settings.prediction_step_rpm)
         self.trend = SpeedTrend()
         self.barred: list[SpeedRange] = []
 
