@@ -197,3 +197,18 @@ def test_cache_and_bad_input():
         sweep.checks(pressure(cfg)[None, :4])
     with pytest.raises(InputError, match='negative'):
         sweep.checks(pressure(cfg)[None] - 10.0)
+
+
+def test_speed_trend_slope_equals_the_polynomial_fit():
+    """The closed-form slope of ``SpeedTrend`` against ``np.polyfit`` over the same window."""
+    from tva_ros.monitoring.speed_trend import SpeedTrend
+    rng = np.random.default_rng(3)
+    trend = SpeedTrend()
+    t = np.cumsum(rng.uniform(0.04, 0.12, 150)) + 1.0e4          # a large offset: the fit is centred
+    n = 1500.0 + 35.0 * (t - t[0]) + rng.normal(0.0, 2.0, t.size)
+    for ti, ni in zip(t, n):
+        trend.add(float(ti), float(ni))
+    recent = t >= t[-1] - trend.window_s
+    want = np.polyfit(t[recent], n[recent], 1)[0]
+    assert recent.sum() >= 3 and abs(want - 35.0) < 10.0
+    assert trend.rate_rpm_per_s() == pytest.approx(want, rel=1e-9)

@@ -26,4 +26,7 @@ class SpeedTrend:
         recent = t >= t[-1] - self.window_s
         if recent.sum() < 3 or np.ptp(t[recent]) <= 0:
             return 0.0
-        return float(np.polyfit(t[recent], n[recent], 1)[0])
+        # the least-squares line's slope in closed form (np.polyfit's value to rounding, without
+        # its SVD: the prediction asks once per engine second)
+        tc = t[recent] - t[recent].mean()
+        return float(tc @ (n[recent] - n[recent].mean()) / (tc @ tc))
