@@ -83,7 +83,7 @@ def test_unit_responses_equal_the_direct_solve(variant):
         exc = np.zeros((speeds.size, ORDERS.size, n), dtype=complex)
         exc[:, :, station] = 1.0
         direct = solve_orders(s.model, speeds * np.pi / 30.0, exc) @ s._derive[:, cols]      # (S, 24, C)
-        np.testing.assert_allclose(sweep._g[q], direct, rtol=1e-8, atol=1e-12 * np.abs(direct).max())
+        np.testing.assert_allclose(sweep.unit_response()[q], direct, rtol=1e-8, atol=1e-12 * np.abs(direct).max())
 
 
 def _cases(cfg):

@@ -70,7 +70,6 @@ class CheckSweep:
         unit = np.broadcast_to(np.eye(n_cyl, dtype=complex)[:, None, None, :], (n_cyl, s, N_ORDERS, n_cyl))
         theta = _response(solver, np.tile(self.omega, n_cyl), unit.reshape(n_cyl * s, N_ORDERS, n_cyl))
         g = (theta @ solver._derive[:, cols]).reshape(n_cyl, s, N_ORDERS, c)
-        self._g = g                                                         # (q, S, 24, C)
         self._g_orders = np.ascontiguousarray(g.transpose(2, 0, 1, 3).reshape(N_ORDERS, n_cyl, s * c))
         # the film damping at the order frequencies, as Solver._loads passes it to damper_power
         if isinstance(solver.modal, ViscousSolver):
@@ -111,13 +110,20 @@ class CheckSweep:
         return i if np.array_equal(self.speeds[i], speeds) else None
 
     # ------------------------------------------------------------------ the linear parts
+    def unit_response(self) -> NDArray:
+        """G: the checked quantities' phasors per unit torque at each cylinder's throw, (n_cyl,
+        S, 24, C); the columns: sections, rubber rings, viscous films (relative angles), the
+        elastic angle at the measurement station."""
+        n_cyl = self._g_orders.shape[1]
+        return self._g_orders.reshape(N_ORDERS, n_cyl, self.speeds.size, self.n_cols).transpose(1, 2, 0, 3)
+
     def _inertia_part(self, n_samples: int) -> tuple[NDArray, NDArray]:
         """(phasors (S, C, 24), cylinder mean torque (S,)) of the oscillating inertia on the grid."""
         part = self._inertia.get(n_samples)
         if part is None:
             _, _, means, _, harm_i = self.solver.excitation._operators(n_samples)
             w2 = self.omega ** 2
-            d = np.einsum('qsnc,qn->scn', self._g, harm_i) * w2[:, None, None]
+            d = np.einsum('qsnc,qn->scn', self.unit_response(), harm_i) * w2[:, None, None]
             part = self._inertia[n_samples] = (np.ascontiguousarray(d), w2 * means[1])
         return part
 
