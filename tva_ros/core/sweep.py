@@ -35,6 +35,13 @@ from tva_ros.core.limits import Check, Level
 from tva_ros.core.response import ViscousSolver, extremes, solve_orders
 from tva_ros.core.units import rpm_to_rad_s
 
+# Products small enough that OpenBLAS computes them in the calling thread. Larger ones go to its
+# threads: on a loaded 2-core machine the call then waits for a second core (20 to 50 times
+# slower) and the threads spin on after it, burning the other core (measured: the helper of
+# tva analyze used twice the CPU). Its thresholds: 4096 elements for a complex matrix-vector
+# product, 65536 x 4 multiply-adds for a matrix product.
+BLAS_BLOCK = 3072       # matrix elements per product of the gas part
+SYNTHESIS_ROWS = 15     # rows per cycle synthesis: 15 x 48 x 364 multiply-adds
 CACHE_SIZE = 8          # sweeps kept (about 2 MB each for a 6-cylinder engine on 196 speeds)
 _cache: OrderedDict[tuple, 'CheckSweep'] = OrderedDict()
 _lock = threading.Lock()
@@ -136,11 +143,14 @@ class CheckSweep:
         harm = spec[..., 1:N_ORDERS + 1] * scale + harm_c                         # (P, q, 24)
         mean = spec[..., 0].real / n + means[0]                                   # (P, q)
         # one product per pressure: its phasors do not depend on the batch it came in (the
-        # rounding of one product of the batch would)
-        p = pressures_bar.shape[0]
-        d = np.empty((p, N_ORDERS, 1, self.speeds.size * self.n_cols), dtype=complex)
+        # rounding of one product of the batch would); in blocks of columns (BLAS_BLOCK)
+        p, x = pressures_bar.shape[0], self.speeds.size * self.n_cols
+        d = np.empty((p, N_ORDERS, 1, x), dtype=complex)
+        step = max(1, BLAS_BLOCK // harm.shape[1])
         for k in range(p):
-            np.matmul(harm[k].T[:, None, :], self._g_orders, out=d[k])            # (24, 1, S C)
+            h = harm[k].T[:, None, :]                                             # (24, 1, q)
+            for a in range(0, x, step):
+                np.matmul(h, self._g_orders[..., a:a + step], out=d[k][..., a:a + step])
         return d.reshape(p, N_ORDERS, self.speeds.size, self.n_cols), mean
 
     # ------------------------------------------------------------------ checks
@@ -240,7 +250,13 @@ class CheckSweep:
             need[:, self.n_sec + j] = hit
         hi, lo = bound.copy(), bound.copy()
         if need.any():
-            hi[need], lo[need] = extremes(rows[need])
+            picked = rows[need]
+            his, los = [], []
+            for a in range(0, picked.shape[0], SYNTHESIS_ROWS):     # in this thread (see SYNTHESIS_ROWS)
+                h, lw = extremes(picked[a:a + SYNTHESIS_ROWS])
+                his.append(h)
+                los.append(lw)
+            hi[need], lo[need] = np.concatenate(his), np.concatenate(los)
         return hi, lo
 
 
