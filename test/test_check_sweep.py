@@ -212,3 +212,19 @@ def test_speed_trend_slope_equals_the_polynomial_fit():
     want = np.polyfit(t[recent], n[recent], 1)[0]
     assert recent.sum() >= 3 and abs(want - 35.0) < 10.0
     assert trend.rate_rpm_per_s() == pytest.approx(want, rel=1e-9)
+
+
+def test_extremes_in_blocks_equal_one_product():
+    """``extremes(block_rows=)`` (the sweep's, products that BLAS keeps in its thread) against the
+    one product, and both against a dense synthesis (within the 0.1 % of the parabolic peak)."""
+    from tva_ros.core.response import extremes
+    rng = np.random.default_rng(1)
+    x = (rng.normal(size=(47, 3, 24)) + 1j * rng.normal(size=(47, 3, 24))) / np.arange(1, 25)
+    one, blocked = extremes(x), extremes(x, block_rows=15)
+    for a, b in zip(one, blocked):
+        assert b.shape == (47, 3)
+        np.testing.assert_allclose(b, a, rtol=RTOL)
+    phi = np.linspace(0.0, 4.0 * np.pi, 20000, endpoint=False)
+    dense = (x[..., None] * np.exp(1j * ORDERS[:, None] * phi)).real.sum(axis=-2)
+    np.testing.assert_allclose(blocked[0], dense.max(axis=-1), rtol=1e-3)
+    np.testing.assert_allclose(blocked[1], -dense.min(axis=-1), rtol=1e-3)

@@ -168,7 +168,7 @@ def _stack(phasors: NDArray) -> NDArray:
     return np.concatenate([phasors.real, phasors.imag], axis=-1).astype(np.float32)
 
 
-def extremes(phasors: NDArray) -> tuple[NDArray, NDArray]:
+def extremes(phasors: NDArray, block_rows: int | None = None) -> tuple[NDArray, NDArray]:
     """Refined (max y, max -y) over the cycle of the synthesis of ``phasors`` (..., 24), all rows at once.
 
     ``phasors`` has the order axis last; the synthesis is one single-precision matrix product
@@ -179,8 +179,18 @@ def extremes(phasors: NDArray) -> tuple[NDArray, NDArray]:
     extreme sample and its neighbours: within 0.1 % of a dense evaluation (0.07 % seen on the
     paper's engine), where the plain sample maximum can be 0.4 % low. With a constant offset c
     per row (a section's mean torque): max |y + c| = max(max y + c, max(-y) - c).
+
+    ``block_rows``: the synthesis product in blocks of that many rows (``core.sweep``: products
+    small enough for BLAS to keep them in the calling thread), the same values.
     """
-    padded = _stack(phasors) @ _SYNTH_PADDED                     # (..., N + 2)
+    if block_rows is None:
+        padded = _stack(phasors) @ _SYNTH_PADDED                 # (..., N + 2)
+    else:
+        stacked = _stack(phasors).reshape(-1, 2 * ORDERS.size)
+        padded = np.empty((stacked.shape[0], _SYNTH_PADDED.shape[1]), dtype=np.float32)
+        for a in range(0, stacked.shape[0], block_rows):
+            np.matmul(stacked[a:a + block_rows], _SYNTH_PADDED, out=padded[a:a + block_rows])
+        padded = padded.reshape(phasors.shape[:-1] + (padded.shape[1],))
     rows = padded.shape[:-1]
     flat = padded.reshape(-1)
     width = N_SYNTHESIS + 2

@@ -250,13 +250,7 @@ class CheckSweep:
             need[:, self.n_sec + j] = hit
         hi, lo = bound.copy(), bound.copy()
         if need.any():
-            picked = rows[need]
-            his, los = [], []
-            for a in range(0, picked.shape[0], SYNTHESIS_ROWS):     # in this thread (see SYNTHESIS_ROWS)
-                h, lw = extremes(picked[a:a + SYNTHESIS_ROWS])
-                his.append(h)
-                los.append(lw)
-            hi[need], lo[need] = np.concatenate(his), np.concatenate(los)
+            hi[need], lo[need] = extremes(rows[need], block_rows=SYNTHESIS_ROWS)
         return hi, lo
 
 
