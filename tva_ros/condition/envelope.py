@@ -17,8 +17,10 @@ speed the safe load is the last grid load before the first failing one (the mono
 zero load up), then refined by bisection between that pair, all speeds of an iteration in one
 batch, to ``tolerance``. The result passes by construction; a failing island narrower than the
 grid step above a passing grid load would be missed (the test checks against a grid four times
-finer). Cost: about speeds x (grid loads + 5) cycle solves; for the advice on a barred range,
-pass only the speeds of that range. Loads are clipped at ``max_load``. At zero load the
+finer). Cost: about speeds x (grid loads + 5) cycle solves for the pressure model; from the
+current pressure no solve (a scaled pressure's response is a combination of two precomputed
+ones, ``core.sweep.CheckSweep``); for the advice on a barred range, pass only the speeds of
+that range. Loads are clipped at ``max_load``. At zero load the
 inertia torque remains (with the pressure model also the compression and the fuel that drives
 the gear train), so a speed near a resonance can fail at any load.
 """
