@@ -234,7 +234,7 @@ class CheckSweep:
     def _peaks(self, rows: NDArray, sec_mean: NDArray, level: Level | None) -> tuple[NDArray, NDArray]:
         """``extremes`` of rows (K, R, 24); with ``level``, only of the rows whose bound reaches
         their check's threshold (the others: the bound sum_n |X_n|, as both extremes)."""
-        if level is None:
+        if level is None or level <= Level.OK:          # every level is at or above OK: exact
             return extremes(rows)
         bound = np.abs(rows).sum(axis=-1)                                              # (K, R)
         need = np.zeros(bound.shape, dtype=bool)
