@@ -16,8 +16,8 @@ one small product per order and the cycle synthesis. A scaled pressure p0 + a (p
 a A + I: the envelope's loads cost no solve at all.
 
 The cycle synthesis (``response.extremes``) is the dearest step left. With a ``level``, only
-the rows whose triangle bound sum_n |X_n| + |mean| reaches their check's threshold of that
-level are synthesised; the others keep the bound, which is below the threshold, so every level
+the rows whose triangle bound sum_n |X_n| + |mean| (with a margin for the synthesis' own
+error) reaches their check's threshold of that level are synthesised; the others keep the bound, which is below the threshold, so every level
 at or above ``level`` is the exact one and so is every value that reaches it.
 """
 from __future__ import annotations
@@ -42,6 +42,9 @@ from tva_ros.core.units import rpm_to_rad_s
 # product, 65536 x 4 multiply-adds for a matrix product.
 BLAS_BLOCK = 3072       # matrix elements per product of the gas part
 SYNTHESIS_ROWS = 15     # rows per cycle synthesis: 15 x 48 x 364 multiply-adds
+# The synthesised peak (360 samples, parabolic refinement, single precision) is within 0.1 % of
+# the true maximum, which sum_n |X_n| bounds: the bound with a margin ten times that bounds it too.
+BOUND_MARGIN = 1.01
 CACHE_SIZE = 8          # sweeps kept (about 2 MB each for a 6-cylinder engine on 196 speeds)
 _cache: OrderedDict[tuple, 'CheckSweep'] = OrderedDict()
 _lock = threading.Lock()
@@ -233,10 +236,11 @@ class CheckSweep:
 
     def _peaks(self, rows: NDArray, sec_mean: NDArray, level: Level | None) -> tuple[NDArray, NDArray]:
         """``extremes`` of rows (K, R, 24); with ``level``, only of the rows whose bound reaches
-        their check's threshold (the others: the bound sum_n |X_n|, as both extremes)."""
+        their check's threshold (the others: the bound sum_n |X_n| x BOUND_MARGIN, as both
+        extremes)."""
         if level is None or level <= Level.OK:          # every level is at or above OK: exact
             return extremes(rows)
-        bound = np.abs(rows).sum(axis=-1)                                              # (K, R)
+        bound = np.abs(rows).sum(axis=-1) * BOUND_MARGIN                              # (K, R)
         need = np.zeros(bound.shape, dtype=bool)
         for i, band in enumerate(self._section_bands):
             if band is not None:
