@@ -70,13 +70,21 @@ def test_response_is_linear_in_the_gauge_pressure():
     assert np.abs(r[0].theta - r[3].theta).max() > 1e-3 * np.abs(r[3].theta).max(), 'the two cases must differ'
 
 
-@pytest.mark.parametrize('variant', VARIANTS)
+@pytest.mark.parametrize('variant', VARIANTS + ('viscous at 120 C',))
 def test_unit_responses_equal_the_direct_solve(variant):
-    """G (the checked quantities per unit torque at a throw) against Z(Omega_n)^-1 e_throw by LU."""
-    cfg = load_config(variant)
-    s = Solver(cfg)
+    """G (the checked quantities per unit torque at a throw) against Z(Omega_n)^-1 e_throw by LU.
+    At another film temperature, G comes from the film-free parts of the configured film's
+    model (the rank-one correction with the film at 120 C): the same against the direct solve."""
+    cfg = load_config(variant.split()[0])
     speeds = np.array([1000.0, 1660.0, 2550.0])
+    if variant == 'viscous at 120 C':
+        configured = CheckSweep(Solver(cfg), speeds)
+        cfg = cfg.with_film_temperature(120.0)
+    s = Solver(cfg)
     sweep = CheckSweep(s, speeds)
+    if variant == 'viscous at 120 C':
+        assert sweep._film_parts is configured._film_parts, 'the film-free parts must be shared'
+        assert s.modal.k0 != configured.solver.modal.k0, 'the two films must differ'
     cols = list(range(sweep.n_sec + sweep.n_rub)) + [s._n_synth + i for i in range(sweep.n_film)] + [-1]
     n = s.model.n_stations
     for q, station in enumerate(s._crank_stations):

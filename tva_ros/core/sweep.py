@@ -47,6 +47,8 @@ SYNTHESIS_ROWS = 15     # rows per cycle synthesis: 15 x 48 x 364 multiply-adds
 BOUND_MARGIN = 1.01
 CACHE_SIZE = 8          # sweeps kept (about 2 MB each for a 6-cylinder engine on 196 speeds)
 _cache: OrderedDict[tuple, 'CheckSweep'] = OrderedDict()
+FILM_CACHE_SIZE = 2     # film-free parts kept (one configuration, one grid: the monitor's)
+_film_parts: OrderedDict[tuple, '_FilmParts'] = OrderedDict()
 _lock = threading.Lock()
 
 
@@ -77,9 +79,13 @@ class CheckSweep:
         cols = list(range(n_synth)) + [solver._n_synth + i for i in range(self.n_film)] + [-1]
         s, c = speeds.size, len(cols)
         self.n_cols = c
-        unit = np.broadcast_to(np.eye(n_cyl, dtype=complex)[:, None, None, :], (n_cyl, s, N_ORDERS, n_cyl))
-        theta = _response(solver, np.tile(self.omega, n_cyl), unit.reshape(n_cyl * s, N_ORDERS, n_cyl))
-        g = (theta @ solver._derive[:, cols]).reshape(n_cyl, s, N_ORDERS, c)
+        if isinstance(solver.modal, ViscousSolver):         # the film's part apart: shared over temperatures
+            self._film_parts = _FilmParts.of(solver, self.speeds, cols)
+            g = self._film_parts.unit_response(solver.modal, self.omega)
+        else:
+            unit = np.broadcast_to(np.eye(n_cyl, dtype=complex)[:, None, None, :], (n_cyl, s, N_ORDERS, n_cyl))
+            theta = _response(solver, np.tile(self.omega, n_cyl), unit.reshape(n_cyl * s, N_ORDERS, n_cyl))
+            g = (theta @ solver._derive[:, cols]).reshape(n_cyl, s, N_ORDERS, c)
         self._g_orders = np.ascontiguousarray(g.transpose(2, 0, 1, 3).reshape(N_ORDERS, n_cyl, s * c))
         # the film damping at the order frequencies, as Solver._loads passes it to damper_power
         if isinstance(solver.modal, ViscousSolver):
@@ -256,6 +262,54 @@ class CheckSweep:
         if need.any():
             hi[need], lo[need] = extremes(rows[need], block_rows=SYNTHESIS_ROWS)
         return hi, lo
+
+
+class _FilmParts:
+    """The unit responses of a model with one viscous film, the film apart (``ViscousSolver``'s
+    rank-one form on the checked columns): x = Z0^-1 e_q and w = Z0^-1 u of the reference film
+    s0, and their ring-hub differences. The film s at any temperature then gives
+    G = x - w ds (u.x) / (1 + ds (u.w)), ds = s - s0, exactly: the prediction's model at
+    another film temperature costs an elementwise correction instead of a solve per throw
+    (with film feedback the film moves by a step every few predictions). Shared by every
+    configuration that differs in the film temperatures only (cached)."""
+
+    def __init__(self, solver, speeds: NDArray, cols: list[int]):
+        vs = solver.modal
+        base = vs.base
+        n_cyl = solver.config.engine.cylinders
+        omega = rpm_to_rad_s(speeds)
+        s = speeds.size
+        unit = np.broadcast_to(np.eye(n_cyl, dtype=complex)[:, None, None, :], (n_cyl, s, N_ORDERS, n_cyl))
+        x = base.solve_at(np.tile(omega, n_cyl), unit.reshape(n_cyl * s, N_ORDERS, n_cyl),
+                          solver._crank_stations)                                        # (q S, 24, n)
+        w = (vs._u_modal / base.denominators(omega)) @ base.Q                           # (S, 24, n)
+        derive = solver._derive[:, cols]
+        self.x = (x @ derive).reshape(n_cyl, s, N_ORDERS, len(cols))
+        self.ux = (x[..., vs.ring] - x[..., vs.hub]).reshape(n_cyl, s, N_ORDERS)
+        self.w = w @ derive                                                              # (S, 24, C)
+        self.uw = w[..., vs.ring] - w[..., vs.hub]                                       # (S, 24)
+        self.k0, self.c0 = vs.k0, vs.c0
+
+    @classmethod
+    def of(cls, solver, speeds: NDArray, cols: list[int]) -> '_FilmParts':
+        key = (repr(solver.config.with_film_temperature(0.0)), speeds.tobytes())
+        with _lock:
+            parts = _film_parts.get(key)
+            if parts is not None:
+                _film_parts.move_to_end(key)
+                return parts
+        parts = cls(solver, speeds, cols)
+        with _lock:
+            _film_parts[key] = parts
+            while len(_film_parts) > FILM_CACHE_SIZE:
+                _film_parts.popitem(last=False)
+        return parts
+
+    def unit_response(self, vs: ViscousSolver, omega: NDArray) -> NDArray:
+        """G (n_cyl, S, 24, C) with the film of ``vs`` (its temperature) at speeds omega (S,)."""
+        k, c = vs.film_at_orders(omega)
+        ds = (k - self.k0) + 1j * (omega[:, None] * ORDERS) * (c - self.c0)               # (S, 24)
+        return self.x - self.w * (ds * self.ux / (1.0 + ds * self.uw))[..., None]
 
 
 @dataclass(frozen=True)
