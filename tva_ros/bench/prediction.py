@@ -25,11 +25,11 @@ import numpy as np
 CHUNK = 256
 
 
-def run_cycles(cycles: int, seed: int = 0):
+def run_cycles(cycles: int, seed: int = 0, variant: str = 'rubber'):
     """(time_s, speed_rpm, pressures (cycles, 6, 720) bar) of the end-to-end bench's recording."""
     from tva_ros.core.config import load_config
     from tva_ros.core.pressure import SyntheticPressure
-    engine = load_config('rubber').engine
+    engine = load_config(variant).engine
     spread = 1.0 + 0.02 * np.random.default_rng(seed).uniform(-1, 1, engine.cylinders)
     speeds = np.linspace(1000.0, 2550.0, cycles)
     traces = SyntheticPressure(engine).traces_bar(speeds, 1.0, 720)
@@ -38,13 +38,19 @@ def run_cycles(cycles: int, seed: int = 0):
     return t, speeds, p
 
 
-def measure(cycles: int) -> dict:
-    """In this interpreter: the CPU of the predictions and of the whole ``BarredPrediction`` fed the run."""
+def measure(cycles: int, variant: str = 'rubber', film_ramp_C: tuple[float, float] | None = None) -> dict:
+    """In this interpreter: the CPU of the predictions and of the whole ``BarredPrediction`` fed the run.
+
+    ``film_ramp_C``: the viscous film's model temperature rising linearly over the run,
+    quantised to 0.5 K as film feedback does (a prediction model per step)."""
     from tva_ros.core.config import load_config
     from tva_ros.core.pipeline import Solver
     from tva_ros.monitoring import alarms
-    solver = Solver(load_config('rubber'))
-    t, n, p = run_cycles(cycles)
+    solver = Solver(load_config(variant))
+    t, n, p = run_cycles(cycles, variant=variant)
+    films = None
+    if film_ramp_C is not None:
+        films = np.round(np.linspace(film_ramp_C[0], film_ramp_C[1], cycles) / 0.5) * 0.5
     replay = alarms.AlarmReplay(solver)
     advisor = alarms.BarredPrediction(solver, replay.settings)
     predict_cpu = [0.0]
@@ -61,7 +67,7 @@ def measure(cycles: int) -> dict:
     for k in range(0, cycles, CHUNK):
         sl = slice(k, k + CHUNK)
         due = replay.schedule(t[sl])
-        out = advisor.chunk(t[sl], n[sl], due, p[sl])
+        out = advisor.chunk(t[sl], n[sl], due, p[sl], None if films is None else films[sl])
         predictions += len(due)
         for i in sorted(out):
             ranges, approach = out[i]
@@ -76,10 +82,11 @@ def measure(cycles: int) -> dict:
             'advice_cpu_s': total - predict_cpu[0], 'digest': digest.hexdigest()[:16]}
 
 
-def _in_tree(tree: Path, cycles: int) -> dict:
+def _in_tree(tree: Path, cycles: int, variant: str, film_ramp_C) -> dict:
     """``measure`` in a fresh interpreter importing the tva_ros of ``tree``."""
+    call = f'm["measure"]({cycles}, {variant!r}, {film_ramp_C!r})'
     code = (f'import sys; sys.path.insert(0, {str(tree)!r}); import runpy; '
-            f'm = runpy.run_path({__file__!r}); import json; print(json.dumps(m["measure"]({cycles})))')
+            f'm = runpy.run_path({__file__!r}); import json; print(json.dumps({call}))')
     env = {**os.environ, 'PYTHONPATH': str(tree)}
     out = subprocess.run([sys.executable, '-c', code], capture_output=True, text=True, env=env, cwd=str(tree))
     if out.returncode:
@@ -95,10 +102,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument('--tree', action='append', type=Path, help='a code tree to measure (repeatable); '
                     'default: this interpreter')
     ap.add_argument('--rounds', type=int, default=1)
+    ap.add_argument('--config', default='rubber', help='shipped configuration (default rubber, as the end-to-end bench)')
+    ap.add_argument('--film-ramp', type=float, nargs=2, metavar=('FROM_C', 'TO_C'),
+                    help='the film model temperature over the run, 0.5 K steps (a viscous configuration)')
     args = ap.parse_args(argv)
+    ramp = tuple(args.film_ramp) if args.film_ramp else None
     for r in range(args.rounds):
         for tree in args.tree or [None]:
-            m = measure(args.cycles) if tree is None else _in_tree(tree.resolve(), args.cycles)
+            m = (measure(args.cycles, args.config, ramp) if tree is None
+                 else _in_tree(tree.resolve(), args.cycles, args.config, ramp))
             load = ', '.join(f'{x:.2f}' for x in os.getloadavg())
             print(f'round {r + 1} {tree or "this"}: {m["predictions"]} predictions, CPU {m["cpu_s"]:.3f} s '
                   f'(predictions {m["predict_cpu_s"]:.3f} s = {1e3 * m["predict_cpu_s"] / max(m["predictions"], 1):.2f} '
