@@ -5,6 +5,7 @@ change between cycles once; ``Solver.solve`` takes one cycle or many speeds in o
 """
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, field
 
@@ -116,8 +117,6 @@ class Solver:
             self.modal = ViscousSolver(self.model)
         else:                                   # several viscous films: direct solve per order
             self.modal = None
-        self.modes: list[Mode] = self.model.modes()
-        self.critical_speeds: list[CriticalSpeed] = self.model.critical_speeds(ORDERS, self.modes)
         self._measurement = config.index(config.measurement_station)
         self._sections = [(name, loads.section_stiffness(config, sec), config.index(sec.front),
                            config.index(sec.rear), loads.stations_ahead(config, sec))
@@ -152,6 +151,16 @@ class Solver:
         self._rubber_deform = [(i, f) for i, f in enumerate(factors) if f is not None]
         self._crank_stations = self.excitation.stations
         self._const_cache: dict[tuple[float, int], NDArray] = {}
+
+    @functools.cached_property
+    def modes(self) -> list[Mode]:
+        """The modes of the model, computed at first use (a prediction model at another film
+        temperature, one per step of film feedback, never reads them)."""
+        return self.model.modes()
+
+    @functools.cached_property
+    def critical_speeds(self) -> list[CriticalSpeed]:
+        return self.model.critical_speeds(ORDERS, self.modes)
 
     # ---------------------------------------------------------------- input checks
     def validate(self, speed_rpm: NDArray, pressure_bar: NDArray, rows: int | None = None) -> None:
