@@ -237,6 +237,7 @@ class CheckSweep:
             power[elem.name] = dampers.damper_power(elem, rel, omega, self._film_c[i][idx])
             perm[elem.name] = self._perm[i][idx]
         elastic = np.degrees(np.abs(derived[:, -1]).max(axis=-1))
+        # the station phasors and angles are not computed (no check reads them): None
         res = Results(sv.config, speed, None, cyl_mean, sections, power, perm, shear, deform, None)
         return sv._checks(res, elastic)
 

@@ -98,7 +98,7 @@ def predict_barred_ranges_many(solver: Solver, pressures_bar: NDArray, speeds_rp
 
     The checks come from the solver's ``CheckSweep`` of this grid (cached: one FFT and one small
     product per pressure), with the cycle synthesis only where a check can reach ``level``: the
-    same ranges, worst checks and values as the plain solve (tested).
+    same ranges and worst checks as the plain solve, their values to rounding (tested).
     """
     from tva_ros.core.sweep import CheckSweep
     speeds_rpm = np.asarray(speeds_rpm, dtype=float)
