@@ -246,7 +246,7 @@ class CheckSweep:
         their check's threshold (the others: the bound sum_n |X_n| x BOUND_MARGIN, as both
         extremes)."""
         if level is None or level <= Level.OK:          # every level is at or above OK: exact
-            return extremes(rows)
+            return extremes(rows, block_rows=SYNTHESIS_ROWS)
         bound = np.abs(rows).sum(axis=-1) * BOUND_MARGIN                              # (K, R)
         need = np.zeros(bound.shape, dtype=bool)
         for i, band in enumerate(self._section_bands):
