@@ -28,7 +28,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Callable
+from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -37,6 +37,9 @@ from tva_ros.core.errors import TvaError
 from tva_ros.core.limits import Level
 from tva_ros.core.pipeline import Results, Solver
 from tva_ros.core.pressure import PressureModel
+
+if TYPE_CHECKING:
+    from tva_ros.core.sweep import CheckSweep
 
 CHUNK_CYCLES = 256          # cycles per solve (bounds the memory of a 6-row pressure batch)
 
@@ -148,7 +151,7 @@ def envelope_from_model(solver: Solver, pressure: PressureModel, speeds_rpm: Arr
 
 def envelope_from_pressure(solver: Solver, pressure_bar: ArrayLike, speeds_rpm: ArrayLike,
                            max_load: float = 1.0, grid_step: float = 0.05, tolerance: float = 0.002,
-                           level: Level = Level.ERROR, sweep=None) -> Envelope:
+                           level: Level = Level.ERROR, sweep: CheckSweep | None = None) -> Envelope:
     """Safe scale of the current pressure above crankcase, (n_cyl, N) or one trace (N,), per speed.
 
     The scaled pressure p0 + s (p - p0) excites s times the gauge gas torque plus the

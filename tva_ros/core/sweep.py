@@ -25,6 +25,7 @@ from __future__ import annotations
 import threading
 from collections import OrderedDict
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -34,6 +35,9 @@ from tva_ros.core.excitation import MIN_SAMPLES, N_ORDERS, ORDERS
 from tva_ros.core.limits import Check, Level
 from tva_ros.core.response import ViscousSolver, extremes, solve_orders
 from tva_ros.core.units import rpm_to_rad_s
+
+if TYPE_CHECKING:
+    from tva_ros.core.pipeline import Solver
 
 # Products small enough that OpenBLAS computes them in the calling thread. Larger ones go to its
 # threads: on a loaded 2-core machine the call then waits for a second core (20 to 50 times
@@ -60,7 +64,7 @@ class CheckSweep:
     (grid speed, scale), for the envelope's search.
     """
 
-    def __init__(self, solver, speeds_rpm: ArrayLike):
+    def __init__(self, solver: Solver, speeds_rpm: ArrayLike):
         speeds = np.atleast_1d(np.asarray(speeds_rpm, dtype=float))
         if speeds.ndim != 1 or speeds.size == 0:
             from tva_ros.core.pipeline import InputError
@@ -102,7 +106,7 @@ class CheckSweep:
         self._rubber_units = [(solver._rubber_stress[i] / 1e6, deform.get(i)) for i in range(self.n_rub)]
 
     @classmethod
-    def of(cls, solver, speeds_rpm: ArrayLike) -> 'CheckSweep':
+    def of(cls, solver: Solver, speeds_rpm: ArrayLike) -> 'CheckSweep':
         """The sweep of ``solver`` on these speeds, from a small cache (the monitor predicts on
         one grid per prediction model)."""
         speeds = np.atleast_1d(np.asarray(speeds_rpm, dtype=float))
@@ -274,7 +278,7 @@ class _FilmParts:
     (with film feedback the film moves by a step every few predictions). Shared by every
     configuration that differs in the film temperatures only (cached)."""
 
-    def __init__(self, solver, speeds: NDArray, cols: list[int]):
+    def __init__(self, solver: Solver, speeds: NDArray, cols: list[int]):
         vs = solver.modal
         base = vs.base
         n_cyl = solver.config.engine.cylinders
@@ -292,7 +296,7 @@ class _FilmParts:
         self.k0, self.c0 = vs.k0, vs.c0
 
     @classmethod
-    def of(cls, solver, speeds: NDArray, cols: list[int]) -> '_FilmParts':
+    def of(cls, solver: Solver, speeds: NDArray, cols: list[int]) -> '_FilmParts':
         key = (repr(solver.config.with_film_temperature(0.0)), speeds.tobytes())
         with _lock:
             parts = _film_parts.get(key)
@@ -326,7 +330,7 @@ def _threshold(band, level: Level) -> float:
     return band.error if level >= Level.ERROR else band.warn
 
 
-def _response(solver, omega: NDArray, loads: NDArray) -> NDArray:
+def _response(solver: Solver, omega: NDArray, loads: NDArray) -> NDArray:
     """Station phasors (K, 24, n) of torques (K, 24, n_cyl) at the crank throws, by the solver's
     own method (modal, viscous rank-one correction, or the direct solve of several films)."""
     modal, stations = solver.modal, solver._crank_stations
