@@ -103,24 +103,22 @@ def predict_barred_ranges_many(solver: Solver, pressures_bar: NDArray, speeds_rp
     from tva_ros.core.sweep import CheckSweep
     speeds_rpm = np.asarray(speeds_rpm, dtype=float)
     checks = CheckSweep.of(solver, speeds_rpm).checks(pressures_bar, level=level)     # (P, S) arrays
-    util = np.array([c.utilisation for c in checks])                 # (checks, P, S)
-    levels = np.array([c.level for c in checks])
-    out = []
-    for k in range(util.shape[1]):
-        hit = (levels[:, k] >= level).any(axis=0)
-        ranges = []
-        edges = np.flatnonzero(np.diff(np.concatenate([[0], hit.astype(int), [0]])))
-        for start, stop in zip(edges[::2], edges[1::2]):
-            seg = slice(start, stop)
-            masked = np.where(levels[:, k, seg] >= level, util[:, k, seg], -np.inf)
-            ci, si = np.unravel_index(np.argmax(masked), masked.shape)
-            c = checks[ci]
-            i = start + si
-            ranges.append(SpeedRange(float(speeds_rpm[start]), float(speeds_rpm[stop - 1]), level, c.name,
-                                     float(c.value[k, i]), c.unit,
-                                     float(c.error[k, i] if level == Level.ERROR else c.warn[k, i]),
-                                     float(speeds_rpm[i])))
-        out.append(ranges)
+    at = np.array([c.level for c in checks]) >= level                    # (checks, P, S)
+    masked = np.where(at, np.array([c.utilisation for c in checks]), -np.inf)
+    hit = np.zeros((at.shape[1], at.shape[2] + 2), dtype=np.int8)
+    hit[:, 1:-1] = at.any(axis=0)
+    starts = np.argwhere(np.diff(hit, axis=1) == 1)                      # (pressure, first speed), in order
+    stops = np.argwhere(np.diff(hit, axis=1) == -1)[:, 1]                # one past the last speed
+    out: list[list[SpeedRange]] = [[] for _ in range(at.shape[1])]
+    for (k, start), stop in zip(starts.tolist(), stops.tolist()):
+        seg = masked[:, k, start:stop]
+        ci, si = np.unravel_index(np.argmax(seg), seg.shape)           # the worst utilisation in the range
+        c = checks[ci]
+        i = start + si
+        out[k].append(SpeedRange(float(speeds_rpm[start]), float(speeds_rpm[stop - 1]), level, c.name,
+                                 float(c.value[k, i]), c.unit,
+                                 float(c.error[k, i] if level == Level.ERROR else c.warn[k, i]),
+                                 float(speeds_rpm[i])))
     return out
 
 
