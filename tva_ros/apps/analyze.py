@@ -245,7 +245,7 @@ class Analysis:
     remap: dict[str, str] | None = None         # the topic remapping the bag was read with
     summary: RunSummary = field(default_factory=RunSummary)   # the run's aggregates (always)
     events: list = field(default_factory=list)  # the condition events (misfire, imbalance), in order
-    cpu_timings: dict[str, float] = field(default_factory=dict)   # CPU seconds of this process per stage
+    cpu_timings: dict[str, float] = field(default_factory=dict)   # CPU seconds of the main thread per stage
     measured_alarms: object = None   # monitoring.measured.MeasuredReplay: model_mismatch / damper_health per cycle
     alarm_rows: list = field(default_factory=list)   # (time_s, speed_rpm, Alarm) at every alarm change (alarms.csv)
     helper_peak_rss_mb: float | None = None   # run_analyze's helper process (apps.analyze_helper), if one ran
@@ -294,17 +294,19 @@ def _take(r: Results, idx: NDArray) -> Results:
 
 
 class _Clock:
-    """Seconds spent per stage, summed over the batches: wall time (``spent``) and this process's
-    CPU time (``cpu``: on a loaded machine the wall time shows the load, the CPU time the work)."""
+    """Seconds spent per stage, summed over the batches: wall time (``spent``) and the CPU time of
+    the calling thread (``cpu``: on a loaded machine the wall time shows the load, the CPU time the
+    work; the threads of the results bag's writes and the helper's pipe sends are not in it, so a
+    stage's CPU is its own, not what another thread did meanwhile)."""
 
     def __init__(self) -> None:
         self.spent: dict[str, float] = {}
         self.cpu: dict[str, float] = {}
         self._t = time.perf_counter()
-        self._c = time.process_time()
+        self._c = time.thread_time()
 
     def lap(self, stage: str) -> None:
-        now, cpu = time.perf_counter(), time.process_time()
+        now, cpu = time.perf_counter(), time.thread_time()
         self.spent[stage] = self.spent.get(stage, 0.0) + now - self._t
         self.cpu[stage] = self.cpu.get(stage, 0.0) + cpu - self._c
         self._t, self._c = now, cpu
@@ -1070,6 +1072,11 @@ def run_analyze(bag_path: Path, out_dir: Path, config: EngineConfig, remap: dict
     from tva_ros.apps.analyze_helper import HELPER_OUTPUTS
     helper = Helper(plots=plots) if analyze_processes(processes) >= 2 else None
     tables = None
+    from contextlib import ExitStack
+    from tva_ros.apps.blas import limit_blas_threads
+    blas = ExitStack()
+    if helper is not None:          # two processes on two cores: one BLAS thread each (apps.blas)
+        blas.enter_context(limit_blas_threads(1))
     try:
         if helper is not None and HELPER_OUTPUTS['tables']:
             helper.tables(out_dir, config)
@@ -1098,6 +1105,8 @@ def run_analyze(bag_path: Path, out_dir: Path, config: EngineConfig, remap: dict
         if helper is not None:          # the results bag closed as it stands; the first error is ours
             helper.close(raise_errors=False)
         raise
+    finally:
+        blas.close()
     for k, v in clock.spent.items():
         a.timings[k] = a.timings.get(k, 0.0) + v
         a.cpu_timings[k] = a.cpu_timings.get(k, 0.0) + clock.cpu[k]

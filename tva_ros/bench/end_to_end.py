@@ -72,8 +72,9 @@ def _child(bag: str, out: str, plots: bool, results_bag: bool, result: str) -> N
     summary_text(a, Path(bag))
     wall = time.perf_counter() - t1
     helper_cpu = {k.removeprefix('helper: '): v for k, v in a.cpu_timings.items() if k.startswith('helper: ')}
+    main_cpu = {k: v for k, v in a.cpu_timings.items() if not k.startswith('helper: ')}
     Path(result).write_text(json.dumps({'cycles': a.summary.cycles, 'wall_s': wall, 'import_s': t_import,
-                                        'stages_s': a.timings, 'helper_cpu_s': helper_cpu,
+                                        'stages_s': a.timings, 'helper_cpu_s': helper_cpu, 'main_cpu_s': main_cpu,
                                         'helper_peak_rss_mb': a.helper_peak_rss_mb}))
 
 
@@ -140,6 +141,9 @@ def print_report(cycles: int, whole: dict, alone: dict, startup: float, single: 
     print(f'  ratio whole / analysis alone (net): {(whole["total_s"] - startup) / (alone["total_s"] - startup):.2f}')
     print('  stages of the whole command (s): ' + ', '.join(f'{k} {v:.2f}' for k, v in whole['stages_s'].items())
           + f'; imports {whole["import_s"]:.2f}')
+    if whole.get('main_cpu_s'):
+        print('  CPU of its main thread (s): ' + ', '.join(f'{k} {v:.2f}' for k, v in whole['main_cpu_s'].items())
+              + f'; total {sum(whole["main_cpu_s"].values()):.2f}')
     if whole.get('helper_cpu_s'):
         print('  its helper process (CPU s): ' + ', '.join(f'{k} {v:.2f}' for k, v in whole['helper_cpu_s'].items())
               + f'; peak RSS {whole["helper_peak_rss_mb"]:.0f} MB')
