@@ -18,6 +18,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from tva_ros.core.config import load_config
@@ -131,6 +132,29 @@ def test_two_processes_write_what_one_writes(bag, tmp_path):
                 im.verify()
         with Image.open(tmp_path / 'one' / name) as a, Image.open(tmp_path / 'two' / name) as b:
             assert a.format == b.format == 'PNG' and a.size == b.size
+            # drawn by the helper (and a fork of it) from the same jobs: the same pixels
+            assert np.array_equal(np.asarray(a.convert('RGBA')), np.asarray(b.convert('RGBA'))), name
+
+
+MAIN_IMPORTS = '''
+import sys
+from pathlib import Path
+from tva_ros.apps.analyze import run_analyze
+from tva_ros.core.config import load_config
+a = run_analyze(Path(sys.argv[1]), Path(sys.argv[2]), load_config('rubber'), progress=False, processes=2)
+print('matplotlib' in sys.modules, sorted(p.name for p in Path(sys.argv[2]).glob('*.png')))
+'''
+
+
+def test_with_the_helper_the_main_process_imports_no_matplotlib(bag, tmp_path):
+    """By default the helper draws every plot: the main process spends no CPU on matplotlib."""
+    env = {k: v for k, v in os.environ.items() if k != 'TVA_HELPER_PLOTS'}
+    out = subprocess.run([sys.executable, '-c', MAIN_IMPORTS, str(bag), str(tmp_path / 'out')], env=env,
+                         capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stderr[-2000:]
+    imported, pngs = out.stdout.strip().split(' ', 1)
+    assert imported == 'False', 'the main process imported matplotlib'
+    assert pngs.count('.png') == 5, pngs
 
 
 CHILD = '''

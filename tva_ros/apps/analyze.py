@@ -951,25 +951,36 @@ def draw_plot(job: tuple[str, str, tuple, dict], out_dir: Path) -> None:
 def write_plots(a: Analysis, out_dir: Path, workers: int = 1, helper=None) -> list[Path]:
     """The plots (``plot_jobs``).
 
-    ``helper`` (``apps.analyze_helper.Helper``, running): it draws ``HELPER_PLOTS`` while this
-    process draws the others (measured below, ``tva analyze`` does so with two usable cores).
+    ``helper`` (``apps.analyze_helper.Helper``, running): it draws the plots of
+    ``helper_plots()`` (all of them by default, two at a time: ``draw_plots`` in the helper),
+    and this process the others (then it imported matplotlib in a thread during the analysis).
+    With all of them there, this process never imports matplotlib (0.4 s of CPU) and spends
+    the analysis on the analysis (measured, README "tva analyze, end to end").
     ``workers=2``: about half of the figures are drawn by a forked copy of this process at the
-    same time (matplotlib draws with the GIL held; the heap of a streamed analysis is small, so
-    the fork is cheap). Not the default: on this shared 2-core machine under a load of 2.5 it
-    took 2.2 s against 1.6 s in one process (median of 6; the other core was busy anyway).
+    same time (``draw_plots``; not the default without a helper: on this shared 2-core machine
+    under a load of 2.5 it took 2.2 s against 1.6 s in one process, median of 6).
     """
-    from tva_ros.apps.analyze_helper import HELPER_PLOTS
+    from tva_ros.apps.analyze_helper import helper_plots
     jobs = plot_jobs(a)
     env_damper = bool(jobs[0][2][0].damper_power_W)           # the envelope: no damper, no damper plot
     written = [out_dir / job[0] for job in jobs if job[0] != 'damper.png' or env_damper]
     if helper is not None:
-        helper.draw([j for j in jobs if j[0] in HELPER_PLOTS], out_dir)
+        there = helper_plots([j[0] for j in jobs])
+        helper.draw([j for j in jobs if j[0] in there], out_dir)
         for job in jobs:
-            if job[0] not in HELPER_PLOTS:
+            if job[0] not in there:
                 draw_plot(job, out_dir)
         helper.drawn()
         return written
-    forked = jobs[1::2] if workers >= 2 and hasattr(os, 'fork') else []      # order map, damper (and measured): the child's
+    draw_plots(jobs, out_dir, workers)
+    return written
+
+
+def draw_plots(jobs: list[tuple[str, str, tuple, dict]], out_dir: Path, workers: int = 1) -> None:
+    """Draw plot jobs (``plot_jobs``); ``workers=2``: every second one in a forked copy of this
+    process at the same time (matplotlib draws with the GIL held; the heap of a streamed
+    analysis is small, so the fork is cheap): order map, damper (and measured) there."""
+    forked = jobs[1::2] if workers >= 2 and len(jobs) > 1 and hasattr(os, 'fork') else []
     mine = [j for j in jobs if j[0] not in {f[0] for f in forked}]
     pid = os.fork() if forked else 0
     if forked and pid == 0:                          # the child: draw, and leave without cleanup
@@ -991,7 +1002,6 @@ def write_plots(a: Analysis, out_dir: Path, workers: int = 1, helper=None) -> li
             _, status = os.waitpid(pid, 0)
     if forked and os.waitstatus_to_exitcode(status) != 0:
         raise RuntimeError(f'drawing {", ".join(j[0] for j in forked)} failed (see the error above)')
-    return written
 
 
 def mismatch_lines(a: Analysis) -> list[str]:

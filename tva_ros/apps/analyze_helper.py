@@ -8,7 +8,8 @@ helper process on the spare core (issue 13):
   chunk's times and speeds and the due cycles' pressures, outputs the ranges, small);
 - the results bag (``ResultsBagWriter``: the messages' encoding, compression and writes) and
   ``cycles.csv`` / ``amplitudes.csv`` (``CycleTables``), fed per batch with the solved arrays;
-- some of the plots at the end, while the main process draws the others.
+- the plots at the end (all of them by default, two at a time: the helper and a fork of it;
+  ``TVA_HELPER_PLOTS`` names those it draws if the main process should draw the others).
 
 The same classes do the same work in one process (``TVA_ANALYZE_PROCESSES=1``, one usable core,
 a fleet worker): the outputs are byte-identical either way (tested).
@@ -38,13 +39,24 @@ from tva_ros.core.errors import TvaError
 PROCESSES_ENV = 'TVA_ANALYZE_PROCESSES'
 #: After the parent is gone, the helper has this long to close the results bag, then exits hard.
 ORPHAN_GRACE_S = 15.0
-#: The plots the helper draws (the others are drawn by the main process at the same time).
-HELPER_PLOTS = ('order_map.png', 'damper.png')
+#: Environment variable: the plots the helper draws, comma-separated file names (the main
+#: process draws the others at the same time, having imported matplotlib in a thread during
+#: the analysis); unset or ``all``: every plot, two at a time (``analyze.draw_plots``: the helper
+#: and a fork of it), and the main process never imports matplotlib.
+PLOTS_ENV = 'TVA_HELPER_PLOTS'
 #: The streamed outputs the helper writes besides the predictions (the others stay in the main
 #: process, the results bag's compression in a thread of its own): the split that balances the
 #: two cores on this machine (measured, README "tva analyze, end to end").
 HELPER_OUTPUTS = {'results bag': os.environ.get('TVA_HELPER_BAG', '0') == '1',
                   'tables': os.environ.get('TVA_HELPER_TABLES', '0') == '1'}
+
+
+def helper_plots(names: list[str]) -> set[str]:
+    """Of the plot files ``names``, those the helper draws (``TVA_HELPER_PLOTS``)."""
+    text = os.environ.get(PLOTS_ENV, '').strip()
+    if not text or text == 'all':
+        return set(names)
+    return {n.strip() for n in text.split(',')} & set(names)
 
 
 class HelperError(TvaError, RuntimeError):
@@ -112,7 +124,8 @@ class Helper:
         child_out.close()
         self.pid = self._proc.pid
         self._pred_tx, self._out_tx = (OrderedWorker(c.send, 'tva-helper-send', 3) for c in (self._pred, self._out))
-        if self.plots:             # matplotlib imported while this process waits for predictions
+        if self.plots and os.environ.get(PLOTS_ENV, 'all').strip() not in ('', 'all'):
+            # this process draws some plots: matplotlib imported while it waits for predictions
             threading.Thread(target=_import_plots, name='tva-import-plots', daemon=True).start()
         for msg in self._setup:
             self._send(msg)
@@ -424,10 +437,9 @@ class _Outputs:
                 if self.tables is not None:
                     stage = 'tables'
                     self.tables.add(SolvedBatch(first, time_s, t_ns, r, levels, None, cond, None))
-            elif kind == 'plots':
-                from tva_ros.apps.analyze import draw_plot
-                for job in msg[1]:
-                    draw_plot(job, msg[2])
+            elif kind == 'plots':                 # two at a time: this process and a fork of it
+                from tva_ros.apps.analyze import draw_plots
+                draw_plots(msg[1], msg[2], workers=2)
                 return stage, ('plotted',)
             else:
                 raise ValueError(f'unknown request {kind!r}')
