@@ -99,15 +99,35 @@ def _messages(bag_dir: Path) -> list[tuple]:
     return out
 
 
-def test_two_processes_write_what_one_writes(bag, tmp_path):
+LAYOUTS = {'default': {}, 'bag writes in the helper': {'bag writes': True},
+           'bag and tables in the helper': {'results bag': True, 'tables': True}}
+
+
+@pytest.mark.parametrize('layout', list(LAYOUTS))
+def test_two_processes_write_what_one_writes(bag, tmp_path, monkeypatch, layout):
+    """Whatever the helper does (``HELPER_OUTPUTS``), the outputs are those of one process."""
     from PIL import Image
 
+    from tva_ros.apps import analyze_helper
     from tva_ros.apps.analyze import run_analyze
     cfg = load_config('rubber')
     one = run_analyze(bag, tmp_path / 'one', cfg, progress=False, processes=1)
+    for key, value in LAYOUTS[layout].items():
+        monkeypatch.setitem(analyze_helper.HELPER_OUTPUTS, key, value)
+    from tva_ros.apps import analyze as A
+    bags = []                      # the results bag writers of this process, and where they wrote
+    init = A.ResultsBagWriter.__init__
+
+    def spy(self, *args, **kwargs):
+        init(self, *args, **kwargs)
+        bags.append(type(self._bag).__name__)
+    monkeypatch.setattr(A.ResultsBagWriter, '__init__', spy)
     two = run_analyze(bag, tmp_path / 'two', cfg, progress=False, processes=2)
     assert not any(k.startswith('helper: ') for k in one.cpu_timings)
     assert any(k.startswith('helper: ') for k in two.cpu_timings), 'the helper process did not run'
+    expected = {'default': ['BagWriter'], 'bag writes in the helper': ['RemoteBag'],
+                'bag and tables in the helper': []}[layout]     # the helper's own writer is not seen here
+    assert bags == expected, bags
     for name in ('cycles.csv', 'amplitudes.csv', 'alarms.csv', 'events.csv'):
         a, b = (tmp_path / 'one' / name).read_bytes(), (tmp_path / 'two' / name).read_bytes()
         assert a == b, name
@@ -204,8 +224,11 @@ def started(monkeypatch) -> list:
     return got
 
 
-def test_interrupted_analysis_closes_the_bag_and_the_helper(bag, tmp_path, monkeypatch, started):
+@pytest.mark.parametrize('writes', [False, True], ids=['bag here', 'bag writes in the helper'])
+def test_interrupted_analysis_closes_the_bag_and_the_helper(bag, tmp_path, monkeypatch, started, writes):
     from tva_ros.apps import analyze as A
+    from tva_ros.apps import analyze_helper
+    monkeypatch.setitem(analyze_helper.HELPER_OUTPUTS, 'bag writes', writes)
     add = A.CycleTables.add
     calls = []
 
@@ -238,6 +261,26 @@ def test_a_failure_in_the_helper_names_the_stage(bag, tmp_path, monkeypatch, sta
     monkeypatch.setattr(BarredPrediction, 'chunk', fail)
     with pytest.raises(HelperError, match='barred-range prediction failed in the helper process: '
                                           'ValueError: broken on purpose'):
+        run_analyze(bag, tmp_path / 'out', load_config('rubber'), progress=False, plots=False, processes=2)
+    _wait(lambda: _gone(started[0].pid), 'the helper to exit')
+
+
+def test_a_failure_of_the_helper_s_bag_writes_names_the_stage(bag, tmp_path, monkeypatch, started):
+    from tva_ros.apps import analyze_helper
+    from tva_ros.apps.analyze import run_analyze
+    from tva_ros.apps.analyze_helper import HelperError
+    from tva_ros.bags import BagWriter
+    monkeypatch.setitem(analyze_helper.HELPER_OUTPUTS, 'bag writes', True)
+    write_many = BagWriter.write_many
+    calls = []
+
+    def fail(self, records):                 # runs in the (forked) helper
+        calls.append(1)
+        if len(calls) == 3:
+            raise OSError('disk full on purpose')
+        return write_many(self, records)
+    monkeypatch.setattr(BagWriter, 'write_many', fail)
+    with pytest.raises(HelperError, match='results bag failed in the helper process: OSError: disk full on purpose'):
         run_analyze(bag, tmp_path / 'out', load_config('rubber'), progress=False, plots=False, processes=2)
     _wait(lambda: _gone(started[0].pid), 'the helper to exit')
 

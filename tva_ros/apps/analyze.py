@@ -390,8 +390,10 @@ def analyze(bag_path: Path, config: EngineConfig, remap: dict[str, str] | None =
                 and HELPER_OUTPUTS['results bag']
             if to_helper:
                 helper.results_bag(results_bag)
-            elif results_bag is not None and not measuring:
-                writer = ResultsBagWriter(results_bag, solver, monitor)
+            elif results_bag is not None and not measuring:      # encoded here; written here or by the helper
+                remote = helper.bag_writes(results_bag) if helper is not None and HELPER_OUTPUTS['bag writes'] \
+                    else None
+                writer = ResultsBagWriter(results_bag, solver, monitor, bag=remote)
             advisor = replay.advisor() if helper is None else None
 
             def finish(b: Batch, t_ns: NDArray, time_s: NDArray, r: Results, cond: ConditionCycles, future,
@@ -609,7 +611,10 @@ class ResultsBagWriter:
     and diagnostics recomputed, the monitor's alarm at every change (the live topics)."""
 
     def __init__(self, path: Path, solver: Solver, monitor: ConditionMonitor | None = None,
-                 encoder_topics: Sequence[str] = (), measured_stations: Sequence[str] | None = None):
+                 encoder_topics: Sequence[str] = (), measured_stations: Sequence[str] | None = None,
+                 bag=None):
+        """``bag``: where the records go instead of a ``BagWriter`` of this process
+        (``analyze_helper.RemoteBag``: the helper process compresses and writes them)."""
         from tva_ros.ros.condition_messages import ConditionMessages
         from tva_ros.ros.messages import BatchEncoder, MeasuredMessages, ResultMessages
         if (path / 'metadata.yaml').exists():          # a previous analysis: replace it
@@ -620,7 +625,8 @@ class ResultsBagWriter:
         self.msgs = ResultMessages(solver)
         self.encoder = BatchEncoder(self.msgs)
         self.cond_msgs = ConditionMessages(monitor) if monitor is not None else None
-        self._bag = BagWriter(path)
+        self._remote = bag is not None
+        self._bag = BagWriter(path) if bag is None else bag
         self._bag.__enter__()
         self._w = self._bag
         for t in T.INPUTS + T.SOLVER_OUTPUTS + (T.DIAGNOSTICS, T.ALARM):   # SOLVER_OUTPUTS: with the condition topics
@@ -640,8 +646,9 @@ class ResultsBagWriter:
         self.measured_alarms = None        # monitoring.measured.MeasuredReplay: its statuses join /diagnostics
         self._ma_changed: NDArray | None = None
         from tva_ros.apps.analyze_helper import OrderedWorker
-        # the topics are added: the records go to a thread of their own (compression, writes)
-        self._w = OrderedWorker(self._bag.write_many, 'tva-results-bag', 2)
+        # the topics are added: the records go to a thread of their own (compression, writes),
+        # or to the helper process
+        self._w = self._bag if self._remote else OrderedWorker(self._bag.write_many, 'tva-results-bag', 2)
 
     def inputs(self, raw: list[tuple[str, int, bytes, int | None]]) -> None:
         self._w.put(raw)
@@ -706,7 +713,7 @@ class ResultsBagWriter:
             self._w.join()
         finally:
             self._bag.__exit__(None, None, None)
-        if not ok:
+        if not ok and not self._remote:           # a remote bag: removed by the helper
             import shutil
             shutil.rmtree(self.path, ignore_errors=True)
 

@@ -47,7 +47,12 @@ PLOTS_ENV = 'TVA_HELPER_PLOTS'
 #: The streamed outputs the helper writes besides the predictions (the others stay in the main
 #: process, the results bag's compression in a thread of its own): the split that balances the
 #: two cores on this machine (measured, README "tva analyze, end to end").
+#: ``TVA_HELPER_BAG``: ``1`` the helper encodes and writes the results bag (fed the solved
+#: arrays and the raw inputs), ``writes`` the main process encodes the records and the helper
+#: compresses and writes them (``RemoteBag``), ``0`` the main process does both (a thread of
+#: its own for the writes).
 HELPER_OUTPUTS = {'results bag': os.environ.get('TVA_HELPER_BAG', '0') == '1',
+                  'bag writes': os.environ.get('TVA_HELPER_BAG', '0') == 'writes',
                   'tables': os.environ.get('TVA_HELPER_TABLES', '0') == '1'}
 
 
@@ -241,6 +246,11 @@ class Helper:
     def inputs(self, raw: list) -> None:
         self._send(('inputs', raw))
 
+    def bag_writes(self, path: Path) -> 'RemoteBag':
+        """The results bag at ``path`` written by the helper from records encoded here: what
+        ``analyze.ResultsBagWriter(bag=)`` takes instead of its ``BagWriter``."""
+        return RemoteBag(self, Path(path))
+
     def cycles(self, batch, new_changes: list) -> None:
         """One solved batch (``analyze.SolvedBatch``: results, stamps, levels, condition) and the
         alarm changes made since the previous one."""
@@ -258,6 +268,38 @@ class Helper:
                 self._raise(reply)
             if reply[0] == 'plotted':
                 return
+
+
+class RemoteBag:
+    """The parent's side of a results bag written by the helper: ``add_topic`` as
+    ``bags.BagWriter``'s (sent with the first records), ``put`` a list of (topic, log time,
+    CDR bytes[, publish time]) records, as ``BagWriter.write_many`` takes them there, in order.
+    The helper closes the bag at ``Helper.finish_outputs`` (with ``ok=False``, removes it)."""
+
+    def __init__(self, helper: Helper, path: Path):
+        self.helper, self.path = helper, path
+        self._topics: list[tuple] = []
+        self._opened = False
+
+    def __enter__(self) -> 'RemoteBag':
+        return self
+
+    def __exit__(self, *exc) -> None:
+        """Nothing to do here: the helper closes the bag."""
+
+    def add_topic(self, name: str, msgtype: str, qos) -> None:
+        if self._opened:
+            raise RuntimeError(f'{self.path}: topic {name} added after the first records')
+        self._topics.append((name, msgtype, qos))
+
+    def put(self, records: list) -> None:
+        if not self._opened:
+            self.helper._send(('bag_open', self.path, self._topics))
+            self._opened = True
+        self.helper._send(('records', records))
+
+    def join(self, raise_error: bool = True) -> None:
+        """The records are sent in order through the helper's pipe: nothing to wait for here."""
 
 
 def _import_plots() -> None:
@@ -406,6 +448,8 @@ class _Outputs:
     def __init__(self, solver, monitor):
         self.solver, self.monitor = solver, monitor
         self.writer = None
+        self.bag = None                           # RemoteBag's BagWriter
+        self.bag_path = None
         self.tables = None
         self.changes: list = []
         self.failed: set[str] = set()
@@ -415,6 +459,7 @@ class _Outputs:
     def handle(self, msg) -> tuple[str, tuple | None]:
         kind = msg[0]
         stage = {'results_bag': 'results bag', 'inputs': 'results bag', 'cycles': 'results bag',
+                 'bag_open': 'results bag', 'records': 'results bag',
                  'tables': 'tables', 'plots': 'plots'}.get(kind, kind)
         if stage in self.failed:
             return stage, None
@@ -425,6 +470,15 @@ class _Outputs:
             elif kind == 'tables':
                 from tva_ros.apps.analyze import CycleTables
                 self.tables = CycleTables(msg[1], msg[2])
+            elif kind == 'bag_open':                  # RemoteBag: records encoded by the parent
+                from tva_ros.bags import BagWriter
+                self.bag = BagWriter(msg[1])
+                self.bag_path = msg[1]
+                self.bag.__enter__()
+                for name, msgtype, qos in msg[2]:
+                    self.bag.add_topic(name, msgtype, qos)
+            elif kind == 'records':
+                self.bag.write_many(msg[1])
             elif kind == 'inputs':
                 if self.writer is not None:
                     self.writer.inputs(msg[1])
@@ -455,11 +509,18 @@ class _Outputs:
             return None
         self.done = True
         error = None
-        for stage, part in (('tables', self.tables), ('results bag', self.writer)):
+        for stage, part in (('tables', self.tables), ('results bag', self.writer), ('bag', self.bag)):
             if part is None:
                 continue
             try:
-                part.close(ok=ok) if stage == 'results bag' else part.close()
+                if stage == 'bag':
+                    stage = 'results bag'
+                    part.__exit__(None, None, None)
+                    if not ok:
+                        import shutil
+                        shutil.rmtree(self.bag_path, ignore_errors=True)
+                else:
+                    part.close(ok=ok) if stage == 'results bag' else part.close()
             except Exception as exc:              # noqa: BLE001 - reported to the parent
                 traceback.print_exc()
                 error = error or ('error', stage, f'{type(exc).__name__}: {exc}')
