@@ -479,9 +479,15 @@ class AlarmReplay:
         if self.measured is not None:
             self.measured.chunk(measured)
         names = [c.name for c in checks]
-        values = np.stack([np.stack([c.value, c.warn, c.error], axis=-1) for c in checks], axis=1)
+        # each cycle's (value, warn, error) per check as Python floats (what ``update`` makes of them)
+        rows = np.stack([np.stack([c.value, c.warn, c.error], axis=-1) for c in checks], axis=1).tolist()
         st, settings = self.state, self.settings
-        levels = np.zeros((len(names), len(time_s)), dtype=int)
+        cycle_levels: list[list[int]] = []
+        if misfire_state is not None:
+            # the cycles where a cylinder misfires or is flagged: elsewhere ``misfire_alarm`` is
+            # (None, None), so it is called only where it has something to say
+            flagged = (np.asarray(misfire_state[0]) > 0).any(axis=1) | np.asarray(misfire_state[1], dtype=bool).any(axis=1)
+            flagged = flagged.tolist()
         if advised is not None:
             predicted = {}
         elif pressure_bar is None:
@@ -490,12 +496,17 @@ class AlarmReplay:
             predicted = self.predictions(self.schedule(time_s), pressure_bar, model_film_C)
         if advised is None:
             advised = {}
-        for i, (t, n) in enumerate(zip(time_s, speed_rpm)):
-            self.trend.add(float(t), float(n))
-            st.update(names, values[i])
-            levels[:, i] = [st.states[name].level for name in names]
+        for i, (t, n) in enumerate(zip(np.asarray(time_s, dtype=float).tolist(),
+                                       np.asarray(speed_rpm, dtype=float).tolist())):
+            self.trend.add(t, n)
+            st.update(names, rows[i])
+            states = st.states
+            cycle_levels.append([int(states[name].level) for name in names])
             if misfire_state is not None:
-                mis, imb = misfire_alarm(misfire_state[0][i], misfire_state[1][i], misfire_state[2][i])
+                if flagged[i]:
+                    mis, imb = misfire_alarm(misfire_state[0][i], misfire_state[1][i], misfire_state[2][i])
+                else:
+                    mis = imb = None
                 st.set_condition('misfire', mis)
                 st.set_condition('imbalance', imb)
             if i in predicted:
@@ -516,6 +527,7 @@ class AlarmReplay:
                 self.changes.append((self.cycles + i, alarm, self._barred))
                 self._last_key = key
         self.cycles += len(time_s)
+        levels = np.array(cycle_levels, dtype=int).T.reshape(len(names), len(cycle_levels))
         if self.keep_levels:
             self._levels.append(levels)
         return levels
