@@ -139,3 +139,31 @@ def test_film_law_factorised_per_order_equals_the_silicone_law():
     # and the law at another temperature is the law's own evaluation there
     hot = FilmLaw.of(elem, temperature_C=140.0)
     assert hot(50.0)[0] < FilmLaw.of(elem)(50.0)[0]
+
+
+@pytest.mark.parametrize('variant', ['none', 'viscous', 'rubber'])
+def test_batch_in_blocks_equals_the_whole_batch_at_once(variant, monkeypatch):
+    """``ExcitationOperator.orders`` and ``extremes`` take a long batch in blocks (the cache):
+    the same numbers, bit for bit, as the whole batch at once (a length that is no multiple of
+    the blocks), and as each cycle solved alone (to the last bits of the batched products)."""
+    from tva_ros.core import excitation, response
+    cfg = load_config(variant)
+    solver = Solver(cfg)
+    rng = np.random.default_rng(11)
+    speeds = np.linspace(cfg.engine.speed_min_rpm, cfg.engine.speed_max_rpm, 203)
+    traces = SyntheticPressure(cfg.engine).traces_bar(speeds, 1.0, 720)
+    p = 1.0 + (traces[:, None, :] - 1.0) * rng.uniform(0.9, 1.1, (speeds.size, cfg.engine.cylinders, 1))
+    assert speeds.size > 2 * excitation.ORDERS_BLOCK and speeds.size % response.EXTREMES_BLOCK
+    blocks = solver.solve(speeds, p)
+    monkeypatch.setattr(excitation, 'ORDERS_BLOCK', 10 ** 9)
+    monkeypatch.setattr(response, 'EXTREMES_BLOCK', 10 ** 9)
+    whole = solver.solve(speeds, p)
+    np.testing.assert_array_equal(blocks.theta, whole.theta)
+    np.testing.assert_array_equal(blocks.overall_deg, whole.overall_deg)
+    np.testing.assert_array_equal(blocks.cylinder_mean_Nm, whole.cylinder_mean_Nm)
+    for a, b in zip(blocks.checks, whole.checks):
+        np.testing.assert_array_equal(a.value, b.value, err_msg=a.name)
+    for i in (0, 64, 150, 202):
+        one = solver.solve(speeds[i], p[i])
+        np.testing.assert_allclose(blocks.theta[i], one.theta[0], rtol=1e-12, atol=1e-14 * np.abs(one.theta).max())
+        np.testing.assert_allclose(blocks.overall_deg[i], one.overall_deg[0], rtol=1e-6)

@@ -21,6 +21,12 @@ MIN_SAMPLES = 2 * N_ORDERS + 2                      # Nyquist for order 12 over 
 #: set of the plots, the order panel of the dashboard and the critical speeds of a sweep summary.
 RESONANT_ORDERS = (3.0, 4.5, 6.0, 7.5, 9.0)
 
+#: Cycles of a batch transformed at a time by ``ExcitationOperator.orders``: a 6 x 720 pressure
+#: is 35 KB, its torque on the grid as much and its spectrum half; 64 cycles of them stay in a
+#: 4 MB cache, where a whole batch of 256 does not (5000 cycles of a run-up: 30 -> 16 us per
+#: cycle, the same numbers).
+ORDERS_BLOCK = 64
+
 
 def main_orders(cylinders: int, strokes: int = 4, max_order: float = float(ORDERS[-1])) -> tuple[float, ...]:
     """Main (major) orders up to ``max_order``: the multiples of cylinders / (strokes / 2).
@@ -99,8 +105,18 @@ class ExcitationOperator:
         """(mean torque (S, n_cyl), phased crank-throw harmonics (S, n_cyl, 24)).
 
         A pressure with one row (S, 1, N) is the same trace on every cylinder: its harmonics
-        are computed once and phased per cylinder (the mean then has one column).
+        are computed once and phased per cylinder (the mean then has one column). A batch is
+        transformed ``ORDERS_BLOCK`` cycles at a time: the same numbers (each trace's FFT is its
+        own), and the temporaries (the torque on the grid, its spectrum) stay in the cache.
         """
+        size = pressure_bar.shape[0]
+        if pressure_bar.ndim == 3 and size > ORDERS_BLOCK:
+            parts = [self._orders(pressure_bar[i:i + ORDERS_BLOCK], omega_rad_s[i:i + ORDERS_BLOCK])
+                     for i in range(0, size, ORDERS_BLOCK)]
+            return np.concatenate([m for m, _ in parts]), np.concatenate([h for _, h in parts])
+        return self._orders(pressure_bar, omega_rad_s)
+
+    def _orders(self, pressure_bar: NDArray, omega_rad_s: NDArray) -> tuple[NDArray, NDArray]:
         n = pressure_bar.shape[-1]
         gas_lever, scale, means, harm_c, harm_i = self._operators(n)
         w2 = (omega_rad_s ** 2)[:, None]

@@ -168,7 +168,20 @@ def _stack(phasors: NDArray) -> NDArray:
     return np.concatenate([phasors.real, phasors.imag], axis=-1).astype(np.float32)
 
 
+#: Leading rows (cycles) of ``extremes`` synthesised at a time: the float32 synthesis of 32 cycles
+#: of 15 rows (0.7 MB) stays in the cache (10 % faster than 256 at once, the same numbers).
+EXTREMES_BLOCK = 32
+
+
 def extremes(phasors: NDArray) -> tuple[NDArray, NDArray]:
+    """``_extremes`` of ``phasors`` (..., 24), ``EXTREMES_BLOCK`` leading rows at a time."""
+    if phasors.ndim >= 3 and phasors.shape[0] > EXTREMES_BLOCK:
+        parts = [_extremes(phasors[i:i + EXTREMES_BLOCK]) for i in range(0, phasors.shape[0], EXTREMES_BLOCK)]
+        return np.concatenate([h for h, _ in parts]), np.concatenate([lo for _, lo in parts])
+    return _extremes(phasors)
+
+
+def _extremes(phasors: NDArray) -> tuple[NDArray, NDArray]:
     """Refined (max y, max -y) over the cycle of the synthesis of ``phasors`` (..., 24), all rows at once.
 
     ``phasors`` has the order axis last; the synthesis is one single-precision matrix product
