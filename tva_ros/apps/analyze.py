@@ -317,7 +317,7 @@ def analyze(bag_path: Path, config: EngineConfig, remap: dict[str, str] | None =
             results_bag: Path | None = None, condition: ConditionSettings = ConditionSettings(),
             encoders: list | None = None, keep_pressure: bool = False, keep_cycles: bool = True,
             sinks: Sequence[BatchSink] = (), pitch: dict | None = None, measured_settings=None,
-            calibration=None, helper=None) -> Analysis:
+            calibration=None, helper=None, defer_close: list | None = None) -> Analysis:
     """Read, pair and solve every cycle of a bag, and run the condition pipeline, the measured
     channel and the monitor's alarm logic over it.
 
@@ -339,6 +339,9 @@ def analyze(bag_path: Path, config: EngineConfig, remap: dict[str, str] | None =
     its alarms (model_mismatch, damper_health) are the live monitor's (``monitoring.measured``,
     ``measured_settings``) with the solver node's live calibration replayed
     (``measurement.channel.CalibrationSettings``, ``calibration``), in the one alarm timeline.
+    ``defer_close`` (a list): a results bag written by this process is not closed here once
+    the analysis succeeded: its ``close`` is appended, for the caller to call (``run_analyze``:
+    while the helper draws the plots; its writes and metadata take a few tenths of a second).
     ``helper`` (``apps.analyze_helper.Helper``, not started): the barred-range predictions with
     the envelope's advice (and the outputs of ``HELPER_OUTPUTS``) are done by that second
     process, started here (its outputs finished at the end, the process left to the caller's
@@ -372,6 +375,7 @@ def analyze(bag_path: Path, config: EngineConfig, remap: dict[str, str] | None =
     predictor = ThreadPoolExecutor(1, thread_name_prefix='tva-predict')
     advisor = None
     bag_changes = 0            # alarm changes sent to the helper's results bag so far
+    streamed = False           # the whole bag went through: the results bag may be closed later
     if progress:
         from tqdm import tqdm
         bar = tqdm(desc='analyze', unit='cycle')
@@ -505,11 +509,14 @@ def analyze(bag_path: Path, config: EngineConfig, remap: dict[str, str] | None =
         if not inputs.count:
             why = inputs.problems + list(inputs.rejections.first.values())
             raise BagError(f'{bag_path}: no usable cycle: ' + ('; '.join(why) or 'no pressure messages'))
+        streamed = True
     finally:
         predictor.shutdown(wait=True, cancel_futures=True)
         if bar is not None:
             bar.close()
-        if writer is not None:
+        if writer is not None and defer_close is not None and streamed:
+            defer_close.append(writer.close)
+        elif writer is not None:
             writer.close(ok=inputs.count > 0)
             clock.lap('results bag')
         if helper is not None:
@@ -955,8 +962,10 @@ def draw_plot(job: tuple[str, str, tuple, dict], out_dir: Path) -> None:
     getattr(plots, func)(*args, path=out_dir / name, **kwargs)
 
 
-def write_plots(a: Analysis, out_dir: Path, workers: int = 1, helper=None) -> list[Path]:
-    """The plots (``plot_jobs``).
+def write_plots(a: Analysis, out_dir: Path, workers: int = 1, helper=None, meanwhile=None) -> list[Path]:
+    """The plots (``plot_jobs``); ``meanwhile``: called once the helper has its plots (before
+    this process draws any), to overlap other work with them (``run_analyze``: the results bag's
+    close).
 
     ``helper`` (``apps.analyze_helper.Helper``, running): it draws the plots of
     ``helper_plots()`` (all of them by default, two at a time: ``draw_plots`` in the helper),
@@ -974,11 +983,15 @@ def write_plots(a: Analysis, out_dir: Path, workers: int = 1, helper=None) -> li
     if helper is not None:
         there = helper_plots([j[0] for j in jobs])
         helper.draw([j for j in jobs if j[0] in there], out_dir)
+        if meanwhile is not None:
+            meanwhile()
         for job in jobs:
             if job[0] not in there:
                 draw_plot(job, out_dir)
         helper.drawn()
         return written
+    if meanwhile is not None:
+        meanwhile()
     draw_plots(jobs, out_dir, workers)
     return written
 
@@ -1094,6 +1107,11 @@ def run_analyze(bag_path: Path, out_dir: Path, config: EngineConfig, remap: dict
     blas = ExitStack()
     if helper is not None:          # two processes on two cores: one BLAS thread each (apps.blas)
         blas.enter_context(limit_blas_threads(1))
+    deferred: list = []             # the results bag's close, once the helper draws the plots
+
+    def close_bag() -> None:
+        while deferred:
+            deferred.pop(0)()
     try:
         if helper is not None and HELPER_OUTPUTS['tables']:
             helper.tables(out_dir, config)
@@ -1103,23 +1121,34 @@ def run_analyze(bag_path: Path, out_dir: Path, config: EngineConfig, remap: dict
             a = analyze(bag_path, config, remap, progress=progress,
                         results_bag=out_dir / 'results_bag' if results_bag else None, condition=condition,
                         encoders=encoders, keep_cycles=False, sinks=[tables] if tables is not None else [],
-                        pitch=pitch, measured_settings=measured_settings, calibration=calibration, helper=helper)
+                        pitch=pitch, measured_settings=measured_settings, calibration=calibration, helper=helper,
+                        defer_close=deferred)
         finally:
             if tables is not None:
                 tables.close()
         clock = _Clock()
+        if plots:                   # the results bag closed while the helper draws
+            def meanwhile() -> None:
+                clock.lap('plots')
+                close_bag()
+                clock.lap('results bag')
+            write_plots(a, out_dir, helper=helper, meanwhile=meanwhile)
+            clock.lap('plots')
+        close_bag()
+        clock.lap('results bag')
         write_other_tables(a, out_dir)
         clock.lap('tables')
-        if plots:
-            write_plots(a, out_dir, helper=helper)
-            clock.lap('plots')
         (out_dir / 'summary.txt').write_text(summary_text(a, bag_path) + '\n')
         clock.lap('summary')
         if helper is not None:
             helper.close()
             clock.lap('helper (wait)')
     except BaseException:
-        if helper is not None:          # the results bag closed as it stands; the first error is ours
+        try:                            # the results bag closed as it stands; the first error is ours
+            close_bag()
+        except Exception:               # noqa: BLE001 - the error being raised comes first
+            pass
+        if helper is not None:
             helper.close(raise_errors=False)
         raise
     finally:
