@@ -166,14 +166,36 @@ print('matplotlib' in sys.modules, sorted(p.name for p in Path(sys.argv[2]).glob
 '''
 
 
-def test_with_the_helper_the_main_process_imports_no_matplotlib(bag, tmp_path):
-    """By default the helper draws every plot: the main process spends no CPU on matplotlib."""
+SLOW_PREDICTIONS = """
+import time
+from tva_ros.monitoring.alarms import BarredPrediction
+chunk = BarredPrediction.chunk
+def slow(self, *args):                   # in the helper: the main process waits for it
+    time.sleep(0.3)
+    return chunk(self, *args)
+BarredPrediction.chunk = slow
+"""
+
+
+@pytest.mark.parametrize('case', ['all plots in the helper', 'the helper is the longer', 'an explicit split'])
+def test_who_draws_the_plots(bag, tmp_path, case):
+    """``TVA_HELPER_PLOTS=all``: the helper draws every plot, the main process imports no
+    matplotlib; unset, with a helper slower than the main process (its predictions): the main
+    process imports matplotlib while it waits and draws the plots the helper does not; a list:
+    those in the helper. All five plots are written in every case."""
     env = {k: v for k, v in os.environ.items() if k != 'TVA_HELPER_PLOTS'}
-    out = subprocess.run([sys.executable, '-c', MAIN_IMPORTS, str(bag), str(tmp_path / 'out')], env=env,
+    code = MAIN_IMPORTS
+    if case == 'all plots in the helper':
+        env['TVA_HELPER_PLOTS'] = 'all'
+    elif case == 'the helper is the longer':
+        code = SLOW_PREDICTIONS + MAIN_IMPORTS
+    else:
+        env['TVA_HELPER_PLOTS'] = 'order_map.png'
+    out = subprocess.run([sys.executable, '-c', code, str(bag), str(tmp_path / 'out')], env=env,
                          capture_output=True, text=True, timeout=600)
     assert out.returncode == 0, out.stderr[-2000:]
-    imported, pngs = out.stdout.strip().split(' ', 1)
-    assert imported == 'False', 'the main process imported matplotlib'
+    imported, pngs = out.stdout.strip().splitlines()[-1].split(' ', 1)
+    assert imported == ('False' if case == 'all plots in the helper' else 'True'), (case, imported)
     assert pngs.count('.png') == 5, pngs
 
 

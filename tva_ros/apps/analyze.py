@@ -969,9 +969,10 @@ def write_plots(a: Analysis, out_dir: Path, workers: int = 1, helper=None, meanw
 
     ``helper`` (``apps.analyze_helper.Helper``, running): it draws the plots of
     ``helper_plots()`` (all of them by default, two at a time: ``draw_plots`` in the helper),
-    and this process the others (then it imported matplotlib in a thread during the analysis).
-    With all of them there, this process never imports matplotlib (0.4 s of CPU) and spends
-    the analysis on the analysis (measured, README "tva analyze, end to end").
+    and this process the others (then it imported matplotlib in a thread during the analysis:
+    when it waited for the helper's predictions, ``Helper.split_plots``). With all of them
+    there, this process never imports matplotlib (0.4 s of CPU) and spends the analysis on the
+    analysis (measured, README "tva analyze, end to end").
     ``workers=2``: about half of the figures are drawn by a forked copy of this process at the
     same time (``draw_plots``; not the default without a helper: on this shared 2-core machine
     under a load of 2.5 it took 2.2 s against 1.6 s in one process, median of 6).
@@ -981,7 +982,7 @@ def write_plots(a: Analysis, out_dir: Path, workers: int = 1, helper=None, meanw
     env_damper = bool(jobs[0][2][0].damper_power_W)           # the envelope: no damper, no damper plot
     written = [out_dir / job[0] for job in jobs if job[0] != 'damper.png' or env_damper]
     if helper is not None:
-        there = helper_plots([j[0] for j in jobs])
+        there = helper_plots([j[0] for j in jobs], split=helper.split_plots())
         helper.draw([j for j in jobs if j[0] in there], out_dir)
         if meanwhile is not None:
             meanwhile()

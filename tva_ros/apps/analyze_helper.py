@@ -41,9 +41,15 @@ PROCESSES_ENV = 'TVA_ANALYZE_PROCESSES'
 ORPHAN_GRACE_S = 15.0
 #: Environment variable: the plots the helper draws, comma-separated file names (the main
 #: process draws the others at the same time, having imported matplotlib in a thread during
-#: the analysis); unset or ``all``: every plot, two at a time (``analyze.draw_plots``: the helper
-#: and a fork of it), and the main process never imports matplotlib.
+#: the analysis); ``all``: every plot, two at a time (``analyze.draw_plots``: the helper and a
+#: fork of it), and the main process never imports matplotlib; unset: ``all``, unless the main
+#: process waited for the helper's predictions longer than ``WAIT_FOR_SPLIT_S`` (the helper is
+#: the longer of the two: then ``SPLIT_PLOTS``, matplotlib imported here while it waits).
 PLOTS_ENV = 'TVA_HELPER_PLOTS'
+#: The helper's plots when the main process draws some: about half of the drawing.
+SPLIT_PLOTS = ('order_map.png', 'damper.png')
+#: Seconds of waiting for predictions after which the main process draws some plots itself.
+WAIT_FOR_SPLIT_S = 0.5
 #: The streamed outputs the helper writes besides the predictions (the others stay in the main
 #: process, the results bag's compression in a thread of its own): the split that balances the
 #: two cores on this machine (measured, README "tva analyze, end to end").
@@ -56,12 +62,14 @@ HELPER_OUTPUTS = {'results bag': os.environ.get('TVA_HELPER_BAG', '0') == '1',
                   'tables': os.environ.get('TVA_HELPER_TABLES', '0') == '1'}
 
 
-def helper_plots(names: list[str]) -> set[str]:
-    """Of the plot files ``names``, those the helper draws (``TVA_HELPER_PLOTS``)."""
+def helper_plots(names: list[str], split: bool = False) -> set[str]:
+    """Of the plot files ``names``, those the helper draws (``TVA_HELPER_PLOTS``; unset: all of
+    them, or with ``split`` those of ``SPLIT_PLOTS``)."""
     text = os.environ.get(PLOTS_ENV, '').strip()
-    if not text or text == 'all':
+    if text == 'all' or (not text and not split):
         return set(names)
-    return {n.strip() for n in text.split(',')} & set(names)
+    chosen = SPLIT_PLOTS if not text else [n.strip() for n in text.split(',')]
+    return set(chosen) & set(names)
 
 
 class HelperError(TvaError, RuntimeError):
@@ -112,6 +120,8 @@ class Helper:
         self._setup: list = []                     # requests made before start
         self._finishing = self._finished = self._closed = False
         self.has_tables = False
+        self.waited_s = 0.0                        # spent waiting for predictions (``advised``)
+        self._import: threading.Thread | None = None   # matplotlib imported here (the plots split)
 
     # -- life cycle
     def start(self, solver, monitor, settings) -> None:
@@ -129,9 +139,8 @@ class Helper:
         child_out.close()
         self.pid = self._proc.pid
         self._pred_tx, self._out_tx = (OrderedWorker(c.send, 'tva-helper-send', 3) for c in (self._pred, self._out))
-        if self.plots and os.environ.get(PLOTS_ENV, 'all').strip() not in ('', 'all'):
-            # this process draws some plots: matplotlib imported while it waits for predictions
-            threading.Thread(target=_import_plots, name='tva-import-plots', daemon=True).start()
+        if self.plots and os.environ.get(PLOTS_ENV, '').strip() not in ('', 'all'):
+            self._start_import()   # this process draws some plots: matplotlib imported meanwhile
         for msg in self._setup:
             self._send(msg)
         self._setup = []
@@ -227,12 +236,31 @@ class Helper:
         self._pending += 1
 
     def advised(self) -> dict:
-        """The answer to the oldest ``predict`` not yet read."""
+        """The answer to the oldest ``predict`` not yet read. Once this process has waited for
+        them longer than ``WAIT_FOR_SPLIT_S`` (the helper is the longer of the two), it imports
+        matplotlib in a thread while it waits, and draws some of the plots (``split_plots``)."""
         self._pending -= 1
+        t0 = time.perf_counter()
         reply = self._recv(self._pred, 'barred-range prediction')
+        self.waited_s += time.perf_counter() - t0
+        if self.plots and self.waited_s > WAIT_FOR_SPLIT_S and not os.environ.get(PLOTS_ENV, '').strip():
+            self._start_import()
         if reply[0] == 'error':
             self._raise(reply)
         return reply[1]
+
+    def _start_import(self) -> None:
+        if self._import is None:
+            self._import = threading.Thread(target=_import_plots, name='tva-import-plots', daemon=True)
+            self._import.start()
+
+    def split_plots(self) -> bool:
+        """Whether this process draws some of the plots: it imported matplotlib (waited for the
+        import to finish)."""
+        if self._import is None:
+            return False
+        self._import.join()
+        return True
 
     # -- outputs
     def results_bag(self, path: Path) -> None:
@@ -392,12 +420,17 @@ def _serve(pred, out, parent_ends, parent: int, solver, monitor, settings, plots
         os._exit(0)
     _die_with_parent(parent, orphaned)
     advisor = BarredPrediction(solver, settings)
-    if plots:
-        import tva_ros.apps.plots  # noqa: F401 - imported while the parent reads and solves
     cpu = {}
+    to_import = plots                            # matplotlib, once nothing waits (not before the first predictions)
     while True:
         try:
-            ready = wait([pred, out])
+            ready = wait([pred, out], timeout=0.02 if to_import else None)
+            if not ready:
+                to_import = False
+                c0 = time.process_time()
+                _import_plots()                  # while the parent reads and solves
+                cpu['plots (import)'] = time.process_time() - c0
+                continue
             conn = pred if pred in ready else out
             msg = conn.recv()
         except (EOFError, OSError):              # the parent is gone (or closed without 'close')
