@@ -18,6 +18,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from tva_ros.core.config import load_config
@@ -98,15 +99,35 @@ def _messages(bag_dir: Path) -> list[tuple]:
     return out
 
 
-def test_two_processes_write_what_one_writes(bag, tmp_path):
+LAYOUTS = {'default': {}, 'bag writes in the helper': {'bag writes': True},
+           'bag and tables in the helper': {'results bag': True, 'tables': True}}
+
+
+@pytest.mark.parametrize('layout', list(LAYOUTS))
+def test_two_processes_write_what_one_writes(bag, tmp_path, monkeypatch, layout):
+    """Whatever the helper does (``HELPER_OUTPUTS``), the outputs are those of one process."""
     from PIL import Image
 
+    from tva_ros.apps import analyze_helper
     from tva_ros.apps.analyze import run_analyze
     cfg = load_config('rubber')
     one = run_analyze(bag, tmp_path / 'one', cfg, progress=False, processes=1)
+    for key, value in LAYOUTS[layout].items():
+        monkeypatch.setitem(analyze_helper.HELPER_OUTPUTS, key, value)
+    from tva_ros.apps import analyze as A
+    bags = []                      # the results bag writers of this process, and where they wrote
+    init = A.ResultsBagWriter.__init__
+
+    def spy(self, *args, **kwargs):
+        init(self, *args, **kwargs)
+        bags.append(type(self._bag).__name__)
+    monkeypatch.setattr(A.ResultsBagWriter, '__init__', spy)
     two = run_analyze(bag, tmp_path / 'two', cfg, progress=False, processes=2)
     assert not any(k.startswith('helper: ') for k in one.cpu_timings)
     assert any(k.startswith('helper: ') for k in two.cpu_timings), 'the helper process did not run'
+    expected = {'default': ['BagWriter'], 'bag writes in the helper': ['RemoteBag'],
+                'bag and tables in the helper': []}[layout]     # the helper's own writer is not seen here
+    assert bags == expected, bags
     for name in ('cycles.csv', 'amplitudes.csv', 'alarms.csv', 'events.csv'):
         a, b = (tmp_path / 'one' / name).read_bytes(), (tmp_path / 'two' / name).read_bytes()
         assert a == b, name
@@ -131,6 +152,51 @@ def test_two_processes_write_what_one_writes(bag, tmp_path):
                 im.verify()
         with Image.open(tmp_path / 'one' / name) as a, Image.open(tmp_path / 'two' / name) as b:
             assert a.format == b.format == 'PNG' and a.size == b.size
+            # drawn by the helper (and a fork of it) from the same jobs: the same pixels
+            assert np.array_equal(np.asarray(a.convert('RGBA')), np.asarray(b.convert('RGBA'))), name
+
+
+MAIN_IMPORTS = '''
+import sys
+from pathlib import Path
+from tva_ros.apps.analyze import run_analyze
+from tva_ros.core.config import load_config
+a = run_analyze(Path(sys.argv[1]), Path(sys.argv[2]), load_config('rubber'), progress=False, processes=2)
+print('matplotlib' in sys.modules, sorted(p.name for p in Path(sys.argv[2]).glob('*.png')))
+'''
+
+
+SLOW_PREDICTIONS = """
+import time
+from tva_ros.monitoring.alarms import BarredPrediction
+chunk = BarredPrediction.chunk
+def slow(self, *args):                   # in the helper: the main process waits for it
+    time.sleep(0.3)
+    return chunk(self, *args)
+BarredPrediction.chunk = slow
+"""
+
+
+@pytest.mark.parametrize('case', ['all plots in the helper', 'the helper is the longer', 'an explicit split'])
+def test_who_draws_the_plots(bag, tmp_path, case):
+    """``TVA_HELPER_PLOTS=all``: the helper draws every plot, the main process imports no
+    matplotlib; unset, with a helper slower than the main process (its predictions): the main
+    process imports matplotlib while it waits and draws the plots the helper does not; a list:
+    those in the helper. All five plots are written in every case."""
+    env = {k: v for k, v in os.environ.items() if k != 'TVA_HELPER_PLOTS'}
+    code = MAIN_IMPORTS
+    if case == 'all plots in the helper':
+        env['TVA_HELPER_PLOTS'] = 'all'
+    elif case == 'the helper is the longer':
+        code = SLOW_PREDICTIONS + MAIN_IMPORTS
+    else:
+        env['TVA_HELPER_PLOTS'] = 'order_map.png'
+    out = subprocess.run([sys.executable, '-c', code, str(bag), str(tmp_path / 'out')], env=env,
+                         capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stderr[-2000:]
+    imported, pngs = out.stdout.strip().splitlines()[-1].split(' ', 1)
+    assert imported == ('False' if case == 'all plots in the helper' else 'True'), (case, imported)
+    assert pngs.count('.png') == 5, pngs
 
 
 CHILD = '''
@@ -180,8 +246,11 @@ def started(monkeypatch) -> list:
     return got
 
 
-def test_interrupted_analysis_closes_the_bag_and_the_helper(bag, tmp_path, monkeypatch, started):
+@pytest.mark.parametrize('writes', [False, True], ids=['bag here', 'bag writes in the helper'])
+def test_interrupted_analysis_closes_the_bag_and_the_helper(bag, tmp_path, monkeypatch, started, writes):
     from tva_ros.apps import analyze as A
+    from tva_ros.apps import analyze_helper
+    monkeypatch.setitem(analyze_helper.HELPER_OUTPUTS, 'bag writes', writes)
     add = A.CycleTables.add
     calls = []
 
@@ -214,6 +283,26 @@ def test_a_failure_in_the_helper_names_the_stage(bag, tmp_path, monkeypatch, sta
     monkeypatch.setattr(BarredPrediction, 'chunk', fail)
     with pytest.raises(HelperError, match='barred-range prediction failed in the helper process: '
                                           'ValueError: broken on purpose'):
+        run_analyze(bag, tmp_path / 'out', load_config('rubber'), progress=False, plots=False, processes=2)
+    _wait(lambda: _gone(started[0].pid), 'the helper to exit')
+
+
+def test_a_failure_of_the_helper_s_bag_writes_names_the_stage(bag, tmp_path, monkeypatch, started):
+    from tva_ros.apps import analyze_helper
+    from tva_ros.apps.analyze import run_analyze
+    from tva_ros.apps.analyze_helper import HelperError
+    from tva_ros.bags import BagWriter
+    monkeypatch.setitem(analyze_helper.HELPER_OUTPUTS, 'bag writes', True)
+    write_many = BagWriter.write_many
+    calls = []
+
+    def fail(self, records):                 # runs in the (forked) helper
+        calls.append(1)
+        if len(calls) == 3:
+            raise OSError('disk full on purpose')
+        return write_many(self, records)
+    monkeypatch.setattr(BagWriter, 'write_many', fail)
+    with pytest.raises(HelperError, match='results bag failed in the helper process: OSError: disk full on purpose'):
         run_analyze(bag, tmp_path / 'out', load_config('rubber'), progress=False, plots=False, processes=2)
     _wait(lambda: _gone(started[0].pid), 'the helper to exit')
 

@@ -245,7 +245,7 @@ class Analysis:
     remap: dict[str, str] | None = None         # the topic remapping the bag was read with
     summary: RunSummary = field(default_factory=RunSummary)   # the run's aggregates (always)
     events: list = field(default_factory=list)  # the condition events (misfire, imbalance), in order
-    cpu_timings: dict[str, float] = field(default_factory=dict)   # CPU seconds of this process per stage
+    cpu_timings: dict[str, float] = field(default_factory=dict)   # CPU seconds of the main thread per stage
     measured_alarms: object = None   # monitoring.measured.MeasuredReplay: model_mismatch / damper_health per cycle
     alarm_rows: list = field(default_factory=list)   # (time_s, speed_rpm, Alarm) at every alarm change (alarms.csv)
     helper_peak_rss_mb: float | None = None   # run_analyze's helper process (apps.analyze_helper), if one ran
@@ -294,17 +294,19 @@ def _take(r: Results, idx: NDArray) -> Results:
 
 
 class _Clock:
-    """Seconds spent per stage, summed over the batches: wall time (``spent``) and this process's
-    CPU time (``cpu``: on a loaded machine the wall time shows the load, the CPU time the work)."""
+    """Seconds spent per stage, summed over the batches: wall time (``spent``) and the CPU time of
+    the calling thread (``cpu``: on a loaded machine the wall time shows the load, the CPU time the
+    work; the threads of the results bag's writes and the helper's pipe sends are not in it, so a
+    stage's CPU is its own, not what another thread did meanwhile)."""
 
     def __init__(self) -> None:
         self.spent: dict[str, float] = {}
         self.cpu: dict[str, float] = {}
         self._t = time.perf_counter()
-        self._c = time.process_time()
+        self._c = time.thread_time()
 
     def lap(self, stage: str) -> None:
-        now, cpu = time.perf_counter(), time.process_time()
+        now, cpu = time.perf_counter(), time.thread_time()
         self.spent[stage] = self.spent.get(stage, 0.0) + now - self._t
         self.cpu[stage] = self.cpu.get(stage, 0.0) + cpu - self._c
         self._t, self._c = now, cpu
@@ -315,7 +317,7 @@ def analyze(bag_path: Path, config: EngineConfig, remap: dict[str, str] | None =
             results_bag: Path | None = None, condition: ConditionSettings = ConditionSettings(),
             encoders: list | None = None, keep_pressure: bool = False, keep_cycles: bool = True,
             sinks: Sequence[BatchSink] = (), pitch: dict | None = None, measured_settings=None,
-            calibration=None, helper=None) -> Analysis:
+            calibration=None, helper=None, defer_close: list | None = None) -> Analysis:
     """Read, pair and solve every cycle of a bag, and run the condition pipeline, the measured
     channel and the monitor's alarm logic over it.
 
@@ -337,6 +339,9 @@ def analyze(bag_path: Path, config: EngineConfig, remap: dict[str, str] | None =
     its alarms (model_mismatch, damper_health) are the live monitor's (``monitoring.measured``,
     ``measured_settings``) with the solver node's live calibration replayed
     (``measurement.channel.CalibrationSettings``, ``calibration``), in the one alarm timeline.
+    ``defer_close`` (a list): a results bag written by this process is not closed here once
+    the analysis succeeded: its ``close`` is appended, for the caller to call (``run_analyze``:
+    while the helper draws the plots; its writes and metadata take a few tenths of a second).
     ``helper`` (``apps.analyze_helper.Helper``, not started): the barred-range predictions with
     the envelope's advice (and the outputs of ``HELPER_OUTPUTS``) are done by that second
     process, started here (its outputs finished at the end, the process left to the caller's
@@ -370,6 +375,7 @@ def analyze(bag_path: Path, config: EngineConfig, remap: dict[str, str] | None =
     predictor = ThreadPoolExecutor(1, thread_name_prefix='tva-predict')
     advisor = None
     bag_changes = 0            # alarm changes sent to the helper's results bag so far
+    streamed = False           # the whole bag went through: the results bag may be closed later
     if progress:
         from tqdm import tqdm
         bar = tqdm(desc='analyze', unit='cycle')
@@ -388,8 +394,10 @@ def analyze(bag_path: Path, config: EngineConfig, remap: dict[str, str] | None =
                 and HELPER_OUTPUTS['results bag']
             if to_helper:
                 helper.results_bag(results_bag)
-            elif results_bag is not None and not measuring:
-                writer = ResultsBagWriter(results_bag, solver, monitor)
+            elif results_bag is not None and not measuring:      # encoded here; written here or by the helper
+                remote = helper.bag_writes(results_bag) if helper is not None and HELPER_OUTPUTS['bag writes'] \
+                    else None
+                writer = ResultsBagWriter(results_bag, solver, monitor, bag=remote)
             advisor = replay.advisor() if helper is None else None
 
             def finish(b: Batch, t_ns: NDArray, time_s: NDArray, r: Results, cond: ConditionCycles, future,
@@ -501,11 +509,14 @@ def analyze(bag_path: Path, config: EngineConfig, remap: dict[str, str] | None =
         if not inputs.count:
             why = inputs.problems + list(inputs.rejections.first.values())
             raise BagError(f'{bag_path}: no usable cycle: ' + ('; '.join(why) or 'no pressure messages'))
+        streamed = True
     finally:
         predictor.shutdown(wait=True, cancel_futures=True)
         if bar is not None:
             bar.close()
-        if writer is not None:
+        if writer is not None and defer_close is not None and streamed:
+            defer_close.append(writer.close)
+        elif writer is not None:
             writer.close(ok=inputs.count > 0)
             clock.lap('results bag')
         if helper is not None:
@@ -607,7 +618,10 @@ class ResultsBagWriter:
     and diagnostics recomputed, the monitor's alarm at every change (the live topics)."""
 
     def __init__(self, path: Path, solver: Solver, monitor: ConditionMonitor | None = None,
-                 encoder_topics: Sequence[str] = (), measured_stations: Sequence[str] | None = None):
+                 encoder_topics: Sequence[str] = (), measured_stations: Sequence[str] | None = None,
+                 bag=None):
+        """``bag``: where the records go instead of a ``BagWriter`` of this process
+        (``analyze_helper.RemoteBag``: the helper process compresses and writes them)."""
         from tva_ros.ros.condition_messages import ConditionMessages
         from tva_ros.ros.messages import BatchEncoder, MeasuredMessages, ResultMessages
         if (path / 'metadata.yaml').exists():          # a previous analysis: replace it
@@ -618,7 +632,8 @@ class ResultsBagWriter:
         self.msgs = ResultMessages(solver)
         self.encoder = BatchEncoder(self.msgs)
         self.cond_msgs = ConditionMessages(monitor) if monitor is not None else None
-        self._bag = BagWriter(path)
+        self._remote = bag is not None
+        self._bag = BagWriter(path) if bag is None else bag
         self._bag.__enter__()
         self._w = self._bag
         for t in T.INPUTS + T.SOLVER_OUTPUTS + (T.DIAGNOSTICS, T.ALARM):   # SOLVER_OUTPUTS: with the condition topics
@@ -638,8 +653,9 @@ class ResultsBagWriter:
         self.measured_alarms = None        # monitoring.measured.MeasuredReplay: its statuses join /diagnostics
         self._ma_changed: NDArray | None = None
         from tva_ros.apps.analyze_helper import OrderedWorker
-        # the topics are added: the records go to a thread of their own (compression, writes)
-        self._w = OrderedWorker(self._bag.write_many, 'tva-results-bag', 2)
+        # the topics are added: the records go to a thread of their own (compression, writes),
+        # or to the helper process
+        self._w = self._bag if self._remote else OrderedWorker(self._bag.write_many, 'tva-results-bag', 2)
 
     def inputs(self, raw: list[tuple[str, int, bytes, int | None]]) -> None:
         self._w.put(raw)
@@ -704,7 +720,7 @@ class ResultsBagWriter:
             self._w.join()
         finally:
             self._bag.__exit__(None, None, None)
-        if not ok:
+        if not ok and not self._remote:           # a remote bag: removed by the helper
             import shutil
             shutil.rmtree(self.path, ignore_errors=True)
 
@@ -946,28 +962,46 @@ def draw_plot(job: tuple[str, str, tuple, dict], out_dir: Path) -> None:
     getattr(plots, func)(*args, path=out_dir / name, **kwargs)
 
 
-def write_plots(a: Analysis, out_dir: Path, workers: int = 1, helper=None) -> list[Path]:
-    """The plots (``plot_jobs``).
+def write_plots(a: Analysis, out_dir: Path, workers: int = 1, helper=None, meanwhile=None) -> list[Path]:
+    """The plots (``plot_jobs``); ``meanwhile``: called once the helper has its plots (before
+    this process draws any), to overlap other work with them (``run_analyze``: the results bag's
+    close).
 
-    ``helper`` (``apps.analyze_helper.Helper``, running): it draws ``HELPER_PLOTS`` while this
-    process draws the others (measured below, ``tva analyze`` does so with two usable cores).
+    ``helper`` (``apps.analyze_helper.Helper``, running): it draws the plots of
+    ``helper_plots()`` (all of them by default, two at a time: ``draw_plots`` in the helper),
+    and this process the others (then it imported matplotlib in a thread during the analysis:
+    when it waited for the helper's predictions, ``Helper.split_plots``). With all of them
+    there, this process never imports matplotlib (0.4 s of CPU) and spends the analysis on the
+    analysis (measured, README "tva analyze, end to end").
     ``workers=2``: about half of the figures are drawn by a forked copy of this process at the
-    same time (matplotlib draws with the GIL held; the heap of a streamed analysis is small, so
-    the fork is cheap). Not the default: on this shared 2-core machine under a load of 2.5 it
-    took 2.2 s against 1.6 s in one process (median of 6; the other core was busy anyway).
+    same time (``draw_plots``; not the default without a helper: on this shared 2-core machine
+    under a load of 2.5 it took 2.2 s against 1.6 s in one process, median of 6).
     """
-    from tva_ros.apps.analyze_helper import HELPER_PLOTS
+    from tva_ros.apps.analyze_helper import helper_plots
     jobs = plot_jobs(a)
     env_damper = bool(jobs[0][2][0].damper_power_W)           # the envelope: no damper, no damper plot
     written = [out_dir / job[0] for job in jobs if job[0] != 'damper.png' or env_damper]
     if helper is not None:
-        helper.draw([j for j in jobs if j[0] in HELPER_PLOTS], out_dir)
+        there = helper_plots([j[0] for j in jobs], split=helper.split_plots())
+        helper.draw([j for j in jobs if j[0] in there], out_dir)
+        if meanwhile is not None:
+            meanwhile()
         for job in jobs:
-            if job[0] not in HELPER_PLOTS:
+            if job[0] not in there:
                 draw_plot(job, out_dir)
         helper.drawn()
         return written
-    forked = jobs[1::2] if workers >= 2 and hasattr(os, 'fork') else []      # order map, damper (and measured): the child's
+    if meanwhile is not None:
+        meanwhile()
+    draw_plots(jobs, out_dir, workers)
+    return written
+
+
+def draw_plots(jobs: list[tuple[str, str, tuple, dict]], out_dir: Path, workers: int = 1) -> None:
+    """Draw plot jobs (``plot_jobs``); ``workers=2``: every second one in a forked copy of this
+    process at the same time (matplotlib draws with the GIL held; the heap of a streamed
+    analysis is small, so the fork is cheap): order map, damper (and measured) there."""
+    forked = jobs[1::2] if workers >= 2 and len(jobs) > 1 and hasattr(os, 'fork') else []
     mine = [j for j in jobs if j[0] not in {f[0] for f in forked}]
     pid = os.fork() if forked else 0
     if forked and pid == 0:                          # the child: draw, and leave without cleanup
@@ -989,7 +1023,6 @@ def write_plots(a: Analysis, out_dir: Path, workers: int = 1, helper=None) -> li
             _, status = os.waitpid(pid, 0)
     if forked and os.waitstatus_to_exitcode(status) != 0:
         raise RuntimeError(f'drawing {", ".join(j[0] for j in forked)} failed (see the error above)')
-    return written
 
 
 def mismatch_lines(a: Analysis) -> list[str]:
@@ -1070,6 +1103,16 @@ def run_analyze(bag_path: Path, out_dir: Path, config: EngineConfig, remap: dict
     from tva_ros.apps.analyze_helper import HELPER_OUTPUTS
     helper = Helper(plots=plots) if analyze_processes(processes) >= 2 else None
     tables = None
+    from contextlib import ExitStack
+    from tva_ros.apps.blas import limit_blas_threads
+    blas = ExitStack()
+    if helper is not None:          # two processes on two cores: one BLAS thread each (apps.blas)
+        blas.enter_context(limit_blas_threads(1))
+    deferred: list = []             # the results bag's close, once the helper draws the plots
+
+    def close_bag() -> None:
+        while deferred:
+            deferred.pop(0)()
     try:
         if helper is not None and HELPER_OUTPUTS['tables']:
             helper.tables(out_dir, config)
@@ -1079,25 +1122,38 @@ def run_analyze(bag_path: Path, out_dir: Path, config: EngineConfig, remap: dict
             a = analyze(bag_path, config, remap, progress=progress,
                         results_bag=out_dir / 'results_bag' if results_bag else None, condition=condition,
                         encoders=encoders, keep_cycles=False, sinks=[tables] if tables is not None else [],
-                        pitch=pitch, measured_settings=measured_settings, calibration=calibration, helper=helper)
+                        pitch=pitch, measured_settings=measured_settings, calibration=calibration, helper=helper,
+                        defer_close=deferred)
         finally:
             if tables is not None:
                 tables.close()
         clock = _Clock()
+        if plots:                   # the results bag closed while the helper draws
+            def meanwhile() -> None:
+                clock.lap('plots')
+                close_bag()
+                clock.lap('results bag')
+            write_plots(a, out_dir, helper=helper, meanwhile=meanwhile)
+            clock.lap('plots')
+        close_bag()
+        clock.lap('results bag')
         write_other_tables(a, out_dir)
         clock.lap('tables')
-        if plots:
-            write_plots(a, out_dir, helper=helper)
-            clock.lap('plots')
         (out_dir / 'summary.txt').write_text(summary_text(a, bag_path) + '\n')
         clock.lap('summary')
         if helper is not None:
             helper.close()
             clock.lap('helper (wait)')
     except BaseException:
-        if helper is not None:          # the results bag closed as it stands; the first error is ours
+        try:                            # the results bag closed as it stands; the first error is ours
+            close_bag()
+        except Exception:               # noqa: BLE001 - the error being raised comes first
+            pass
+        if helper is not None:
             helper.close(raise_errors=False)
         raise
+    finally:
+        blas.close()
     for k, v in clock.spent.items():
         a.timings[k] = a.timings.get(k, 0.0) + v
         a.cpu_timings[k] = a.cpu_timings.get(k, 0.0) + clock.cpu[k]

@@ -8,7 +8,8 @@ helper process on the spare core (issue 13):
   chunk's times and speeds and the due cycles' pressures, outputs the ranges, small);
 - the results bag (``ResultsBagWriter``: the messages' encoding, compression and writes) and
   ``cycles.csv`` / ``amplitudes.csv`` (``CycleTables``), fed per batch with the solved arrays;
-- some of the plots at the end, while the main process draws the others.
+- the plots at the end (all of them by default, two at a time: the helper and a fork of it;
+  ``TVA_HELPER_PLOTS`` names those it draws if the main process should draw the others).
 
 The same classes do the same work in one process (``TVA_ANALYZE_PROCESSES=1``, one usable core,
 a fleet worker): the outputs are byte-identical either way (tested).
@@ -38,13 +39,37 @@ from tva_ros.core.errors import TvaError
 PROCESSES_ENV = 'TVA_ANALYZE_PROCESSES'
 #: After the parent is gone, the helper has this long to close the results bag, then exits hard.
 ORPHAN_GRACE_S = 15.0
-#: The plots the helper draws (the others are drawn by the main process at the same time).
-HELPER_PLOTS = ('order_map.png', 'damper.png')
+#: Environment variable: the plots the helper draws, comma-separated file names (the main
+#: process draws the others at the same time, having imported matplotlib in a thread during
+#: the analysis); ``all``: every plot, two at a time (``analyze.draw_plots``: the helper and a
+#: fork of it), and the main process never imports matplotlib; unset: ``all``, unless the main
+#: process waited for the helper's predictions longer than ``WAIT_FOR_SPLIT_S`` (the helper is
+#: the longer of the two: then ``SPLIT_PLOTS``, matplotlib imported here while it waits).
+PLOTS_ENV = 'TVA_HELPER_PLOTS'
+#: The helper's plots when the main process draws some: about half of the drawing.
+SPLIT_PLOTS = ('order_map.png', 'damper.png')
+#: Seconds of waiting for predictions after which the main process draws some plots itself.
+WAIT_FOR_SPLIT_S = 0.5
 #: The streamed outputs the helper writes besides the predictions (the others stay in the main
 #: process, the results bag's compression in a thread of its own): the split that balances the
 #: two cores on this machine (measured, README "tva analyze, end to end").
+#: ``TVA_HELPER_BAG``: ``1`` the helper encodes and writes the results bag (fed the solved
+#: arrays and the raw inputs), ``writes`` the main process encodes the records and the helper
+#: compresses and writes them (``RemoteBag``), ``0`` the main process does both (a thread of
+#: its own for the writes).
 HELPER_OUTPUTS = {'results bag': os.environ.get('TVA_HELPER_BAG', '0') == '1',
+                  'bag writes': os.environ.get('TVA_HELPER_BAG', '0') == 'writes',
                   'tables': os.environ.get('TVA_HELPER_TABLES', '0') == '1'}
+
+
+def helper_plots(names: list[str], split: bool = False) -> set[str]:
+    """Of the plot files ``names``, those the helper draws (``TVA_HELPER_PLOTS``; unset: all of
+    them, or with ``split`` those of ``SPLIT_PLOTS``)."""
+    text = os.environ.get(PLOTS_ENV, '').strip()
+    if text == 'all' or (not text and not split):
+        return set(names)
+    chosen = SPLIT_PLOTS if not text else [n.strip() for n in text.split(',')]
+    return set(chosen) & set(names)
 
 
 class HelperError(TvaError, RuntimeError):
@@ -95,6 +120,8 @@ class Helper:
         self._setup: list = []                     # requests made before start
         self._finishing = self._finished = self._closed = False
         self.has_tables = False
+        self.waited_s = 0.0                        # spent waiting for predictions (``advised``)
+        self._import: threading.Thread | None = None   # matplotlib imported here (the plots split)
 
     # -- life cycle
     def start(self, solver, monitor, settings) -> None:
@@ -112,8 +139,8 @@ class Helper:
         child_out.close()
         self.pid = self._proc.pid
         self._pred_tx, self._out_tx = (OrderedWorker(c.send, 'tva-helper-send', 3) for c in (self._pred, self._out))
-        if self.plots:             # matplotlib imported while this process waits for predictions
-            threading.Thread(target=_import_plots, name='tva-import-plots', daemon=True).start()
+        if self.plots and os.environ.get(PLOTS_ENV, '').strip() not in ('', 'all'):
+            self._start_import()   # this process draws some plots: matplotlib imported meanwhile
         for msg in self._setup:
             self._send(msg)
         self._setup = []
@@ -209,12 +236,31 @@ class Helper:
         self._pending += 1
 
     def advised(self) -> dict:
-        """The answer to the oldest ``predict`` not yet read."""
+        """The answer to the oldest ``predict`` not yet read. Once this process has waited for
+        them longer than ``WAIT_FOR_SPLIT_S`` (the helper is the longer of the two), it imports
+        matplotlib in a thread while it waits, and draws some of the plots (``split_plots``)."""
         self._pending -= 1
+        t0 = time.perf_counter()
         reply = self._recv(self._pred, 'barred-range prediction')
+        self.waited_s += time.perf_counter() - t0
+        if self.plots and self.waited_s > WAIT_FOR_SPLIT_S and not os.environ.get(PLOTS_ENV, '').strip():
+            self._start_import()
         if reply[0] == 'error':
             self._raise(reply)
         return reply[1]
+
+    def _start_import(self) -> None:
+        if self._import is None:
+            self._import = threading.Thread(target=_import_plots, name='tva-import-plots', daemon=True)
+            self._import.start()
+
+    def split_plots(self) -> bool:
+        """Whether this process draws some of the plots: it imported matplotlib (waited for the
+        import to finish)."""
+        if self._import is None:
+            return False
+        self._import.join()
+        return True
 
     # -- outputs
     def results_bag(self, path: Path) -> None:
@@ -227,6 +273,11 @@ class Helper:
 
     def inputs(self, raw: list) -> None:
         self._send(('inputs', raw))
+
+    def bag_writes(self, path: Path) -> 'RemoteBag':
+        """The results bag at ``path`` written by the helper from records encoded here: what
+        ``analyze.ResultsBagWriter(bag=)`` takes instead of its ``BagWriter``."""
+        return RemoteBag(self, Path(path))
 
     def cycles(self, batch, new_changes: list) -> None:
         """One solved batch (``analyze.SolvedBatch``: results, stamps, levels, condition) and the
@@ -245,6 +296,38 @@ class Helper:
                 self._raise(reply)
             if reply[0] == 'plotted':
                 return
+
+
+class RemoteBag:
+    """The parent's side of a results bag written by the helper: ``add_topic`` as
+    ``bags.BagWriter``'s (sent with the first records), ``put`` a list of (topic, log time,
+    CDR bytes[, publish time]) records, as ``BagWriter.write_many`` takes them there, in order.
+    The helper closes the bag at ``Helper.finish_outputs`` (with ``ok=False``, removes it)."""
+
+    def __init__(self, helper: Helper, path: Path):
+        self.helper, self.path = helper, path
+        self._topics: list[tuple] = []
+        self._opened = False
+
+    def __enter__(self) -> 'RemoteBag':
+        return self
+
+    def __exit__(self, *exc) -> None:
+        """Nothing to do here: the helper closes the bag."""
+
+    def add_topic(self, name: str, msgtype: str, qos) -> None:
+        if self._opened:
+            raise RuntimeError(f'{self.path}: topic {name} added after the first records')
+        self._topics.append((name, msgtype, qos))
+
+    def put(self, records: list) -> None:
+        if not self._opened:
+            self.helper._send(('bag_open', self.path, self._topics))
+            self._opened = True
+        self.helper._send(('records', records))
+
+    def join(self, raise_error: bool = True) -> None:
+        """The records are sent in order through the helper's pipe: nothing to wait for here."""
 
 
 def _import_plots() -> None:
@@ -337,12 +420,17 @@ def _serve(pred, out, parent_ends, parent: int, solver, monitor, settings, plots
         os._exit(0)
     _die_with_parent(parent, orphaned)
     advisor = BarredPrediction(solver, settings)
-    if plots:
-        import tva_ros.apps.plots  # noqa: F401 - imported while the parent reads and solves
     cpu = {}
+    to_import = plots                            # matplotlib, once nothing waits (not before the first predictions)
     while True:
         try:
-            ready = wait([pred, out])
+            ready = wait([pred, out], timeout=0.02 if to_import else None)
+            if not ready:
+                to_import = False
+                c0 = time.process_time()
+                _import_plots()                  # while the parent reads and solves
+                cpu['plots (import)'] = time.process_time() - c0
+                continue
             conn = pred if pred in ready else out
             msg = conn.recv()
         except (EOFError, OSError):              # the parent is gone (or closed without 'close')
@@ -393,6 +481,8 @@ class _Outputs:
     def __init__(self, solver, monitor):
         self.solver, self.monitor = solver, monitor
         self.writer = None
+        self.bag = None                           # RemoteBag's BagWriter
+        self.bag_path = None
         self.tables = None
         self.changes: list = []
         self.failed: set[str] = set()
@@ -402,6 +492,7 @@ class _Outputs:
     def handle(self, msg) -> tuple[str, tuple | None]:
         kind = msg[0]
         stage = {'results_bag': 'results bag', 'inputs': 'results bag', 'cycles': 'results bag',
+                 'bag_open': 'results bag', 'records': 'results bag',
                  'tables': 'tables', 'plots': 'plots'}.get(kind, kind)
         if stage in self.failed:
             return stage, None
@@ -412,6 +503,15 @@ class _Outputs:
             elif kind == 'tables':
                 from tva_ros.apps.analyze import CycleTables
                 self.tables = CycleTables(msg[1], msg[2])
+            elif kind == 'bag_open':                  # RemoteBag: records encoded by the parent
+                from tva_ros.bags import BagWriter
+                self.bag = BagWriter(msg[1])
+                self.bag_path = msg[1]
+                self.bag.__enter__()
+                for name, msgtype, qos in msg[2]:
+                    self.bag.add_topic(name, msgtype, qos)
+            elif kind == 'records':
+                self.bag.write_many(msg[1])
             elif kind == 'inputs':
                 if self.writer is not None:
                     self.writer.inputs(msg[1])
@@ -424,10 +524,9 @@ class _Outputs:
                 if self.tables is not None:
                     stage = 'tables'
                     self.tables.add(SolvedBatch(first, time_s, t_ns, r, levels, None, cond, None))
-            elif kind == 'plots':
-                from tva_ros.apps.analyze import draw_plot
-                for job in msg[1]:
-                    draw_plot(job, msg[2])
+            elif kind == 'plots':                 # two at a time: this process and a fork of it
+                from tva_ros.apps.analyze import draw_plots
+                draw_plots(msg[1], msg[2], workers=2)
                 return stage, ('plotted',)
             else:
                 raise ValueError(f'unknown request {kind!r}')
@@ -443,11 +542,18 @@ class _Outputs:
             return None
         self.done = True
         error = None
-        for stage, part in (('tables', self.tables), ('results bag', self.writer)):
+        for stage, part in (('tables', self.tables), ('results bag', self.writer), ('bag', self.bag)):
             if part is None:
                 continue
             try:
-                part.close(ok=ok) if stage == 'results bag' else part.close()
+                if stage == 'bag':
+                    stage = 'results bag'
+                    part.__exit__(None, None, None)
+                    if not ok:
+                        import shutil
+                        shutil.rmtree(self.bag_path, ignore_errors=True)
+                else:
+                    part.close(ok=ok) if stage == 'results bag' else part.close()
             except Exception as exc:              # noqa: BLE001 - reported to the parent
                 traceback.print_exc()
                 error = error or ('error', stage, f'{type(exc).__name__}: {exc}')
