@@ -1,0 +1,107 @@
+"""The cheaper bag writing and reading of issue 13 against the plain paths they replace.
+
+* ``_close_chunk`` (the message index packed by numpy, zstd at ``CHUNK_ZSTD_LEVEL``): the same file
+  bytes as rosbags' own ``McapWriter.close_chunk`` given the same compressor, over several chunks,
+  channels, a flush of a chunk without messages and the close; both rosbags and the mcap library
+  read every record back;
+* ``write_many`` (records packed per batch, chunk boundaries computed): the same bytes as ``write``
+  with chunks closed in the middle of a batch.
+"""
+from __future__ import annotations
+
+import functools
+from pathlib import Path
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+from rosbags.rosbag2 import Reader
+
+from tva_ros.bags import BagWriter, open_bag
+from tva_ros.bags import writer as bagwriter
+from tva_ros.ros import topics as T
+
+T0_NS = 1_700_000_000_000_000_000
+
+
+def _records(n: int, seed: int = 1) -> list[tuple]:
+    """(topic, log ns, bytes, publish ns or None): three topics, sizes 10 B .. 40 kB (several chunks)."""
+    rng = np.random.default_rng(seed)
+    topics = [t.name for t in T.INPUTS]
+    out = []
+    for i in range(n):
+        size = int(rng.choice([10, 300, 40_000]))
+        data = np.repeat(rng.integers(0, 255, max(size // 8, 1), dtype=np.uint8), 8)[:size].tobytes()
+        out.append((topics[i % len(topics)], T0_NS + 1000 * i, data, None if i % 4 else T0_NS + 1000 * i - 77))
+    return out
+
+
+def _write(path: Path, records: list[tuple], how: str) -> Path:
+    with BagWriter(path, flush_period_s=None) as w:
+        for t in T.INPUTS:
+            w.add_topic(t.name, t.type, t.qos)
+        if how == 'write':
+            for i, rec in enumerate(records):
+                w.write(*rec)
+                if i == 5:
+                    w.flush()                  # a small chunk, then on
+        else:
+            w.write_many(records[:6])
+            w.flush()
+            w.write_many(records[6:150])
+            w.write_many(records[150:])
+    return path
+
+
+def test_close_chunk_bytes_equal_rosbags_close_chunk(tmp_path, monkeypatch):
+    from backports import zstd
+    records = _records(300)
+    with BagWriter(tmp_path / 'probe') as w:                 # ours is the one installed
+        assert w._split.writer.storage.close_chunk.func is bagwriter._close_chunk
+    ours = _write(tmp_path / 'ours' / 'bag', records, 'write')
+
+    def rosbags_own(storage, level=bagwriter.CHUNK_ZSTD_LEVEL):
+        # rosbags' close_chunk left in place, only its compressor at the same level
+        storage.compressor = functools.partial(zstd.compress, level=level)
+    monkeypatch.setattr(bagwriter, '_install_close_chunk', rosbags_own)
+    theirs = _write(tmp_path / 'theirs' / 'bag', records, 'write')
+    a, b = (next(p.glob('*.mcap')).read_bytes() for p in (ours, theirs))
+    assert a == b, 'the MCAP files differ'
+    chunks = [c for c in make_reader(open(next(ours.glob('*.mcap')), 'rb')).get_summary().chunk_indexes]
+    assert len(chunks) >= 4 and {c.compression for c in chunks} == {'zstd'}
+
+
+def test_written_bag_read_back_by_rosbags_and_mcap(tmp_path):
+    records = _records(300, seed=2)
+    bag = _write(tmp_path / 'bag', records, 'write_many')
+    with Reader(bag) as reader:
+        back = [(c.topic, t, bytes(raw)) for c, t, raw in reader.messages()]
+    assert back == [r[:3] for r in records]                      # log times strictly increasing here
+    with open(next(bag.glob('*.mcap')), 'rb') as f:
+        got = [(ch.topic, m.log_time, m.publish_time, m.data)
+               for _, ch, m in make_reader(f).iter_messages(log_time_order=False)]
+    assert got == [(t, log, log if pub is None else pub, data) for t, log, data, pub in records]
+
+
+@pytest.mark.parametrize('cut', [1, 7, 100])
+def test_write_many_bytes_equal_write(tmp_path, cut):
+    records = _records(260, seed=3)
+    paths = []
+    for how in ('write', 'write_many'):
+        path = tmp_path / how / 'bag'
+        with BagWriter(path, flush_period_s=None) as w:
+            for t in T.INPUTS:
+                w.add_topic(t.name, t.type, t.qos)
+            if how == 'write':
+                for rec in records:
+                    w.write(*rec)
+            else:
+                for start in range(0, len(records), cut):
+                    w.write_many(records[start:start + cut])
+            assert w.message_counts == {t.name: sum(r[0] == t.name for r in records) for t in T.INPUTS}
+        paths.append(path)
+    a, b = (next(p.glob('*.mcap')).read_bytes() for p in paths)
+    assert a == b, 'the MCAP files differ'
+    assert (paths[0] / 'metadata.yaml').read_text() == (paths[1] / 'metadata.yaml').read_text()
+    with open_bag(paths[1]) as bag:
+        assert [r[3] for r in bag.messages()] == [r[2] for r in records]
