@@ -17,7 +17,7 @@ import pytest
 from mcap.reader import make_reader
 from rosbags.rosbag2 import Reader
 
-from tva_ros.bags import BagWriter, open_bag
+from tva_ros.bags import BagError, BagWriter, RowRecords, open_bag
 from tva_ros.bags import writer as bagwriter
 from tva_ros.ros import topics as T
 
@@ -105,3 +105,59 @@ def test_write_many_bytes_equal_write(tmp_path, cut):
     assert (paths[0] / 'metadata.yaml').read_text() == (paths[1] / 'metadata.yaml').read_text()
     with open_bag(paths[1]) as bag:
         assert [r[3] for r in bag.messages()] == [r[2] for r in records]
+
+
+def _rows(s: int, seed: int = 4, extras_at=(0, 3, 17)) -> RowRecords:
+    """Three fixed-size topics (8, 120, 20 000 B) over ``s`` cycles and extras of two sizes."""
+    rng = np.random.default_rng(seed)
+    topics = [t.name for t in T.INPUTS]
+    data = [rng.integers(0, 255, (s, n), dtype=np.uint8) for n in (8, 120, 20_000)]
+    extras = {j: [(topics[j % 3], bytes(rng.integers(0, 255, 50 + j, dtype=np.uint8))),
+                  (topics[0], b'x' * 4000)] for j in extras_at if j < s}
+    return RowRecords(T0_NS + 7919 * np.arange(s, dtype=np.int64), topics, data, extras)
+
+
+@pytest.mark.parametrize('extras_at', [(), (0, 3, 17), (59,), tuple(range(60))])
+def test_write_rows_bytes_equal_write_many(tmp_path, extras_at):
+    """Rows with extras before, between and after them, chunks closed inside the row matrix."""
+    batches = [_rows(60, seed, extras_at) for seed in (4, 5)]
+    paths = []
+    for how in ('write_many', 'write_rows'):
+        path = tmp_path / how / 'bag'
+        with BagWriter(path, flush_period_s=None) as w:
+            for t in T.INPUTS:
+                w.add_topic(t.name, t.type, t.qos)
+            w.write_many(_records(5))
+            for rows in batches:
+                if how == 'write_rows':
+                    w.write_rows(rows)
+                else:
+                    w.write_many(rows.records())
+        paths.append(path)
+    a, b = (next(p.glob('*.mcap')).read_bytes() for p in paths)
+    assert len(make_reader(open(next(paths[1].glob('*.mcap')), 'rb')).get_summary().chunk_indexes) >= 3
+    assert a == b, 'the MCAP files differ'
+    assert (paths[0] / 'metadata.yaml').read_text() == (paths[1] / 'metadata.yaml').read_text()
+    expected = [r[:3] for r in _records(5)] + [r for rows in batches for r in rows.records()]
+    with open(next(paths[1].glob('*.mcap')), 'rb') as f:
+        got = [(ch.topic, m.log_time, m.data) for _, ch, m in make_reader(f).iter_messages(log_time_order=False)]
+    assert got == expected
+
+
+def test_write_rows_plain_path_and_bad_rows(tmp_path):
+    rows = _rows(30)
+    with BagWriter(tmp_path / 'split', max_bag_size_bytes=200_000, flush_period_s=None) as w:   # write_many's loop
+        for t in T.INPUTS:
+            w.add_topic(t.name, t.type, t.qos)
+        w.write_rows(rows)
+    with open_bag(tmp_path / 'split') as bag:
+        assert sorted((t, ns, raw) for t, ns, _, raw in bag.messages()) == sorted(rows.records())
+    with BagWriter(tmp_path / 'bad', flush_period_s=None) as w:
+        w.add_topic(T.SPEED.name, T.SPEED.type, T.SPEED.qos)
+        with pytest.raises(BagError, match='was not added'):
+            w.write_rows(rows)
+        with pytest.raises(BagError, match=r'rows of shape \(3, 8\), expected \(30, n\)'):
+            w.write_rows(RowRecords(rows.log_ns, [T.SPEED.name], [np.zeros((3, 8), np.uint8)]))
+        with pytest.raises(BagError, match=r'extras of cycles \[30\] outside the 30 rows'):
+            w.write_rows(RowRecords(rows.log_ns, [T.SPEED.name], [np.zeros((30, 8), np.uint8)],
+                                    {30: [(T.SPEED.name, b'12345678')]}))

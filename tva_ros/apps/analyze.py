@@ -29,7 +29,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from tva_ros.apps.run_summary import RunSummary
-from tva_ros.bags import BagError, BagReader, BagWriter, PublicationOrder, open_bag
+from tva_ros.bags import BagError, BagReader, BagWriter, PublicationOrder, RowRecords, open_bag
 from tva_ros.condition.misfire import EVENT_COLUMNS
 from tva_ros.condition.pipeline import (
     ConditionCycles,
@@ -639,7 +639,14 @@ class ResultsBagWriter:
         self._ma_changed: NDArray | None = None
         from tva_ros.apps.analyze_helper import OrderedWorker
         # the topics are added: the records go to a thread of their own (compression, writes)
-        self._w = OrderedWorker(self._bag.write_many, 'tva-results-bag', 2)
+        self._w = OrderedWorker(self._write, 'tva-results-bag', 2)
+
+    def _write(self, item: list | RowRecords) -> None:
+        """In the writer thread: records as a list (``write_many``) or ``RowRecords`` (``write_rows``)."""
+        if isinstance(item, RowRecords):
+            self._bag.write_rows(item)
+        else:
+            self._bag.write_many(item)
 
     def inputs(self, raw: list[tuple[str, int, bytes, int | None]]) -> None:
         self._w.put(raw)
@@ -658,44 +665,52 @@ class ResultsBagWriter:
             self._ma_changed = ma.changed
         ma_changed = self._ma_changed
         msgs = self.msgs
-        records: list[tuple[str, int, bytes]] = []
         if self._cycles == 0:
-            records.append((T.MODES.name, int(t_ns[0]), cdr_bytes(msgs.modes())))
-            records.append((T.CRITICAL.name, int(t_ns[0]), cdr_bytes(msgs.critical_speeds())))
+            self._w.put([(T.MODES.name, int(t_ns[0]), cdr_bytes(msgs.modes())),
+                         (T.CRITICAL.name, int(t_ns[0]), cdr_bytes(msgs.critical_speeds()))])
         alarms = {i: (alarm, barred) for i, alarm, barred in changes[self._changes:]}
         self._changes = len(changes)
-        encoded = self.encoder.encode(r, t_ns)        # cycle_messages' bytes, the whole batch at once
-        cond_bytes = None
+        rows = self.encoder.rows(r, t_ns)            # cycle_messages' bytes, the whole batch at once
+        extras: dict[int, list[tuple[str, bytes]]] = {}
         if cond is not None and self.cond_msgs is not None:
-            cond_bytes = condition_bytes(self.cond_msgs, cond, r)
+            cond_rows, extras = condition_rows(self.cond_msgs, cond, r)
+            rows += cond_rows
         # the checks' columns and speeds as Python floats, for /diagnostics (float() of each element)
         checks = [(c.name, c.value.tolist(), c.warn.tolist(), c.error.tolist()) for c in r.checks]
         speeds = r.speed_rpm.tolist()
+        # the cycles whose /diagnostics is due: a level changed or a second since the last one
+        changed = np.zeros(len(t_ns), dtype=bool)
+        if len(t_ns):
+            prev = self._last_levels if self._last_levels is not None else levels[:, 0]
+            changed = np.any(levels != np.concatenate([prev[:, None], levels[:, :-1]], axis=1), axis=0)
+            if self._last_levels is None:
+                changed[0] = False
+            if ma_changed is not None:
+                changed |= ma_changed[self._cycles:self._cycles + len(t_ns)]
         for j, t in enumerate(t_ns.tolist()):
             i = self._cycles + j
-            records.extend((topic, t, data) for topic, data in encoded[j])
-            if cond_bytes is not None:
-                records.extend((topic, t, data) for topic, data in cond_bytes[j])
+            more = extras.setdefault(j, [])
             if measured is not None and self.measured_msgs is not None and measured.present[j].any():
-                records.extend((topic, t, cdr_bytes(msg)) for topic, msg in self.measured_msgs.messages(measured.cycle(j)))
+                more += [(topic, cdr_bytes(msg)) for topic, msg in self.measured_msgs.messages(measured.cycle(j))]
             if ma is not None and self.measured_msgs is not None and i in ma.fits:
-                records.append((T.CALIBRATION.name, t, cdr_bytes(self.measured_msgs.calibration(ma.fits[i]))))
-            lv = levels[:, j]
-            if t >= self._next_diag or (self._last_levels is not None and np.any(lv != self._last_levels)) \
-                    or (ma_changed is not None and ma_changed[i]):
+                more.append((T.CALIBRATION.name, cdr_bytes(self.measured_msgs.calibration(ma.fits[i]))))
+            if t >= self._next_diag or changed[j]:
                 # the DiagnosticArray of check_status (and diagnostic_status) messages, encoded
                 # from their fields (byte-equal but for rclpy's uninitialised padding, tested)
                 statuses = [check_fields(name, Level(int(v)), value[j], warn[j], error[j], speeds[j])
-                            for (name, value, warn, error), v in zip(checks, lv.tolist())]
+                            for (name, value, warn, error), v in zip(checks, levels[:, j].tolist())]
                 if ma is not None:          # the monitor's measured statuses, as live after the checks'
                     statuses += [measured_fields(st) for st in ma.statuses_at(i)]
-                records.append((T.DIAGNOSTICS.name, t, diagnostic_array_cdr(t, statuses)))
+                more.append((T.DIAGNOSTICS.name, diagnostic_array_cdr(t, statuses)))
                 self._next_diag = t + 1_000_000_000
-            self._last_levels = lv
             if i in alarms:
                 alarm, barred = alarms[i]
-                records.append((T.ALARM.name, t, status_cdr(alarm_fields(alarm, barred, speed_rpm=speeds[j]))))
-        self._w.put(records)
+                more.append((T.ALARM.name, status_cdr(alarm_fields(alarm, barred, speed_rpm=speeds[j]))))
+            if not more:
+                del extras[j]
+        if len(t_ns):
+            self._last_levels = levels[:, -1]
+        self._w.put(RowRecords(t_ns, [topic for topic, _ in rows], [data for _, data in rows], extras))
         self._cycles += len(t_ns)
 
     def close(self, ok: bool = True) -> None:
@@ -709,35 +724,41 @@ class ResultsBagWriter:
             shutil.rmtree(self.path, ignore_errors=True)
 
 
-def condition_bytes(cm, c: ConditionCycles, r: Results) -> list[list[tuple[str, bytes]]]:
-    """For every cycle of ``c``: the CDR bytes of ``ConditionMessages.cycle_messages`` (``cm``),
-    in its order, the whole batch at once: the per-cycle arrays are one numpy payload per topic
-    after the bytes of the first cycle's message before its data (byte-equal, tested)."""
+def condition_rows(cm, c: ConditionCycles, r: Results
+                   ) -> tuple[list[tuple[str, NDArray]], dict[int, list[tuple[str, bytes]]]]:
+    """The CDR bytes of ``ConditionMessages.cycle_messages`` (``cm``) for every cycle of ``c``, the
+    whole batch at once: the per-cycle arrays (imep, damper temperature) as (topic, (S, n) uint8)
+    rows, one numpy payload per topic after the bytes of the first cycle's message before its
+    data; the fatigue reports (some cycles only) as {cycle: [(topic, bytes)]} (byte-equal, tested)."""
     from tva_ros.ros.messages import cdr_bytes
     size = c.model_film_C.shape[0]
     imep = np.stack([c.net_imep_bar, c.gross_imep_bar, c.relative_imep, c.misfire.astype(float),
                      c.misfire_rate_per_1000, c.imbalance_loss, c.imbalanced.astype(float)], axis=-1)
     temp = np.stack([np.stack([c.film_C[e], c.body_C[e], np.asarray(r.damper_power_W[e], dtype=float),
                                np.full(size, m), c.model_film_C], axis=-1)
-                     for e, m in zip(cm.elements, cm._max_C)], axis=1) if cm.elements else None
+                     for e, m in zip(cm.elements, cm._max_C)], axis=1) if cm.elements else np.zeros((size, 0))
     first = cm.cycle_messages(c, 0, r)
-    heads = {}
-    for topic, msg in first[:2]:
+    rows = []
+    for (topic, msg), data in zip(first[:2], (imep, temp)):
         raw = cdr_bytes(msg)
-        heads[topic] = raw[:len(raw) - 8 * len(msg.data)]
-    imep_rows = np.ascontiguousarray(imep, dtype=np.float64).reshape(size, -1)
-    temp_rows = None if temp is None else np.ascontiguousarray(temp, dtype=np.float64).reshape(size, -1)
-    (imep_topic, _), (temp_topic, _) = first[0], first[1]
-    reports: dict[int, list] = {}
+        head = np.frombuffer(raw[:len(raw) - 8 * len(msg.data)], dtype=np.uint8)
+        body = np.ascontiguousarray(data, dtype='<f8').reshape(size, -1).view(np.uint8)
+        out = np.empty((size, head.size + body.shape[1]), dtype=np.uint8)
+        out[:, :head.size] = head
+        out[:, head.size:] = body
+        rows.append((topic, out))
+    extras: dict[int, list[tuple[str, bytes]]] = {}
     for k, rep in c.fatigue:
-        reports.setdefault(k, []).append(rep)
-    out = []
-    for j in range(size):
-        rows = [(imep_topic, heads[imep_topic] + imep_rows[j].tobytes())]
-        rows.append((temp_topic, heads[temp_topic] + (temp_rows[j].tobytes() if temp_rows is not None else b'')))
-        rows += [(T.FATIGUE.name, cdr_bytes(cm.fatigue(rep))) for rep in reports.get(j, ())]
-        out.append(rows)
-    return out
+        extras.setdefault(k, []).append((T.FATIGUE.name, cdr_bytes(cm.fatigue(rep))))
+    return rows, extras
+
+
+def condition_bytes(cm, c: ConditionCycles, r: Results) -> list[list[tuple[str, bytes]]]:
+    """For every cycle of ``c``: the CDR bytes of ``ConditionMessages.cycle_messages`` (``cm``),
+    in its order (``condition_rows`` per cycle)."""
+    rows, extras = condition_rows(cm, c, r)
+    return [[(topic, data[j].tobytes()) for topic, data in rows] + extras.get(j, [])
+            for j in range(c.model_film_C.shape[0])]
 
 
 def write_results_bag(a: Analysis, out_dir: Path) -> Path:

@@ -16,8 +16,8 @@ from tva_ros.bags.common import (
 from tva_ros.bags.order import REORDER_WINDOW_S, PublicationOrder
 from tva_ros.bags.reader import BagReader, open_bag
 from tva_ros.bags.recover import recover_bag
-from tva_ros.bags.writer import BagClaimError, BagExistsError, BagWriter
+from tva_ros.bags.writer import BagClaimError, BagExistsError, BagWriter, RowRecords
 
 __all__ = ['BagClaimError', 'BagError', 'BagExistsError', 'BagReader', 'BagWriter', 'FLUSH_PERIOD_S', 'PublicationOrder', 'QOS_KINDS',
-           'REORDER_WINDOW_S', 'open_bag', 'qos_profiles',
+           'REORDER_WINDOW_S', 'RowRecords', 'open_bag', 'qos_profiles',
            'qos_yaml', 'recover_bag']

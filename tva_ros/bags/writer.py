@@ -71,6 +71,27 @@ class _Split:
     topic_counts: dict[str, int] = field(default_factory=dict)
 
 
+@dataclass
+class RowRecords:
+    """The records of ``S`` cycles laid out as a results bag has them: per cycle ``j`` one message of
+    each of ``topics`` (``data[k]``: the (S, n_k) uint8 CDR bytes of topic k, one row per cycle), then
+    ``extras.get(j, [])`` ((topic, CDR bytes) of the messages only some cycles have), all stamped
+    ``log_ns[j]`` (log and publish time). ``BagWriter.write_rows`` writes them without a Python
+    object per fixed-size message; ``records()`` is the same as the plain list ``write_many`` takes."""
+    log_ns: Any                                  # (S,) int ns
+    topics: list[str]
+    data: list[Any]                              # (S, n_k) uint8 each
+    extras: dict[int, list[tuple[str, bytes]]] = field(default_factory=dict)
+
+    def records(self) -> list[tuple[str, int, bytes]]:
+        """(topic, log ns, CDR bytes) of every message, in order."""
+        out: list[tuple[str, int, bytes]] = []
+        for j, t in enumerate(np.asarray(self.log_ns).tolist()):
+            out += [(topic, t, d[j].tobytes()) for topic, d in zip(self.topics, self.data)]
+            out += [(topic, t, raw) for topic, raw in self.extras.get(j, ())]
+        return out
+
+
 def _chunk_api(storage: Any) -> bool:
     """True if rosbags' MCAP storage has the internals ``BagWriter.flush`` relies on.
 
@@ -95,6 +116,8 @@ def _chunk_api(storage: Any) -> bool:
 
 #: An MCAP Message record's head: opcode, record length, channel id, sequence, log time, publish time.
 _MESSAGE_HEAD = struct.Struct('<BQHIQQ').pack
+_MESSAGE_HEAD_DTYPE = np.dtype([('op', 'u1'), ('length', '<u8'), ('channel', '<u2'), ('sequence', '<u4'),
+                                ('log', '<u8'), ('publish', '<u8')])      # packed: 31 bytes, as _MESSAGE_HEAD
 #: The zstd level of the MCAP chunks. Measured on a 5000-cycle results bag (210 MB of records,
 #: mostly float64 pressures): level 3 (zstd's and rosbags' default) 0.50 s of CPU and 108.2 MB,
 #: level 1 0.31 s and 108.0 MB, level -1 0.20 s and 113.8 MB, lz4 0.15 s and 132 MB; decompression
@@ -179,6 +202,33 @@ def _fast_record_api(writer: Any) -> bool:
             and isinstance(getattr(writer, 'counts', None), Mapping)
             and hasattr(storage, 'message_start_time') and hasattr(writer, 'min_timestamp')
             and 'MESSAGE' not in str(getattr(writer, 'compression_mode', '')))
+
+
+class _Pieces:
+    """A list of pieces (bytes or 1-D byte memoryviews) written out in byte ranges that need not
+    fall on their ends."""
+
+    def __init__(self, pieces: list) -> None:
+        self.pieces = pieces
+        self.index = 0          # the next piece
+        self.offset = 0         # bytes of it written already
+
+    def write(self, bio: Any, n: int) -> None:
+        """The next ``n`` bytes into ``bio`` (one ``writelines``)."""
+        out = []
+        while n > 0:
+            piece = self.pieces[self.index]
+            size = len(piece) - self.offset
+            if size <= n:
+                out.append(memoryview(piece)[self.offset:] if self.offset else piece)
+                self.index += 1
+                self.offset = 0
+                n -= size
+            else:
+                out.append(memoryview(piece)[self.offset:self.offset + n])
+                self.offset += n
+                n = 0
+        bio.writelines(out)
 
 
 class BagWriter:
@@ -382,35 +432,109 @@ class BagWriter:
         unknown = {r[0] for r in records} - set(self._topics)
         if unknown:
             raise BagError(f'{self.out_dir}: topic {sorted(unknown)[0]} was not added (added: {sorted(self._topics)})')
-        writer = split.writer
-        storage = writer.storage
         ids = {topic: conn.id for topic, conn in split.connections.items()}
         cids = [ids[r[0]] for r in records]
         log_ns = [r[1] for r in records]
         head = _MESSAGE_HEAD
         parts: list = []
+        sizes: list[int] = []
         for record, cid, t_ns in zip(records, cids, log_ns):
             data = record[2]
             pub_ns = record[3] if len(record) > 3 and record[3] is not None else t_ns
             parts.append(head(0x05, 22 + len(data), cid, 0, t_ns, pub_ns))
             parts.append(data)
+            sizes.append(31 + len(data))
         try:
-            self._append_records(split, parts, cids, log_ns)
+            self._append_records(split, parts, cids, log_ns, sizes)
         except Exception as exc:
             raise self._fail('write', exc) from exc
-        data_bytes = sum(len(r[2]) for r in records)
-        for topic, n in Counter(r[0] for r in records).items():
+        self._count(split, [r[0] for r in records], log_ns, sum(sizes))
+
+    def write_rows(self, rows: RowRecords) -> None:
+        """``write_many(rows.records())``, the same bag (tested: the same file bytes), with the
+        message records of the fixed-size topics made by numpy for all the cycles at once (their
+        heads one structured array, the rows one matrix): a results bag has 14 such messages per
+        cycle and a few others (``extras``)."""
+        split = self._split
+        if not (split is not None and not self.failed and self.max_bag_size_bytes is None
+                and self.max_duration_ns is None and _fast_record_api(split.writer)):
+            self.write_many(rows.records())
+            return
+        self._check_open()
+        log = np.asarray(rows.log_ns, dtype=np.int64)
+        s = log.shape[0]
+        if s == 0:
+            return
+        named = set(rows.topics) | {topic for extra in rows.extras.values() for topic, _ in extra}
+        unknown = named - set(self._topics)
+        if unknown:
+            raise BagError(f'{self.out_dir}: topic {sorted(unknown)[0]} was not added (added: {sorted(self._topics)})')
+        if any(not 0 <= j < s for j in rows.extras):
+            raise BagError(f'{self.out_dir}: extras of cycles {sorted(j for j in rows.extras if not 0 <= j < s)[:3]} '
+                           f'outside the {s} rows')
+        ids = {topic: conn.id for topic, conn in split.connections.items()}
+        columns = []
+        row_sizes = []
+        for topic, data in zip(rows.topics, rows.data):
+            data = np.asarray(data, dtype=np.uint8)
+            if data.ndim != 2 or data.shape[0] != s:
+                raise BagError(f'{self.out_dir}: {topic}: rows of shape {data.shape}, expected ({s}, n)')
+            heads = np.zeros(s, dtype=_MESSAGE_HEAD_DTYPE)
+            heads['op'] = 0x05
+            heads['length'] = 22 + data.shape[1]
+            heads['channel'] = ids[topic]
+            heads['log'] = heads['publish'] = log
+            columns += [heads.view(np.uint8).reshape(s, _MESSAGE_HEAD_DTYPE.itemsize), data]
+            row_sizes.append(31 + data.shape[1])
+        matrix = np.concatenate(columns, axis=1) if columns else np.zeros((s, 0), np.uint8)
+        flat = memoryview(matrix.reshape(-1))
+        width = matrix.shape[1]
+        row_cids = [ids[t] for t in rows.topics]
+        times = log.tolist()
+        pieces: list = []
+        cids: list[int] = []
+        log_ns: list[int] = []
+        sizes: list[int] = []
+        topics: list[str] = []
+        done = 0                                    # rows in ``pieces`` so far
+        for j in sorted(set(rows.extras) | {s - 1}):
+            if j >= done:                           # the rows up to cycle j, then its extras
+                pieces.append(flat[done * width:(j + 1) * width])
+                for i in range(done, j + 1):
+                    cids += row_cids
+                    log_ns += [times[i]] * len(row_cids)
+                    sizes += row_sizes
+                    topics += rows.topics
+                done = j + 1
+            for topic, raw in rows.extras.get(j, ()):
+                pieces += [_MESSAGE_HEAD(0x05, 22 + len(raw), ids[topic], 0, times[j], times[j]), raw]
+                cids.append(ids[topic])
+                log_ns.append(times[j])
+                sizes.append(31 + len(raw))
+                topics.append(topic)
+        try:
+            self._append_records(split, pieces, cids, log_ns, sizes)
+        except Exception as exc:
+            raise self._fail('write', exc) from exc
+        self._count(split, topics, log_ns, sum(sizes))
+
+    def _count(self, split: _Split, topics: list[str], log_ns: list[int], nbytes: int) -> None:
+        """The counters ``write`` keeps (rosbags' and this writer's), after records were appended."""
+        writer = split.writer
+        storage = writer.storage
+        ids = {topic: conn.id for topic, conn in split.connections.items()}
+        for topic, n in Counter(topics).items():
             split.topic_counts[topic] += n
             self.message_counts[topic] += n
             storage.channel_stats[ids[topic]] += n
             writer.counts[ids[topic]] += n
-        split.approx_bytes += data_bytes + 31 * len(records)
+        split.approx_bytes += nbytes
         lo, hi = min(log_ns), max(log_ns)
         storage.message_start_time = min(lo, storage.message_start_time)
         storage.message_end_time = max(hi, storage.message_end_time)
         writer.min_timestamp = min(lo, writer.min_timestamp)
         writer.max_timestamp = max(hi, writer.max_timestamp)
-        split.count += len(records)
+        split.count += len(topics)
         split.start_ns = lo if split.start_ns is None else min(split.start_ns, lo)
         split.end_ns = max(split.end_ns, hi)
         if self._pending_since is None:
@@ -418,19 +542,23 @@ class BagWriter:
         if self.flush_period_s is not None and time.monotonic() - self._pending_since >= self.flush_period_s:
             self.flush()
 
-    def _append_records(self, split: _Split, parts: list, cids: list[int], log_ns: list[int]) -> None:
-        """Complete MCAP message records (``parts``: head, data, head, data ...; channel ids and log
-        times per record) into rosbags' pending chunk, closing it after the record that takes it
-        past ``CHUNK_BYTES`` as ``McapWriter.write`` does (the same chunks, the same bytes)."""
+    def _append_records(self, split: _Split, pieces: list, cids: list[int], log_ns: list[int],
+                        sizes: list[int]) -> None:
+        """Complete MCAP message records into rosbags' pending chunk: ``pieces`` (bytes-like) hold
+        them back to back (channel id, log time and size per record), closing the chunk after the
+        record that takes it past ``CHUNK_BYTES`` as ``McapWriter.write`` does (the same chunks,
+        the same bytes), a piece split there if need be."""
         storage = split.writer.storage
         chunk = storage.chunk
         pos = chunk.bio.tell()
-        first = 0                                   # the chunk's first record in ``cids``
+        first = 0                                   # the chunk's first record
+        cursor = _Pieces(pieces)
+        last = len(cids) - 1
         for i, cid in enumerate(cids):
             chunk.msgs[cid].append((log_ns[i], pos))
-            pos += len(parts[2 * i]) + len(parts[2 * i + 1])
-            if pos > CHUNK_BYTES or i == len(cids) - 1:
-                chunk.bio.writelines(parts[2 * first:2 * i + 2])
+            pos += sizes[i]
+            if pos > CHUNK_BYTES or i == last:
+                cursor.write(chunk.bio, sum(sizes[first:i + 1]))
                 times = log_ns[first:i + 1]
                 chunk.message_start_time = min(min(times), chunk.message_start_time)
                 chunk.message_end_time = max(max(times), chunk.message_end_time)

@@ -312,25 +312,31 @@ class BatchEncoder:
             out.append((topic, raw[:at], raw[at + len(body):], stamp_at if type(msg).__name__ == 'JointState' else -1))
         self._templates = out
 
-    def encode(self, r: Results, stamps_ns: NDArray) -> list[list[tuple[str, bytes]]]:
-        """For every cycle of ``r``: [(topic, CDR bytes)] in ``cycle_messages`` order."""
+    def rows(self, r: Results, stamps_ns: NDArray) -> list[tuple[str, NDArray]]:
+        """Per topic, in ``cycle_messages`` order: (topic, (S, n) uint8), row j the CDR bytes of
+        cycle j's message (all of a topic's messages have one length): the template's head and
+        tail around the payload, the summary's stamp put in, for the whole batch at once."""
         if self._templates is None:
             self._learn(r)
-        payloads = self._payloads(r)
         stamps = np.asarray(stamps_ns, dtype=np.int64)
+        s = stamps.shape[0]
         sec_ns = np.stack([stamps // 1_000_000_000, stamps % 1_000_000_000], axis=-1).astype('<u4')
-        out: list[list[tuple[str, bytes]]] = [[] for _ in range(len(stamps))]
-        for (topic, head, tail, stamp_at), data in zip(self._templates, payloads):
-            rows = data.tobytes()
-            width = data.shape[1] * 8
-            for j in range(len(stamps)):
-                body = rows[j * width:(j + 1) * width]
-                if stamp_at >= 0:
-                    h = head[:stamp_at] + sec_ns[j].tobytes() + head[stamp_at + 8:]
-                    out[j].append((topic, h + body + tail))
-                else:
-                    out[j].append((topic, head + body + tail))
+        out = []
+        for (topic, head, tail, stamp_at), data in zip(self._templates, self._payloads(r)):
+            body = data.astype('<f8', copy=False).view(np.uint8)
+            rows = np.empty((s, len(head) + body.shape[1] + len(tail)), dtype=np.uint8)
+            rows[:, :len(head)] = np.frombuffer(head, dtype=np.uint8)
+            rows[:, len(head):len(head) + body.shape[1]] = body
+            rows[:, len(head) + body.shape[1]:] = np.frombuffer(tail, dtype=np.uint8)
+            if stamp_at >= 0:
+                rows[:, stamp_at:stamp_at + 8] = sec_ns.view(np.uint8)
+            out.append((topic, rows))
         return out
+
+    def encode(self, r: Results, stamps_ns: NDArray) -> list[list[tuple[str, bytes]]]:
+        """For every cycle of ``r``: [(topic, CDR bytes)] in ``cycle_messages`` order (``rows`` per cycle)."""
+        rows = self.rows(r, stamps_ns)
+        return [[(topic, data[j].tobytes()) for topic, data in rows] for j in range(len(stamps_ns))]
 # --------------------------------------------------------------------------- measured channel (issue 11)
 
 ENCODER_DIMS = ('quantity', 'edge')
