@@ -161,3 +161,27 @@ def test_write_rows_plain_path_and_bad_rows(tmp_path):
         with pytest.raises(BagError, match=r'extras of cycles \[30\] outside the 30 rows'):
             w.write_rows(RowRecords(rows.log_ns, [T.SPEED.name], [np.zeros((30, 8), np.uint8)],
                                     {30: [(T.SPEED.name, b'12345678')]}))
+
+
+def test_connections_and_close_bytes_equal_rosbags(tmp_path, monkeypatch):
+    """``_add_connection`` (the QoS YAML dumped once per QoS kind) and ``_close_writer`` (the bag
+    metadata dumped once): the files rosbags' own ``add_connection`` and ``close`` write, splits included."""
+    records = _records(120, seed=6)
+
+    def write(path: Path) -> Path:
+        with BagWriter(path, max_bag_size_bytes=300_000, flush_period_s=None) as w:
+            for t in T.INPUTS + (T.DIAGNOSTICS, T.ALARM, T.AMPLITUDE):
+                w.add_topic(t.name, t.type, t.qos)
+            w.write_many(records)
+        return path
+    ours = write(tmp_path / 'ours' / 'bag')
+    monkeypatch.setattr(bagwriter, '_rosbags_internals', lambda writer: False)
+    theirs = write(tmp_path / 'theirs' / 'bag')
+    files = sorted(p.name for p in ours.iterdir())
+    assert files == sorted(p.name for p in theirs.iterdir()) and len(files) >= 3       # splits, metadata.yaml
+    for name in files:
+        assert (ours / name).read_bytes() == (theirs / name).read_bytes(), name
+    assert len({t.qos for t in T.INPUTS + (T.DIAGNOSTICS, T.ALARM, T.AMPLITUDE)}) >= 2
+    with Reader(ours) as reader:          # rosbags reads the QoS back per topic
+        qos = {c.topic: c.ext.offered_qos_profiles for c in reader.connections}
+    assert qos[T.ALARM.name] != qos[T.SPEED.name]

@@ -16,7 +16,7 @@ from types import TracebackType
 from typing import Any
 
 import numpy as np
-from rosbags.interfaces import Qos
+from rosbags.interfaces import Connection, ConnectionExtRosbag2, MessageDefinition, MessageDefinitionFormat, Qos
 from rosbags.rosbag2 import (
     CompressionFormat,
     CompressionMode,
@@ -69,6 +69,92 @@ class _Split:
     end_ns: int = 0
     approx_bytes: int = 0
     topic_counts: dict[str, int] = field(default_factory=dict)
+
+
+#: The offered_qos_profiles YAML of a QoS list (``repr`` of the list): the same text for every
+#: connection of one QoS kind (three kinds in tva_ros).
+_QOS_TEXT: dict[str, str] = {}
+
+
+def _rosbags_internals(writer: Any) -> bool:
+    """True if rosbags' ``Writer`` is the one ``_add_connection`` and ``_close_writer`` copy (rosbags
+    0.11: version 9, an MCAP storage with chunk compression, the connection lists and counters as
+    read here); otherwise ``BagWriter`` calls its public methods."""
+    storage = getattr(writer, 'storage', None)
+    return (getattr(writer, 'version', None) == 9 and isinstance(getattr(writer, 'connections', None), list)
+            and isinstance(getattr(writer, 'counts', None), dict)
+            and isinstance(getattr(writer, 'added_types', None), set)
+            and isinstance(getattr(writer, 'custom_data', None), dict)
+            and getattr(writer, 'compression_mode', None) == CompressionMode.STORAGE
+            and type(storage).__name__ == 'McapWriter' and isinstance(getattr(storage, 'path', None), Path)
+            and callable(getattr(storage, 'add_msgtype', None)) and callable(getattr(storage, 'add_connection', None))
+            and callable(getattr(storage, 'close', None)))
+
+
+def _add_connection(writer: Any, info: _Topic) -> Any:
+    """rosbags' ``Writer.add_connection`` (0.11, version 9, given msgdef and hash), the same records,
+    with the QoS YAML dumped once per QoS list (rosbags dumps it with a new YAML instance for every
+    connection: 22 per results bag, 0.08 s)."""
+    key = repr(info.qos)
+    dumped = _QOS_TEXT.get(key)
+    if dumped is None:
+        dumped = _QOS_TEXT[key] = _dump_yaml(dump_qos_v9(list(info.qos))).strip()
+    fmt = MessageDefinitionFormat.IDL if info.msgdef.startswith('=' * 80 + '\nIDL: ') else MessageDefinitionFormat.MSG
+    connection = Connection(id=len(writer.connections) + 1, topic=info.name, msgtype=info.msgtype,
+                            msgdef=MessageDefinition(fmt, info.msgdef), digest=info.type_hash, msgcount=0,
+                            ext=ConnectionExtRosbag2(serialization_format='cdr', offered_qos_profiles=list(info.qos)),
+                            owner=writer)
+    if any(c.topic == connection.topic and c.msgtype == connection.msgtype and c.ext == connection.ext
+           for c in writer.connections):
+        raise WriterError(f'Connection can only be added once: {connection!r}.')
+    if info.msgtype not in writer.added_types:
+        writer.storage.add_msgtype(connection)
+        writer.added_types.add(info.msgtype)
+    writer.storage.add_connection(connection, dumped)
+    writer.connections.append(connection)
+    writer.counts[connection.id] = 0
+    return connection
+
+
+def _close_writer(writer: Any) -> None:
+    """rosbags' ``Writer.close`` (0.11) of an MCAP file with chunk compression: the same file, the
+    bag metadata dumped once, for the file's metadata record (rosbags dumps it twice, the second
+    time for a metadata.yaml that ``BagWriter`` replaces with its own)."""
+    storage = writer.storage
+    duration = max(0, writer.max_timestamp - writer.min_timestamp)
+    start = writer.min_timestamp
+    count = sum(writer.counts.values())
+    name = storage.path.name
+    info = {
+        'version': writer.version,
+        'storage_identifier': 'mcap',
+        'relative_file_paths': [name],
+        'duration': {'nanoseconds': duration},
+        'starting_time': {'nanoseconds_since_epoch': start},
+        'message_count': count,
+        'topics_with_message_count': [
+            {
+                'topic_metadata': {
+                    'name': x.topic,
+                    'type': x.msgtype,
+                    'serialization_format': x.ext.serialization_format,
+                    'offered_qos_profiles': dump_qos_v9(x.ext.offered_qos_profiles),
+                    'type_description_hash': x.digest,
+                },
+                'message_count': writer.counts[x.id],
+            }
+            for x in writer.connections
+            if isinstance(x.ext, ConnectionExtRosbag2)
+        ],
+        'compression_format': '',
+        'compression_mode': '',
+        'files': [{'path': name, 'starting_time': {'nanoseconds_since_epoch': start},
+                   'duration': {'nanoseconds': duration}, 'message_count': count}],
+        'custom_data': writer.custom_data or None,
+        'ros_distro': 'rosbags',
+    }
+    storage.close(writer.version, _dump_yaml(info).strip())
+    writer.storage = None
 
 
 @dataclass
@@ -761,6 +847,9 @@ class BagWriter:
     @staticmethod
     def _connect(split: _Split, info: _Topic) -> None:
         split.topic_counts[info.name] = 0
+        if _rosbags_internals(split.writer):
+            split.connections[info.name] = _add_connection(split.writer, info)
+            return
         split.connections[info.name] = split.writer.add_connection(
             info.name, info.msgtype, msgdef=info.msgdef, rihs01=info.type_hash,
             offered_qos_profiles=info.qos,
@@ -770,7 +859,10 @@ class BagWriter:
         split = self._split
         assert split is not None
         try:
-            split.writer.close()
+            if _rosbags_internals(split.writer):
+                _close_writer(split.writer)
+            else:
+                split.writer.close()
             if self.fsync:                      # on the disk before the metadata lists it
                 _fsync_path(split.path)
         finally:
