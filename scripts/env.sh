@@ -32,11 +32,15 @@ _tva_env() (
     # ... but only the packages a command imports, byte-compiled once here (about 8 s): with
     # PYTHONDONTWRITEBYTECODE set on these machines nothing is ever cached, and every `tva`
     # command would compile matplotlib, numpy, rosbags ... again (about 2.5 s of each `tva analyze`).
+    # The ROS wheels ship .pyc files stamped with their build's source times, stale once pip has
+    # installed the sources: without this, 107 modules (std_msgs, rclpy ...) compiled per `tva analyze`.
     site="$("$venv/bin/python" -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])')"
     compiled=("$site"/scipy/*.py)
     for pkg in matplotlib mpl_toolkits numpy scipy/_lib scipy/linalg rosbags PIL mcap mcap_ros2 \
                fatpack contourpy cycler dateutil kiwisolver pyparsing packaging yaml backports tqdm lark fontTools \
-               lz4 ament_index_python rpyutils rosidl_pycommon typing_extensions.py ruamel; do
+               lz4 ament_index_python rpyutils rosidl_pycommon typing_extensions.py ruamel \
+               rclpy std_msgs sensor_msgs diagnostic_msgs builtin_interfaces rcl_interfaces rosgraph_msgs \
+               rosidl_parser rosidl_generator_py zstandard em.py; do
         if [[ -e "$site/$pkg" ]]; then compiled+=("$site/$pkg"); fi
     done
     "$venv/bin/python" -m compileall -q -j 0 "${compiled[@]}" "$root/tva_ros" >/dev/null || true
