@@ -185,3 +185,31 @@ def test_connections_and_close_bytes_equal_rosbags(tmp_path, monkeypatch):
     with Reader(ours) as reader:          # rosbags reads the QoS back per topic
         qos = {c.topic: c.ext.offered_qos_profiles for c in reader.connections}
     assert qos[T.ALARM.name] != qos[T.SPEED.name]
+
+
+@pytest.mark.parametrize('compressed', [False, True])
+def test_stamped_messages_of_a_rosbags_bag_equal_rosbags_reading(tmp_path, compressed):
+    """A bag without publish times (rosbags' writer) is now read by ``_mcap_stamped`` as well: the same
+    messages, bytes and order as rosbags' own ``Reader.messages`` (log-time ties, log times out of
+    order within a chunk, several chunks), every publish time None."""
+    from rosbags.rosbag2 import CompressionFormat, CompressionMode, StoragePlugin, Writer
+    from rosbags.typesys import Stores, get_typestore
+    store = get_typestore(Stores.ROS2_JAZZY)
+    rng = np.random.default_rng(7)
+    path2 = tmp_path / 'foreign'
+    w = Writer(path2, version=9, storage_plugin=StoragePlugin.MCAP)
+    if compressed:
+        w.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)
+    with w:
+        conns = [w.add_connection(t.name, t.type, typestore=store) for t in T.INPUTS]
+        for i in range(3000):
+            t_ns = T0_NS + (i // 5) * 1000 - int(rng.integers(0, 2500))        # ties, and back in time
+            size = int(rng.choice([12, 900, 30_000]))
+            w.write(conns[i % 3], t_ns, bytes(rng.integers(0, 255, size, dtype=np.uint8)))
+    with Reader(path2) as reader:
+        plain = [(c.topic, t, bytes(raw)) for c, t, raw in reader.messages()]
+    with open_bag(path2) as bag:
+        stamped = list(bag.stamped_messages())
+    assert [(topic, t, bytes(raw)) for topic, t, _, _, raw in stamped] == plain
+    assert {pub for _, _, pub, _, _ in stamped} == {None}
+    assert len(make_reader(open(next(path2.glob('*.mcap')), 'rb')).get_summary().chunk_indexes) >= 3

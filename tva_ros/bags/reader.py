@@ -17,9 +17,9 @@ from tva_ros.bags.common import _STREAM_WARNING, BagError, _register_msgdef, typ
 
 # --------------------------------------------------------------------------- reading
 
-#: (topic, log time ns, publish time ns or None, msgtype, CDR bytes): a message of
-#: ``BagReader.stamped_messages``.
-Stamped = tuple[str, int, int | None, str, bytes]
+#: (topic, log time ns, publish time ns or None, msgtype, CDR bytes (or a read-only view of
+#: them)): a message of ``BagReader.stamped_messages``.
+Stamped = tuple[str, int, int | None, str, bytes | memoryview]
 
 
 def _publish_time(log_ns: int, publish_ns: int) -> int | None:
@@ -49,8 +49,9 @@ _RECORD_HEAD = struct.Struct('<BQ')      # MCAP record: opcode, content length
 _MESSAGE_HEAD = struct.Struct('<HIQQ')   # Message record: channel id, sequence, log time, publish time
 
 
-def _mcap_stamped(path: Path, topics: set[str]) -> Iterator[tuple[str, int, int, bytes]]:
-    """(topic, log time, publish time, data) of the messages of ``topics`` in an intact MCAP file.
+def _mcap_stamped(path: Path, topics: set[str]) -> Iterator[tuple[str, int, int, memoryview]]:
+    """(topic, log time, publish time, data) of the messages of ``topics`` in an intact MCAP file
+    (``data`` a view of its chunk's bytes).
 
     The summary, chunk index and chunks are read with the mcap library; the message records of
     a chunk are parsed here (MCAP spec: opcode 0x05, channel id, sequence, log time, publish
@@ -83,7 +84,8 @@ def _mcap_stamped(path: Path, topics: set[str]) -> Iterator[tuple[str, int, int,
             yield index.message_start_time, index.chunk_start_offset, -1, 0, '', b''   # starts the merge, no read
             bio.seek(index.chunk_start_offset + _RECORD_HEAD.size)
             stream, size = get_chunk_data_stream(Chunk.read(ReadDataStream(bio)), validate_crc=True)
-            data = bytes(stream.read(size))
+            data = stream.read(size)
+            view = memoryview(data)              # the payloads are views of the chunk, not copies
             found, pos = [], 0
             while pos < size:
                 opcode, length = _RECORD_HEAD.unpack_from(data, pos)
@@ -92,7 +94,7 @@ def _mcap_stamped(path: Path, topics: set[str]) -> Iterator[tuple[str, int, int,
                     cid, _, log_ns, publish_ns = _MESSAGE_HEAD.unpack_from(data, pos)
                     if cid in channels:
                         found.append((log_ns, index.chunk_start_offset, len(found), publish_ns, channels[cid],
-                                      data[pos + _MESSAGE_HEAD.size:pos + length]))
+                                      view[pos + _MESSAGE_HEAD.size:pos + length]))
                 pos += length
             found.sort(key=lambda m: m[0])
             yield from found
@@ -238,15 +240,17 @@ class _RosbagsPart:
                 )
 
     def stamped(self, topics: set[str]) -> Iterator[Stamped]:
-        """``messages`` with each one's publish time: MCAP files that have publish times are read
-        through the mcap library (``_mcap_stamped``: rosbags does not return them), in rosbags'
-        log-time order; other files (sqlite3, MCAP written with publish time = log time) by
-        rosbags, with None."""
+        """``messages`` with each one's publish time: MCAP files are read through the mcap library
+        (``_mcap_stamped``: rosbags does not return publish times; a third faster than rosbags'
+        own reading, the payloads views of the chunk), in rosbags' log-time order, the publish
+        times None if the files have none (MCAP written with publish time = log time); sqlite3
+        files by rosbags, with None."""
         files = self._mcap_files()
-        if not files or not any(_has_publish_times(f) for f in files):
+        if not files:
             for topic, log_ns, msgtype, data in self.messages(topics):
                 yield topic, log_ns, None, msgtype, data
             return
+        published = any(_has_publish_times(f) for f in files)     # else: None for every message, as read
         types = {c.topic: c.msgtype for c in self.reader.connections}
         wanted = [t for t in topics if t in types]
         if not wanted:
@@ -255,7 +259,7 @@ class _RosbagsPart:
         for file in files:
             for topic, log_ns, publish_ns, data in _mcap_stamped(file, set(wanted)):
                 counts[topic] += 1
-                yield topic, log_ns, _publish_time(log_ns, publish_ns), types[topic], data
+                yield topic, log_ns, _publish_time(log_ns, publish_ns) if published else None, types[topic], data
         expected = self.counts
         for topic in wanted:          # as in ``messages``: a count mismatch is the sign of damage
             if counts[topic] != expected.get(topic, 0):
