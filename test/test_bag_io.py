@@ -213,3 +213,43 @@ def test_stamped_messages_of_a_rosbags_bag_equal_rosbags_reading(tmp_path, compr
     assert [(topic, t, bytes(raw)) for topic, t, _, _, raw in stamped] == plain
     assert {pub for _, _, pub, _, _ in stamped} == {None}
     assert len(make_reader(open(next(path2.glob('*.mcap')), 'rb')).get_summary().chunk_indexes) >= 3
+
+
+def test_results_bag_records_in_the_plain_order(tmp_path):
+    """The results bag of ``tva analyze`` (``ResultsBagWriter``: rows and extras per batch), its outputs
+    in the order of the plain per-cycle rules: per cycle the solver topics (``cycle_messages``), the
+    condition arrays, a fatigue report where the run has one, /diagnostics when a level changed from
+    the cycle before or a second after the last one (across batches), /tva/alarm at each change;
+    the inputs copied with their times and bytes; rosbags opens it too."""
+    from tva_ros.apps.analyze import BATCH, analyze
+    from tva_ros.bench.end_to_end import write_foreign_recording
+    from tva_ros.core.config import load_config
+    from tva_ros.ros.messages import ResultMessages, cycle_messages
+    n = BATCH + 300
+    bag = write_foreign_recording(tmp_path / 'run', n, rpm=(1200.0, 2500.0), seed=3)
+    a = analyze(bag, load_config('rubber'), results_bag=tmp_path / 'results')
+    t_ns = a.inputs.time_ns
+    assert len(t_ns) == n
+    solver_topics = [topic for topic, _ in cycle_messages(ResultMessages(a.solver), a.results.cycle(0), 0.0, None)]
+    fatigue = [k for k, _ in a.condition.fatigue]
+    changes = [i for i, _, _ in a.timeline.changes]
+    expected, next_diag, last, diag = [], -float('inf'), None, 0
+    for j, t in enumerate(t_ns):
+        expected += [(topic, t) for topic in solver_topics + [T.CYLINDER_IMEP.name, T.DAMPER_TEMPERATURE.name]]
+        expected += [(T.FATIGUE.name, t)] * fatigue.count(j)
+        lv = a.levels[:, j]
+        if t >= next_diag or (last is not None and (lv != last).any()):
+            expected.append((T.DIAGNOSTICS.name, t))
+            next_diag, diag = t + 1_000_000_000, diag + 1
+        last = lv
+        expected += [(T.ALARM.name, t)] * changes.count(j)
+    assert diag > (t_ns[-1] - t_ns[0]) / 1e9 + 1, 'no /diagnostics for a level change: the test would not tell'
+    inputs = {T.SPEED.name, T.PRESSURE.name}
+    with open(next((tmp_path / 'results').glob('*.mcap')), 'rb') as f:
+        got = [(ch.topic, m.log_time, m.data) for _, ch, m in make_reader(f).iter_messages(log_time_order=False)]
+    assert [(topic, t) for topic, t, _ in got if topic not in inputs | {T.MODES.name, T.CRITICAL.name}] == expected
+    with Reader(bag) as reader:
+        recorded = [(c.topic, t, bytes(raw)) for c, t, raw in reader.messages()]
+    assert [r for r in got if r[0] in inputs] == recorded
+    with Reader(tmp_path / 'results') as reader:
+        assert sum(c.msgcount for c in reader.connections) == len(got)
