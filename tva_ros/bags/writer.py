@@ -254,14 +254,12 @@ def _close_chunk(storage: Any, compress: Any) -> None:
 
 def _install_close_chunk(storage: Any, level: int = CHUNK_ZSTD_LEVEL) -> None:
     """``storage.close_chunk`` (called by rosbags' own ``write`` and ``close`` too) replaced by
-    ``_close_chunk`` with zstd at ``level``; rosbags' chunk internals as ``_chunk_api`` checks."""
-    if getattr(storage, 'compression', None) != 'zstd' or not isinstance(getattr(storage, 'chunks', None), list):
+    ``_close_chunk`` with rosbags' zstd compressor (``storage.compressor``, ``zstd.compress``) at
+    ``level``; rosbags' chunk internals as ``_chunk_api`` checks."""
+    if (getattr(storage, 'compression', None) != 'zstd' or not isinstance(getattr(storage, 'chunks', None), list)
+            or not callable(getattr(storage, 'compressor', None))):
         return
-    try:
-        from compression import zstd          # Python 3.14 (rosbags imports it the same way)
-    except ImportError:
-        from backports import zstd
-    storage.close_chunk = functools.partial(_close_chunk, storage, functools.partial(zstd.compress, level=level))
+    storage.close_chunk = functools.partial(_close_chunk, storage, functools.partial(storage.compressor, level=level))
 
 
 def _append_record(storage: Any, writer: Any, chunk: Any, cid: int, log_ns: int, publish_ns: int,
