@@ -10,6 +10,7 @@
 from __future__ import annotations
 
 import functools
+import re
 from pathlib import Path
 
 import numpy as np
@@ -253,3 +254,33 @@ def test_results_bag_records_in_the_plain_order(tmp_path):
     assert [r for r in got if r[0] in inputs] == recorded
     with Reader(tmp_path / 'results') as reader:
         assert sum(c.msgcount for c in reader.connections) == len(got)
+
+
+@pytest.mark.parametrize('where', ['zstd frame', 'record length'])
+def test_corrupt_chunk_read_with_publish_times_is_a_clear_error(tmp_path, where):
+    """``stamped_messages`` (now the reading of every MCAP bag) on a damaged chunk: BagError naming
+    the bag. A zstd chunk of ``BagWriter`` with its frame broken; an uncompressed chunk of rosbags'
+    writer (no CRC) with a message record's length garbled (fewer messages than the summary counts)."""
+    if where == 'zstd frame':
+        bag = _write(tmp_path / 'bag', _records(60, seed=8), 'write_many')
+    else:
+        from rosbags.rosbag2 import StoragePlugin, Writer
+        from rosbags.typesys import Stores, get_typestore
+        store = get_typestore(Stores.ROS2_JAZZY)
+        bag = tmp_path / 'bag'
+        with Writer(bag, version=9, storage_plugin=StoragePlugin.MCAP) as w:
+            conn = w.add_connection(T.SPEED.name, T.SPEED.type, typestore=store)
+            for i in range(50):
+                w.write(conn, T0_NS + i, store.serialize_cdr(store.types[T.SPEED.type](data=float(i)), T.SPEED.type))
+    path = next(bag.glob('*.mcap'))
+    data = bytearray(path.read_bytes())
+    if where == 'zstd frame':
+        off = data.index(b'\x28\xb5\x2f\xfd')
+        data[off:off + 64] = b'\xff' * 64
+    else:
+        off = data.index(b'\x05\x22' + bytes(7))        # a message record of 34 bytes: a speed
+        data[off + 1:off + 9] = (10 ** 6).to_bytes(8, 'little')
+    path.write_bytes(bytes(data))
+    with pytest.raises(BagError, match=re.escape(f'{bag}: corrupt bag data')):
+        with open_bag(bag) as b:
+            list(b.stamped_messages())
