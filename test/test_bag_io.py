@@ -284,3 +284,42 @@ def test_corrupt_chunk_read_with_publish_times_is_a_clear_error(tmp_path, where)
     with pytest.raises(BagError, match=re.escape(f'{bag}: corrupt bag data')):
         with open_bag(bag) as b:
             list(b.stamped_messages())
+
+
+def test_array_decode_of_a_repeated_layout_equals_rosbags(tmp_path):
+    """``BagReader.deserialize`` of Float64MultiArray messages after one of the same layout (the bytes
+    before the data reused): what rosbags decodes, message by message, through layout and length
+    changes, a data_offset, NaN and a big-endian message; data writable or not as rosbags gives it."""
+    from rosbags.typesys import Stores, get_typestore
+    store = get_typestore(Stores.ROS2_JAZZY)
+    arr, lay, dim = (store.types[f'std_msgs/msg/{n}'] for n in ('Float64MultiArray', 'MultiArrayLayout',
+                                                                 'MultiArrayDimension'))
+    rng = np.random.default_rng(9)
+
+    def message(rows, cols, label='cylinder', offset=0, little=True):
+        data = rng.normal(size=offset + rows * cols)
+        data[rng.integers(0, data.size)] = np.nan
+        layout = lay(dim=[dim(label=label, size=rows, stride=rows * cols), dim(label='crank_angle', size=cols,
+                                                                             stride=cols)], data_offset=offset)
+        raw = bytes(store.serialize_cdr(arr(layout=layout, data=data), arr.__msgtype__,
+                                        little_endian=little))
+        return raw
+    raws = [message(6, 720) for _ in range(3)] + [message(6, 719), message(6, 720, 'cylindex'), message(6, 720),
+                                                   message(6, 720, offset=2), message(6, 720, offset=2),
+                                                   message(6, 720, little=False), message(6, 720)]
+    assert len(raws[4]) == len(raws[5])               # same length, another layout: decoded by rosbags
+    bag = _write(tmp_path / 'bag', _records(3), 'write_many')
+    hits, last = 0, None
+    with open_bag(bag) as reader:
+        for raw in raws:
+            for data in (raw, memoryview(raw)):
+                got = reader.deserialize(data, arr.__msgtype__)
+                hits += last is not None and got.layout is last.layout      # the layout reused: the fast path
+                last = got
+                want = store.deserialize_cdr(data, arr.__msgtype__)
+                assert got.layout == want.layout
+                assert got.data.dtype == want.data.dtype and got.data.flags.writeable == want.data.flags.writeable
+                np.testing.assert_array_equal(got.data, want.data)
+        with pytest.raises(BagError, match='cannot decode a std_msgs/msg/Float64MultiArray message'):
+            reader.deserialize(raws[0][:-9], arr.__msgtype__)
+    assert 8 <= hits < 2 * len(raws) - 1

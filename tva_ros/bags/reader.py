@@ -9,6 +9,7 @@ from pathlib import Path
 from types import TracebackType
 from typing import Any
 
+import numpy as np
 from rosbags.rosbag2 import Reader
 from ruamel.yaml import YAML
 
@@ -45,6 +46,8 @@ def _has_publish_times(path: Path, probe: int = 100) -> bool:
     return False
 
 
+_ARRAY_TYPE = 'std_msgs/msg/Float64MultiArray'
+_CDR_LE = b'\x00\x01\x00\x00'        # CDR encapsulation: little endian (the float64 data as numpy reads it)
 _RECORD_HEAD = struct.Struct('<BQ')      # MCAP record: opcode, content length
 _MESSAGE_HEAD = struct.Struct('<HIQQ')   # Message record: channel id, sequence, log time, publish time
 
@@ -298,6 +301,7 @@ class BagReader:
         self.topics: dict[str, str] = {}
         self.message_counts: dict[str, int] = {}
         self.typestore = typestore()
+        self._last_array: tuple | None = None       # see ``deserialize``
         for part in parts:
             for topic, msgtype in part.topics().items():
                 self.topics.setdefault(topic, msgtype)
@@ -386,13 +390,28 @@ class BagReader:
                 ) from exc
 
     def deserialize(self, rawdata: bytes | memoryview, msgtype: str) -> Any:
-        """Decode CDR bytes into a rosbags message object (ROS 2 Jazzy typestore)."""
+        """Decode CDR bytes into a rosbags message object (ROS 2 Jazzy typestore).
+
+        A ``std_msgs/msg/Float64MultiArray`` whose bytes before its data are those of the last one
+        rosbags decoded here (the same layout and length: every pressure message of a recording)
+        is that message with this one's data, a read-only float64 view of ``rawdata`` as rosbags
+        gives it (4 times faster; the layout object is shared: do not modify it)."""
+        if msgtype == _ARRAY_TYPE:
+            last = self._last_array
+            if last is not None and len(rawdata) == last[0] and rawdata[:last[1]] == last[2]:
+                return type(last[3])(layout=last[3].layout,
+                                     data=np.frombuffer(rawdata, dtype='<f8', count=last[4], offset=last[1]))
         if msgtype not in self.typestore.fielddefs:
             raise BagError(f'{self.path}: no definition for message type {msgtype!r}')
         try:
-            return self.typestore.deserialize_cdr(rawdata, msgtype)
+            msg = self.typestore.deserialize_cdr(rawdata, msgtype)
         except Exception as exc:
             raise BagError(f'{self.path}: cannot decode a {msgtype} message: {exc}') from exc
+        if msgtype == _ARRAY_TYPE and rawdata[:4] == _CDR_LE and isinstance(msg.data, np.ndarray):
+            n = msg.data.size
+            head = len(rawdata) - 8 * n
+            self._last_array = (len(rawdata), head, bytes(rawdata[:head]), msg, n)
+        return msg
 
     def close(self) -> None:
         for part in self._parts:
