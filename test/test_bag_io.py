@@ -307,19 +307,20 @@ def test_array_decode_of_a_repeated_layout_equals_rosbags(tmp_path):
     raws = [message(6, 720) for _ in range(3)] + [message(6, 719), message(6, 720, 'cylindex'), message(6, 720),
                                                    message(6, 720, offset=2), message(6, 720, offset=2),
                                                    message(6, 720, little=False), message(6, 720)]
+    raws += [message(6, 720), message(2, 40, 'quantity'), message(6, 720), message(2, 40, 'quantity')]  # two topics
     assert len(raws[4]) == len(raws[5])               # same length, another layout: decoded by rosbags
     bag = _write(tmp_path / 'bag', _records(3), 'write_many')
-    hits, last = 0, None
+    hits, seen = 0, []
     with open_bag(bag) as reader:
         for raw in raws:
             for data in (raw, memoryview(raw)):
                 got = reader.deserialize(data, arr.__msgtype__)
-                hits += last is not None and got.layout is last.layout      # the layout reused: the fast path
-                last = got
+                hits += any(got.layout is layout for layout in seen)       # a layout reused: the fast path
+                seen.append(got.layout)
                 want = store.deserialize_cdr(data, arr.__msgtype__)
                 assert got.layout == want.layout
                 assert got.data.dtype == want.data.dtype and got.data.flags.writeable == want.data.flags.writeable
                 np.testing.assert_array_equal(got.data, want.data)
         with pytest.raises(BagError, match='cannot decode a std_msgs/msg/Float64MultiArray message'):
             reader.deserialize(raws[0][:-9], arr.__msgtype__)
-    assert 8 <= hits < 2 * len(raws) - 1
+    assert 11 <= hits < 2 * len(raws) - 1

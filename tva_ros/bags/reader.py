@@ -301,7 +301,7 @@ class BagReader:
         self.topics: dict[str, str] = {}
         self.message_counts: dict[str, int] = {}
         self.typestore = typestore()
-        self._last_array: tuple | None = None       # see ``deserialize``
+        self._arrays: dict[int, tuple] = {}          # see ``deserialize``: by message length
         for part in parts:
             for topic, msgtype in part.topics().items():
                 self.topics.setdefault(topic, msgtype)
@@ -393,14 +393,14 @@ class BagReader:
         """Decode CDR bytes into a rosbags message object (ROS 2 Jazzy typestore).
 
         A ``std_msgs/msg/Float64MultiArray`` whose bytes before its data are those of the last one
-        rosbags decoded here (the same layout and length: every pressure message of a recording)
-        is that message with this one's data, a read-only float64 view of ``rawdata`` as rosbags
-        gives it (4 times faster; the layout object is shared: do not modify it)."""
+        of its length that rosbags decoded here (the same layout: every pressure message of a
+        recording) is that message with this one's data, a read-only float64 view of ``rawdata``
+        as rosbags gives it (4 times faster; the layout object is shared: do not modify it)."""
         if msgtype == _ARRAY_TYPE:
-            last = self._last_array
-            if last is not None and len(rawdata) == last[0] and rawdata[:last[1]] == last[2]:
-                return type(last[3])(layout=last[3].layout,
-                                     data=np.frombuffer(rawdata, dtype='<f8', count=last[4], offset=last[1]))
+            last = self._arrays.get(len(rawdata))
+            if last is not None and rawdata[:last[0]] == last[1]:
+                return type(last[2])(layout=last[2].layout,
+                                     data=np.frombuffer(rawdata, dtype='<f8', count=last[3], offset=last[0]))
         if msgtype not in self.typestore.fielddefs:
             raise BagError(f'{self.path}: no definition for message type {msgtype!r}')
         try:
@@ -410,7 +410,9 @@ class BagReader:
         if msgtype == _ARRAY_TYPE and rawdata[:4] == _CDR_LE and isinstance(msg.data, np.ndarray):
             n = msg.data.size
             head = len(rawdata) - 8 * n
-            self._last_array = (len(rawdata), head, bytes(rawdata[:head]), msg, n)
+            if len(self._arrays) >= 64:                  # bounded: a few topics' layouts
+                self._arrays.clear()
+            self._arrays[len(rawdata)] = (head, bytes(rawdata[:head]), msg, n)
         return msg
 
     def close(self) -> None:
