@@ -828,7 +828,7 @@ class BagWriter:
         staging.rmdir()
         writer.metapath = self.out_dir / f'.{stem}.metadata.yaml'  # per-file scratch copy
         if _chunk_api(writer.storage):
-            _install_close_chunk(writer.storage)
+            _install_close_chunk(writer.storage, CHUNK_ZSTD_LEVEL)
         if self.flush_mode == 'chunk' and not _chunk_api(writer.storage):
             self.flush_mode = 'split'
             warnings.warn(

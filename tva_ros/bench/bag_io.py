@@ -9,7 +9,7 @@ CPU less the main thread's), the close (summary, metadata) and the file size. Va
 writer (``--variants``) are the plain paths the faster ones replace, alternated round by round in
 this one process: ``zstd3`` (rosbags' own chunk compression level), ``records`` (``write_many`` of
 ``RowRecords.records()`` instead of ``write_rows``), ``rosbags_yaml`` (rosbags' own
-``add_connection`` and ``close``). Prints, never asserts; give the load average with the figures.
+``add_connection`` and ``close``); and ``zstd-1`` (zstd's fast level -1: time against size). Prints, never asserts; give the load average with the figures.
 
     .venv/bin/python -m tva_ros.bench.bag_io --cycles 5000 --rounds 3
 """
@@ -25,7 +25,7 @@ import tempfile
 import time
 from pathlib import Path
 
-VARIANTS = ('new', 'zstd3', 'records', 'rosbags_yaml')
+VARIANTS = ('new', 'zstd3', 'records', 'rosbags_yaml', 'zstd-1')
 
 
 def capture(bag: Path) -> list[tuple[str, tuple]]:
@@ -71,6 +71,8 @@ def variant(name: str):
     elif name == 'records' and hasattr(W, 'RowRecords'):
         original = W.BagWriter.write_rows
         W.BagWriter.write_rows = lambda self, rows: self.write_many(rows.records())
+    elif name == 'zstd-1' and hasattr(W, 'CHUNK_ZSTD_LEVEL'):
+        patch('CHUNK_ZSTD_LEVEL', -1)                  # not a plain path: the next faster level, for its size
     elif name == 'rosbags_yaml' and hasattr(W, '_rosbags_internals'):
         patch('_rosbags_internals', lambda writer: False)
     try:
