@@ -324,3 +324,35 @@ def test_array_decode_of_a_repeated_layout_equals_rosbags(tmp_path):
         with pytest.raises(BagError, match='cannot decode a std_msgs/msg/Float64MultiArray message'):
             reader.deserialize(raws[0][:-9], arr.__msgtype__)
     assert 11 <= hits < 2 * len(raws) - 1
+
+
+def test_results_bag_written_by_the_helper_process_equals_one_process(tmp_path, monkeypatch):
+    """``TVA_HELPER_BAG=1`` (the results bag in the helper process): the input records read as views
+    of the bag's chunks are sent to it as bytes; the bag has the records of one process, the inputs
+    byte for byte, the outputs decoded equal."""
+    from rosbags.typesys import Stores, get_typestore
+
+    from tva_ros.apps import analyze_helper
+    from tva_ros.apps.analyze import run_analyze
+    from tva_ros.bench.end_to_end import write_foreign_recording
+    from tva_ros.core.config import load_config
+    bag = write_foreign_recording(tmp_path / 'run', 300, rpm=(1200.0, 2500.0), seed=5)
+    cfg = load_config('rubber')
+    run_analyze(bag, tmp_path / 'one', cfg, plots=False, progress=False, processes=1)
+    monkeypatch.setitem(analyze_helper.HELPER_OUTPUTS, 'results bag', True)
+    two = run_analyze(bag, tmp_path / 'two', cfg, plots=False, progress=False, processes=2)
+    assert 'helper: results bag' in two.cpu_timings
+    store = get_typestore(Stores.ROS2_JAZZY)
+
+    def records(d):
+        with open(next((tmp_path / d / 'results_bag').glob('*.mcap')), 'rb') as f:
+            reader = make_reader(f)
+            return [(ch.topic, reader.get_summary().schemas[ch.schema_id].name, m.log_time, m.publish_time, m.data)
+                    for _, ch, m in reader.iter_messages(log_time_order=False)]
+    one, helper = records('one'), records('two')
+    assert [r[:4] for r in one] == [r[:4] for r in helper] and len(one) > 300 * 14
+    for a, b in zip(one, helper):
+        if a[0] in (T.SPEED.name, T.PRESSURE.name):
+            assert a[4] == b[4]
+        elif a[4] != b[4]:                      # rclpy's template padding may differ between processes
+            assert repr(store.deserialize_cdr(a[4], a[1])) == repr(store.deserialize_cdr(b[4], b[1]))

@@ -226,7 +226,9 @@ class Helper:
         self._send(('tables', Path(out_dir), config))
 
     def inputs(self, raw: list) -> None:
-        self._send(('inputs', raw))
+        """The input records as read (``stream_cycles``' raw: their payloads may be views of the
+        bag's chunks, sent as bytes)."""
+        self._send(('inputs', [(topic, t_ns, bytes(data), pub_ns) for topic, t_ns, data, pub_ns in raw]))
 
     def cycles(self, batch, new_changes: list) -> None:
         """One solved batch (``analyze.SolvedBatch``: results, stamps, levels, condition) and the
