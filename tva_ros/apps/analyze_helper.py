@@ -272,7 +272,9 @@ class Helper:
         self._send(('tables', Path(out_dir), config))
 
     def inputs(self, raw: list) -> None:
-        self._send(('inputs', raw))
+        """The input records as read (``stream_cycles``' raw: their payloads may be views of the
+        bag's chunks, sent as bytes)."""
+        self._send(('inputs', [(topic, t_ns, bytes(data), pub_ns) for topic, t_ns, data, pub_ns in raw]))
 
     def bag_writes(self, path: Path) -> 'RemoteBag':
         """The results bag at ``path`` written by the helper from records encoded here: what
@@ -300,8 +302,8 @@ class Helper:
 
 class RemoteBag:
     """The parent's side of a results bag written by the helper: ``add_topic`` as
-    ``bags.BagWriter``'s (sent with the first records), ``put`` a list of (topic, log time,
-    CDR bytes[, publish time]) records, as ``BagWriter.write_many`` takes them there, in order.
+    ``bags.BagWriter``'s (sent with the first records), ``put`` the records of ``analyze.write_records``
+    (a list of (topic, log time, CDR bytes[, publish time]), or ``RowRecords``), in order.
     The helper closes the bag at ``Helper.finish_outputs`` (with ``ok=False``, removes it)."""
 
     def __init__(self, helper: Helper, path: Path):
@@ -511,7 +513,8 @@ class _Outputs:
                 for name, msgtype, qos in msg[2]:
                     self.bag.add_topic(name, msgtype, qos)
             elif kind == 'records':
-                self.bag.write_many(msg[1])
+                from tva_ros.apps.analyze import write_records
+                write_records(self.bag, msg[1])
             elif kind == 'inputs':
                 if self.writer is not None:
                     self.writer.inputs(msg[1])

@@ -1,11 +1,13 @@
 """Writing rosbag2 MCAP bags (see tva_ros.bags)."""
 from __future__ import annotations
 
+import functools
 import io
 import os
 import struct
 import time
 import warnings
+from collections import Counter, defaultdict
 from collections.abc import Iterable, Mapping
 from contextlib import suppress
 from dataclasses import dataclass, field
@@ -13,7 +15,8 @@ from pathlib import Path
 from types import TracebackType
 from typing import Any
 
-from rosbags.interfaces import Qos
+import numpy as np
+from rosbags.interfaces import Connection, ConnectionExtRosbag2, MessageDefinition, MessageDefinitionFormat, Qos
 from rosbags.rosbag2 import (
     CompressionFormat,
     CompressionMode,
@@ -68,6 +71,113 @@ class _Split:
     topic_counts: dict[str, int] = field(default_factory=dict)
 
 
+#: The offered_qos_profiles YAML of a QoS list (``repr`` of the list): the same text for every
+#: connection of one QoS kind (three kinds in tva_ros).
+_QOS_TEXT: dict[str, str] = {}
+
+
+def _rosbags_internals(writer: Any) -> bool:
+    """True if rosbags' ``Writer`` is the one ``_add_connection`` and ``_close_writer`` copy (rosbags
+    0.11: version 9, an MCAP storage with chunk compression, the connection lists and counters as
+    read here); otherwise ``BagWriter`` calls its public methods."""
+    storage = getattr(writer, 'storage', None)
+    return (getattr(writer, 'version', None) == 9 and isinstance(getattr(writer, 'connections', None), list)
+            and isinstance(getattr(writer, 'counts', None), dict)
+            and isinstance(getattr(writer, 'added_types', None), set)
+            and isinstance(getattr(writer, 'custom_data', None), dict)
+            and getattr(writer, 'compression_mode', None) == CompressionMode.STORAGE
+            and type(storage).__name__ == 'McapWriter' and isinstance(getattr(storage, 'path', None), Path)
+            and callable(getattr(storage, 'add_msgtype', None)) and callable(getattr(storage, 'add_connection', None))
+            and callable(getattr(storage, 'close', None)))
+
+
+def _add_connection(writer: Any, info: _Topic) -> Any:
+    """rosbags' ``Writer.add_connection`` (0.11, version 9, given msgdef and hash), the same records,
+    with the QoS YAML dumped once per QoS list (rosbags dumps it with a new YAML instance for every
+    connection: 22 per results bag, 0.08 s)."""
+    key = repr(info.qos)
+    dumped = _QOS_TEXT.get(key)
+    if dumped is None:
+        dumped = _QOS_TEXT[key] = _dump_yaml(dump_qos_v9(list(info.qos))).strip()
+    fmt = MessageDefinitionFormat.IDL if info.msgdef.startswith('=' * 80 + '\nIDL: ') else MessageDefinitionFormat.MSG
+    connection = Connection(id=len(writer.connections) + 1, topic=info.name, msgtype=info.msgtype,
+                            msgdef=MessageDefinition(fmt, info.msgdef), digest=info.type_hash, msgcount=0,
+                            ext=ConnectionExtRosbag2(serialization_format='cdr', offered_qos_profiles=list(info.qos)),
+                            owner=writer)
+    if any(c.topic == connection.topic and c.msgtype == connection.msgtype and c.ext == connection.ext
+           for c in writer.connections):
+        raise WriterError(f'Connection can only be added once: {connection!r}.')
+    if info.msgtype not in writer.added_types:
+        writer.storage.add_msgtype(connection)
+        writer.added_types.add(info.msgtype)
+    writer.storage.add_connection(connection, dumped)
+    writer.connections.append(connection)
+    writer.counts[connection.id] = 0
+    return connection
+
+
+def _close_writer(writer: Any) -> None:
+    """rosbags' ``Writer.close`` (0.11) of an MCAP file with chunk compression: the same file, the
+    bag metadata dumped once, for the file's metadata record (rosbags dumps it twice, the second
+    time for a metadata.yaml that ``BagWriter`` replaces with its own)."""
+    storage = writer.storage
+    duration = max(0, writer.max_timestamp - writer.min_timestamp)
+    start = writer.min_timestamp
+    count = sum(writer.counts.values())
+    name = storage.path.name
+    info = {
+        'version': writer.version,
+        'storage_identifier': 'mcap',
+        'relative_file_paths': [name],
+        'duration': {'nanoseconds': duration},
+        'starting_time': {'nanoseconds_since_epoch': start},
+        'message_count': count,
+        'topics_with_message_count': [
+            {
+                'topic_metadata': {
+                    'name': x.topic,
+                    'type': x.msgtype,
+                    'serialization_format': x.ext.serialization_format,
+                    'offered_qos_profiles': dump_qos_v9(x.ext.offered_qos_profiles),
+                    'type_description_hash': x.digest,
+                },
+                'message_count': writer.counts[x.id],
+            }
+            for x in writer.connections
+            if isinstance(x.ext, ConnectionExtRosbag2)
+        ],
+        'compression_format': '',
+        'compression_mode': '',
+        'files': [{'path': name, 'starting_time': {'nanoseconds_since_epoch': start},
+                   'duration': {'nanoseconds': duration}, 'message_count': count}],
+        'custom_data': writer.custom_data or None,
+        'ros_distro': 'rosbags',
+    }
+    storage.close(writer.version, _dump_yaml(info).strip())
+    writer.storage = None
+
+
+@dataclass
+class RowRecords:
+    """The records of ``S`` cycles laid out as a results bag has them: per cycle ``j`` one message of
+    each of ``topics`` (``data[k]``: the (S, n_k) uint8 CDR bytes of topic k, one row per cycle), then
+    ``extras.get(j, [])`` ((topic, CDR bytes) of the messages only some cycles have), all stamped
+    ``log_ns[j]`` (log and publish time). ``BagWriter.write_rows`` writes them without a Python
+    object per fixed-size message; ``records()`` is the same as the plain list ``write_many`` takes."""
+    log_ns: Any                                  # (S,) int ns
+    topics: list[str]
+    data: list[Any]                              # (S, n_k) uint8 each
+    extras: dict[int, list[tuple[str, bytes]]] = field(default_factory=dict)
+
+    def records(self) -> list[tuple[str, int, bytes]]:
+        """(topic, log ns, CDR bytes) of every message, in order."""
+        out: list[tuple[str, int, bytes]] = []
+        for j, t in enumerate(np.asarray(self.log_ns).tolist()):
+            out += [(topic, t, d[j].tobytes()) for topic, d in zip(self.topics, self.data)]
+            out += [(topic, t, raw) for topic, raw in self.extras.get(j, ())]
+        return out
+
+
 def _chunk_api(storage: Any) -> bool:
     """True if rosbags' MCAP storage has the internals ``BagWriter.flush`` relies on.
 
@@ -92,6 +202,64 @@ def _chunk_api(storage: Any) -> bool:
 
 #: An MCAP Message record's head: opcode, record length, channel id, sequence, log time, publish time.
 _MESSAGE_HEAD = struct.Struct('<BQHIQQ').pack
+_MESSAGE_HEAD_DTYPE = np.dtype([('op', 'u1'), ('length', '<u8'), ('channel', '<u2'), ('sequence', '<u4'),
+                                ('log', '<u8'), ('publish', '<u8')])      # packed: 31 bytes, as _MESSAGE_HEAD
+#: The zstd level of the MCAP chunks. Measured on a 5000-cycle results bag (210 MB of records,
+#: mostly float64 pressures): level 3 (zstd's and rosbags' default) 0.50 s of CPU and 108.2 MB,
+#: level 1 0.31 s and 108.0 MB, level -1 0.20 s and 113.8 MB, lz4 0.15 s and 132 MB; decompression
+#: 0.27 / 0.25 / 0.15 / 0.12 s. Level 1: the size of level 3 for 60 % of its time.
+CHUNK_ZSTD_LEVEL = 1
+#: rosbags closes the pending chunk once it holds more than this (``McapWriter.write``).
+CHUNK_BYTES = 2 ** 20
+_U64 = struct.Struct('<Q').pack
+_CHUNK_HEAD = struct.Struct('<QQQI').pack          # Chunk: start, end, uncompressed size, crc
+_INDEX_HEAD = struct.Struct('<BQHI').pack          # MessageIndex record: opcode, length, channel, bytes
+_CHUNK_INDEX_HEAD = struct.Struct('<QQQQI').pack   # ChunkIndex: start, end, chunk offset, chunk length, map bytes
+
+
+def _close_chunk(storage: Any, compress: Any) -> None:
+    """rosbags' ``McapWriter.close_chunk`` (rosbags 0.9 - 0.11), the same records byte for byte,
+    with the message index packed by numpy (rosbags writes two 8-byte fields per message with a
+    Python call each: 80 000 messages per 5000 results-bag cycles) and the compressor given
+    (zstd at ``CHUNK_ZSTD_LEVEL``). Installed over the storage's own by ``BagWriter`` (every
+    chunk of ``write``, ``write_many`` and close goes through it)."""
+    chunk = storage.chunk
+    raw = chunk.bio.getbuffer()
+    size = raw.nbytes
+    compressed = compress(raw)
+    del raw                                          # the BytesIO may be resized again
+    name = storage.compression.encode()
+    bio = storage.bio
+    chunk_start = bio.tell()
+    body = 28 + 4 + len(name) + 8 + len(compressed)
+    bio.write(b'\x06' + _U64(body) + _CHUNK_HEAD(chunk.message_start_time, chunk.message_end_time, size, 0)
+              + len(name).to_bytes(4, 'little') + name + _U64(len(compressed)))
+    bio.write(compressed)
+    chunk_end = bio.tell()
+    offsets = []
+    for cid, msgs in chunk.msgs.items():
+        offsets.append((cid, bio.tell()))
+        entries = np.array(msgs, dtype='<u8').tobytes()
+        bio.write(_INDEX_HEAD(0x07, 6 + len(entries), cid, len(entries)))
+        bio.write(entries)
+    rec = io.BytesIO()
+    rec.write(_CHUNK_INDEX_HEAD(chunk.message_start_time, chunk.message_end_time, chunk_start,
+                                chunk_end - chunk_start, len(offsets) * 10))
+    rec.write(b''.join(cid.to_bytes(2, 'little') + _U64(offset) for cid, offset in offsets))
+    rec.write(_U64(bio.tell() - chunk_end) + len(name).to_bytes(4, 'little') + name
+              + _U64(len(compressed)) + _U64(size))
+    storage.chunks.append(rec)
+    storage.chunk = type(chunk)(2 ** 63 - 1, 0, io.BytesIO(), defaultdict(list))
+
+
+def _install_close_chunk(storage: Any, level: int = CHUNK_ZSTD_LEVEL) -> None:
+    """``storage.close_chunk`` (called by rosbags' own ``write`` and ``close`` too) replaced by
+    ``_close_chunk`` with rosbags' zstd compressor (``storage.compressor``, ``zstd.compress``) at
+    ``level``; rosbags' chunk internals as ``_chunk_api`` checks."""
+    if (getattr(storage, 'compression', None) != 'zstd' or not isinstance(getattr(storage, 'chunks', None), list)
+            or not callable(getattr(storage, 'compressor', None))):
+        return
+    storage.close_chunk = functools.partial(_close_chunk, storage, functools.partial(storage.compressor, level=level))
 
 
 def _append_record(storage: Any, writer: Any, chunk: Any, cid: int, log_ns: int, publish_ns: int,
@@ -118,6 +286,33 @@ def _fast_record_api(writer: Any) -> bool:
             and isinstance(getattr(writer, 'counts', None), Mapping)
             and hasattr(storage, 'message_start_time') and hasattr(writer, 'min_timestamp')
             and 'MESSAGE' not in str(getattr(writer, 'compression_mode', '')))
+
+
+class _Pieces:
+    """A list of pieces (bytes or 1-D byte memoryviews) written out in byte ranges that need not
+    fall on their ends."""
+
+    def __init__(self, pieces: list) -> None:
+        self.pieces = pieces
+        self.index = 0          # the next piece
+        self.offset = 0         # bytes of it written already
+
+    def write(self, bio: Any, n: int) -> None:
+        """The next ``n`` bytes into ``bio`` (one ``writelines``)."""
+        out = []
+        while n > 0:
+            piece = self.pieces[self.index]
+            size = len(piece) - self.offset
+            if size <= n:
+                out.append(memoryview(piece)[self.offset:] if self.offset else piece)
+                self.index += 1
+                self.offset = 0
+                n -= size
+            else:
+                out.append(memoryview(piece)[self.offset:self.offset + n])
+                self.offset += n
+                n = 0
+        bio.writelines(out)
 
 
 class BagWriter:
@@ -321,37 +516,141 @@ class BagWriter:
         unknown = {r[0] for r in records} - set(self._topics)
         if unknown:
             raise BagError(f'{self.out_dir}: topic {sorted(unknown)[0]} was not added (added: {sorted(self._topics)})')
+        ids = {topic: conn.id for topic, conn in split.connections.items()}
+        cids = [ids[r[0]] for r in records]
+        log_ns = [r[1] for r in records]
+        head = _MESSAGE_HEAD
+        parts: list = []
+        sizes: list[int] = []
+        for record, cid, t_ns in zip(records, cids, log_ns):
+            data = record[2]
+            pub_ns = record[3] if len(record) > 3 and record[3] is not None else t_ns
+            parts.append(head(0x05, 22 + len(data), cid, 0, t_ns, pub_ns))
+            parts.append(data)
+            sizes.append(31 + len(data))
+        try:
+            self._append_records(split, parts, cids, log_ns, sizes)
+        except Exception as exc:
+            raise self._fail('write', exc) from exc
+        self._count(split, [r[0] for r in records], log_ns, sum(sizes))
+
+    def write_rows(self, rows: RowRecords) -> None:
+        """``write_many(rows.records())``, the same bag (tested: the same file bytes), with the
+        message records of the fixed-size topics made by numpy for all the cycles at once (their
+        heads one structured array, the rows one matrix): a results bag has 14 such messages per
+        cycle and a few others (``extras``)."""
+        split = self._split
+        if not (split is not None and not self.failed and self.max_bag_size_bytes is None
+                and self.max_duration_ns is None and _fast_record_api(split.writer)):
+            self.write_many(rows.records())
+            return
+        self._check_open()
+        log = np.asarray(rows.log_ns, dtype=np.int64)
+        s = log.shape[0]
+        if s == 0:
+            return
+        named = set(rows.topics) | {topic for extra in rows.extras.values() for topic, _ in extra}
+        unknown = named - set(self._topics)
+        if unknown:
+            raise BagError(f'{self.out_dir}: topic {sorted(unknown)[0]} was not added (added: {sorted(self._topics)})')
+        if any(not 0 <= j < s for j in rows.extras):
+            raise BagError(f'{self.out_dir}: extras of cycles {sorted(j for j in rows.extras if not 0 <= j < s)[:3]} '
+                           f'outside the {s} rows')
+        ids = {topic: conn.id for topic, conn in split.connections.items()}
+        columns = []
+        row_sizes = []
+        for topic, data in zip(rows.topics, rows.data):
+            data = np.asarray(data, dtype=np.uint8)
+            if data.ndim != 2 or data.shape[0] != s:
+                raise BagError(f'{self.out_dir}: {topic}: rows of shape {data.shape}, expected ({s}, n)')
+            heads = np.zeros(s, dtype=_MESSAGE_HEAD_DTYPE)
+            heads['op'] = 0x05
+            heads['length'] = 22 + data.shape[1]
+            heads['channel'] = ids[topic]
+            heads['log'] = heads['publish'] = log
+            columns += [heads.view(np.uint8).reshape(s, _MESSAGE_HEAD_DTYPE.itemsize), data]
+            row_sizes.append(31 + data.shape[1])
+        matrix = np.concatenate(columns, axis=1) if columns else np.zeros((s, 0), np.uint8)
+        flat = memoryview(matrix.reshape(-1))
+        width = matrix.shape[1]
+        row_cids = [ids[t] for t in rows.topics]
+        times = log.tolist()
+        pieces: list = []
+        cids: list[int] = []
+        log_ns: list[int] = []
+        sizes: list[int] = []
+        topics: list[str] = []
+        done = 0                                    # rows in ``pieces`` so far
+        for j in sorted(set(rows.extras) | {s - 1}):
+            if j >= done:                           # the rows up to cycle j, then its extras
+                pieces.append(flat[done * width:(j + 1) * width])
+                for i in range(done, j + 1):
+                    cids += row_cids
+                    log_ns += [times[i]] * len(row_cids)
+                    sizes += row_sizes
+                    topics += rows.topics
+                done = j + 1
+            for topic, raw in rows.extras.get(j, ()):
+                pieces += [_MESSAGE_HEAD(0x05, 22 + len(raw), ids[topic], 0, times[j], times[j]), raw]
+                cids.append(ids[topic])
+                log_ns.append(times[j])
+                sizes.append(31 + len(raw))
+                topics.append(topic)
+        try:
+            self._append_records(split, pieces, cids, log_ns, sizes)
+        except Exception as exc:
+            raise self._fail('write', exc) from exc
+        self._count(split, topics, log_ns, sum(sizes))
+
+    def _count(self, split: _Split, topics: list[str], log_ns: list[int], nbytes: int) -> None:
+        """The counters ``write`` keeps (rosbags' and this writer's), after records were appended."""
         writer = split.writer
         storage = writer.storage
         ids = {topic: conn.id for topic, conn in split.connections.items()}
-        append = _append_record
-        try:
-            chunk = storage.chunk
-            for record in records:
-                topic, t_ns, data = record[:3]
-                pub_ns = record[3] if len(record) > 3 and record[3] is not None else t_ns
-                append(storage, writer, chunk, ids[topic], t_ns, pub_ns, data)
-                split.topic_counts[topic] += 1
-                self.message_counts[topic] += 1
-                split.approx_bytes += len(data) + 31
-                if chunk.bio.tell() > 2 ** 20:
-                    storage.close_chunk()
-                    self._flush_file(split)
-                    chunk = storage.chunk
-        except Exception as exc:
-            raise self._fail('write', exc) from exc
-        lo, hi = min(r[1] for r in records), max(r[1] for r in records)
+        for topic, n in Counter(topics).items():
+            split.topic_counts[topic] += n
+            self.message_counts[topic] += n
+            storage.channel_stats[ids[topic]] += n
+            writer.counts[ids[topic]] += n
+        split.approx_bytes += nbytes
+        lo, hi = min(log_ns), max(log_ns)
         storage.message_start_time = min(lo, storage.message_start_time)
         storage.message_end_time = max(hi, storage.message_end_time)
         writer.min_timestamp = min(lo, writer.min_timestamp)
         writer.max_timestamp = max(hi, writer.max_timestamp)
-        split.count += len(records)
+        split.count += len(topics)
         split.start_ns = lo if split.start_ns is None else min(split.start_ns, lo)
         split.end_ns = max(split.end_ns, hi)
         if self._pending_since is None:
             self._pending_since = time.monotonic()
         if self.flush_period_s is not None and time.monotonic() - self._pending_since >= self.flush_period_s:
             self.flush()
+
+    def _append_records(self, split: _Split, pieces: list, cids: list[int], log_ns: list[int],
+                        sizes: list[int]) -> None:
+        """Complete MCAP message records into rosbags' pending chunk: ``pieces`` (bytes-like) hold
+        them back to back (channel id, log time and size per record), closing the chunk after the
+        record that takes it past ``CHUNK_BYTES`` as ``McapWriter.write`` does (the same chunks,
+        the same bytes), a piece split there if need be."""
+        storage = split.writer.storage
+        chunk = storage.chunk
+        pos = chunk.bio.tell()
+        first = 0                                   # the chunk's first record
+        cursor = _Pieces(pieces)
+        last = len(cids) - 1
+        for i, cid in enumerate(cids):
+            chunk.msgs[cid].append((log_ns[i], pos))
+            pos += sizes[i]
+            if pos > CHUNK_BYTES or i == last:
+                cursor.write(chunk.bio, sum(sizes[first:i + 1]))
+                times = log_ns[first:i + 1]
+                chunk.message_start_time = min(min(times), chunk.message_start_time)
+                chunk.message_end_time = max(max(times), chunk.message_end_time)
+                if pos > CHUNK_BYTES:
+                    storage.close_chunk()
+                    self._flush_file(split)
+                    chunk = storage.chunk
+                    pos, first = 0, i + 1
 
     def flush(self) -> bool:
         """Write what is pending to the file and flush it to the OS (no fsync).
@@ -528,6 +827,8 @@ class BagWriter:
         writer.storage.path = target
         staging.rmdir()
         writer.metapath = self.out_dir / f'.{stem}.metadata.yaml'  # per-file scratch copy
+        if _chunk_api(writer.storage):
+            _install_close_chunk(writer.storage, CHUNK_ZSTD_LEVEL)
         if self.flush_mode == 'chunk' and not _chunk_api(writer.storage):
             self.flush_mode = 'split'
             warnings.warn(
@@ -544,6 +845,9 @@ class BagWriter:
     @staticmethod
     def _connect(split: _Split, info: _Topic) -> None:
         split.topic_counts[info.name] = 0
+        if _rosbags_internals(split.writer):
+            split.connections[info.name] = _add_connection(split.writer, info)
+            return
         split.connections[info.name] = split.writer.add_connection(
             info.name, info.msgtype, msgdef=info.msgdef, rihs01=info.type_hash,
             offered_qos_profiles=info.qos,
@@ -553,7 +857,10 @@ class BagWriter:
         split = self._split
         assert split is not None
         try:
-            split.writer.close()
+            if _rosbags_internals(split.writer):
+                _close_writer(split.writer)
+            else:
+                split.writer.close()
             if self.fsync:                      # on the disk before the metadata lists it
                 _fsync_path(split.path)
         finally:
