@@ -274,7 +274,7 @@ class Helper:
     def inputs(self, raw: list) -> None:
         """The input records as read (``stream_cycles``' raw: their payloads may be views of the
         bag's chunks, sent as bytes)."""
-        self._send(('inputs', [(topic, t_ns, bytes(data), pub_ns) for topic, t_ns, data, pub_ns in raw]))
+        self._send(('inputs', picklable_records(raw)))
 
     def bag_writes(self, path: Path) -> 'RemoteBag':
         """The results bag at ``path`` written by the helper from records encoded here: what
@@ -298,6 +298,12 @@ class Helper:
                 self._raise(reply)
             if reply[0] == 'plotted':
                 return
+
+
+def picklable_records(records: list) -> list:
+    """(topic, log time, payload[, publish time]) records with their payloads as bytes: those read
+    from a bag are views of its chunks, which a pipe cannot send."""
+    return [(r[0], r[1], bytes(r[2])) + tuple(r[3:]) for r in records]
 
 
 class RemoteBag:
@@ -326,7 +332,7 @@ class RemoteBag:
         if not self._opened:
             self.helper._send(('bag_open', self.path, self._topics))
             self._opened = True
-        self.helper._send(('records', records))
+        self.helper._send(('records', picklable_records(records) if isinstance(records, list) else records))
 
     def join(self, raise_error: bool = True) -> None:
         """The records are sent in order through the helper's pipe: nothing to wait for here."""
