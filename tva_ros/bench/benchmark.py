@@ -164,7 +164,8 @@ HEADROOM = (20, 30, 40, 60, 80, 100, 120)     # multiples of nominal tried, risi
 
 
 def bench_live(cycles_nominal: int = 120, factor: int = 10, repeat: int = 3, executor: str = 'batched',
-               headroom: tuple[int, ...] = HEADROOM, headroom_s: float = 2.0, suffix: str = '') -> list[Row]:
+               headroom: tuple[int, ...] = HEADROOM, headroom_s: float = 2.0, suffix: str = '',
+               min_wake_interval_ms: float | None = None) -> list[Row]:
     """Latency from publishing a cycle's pressure to receiving the solver's summary, across processes.
 
     The solver runs as its own process (rubber configuration; ``executor`` 'batched', the nodes'
@@ -176,6 +177,7 @@ def bench_live(cycles_nominal: int = 120, factor: int = 10, repeat: int = 3, exe
     ``headroom`` (multiples of nominal, rising, until cycles are dropped): the highest rate
     sustained without a drop, as achieved (the publisher here may fall short of the target).
     ``suffix`` is appended to the latency, share and memory rows (several executors in one run).
+    ``min_wake_interval_ms``: the solver's coalescing parameter (None: the node's default).
     """
     import threading
 
@@ -192,8 +194,11 @@ def bench_live(cycles_nominal: int = 120, factor: int = 10, repeat: int = 3, exe
     trace = np.tile(SyntheticPressure(cfg.engine).traces_bar(NOMINAL_RPM), (cfg.engine.cylinders, 1))
     period = cycle_period_s(NOMINAL_RPM)
     from tva_ros.ros.nodes._run import EXECUTOR_ENV
+    wake = [] if min_wake_interval_ms is None else ['-p', f'min_wake_interval_ms:={float(min_wake_interval_ms)}']
     sup = Supervisor([NodeSpec('solver', [sys.executable, '-m', 'tva_ros.ros.nodes.solver', '--ros-args',
-                                          '-p', 'config:=rubber'], env={EXECUTOR_ENV: executor})], output=None)
+                                          '-p', 'config:=rubber', *wake], env={EXECUTOR_ENV: executor})], output=None)
+    spin = f'{executor} executor' + ('' if min_wake_interval_ms is None
+                                     else f', min_wake_interval_ms {min_wake_interval_ms:g}')
     core = Solver(cfg)
     # the one-cycle solve, timed here before the solver starts and again after the 10x runs (the
     # solver idle): the median of both, so that a busy moment of a shared machine weighs less
@@ -287,12 +292,12 @@ def bench_live(cycles_nominal: int = 120, factor: int = 10, repeat: int = 3, exe
     for rate, mb in peak_mb.items():
         out.append(Row(f'solver peak resident memory (VmHWM), after the {rate} runs{suffix}', [mb], 'MB'))
     if per_cycle_cpu:
-        out.append(Row(f'solver CPU per cycle at {factor}x nominal ({executor} executor)',
+        out.append(Row(f'solver CPU per cycle at {factor}x nominal ({spin})',
                        [c * 1e6 for c in per_cycle_cpu], 'us',
                        f'{statistics.median(per_cycle_cpu) / solve_s:.1f}x the one-cycle solve of this run '
                        f'({solve_s * 1e6:.0f} us, same cycle, this process; goal <= 3x)'))
     if headroom:
-        out.append(Row(f'highest sustained rate without drops ({executor} executor)', [sustained],
+        out.append(Row(f'highest sustained rate without drops ({spin})', [sustained],
                        'x nominal', f'at {NOMINAL_RPM:.0f} r/min, goal >= 30x; ' + '; '.join(tried)))
     return out
 
@@ -361,7 +366,14 @@ def main(argv: list[str] | None = None) -> int:
                         "batches), single (rclpy's SingleThreadedExecutor), events (rclpy's experimental "
                         "EventsExecutor, which fails in the solver with rclpy 7.1.6), compare (batched and "
                         "single in the same run, with the ratio of their CPU per cycle)")
+    p.add_argument('--wake-interval-ms', type=float, nargs='+', default=None, metavar='MS',
+                   help="the live solver's min_wake_interval_ms (coalesced wake-ups), one live run per value in "
+                        "the same run (e.g. 0 20: today's default against no coalescing); default: the node's")
+    p.add_argument('--live-only', action='store_true', help='only the live part (as --skip core analyze '
+                                                            'opentorsion encoder)')
     args = p.parse_args(argv)
+    if args.live_only:
+        args.skip = ['core', 'analyze', 'opentorsion', 'encoder']
     repeat = 3 if args.quick else 7
     print(f'tva bench: {os.cpu_count()} cores, {platform.processor() or platform.machine()}, '
           f'Python {platform.python_version()}, numpy {np.__version__}')
@@ -375,12 +387,18 @@ def main(argv: list[str] | None = None) -> int:
             rows += bench_analyze_memory()
     if 'live' not in args.skip:
         per_cycle = {}
+        wakes = args.wake_interval_ms or [None]
         for ex in (['batched', 'single'] if args.executor == 'compare' else [args.executor]):
-            live = bench_live(40 if args.quick else 120, 10, 2 if args.quick else 3, executor=ex,
-                              headroom=(20, 40) if args.quick else HEADROOM,
-                              suffix='' if ex == 'batched' or args.executor != 'compare' else f', {ex} executor')
-            per_cycle.update({ex: statistics.median(r.values) for r in live if r.what.startswith('solver CPU per cycle')})
-            rows += live
+            for wake in wakes:
+                suffix = '' if ex == 'batched' or args.executor != 'compare' else f', {ex} executor'
+                if len(wakes) > 1:
+                    suffix += f', min_wake_interval_ms {wake:g}'
+                live = bench_live(40 if args.quick else 120, 10, 2 if args.quick else 3, executor=ex,
+                                  headroom=(20, 40) if args.quick else HEADROOM, suffix=suffix,
+                                  min_wake_interval_ms=wake)
+                per_cycle.update({ex: statistics.median(r.values) for r in live
+                                  if r.what.startswith('solver CPU per cycle')})
+                rows += live
         if len(per_cycle) == 2:
             rows.append(Row("solver CPU per cycle, batched over rclpy's single-threaded executor",
                             [per_cycle['batched'] / per_cycle['single']], 'x', 'the same run, 10x nominal'))

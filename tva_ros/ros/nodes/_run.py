@@ -10,6 +10,7 @@ process is gone, however it died (``launcher.watch_parent``: watchdog pipe + par
 from __future__ import annotations
 
 import heapq
+import math
 import os
 import signal
 import sys
@@ -108,6 +109,21 @@ EXECUTORS = ('batched', 'single', 'events')
 SERVICE_PERIOD_S = 0.1      # BatchedInputs: the executor's turn (timers, parameters, events) at least this often
 
 
+MAX_WAKE_INTERVAL_S = 0.1   # coalescing at most this long: a cycle's added latency stays below it
+
+
+def check_wake_interval_s(value: float) -> float:
+    """``min_wake_interval_s`` as a float; a ValueError naming the problem unless 0 .. MAX_WAKE_INTERVAL_S."""
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f'min_wake_interval: expected a number of seconds, got {value!r}') from None
+    if math.isnan(v) or not 0.0 <= v <= MAX_WAKE_INTERVAL_S:
+        raise ValueError(f'min_wake_interval {v * 1e3:g} ms outside 0 .. {MAX_WAKE_INTERVAL_S * 1e3:g} ms '
+                         f'(0: no coalescing)')
+    return v
+
+
 class _ExecutorWithoutSubscriptions(SingleThreadedExecutor):
     """A SingleThreadedExecutor that leaves the subscriptions alone (BatchedInputs takes them)."""
 
@@ -130,22 +146,39 @@ class BatchedInputs:
     Everything else of the node (timers, parameter services, QoS events) stays with a
     SingleThreadedExecutor that gets a zero-timeout turn at least every ``service_period_s``
     (while input keeps coming, between two messages).
+
+    Coalescing (``min_wake_interval_s`` > 0): on this kind of machine every wake-up costs more
+    CPU than the work of a cycle (``tva_ros.bench.publish_cost``), so after a wake-up that did
+    work (a node's ``flush_inputs`` returned non-zero: the solver solved a cycle) the next wait
+    on the inputs starts no earlier than ``min_wake_interval_s`` after it. Meanwhile the inputs
+    queue in the readers' history (their depth must hold what arrives in that time); the next
+    wake-up takes them all and the node handles them as one batch (the solver: one batched
+    solve, the outputs published back to back). A cycle waits at most the interval; when cycles
+    come further apart than it (the nominal rate) nothing waits at all. A node with
+    ``flush_inputs`` is told to defer (``deferring = True``): its callbacks queue what they
+    complete and ``flush_inputs`` handles it at the end of each wake-up's messages (and before
+    the executor's turn, so that timers and parameter changes see every earlier cycle done).
     """
 
-    def __init__(self, service_period_s: float = SERVICE_PERIOD_S, context=None):
+    def __init__(self, service_period_s: float = SERVICE_PERIOD_S, context=None, min_wake_interval_s: float = 0.0):
         self.executor = _ExecutorWithoutSubscriptions(context=context)
         self._context = self.executor.context
         self._nodes: list = []
         self._wait_set = None
         self._wait_size = -1
         self.service_period_s = float(service_period_s)
+        self.min_wake_interval_s = check_wake_interval_s(min_wake_interval_s)
         self._next_service = 0.0
+        self._hold_until = -math.inf    # coalescing: no wait on the inputs before this (monotonic s)
         self.wake_ups = 0          # waits that returned messages
         self.taken = 0             # messages taken
+        self.held = 0              # coalescing holds (sleeps of at most min_wake_interval_s)
 
     def add_node(self, node) -> bool:
         if node not in self._nodes:
             self._nodes.append(node)
+            if hasattr(node, 'flush_inputs'):
+                node.deferring = True
         return self.executor.add_node(node)
 
     def subscriptions(self) -> list:
@@ -158,9 +191,15 @@ class BatchedInputs:
             self._service()
         if not self._context.ok():
             raise ExternalShutdownException()
-        wait_s = self._next_service - time.monotonic()
+        start = time.monotonic()
+        wait_s = self._next_service - start
         if timeout_sec is not None and timeout_sec >= 0:
             wait_s = min(wait_s, timeout_sec)
+        hold_s = min(self._hold_until - start, wait_s)
+        if hold_s > 0:                  # coalescing: the inputs queue in the readers' history meanwhile
+            self.held += 1
+            time.sleep(hold_s)
+            wait_s = max(0.0, wait_s - (time.monotonic() - start))
         subs = self.subscriptions()
         if not subs:
             time.sleep(max(0.0, wait_s))
@@ -176,13 +215,30 @@ class BatchedInputs:
                 handles.enter_context(sub.handle)
                 ws.add_subscription(sub.handle)
             ws.wait(max(0, int(wait_s * 1e9)))
-        for sub, msg, info in self._take(subs):
+        woke = time.monotonic()
+        taken = self._take(subs)
+        for sub, msg, info in taken:
             if sub._callback_type is Subscription.CallbackType.WithMessageInfo:
                 sub.callback(msg, info)
             else:
                 sub.callback(msg)
             if time.monotonic() >= self._next_service:
+                self._flush()           # what the callbacks deferred, before timers and parameters
                 self._service()
+        if taken:
+            done = self._flush()
+            if self.min_wake_interval_s > 0 and done:
+                self._hold_until = woke + self.min_wake_interval_s
+
+    def _flush(self) -> int:
+        """Hand the nodes' deferred work its turn (``flush_inputs``, e.g. the solver's batched
+        solve of the cycles these messages completed); how much was done (a node without the
+        hook: 1, every batch of messages counts)."""
+        done = 0
+        for node in self._nodes:
+            flush = getattr(node, 'flush_inputs', None)
+            done += 1 if flush is None else int(flush())
+        return done
 
     def _take(self, subs: list) -> list:
         """Every message waiting on ``subs``, in publication order (see the class)."""
@@ -223,10 +279,10 @@ class BatchedInputs:
         return self.executor.shutdown(timeout_sec)
 
 
-def make_executor(threads: int = 1, inputs: Sequence | None = None):
+def make_executor(threads: int = 1, inputs: Sequence | None = None, min_wake_interval_s: float = 0.0):
     """The executor of a node process: multi-threaded for ``threads`` > 1; else, by ``TVA_EXECUTOR``,
-    :class:`BatchedInputs` (the default for a node with input subscriptions, ``inputs``), rclpy's
-    SingleThreadedExecutor, or the EventsExecutor."""
+    :class:`BatchedInputs` (the default for a node with input subscriptions, ``inputs``; coalescing
+    wake-ups ``min_wake_interval_s`` apart), rclpy's SingleThreadedExecutor, or the EventsExecutor."""
     if threads > 1:
         return MultiThreadedExecutor(num_threads=threads)
     kind = os.environ.get(EXECUTOR_ENV, 'batched')
@@ -236,7 +292,7 @@ def make_executor(threads: int = 1, inputs: Sequence | None = None):
         from rclpy.experimental.events_executor import EventsExecutor
         return EventsExecutor()
     if kind == 'batched' and inputs:
-        return BatchedInputs()
+        return BatchedInputs(min_wake_interval_s=min_wake_interval_s)
     return SingleThreadedExecutor()
 
 
@@ -256,7 +312,8 @@ def run_node(node_class, args: list[str] | None = None, threads: int = 1) -> int
     node = None
     try:
         node = node_class()
-        executor = make_executor(threads, getattr(node, 'input_subscriptions', None))
+        executor = make_executor(threads, getattr(node, 'input_subscriptions', None),
+                                 getattr(node, 'min_wake_interval_s', 0.0))
         executor.add_node(node)
         while not stop.is_set() and rclpy.ok() and not getattr(node, 'finished', threading.Event()).is_set():
             executor.spin_once(timeout_sec=0.1)

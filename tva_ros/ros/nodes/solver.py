@@ -10,6 +10,8 @@ import math
 import time
 from collections import Counter
 
+import numpy as np
+
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
@@ -20,17 +22,20 @@ from std_msgs.msg import Float64, Float64MultiArray
 from tva_ros.ros import topics as T
 from tva_ros.core.pipeline import Solver
 from tva_ros.core.config import ConfigError, load_config
-from tva_ros.monitoring.pairing import (DEFAULT_SPEED_MARGIN, DEFAULT_SPEED_TIMEOUT_S, InputPairing,
+from tva_ros.monitoring.pairing import (DEFAULT_SPEED_MARGIN, DEFAULT_SPEED_TIMEOUT_S, Cycle, InputPairing,
                                         PublisherStreams, Rejection, Rejections)
 from tva_ros.ros.messages import ResultMessages, cycle_messages, pressure_decoder
-from tva_ros.ros.nodes._run import Param, declare_table, run_node
+from tva_ros.ros.nodes._run import MAX_WAKE_INTERVAL_S, Param, check_wake_interval_s, declare_table, run_node
 from tva_ros.condition.misfire import MisfireSettings
-from tva_ros.condition.pipeline import ConditionInputError, ConditionMonitor, ConditionSettings
+from tva_ros.condition.pipeline import (ConditionInputError, ConditionMonitor, ConditionSettings,
+                                        concat_conditions, solve_run)
 from tva_ros.core.errors import TvaError
 from tva_ros.ros.condition_messages import ConditionMessages, condition_status
 from tva_ros.ros.nodes import measured as _measured
 
-QUEUE_DEPTH = 500          # reader queue of the inputs (cycles): a burst of 200 cycles is caught up
+QUEUE_DEPTH = 500          # reader queue of the inputs (cycles): a burst of 200 cycles is caught up, and
+                           # the longest coalescing (100 ms) at 60x the bench's nominal rate is 130 cycles
+MIN_WAKE_INTERVAL_MS = 20.0   # coalescing default (tva_ros.ros.nodes._run.BatchedInputs): see the README
 LOG_PERIOD_S = 2.0         # each rejection reason is logged at most this often (all are counted)
 WANTED_REFRESH_S = 0.02    # subscriber counts of the outputs reused this long (far below a DDS match's own time)
 
@@ -48,6 +53,11 @@ PARAMETERS = (
           "others' median gross IMEP", range=(0.05, 0.95), read_only=True),
     Param('imbalance_fraction', MisfireSettings.imbalance_fraction, 'imbalance: mean gross IMEP loss against '
           'the others above this fraction (must be below 1 - misfire_fraction)', range=(0.01, 0.9), read_only=True),
+    Param('min_wake_interval_ms', MIN_WAKE_INTERVAL_MS,
+          'after a wake-up that solved cycles, wait at least this long (ms) before taking inputs again: the '
+          'cycles that came meanwhile are solved in one batch and published back to back (less CPU per cycle at '
+          'high cycle rates; a cycle waits at most this long; 0: every cycle at once)',
+          range=(0.0, MAX_WAKE_INTERVAL_S * 1e3), read_only=True),
     Param('speed_margin', DEFAULT_SPEED_MARGIN,
           'accepted speeds: 0 < n <= speed_max_rpm x (1 + margin) of the configuration', range=(0.0, 1.0),
           read_only=True),
@@ -67,6 +77,13 @@ class SolverNode(Node):
         if problem:
             raise SystemExit(f'tva_solver: {problem}')
         self._build(film)
+        try:
+            self.min_wake_interval_s = check_wake_interval_s(self.get_parameter('min_wake_interval_ms').value * 1e-3)
+        except ValueError as exc:
+            raise SystemExit(f'tva_solver: parameter {exc}') from None
+        self.deferring = False          # BatchedInputs sets it: cycles are solved by flush_inputs
+        self._pending: list[tuple[Cycle, object]] = []     # paired cycles not yet solved, with their clock
+        self._published_of_batch = 0
         try:
             settings = ConditionSettings(
                 misfire=MisfireSettings(misfire_fraction=self.get_parameter('misfire_fraction').value,
@@ -291,36 +308,69 @@ class SolverNode(Node):
         return problems
 
     def _handle_pressure(self, msg: Float64MultiArray, stamp: int) -> None:
-        t0 = time.perf_counter()
         cycle = self.pairing.pressure(stamp, pressure_decoder(msg, self.base_config.engine.cylinders),
                                       self.solver.validate_cycle)
         self.measured.after_pressure()
         if isinstance(cycle, Rejection):
             self._reject(cycle)
             return
-        solver = self.condition.solver(self.solver)     # with film_feedback: the film at its temperature
-        if solver is not self._modes_solver:              # the film law moved the natural frequencies
-            self._modes_solver = solver
-            if solver is not self.solver:
-                m = ResultMessages(solver)
-                self.publishers_by_topic[T.MODES.name].publish(m.modes())
-                self.publishers_by_topic[T.CRITICAL.name].publish(m.critical_speeds())
-        results = solver.solve(cycle.speed_rpm, cycle.pressure_bar, validated=True)
-        # the condition pipeline (misfire, damper temperature, fatigue) over engine time; its
-        # checks (damper temperature) join the core's on /tva/checks
-        now = self.get_clock().now()
-        self._cycle_stamp = now
-        t_s = now.nanoseconds * 1e-9
-        last = self.condition.last_time_s
-        cond = self.condition.update(t_s if last is None else max(t_s, last), cycle.speed_rpm,
-                                     cycle.pressure_bar, results)
+        # the node clock when the cycle came (with use_sim_time: the /clock published before it)
+        self._pending.append((cycle, self.get_clock().now()))
+        if not self.deferring:
+            self.flush_inputs()
+
+    def flush_inputs(self) -> int:
+        """Solve the cycles paired since the last call in one batch and publish each one's outputs,
+        in order; how many were solved. Called at once per cycle, or (``deferring``, spun by
+        BatchedInputs) once per wake-up: the same numbers (``solve_run``, as ``tva analyze``)."""
+        if not self._pending:
+            return 0
+        pending, self._pending = self._pending, []
+        try:
+            self._solve_cycles(pending)
+        except Exception as exc:                # noqa: BLE001 - the node must go on
+            for _ in pending[self._published_of_batch:]:
+                self._reject(Rejection('internal', f'pressure message: {type(exc).__name__}: {exc}'))
+        return len(pending)
+
+    def _solve_cycles(self, pending: list[tuple[Cycle, object]]) -> None:
+        t0 = time.perf_counter()
+        self._published_of_batch = 0
+        # engine time of each cycle: the node clock when it came, never backwards (a restarted /clock)
+        times, last = [], self.condition.last_time_s
+        for _, now in pending:
+            t_s = now.nanoseconds * 1e-9
+            last = t_s if last is None else max(t_s, last)
+            times.append(last)
+        speeds = np.array([c.speed_rpm for c, _ in pending])
+        results, conds = solve_run(self.condition, self.solver, np.array(times), speeds,
+                                   [c.pressure_bar for c, _ in pending])
+        # the condition pipeline's checks (damper temperature) join the core's on /tva/checks
+        cond = conds[0] if len(conds) == 1 else concat_conditions(conds)
         results.checks.extend(cond.checks)
         self._condition_last = cond
-        self.publish_results(results, (time.perf_counter() - t0) * 1e3)
-        for topic, msg in self.condition_messages.cycle_messages(cond, 0, results, self.wanted_topics()):
-            self.publishers_by_topic[topic].publish(msg)
-        self.processed += 1
-        self.measured.on_cycle(cycle, results)
+        feedback = self.condition.feedback
+        size = len(pending)
+        solve_ms = (time.perf_counter() - t0) * 1e3 / size      # each cycle's share of the batch
+        wanted = self.wanted_topics()
+        for i, (cycle, now) in enumerate(pending):
+            # with film_feedback: the solver of this cycle (the film at its temperature); when the film
+            # law moved the natural frequencies, they are published before the cycle's outputs
+            solver = feedback.solver(float(cond.model_film_C[i])) if feedback is not None else self.solver
+            if solver is not self._modes_solver:
+                self._modes_solver = solver
+                if solver is not self.solver:
+                    m = ResultMessages(solver)
+                    self.publishers_by_topic[T.MODES.name].publish(m.modes())
+                    self.publishers_by_topic[T.CRITICAL.name].publish(m.critical_speeds())
+            r = results if size == 1 else results.cycle(i)
+            self._cycle_stamp = now
+            self.publish_results(r, solve_ms)
+            for topic, msg in self.condition_messages.cycle_messages(cond, i, results, wanted):
+                self.publishers_by_topic[topic].publish(msg)
+            self.processed += 1
+            self._published_of_batch += 1
+            self.measured.on_cycle(cycle, r)
 
     def progress(self) -> int:
         """Input messages handled so far (solved or rejected): the stop drains until this stays."""
