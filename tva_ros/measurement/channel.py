@@ -237,6 +237,15 @@ class MeasuredChannel:
                           model_phase_deg=phase[1:2], residual_phasor_deg=amp[2:3])
         return m, rejected
 
+    def skip(self, gap: int = 0) -> None:
+        """A solved cycle without any encoder cycle: what ``process`` does with ``encoders`` empty
+        (every tracker told of the cycle, and of ``gap`` pressures rejected before it), without the
+        model phasors and the all-NaN measurement no one reads (the live solver, no encoder message)."""
+        for tracker in self.trackers.values():
+            if gap:
+                tracker.skip(int(gap))
+            tracker.skip()
+
     def _measure_one(self, topic: str, tracker: SpeedRateTracker, cycle: EncoderCycle, solved_rpm: float,
                      out: NDArray) -> str:
         """One encoder cycle's phasors (deg) into ``out`` (24,), the tracker told of a good cycle;

@@ -157,6 +157,21 @@ class ResultMessages:
         return labelled_array([('resonance', [c.label for c in crit]),
                                ('quantity', ['order', 'mode', 'speed_rpm', 'frequency_hz'])], data)
 
+    summary_names = ('speed_rpm', 'front_end_torque_Nm', 'rear_end_torque_Nm', 'damper_power_W',
+                     'pulley_max_order', 'pulley_max_amplitude_deg', 'solve_time_ms')
+
+    def summary_rows(self, r: Results, solve_time_ms: float) -> NDArray:
+        """``summary_values`` of every cycle of ``r`` at once, (S, 7) in ``summary_names`` order
+        (the same numbers: tested equal)."""
+        meas = self.solver.config.index(self.solver.config.measurement_station)
+        amp = np.degrees(np.abs(r.theta[:, :, meas]))                 # (S, 24)
+        k = np.argmax(amp, axis=1)
+        s = r.speed_rpm.shape[0]
+        damper = sum(r.damper_power_W.values()) if r.damper_power_W else np.zeros(s)
+        return np.stack([r.speed_rpm, r.sections['front_end'].peak_Nm, r.sections['rear_end'].peak_Nm,
+                         np.broadcast_to(damper, (s,)), np.asarray(r.orders)[k], amp[np.arange(s), k],
+                         np.full(s, float(solve_time_ms))], axis=-1).astype(float)
+
     def summary_values(self, r: Results, solve_time_ms: float) -> dict[str, float]:
         meas = self.solver.config.index(self.solver.config.measurement_station)
         amp = r.amplitude_deg[0, :, meas]
@@ -204,6 +219,56 @@ def cycle_messages(m: ResultMessages, r: Results, solve_ms: float, stamp,
         summary.header.stamp = stamp
         out.append((T.SUMMARY.name, summary))
     return out
+
+
+class SummaryBytes:
+    """/tva/summary of ``cycle_messages`` as the bytes rclpy would publish, for a batch of cycles.
+
+    The live solver publishes them raw (``Publisher.publish(bytes)``): building a JointState and
+    converting it in rclpy cost more than half of its publication on this machine. The bytes of
+    two cycles' summaries differ only in the stamp and the seven values, so they are a template
+    from one message serialized by rclpy (``serialize_message``, the bytes ``publish`` sends),
+    the stamp and the values written in. Tested byte for byte against ``serialize_message`` of
+    ``cycle_messages``'s summary; the values are ``ResultMessages.summary_values``'s, for S cycles.
+    """
+
+    def __init__(self, m: ResultMessages):
+        self.m = m
+        self._template: tuple[bytes, int, int] | None = None    # bytes, stamp offset, values offset
+
+    def _learn(self) -> tuple[bytes, int, int]:
+        from builtin_interfaces.msg import Time
+        from rclpy.serialization import serialize_message
+        from sensor_msgs.msg import JointState
+        names = list(self.m.summary_names)
+        probe = np.array([0.125 + k for k in range(len(names))])            # exact in float64
+        msg = JointState(name=names, position=probe.tolist())
+        msg.header.stamp = Time(sec=0x12345678, nanosec=0x0abcdef0)
+        raw = bytes(serialize_message(msg))
+        stamp_at = raw.find(np.array([0x12345678, 0x0abcdef0], dtype='<u4').tobytes())
+        values_at = raw.find(probe.astype('<f8').tobytes())
+        if stamp_at < 0 or values_at < 0 or raw.find(probe.astype('<f8').tobytes(), values_at + 1) >= 0:
+            raise RuntimeError('/tva/summary: stamp or values not found once in the serialized message')
+        return raw, stamp_at, values_at
+
+    def encode(self, r: Results, solve_time_ms: float, stamps_ns: Sequence[int]) -> list[bytes]:
+        """The serialized summary of every cycle of ``r``, stamped ``stamps_ns`` (ns, one per cycle)."""
+        if self._template is None:
+            self._template = self._learn()
+        raw, stamp_at, values_at = self._template
+        rows = self.m.summary_rows(r, solve_time_ms).astype('<f8')
+        stamps = np.asarray(stamps_ns, dtype=np.int64)
+        if stamps.shape != (rows.shape[0],):
+            raise ValueError(f'{stamps.size} stamp(s) for {rows.shape[0]} cycle(s)')
+        sec_ns = np.stack([stamps // 1_000_000_000, stamps % 1_000_000_000], axis=-1).astype('<u4')
+        out = []
+        buf = bytearray(raw)
+        width = 8 * rows.shape[1]
+        for j in range(rows.shape[0]):
+            buf[stamp_at:stamp_at + 8] = sec_ns[j].tobytes()
+            buf[values_at:values_at + width] = rows[j].tobytes()
+            out.append(bytes(buf))
+        return out
 
 
 def decode_labelled(msg: Float64MultiArray) -> tuple[list[tuple[str, list[str]]], NDArray]:

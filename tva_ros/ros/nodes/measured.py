@@ -113,6 +113,11 @@ class MeasuredIO:
         """The measured outputs of one solved cycle (nothing without an encoder configured)."""
         if not self.pubs:
             return
+        if not cycle.encoders:           # none came with this cycle: nothing to measure or publish
+            self.channel.skip(cycle.skipped)
+            for topic in self.channel.topics:
+                self.cycles_without[topic] += 1
+            return
         t0 = time.perf_counter()
         m, rejected = self.channel.process(cycle.encoders, results, cycle.skipped)
         for topic, why in rejected.items():

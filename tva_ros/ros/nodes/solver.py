@@ -24,7 +24,7 @@ from tva_ros.core.pipeline import Solver
 from tva_ros.core.config import ConfigError, load_config
 from tva_ros.monitoring.pairing import (DEFAULT_SPEED_MARGIN, DEFAULT_SPEED_TIMEOUT_S, Cycle, InputPairing,
                                         PublisherStreams, Rejection, Rejections)
-from tva_ros.ros.messages import ResultMessages, cycle_messages, pressure_decoder
+from tva_ros.ros.messages import ResultMessages, SummaryBytes, cycle_messages, pressure_decoder
 from tva_ros.ros.nodes._run import MAX_WAKE_INTERVAL_S, Param, check_wake_interval_s, declare_table, run_node
 from tva_ros.condition.misfire import MisfireSettings
 from tva_ros.condition.pipeline import (ConditionInputError, ConditionMonitor, ConditionSettings,
@@ -37,7 +37,8 @@ QUEUE_DEPTH = 500          # reader queue of the inputs (cycles): a burst of 200
                            # the longest coalescing (100 ms) at 60x the bench's nominal rate is 130 cycles
 MIN_WAKE_INTERVAL_MS = 20.0   # coalescing default (tva_ros.ros.nodes._run.BatchedInputs): see the README
 LOG_PERIOD_S = 2.0         # each rejection reason is logged at most this often (all are counted)
-WANTED_REFRESH_S = 0.02    # subscriber counts of the outputs reused this long (far below a DDS match's own time)
+WANTED_REFRESH_S = 0.1     # subscriber counts of the outputs reused this long (below a DDS match's own time;
+                           # at 0.02 they were refreshed at every coalesced wake-up)
 
 PARAMETERS = (
     Param('config', 'rubber', 'engine configuration: shipped variant (none, viscous, rubber) or YAML path',
@@ -127,7 +128,8 @@ class SolverNode(Node):
                                     for t in T.SOLVER_OUTPUTS}
         self._wanted: set[str] = set()
         self._wanted_until = -math.inf
-        self._cycle_stamp = None                     # the node clock when the cycle was solved
+        self._cycle_stamp = None                     # the node clock when the cycle came
+        self._cycle_summary: bytes | None = None     # its /tva/summary, serialized (SummaryBytes)
         self.pub_diag = self.create_publisher(DiagnosticArray, T.DIAGNOSTICS.name, T.qos_profile('reliable'),
                                               event_callbacks=quiet)
         # deep reader queues: a busy moment (2 cores shared with the rest) is caught up, not dropped
@@ -160,6 +162,7 @@ class SolverNode(Node):
             cfg = cfg.with_film_temperature(film_temperature_C)
         self.solver = Solver(cfg)
         self.messages = ResultMessages(self.solver)
+        self.summary_bytes = SummaryBytes(self.messages)
 
     def _on_params(self, params) -> SetParametersResult:
         """Validate only: the batch may still be refused by another callback (rclpy's own)."""
@@ -353,6 +356,9 @@ class SolverNode(Node):
         size = len(pending)
         solve_ms = (time.perf_counter() - t0) * 1e3 / size      # each cycle's share of the batch
         wanted = self.wanted_topics()
+        # the summaries of the batch as the bytes rclpy would send (built at once, published raw)
+        summaries = (self.summary_bytes.encode(results, solve_ms, [now.nanoseconds for _, now in pending])
+                     if T.SUMMARY.name in wanted else None)
         for i, (cycle, now) in enumerate(pending):
             # with film_feedback: the solver of this cycle (the film at its temperature); when the film
             # law moved the natural frequencies, they are published before the cycle's outputs
@@ -365,6 +371,7 @@ class SolverNode(Node):
                     self.publishers_by_topic[T.CRITICAL.name].publish(m.critical_speeds())
             r = results if size == 1 else results.cycle(i)
             self._cycle_stamp = now
+            self._cycle_summary = None if summaries is None else summaries[i]
             self.publish_results(r, solve_ms)
             for topic, msg in self.condition_messages.cycle_messages(cond, i, results, wanted):
                 self.publishers_by_topic[topic].publish(msg)
@@ -396,10 +403,18 @@ class SolverNode(Node):
     def publish_results(self, r, solve_ms: float) -> None:
         # lazily: a per-cycle topic (volatile) that no one subscribes to is neither built nor sent
         # (a recorder subscribes to every topic, so a recording has them all)
+        # ``_cycle_stamp`` / ``_cycle_summary``: the cycle's clock and its summary's bytes (SummaryBytes),
+        # set by the batch for this one call
         stamp = self._cycle_stamp if self._cycle_stamp is not None else self.get_clock().now()
-        self._cycle_stamp = None
-        for topic, msg in cycle_messages(self.messages, r, solve_ms, stamp.to_msg(), self.wanted_topics()):
-            self.publishers_by_topic[topic].publish(msg)
+        summary, self._cycle_stamp, self._cycle_summary = self._cycle_summary, None, None
+        topics = self.wanted_topics()
+        if summary is not None:
+            topics = topics - {T.SUMMARY.name}
+        if topics:
+            for topic, msg in cycle_messages(self.messages, r, solve_ms, stamp.to_msg(), topics):
+                self.publishers_by_topic[topic].publish(msg)
+        if summary is not None:                 # the last of the cycle's messages, as in cycle_messages
+            self.publishers_by_topic[T.SUMMARY.name].publish(summary)
 
     def stale(self) -> bool:
         last = self._last_pressure_wall
