@@ -244,14 +244,16 @@ def solve_run(monitor: ConditionMonitor, base: Solver, time_s: NDArray, speed_rp
         while j > i + 1 and len({pressure_bar[k].shape for k in range(i, j)}) > 1:   # one grid per batch
             j -= 1
         solver = monitor.solver(base)
-        res = solver.solve(speed_rpm[i:j], np.stack(pressure_bar[i:j]), validated=True)
+        p = np.stack(pressure_bar[i:j])
+        res = solver.solve(speed_rpm[i:j], p, validated=True)
         if monitor.feedback is not None:
-            j = i + _accepted(monitor, time_s[i:j], res)
-            res = _head(res, j - i)
-        conds.append(monitor.update(time_s[i:j], speed_rpm[i:j], np.stack(pressure_bar[i:j]), res))
+            k = _accepted(monitor, time_s[i:j], res)
+            res, p = _head(res, k), p[:k]
+            j = i + k
+        conds.append(monitor.update(time_s[i:j], speed_rpm[i:j], p, res))
         parts.append(res)
         i = j
-    return concat_results(parts), conds
+    return (parts[0] if len(parts) == 1 else concat_results(parts)), conds     # one part: no copy
 
 
 def _accepted(monitor: ConditionMonitor, time_s: NDArray, res: Results) -> int:
