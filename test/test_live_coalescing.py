@@ -169,3 +169,14 @@ def test_the_interval_must_be_a_number():
     with pytest.raises(ValueError, match='expected a number of seconds'):
         check_wake_interval_s('fast')
     assert check_wake_interval_s(0) == 0.0
+
+
+def test_the_input_queues_hold_the_longest_coalescing_at_60x_nominal():
+    """What arrives in the longest interval, at 60x the nominal cycle rate of the fastest shipped
+    engine (the bench's drive goes that far), fits the solver's input reader history."""
+    from tva_ros.core.config import load_config
+    from tva_ros.core.qos import INPUT_READER_DEPTH
+    from tva_ros.ros.nodes.solver import QUEUE_DEPTH
+    fastest = max(load_config(v).engine.speed_max_rpm for v in ('none', 'viscous', 'rubber'))
+    cycles = MAX_WAKE_INTERVAL_S * 60 * fastest / 120.0
+    assert QUEUE_DEPTH == INPUT_READER_DEPTH >= 2 * cycles, (INPUT_READER_DEPTH, cycles)

@@ -47,6 +47,17 @@ QOS_KINDS: dict[str, QosKind] = {
 }
 
 
+#: History depth (cycles) of the live solver's input readers, above the kind's own: a burst of 200
+#: cycles after a busy moment is caught up, and the longest coalescing of its wake-ups (100 ms,
+#: ``min_wake_interval_ms``) holds at most 128 cycles at 60x the nominal rate of 2550 r/min.
+INPUT_READER_DEPTH = 500
+#: History depth of the live solver's per-cycle output writers (reliable kinds; a latched kind keeps
+#: its own): a coalesced wake-up publishes what it took back to back, up to INPUT_READER_DEPTH cycles,
+#: and a reliable keep-last writer must still hold a sample that a reader has not acknowledged yet
+#: (at the kind's depth of 10, 40x nominal lost cycles with 20 ms batches).
+OUTPUT_WRITER_DEPTH = INPUT_READER_DEPTH
+
+
 def qos_kind(name: str) -> QosKind:
     """The kind called ``name``; a ParameterError naming the known kinds otherwise."""
     try:

@@ -20,6 +20,7 @@ from rclpy.node import Node
 from std_msgs.msg import Float64, Float64MultiArray
 
 from tva_ros.ros import topics as T
+from tva_ros.core.qos import INPUT_READER_DEPTH, OUTPUT_WRITER_DEPTH
 from tva_ros.core.pipeline import Solver
 from tva_ros.core.config import ConfigError, load_config
 from tva_ros.monitoring.pairing import (DEFAULT_SPEED_MARGIN, DEFAULT_SPEED_TIMEOUT_S, Cycle, InputPairing,
@@ -33,8 +34,7 @@ from tva_ros.core.errors import TvaError
 from tva_ros.ros.condition_messages import ConditionMessages, condition_status
 from tva_ros.ros.nodes import measured as _measured
 
-QUEUE_DEPTH = 500          # reader queue of the inputs (cycles): a burst of 200 cycles is caught up, and
-                           # the longest coalescing (100 ms) at 60x the bench's nominal rate is 130 cycles
+QUEUE_DEPTH = INPUT_READER_DEPTH   # reader queue of the inputs (cycles), see tva_ros.core.qos
 MIN_WAKE_INTERVAL_MS = 20.0   # coalescing default (tva_ros.ros.nodes._run.BatchedInputs): see the README
 LOG_PERIOD_S = 2.0         # each rejection reason is logged at most this often (all are counted)
 WANTED_REFRESH_S = 0.1     # subscriber counts of the outputs reused this long (below a DDS match's own time;
@@ -123,7 +123,9 @@ class SolverNode(Node):
         # its wait set over every handler at each wake-up, 0.3 of 1.6 ms of CPU per cycle at 10x
         # nominal. An incompatible subscriber still gets the warning from its own side.
         quiet = PublisherEventCallbacks(use_default_callbacks=False)
-        self.publishers_by_topic = {t.name: self.create_publisher(T.message_class(t.type), t.name, T.qos_profile(t.qos),
+        # deep writer histories: a coalesced wake-up publishes its cycles back to back (tva_ros.core.qos)
+        self.publishers_by_topic = {t.name: self.create_publisher(T.message_class(t.type), t.name,
+                                                                  T.qos_profile(t.qos, depth=OUTPUT_WRITER_DEPTH),
                                                                   event_callbacks=quiet)
                                     for t in T.SOLVER_OUTPUTS}
         self._wanted: set[str] = set()
