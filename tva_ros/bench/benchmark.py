@@ -266,6 +266,14 @@ def bench_live(cycles_nominal: int = 120, factor: int = 10, repeat: int = 3, exe
                              np.percentile(lat, 99) if lat.size else math.nan, dropped, share))
             peak_mb[label] = _proc_peak_rss_mb(pid)       # VmHWM: the peak since the start, so far
         solve_times += _timeit(lambda: core.solve(NOMINAL_RPM - 1.0, trace), 5, 100)
+        # the same solve after a sleep of one cycle at factor x nominal, as the node runs it: a
+        # wake-up on this kind of machine leaves the code after it running cold (thread CPU time)
+        cold_s = []
+        for _ in range(100):
+            time.sleep(period / factor)
+            c0 = time.thread_time()
+            core.solve(NOMINAL_RPM - 1.0, trace)
+            cold_s.append(time.thread_time() - c0)
         sustained, tried = 0.0, []
         for j, k in enumerate(headroom):
             n = max(50, int(headroom_s * k / period))
@@ -292,6 +300,10 @@ def bench_live(cycles_nominal: int = 120, factor: int = 10, repeat: int = 3, exe
     for rate, mb in peak_mb.items():
         out.append(Row(f'solver peak resident memory (VmHWM), after the {rate} runs{suffix}', [mb], 'MB'))
     if per_cycle_cpu:
+        out.append(Row(f'one-cycle solve after a {period / factor * 1e3:.1f} ms sleep{suffix}',
+                       [statistics.median(cold_s) * 1e6], 'us',
+                       f'thread CPU, this process: what a wake-up costs the code after it '
+                       f'({statistics.median(cold_s) / solve_s:.1f}x the solve in a loop)'))
         out.append(Row(f'solver CPU per cycle at {factor}x nominal ({spin})',
                        [c * 1e6 for c in per_cycle_cpu], 'us',
                        f'{statistics.median(per_cycle_cpu) / solve_s:.1f}x the one-cycle solve of this run '
