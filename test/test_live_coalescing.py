@@ -6,6 +6,8 @@
    the same messages one at a time (no deferral, no batch).
 2. At 0 (the behaviour without coalescing) the spin never holds.
 3. The interval is validated: negative, NaN or beyond the maximum is a clear error naming it.
+4. With ``use_sim_time``, each cycle of a batch is timed with the /clock published before it.
+5. The input reader depth holds the longest interval at 60x nominal.
 """
 from __future__ import annotations
 
@@ -52,9 +54,10 @@ def recording(node) -> list:
     return out
 
 
-def drive(context, loop: BatchedInputs, node, cycles) -> None:
+def drive(context, loop: BatchedInputs, node, cycles, before_cycle=None) -> None:
     """Publish ``cycles`` (speed, pressure message) from a thread, PACE_S apart, while ``loop`` spins
-    in this thread until the node has handled them all (or DDS reported some lost)."""
+    in this thread until the node has handled them all (or DDS reported some lost);
+    ``before_cycle(i)`` is called before cycle i's messages are published."""
     source = Node('coalescing_engine', context=context)
     pub_speed = source.create_publisher(Float64, T.SPEED.name, T.qos_profile(T.SPEED.qos))
     pub_p = source.create_publisher(Float64MultiArray, T.PRESSURE.name, T.qos_profile(T.PRESSURE.qos))
@@ -63,7 +66,9 @@ def drive(context, loop: BatchedInputs, node, cycles) -> None:
 
         def publish():
             t_next = time.perf_counter()
-            for speed, msg in cycles:
+            for i, (speed, msg) in enumerate(cycles):
+                if before_cycle is not None:
+                    before_cycle(i)
                 pub_speed.publish(Float64(data=speed))
                 pub_p.publish(msg)
                 t_next += PACE_S
@@ -180,3 +185,44 @@ def test_the_input_queues_hold_the_longest_coalescing_at_60x_nominal():
     fastest = max(load_config(v).engine.speed_max_rpm for v in ('none', 'viscous', 'rubber'))
     cycles = MAX_WAKE_INTERVAL_S * 60 * fastest / 120.0
     assert QUEUE_DEPTH == INPUT_READER_DEPTH >= 2 * cycles, (INPUT_READER_DEPTH, cycles)
+
+
+def test_with_sim_time_each_coalesced_cycle_is_timed_by_the_clock_published_before_it(rclpy_context):
+    """rclpy's own /clock reader keeps one message: without the solver's deep one, the cycles of a
+    coalesced batch would be timed with a clock published before earlier cycles."""
+    from rosgraph_msgs.msg import Clock
+    node = _sim_time_solver(rclpy_context)
+    stamps = []
+    publish = node.publish_results
+    node.publish_results = lambda r, ms: (stamps.append(node._cycle_stamp.nanoseconds), publish(r, ms))
+    source = Node('coalescing_clock', context=rclpy_context)
+    pub_clock = source.create_publisher(Clock, T.CLOCK.name, T.qos_profile(T.CLOCK.qos))
+    loop = BatchedInputs(context=rclpy_context, min_wake_interval_s=node.min_wake_interval_s)
+    loop.add_node(node)
+    cycles = _cycles()[:60]
+    step_ns = 250_000_000                     # 0.25 s of engine time per cycle
+    clock_ns = [(i + 1) * step_ns for i in range(len(cycles))]
+    published = []
+
+    def before(i):                            # each cycle's /clock goes out just before its speed
+        c = Clock()
+        c.clock.sec, c.clock.nanosec = divmod(clock_ns[i], 1_000_000_000)
+        pub_clock.publish(c)
+        published.append(clock_ns[i])
+    try:
+        wait_matched([pub_clock])
+        drive(rclpy_context, loop, node, cycles, before_cycle=before)
+    finally:
+        loop.shutdown()
+        source.destroy_node()
+        node.destroy_node()
+    assert not node.lost and node.processed == len(cycles)
+    assert loop.held > 0
+    assert stamps == published, [(a, b) for a, b in zip(stamps, published) if a != b][:5]
+
+
+def _sim_time_solver(context):
+    """A solver on the /clock time, coalescing 20 ms."""
+    from tva_ros.ros.nodes.solver import SolverNode
+    return SolverNode(context=context, parameter_overrides=[Parameter('min_wake_interval_ms', value=20.0),
+                                                            Parameter('use_sim_time', value=True)])

@@ -17,6 +17,8 @@ from rcl_interfaces.msg import SetParametersResult
 from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
+from rclpy.time import Time
+from rosgraph_msgs.msg import Clock as ClockMsg
 from std_msgs.msg import Float64, Float64MultiArray
 
 from tva_ros.ros import topics as T
@@ -147,6 +149,15 @@ class SolverNode(Node):
         # node's subscriptions in batches, in publication order (tva_ros.ros.nodes._run.BatchedInputs),
         # instead of one message per executor wake-up
         self.input_subscriptions = [speed, *self.measured.subscriptions, pressure]
+        if self.get_parameter('use_sim_time').value:
+            # rclpy's own /clock reader keeps one message (depth 1): while a coalesced wake-up's
+            # inputs queue, the clocks published between them would be lost, and a cycle would be
+            # timed with an earlier one. This deep reader, taken with the inputs in publication
+            # order, sets the node clock to each /clock before the inputs published after it.
+            clock = self.get_clock()
+            self.create_subscription(ClockMsg, T.CLOCK.name,
+                                     lambda msg: clock.set_ros_time_override(Time.from_msg(msg.clock)),
+                                     T.qos_profile(T.CLOCK.qos, depth=QUEUE_DEPTH))
         # diagnostics on the wall clock (they must go on when /clock stops), and a watchdog that
         # reports STALE as soon as the pressure stops
         steady = Clock(clock_type=ClockType.STEADY_TIME)
