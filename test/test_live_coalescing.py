@@ -226,3 +226,26 @@ def _sim_time_solver(context):
     from tva_ros.ros.nodes.solver import SolverNode
     return SolverNode(context=context, parameter_overrides=[Parameter('min_wake_interval_ms', value=20.0),
                                                             Parameter('use_sim_time', value=True)])
+
+
+def test_the_hold_lets_at_most_the_limit_queue_at_the_rate_cycles_came():
+    from tva_ros.ros.nodes._run import coalesced_hold_s
+    assert coalesced_hold_s(0.02, 4, 0.02, 7) == 0.02                       # 200 cycles/s: 7 take 35 ms
+    assert coalesced_hold_s(0.02, 12, 0.02, 7) == pytest.approx(7 * 0.02 / 12)   # 600/s: 7 in 11.7 ms
+    assert coalesced_hold_s(0.02, 12, 0.02, 0) == pytest.approx(0.02 / 12)      # at least one cycle
+    assert coalesced_hold_s(0.02, 12, 0.02, None) == coalesced_hold_s(0.02, 12, None, 7) == 0.02
+
+
+def test_the_solvers_limit_is_what_its_last_pressure_lets_fit(rclpy_context):
+    """Half Fast DDS's shared-memory segment: 7 cycles of 6 x 720 pressures, 1 of 6 x 7200."""
+    from tva_ros.core.qos import HELD_INPUT_BYTES
+    node = _solver(rclpy_context, 20.0)
+    try:
+        assert node.hold_limit() == HELD_INPUT_BYTES // (6 * 720 * 8) == 7
+        fine = DigitisedPressure().traces_bar(1800.0, 1.0, 7200)
+        node._on_speed(Float64(data=1800.0), {'source_timestamp': 1_000, 'publication_sequence_number': 1})
+        node._on_pressure(pressure_message(np.repeat(fine[None, :], 6, axis=0)),
+                          {'source_timestamp': 2_000, 'publication_sequence_number': 1})
+        assert node.processed == 1 and node.hold_limit() == 1
+    finally:
+        node.destroy_node()

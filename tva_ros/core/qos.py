@@ -58,6 +58,14 @@ INPUT_READER_DEPTH = 500
 OUTPUT_WRITER_DEPTH = INPUT_READER_DEPTH
 
 
+#: Input bytes a reader may leave untaken while the live solver coalesces its wake-ups. Fast DDS's
+#: shared-memory transport keeps a sample in the publisher's segment (512 KB per participant by
+#: default) until the reader has taken it; a full segment loses samples (at 30x to 60x nominal
+#: with 20 ms holds of 6 x 720 pressures, none with an 8 MB segment). The solver shortens a hold
+#: so that, at the rate the cycles come, at most this much of them queues: half the segment.
+HELD_INPUT_BYTES = 256 * 1024
+
+
 def qos_kind(name: str) -> QosKind:
     """The kind called ``name``; a ParameterError naming the known kinds otherwise."""
     try:

@@ -124,6 +124,15 @@ def check_wake_interval_s(value: float) -> float:
     return v
 
 
+def coalesced_hold_s(interval_s: float, done: int, since_s: float | None, limit: int | None) -> float:
+    """How long the inputs are not waited on after a wake-up that did ``done`` units of work
+    (cycles), ``since_s`` after the previous such wake-up: ``interval_s``, shortened so that at the
+    rate they came (``done / since_s``) at most ``limit`` units queue meanwhile (None: no limit)."""
+    if limit is None or since_s is None or done <= 0 or since_s <= 0:
+        return interval_s
+    return min(interval_s, max(1, int(limit)) * since_s / done)
+
+
 class _ExecutorWithoutSubscriptions(SingleThreadedExecutor):
     """A SingleThreadedExecutor that leaves the subscriptions alone (BatchedInputs takes them)."""
 
@@ -153,7 +162,8 @@ class BatchedInputs:
     on the inputs starts no earlier than ``min_wake_interval_s`` after it. Meanwhile the inputs
     queue in the readers' history (their depth must hold what arrives in that time); the next
     wake-up takes them all and the node handles them as one batch (the solver: one batched
-    solve, the outputs published back to back). A cycle waits at most the interval; when cycles
+    solve, the outputs published back to back). A node's ``hold_limit()`` (the solver: what
+    ``HELD_INPUT_BYTES`` of its inputs hold) shortens the hold at high rates (``coalesced_hold_s``). A cycle waits at most the interval; when cycles
     come further apart than it (the nominal rate) nothing waits at all. A node with
     ``flush_inputs`` is told to defer (``deferring = True``): its callbacks queue what they
     complete and ``flush_inputs`` handles it at the end of each wake-up's messages (and before
@@ -170,6 +180,7 @@ class BatchedInputs:
         self.min_wake_interval_s = check_wake_interval_s(min_wake_interval_s)
         self._next_service = 0.0
         self._hold_until = -math.inf    # coalescing: no wait on the inputs before this (monotonic s)
+        self._last_work: float | None = None    # the last wake-up that did work (monotonic s)
         self.wake_ups = 0          # waits that returned messages
         self.taken = 0             # messages taken
         self.held = 0              # coalescing holds (sleeps of at most min_wake_interval_s)
@@ -228,7 +239,15 @@ class BatchedInputs:
         if taken:
             done = self._flush()
             if self.min_wake_interval_s > 0 and done:
-                self._hold_until = woke + self.min_wake_interval_s
+                since = None if self._last_work is None else woke - self._last_work
+                self._hold_until = woke + coalesced_hold_s(self.min_wake_interval_s, done, since, self._hold_limit())
+                self._last_work = woke
+
+    def _hold_limit(self) -> int | None:
+        """The fewest units of work the nodes let queue during a hold (``hold_limit()``; None: any)."""
+        limits = [limit() for node in self._nodes if (limit := getattr(node, 'hold_limit', None)) is not None]
+        limits = [x for x in limits if x is not None]
+        return min(limits) if limits else None
 
     def _flush(self) -> int:
         """Hand the nodes' deferred work its turn (``flush_inputs``, e.g. the solver's batched

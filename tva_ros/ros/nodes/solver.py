@@ -22,7 +22,7 @@ from rosgraph_msgs.msg import Clock as ClockMsg
 from std_msgs.msg import Float64, Float64MultiArray
 
 from tva_ros.ros import topics as T
-from tva_ros.core.qos import INPUT_READER_DEPTH, OUTPUT_WRITER_DEPTH
+from tva_ros.core.qos import HELD_INPUT_BYTES, INPUT_READER_DEPTH, OUTPUT_WRITER_DEPTH
 from tva_ros.core.pipeline import Solver
 from tva_ros.core.config import ConfigError, load_config
 from tva_ros.monitoring.pairing import (DEFAULT_SPEED_MARGIN, DEFAULT_SPEED_TIMEOUT_S, Cycle, InputPairing,
@@ -87,6 +87,7 @@ class SolverNode(Node):
         self.deferring = False          # BatchedInputs sets it: cycles are solved by flush_inputs
         self._pending: list[tuple[Cycle, object]] = []     # paired cycles not yet solved, with their clock
         self._published_of_batch = 0
+        self._cycle_bytes = 8 * self.base_config.engine.cylinders * 720    # input bytes of a cycle, the last one's
         try:
             settings = ConditionSettings(
                 misfire=MisfireSettings(misfire_fraction=self.get_parameter('misfire_fraction').value,
@@ -332,8 +333,14 @@ class SolverNode(Node):
             return
         # the node clock when the cycle came (with use_sim_time: the /clock published before it)
         self._pending.append((cycle, self.get_clock().now()))
+        self._cycle_bytes = cycle.pressure_bar.nbytes
         if not self.deferring:
             self.flush_inputs()
+
+    def hold_limit(self) -> int:
+        """Cycles whose input (the last cycle's pressure) fits ``HELD_INPUT_BYTES``: at most this many
+        queue while the spin coalesces (tva_ros.core.qos); 1 at least."""
+        return max(1, HELD_INPUT_BYTES // max(1, self._cycle_bytes))
 
     def flush_inputs(self) -> int:
         """Solve the cycles paired since the last call in one batch and publish each one's outputs,
