@@ -163,8 +163,9 @@ class BatchedInputs:
     queue in the readers' history (their depth must hold what arrives in that time); the next
     wake-up takes them all and the node handles them as one batch (the solver: one batched
     solve, the outputs published back to back). A node's ``hold_limit()`` (the solver: what
-    ``HELD_INPUT_BYTES`` of its inputs hold) shortens the hold at high rates (``coalesced_hold_s``). A cycle waits at most the interval; when cycles
-    come further apart than it (the nominal rate) nothing waits at all. A node with
+    ``HELD_INPUT_BYTES`` of its inputs hold) shortens the hold at high rates
+    (``coalesced_hold_s``). A cycle waits at most the interval; when cycles come further apart
+    than it (the nominal rate) nothing waits at all. A node with
     ``flush_inputs`` is told to defer (``deferring = True``): its callbacks queue what they
     complete and ``flush_inputs`` handles it at the end of each wake-up's messages (and before
     the executor's turn, so that timers and parameter changes see every earlier cycle done).
