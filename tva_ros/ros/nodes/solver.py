@@ -37,7 +37,7 @@ from tva_ros.ros.condition_messages import ConditionMessages, condition_status
 from tva_ros.ros.nodes import measured as _measured
 
 QUEUE_DEPTH = INPUT_READER_DEPTH   # reader queue of the inputs (cycles), see tva_ros.core.qos
-MIN_WAKE_INTERVAL_MS = 20.0   # coalescing default (tva_ros.ros.nodes._run.BatchedInputs): see the README
+MIN_WAKE_INTERVAL_MS = 0.0    # coalescing off by default (issue 5's p99 <= 5 ms at 10x nominal); see the README
 LOG_PERIOD_S = 2.0         # each rejection reason is logged at most this often (all are counted)
 WANTED_REFRESH_S = 0.1     # subscriber counts of the outputs reused this long (below a DDS match's own time;
                            # at 0.02 they were refreshed at every coalesced wake-up)
