@@ -193,3 +193,14 @@ def recording_solver(context) -> Iterator[Any]:
         yield node
     finally:
         node.destroy_node()
+
+
+def wait_matched(pubs, timeout_s: float = 20.0) -> None:
+    """Until every publisher has a subscriber, then the discovery settle time."""
+    from tva_ros.ros import topics as T
+    deadline = time.monotonic() + timeout_s
+    while not all(p.get_subscription_count() for p in pubs):
+        if time.monotonic() > deadline:
+            raise AssertionError('publishers not matched')
+        time.sleep(0.02)
+    time.sleep(T.DISCOVERY_SETTLE_S)

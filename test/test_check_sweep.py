@@ -23,22 +23,13 @@ from tva_ros.core.config import VARIANTS, load_config
 from tva_ros.core.excitation import ORDERS
 from tva_ros.core.limits import Level
 from tva_ros.core.pipeline import InputError, Solver
-from tva_ros.core.pressure import SyntheticPressure
 from tva_ros.core.response import solve_orders
 from tva_ros.core.sweep import CheckSweep
 
+from test_scale import grid, pressure  # noqa: E402  (the held pressure and grid of the plain tests)
+
 RTOL = 1e-6      # float32 cycle synthesis of both paths, sums in another order
 
-
-def pressure(cfg, speed=2000.0, scale=1.0):
-    e = cfg.engine
-    p = SyntheticPressure(e).traces_bar(np.full(e.cylinders, speed), np.linspace(0.85, 1.0, e.cylinders))
-    return 1.0 + (p - 1.0) * scale
-
-
-def grid(cfg, step=10.0):
-    e = cfg.engine
-    return np.arange(e.speed_min_rpm, e.speed_max_rpm + 1e-9, step)
 
 
 def plain_checks(solver, p, speeds):

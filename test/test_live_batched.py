@@ -20,7 +20,7 @@ pytest.importorskip('rclpy')
 from rclpy.node import Node  # noqa: E402
 from std_msgs.msg import Float64, Float64MultiArray  # noqa: E402
 
-from graph_support import recording_solver  # noqa: E402
+from graph_support import recording_solver, wait_matched  # noqa: E402
 from tva_ros.core.pressure import DigitisedPressure  # noqa: E402
 from tva_ros.ros import topics as T  # noqa: E402
 from tva_ros.ros.messages import pressure_message  # noqa: E402
@@ -35,15 +35,6 @@ def spin_until(loop: BatchedInputs, cond, timeout_s: float, what: str) -> None:
         if time.monotonic() > deadline:
             raise AssertionError(f'timed out waiting for {what}')
         loop.spin_once(timeout_sec=0.05)
-
-
-def wait_matched(pubs, timeout_s: float = 20.0) -> None:
-    deadline = time.monotonic() + timeout_s
-    while not all(p.get_subscription_count() for p in pubs):
-        if time.monotonic() > deadline:
-            raise AssertionError('publishers not matched')
-        time.sleep(0.02)
-    time.sleep(T.DISCOVERY_SETTLE_S)
 
 
 def test_a_backlog_arrives_in_publication_order_in_few_wake_ups(rclpy_context):

@@ -29,17 +29,10 @@ from tva_ros.ros import topics as T  # noqa: E402
 from tva_ros.ros.messages import pressure_message  # noqa: E402
 from tva_ros.ros.nodes._run import MAX_WAKE_INTERVAL_S, BatchedInputs, check_wake_interval_s  # noqa: E402
 
+from graph_support import wait_matched  # noqa: E402
+
 N_CYCLES = 120
 PACE_S = 0.002           # a cycle every 2 ms: ten per 20 ms interval (a slow machine batches more, not fewer)
-
-
-def wait_matched(pubs, timeout_s: float = 20.0) -> None:
-    deadline = time.monotonic() + timeout_s
-    while not all(p.get_subscription_count() for p in pubs):
-        if time.monotonic() > deadline:
-            raise AssertionError('publishers not matched')
-        time.sleep(0.02)
-    time.sleep(T.DISCOVERY_SETTLE_S)
 
 
 def recording(node) -> list:
