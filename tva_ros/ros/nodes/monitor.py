@@ -30,7 +30,7 @@ from std_msgs.msg import Float64, Float64MultiArray
 
 from tva_ros.ros import topics as T
 from tva_ros.monitoring.alarms import (Alarm, AlarmState, MonitorSettings, SpeedRange, advise, approach_warning,
-                                      misfire_alarm, predict_barred_ranges, prediction_solver)
+                                      misfire_alarm, predict_barred_ranges, prediction_grid, prediction_solver)
 from tva_ros.monitoring.speed_trend import SpeedTrend
 from tva_ros.core.pipeline import InputError, Solver
 from tva_ros.core.config import ConfigError, load_config
@@ -75,8 +75,7 @@ class MonitorNode(Node):
         except ConfigError as exc:
             raise SystemExit(f'tva_monitor: {exc}') from None
         self.solver = Solver(self.config)
-        e = self.config.engine
-        self.speeds = np.arange(e.speed_min_rpm, e.speed_max_rpm + 1e-9, self.get_parameter('prediction_step_rpm').value)
+        self.speeds = prediction_grid(self.config, self.get_parameter('prediction_step_rpm').value)
 
         self.alarms = AlarmState()                  # debounced levels of every check, approach warning
         self.last_result_time: float | None = None
