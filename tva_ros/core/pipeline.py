@@ -43,6 +43,15 @@ class SectionLoad:
 
 
 @dataclass(frozen=True)
+class Excitation:
+    """The order excitation of S cycles (``Solver.excite``): what ``Solver.response`` solves."""
+    omega: NDArray            # (S,) rad/s
+    mean: NDArray             # (S, n_cyl) cycle-mean torque per cylinder, N m
+    loads: NDArray            # (S, 24, n_cyl) complex N m at the crank throws (direct path: (S, 24, n_stations))
+    key: tuple                # the engine and shaft layout it belongs to
+
+
+@dataclass(frozen=True)
 class Results:
     """Everything computed for S cycles (S speeds); SI units, angles in rad."""
     config: EngineConfig
@@ -222,21 +231,52 @@ class Solver:
 
     def _solve(self, speed: NDArray, p: NDArray, stations: bool = True) -> Results:
         """Validated speeds (S,) and pressures (S, n_cyl or 1, N)."""
-        omega = rpm_to_rad_s(speed)
-        film = None
-        if self.modal is not None:
-            mean, harm = self.excitation.orders(p, omega)        # (S, n_cyl), (S, n_cyl, 24)
-            if isinstance(self.modal, ViscousSolver):
-                film = self.modal.film_at_orders(omega)          # shared with the damper power
-                theta = self.modal.solve_at(omega, np.swapaxes(harm, 1, 2), self._crank_stations, film)
-            else:
-                theta = self.modal.solve_at(omega, np.swapaxes(harm, 1, 2), self._crank_stations)
-        else:
-            mean, exc = self.excitation(p, omega)                # (S, n_cyl), (S, 24, n_st)
-            theta = solve_orders(self.model, omega, exc)
+        ex = self._excite(speed, p)
+        film = self.modal.film_at_orders(ex.omega) if isinstance(self.modal, ViscousSolver) else None
+        theta = self._response(ex, film)
+        mean = ex.mean
         if mean.shape[-1] != self.config.engine.cylinders:      # one trace for all cylinders
             mean = np.broadcast_to(mean, (speed.shape[0], self.config.engine.cylinders))
-        return self._loads(speed, omega, theta, mean, film, stations)
+        return self._loads(speed, ex.omega, theta, mean, film, stations)
+
+    def excite(self, speed_rpm: ArrayLike, pressure_bar: ArrayLike) -> 'Excitation':
+        """The order excitation of cycles (speed (S,), pressure (S, n_cyl, N) bar abs, validated
+        here): what ``response`` takes, also that of another solver of the same engine and shaft
+        layout (a calibration varies damping and stiffness, not the excitation: transformed once)."""
+        speed = np.atleast_1d(np.asarray(speed_rpm, dtype=float))
+        p = np.asarray(pressure_bar, dtype=float)
+        self.validate(speed, p)
+        return self._excite(speed, p)
+
+    def response(self, ex: 'Excitation') -> NDArray:
+        """The station order phasors (S, 24, n_stations) complex rad of ``excite``'s cycles, as
+        ``solve(...).theta`` (the same operations: equal to the last bit)."""
+        if ex.key != self._excitation_key:
+            raise ValueError('an excitation of another engine or shaft layout (cylinders, their stations, '
+                             'the number of stations): excite it with this solver')
+        film = self.modal.film_at_orders(ex.omega) if isinstance(self.modal, ViscousSolver) else None
+        return self._response(ex, film)
+
+    @property
+    def _excitation_key(self) -> tuple:
+        return (self.config.engine, tuple(self._crank_stations.tolist()), self.model.n_stations,
+                self.modal is not None)
+
+    def _excite(self, speed: NDArray, p: NDArray) -> 'Excitation':
+        omega = rpm_to_rad_s(speed)
+        if self.modal is not None:
+            mean, harm = self.excitation.orders(p, omega)        # (S, n_cyl), (S, n_cyl, 24)
+            loads = np.swapaxes(harm, 1, 2)                      # (S, 24, n_cyl) at the crank throws
+        else:
+            mean, loads = self.excitation(p, omega)              # (S, n_cyl), (S, 24, n_st)
+        return Excitation(omega, mean, loads, self._excitation_key)
+
+    def _response(self, ex: 'Excitation', film: tuple[NDArray, NDArray] | None) -> NDArray:
+        if self.modal is None:
+            return solve_orders(self.model, ex.omega, ex.loads)
+        if film is not None:                                     # shared with the damper power
+            return self.modal.solve_at(ex.omega, ex.loads, self._crank_stations, film)
+        return self.modal.solve_at(ex.omega, ex.loads, self._crank_stations)
 
     def sweep(self, speeds_rpm: ArrayLike, pressure: PressureModel, load: float = 1.0,
               n_samples: int = 720) -> Results:

@@ -375,9 +375,13 @@ def fit_cycles(config: EngineConfig, speed_rpm: ArrayLike, pressure_bar: ArrayLi
     bins = np.floor(speed_u / weights.bin_rpm)
     n_independent = float(sum(len(np.unique(bins[mask_u[:, j]])) for j in range(N_ORDERS)))
 
+    # the parameters change the shaft's damping and stiffness, not its excitation: transformed once
+    # (a refit 0.28 -> 0.09 s, the same residuals to the last bit: test_measurement_calibration)
+    excitation = solver.excite(speed_u, pressure_u)
+
     def residual_fn(cfg: EngineConfig) -> tuple[NDArray, NDArray]:
-        res = Solver(cfg).solve(speed_u, pressure_u)
-        model = np.degrees(np.abs(res.theta[:, :, j_station]))[mask_u]
+        theta = Solver(cfg).response(excitation)
+        model = np.degrees(np.abs(theta[:, :, j_station]))[mask_u]
         return (model - measured) / sigma, model - measured
 
     groups = np.broadcast_to(np.arange(N_ORDERS), mask_u.shape)[mask_u]

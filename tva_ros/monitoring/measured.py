@@ -155,7 +155,7 @@ class MeasuredReplay:
     (a measured level changed: live the monitor publishes its diagnostics at once), the
     ``calibrations`` applied (cycle index, table) and their ``fits`` (cycle -> ``Calibration``).
 
-    Cost: a refit is a least-squares fit over the occupied speed bins (0.2 .. 0.6 s here), one per
+    Cost: a refit is a least-squares fit over the occupied speed bins (0.06 .. 0.09 s here), one per
     ``period_cycles`` measured cycles, as live; ``CalibrationSettings(parameters='')`` replays none.
     """
 
