@@ -173,18 +173,8 @@ class ResultMessages:
                          np.full(s, float(solve_time_ms))], axis=-1).astype(float)
 
     def summary_values(self, r: Results, solve_time_ms: float) -> dict[str, float]:
-        meas = self.solver.config.index(self.solver.config.measurement_station)
-        amp = r.amplitude_deg[0, :, meas]
-        k = int(np.argmax(amp))
-        return {
-            'speed_rpm': float(r.speed_rpm[0]),
-            'front_end_torque_Nm': float(r.sections['front_end'].peak_Nm[0]),
-            'rear_end_torque_Nm': float(r.sections['rear_end'].peak_Nm[0]),
-            'damper_power_W': float(sum(p[0] for p in r.damper_power_W.values())),
-            'pulley_max_order': float(r.orders[k]),
-            'pulley_max_amplitude_deg': float(amp[k]),
-            'solve_time_ms': float(solve_time_ms),
-        }
+        """The /tva/summary of the first cycle of ``r`` by name: ``summary_rows``' first row."""
+        return dict(zip(self.summary_names, self.summary_rows(r, solve_time_ms)[0].tolist()))
 
 
 def cycle_messages(m: ResultMessages, r: Results, solve_ms: float, stamp,
@@ -339,12 +329,10 @@ class BatchEncoder:
     def _payloads(self, r: Results) -> list[NDArray]:
         """Per topic, in ``cycle_messages`` order: the float64 payload of every cycle, (S, k)."""
         m, s = self.m, r.speed_rpm.shape[0]
-        meas = m.solver.config.index(m.solver.config.measurement_station)
         amp = r.amplitude_deg
-        pulley = amp[:, :, meas]
-        k = np.argmax(pulley, axis=1)
-        front, rear = r.sections['front_end'].peak_Nm, r.sections['rear_end'].peak_Nm
-        damper_total = sum(p for p in r.damper_power_W.values()) if r.damper_power_W else np.zeros(s)
+        # the summary and its scalar topics from the one formula (``summary_rows``), solve time 0
+        summary = m.summary_rows(r, 0.0)
+        front, rear, damper_total, pulley_max = (summary[:, i] for i in (1, 2, 3, 5))
         nan = np.full(s, np.nan)
         sections = np.stack([np.stack([r.sections[n].peak_Nm, r.sections[n].mean_Nm, r.sections[n].vibratory_peak_Nm],
                                       axis=-1) for n in m.sections], axis=1)
@@ -354,8 +342,6 @@ class BatchEncoder:
                            for e in m.elements], axis=1) if m.elements else np.zeros((s, 0, 4))
         checks = np.stack([np.stack([np.broadcast_to(c.value, s), np.broadcast_to(c.warn, s),
                                      np.broadcast_to(c.error, s)], axis=-1) for c in r.checks], axis=1)
-        pulley_max = pulley[np.arange(s), k]
-        summary = np.stack([r.speed_rpm, front, rear, damper_total, r.orders[k], pulley_max, np.zeros(s)], axis=-1)
         flat = [r.speed_rpm, amp, np.degrees(np.angle(r.theta)), r.overall_deg, sections, damper, checks,
                 front, rear, damper_total, pulley_max, summary]
         return [np.ascontiguousarray(x, dtype=np.float64).reshape(s, -1) for x in flat]
