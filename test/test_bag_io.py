@@ -22,6 +22,8 @@ from tva_ros.bags import BagError, BagWriter, RowRecords, open_bag
 from tva_ros.bags import writer as bagwriter
 from tva_ros.ros import topics as T
 
+from bag_support import assert_same_bag_files, input_bag  # noqa: E402
+
 T0_NS = 1_700_000_000_000_000_000
 
 
@@ -87,23 +89,17 @@ def test_written_bag_read_back_by_rosbags_and_mcap(tmp_path):
 @pytest.mark.parametrize('cut', [1, 7, 100])
 def test_write_many_bytes_equal_write(tmp_path, cut):
     records = _records(260, seed=3)
-    paths = []
-    for how in ('write', 'write_many'):
-        path = tmp_path / how / 'bag'
-        with BagWriter(path, flush_period_s=None) as w:
-            for t in T.INPUTS:
-                w.add_topic(t.name, t.type, t.qos)
-            if how == 'write':
-                for rec in records:
-                    w.write(*rec)
-            else:
-                for start in range(0, len(records), cut):
-                    w.write_many(records[start:start + cut])
-            assert w.message_counts == {t.name: sum(r[0] == t.name for r in records) for t in T.INPUTS}
-        paths.append(path)
-    a, b = (next(p.glob('*.mcap')).read_bytes() for p in paths)
-    assert a == b, 'the MCAP files differ'
-    assert (paths[0] / 'metadata.yaml').read_text() == (paths[1] / 'metadata.yaml').read_text()
+    def one_by_one(w):
+        for rec in records:
+            w.write(*rec)
+        assert w.message_counts == {t.name: sum(r[0] == t.name for r in records) for t in T.INPUTS}
+
+    def in_parts(w):
+        for start in range(0, len(records), cut):
+            w.write_many(records[start:start + cut])
+        assert w.message_counts == {t.name: sum(r[0] == t.name for r in records) for t in T.INPUTS}
+    paths = [input_bag(tmp_path / how / 'bag', feed) for how, feed in (('write', one_by_one), ('write_many', in_parts))]
+    assert_same_bag_files(*paths)
     with open_bag(paths[1]) as bag:
         assert [r[3] for r in bag.messages()] == [r[2] for r in records]
 
@@ -122,23 +118,19 @@ def _rows(s: int, seed: int = 4, extras_at=(0, 3, 17)) -> RowRecords:
 def test_write_rows_bytes_equal_write_many(tmp_path, extras_at):
     """Rows with extras before, between and after them, chunks closed inside the row matrix."""
     batches = [_rows(60, seed, extras_at) for seed in (4, 5)]
-    paths = []
-    for how in ('write_many', 'write_rows'):
-        path = tmp_path / how / 'bag'
-        with BagWriter(path, flush_period_s=None) as w:
-            for t in T.INPUTS:
-                w.add_topic(t.name, t.type, t.qos)
+    def feed(how):
+        def write(w):
             w.write_many(_records(5))
             for rows in batches:
                 if how == 'write_rows':
                     w.write_rows(rows)
                 else:
                     w.write_many(rows.records())
-        paths.append(path)
-    a, b = (next(p.glob('*.mcap')).read_bytes() for p in paths)
-    assert len(make_reader(open(next(paths[1].glob('*.mcap')), 'rb')).get_summary().chunk_indexes) >= 3
-    assert a == b, 'the MCAP files differ'
-    assert (paths[0] / 'metadata.yaml').read_text() == (paths[1] / 'metadata.yaml').read_text()
+        return write
+    paths = [input_bag(tmp_path / how / 'bag', feed(how)) for how in ('write_many', 'write_rows')]
+    with open(next(paths[1].glob('*.mcap')), 'rb') as f:
+        assert len(make_reader(f).get_summary().chunk_indexes) >= 3
+    assert_same_bag_files(*paths)
     expected = [r[:3] for r in _records(5)] + [r for rows in batches for r in rows.records()]
     with open(next(paths[1].glob('*.mcap')), 'rb') as f:
         got = [(ch.topic, m.log_time, m.data) for _, ch, m in make_reader(f).iter_messages(log_time_order=False)]

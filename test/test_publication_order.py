@@ -34,6 +34,8 @@ from tva_ros.ros import topics as T  # noqa: E402
 from tva_ros.ros.messages import cdr_bytes, encoder_message, pressure_message  # noqa: E402
 from tva_ros.sim.measured_run import measured_ramp  # noqa: E402
 
+from bag_support import assert_same_bag_files, input_bag  # noqa: E402
+
 US = 1_000
 MS = 1_000_000
 T0_NS = 1_700_000_000_000_000_000
@@ -119,23 +121,16 @@ def test_write_many_with_publish_times_equals_write(tmp_path):
     records = [(T.SPEED.name if i % 3 else T.PRESSURE.name, 1000 * i + 7,
                 bytes(rng.integers(0, 255, 20 + 997 * (i % 3 == 0), dtype=np.uint8)),
                 None if i % 5 == 0 else 1000 * i + 7 - int(rng.integers(1, 900))) for i in range(3000)]
-    paths = []
-    for how in ('write', 'write_many'):
-        path = tmp_path / how / 'bag'            # the same name: the file name is in the metadata
-        with BagWriter(path, flush_period_s=None) as w:
-            for t in T.INPUTS:
-                w.add_topic(t.name, t.type, t.qos)
-            if how == 'write':
-                for rec in records:
-                    w.write(*rec)
-            else:
-                w.write_many(records[:1000])
-                w.write_many(records[1000:])
-        paths.append(path)
-    files = [sorted(p.glob('*.mcap')) for p in paths]
-    assert len(files[0]) == len(files[1]) == 1
-    assert files[0][0].read_bytes() == files[1][0].read_bytes(), 'the MCAP files differ'
-    assert (paths[0] / 'metadata.yaml').read_text() == (paths[1] / 'metadata.yaml').read_text()
+    def one_by_one(w):
+        for rec in records:
+            w.write(*rec)
+
+    def in_two(w):
+        w.write_many(records[:1000])
+        w.write_many(records[1000:])
+    # the same name: the file name is in the metadata
+    paths = [input_bag(tmp_path / how / 'bag', feed) for how, feed in (('write', one_by_one), ('write_many', in_two))]
+    assert_same_bag_files(*paths)
     written = [(t, t if p is None else p) for _, t, _, p in records]
     assert [(log, pub) for _, log, pub in mcap_times(paths[0])] == written
     with open_bag(paths[1]) as bag:
