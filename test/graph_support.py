@@ -7,6 +7,7 @@ parameter file. Diagnostics helpers ``level_of`` and ``kv``.
 from __future__ import annotations
 
 import signal
+import subprocess
 import threading
 import time
 import traceback
@@ -204,3 +205,15 @@ def wait_matched(pubs, timeout_s: float = 20.0) -> None:
             raise AssertionError('publishers not matched')
         time.sleep(0.02)
     time.sleep(T.DISCOVERY_SETTLE_S)
+
+
+def interrupt(proc, timeout_s: float) -> None:
+    """Ctrl-C to a child process still running (it drains and closes what it writes), then a kill
+    if it has not ended within ``timeout_s``."""
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(5.0)

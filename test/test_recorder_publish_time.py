@@ -16,7 +16,6 @@ Every wait is bounded and waits on a condition; the recorder process is always s
 from __future__ import annotations
 
 import os
-import signal
 import subprocess
 import sys
 import time
@@ -31,7 +30,7 @@ from mcap_ros2.decoder import DecoderFactory  # noqa: E402
 from std_msgs.msg import Float64, Float64MultiArray  # noqa: E402
 
 import graph_support  # noqa: E402
-from graph_support import SpinningNode  # noqa: E402
+from graph_support import SpinningNode, interrupt  # noqa: E402
 from tva_ros.bags import BagWriter, open_bag  # noqa: E402
 from tva_ros.ros import topics as T  # noqa: E402
 from tva_ros.ros.messages import cdr_bytes  # noqa: E402
@@ -118,13 +117,7 @@ def test_recorder_writes_the_publishers_source_timestamps(tmp_path):
             time.sleep(0.005)
         wait_quiet(probe.got, ROUNDS * len(INPUTS))
     finally:
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGINT)   # drains what DDS holds (until quiet), closes the bag
-            try:
-                proc.wait(STOP_TIMEOUT_S)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait(5.0)
+        interrupt(proc, STOP_TIMEOUT_S)   # drains what DDS holds (until quiet), closes the bag
         source.close()
         probe.close()
         log.seek(0)

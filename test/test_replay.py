@@ -11,7 +11,6 @@ Every wait is bounded; the solver process is stopped in a ``finally`` (SIGINT, t
 from __future__ import annotations
 
 import os
-import signal
 import subprocess
 import sys
 import time
@@ -34,7 +33,7 @@ from tva_ros.bags import open_bag  # noqa: E402
 from tva_ros.ros.replay import replay  # noqa: E402
 
 import graph_support  # noqa: E402
-from graph_support import SpinningNode  # noqa: E402
+from graph_support import SpinningNode, interrupt  # noqa: E402
 
 START_TIMEOUT_S = 30.0
 STOP_TIMEOUT_S = 10.0
@@ -123,13 +122,7 @@ def solver_proc(tmp_path):
     try:
         yield proc
     finally:
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGINT)
-            try:
-                proc.wait(STOP_TIMEOUT_S)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait(5.0)
+        interrupt(proc, STOP_TIMEOUT_S)
         log.close()
 
 
