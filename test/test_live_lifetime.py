@@ -118,7 +118,7 @@ def test_recorder_crash_is_restarted_and_the_end_of_the_run_is_solved(tmp_path):
     ends the run after the solver has worked off its queue: every published cycle is solved."""
     params = write_params(tmp_path / 'p.yaml', {'config': 'rubber'},
                           tva_source=dict(profile='steady', speed_rpm=1800.0, pressure_model='synthetic',
-                                          duration_s=12.0, time_scale=2.0, stop_at_end=True))
+                                          duration_s=30.0, time_scale=2.0, stop_at_end=True))
     record = tmp_path / 'bag'
     run = Launch('--params', str(params), '--record', str(record))
     try:
@@ -127,9 +127,16 @@ def test_recorder_crash_is_restarted_and_the_end_of_the_run_is_solved(tmp_path):
         recorder = [p for p, c in children_of(run.proc.pid).items() if 'tva_ros.ros.nodes.recorder' in c]
         assert len(recorder) == 1
         os.kill(recorder[0], signal.SIGKILL)
+        killed = time.monotonic()
         event = run.wait(lambda: run.line(r'^\[launch\] node recorder'), 10.0, 'the recorder exit event')
         run.wait(lambda: run.line(r'^\[recorder\].*restarted after a crash: recording continues from'),
                  START_TIMEOUT_S, 'the restarted recorder')
+        # the restarted recorder records while the source still runs (15 s of wall time: a new
+        # process's imports and DDS discovery take seconds on a loaded machine)
+        restart = tmp_path / 'bag_restart1'
+        run.wait(lambda: recorded(restart, T.PRESSURE.name), START_TIMEOUT_S, 'the first pressure in the new bag')
+        gap_s = time.monotonic() - killed
+        assert not run.line(r'^\[source\].*published \d+ cycles'), 'the source ended before the new bag recorded'
         run.proc.wait(timeout=60)
     finally:
         run.close()
@@ -144,10 +151,11 @@ def test_recorder_crash_is_restarted_and_the_end_of_the_run_is_solved(tmp_path):
                      run.line(r'^\[solver\].*stopped: \d+ cycles'))
     solved, rejected, lost = (int(g) for g in stop.groups())
     print(f'\nsource published {published} cycles, the solver solved {solved}, rejected {rejected}, '
-          f'DDS lost {lost} on the way (best effort, a busy machine)')
+          f'DDS lost {lost} on the way (best effort, a busy machine); the new bag had its first pressure '
+          f'on the disk {gap_s:.1f} s after the kill')
     # the end of the run is not lost: every published cycle is solved or accounted for (what the
     # best-effort transport drops under load is counted by DDS, a figure here, not the property)
-    assert published >= 170 and solved + rejected + lost >= published - 2, text[-3000:]
+    assert published >= 440 and solved + rejected + lost >= published - 2, text[-3000:]
     assert solved >= published // 2, text[-3000:]
     with open_bag(tmp_path / 'bag_restart1') as bag:
         assert bag.message_counts[T.PRESSURE.name] > 0
