@@ -93,3 +93,33 @@ def test_clean_bag_has_no_notes(tmp_path):
     a = analyze(write_run(tmp_path / 'clean', np.full(10, 1800.0), [T0 + i * CYCLE_NS for i in range(10)]),
                 load_config('rubber'))
     assert 'note:' not in summary_text(a, tmp_path / 'clean')
+
+
+@pytest.mark.parametrize('case', ['undecodable', 'cut short'])
+def test_results_bag_of_a_damaged_bag_from_the_helper_equals_one_process(tmp_path, case):
+    """The helper copies the input records from its own reader of the bag (``analyze_helper._InputCopy``):
+    an undecodable message is left out there too, a bag cut short ends where the main process's
+    stream ended; the inputs byte for byte, every record in the same order."""
+    from mcap.reader import make_reader
+
+    from tva_ros.apps.analyze import run_analyze
+    speeds = np.linspace(1500.0, 2400.0, N)
+    times = [T0 + i * CYCLE_NS for i in range(N)]
+    bag = write_run(tmp_path / 'run', speeds, times, damaged={10, 25} if case == 'undecodable' else set(),
+                    crash=case == 'cut short')
+    cfg = load_config('rubber')
+    for name, processes in (('one', 1), ('two', 2)):
+        a = run_analyze(bag, tmp_path / name, cfg, plots=False, progress=False, processes=processes)
+        assert ('helper: results bag' in a.cpu_timings) == (processes == 2)
+
+    def records(d):
+        out = []
+        for path in sorted((tmp_path / d / 'results_bag').glob('*.mcap')):
+            with open(path, 'rb') as f:
+                out += [(ch.topic, m.log_time, bytes(m.data) if ch.topic in (T.SPEED.name, T.PRESSURE.name) else None)
+                        for _, ch, m in make_reader(f).iter_messages(log_time_order=False)]
+        return out
+    one, two = records('one'), records('two')
+    assert one == two
+    pressures = sum(1 for r in one if r[0] == T.PRESSURE.name)
+    assert pressures == (N - 2 if case == 'undecodable' else N), pressures

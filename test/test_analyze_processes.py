@@ -99,7 +99,8 @@ def _messages(bag_dir: Path) -> list[tuple]:
     return out
 
 
-LAYOUTS = {'default': {}, 'bag writes in the helper': {'bag writes': True},
+LAYOUTS = {'default': {}, 'bag here': {'results bag': False},
+           'bag writes in the helper': {'results bag': False, 'bag writes': True},
            'bag and tables in the helper': {'results bag': True, 'tables': True}}
 
 
@@ -125,7 +126,7 @@ def test_two_processes_write_what_one_writes(bag, tmp_path, monkeypatch, layout)
     two = run_analyze(bag, tmp_path / 'two', cfg, progress=False, processes=2)
     assert not any(k.startswith('helper: ') for k in one.cpu_timings)
     assert any(k.startswith('helper: ') for k in two.cpu_timings), 'the helper process did not run'
-    expected = {'default': ['BagWriter'], 'bag writes in the helper': ['RemoteBag'],
+    expected = {'default': [], 'bag here': ['BagWriter'], 'bag writes in the helper': ['RemoteBag'],
                 'bag and tables in the helper': []}[layout]     # the helper's own writer is not seen here
     assert bags == expected, bags
     for name in ('cycles.csv', 'amplitudes.csv', 'alarms.csv', 'events.csv'):
@@ -223,9 +224,13 @@ def test_sigkill_of_the_parent_leaves_no_helper(bag, tmp_path):
         assert line.startswith('batch'), line
         helpers = _children(proc.pid)
         assert len(helpers) == 1, f'expected one helper process, found {helpers}'
+        workers = _children(helpers[0])           # its plot workers (the first one forked at its start)
+        workers += [c for w in workers for c in _children(w)]
+        assert workers, 'the helper has no plot worker'
         os.kill(proc.pid, signal.SIGKILL)
         proc.wait()
-        _wait(lambda: _gone(helpers[0]), f'helper {helpers[0]} to exit after its parent was killed')
+        for pid in helpers + workers:
+            _wait(lambda: _gone(pid), f'helper or plot worker {pid} to exit after the parent was killed')
     finally:
         if proc.poll() is None:
             proc.kill()
@@ -335,12 +340,16 @@ def test_process_count(monkeypatch):
         analyze_processes(0)
 
 
-def test_a_helper_killed_mid_run_is_a_clear_error(bag, tmp_path, monkeypatch):
+@pytest.mark.parametrize('bag_here', [True, False], ids=['bag here', 'bag in the helper'])
+def test_a_helper_killed_mid_run_is_a_clear_error(bag, tmp_path, monkeypatch, bag_here):
     """The helper dies (SIGKILL, as the OOM killer would): ``tva analyze`` stops with an error
-    naming the stage and the exit code, and its own results bag is closed readable."""
+    naming the stage that noticed and the exit code; a results bag of the main process is closed
+    readable (the helper's own results bag holds what it had flushed when it died: the run failed)."""
+    from tva_ros.apps import analyze_helper
     from tva_ros.apps.analyze import run_analyze
     from tva_ros.apps.analyze_helper import HelperError
     from tva_ros.monitoring.alarms import BarredPrediction
+    monkeypatch.setitem(analyze_helper.HELPER_OUTPUTS, 'results bag', not bag_here)
     chunk = BarredPrediction.chunk
     calls = []
 
@@ -350,8 +359,11 @@ def test_a_helper_killed_mid_run_is_a_clear_error(bag, tmp_path, monkeypatch):
             os.kill(os.getpid(), signal.SIGKILL)
         return chunk(self, *args)
     monkeypatch.setattr(BarredPrediction, 'chunk', die)
-    with pytest.raises(HelperError, match=r'barred-range prediction failed in the helper process: it ended '
+    stage = 'barred-range prediction' if bag_here else '(barred-range prediction|results bag)'
+    with pytest.raises(HelperError, match=rf'{stage} failed in the helper process: it ended '
                                           r'unexpectedly \(exit code -9\)'):
         run_analyze(bag, tmp_path / 'out', load_config('rubber'), progress=False, processes=2)
-    got = _messages(tmp_path / 'out' / 'results_bag')
-    assert any(topic == '/tva/order_amplitude' for topic, _, _ in got)
+    if bag_here:
+        got = _messages(tmp_path / 'out' / 'results_bag')
+        assert any(topic == '/tva/order_amplitude' for topic, _, _ in got)
+

@@ -319,9 +319,9 @@ def test_array_decode_of_a_repeated_layout_equals_rosbags(tmp_path):
 
 
 def test_results_bag_written_by_the_helper_process_equals_one_process(tmp_path, monkeypatch):
-    """``TVA_HELPER_BAG=1`` (the results bag in the helper process): the input records read as views
-    of the bag's chunks are sent to it as bytes; the bag has the records of one process, the inputs
-    byte for byte, the outputs decoded equal."""
+    """``TVA_HELPER_BAG=1`` (the default: the results bag in the helper process, which copies the
+    input records from its own reader of the bag): the bag has the records of one process, the
+    inputs byte for byte, the outputs decoded equal."""
     from rosbags.typesys import Stores, get_typestore
 
     from tva_ros.apps import analyze_helper

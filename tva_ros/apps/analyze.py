@@ -98,6 +98,8 @@ class Batch:
     speed_rpm: list[float] = field(default_factory=list)
     pressure_bar: list[NDArray] = field(default_factory=list)
     raw: list[tuple[str, int, bytes, int | None]] = field(default_factory=list)   # results bag: publish time last
+    read: int = 0                      # input records taken from the stream for this batch
+    skipped: list[int] = field(default_factory=list)   # of those, the undecodable ones (their positions)
 
 
 def stream_cycles(bag: BagReader, solver: Solver, inputs: CycleInputs, remap: dict[str, str] | None = None,
@@ -130,13 +132,15 @@ def stream_cycles(bag: BagReader, solver: Solver, inputs: CycleInputs, remap: di
     wanted.update({t: T.ENCODER.type for t in present})
     order = PublicationOrder()
     try:
-        for topic, t_ns, pub_ns, msgtype, raw in order(bag.stamped_messages(list(wanted), remap, types=wanted)):
+        for topic, t_ns, pub_ns, msgtype, raw in input_records(bag, wanted, remap, order):
             stamp = t_ns if pub_ns is None else pub_ns     # the pairing's clock: the publishers', as live
             clock.add(topic, t_ns)
+            out.read += 1
             try:                  # a damaged message costs that message only: counted, the rest goes on
                 msg = bag.deserialize(raw, msgtype)
             except BagError as exc:
                 inputs.reject(Rejection('undecodable', str(exc).split(': ', 1)[-1]), t_ns, topic)
+                out.skipped.append(out.read - 1)
                 continue
             if keep_raw:
                 out.raw.append((topic, t_ns, raw, pub_ns))
@@ -179,8 +183,17 @@ def stream_cycles(bag: BagReader, solver: Solver, inputs: CycleInputs, remap: di
                                f'bag): left out, the worst loads may be missing from those cycles')
     inputs.problems += clock.problems() + order.problems()
     inputs.reordered = order.inverted
-    if out.time_ns or out.raw:
+    if out.time_ns or out.read:
         yield out
+
+
+def input_records(bag: BagReader, wanted: dict[str, str], remap: dict[str, str] | None,
+                  order: PublicationOrder | None = None) -> Iterator:
+    """The input records ``stream_cycles`` pairs, in its order: (topic, log time, publish time,
+    type, payload) of the ``wanted`` topics in publication order (``PublicationOrder``). The
+    helper process reads the same records from its own reader to copy them into the results
+    bag (``analyze_helper``: the batches' ``read`` and ``skipped`` say which)."""
+    return (order or PublicationOrder())(bag.stamped_messages(list(wanted), remap, types=wanted))
 
 
 LOG_TIME_JUMP_S = 5.0            # a gap in one topic's log times longer than this is reported
@@ -392,8 +405,9 @@ def analyze(bag_path: Path, config: EngineConfig, remap: dict[str, str] | None =
             from tva_ros.apps.analyze_helper import HELPER_OUTPUTS
             to_helper = helper is not None and results_bag is not None and not measuring \
                 and HELPER_OUTPUTS['results bag']
-            if to_helper:
-                helper.results_bag(results_bag)
+            if to_helper:              # the helper copies the inputs from its own reader of the bag
+                helper.results_bag(results_bag, (bag_path, remap, {T.PRESSURE.name: T.PRESSURE.type,
+                                                                   T.SPEED.name: T.SPEED.type}))
             elif results_bag is not None and not measuring:      # encoded here; written here or by the helper
                 remote = helper.bag_writes(results_bag) if helper is not None and HELPER_OUTPUTS['bag writes'] \
                     else None
@@ -437,7 +451,7 @@ def analyze(bag_path: Path, config: EngineConfig, remap: dict[str, str] | None =
                     parts.add(r)
                     cond_parts.append(cond)
             clock.lap('open')
-            for b in stream_cycles(bag, solver, inputs, remap, keep_raw=writer is not None or to_helper,
+            for b in stream_cycles(bag, solver, inputs, remap, keep_raw=writer is not None,
                                    encoder_topics=channel.topics):
                 clock.lap('read')
                 number, read = read, read + 1
@@ -450,7 +464,7 @@ def analyze(bag_path: Path, config: EngineConfig, remap: dict[str, str] | None =
                         writer.inputs(b.raw)
                         clock.lap('results bag')
                     elif to_helper:
-                        helper.inputs(b.raw)
+                        helper.inputs(b.read, b.skipped)
                         clock.lap('results bag')
                 if not b.time_ns:
                     write_inputs()
@@ -1155,19 +1169,24 @@ def run_analyze(bag_path: Path, out_dir: Path, config: EngineConfig, remap: dict
             if tables is not None:
                 tables.close()
         clock = _Clock()
-        if plots:                   # the results bag closed while the helper draws
+        rest_done: list[bool] = []
+
+        def the_rest() -> None:     # what does not need the plots: while the helper draws them
+            close_bag()
+            clock.lap('results bag')
+            write_other_tables(a, out_dir)
+            clock.lap('tables')
+            (out_dir / 'summary.txt').write_text(summary_text(a, bag_path) + '\n')
+            clock.lap('summary')
+            rest_done.append(True)
+        if plots:
             def meanwhile() -> None:
                 clock.lap('plots')
-                close_bag()
-                clock.lap('results bag')
+                the_rest()
             write_plots(a, out_dir, helper=helper, meanwhile=meanwhile)
             clock.lap('plots')
-        close_bag()
-        clock.lap('results bag')
-        write_other_tables(a, out_dir)
-        clock.lap('tables')
-        (out_dir / 'summary.txt').write_text(summary_text(a, bag_path) + '\n')
-        clock.lap('summary')
+        if not rest_done:
+            the_rest()
         if helper is not None:
             helper.close()
             clock.lap('helper (wait)')

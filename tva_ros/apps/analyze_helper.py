@@ -33,6 +33,7 @@ import time
 import traceback
 from pathlib import Path
 
+from tva_ros.apps.plot_workers import PlotWorkers
 from tva_ros.core.errors import TvaError
 
 #: Environment variable: the processes ``tva analyze`` may use (1: everything in one process).
@@ -51,14 +52,15 @@ SPLIT_PLOTS = ('order_map.png', 'damper.png')
 #: Seconds of waiting for predictions after which the main process draws some plots itself.
 WAIT_FOR_SPLIT_S = 0.5
 #: The streamed outputs the helper writes besides the predictions (the others stay in the main
-#: process, the results bag's compression in a thread of its own): the split that balances the
-#: two cores on this machine (measured, README "tva analyze, end to end").
-#: ``TVA_HELPER_BAG``: ``1`` the helper encodes and writes the results bag (fed the solved
-#: arrays and the raw inputs), ``writes`` the main process encodes the records and the helper
-#: compresses and writes them (``RemoteBag``), ``0`` the main process does both (a thread of
-#: its own for the writes).
-HELPER_OUTPUTS = {'results bag': os.environ.get('TVA_HELPER_BAG', '0') == '1',
-                  'bag writes': os.environ.get('TVA_HELPER_BAG', '0') == 'writes',
+#: process): measured, README "tva analyze, end to end".
+#: ``TVA_HELPER_BAG``: ``1`` (the default) the helper encodes and writes the results bag, fed
+#: the solved arrays, and copies the input records from its own reader of the bag
+#: (``_InputCopy``: the main process reads no payload for it, and none goes through the pipe);
+#: ``writes`` the main process encodes the records and the helper compresses and writes them
+#: (``RemoteBag``); ``0`` the main process does both (a thread of its own for the writes).
+#: ``TVA_HELPER_TABLES=1``: the helper writes cycles.csv and amplitudes.csv as well.
+HELPER_OUTPUTS = {'results bag': os.environ.get('TVA_HELPER_BAG', '1') == '1',
+                  'bag writes': os.environ.get('TVA_HELPER_BAG', '1') == 'writes',
                   'tables': os.environ.get('TVA_HELPER_TABLES', '0') == '1'}
 
 
@@ -217,13 +219,15 @@ class Helper:
         if self._proc is None:                     # before start: sent by start
             self._setup.append(msg)
             return
+        stage = {'inputs': 'results bag', 'cycles': 'results bag', 'results_bag': 'results bag',
+                 'bag_open': 'results bag', 'records': 'results bag'}.get(msg[0], msg[0])
         while self._out.poll():                    # a failure the helper reported meanwhile
-            if self._reply(msg[0])[0] == 'error':
+            if self._reply(stage)[0] == 'error':
                 self._raise(self._error)
         try:
             self._out_tx.put(msg)
         except (BrokenPipeError, OSError):
-            self._gone({'inputs': 'results bag', 'cycles': 'results bag'}.get(msg[0], msg[0]))
+            self._gone(stage)
 
     # -- predictions
     def predict(self, time_s, speed_rpm, due: list[int], pressure_bar, model_film_C) -> None:
@@ -263,18 +267,22 @@ class Helper:
         return True
 
     # -- outputs
-    def results_bag(self, path: Path) -> None:
-        self._send(('results_bag', Path(path)))
+    def results_bag(self, path: Path, source: tuple) -> None:
+        """The helper writes the results bag at ``path``; ``source`` (input bag path, remap, the
+        wanted topics and types): it copies the input records from its own reader of that bag
+        (``analyze.input_records``), as ``inputs`` says, so that they do not go through the pipe."""
+        self._send(('results_bag', Path(path), source))
 
     def tables(self, out_dir: Path, config) -> None:
         """Write cycles.csv and amplitudes.csv (``CycleTables``) of the batches sent (``cycles``)."""
         self.has_tables = True
         self._send(('tables', Path(out_dir), config))
 
-    def inputs(self, raw: list) -> None:
-        """The input records as read (``stream_cycles``' raw: their payloads may be views of the
-        bag's chunks, sent as bytes)."""
-        self._send(('inputs', picklable_records(raw)))
+    def inputs(self, read: int, skipped: list[int]) -> None:
+        """The next batch's input records: the next ``read`` records of the helper's reader but
+        the ``skipped`` ones (positions among them: undecodable, left out as ``stream_cycles``
+        leaves them out)."""
+        self._send(('inputs', read, skipped))
 
     def bag_writes(self, path: Path) -> 'RemoteBag':
         """The results bag at ``path`` written by the helper from records encoded here: what
@@ -419,7 +427,9 @@ def _serve(pred, out, parent_ends, parent: int, solver, monitor, settings, plots
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     for conn in parent_ends:                     # only the parent holds its ends: its death is our EOF
         conn.close()
-    state = _Outputs(solver, monitor)
+    # the warm plot workers, forked before any thread of this process (apps.plot_workers)
+    workers = PlotWorkers(2).start() if plots else None
+    state = _Outputs(solver, monitor, workers)
     lock = threading.Lock()
 
     def orphaned():
@@ -429,16 +439,9 @@ def _serve(pred, out, parent_ends, parent: int, solver, monitor, settings, plots
     _die_with_parent(parent, orphaned)
     advisor = BarredPrediction(solver, settings)
     cpu = {}
-    to_import = plots                            # matplotlib, once nothing waits (not before the first predictions)
     while True:
         try:
-            ready = wait([pred, out], timeout=0.02 if to_import else None)
-            if not ready:
-                to_import = False
-                c0 = time.process_time()
-                _import_plots()                  # while the parent reads and solves
-                cpu['plots (import)'] = time.process_time() - c0
-                continue
+            ready = wait([pred, out])
             conn = pred if pred in ready else out
             msg = conn.recv()
         except (EOFError, OSError):              # the parent is gone (or closed without 'close')
@@ -466,6 +469,8 @@ def _serve(pred, out, parent_ends, parent: int, solver, monitor, settings, plots
             _reply(out, ('closed', dict(cpu), rss_mb), orphaned)
             continue
         elif kind == 'exit':
+            if workers is not None:
+                workers.close()
             return
         else:
             with lock:
@@ -486,9 +491,11 @@ class _Outputs:
     """The helper's results bag, tables and plots; after a failure, the rest of that stage is
     dropped (the parent raises the error) and the bag is still closed."""
 
-    def __init__(self, solver, monitor):
+    def __init__(self, solver, monitor, plot_workers=None):
         self.solver, self.monitor = solver, monitor
+        self.plot_workers = plot_workers          # apps.plot_workers.PlotWorkers, warm
         self.writer = None
+        self.source: _InputCopy | None = None     # the input records, from the helper's own reader
         self.bag = None                           # RemoteBag's BagWriter
         self.bag_path = None
         self.tables = None
@@ -508,6 +515,7 @@ class _Outputs:
             if kind == 'results_bag':
                 from tva_ros.apps.analyze import ResultsBagWriter
                 self.writer = ResultsBagWriter(msg[1], self.solver, self.monitor)
+                self.source = _InputCopy(*msg[2])
             elif kind == 'tables':
                 from tva_ros.apps.analyze import CycleTables
                 self.tables = CycleTables(msg[1], msg[2])
@@ -523,7 +531,7 @@ class _Outputs:
                 write_records(self.bag, msg[1])
             elif kind == 'inputs':
                 if self.writer is not None:
-                    self.writer.inputs(msg[1])
+                    self.writer.inputs(self.source.take(msg[1], msg[2]))
             elif kind == 'cycles':
                 from tva_ros.apps.analyze import SolvedBatch
                 _, first, time_s, t_ns, r, levels, cond, new_changes = msg
@@ -533,9 +541,12 @@ class _Outputs:
                 if self.tables is not None:
                     stage = 'tables'
                     self.tables.add(SolvedBatch(first, time_s, t_ns, r, levels, None, cond, None))
-            elif kind == 'plots':                 # two at a time: this process and a fork of it
-                from tva_ros.apps.analyze import draw_plots
-                draw_plots(msg[1], msg[2], workers=2)
+            elif kind == 'plots':                 # two at a time, by the warm plot workers
+                if self.plot_workers is not None:
+                    self.plot_workers.draw(msg[1], msg[2])
+                else:
+                    from tva_ros.apps.analyze import draw_plots
+                    draw_plots(msg[1], msg[2], workers=2)
                 return stage, ('plotted',)
             else:
                 raise ValueError(f'unknown request {kind!r}')
@@ -551,6 +562,8 @@ class _Outputs:
             return None
         self.done = True
         error = None
+        if self.source is not None:
+            self.source.close()
         for stage, part in (('tables', self.tables), ('results bag', self.writer), ('bag', self.bag)):
             if part is None:
                 continue
@@ -567,3 +580,37 @@ class _Outputs:
                 traceback.print_exc()
                 error = error or ('error', stage, f'{type(exc).__name__}: {exc}')
         return error
+
+
+class _InputCopy:
+    """The helper's own reader of the input bag: the records ``analyze.stream_cycles`` reads, in
+    its order (``analyze.input_records``), taken batch by batch for the results bag."""
+
+    def __init__(self, bag_path: Path, remap: dict | None, wanted: dict[str, str]):
+        import warnings
+
+        from tva_ros.apps.analyze import input_records
+        from tva_ros.bags import open_bag
+        with warnings.catch_warnings():           # the main process has said it (a truncated bag)
+            warnings.simplefilter('ignore')
+            self.bag = open_bag(bag_path)
+        self.bag.__enter__()
+        self.records = input_records(self.bag, wanted, remap)
+
+    def take(self, read: int, skipped: list[int]) -> list:
+        """The next ``read`` records but those at the ``skipped`` positions, as (topic, log time,
+        payload, publish time); fewer where the bag ends (or stops being readable) first, as the
+        main process's stream stopped there."""
+        from tva_ros.bags import BagError
+        out, drop = [], set(skipped)
+        for i in range(read):
+            try:
+                topic, t_ns, pub_ns, _, raw = next(self.records)
+            except (StopIteration, BagError):
+                break
+            if i not in drop:
+                out.append((topic, t_ns, raw, pub_ns))
+        return out
+
+    def close(self) -> None:
+        self.bag.__exit__(None, None, None)

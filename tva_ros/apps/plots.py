@@ -127,6 +127,34 @@ def _save(fig, path: PathLike) -> Path:
     return path
 
 
+def warm_up() -> None:
+    """Draw and discard one small figure with the kinds of artist the plots use (lines, limit
+    lines, boxed and bold texts, legends with titles, a log colour map with its colour bar and a
+    contour, a PNG written): matplotlib's first-figure costs (fonts, glyph and text caches,
+    colour maps) paid ahead, by a process that will draw the plots later (``apps.plot_workers``)."""
+    import io
+    fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(4, 3))
+    for i, c in enumerate(PALETTE[:3]):
+        ax1.plot([0.0, 1.0], [i, i + 1.0], color=c, lw=1.4, label=f'order {i}')
+    ax1.axhline(1.0, color='red', ls='--', lw=1.4)
+    ax1.axvline(0.5, color='tab:blue', ls=':', lw=1.1)
+    ax1.text(0.5, 0.9, ' 6/I ', transform=ax1.get_xaxis_transform(), fontsize=8, fontweight='bold',
+             bbox=dict(facecolor='white', edgecolor='none', alpha=0.7, pad=0.5))
+    ax1.legend(loc='upper left', bbox_to_anchor=(1.01, 1.0), fontsize=9, title='orders', title_fontsize=9)
+    ax1.set_title('warm-up\nfigure', fontsize=10)
+    ax1.set_ylabel('deg')
+    grid = np.arange(4.0)
+    z = np.outer(grid + 1.0, grid + 1.0)
+    mesh = ax2.pcolormesh(grid, grid, z[:3, :3], shading='flat', cmap='viridis',
+                          norm=mcolors.LogNorm(vmin=1.0, vmax=16.0))
+    fig.colorbar(mesh, ax=ax2).set_label('deg (log scale)')
+    ax2.contour(grid, grid, z, levels=[5.0], colors='red', linewidths=1.4)
+    ax2.axvspan(0.5, 1.5, color=LEVEL_COLOURS[1], alpha=0.3, lw=0)
+    ax2.set_xlabel('engine speed, r/min')
+    fig.savefig(io.BytesIO(), format='png', dpi=DPI, pil_kwargs={'compress_level': PNG_COMPRESS_LEVEL})
+    plt.close(fig)
+
+
 def _check(results: 'Results', name: str):
     for c in results.checks:
         if c.name == name:

@@ -1,0 +1,172 @@
+"""Warm plot processes: ``tva analyze``'s plots drawn after the last cycle by processes that
+imported matplotlib and paid its first-figure costs while the analysis ran (issue 13).
+
+The helper process (``apps.analyze_helper``) starts them before it starts any thread. The first
+worker lowers its priority (``NICE``: it takes a core only when the analysis leaves it idle),
+imports ``apps.plots``, draws ``plots.warm_up`` and forks the second from itself, so both are
+warm. At the end ``draw`` splits the plot jobs between them by their measured cost
+(``PLOT_COST``), and both draw at the same time, one per core. A worker never outlives its
+parent: the kernel kills it when its parent dies (``prctl(PR_SET_PDEATHSIG)``) and it leaves
+when its pipe reaches end-of-file; it only writes PNG files, so there is nothing to close.
+"""
+from __future__ import annotations
+
+import os
+import signal
+import sys
+import traceback
+from pathlib import Path
+
+#: The workers' niceness: the analysis and the helper's predictions come first.
+NICE = 10
+#: Drawing cost of a plot relative to the damper plot's (CPU, warm, 5000-cycle run-up, one
+#: process: order map 0.19 s, order amplitudes 0.17 s, damper and alarm timeline 0.14 s, end
+#: torques 0.12 s; the measured orders taken as the order amplitudes), for ``split_jobs``.
+PLOT_COST = {'order_map.png': 1.35, 'order_amplitudes.png': 1.2, 'measured_orders.png': 1.2,
+             'end_torques.png': 0.9}
+
+
+def split_jobs(jobs: list, parts: int) -> list[list]:
+    """The plot jobs (``analyze.plot_jobs``, a handful) in ``parts`` groups whose largest cost
+    (``PLOT_COST``, 1 for another plot) is the least possible, every assignment tried; each
+    group in the given order."""
+    import itertools
+    parts = max(1, parts)
+    cost = [PLOT_COST.get(j[0], 1.0) for j in jobs]
+    best, best_load = None, float('inf')
+    for owner in itertools.product(range(parts), repeat=len(jobs)):
+        load = max((sum(c for c, o in zip(cost, owner) if o == g) for g in range(parts)), default=0.0)
+        if load < best_load - 1e-9:
+            best, best_load = owner, load
+    return [[j for j, o in zip(jobs, best or ()) if o == g] for g in range(parts)]
+
+
+class PlotWorkers:
+    """``count`` warm plot processes (``start``), drawing with ``draw``, ended by ``close``."""
+
+    def __init__(self, count: int = 2):
+        self.count = max(1, int(count))
+        self.pid: int | None = None               # the first worker (the others are its children)
+        self._conns: list = []
+
+    def start(self) -> 'PlotWorkers':
+        """Fork the first worker; call it with no other thread running (a clean fork)."""
+        from multiprocessing import Pipe
+        pairs = [Pipe() for _ in range(self.count)]
+        parent = os.getpid()
+        pid = os.fork()
+        if pid == 0:
+            for mine, _ in pairs:
+                mine.close()
+            _run([theirs for _, theirs in pairs], parent)      # never returns
+        for _, theirs in pairs:
+            theirs.close()
+        self.pid, self._conns = pid, [mine for mine, _ in pairs]
+        return self
+
+    def draw(self, jobs: list, out_dir: Path) -> None:
+        """Draw the plot jobs into ``out_dir``, split between the workers, and wait for them;
+        raises ``RuntimeError`` naming the plots of a worker that failed (its traceback went to
+        stderr)."""
+        sent = []
+        for conn, part in zip(self._conns, split_jobs(jobs, len(self._conns))):
+            if part:
+                conn.send((part, Path(out_dir)))
+                sent.append((conn, part))
+        errors = []
+        for conn, part in sent:
+            try:
+                reply = conn.recv()
+            except (EOFError, OSError):
+                reply = ('error', 'the plot worker ended unexpectedly')
+            if reply[0] != 'plotted':
+                errors.append(f'drawing {", ".join(j[0] for j in part)} failed: {reply[1]}')
+        if errors:
+            raise RuntimeError('; '.join(errors))
+
+    def close(self) -> None:
+        """End the workers (they leave at their pipe's end) and reap the first one."""
+        for conn in self._conns:
+            try:
+                conn.send(None)
+            except (BrokenPipeError, OSError):
+                pass
+            conn.close()
+        self._conns = []
+        if self.pid is not None:
+            try:
+                os.waitpid(self.pid, 0)
+            except ChildProcessError:
+                pass
+            self.pid = None
+
+
+def _die_with(parent: int) -> None:
+    """SIGKILL from the kernel when ``parent`` dies (Linux); now, if it is gone already."""
+    if sys.platform.startswith('linux'):
+        try:
+            import ctypes
+            ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGKILL), 0, 0, 0)   # PR_SET_PDEATHSIG
+        except (OSError, AttributeError):
+            pass
+    if os.getppid() != parent:
+        os._exit(1)
+
+
+def _run(conns: list, parent: int) -> None:
+    """A worker: warm up, fork the next worker (a warm copy), draw what arrives on its pipe
+    until ``None`` or end-of-file, reap its child, exit."""
+    code = 0
+    try:
+        signal.signal(signal.SIGINT, signal.SIG_IGN)     # Ctrl-C reaches the group: the parent ends us
+        _die_with(parent)
+        os.nice(NICE)
+        try:
+            from tva_ros.apps import plots
+            plots.warm_up()
+        except Exception:                                # noqa: BLE001 - shows when drawing
+            pass
+        index, child = 0, None
+        while index + 1 < len(conns):
+            me = os.getpid()
+            pid = os.fork()
+            if pid != 0:
+                child = pid
+                break
+            conns[index].close()                         # the next worker: its own pipe only
+            index += 1
+            _die_with(me)
+        for i, conn in enumerate(conns):
+            if i != index:
+                conn.close()
+        _serve(conns[index])
+        if child is not None:
+            os.waitpid(child, 0)
+    except BaseException:                                # noqa: BLE001 - reported by the exit code
+        traceback.print_exc()
+        code = 1
+    finally:
+        os._exit(code)
+
+
+def _serve(conn) -> None:
+    from tva_ros.apps.analyze import draw_plot
+    while True:
+        try:
+            msg = conn.recv()
+        except (EOFError, OSError):
+            return
+        if msg is None:
+            return
+        jobs, out_dir = msg
+        try:
+            for job in jobs:
+                draw_plot(job, out_dir)
+            reply = ('plotted',)
+        except Exception as exc:                         # noqa: BLE001 - reported to the parent
+            traceback.print_exc()
+            reply = ('error', f'{type(exc).__name__}: {exc}')
+        try:
+            conn.send(reply)
+        except (BrokenPipeError, OSError):
+            return
