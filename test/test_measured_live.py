@@ -128,16 +128,15 @@ def test_live_chain_calibrates_an_aged_damper(tmp_path, probe, graph):
     assert mismatch and any(level_of(s) == DiagnosticStatus.WARN for s in mismatch)
     print('model mismatch: ' + next(s.message for s in mismatch if level_of(s) == DiagnosticStatus.WARN))
     # the measured orders: 24 x 1 station, the residual beside them, and the encoder diagnostics
-    axes, a = decode_labelled(amp[-1])
-    assert axes[1] == ('station', ['pulley']) and a.shape == (24, 1) and np.all(np.isfinite(a))
-    axes, r = decode_labelled(resid[-1])
-    assert r.shape == (24, 1, 4) and np.allclose(a[:, 0] - r[:, 0, 0], r[:, 0, 2], atol=1e-12)
-    # the phases: the k-th message of each (reliable) topic is the k-th measured cycle; amplitude and
-    # phase of the measurement and of the model give the published phasor residual
+    # the k-th message of each (reliable) topic is the k-th measured cycle (the source runs on:
+    # the last message of one topic may be a cycle ahead of the other's)
     k = min(len(amp), len(phase), len(resid)) - 1
-    _, a_k = decode_labelled(amp[k])
+    axes, a_k = decode_labelled(amp[k])
+    assert axes[1] == ('station', ['pulley']) and a_k.shape == (24, 1) and np.all(np.isfinite(a_k))
+    axes, r_k = decode_labelled(resid[k])
+    assert r_k.shape == (24, 1, 4) and np.allclose(a_k[:, 0] - r_k[:, 0, 0], r_k[:, 0, 2], atol=1e-12)
+    # amplitude and phase of the measurement and of the model give the published phasor residual
     axes, ph = decode_labelled(phase[k])
-    _, r_k = decode_labelled(resid[k])
     assert axes[1] == ('station', ['pulley']) and ph.shape == (24, 1) and np.all(np.abs(ph) <= 180.0)
     measured = a_k[:, 0] * np.exp(1j * np.radians(ph[:, 0]))
     model = r_k[:, 0, 0] * np.exp(1j * np.radians(r_k[:, 0, 1]))

@@ -2,7 +2,7 @@
 
 * the jobs split by their cost, every plot once, each group in the given order;
 * two workers draw the same PNG files, byte for byte, as one process drawing them in turn;
-* they run at the lower priority, and a worker's failure names its plots;
+* they warm up at a lower priority and draw at the command's; a worker's failure names its plots;
 * none outlives its parent, killed or closed (waited for, no fixed sleep).
 
 Each case runs in a fresh interpreter: the workers are forked, which wants a process with no
@@ -117,7 +117,8 @@ workers.draw(jobs, two)
 pids = [workers.pid] + children(workers.pid)
 nice = [os.getpriority(os.PRIO_PROCESS, p) for p in pids]
 workers.close()
-print(' '.join(map(str, pids)), '|', ' '.join(map(str, nice)), '|', os.getpriority(os.PRIO_PROCESS, 0))
+print(' '.join(map(str, pids)), '|', ' '.join(map(str, nice)), '|', os.getpriority(os.PRIO_PROCESS, 0),
+      '|', workers.warm_nice)
 '''
 
 
@@ -125,10 +126,12 @@ def test_two_warm_workers_draw_what_one_process_draws(jobs, tmp_path):
     proc = _child(DRAW, jobs, tmp_path)
     out, err = proc.communicate(timeout=600)
     assert proc.returncode == 0, err[-3000:]
-    pids, nice, own = out.strip().splitlines()[-1].split(' | ')
+    pids, nice, own, warm = out.strip().splitlines()[-1].split(' | ')
     pids = [int(p) for p in pids.split()]
     assert len(pids) == 2, pids                              # the first worker and the one it forked
-    assert [int(n) for n in nice.split()] == [int(own) + NICE] * 2
+    # they draw at the command's priority; the warm-up ran in a thread of lower priority
+    assert [int(n) for n in nice.split()] == [int(own)] * 2
+    assert int(warm) == min(19, int(own) + NICE)
     for p in pids:                                           # closed: none left
         _wait(lambda: _gone(p), f'plot worker {p} to exit after close')
     one = sorted(p.name for p in (tmp_path / 'one').iterdir())

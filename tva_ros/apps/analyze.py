@@ -1006,10 +1006,10 @@ def draw_plot(job: tuple[str, str, tuple, dict], out_dir: Path) -> None:
 def write_plots(a: Analysis, out_dir: Path, workers: int = 1, helper=None, meanwhile=None) -> list[Path]:
     """The plots (``plot_jobs``); ``meanwhile``: called once the helper has its plots (before
     this process draws any), to overlap other work with them (``run_analyze``: the results bag's
-    close).
+    close, the other tables, the summary).
 
     ``helper`` (``apps.analyze_helper.Helper``, running): it draws the plots of
-    ``helper_plots()`` (all of them by default, two at a time: ``draw_plots`` in the helper),
+    ``helper_plots()`` (all of them by default, two at a time: its warm plot workers),
     and this process the others (then it imported matplotlib in a thread during the analysis:
     when it waited for the helper's predictions, ``Helper.split_plots``). With all of them
     there, this process never imports matplotlib (0.4 s of CPU) and spends the analysis on the

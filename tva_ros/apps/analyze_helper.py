@@ -6,10 +6,11 @@ helper process on the spare core (issue 13):
 
 - the barred-range predictions with the envelope's advice (``BarredPrediction``: inputs the
   chunk's times and speeds and the due cycles' pressures, outputs the ranges, small);
-- the results bag (``ResultsBagWriter``: the messages' encoding, compression and writes) and
-  ``cycles.csv`` / ``amplitudes.csv`` (``CycleTables``), fed per batch with the solved arrays;
-- the plots at the end (all of them by default, two at a time: the helper and a fork of it;
-  ``TVA_HELPER_PLOTS`` names those it draws if the main process should draw the others).
+- the results bag (``ResultsBagWriter``: the messages' encoding, compression and writes), fed
+  per batch with the solved arrays, the input records copied from its own reader of the bag
+  (``_InputCopy``), and optionally ``cycles.csv`` / ``amplitudes.csv`` (``CycleTables``);
+- the plots at the end, drawn by its two warm plot workers (``apps.plot_workers``, forked at its
+  start; ``TVA_HELPER_PLOTS`` names those drawn there if the main process should draw the others).
 
 The same classes do the same work in one process (``TVA_ANALYZE_PROCESSES=1``, one usable core,
 a fleet worker): the outputs are byte-identical either way (tested).
@@ -42,8 +43,8 @@ PROCESSES_ENV = 'TVA_ANALYZE_PROCESSES'
 ORPHAN_GRACE_S = 15.0
 #: Environment variable: the plots the helper draws, comma-separated file names (the main
 #: process draws the others at the same time, having imported matplotlib in a thread during
-#: the analysis); ``all``: every plot, two at a time (``analyze.draw_plots``: the helper and a
-#: fork of it), and the main process never imports matplotlib; unset: ``all``, unless the main
+#: the analysis); ``all``: every plot, two at a time (the helper's warm plot workers,
+#: ``apps.plot_workers``), and the main process never imports matplotlib; unset: ``all``, unless the main
 #: process waited for the helper's predictions longer than ``WAIT_FOR_SPLIT_S`` (the helper is
 #: the longer of the two: then ``SPLIT_PLOTS``, matplotlib imported here while it waits).
 PLOTS_ENV = 'TVA_HELPER_PLOTS'

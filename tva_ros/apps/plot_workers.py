@@ -2,22 +2,25 @@
 imported matplotlib and paid its first-figure costs while the analysis ran (issue 13).
 
 The helper process (``apps.analyze_helper``) starts them before it starts any thread. The first
-worker lowers its priority (``NICE``: it takes a core only when the analysis leaves it idle),
-imports ``apps.plots``, draws ``plots.warm_up`` and forks the second from itself, so both are
-warm. At the end ``draw`` splits the plot jobs between them by their measured cost
-(``PLOT_COST``), and both draw at the same time, one per core. A worker never outlives its
-parent: the kernel kills it when its parent dies (``prctl(PR_SET_PDEATHSIG)``) and it leaves
-when its pipe reaches end-of-file; it only writes PNG files, so there is nothing to close.
+worker imports ``apps.plots`` and draws ``plots.warm_up`` in a thread of lower priority
+(``NICE``, per thread on Linux: it takes a core only when the analysis leaves one idle), then
+forks the second from itself, so both are warm. At the end ``draw`` splits the plot jobs between
+them by their measured cost (``PLOT_COST``), and both draw at the same time, one per core, at the
+priority of the command (an unprivileged process could not raise its priority again). A worker
+never outlives its parent: the kernel kills it when its parent dies (``prctl(PR_SET_PDEATHSIG)``)
+and it leaves when its pipe reaches end-of-file; it only writes PNG files, so there is nothing
+to close.
 """
 from __future__ import annotations
 
 import os
 import signal
 import sys
+import threading
 import traceback
 from pathlib import Path
 
-#: The workers' niceness: the analysis and the helper's predictions come first.
+#: The warm-up's niceness above the command's: the analysis and the helper come first.
 NICE = 10
 #: Drawing cost of a plot relative to the damper plot's (CPU, warm, 5000-cycle run-up, one
 #: process: order map 0.19 s, order amplitudes 0.17 s, damper and alarm timeline 0.14 s, end
@@ -47,6 +50,7 @@ class PlotWorkers:
     def __init__(self, count: int = 2):
         self.count = max(1, int(count))
         self.pid: int | None = None               # the first worker (the others are its children)
+        self.warm_nice: int | None = None         # the niceness the warm-up ran at (after a draw)
         self._conns: list = []
 
     def start(self) -> 'PlotWorkers':
@@ -81,6 +85,8 @@ class PlotWorkers:
                 reply = ('error', 'the plot worker ended unexpectedly')
             if reply[0] != 'plotted':
                 errors.append(f'drawing {", ".join(j[0] for j in part)} failed: {reply[1]}')
+            else:
+                self.warm_nice = reply[1]
         if errors:
             raise RuntimeError('; '.join(errors))
 
@@ -120,12 +126,10 @@ def _run(conns: list, parent: int) -> None:
     try:
         signal.signal(signal.SIGINT, signal.SIG_IGN)     # Ctrl-C reaches the group: the parent ends us
         _die_with(parent)
-        os.nice(NICE)
-        try:
-            from tva_ros.apps import plots
-            plots.warm_up()
-        except Exception:                                # noqa: BLE001 - shows when drawing
-            pass
+        warm_nice: list[int] = []
+        warm = threading.Thread(target=_warm_up, args=(warm_nice,), name='tva-plot-warm-up')
+        warm.start()
+        warm.join()                                      # no thread left: the fork below is clean
         index, child = 0, None
         while index + 1 < len(conns):
             me = os.getpid()
@@ -139,7 +143,7 @@ def _run(conns: list, parent: int) -> None:
         for i, conn in enumerate(conns):
             if i != index:
                 conn.close()
-        _serve(conns[index])
+        _serve(conns[index], warm_nice[0] if warm_nice else None)
         if child is not None:
             os.waitpid(child, 0)
     except BaseException:                                # noqa: BLE001 - reported by the exit code
@@ -149,7 +153,23 @@ def _run(conns: list, parent: int) -> None:
         os._exit(code)
 
 
-def _serve(conn) -> None:
+def _warm_up(nice: list) -> None:
+    """In a thread of lower priority (``NICE`` more: Linux sets it per thread): import the plots
+    and draw ``plots.warm_up``; ``nice`` gets the niceness it ran at. A failure shows when drawing."""
+    try:
+        tid = threading.get_native_id()
+        os.setpriority(os.PRIO_PROCESS, tid, min(19, os.getpriority(os.PRIO_PROCESS, tid) + NICE))
+        nice.append(os.getpriority(os.PRIO_PROCESS, tid))
+    except (OSError, AttributeError):                    # no per-thread priority here: at the same
+        pass
+    try:
+        from tva_ros.apps import plots
+        plots.warm_up()
+    except Exception:                                    # noqa: BLE001 - raised again when drawing
+        pass
+
+
+def _serve(conn, warm_nice: int | None) -> None:
     from tva_ros.apps.analyze import draw_plot
     while True:
         try:
@@ -162,7 +182,7 @@ def _serve(conn) -> None:
         try:
             for job in jobs:
                 draw_plot(job, out_dir)
-            reply = ('plotted',)
+            reply = ('plotted', warm_nice)
         except Exception as exc:                         # noqa: BLE001 - reported to the parent
             traceback.print_exc()
             reply = ('error', f'{type(exc).__name__}: {exc}')
