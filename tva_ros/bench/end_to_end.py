@@ -6,9 +6,13 @@ cycle, as a test bed's logger would) is analysed in a fresh interpreter per meas
 for) and net of it (the start-up of a bare ``python -c pass`` measured apart: it is the same for
 every command), its CPU time and peak resident memory (``os.wait4``: that process alone), and the
 time per stage. The whole command beside the analysis alone (``--no-plots --no-bag``) on the
-same bag. Prints, never asserts; a shared machine's load shows in the figures (printed).
+same bag. Prints, never asserts; a shared machine's load shows in the figures (printed), and
+so does its parallel capacity before and after (``parallel_capacity``: on a virtual machine
+whose host is busy, its two cores may give one core's worth). ``--rounds N`` alternates the
+two N times on the same bag and prints each round and the medians.
 
     .venv/bin/python -m tva_ros.bench.end_to_end --cycles 2000 20000
+    .venv/bin/python -m tva_ros.bench.end_to_end --cycles 5000 --rounds 5
 """
 from __future__ import annotations
 
@@ -116,18 +120,6 @@ def measure(bag: Path, out: Path, plots: bool = True, results_bag: bool = True, 
     return m
 
 
-def end_to_end(cycles: int, tmp: Path, one_process: bool = False) -> tuple[dict, dict, dict | None]:
-    """(the whole command, the analysis alone with --no-plots --no-bag, and with ``one_process``
-    the whole command in one process: ``TVA_ANALYZE_PROCESSES=1``) on one recording."""
-    bag = write_foreign_recording(tmp / f'foreign_{cycles}', cycles)
-    whole = measure(bag, tmp / f'out_{cycles}')
-    alone = measure(bag, tmp / f'out_{cycles}_bare', plots=False, results_bag=False)
-    single = measure(bag, tmp / f'out_{cycles}_one', processes=1) if one_process else None
-    import shutil
-    shutil.rmtree(bag, ignore_errors=True)          # a 20 000-cycle bag is 0.7 GB
-    return whole, alone, single
-
-
 def print_report(cycles: int, whole: dict, alone: dict, startup: float, single: dict | None = None) -> None:
     load = ', '.join(f'{x:.2f}' for x in os.getloadavg())
     n = whole['cycles']
@@ -149,19 +141,81 @@ def print_report(cycles: int, whole: dict, alone: dict, startup: float, single: 
               + f'; peak RSS {whole["helper_peak_rss_mb"]:.0f} MB')
 
 
+def _spin(n: int) -> None:
+    s = 0
+    for i in range(n):
+        s += i * i
+
+
+def parallel_capacity(n: int = 3_000_000) -> float:
+    """Cores' worth of CPU this machine gives two processes at once right now: 2 x the time of a
+    fixed pure-Python loop alone over the time of two copies of it at the same time (forked).
+    About 2 on two free cores; about 1 when the virtual machine's two cores share one's worth
+    (a busy host): then no split over two processes can shorten a command, and the ratio of the
+    whole command to the analysis alone says so."""
+    t0 = time.perf_counter()
+    _spin(n)
+    one = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    pid = os.fork()
+    if pid == 0:
+        try:
+            _spin(n)
+        finally:
+            os._exit(0)
+    _spin(n)
+    os.waitpid(pid, 0)
+    two = time.perf_counter() - t0
+    return capacity_of(one, two)
+
+
+def capacity_of(one_s: float, two_s: float) -> float:
+    """Two processes' work over the time they took together, in units of one alone's: 2 x one / two."""
+    return 2.0 * one_s / two_s
+
+
+def print_rounds(cycles: int, rounds: list[tuple[dict, dict]], startup: float) -> None:
+    """Each round's net figures and their medians (whole, alone, ratio), when several rounds alternated."""
+    nets = [(w['total_s'] - startup, a['total_s'] - startup) for w, a in rounds]
+    for i, (w, a) in enumerate(nets, 1):
+        print(f'  round {i}: whole {w:.2f} s, alone {a:.2f} s net, ratio {w / a:.2f}')
+    w = statistics.median(x for x, _ in nets)
+    a = statistics.median(y for _, y in nets)
+    n = rounds[0][0]['cycles']
+    print(f'  median of {len(nets)} rounds: whole {w:.2f} s net = {n / w:.0f} cycles/s, alone {a:.2f} s net = '
+          f'{n / a:.0f} cycles/s, ratio {w / a:.2f}')
+
+
 def main(argv: list[str] | None = None) -> int:
     import argparse
+    import shutil
     p = argparse.ArgumentParser(prog='python -m tva_ros.bench.end_to_end', description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument('--cycles', type=int, nargs='+', default=[5000])
     p.add_argument('--one-process', action='store_true',
                    help='also the whole command in one process (TVA_ANALYZE_PROCESSES=1)')
+    p.add_argument('--rounds', type=int, default=1,
+                   help='whole command and analysis alone alternated this many times on the same bag: the '
+                        'medians beside each round (a shared machine varies by more than most changes)')
     args = p.parse_args(argv)
+    if args.rounds < 1:
+        p.error('--rounds must be at least 1')
     startup = startup_s()
+    print(f'parallel capacity before: {parallel_capacity():.2f} cores (2 x one process alone / two at once)')
     with tempfile.TemporaryDirectory() as tmp:
         for cycles in args.cycles:
-            whole, alone, single = end_to_end(cycles, Path(tmp), args.one_process)
-            print_report(cycles, whole, alone, startup, single)
+            bag = write_foreign_recording(Path(tmp) / f'foreign_{cycles}', cycles)
+            rounds = []
+            for r in range(args.rounds):
+                whole = measure(bag, Path(tmp) / f'out_{cycles}')
+                alone = measure(bag, Path(tmp) / f'out_{cycles}_bare', plots=False, results_bag=False)
+                rounds.append((whole, alone))
+            single = measure(bag, Path(tmp) / f'out_{cycles}_one', processes=1) if args.one_process else None
+            shutil.rmtree(bag, ignore_errors=True)          # a 20 000-cycle bag is 0.7 GB
+            print_report(cycles, *rounds[-1], startup, single)
+            if args.rounds > 1:
+                print_rounds(cycles, rounds, startup)
+    print(f'parallel capacity after: {parallel_capacity():.2f} cores')
     return 0
 
 
