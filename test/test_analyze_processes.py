@@ -292,6 +292,24 @@ def test_a_failure_in_the_helper_names_the_stage(bag, tmp_path, monkeypatch, sta
     _wait(lambda: _gone(started[0].pid), 'the helper to exit')
 
 
+def test_a_failing_plot_in_a_plot_worker_names_the_plot(bag, tmp_path, monkeypatch, started):
+    """A plot that fails in one of the helper's plot workers: ``tva analyze`` stops with an error
+    naming the plots stage and the plot; the other outputs are written; no process is left."""
+    from tva_ros.apps import plots
+    from tva_ros.apps.analyze import run_analyze
+    from tva_ros.apps.analyze_helper import HelperError
+
+    def broken(*args, **kwargs):             # inherited by the forked helper and its workers
+        raise ValueError('damper plot broken on purpose')
+    monkeypatch.setattr(plots, 'plot_damper', broken)
+    with pytest.raises(HelperError, match=r'plots failed in the helper process: drawing [a-z_.png, ]*damper\.png'
+                                          r'[a-z_.png, ]* failed: ValueError: damper plot broken on purpose'):
+        run_analyze(bag, tmp_path / 'out', load_config('rubber'), progress=False, processes=2)
+    assert (tmp_path / 'out' / 'summary.txt').is_file() and (tmp_path / 'out' / 'alarms.csv').is_file()
+    assert (tmp_path / 'out' / 'order_map.png').is_file()          # the other worker's plots are there
+    _wait(lambda: _gone(started[0].pid), 'the helper to exit')
+
+
 def test_a_failure_of_the_helper_s_bag_writes_names_the_stage(bag, tmp_path, monkeypatch, started):
     from tva_ros.apps import analyze_helper
     from tva_ros.apps.analyze import run_analyze

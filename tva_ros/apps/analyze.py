@@ -533,7 +533,9 @@ def analyze(bag_path: Path, config: EngineConfig, remap: dict[str, str] | None =
         elif writer is not None:
             writer.close(ok=inputs.count > 0)
             clock.lap('results bag')
-        if helper is not None:
+        if helper is not None and defer_close is not None and streamed:
+            defer_close.append(helper.finish_outputs)      # after the plot jobs: they start first there
+        elif helper is not None:
             helper.finish_outputs(ok=inputs.count > 0)
     results = time_s = None
     if keep:

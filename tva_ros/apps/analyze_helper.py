@@ -442,7 +442,17 @@ def _serve(pred, out, parent_ends, parent: int, solver, monitor, settings, plots
     cpu = {}
     while True:
         try:
-            ready = wait([pred, out])
+            drawing = workers.waiting if workers is not None else []
+            ready = wait([pred, out] + drawing)
+            if any(c in ready for c in drawing):     # plot workers done: 'plotted' (or the error) once all are
+                try:
+                    done = workers.collect([c for c in drawing if c in ready])
+                    reply = ('plotted',) if done else None
+                except RuntimeError as exc:
+                    reply = ('error', 'plots', str(exc))
+                if reply is not None:
+                    _reply(out, reply, orphaned)
+                continue
             conn = pred if pred in ready else out
             msg = conn.recv()
         except (EOFError, OSError):              # the parent is gone (or closed without 'close')
@@ -543,11 +553,11 @@ class _Outputs:
                     stage = 'tables'
                     self.tables.add(SolvedBatch(first, time_s, t_ns, r, levels, None, cond, None))
             elif kind == 'plots':                 # two at a time, by the warm plot workers
-                if self.plot_workers is not None:
-                    self.plot_workers.draw(msg[1], msg[2])
-                else:
-                    from tva_ros.apps.analyze import draw_plots
-                    draw_plots(msg[1], msg[2], workers=2)
+                if self.plot_workers is not None:     # 'plotted' when they are done (``_serve``)
+                    self.plot_workers.send(msg[1], msg[2])
+                    return stage, None if self.plot_workers.waiting else ('plotted',)
+                from tva_ros.apps.analyze import draw_plots
+                draw_plots(msg[1], msg[2], workers=2)
                 return stage, ('plotted',)
             else:
                 raise ValueError(f'unknown request {kind!r}')

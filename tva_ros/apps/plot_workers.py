@@ -52,6 +52,8 @@ class PlotWorkers:
         self.pid: int | None = None               # the first worker (the others are its children)
         self.warm_nice: int | None = None         # the niceness the warm-up ran at (after a draw)
         self._conns: list = []
+        self._sent: list = []                     # (pipe, plot jobs) of the workers still drawing
+        self._errors: list[str] = []
 
     def start(self) -> 'PlotWorkers':
         """Fork the first worker; call it with no other thread running (a clean fork)."""
@@ -72,23 +74,44 @@ class PlotWorkers:
         """Draw the plot jobs into ``out_dir``, split between the workers, and wait for them;
         raises ``RuntimeError`` naming the plots of a worker that failed (its traceback went to
         stderr)."""
-        sent = []
+        self.send(jobs, out_dir)
+        self.collect()
+
+    def send(self, jobs: list, out_dir: Path) -> None:
+        """Start drawing (``draw`` without the wait: ``waiting`` are the pipes to watch, ``collect``
+        the end)."""
+        self._sent = []
         for conn, part in zip(self._conns, split_jobs(jobs, len(self._conns))):
             if part:
                 conn.send((part, Path(out_dir)))
-                sent.append((conn, part))
-        errors = []
-        for conn, part in sent:
+                self._sent.append((conn, part))
+
+    @property
+    def waiting(self) -> list:
+        """The pipes of the workers still drawing (for ``multiprocessing.connection.wait``)."""
+        return [conn for conn, _ in self._sent]
+
+    def collect(self, ready: list | None = None) -> bool:
+        """Read the replies of the workers done (``ready``: of ``waiting``; None: wait for all);
+        True once all have replied, then ``RuntimeError`` if one failed."""
+        for conn, part in list(self._sent):
+            if ready is not None and conn not in ready:
+                continue
             try:
                 reply = conn.recv()
             except (EOFError, OSError):
                 reply = ('error', 'the plot worker ended unexpectedly')
+            self._sent.remove((conn, part))
             if reply[0] != 'plotted':
-                errors.append(f'drawing {", ".join(j[0] for j in part)} failed: {reply[1]}')
+                self._errors.append(f'drawing {", ".join(j[0] for j in part)} failed: {reply[1]}')
             else:
                 self.warm_nice = reply[1]
-        if errors:
+        if self._sent:
+            return False
+        if self._errors:
+            errors, self._errors = self._errors, []
             raise RuntimeError('; '.join(errors))
+        return True
 
     def close(self) -> None:
         """End the workers (they leave at their pipe's end) and reap the first one."""
