@@ -191,3 +191,27 @@ def test_no_worker_outlives_its_killed_parent():
         if proc.poll() is None:
             proc.kill()
             proc.wait()
+
+
+BUSY = """
+import os, sys, time
+from tva_ros.apps import plot_workers
+from tva_ros.apps.plot_workers import PlotWorkers
+def stuck(nice):                               # a warm-up that does not end (an interrupted run)
+    time.sleep(600)
+plot_workers._warm_up = stuck
+workers = PlotWorkers(2).start()
+print(workers.pid, flush=True)
+t = time.monotonic()
+workers.close(grace_s=0.5)
+print(f'closed in {time.monotonic() - t:.2f} s', flush=True)
+"""
+
+
+def test_close_kills_a_worker_still_busy():
+    proc = _child(BUSY)
+    out, err = proc.communicate(timeout=120)
+    assert proc.returncode == 0, err[-3000:]
+    pid, closed = out.strip().splitlines()
+    assert closed.startswith('closed in ') and float(closed.split()[2]) < 60.0, closed   # not the 600 s
+    _wait(lambda: _gone(int(pid)), 'the busy plot worker to be killed')

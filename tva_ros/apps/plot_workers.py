@@ -22,6 +22,8 @@ from pathlib import Path
 
 #: The warm-up's niceness above the command's: the analysis and the helper come first.
 NICE = 10
+#: Seconds ``close`` waits for a worker still busy before it kills it.
+CLOSE_GRACE_S = 2.0
 #: Drawing cost of a plot relative to the damper plot's (CPU, warm, 5000-cycle run-up, one
 #: process: order map 0.19 s, order amplitudes 0.17 s, damper and alarm timeline 0.14 s, end
 #: torques 0.12 s; the measured orders taken as the order amplitudes), for ``split_jobs``.
@@ -113,8 +115,10 @@ class PlotWorkers:
             raise RuntimeError('; '.join(errors))
         return True
 
-    def close(self) -> None:
-        """End the workers (they leave at their pipe's end) and reap the first one."""
+    def close(self, grace_s: float = CLOSE_GRACE_S) -> None:
+        """End the workers (they leave at their pipe's end) and reap the first one; one still busy
+        after ``grace_s`` (an interrupted run: warming up or drawing) is killed, and the second
+        with it (its parent-death signal): they only write PNG files."""
         for conn in self._conns:
             try:
                 conn.send(None)
@@ -122,12 +126,20 @@ class PlotWorkers:
                 pass
             conn.close()
         self._conns = []
-        if self.pid is not None:
-            try:
-                os.waitpid(self.pid, 0)
-            except ChildProcessError:
-                pass
-            self.pid = None
+        if self.pid is None:
+            return
+        import time
+        deadline = time.monotonic() + grace_s
+        try:
+            while os.waitpid(self.pid, os.WNOHANG) == (0, 0):
+                if time.monotonic() > deadline:
+                    os.kill(self.pid, signal.SIGKILL)
+                    os.waitpid(self.pid, 0)
+                    break
+                time.sleep(0.01)
+        except ChildProcessError:
+            pass
+        self.pid = None
 
 
 def _die_with(parent: int) -> None:
