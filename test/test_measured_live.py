@@ -141,8 +141,10 @@ def test_live_chain_calibrates_an_aged_damper(tmp_path, probe, graph):
     measured = a_k[:, 0] * np.exp(1j * np.radians(ph[:, 0]))
     model = r_k[:, 0, 0] * np.exp(1j * np.radians(r_k[:, 0, 1]))
     np.testing.assert_allclose(np.abs(measured - model), r_k[:, 0, 3], atol=1e-9)
-    st = graph.wait(lambda: encoder_status(diags), 10.0, 'tva_solver: encoder')
-    assert st['edges_per_cycle[/engine/crank_encoder]'] == '116' and int(st['measured_cycles']) > 50
+    # the solver's diagnostics come once a second: wait for one that counts more than 50 cycles
+    st = graph.wait(lambda: (s := encoder_status(diags)) is not None and int(s['measured_cycles']) > 50 and s,
+                    20.0, 'tva_solver: encoder with more than 50 measured cycles')
+    assert st['edges_per_cycle[/engine/crank_encoder]'] == '116'
 
 
 # --------------------------------------------------------------------------- 2. live == offline

@@ -485,11 +485,11 @@ def test_bridge_and_page_share_the_subscriptions():
         pub.repeat(all_messages(cycle, cycle.alarm(DiagnosticStatus.OK, 'all checks within limits')))
         deadline = time.monotonic() + TIMEOUT_S
         snap = {}
-        while time.monotonic() < deadline and snap.get('speed_rpm') != 1700.0:
-            time.sleep(0.2)
+        while time.monotonic() < deadline and (snap.get('speed_rpm') != 1700.0 or 'alarm_level' not in snap):
+            time.sleep(0.2)                 # the summary and the alarm come on their own topics
             snap = json.loads(http_get(d.web.url + 'api/state')[2])
         assert snap.get('speed_rpm') == 1700.0, snap
-        assert snap['damper_power_W'] == cycle.summary['damper_power_W'] and snap['alarm_level'] == 0
+        assert snap['damper_power_W'] == cycle.summary['damper_power_W'] and snap.get('alarm_level') == 0, snap
         assert d.bridge.received[T.SUMMARY.name] >= 1
     finally:
         pub.close()

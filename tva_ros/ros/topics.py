@@ -113,7 +113,10 @@ ENVELOPE = Topic('/tva/envelope', 'std_msgs/msg/Float64MultiArray', 'reliable', 
 # A publisher counts a subscriber as matched before that subscriber has matched the publisher:
 # what is sent in between is lost on best-effort topics. Whoever waits for its subscribers
 # (the source's wait_for_subscribers, tva replay) waits this much longer before sending.
-DISCOVERY_SETTLE_S = 0.5
+# Measured on the 2-core CI machine with one core kept busy: the recorder (28 readers) matched
+# the source's speed and pressure writers 2.0 s after they had matched it, and its bag lacked
+# the first 1.5 s of inputs with 0.5 s here (test_live.py::test_recording_to_bag).
+DISCOVERY_SETTLE_S = 2.0
 
 INPUTS = (SPEED, ENCODER, PRESSURE)   # speed and encoder first: a recorder subscribes (and takes) in this order
 SOLVER_OUTPUTS = (AMPLITUDE, PHASE, OVERALL, SECTION_TORQUE, DAMPER, CHECKS, SUMMARY, MODES, CRITICAL,
