@@ -15,11 +15,12 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
 import pytest
+
+from proc_support import children, gone, wait_until  # noqa: E402
 
 from tva_ros.core.config import load_config
 
@@ -30,37 +31,6 @@ DEADLINE_S = 120.0          # generous: a loaded CI machine; every wait ends on 
 def bag(tmp_path_factory):
     from tva_ros.bench.end_to_end import write_foreign_recording
     return write_foreign_recording(tmp_path_factory.mktemp('proc_bags') / 'run', 900, rpm=(1200.0, 2500.0), seed=3)
-
-
-def _gone(pid: int) -> bool:
-    """The process has exited (no such process, or a zombie waiting for its reaper)."""
-    try:
-        with open(f'/proc/{pid}/stat') as f:
-            return f.read().rsplit(')', 1)[1].split()[0] in ('Z', 'X')
-    except FileNotFoundError:
-        return True
-
-
-def _wait(condition, what: str, deadline_s: float = DEADLINE_S) -> None:
-    end = time.monotonic() + deadline_s
-    while not condition():
-        if time.monotonic() > end:
-            raise AssertionError(f'timed out waiting for {what}')
-        time.sleep(0.05)
-
-
-def _children(pid: int) -> list[int]:
-    out = []
-    for entry in os.listdir('/proc'):
-        if entry.isdigit():
-            try:
-                with open(f'/proc/{entry}/stat') as f:
-                    fields = f.read().rsplit(')', 1)[1].split()
-            except OSError:
-                continue
-            if int(fields[1]) == pid:
-                out.append(int(entry))
-    return out
 
 
 def _canon(value):
@@ -222,15 +192,15 @@ def test_sigkill_of_the_parent_leaves_no_helper(bag, tmp_path):
     try:
         line = proc.stdout.readline()        # the first batch went through: the helper runs
         assert line.startswith('batch'), line
-        helpers = _children(proc.pid)
+        helpers = children(proc.pid)
         assert len(helpers) == 1, f'expected one helper process, found {helpers}'
-        workers = _children(helpers[0])           # its plot workers (the first one forked at its start)
-        workers += [c for w in workers for c in _children(w)]
+        workers = children(helpers[0])           # its plot workers (the first one forked at its start)
+        workers += [c for w in workers for c in children(w)]
         assert workers, 'the helper has no plot worker'
         os.kill(proc.pid, signal.SIGKILL)
         proc.wait()
         for pid in helpers + workers:
-            _wait(lambda: _gone(pid), f'helper or plot worker {pid} to exit after the parent was killed')
+            wait_until(lambda: gone(pid), f'helper or plot worker {pid} to exit after the parent was killed', DEADLINE_S)
     finally:
         if proc.poll() is None:
             proc.kill()
@@ -268,7 +238,7 @@ def test_interrupted_analysis_closes_the_bag_and_the_helper(bag, tmp_path, monke
     with pytest.raises(KeyboardInterrupt):
         A.run_analyze(bag, tmp_path / 'out', load_config('rubber'), progress=False, processes=2)
     assert len(started) == 1
-    _wait(lambda: _gone(started[0].pid), 'the helper to exit')
+    wait_until(lambda: gone(started[0].pid), 'the helper to exit', DEADLINE_S)
     got = _messages(tmp_path / 'out' / 'results_bag')
     assert any(topic == '/tva/order_amplitude' for topic, _, _ in got), 'the bag kept nothing of the run'
 
@@ -289,7 +259,7 @@ def test_a_failure_in_the_helper_names_the_stage(bag, tmp_path, monkeypatch, sta
     with pytest.raises(HelperError, match='barred-range prediction failed in the helper process: '
                                           'ValueError: broken on purpose'):
         run_analyze(bag, tmp_path / 'out', load_config('rubber'), progress=False, plots=False, processes=2)
-    _wait(lambda: _gone(started[0].pid), 'the helper to exit')
+    wait_until(lambda: gone(started[0].pid), 'the helper to exit', DEADLINE_S)
 
 
 def test_a_failing_plot_in_a_plot_worker_names_the_plot(bag, tmp_path, monkeypatch, started):
@@ -307,7 +277,7 @@ def test_a_failing_plot_in_a_plot_worker_names_the_plot(bag, tmp_path, monkeypat
         run_analyze(bag, tmp_path / 'out', load_config('rubber'), progress=False, processes=2)
     assert (tmp_path / 'out' / 'summary.txt').is_file() and (tmp_path / 'out' / 'alarms.csv').is_file()
     assert (tmp_path / 'out' / 'order_map.png').is_file()          # the other worker's plots are there
-    _wait(lambda: _gone(started[0].pid), 'the helper to exit')
+    wait_until(lambda: gone(started[0].pid), 'the helper to exit', DEADLINE_S)
 
 
 def test_a_failure_of_the_helper_s_bag_writes_names_the_stage(bag, tmp_path, monkeypatch, started):
@@ -327,7 +297,7 @@ def test_a_failure_of_the_helper_s_bag_writes_names_the_stage(bag, tmp_path, mon
     monkeypatch.setattr(BagWriter, 'write_many', fail)
     with pytest.raises(HelperError, match='results bag failed in the helper process: OSError: disk full on purpose'):
         run_analyze(bag, tmp_path / 'out', load_config('rubber'), progress=False, plots=False, processes=2)
-    _wait(lambda: _gone(started[0].pid), 'the helper to exit')
+    wait_until(lambda: gone(started[0].pid), 'the helper to exit', DEADLINE_S)
 
 
 def test_process_count(monkeypatch):

@@ -14,10 +14,10 @@ import os
 import signal
 import subprocess
 import sys
-import time
-from pathlib import Path
 
 import pytest
+
+from proc_support import descendants, gone, wait_until  # noqa: E402
 
 from tva_ros.apps.plot_workers import NICE, PLOT_COST, split_jobs
 
@@ -36,41 +36,6 @@ def test_split_jobs_by_cost():
         assert [NAMES.index(j[0]) for j in g] == sorted(NAMES.index(j[0]) for j in g)
     assert split_jobs(jobs, 1) == [jobs]
     assert [len(g) for g in split_jobs(jobs[:1], 2)] == [1, 0]
-
-
-def _gone(pid: int) -> bool:
-    try:
-        with open(f'/proc/{pid}/stat') as f:
-            return f.read().rsplit(')', 1)[1].split()[0] in ('Z', 'X')
-    except FileNotFoundError:
-        return True
-
-
-def _wait(condition, what: str) -> None:
-    end = time.monotonic() + DEADLINE_S
-    while not condition():
-        if time.monotonic() > end:
-            raise AssertionError(f'timed out waiting for {what}')
-        time.sleep(0.05)
-
-
-def _descendants(pid: int) -> list[int]:
-    """The process's children, grandchildren, ... (from /proc)."""
-    parents = {}
-    for entry in os.listdir('/proc'):
-        if entry.isdigit():
-            try:
-                with open(f'/proc/{entry}/stat') as f:
-                    parents[int(entry)] = int(f.read().rsplit(')', 1)[1].split()[1])
-            except OSError:
-                continue
-    out, todo = [], [pid]
-    while todo:
-        p = todo.pop()
-        kids = [c for c, pp in parents.items() if pp == p]
-        out += kids
-        todo += kids
-    return out
 
 
 @pytest.fixture(scope='module')
@@ -133,7 +98,7 @@ def test_two_warm_workers_draw_what_one_process_draws(jobs, tmp_path):
     assert [int(n) for n in nice.split()] == [int(own)] * 2
     assert int(warm) == min(19, int(own) + NICE)
     for p in pids:                                           # closed: none left
-        _wait(lambda: _gone(p), f'plot worker {p} to exit after close')
+        wait_until(lambda: gone(p), f'plot worker {p} to exit after close', DEADLINE_S)
     one = sorted(p.name for p in (tmp_path / 'one').iterdir())
     assert len(one) == 5 and one == sorted(p.name for p in (tmp_path / 'two').iterdir())
     for name in one:
@@ -165,7 +130,7 @@ def test_a_failing_plot_is_named(jobs, tmp_path):
     assert 'order_amplitudes.png' not in raised[0], raised          # the other worker's plot was drawn
     assert (tmp_path / 'order_amplitudes.png').stat().st_size > 0
     pid = int(out.split('pid ')[1].split()[0])
-    _wait(lambda: _gone(pid), 'the plot worker to exit')
+    wait_until(lambda: gone(pid), 'the plot worker to exit', DEADLINE_S)
 
 
 KILLED = '''
@@ -181,12 +146,12 @@ def test_no_worker_outlives_its_killed_parent():
     proc = _child(KILLED)
     try:
         assert proc.stdout.readline().strip() == str(proc.pid)
-        _wait(lambda: len(_descendants(proc.pid)) == 2, 'the two plot workers')    # the second is forked when warm
-        workers = _descendants(proc.pid)
+        wait_until(lambda: len(descendants(proc.pid)) == 2, 'the two plot workers', DEADLINE_S)    # the second is forked when warm
+        workers = descendants(proc.pid)
         os.kill(proc.pid, signal.SIGKILL)
         proc.wait()
         for p in workers:
-            _wait(lambda: _gone(p), f'plot worker {p} to exit after its parent was killed')
+            wait_until(lambda: gone(p), f'plot worker {p} to exit after its parent was killed', DEADLINE_S)
     finally:
         if proc.poll() is None:
             proc.kill()
@@ -214,4 +179,4 @@ def test_close_kills_a_worker_still_busy():
     assert proc.returncode == 0, err[-3000:]
     pid, closed = out.strip().splitlines()
     assert closed.startswith('closed in ') and float(closed.split()[2]) < 60.0, closed   # not the 600 s
-    _wait(lambda: _gone(int(pid)), 'the busy plot worker to be killed')
+    wait_until(lambda: gone(int(pid)), 'the busy plot worker to be killed', DEADLINE_S)
