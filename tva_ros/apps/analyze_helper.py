@@ -65,6 +65,16 @@ HELPER_OUTPUTS = {'results bag': os.environ.get('TVA_HELPER_BAG', '1') == '1',
                   'tables': os.environ.get('TVA_HELPER_TABLES', '0') == '1'}
 
 
+#: The stage a request to the helper belongs to (its errors are named by it); others: the request's kind.
+STAGES = {'results_bag': 'results bag', 'inputs': 'results bag', 'cycles': 'results bag',
+          'bag_open': 'results bag', 'records': 'results bag'}
+
+
+def stage_of(kind: str) -> str:
+    """The stage of a request of this kind (``STAGES``, else the kind itself: 'tables', 'plots')."""
+    return STAGES.get(kind, kind)
+
+
 def helper_plots(names: list[str], split: bool = False) -> set[str]:
     """Of the plot files ``names``, those the helper draws (``TVA_HELPER_PLOTS``; unset: all of
     them, or with ``split`` those of ``SPLIT_PLOTS``)."""
@@ -220,8 +230,7 @@ class Helper:
         if self._proc is None:                     # before start: sent by start
             self._setup.append(msg)
             return
-        stage = {'inputs': 'results bag', 'cycles': 'results bag', 'results_bag': 'results bag',
-                 'bag_open': 'results bag', 'records': 'results bag'}.get(msg[0], msg[0])
+        stage = stage_of(msg[0])
         while self._out.poll():                    # a failure the helper reported meanwhile
             if self._reply(stage)[0] == 'error':
                 self._raise(self._error)
@@ -517,9 +526,7 @@ class _Outputs:
 
     def handle(self, msg) -> tuple[str, tuple | None]:
         kind = msg[0]
-        stage = {'results_bag': 'results bag', 'inputs': 'results bag', 'cycles': 'results bag',
-                 'bag_open': 'results bag', 'records': 'results bag',
-                 'tables': 'tables', 'plots': 'plots'}.get(kind, kind)
+        stage = stage_of(kind)
         if stage in self.failed:
             return stage, None
         try:
@@ -552,13 +559,9 @@ class _Outputs:
                 if self.tables is not None:
                     stage = 'tables'
                     self.tables.add(SolvedBatch(first, time_s, t_ns, r, levels, None, cond, None))
-            elif kind == 'plots':                 # two at a time, by the warm plot workers
-                if self.plot_workers is not None:     # 'plotted' when they are done (``_serve``)
-                    self.plot_workers.send(msg[1], msg[2])
-                    return stage, None if self.plot_workers.waiting else ('plotted',)
-                from tva_ros.apps.analyze import draw_plots
-                draw_plots(msg[1], msg[2], workers=2)
-                return stage, ('plotted',)
+            elif kind == 'plots':                 # two at a time, by the warm plot workers (a helper
+                self.plot_workers.send(msg[1], msg[2])    # started with plots): 'plotted' once done (``_serve``)
+                return stage, None if self.plot_workers.waiting else ('plotted',)
             else:
                 raise ValueError(f'unknown request {kind!r}')
         except Exception as exc:                  # noqa: BLE001 - reported to the parent

@@ -174,7 +174,7 @@ def capacity_of(one_s: float, two_s: float) -> float:
     return 2.0 * one_s / two_s
 
 
-def print_rounds(cycles: int, rounds: list[tuple[dict, dict]], startup: float) -> None:
+def print_rounds(rounds: list[tuple[dict, dict]], startup: float) -> None:
     """Each round's net figures and their medians (whole, alone, ratio), when several rounds alternated."""
     nets = [(w['total_s'] - startup, a['total_s'] - startup) for w, a in rounds]
     for i, (w, a) in enumerate(nets, 1):
@@ -214,7 +214,7 @@ def main(argv: list[str] | None = None) -> int:
             shutil.rmtree(bag, ignore_errors=True)          # a 20 000-cycle bag is 0.7 GB
             print_report(cycles, *rounds[-1], startup, single)
             if args.rounds > 1:
-                print_rounds(cycles, rounds, startup)
+                print_rounds(rounds, startup)
     print(f'parallel capacity after: {parallel_capacity():.2f} cores')
     return 0
 
